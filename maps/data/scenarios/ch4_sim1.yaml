@@ -1,0 +1,13 @@
+schema: tvf.scenario/1
+name: ch4_sim1
+description: >
+  Table 4.1, simulation 1: one 1 m cylinder nearly head-on on the line from (0, 0) to the goal (5, 5).
+world:
+  bounds: [-1, -1, 6, 6]
+  resolution: 0.02
+  obstacles:
+    - {type: circle, center: [2.45, 2.55], radius: 0.5}
+team:
+  - {id: r1, type: burger, start: [0.0, 0.0, 0.7853981634], limits: {v_max: 0.22, omega_max: 1.8}, goals: [[5.0, 5.0]]}
+parameters:
+  sim: {dt: 0.02, t_max: 120.0, goal_tolerance: 0.07}
