@@ -1,0 +1,50 @@
+"""`tvf maps list` and `tvf maps show NAME --plot out.png`."""
+from __future__ import annotations
+
+import argparse
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("maps", help="list and draw the bundled scenarios")
+    s = p.add_subparsers(dest="maps_cmd", metavar="ACTION")
+    s.required = True
+    ls = s.add_parser("list", help="list the bundled scenarios")
+    ls.set_defaults(func=_list)
+    sh = s.add_parser("show", help="describe a scenario (bundled name or path) and optionally draw it")
+    sh.add_argument("scenario", help="bundled scenario name or path to a scenario YAML")
+    sh.add_argument("--plot", metavar="PNG", help="write a figure of map, obstacles, starts and goals")
+    sh.add_argument("--sdf", action="store_true", help="draw the signed distance field as a heat map")
+    sh.set_defaults(func=_show)
+
+
+def _list(args) -> int:
+    from maps.scenario import list_scenarios, load_scenario
+
+    for name in list_scenarios():
+        sc = load_scenario(name)
+        first = sc.description.strip().split(". ")[0].rstrip(".")
+        first = first if len(first) <= 72 else first[:71] + "…"
+        print(f"{name:22s} {len(sc.agents)} agents  {first}")
+    return 0
+
+
+def _show(args) -> int:
+    from maps.scenario import load_scenario
+
+    sc = load_scenario(args.scenario)
+    x0, y0, x1, y1 = sc.world.bounds
+    print(f"{sc.name}: {sc.description.strip()}")
+    print(f"  world: [{x0}, {y0}] .. [{x1}, {y1}] m, {len(sc.world.primitives)} primitives"
+          f"{', occupancy grid ' + 'x'.join(map(str, sc.world.grid.shape)) if sc.world.grid is not None else ''},"
+          f" resolution {sc.resolution} m")
+    for a in sc.agents:
+        print(f"  {a.id:6s} {a.type:9s} start ({a.start[0]:.2f}, {a.start[1]:.2f}, {a.start[2]:.2f})"
+              f" v_max {a.v_max} m/s, radius {a.radius} m")
+    if sc.goals:
+        print("  goals: " + ", ".join(f"({g[0]:.2f}, {g[1]:.2f})" for g in sc.goals))
+    if args.plot:
+        from server.plots import plot_scenario
+
+        plot_scenario(sc, args.plot, show_sdf=args.sdf)
+        print(f"  wrote {args.plot}")
+    return 0
