@@ -12,7 +12,7 @@ import importlib
 import sys
 
 # sub-command modules, in the order they appear in --help
-COMMANDS = ("maps",)
+COMMANDS = ("maps", "demo")
 
 EXIT_OK, EXIT_FAILED, EXIT_USAGE, EXIT_TRANSPORT = 0, 1, 2, 3
 
