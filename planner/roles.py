@@ -68,11 +68,7 @@ import scipy.sparse as sp
 from scipy.optimize import linear_sum_assignment
 from scipy.sparse.csgraph import breadth_first_order, maximum_flow
 
-try:  # the package's error base (planner/errors.py) when it exists
-    from .errors import PlannerError
-except ImportError:  # pragma: no cover - until planner/errors.py lands
-    class PlannerError(Exception):
-        """Base of every error raised by :mod:`planner` (local stand-in)."""
+from .errors import PlannerValueError
 
 __all__ = [
     "Assignment", "RoleAssignmentError", "RoleInputError", "assign_roles", "assign_slots",
@@ -84,11 +80,11 @@ _EPS_FIRST = 1e-5
 _EPS_TIGHT = 1e-9
 
 
-class RoleInputError(PlannerError, ValueError):
+class RoleInputError(PlannerValueError):
     """Malformed role-assignment input (shape, NaN, out-of-range values)."""
 
 
-class RoleAssignmentError(PlannerError, ValueError):
+class RoleAssignmentError(PlannerValueError):
     """The requirements cannot be met; ``roles`` holds the indices of the roles that cannot be filled."""
 
     def __init__(self, message: str, *, roles=()):

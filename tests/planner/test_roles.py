@@ -9,6 +9,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy.optimize import linear_sum_assignment
 
+from planner.errors import PlannerError
 from planner.roles import (Assignment, RoleAssignmentError, RoleInputError, assign_roles, assign_slots,
                            qualification, reassign)
 from tests.tolerances import EXACT
@@ -133,7 +134,7 @@ def test_infeasible_requirements_name_the_roles():
     with pytest.raises(RoleAssignmentError) as ei:
         assign_roles(Q, [1, 1, 1], role_names=["L1", "L2", "F1"])
     assert set(ei.value.roles) == {1, 2} and "'L2'" in str(ei.value) and "'F1'" in str(ei.value)
-    assert isinstance(ei.value, ValueError)
+    assert isinstance(ei.value, ValueError) and isinstance(ei.value, PlannerError)
 
 
 @pytest.mark.parametrize("Q,L,msg", [
