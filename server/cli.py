@@ -11,17 +11,27 @@ import argparse
 import importlib
 import sys
 
-# sub-command modules, in the order they appear in --help
-COMMANDS = ("maps", "demo")
+# preferred order in --help; every module in server/commands/ with register() is a sub-command
+COMMANDS = ("plan", "sim", "serve", "track", "request", "router", "demo", "bench", "maps")
 
 EXIT_OK, EXIT_FAILED, EXIT_USAGE, EXIT_TRANSPORT = 0, 1, 2, 3
+
+
+def command_modules() -> list[str]:
+    """COMMANDS first (help order), then any other module in server/commands/."""
+    import pkgutil
+
+    import server.commands as pkg
+
+    found = sorted(m.name for m in pkgutil.iter_modules(pkg.__path__) if not m.name.startswith("_"))
+    return [c for c in COMMANDS if c in found] + [c for c in found if c not in COMMANDS]
 
 
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="tvf", description="Time-varying formation planning for heterogeneous robot teams.")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     sub.required = True
-    for name in COMMANDS:
+    for name in command_modules():
         importlib.import_module(f"server.commands.{name}").register(sub)
     return parser
 
