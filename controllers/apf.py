@@ -264,8 +264,8 @@ def shift_term(d, cos_rel, sin_rel, goal_side, p: ApfParams) -> np.ndarray:
 
 
 def _shift_side(B, total, goal_side):
-    """σ = −sign(B); on a tie (|B| ≤ 1e-9·Σw) the goal's side; if that is a tie too, +1 (left)."""
-    tie = np.abs(B) <= 1e-9 * total
+    """σ = −sign(B); on a tie (|B| < 1e-9·Σw) the goal's side; if that is a tie too, +1 (left)."""
+    tie = np.abs(B) < 1e-9 * total
     gs = np.where(np.abs(goal_side) <= 1e-9, 1.0, np.sign(goal_side))
     return np.where(tie, gs, -np.sign(B))
 
@@ -333,13 +333,16 @@ def _check_inputs(t, poses, v, goals, n):
     if not math.isfinite(t):
         raise ApfValueError(f"time must be finite, got {t!r}")
     poses = np.asarray(poses, dtype=float)
-    v = np.asarray(v, dtype=float).reshape(-1)
+    v = np.asarray(v, dtype=float)
     goals = np.asarray(goals, dtype=float)
     if poses.shape != (n, 3) or v.shape != (n,) or goals.shape != (n, 2):
-        raise ApfValueError(f"expected poses (N, 3), v (N,), goals (N, 2) with N = {n} (call reset(n) first); "
-                            f"got {poses.shape}, {v.shape}, {goals.shape}")
-    if not (np.isfinite(poses).all() and np.isfinite(v).all() and np.isfinite(goals).all()):
-        raise ApfValueError("poses, v and goals must be finite (a NaN state reached the APF)")
+        v = v.reshape(-1)
+        if poses.shape != (n, 3) or v.shape != (n,) or goals.shape != (n, 2):
+            raise ApfValueError(f"expected poses (N, 3), v (N,), goals (N, 2) with N = {n} (call reset(n) first); "
+                                f"got {poses.shape}, {v.shape}, {goals.shape}")
+    # a sum of finite numbers is finite unless it overflows (then the inputs are absurd anyway)
+    if not math.isfinite(poses.sum() + v.sum() + goals.sum()):
+        raise ApfValueError("poses, v and goals must be finite (a NaN/inf state reached the APF)")
     return poses, v, goals
 
 
@@ -389,20 +392,22 @@ class _ApfBase:
         self.n = n
         self.rb = self._body_radius(n)
         self._t_last = None
-        self._fw = np.zeros((n, 2))      # held world-frame repulsion
+        self._zw = np.zeros(n, complex)  # held world-frame repulsion F as fx + i fy
         self._fs = np.zeros(n)           # held shift term
-        self._dv = np.zeros(n)
-        self._dw = np.zeros(n)
         self.last = None
 
     def _project(self, poses):
-        c, s = np.cos(poses[:, 2]), np.sin(poses[:, 2])
+        """(Δv, Δω) from the held world-frame F and F_S, on the current heading."""
+        zr = self._zw * np.exp(-1j * poses[:, 2])      # F in the robot frame: F·ĥ + i F·n̂
         p = self.params
-        fx, fy = self._fw[:, 0], self._fw[:, 1]
-        np.multiply(p.k_l, c * fx + s * fy, out=self._dv)
-        np.multiply(p.k_alpha, c * fy - s * fx, out=self._dw)
-        self._dw += self._fs
-        return self._dv.copy(), self._dw.copy()
+        dw = zr.imag * p.k_alpha
+        dw += self._fs
+        return zr.real * p.k_l, dw
+
+    @property
+    def f_world(self) -> np.ndarray:
+        """(N, 2) the held world-frame repulsion F (before the conversion gains)."""
+        return np.stack([self._zw.real, self._zw.imag], axis=1)
 
     def _is_new_sample(self, t):
         if self._t_last is None:
@@ -443,7 +448,8 @@ class LidarApf(_ApfBase):
         cs = math.cos(p.shift_half_angle)
         self._kh_tab = np.stack([np.fmax(p.h_gain * self._cos + p.c, p.c), np.fmax(-p.h_gain * self._cos + p.c, p.c)])
         self._g_tab = np.stack([np.fmax((self._cos - cs) / (1 - cs), 0.0), np.fmax((-self._cos - cs) / (1 - cs), 0.0)])
-        self._sin_tab = np.stack([self._sin, -self._sin])
+        self._cs = np.ascontiguousarray(np.stack([self._cos, self._sin], axis=1))   # (360, 2)
+        self._s1 = np.ascontiguousarray(np.stack([self._sin, np.ones(N_BEAMS)], axis=1))
         self._roll = (k[None, :] + k[:, None]) % N_BEAMS  # _roll[s] = (k + s) mod 360
         self._inv_pr = 1.0 / p.field_radius
         self._wscale = p.omega_r * p.beam_weight
@@ -455,6 +461,7 @@ class LidarApf(_ApfBase):
         self._c_prev = np.full(shape, np.nan)   # last closing speed per beam (NaN = unknown)
         self._te = np.full(shape, np.nan)       # time the beam entered the field (NaN = not in field)
         self._s_prev = np.zeros(n, dtype=np.int64)
+        self._shape = shape
         self._rows = np.arange(n)[:, None] * N_BEAMS
         # scratch buffers
         self._d = np.empty(shape)
@@ -474,10 +481,14 @@ class LidarApf(_ApfBase):
         ranges = np.asarray(ranges, dtype=float)
         if ranges.shape != (self.n, N_BEAMS):
             raise ApfValueError(f"ranges must have shape ({self.n}, {N_BEAMS}), got {ranges.shape}")
-        if np.isnan(ranges).any():
+        if math.isnan(ranges.sum()):  # ranges are >= 0 or inf, so only a NaN makes the sum NaN
             raise ApfValueError("ranges contain NaN; a beam without a return must be inf")
         self._scan(t, poses, v, goals, ranges)
-        return self._project(poses)
+        zr = self._zr
+        p = self.params
+        dw = zr.imag * p.k_alpha
+        dw += self._fs
+        return zr.real * p.k_l, dw
 
     def _scan(self, t, poses, v, goals, ranges):
         p = self.params
@@ -485,24 +496,33 @@ class LidarApf(_ApfBase):
         T = None if self._t_last is None else t - self._t_last
         self._t_last = t
         d, q, tmp, w = self._d, self._q, self._tmp, self._w
-        # surface distances of the valid beams; NaN for beams outside [range_min, range_max]
+        # surface distances of the valid beams; NaN for beams outside [range_min, range_max] (and inf)
         np.subtract(ranges, self.rb[:, None], out=d)
-        bad = (ranges < self.range_min) | (ranges > self.range_max)
-        d[bad] = np.nan
-        # classic magnitude (without ω_R): q = max(1/max(d, d_min) − 1/P_r, 0); U = q²
+        bad = ranges < self.range_min
+        bad |= ranges > self.range_max
+        np.copyto(d, np.nan, where=bad)
+        # classic magnitude without ω_R: q = max(1/max(d, d_min) − 1/P_r, 0); U = q² (NaN -> 0)
         np.maximum(d, p.d_min, out=q)
         np.reciprocal(q, out=q)
         q -= self._inv_pr
         np.fmax(q, 0.0, out=q)
         np.multiply(q, q, out=w)
-        infield = q > 0.0
+        outside = q <= 0.0
         rev = v < 0.0
-        ri = rev.astype(np.intp)
         # re-align per-beam state from the previous scan's world bins to this scan's beams
-        s = np.rint(poses[:, 2] / _DEG).astype(np.int64) % N_BEAMS
-        ds = (s - self._s_prev) % N_BEAMS
-        self._s_prev = s
-        if ds.any():
+        if n == 1:  # scalar fast path (same arithmetic)
+            ri = 1 if v[0] < 0.0 else 0
+            s = int(round(float(poses[0, 2]) * (1.0 / _DEG)))
+            ds = np.array([(s - int(self._s_prev[0])) % N_BEAMS])
+            self._s_prev[0] = s
+            turned = ds[0] != 0
+        else:
+            ri = rev.view(np.int8)
+            s = np.rint(poses[:, 2] * (1.0 / _DEG)).astype(np.int64)
+            ds = (s - self._s_prev) % N_BEAMS
+            self._s_prev = s
+            turned = ds.any()
+        if turned:
             idx = (self._roll[ds] + self._rows).ravel()
             d_prev = self._d_prev.ravel()[idx].reshape(n, N_BEAMS)
             c_prev = self._c_prev.ravel()[idx].reshape(n, N_BEAMS)
@@ -510,63 +530,100 @@ class LidarApf(_ApfBase):
         else:
             d_prev, c_prev, te = self._d_prev, self._c_prev, self._te
         rec = {} if self.record else None
+        if rec is None and outside.all():   # nothing in the field: keep the history, output zero
+            te.fill(np.nan)
+            if T is not None and T > 0:
+                np.subtract(d_prev, d, out=d_prev)
+                d_prev *= 1.0 / T
+                c_new = d_prev
+                np.copyto(c_new, np.nan, where=np.abs(c_new) > p.max_range_rate)
+            else:
+                c_new = np.full((n, N_BEAMS), np.nan)
+            self._zr = np.zeros(n, complex)
+            self._zw[:] = 0.0
+            self._fs[:] = 0.0
+            free = self._c_prev
+            self._d_prev, self._c_prev, self._te = d, c_new, te
+            self._d = free
+            return
         # time factor
-        te_new = np.where(infield, np.fmin(te, t), np.nan)
+        np.fmin(te, t, out=te)
+        np.copyto(te, np.nan, where=outside)
         if p.time:
-            np.subtract(t, te_new, out=tmp)
+            np.subtract(t, te, out=tmp)
             tmp *= p.a
             np.minimum(tmp, 1.0, out=tmp)
             np.fmax(tmp, 0.0, out=tmp)
             w *= tmp
             if rec is not None:
                 rec["k_t"] = tmp.copy()
-        # velocity factor: closing speed and its derivative over the scan period
+        # velocity factor: closing speed and its derivative over the scan period (NaN = no history)
         if T is not None and T > 0:
-            c_new = d_prev - d
-            c_new /= T
-            c_new[np.abs(c_new) > p.max_range_rate] = np.nan
+            np.subtract(d_prev, d, out=d_prev)       # d_prev is consumed: it becomes the closing speed
+            d_prev *= 1.0 / T
+            c_new = d_prev
+            np.copyto(c_new, np.nan, where=np.abs(c_new) > p.max_range_rate)
+            if p.velocity:
+                np.subtract(c_new, c_prev, out=tmp)
+                tmp *= p.D / T
+                tmp += 1.0
+                np.fmax(tmp, 1.0, out=tmp)
+                if math.isfinite(p.k_d_max):
+                    np.minimum(tmp, p.k_d_max, out=tmp)
+                w *= tmp
+                if rec is not None:
+                    rec["k_d"] = tmp.copy()
         else:
             c_new = np.full((n, N_BEAMS), np.nan)
-        if p.velocity and T is not None and T > 0:
-            np.subtract(c_new, c_prev, out=tmp)
-            tmp *= p.D / T
-            tmp += 1.0
-            np.fmax(tmp, 1.0, out=tmp)
-            if math.isfinite(p.k_d_max):
-                np.minimum(tmp, p.k_d_max, out=tmp)
-            w *= tmp
-            if rec is not None:
-                rec["k_d"] = tmp.copy()
+        if rec is not None and "k_d" not in rec:
+            rec["k_d"] = np.ones((n, N_BEAMS))
         # heading factor (table lookup: forward or reversing)
         if p.heading:
             kh = self._kh_tab[ri]
             w *= kh
             if rec is not None:
-                rec["k_h"] = kh.copy()
-        # repulsion in the robot frame: beam unit vectors (cos k°, sin k°) point at the obstacle
-        fh = -(w @ self._cos) * self._wscale
-        fn = -(w @ self._sin) * self._wscale
-        c, sn = np.cos(poses[:, 2]), np.sin(poses[:, 2])
-        self._fw[:, 0] = c * fh - sn * fn
-        self._fw[:, 1] = sn * fh + c * fn
+                rec["k_h"] = np.broadcast_to(kh, (n, N_BEAMS)).copy()
+        # repulsion in the robot frame: beam k's unit vector (cos k°, sin k°) points at the obstacle, so
+        # F·ĥ + i F·n̂ = −Σ w e^{ik°}; rotate by e^{iθ} into the world frame and hold it
+        zr = (w @ self._cs).view(complex)[:, 0]          # Σ w cos k° + i Σ w sin k°
+        zr *= -self._wscale
+        self._zr = zr
+        np.multiply(zr, np.exp(1j * poses[:, 2]), out=self._zw)
         # shift
         if p.shift:
-            np.multiply(d, -self._inv_pr, out=tmp)
-            tmp += 1.0
-            np.fmax(tmp, 0.0, out=tmp)           # proximity (NaN -> 0)
+            # proximity 1 − d/P_r == q / (q + 1/P_r) inside the field (and 0 outside, also for NaN d)
+            np.add(q, self._inv_pr, out=tmp)
+            np.divide(q, tmp, out=tmp)
             tmp *= self._g_tab[ri]
             A = tmp.max(axis=1)
-            B = np.einsum("ij,ij->i", tmp, self._sin_tab[ri])
-            tot = tmp.sum(axis=1)
-            side = _shift_side(B, tot, _goal_sin(poses, goals, rev))
-            self._fs[:] = p.k_s * A * side
-        # store state for the next scan
-        self._d_prev = d.copy()
-        self._c_prev = c_new
-        self._te = te_new
+            bs = tmp @ self._s1                           # (n, 2): Σ g p sin k°, Σ g p
+            if n == 1:
+                B, tot = float(bs[0, 0]), float(bs[0, 1])
+                if ri:
+                    B = -B
+                if abs(B) < 1e-9 * tot:               # a tie: the goal's side decides
+                    self._fs[0] = p.k_s * float(A[0]) * float(_shift_side(B, tot, _goal_sin(poses, goals, rev))[0])
+                else:
+                    self._fs[0] = p.k_s * math.copysign(float(A[0]), -B)
+            else:
+                B = np.where(rev, -bs[:, 0], bs[:, 0])
+                if (np.abs(B) < 1e-9 * bs[:, 1]).any():
+                    side = _shift_side(B, bs[:, 1], _goal_sin(poses, goals, rev))
+                    np.multiply(A, side, out=self._fs)
+                else:
+                    np.copysign(A, -B, out=self._fs)
+                self._fs *= p.k_s
+        # store state for the next scan (swap buffers: d becomes the previous distances)
+        free = self._c_prev                       # no longer referenced: recycle it as the next scratch
+        self._d_prev, self._c_prev, self._te = d, c_new, te
+        self._d = free
         if rec is not None:
-            rec.update(t=t, u=np.multiply(q, q) * p.omega_r, in_field=infield, shift=self._fs.copy(),
-                       f_world=self._fw.copy(), ranges=ranges.copy())
+            if "k_t" not in rec:
+                rec["k_t"] = np.ones((n, N_BEAMS))
+            if "k_h" not in rec:
+                rec["k_h"] = np.ones((n, N_BEAMS))
+            rec.update(t=t, u=np.multiply(q, q) * p.omega_r, in_field=~outside, shift=self._fs.copy(),
+                       f_world=self.f_world, ranges=ranges.copy(), d=d.copy())
             self.last = rec
 
 
@@ -695,13 +752,11 @@ class ObstacleApf(_ApfBase):
         ev = evaluate_terms(p, np.where(infield, dd, np.nan), cos_b, sin_b, reversing=rev, t_in=t - te,
                             closing_accel=acc, goal_sin=_goal_sin(poses, goals, rev))
         self._d_prev, self._c_prev, self._te = dd, c_new, te
-        cc, ss = c[:, 0], s[:, 0]
-        self._fw[:, 0] = cc * ev.f_h - ss * ev.f_n
-        self._fw[:, 1] = ss * ev.f_h + cc * ev.f_n
+        self._zw = (ev.f_h + 1j * ev.f_n) * np.exp(1j * poses[:, 2])
         self._fs[:] = ev.shift
         if self.record:
             self.last = dict(t=t, d=dd, u=ev.u, k_t=ev.k_t, k_h=ev.k_h, k_d=ev.k_d, in_field=infield,
-                             shift=ev.shift.copy(), f_world=self._fw.copy())
+                             shift=ev.shift.copy(), f_world=self.f_world)
         return self._project(poses)
 
 
