@@ -7,3 +7,10 @@ FD_JACOBIAN = 1e-5
 # Bilinear interpolation of an EDT-built SDF vs the analytic distance: the EDT measures
 # between cell centres, so the error is bounded by ~one cell (half a cell each side of the surface)
 SDF_CELLS = 1.0
+# Unicycle refinement (planner.refine): node states vs exact-arc integration of the controls over
+# <= 100 intervals. Per interval: RK4 = Simpson's rule on v cos(theta(t)), error <= v w^4 dt^5/2880
+# ~ 1e-7 m, plus IPOPT's constraint tolerance 1e-8; accumulated over the chain: < 1e-5 m / rad
+UNICYCLE_RK4 = 1e-5
+# Clearance constraint uses a cubic B-spline of the SDF lattice, checks use the bilinear SDF:
+# they agree at lattice points and differ by O(res^2 * curvature) ~ 1e-3 m at 5 cm cells
+SDF_BSPLINE_VS_BILINEAR = 5e-3
