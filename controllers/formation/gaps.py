@@ -1,0 +1,491 @@
+"""Formation shaping through gaps (SPEC §5.2, thesis Alg 5.1–5.2, (5.2)).
+
+Pipeline, per LiDAR update (all vectorised over points):
+
+1. **Merge** the leaders' scans into one world-frame cloud (``maps.raycast.scan_to_points``
+   stacks several scans); drop returns from team members' bodies.
+2. **Travel frame** at the formation centre: along-track ``a = (p - c)·u``,
+   lateral ``l = (p - c)·n`` for the heading ψ (``u = (cos ψ, sin ψ)``).
+3. **Obstruction**: the nearest point ahead of the leaders (``a > a_lead``,
+   within ``lookahead``) inside the formation's swept corridor
+   (``|l| <= width/2 + corridor_margin``, width including bodies).  The
+   *obstruction line* is the band ``a_obs <= a <= a_obs + band_depth``.
+4. **Gaps**: the band points inside ``|l| <= lateral_window`` are sorted by
+   ``l`` and split wherever consecutive points are more than ``min_gap``
+   (one robot diameter plus clearance) apart: the pieces are obstacle
+   *clusters*, the spaces between them free *intervals*.  A cluster that
+   stops short of the window edge by more than ``min_gap`` leaves an open
+   interval (the end of a wall), reported with an infinite bound.
+5. **Isolated obstacles**: a cluster narrower than ``isolated_max_width``
+   whose free intervals on *both* sides are at least the formation's width
+   plus clearance is a single obstacle, not the side of a gap (thesis: left
+   to the APF, only the agents it affects move).  Such clusters are
+   removed and the intervals merged; if nothing is left across the corridor
+   the next obstruction farther ahead is examined.
+6. **The gap the path uses**: the free interval containing the centre line
+   (``l = 0``), else the nearest one.  Its width is W (``inf`` when open).
+
+Scaling (5.2): with the formation's lateral centre-to-centre extent
+``w_c`` and body radius r, the leader-edge scale is
+``s_f = min(1, (W - clearance - 2r) / w_c)`` — SPEC's ``(W - clearance) /
+width`` with the bodies kept out of the clearance — applied to the
+*lateral* components of all offsets, and ``s_f**p`` to the along-track
+components (Fig 5.7: width 50 %, depth behind the leaders 79 %).  The
+smallest usable scale ``s_min`` is the one at which two agents come closer
+than ``agent_separation``; a gap narrower than ``clearance + 2r + s_min·w_c``
+(for the square: two robots plus clearance) is **impassable** — reported in
+the result, not raised.
+
+:class:`GapShaper` is the state machine around this: ``clear`` →
+``shaping`` (gap tracked in a frame frozen at detection, W re-measured on
+every scan) → ``expanding`` once every leader is past the obstruction's
+back by ``body_radius + pass_margin`` (SPEC: expand back once the leaders
+have passed) → ``clear`` when the scale is back at 1; ``impassable`` while
+the only way ahead is too narrow.  Scale changes are rate-limited by
+``scale_rate`` when ``dt`` is given.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ..errors import ControllerValueError
+from .params import FormationParams
+from .shapes import as_offsets, shape_offsets, travel_frame
+
+__all__ = ["GapScan", "ShapeCommand", "GapShaper", "find_gaps", "shaping_scales", "min_shaping_scale",
+           "CLEAR", "SHAPING", "EXPANDING", "IMPASSABLE"]
+
+CLEAR, SHAPING, EXPANDING, IMPASSABLE = "clear", "shaping", "expanding", "impassable"
+_BAND_SLACK = 0.05   # [m] points this far in front of a tracked obstruction line still belong to it
+_MAX_LOOKS = 6       # obstructions examined per scan when nearer ones turn out to be isolated obstacles
+
+
+def _ro(a):
+    a = np.array(a, dtype=float)
+    a.setflags(write=False)
+    return a
+
+
+def _points(points) -> np.ndarray:
+    p = np.asarray(points, dtype=float)
+    if p.size == 0:
+        return np.zeros((0, 2))
+    if p.ndim != 2 or p.shape[1] != 2:
+        raise ControllerValueError(f"points must be a (K, 2) array of world-frame [x, y], got shape {p.shape}")
+    if not np.all(np.isfinite(p)):
+        raise ControllerValueError("points must be finite (drop inf returns first, e.g. with maps.raycast.scan_to_points)")
+    return p
+
+
+def _point(name, v) -> np.ndarray:
+    a = np.asarray(v, dtype=float)
+    if a.shape != (2,) or not np.all(np.isfinite(a)):
+        raise ControllerValueError(f"{name} must be a finite [x, y] point, got {v!r}")
+    return a
+
+
+@dataclass(frozen=True, kw_only=True)
+class GapScan:
+    """What one scan says about the way ahead (all lateral values in the travel frame of the scan)."""
+
+    obstructed: bool
+    """True when something that is not an isolated obstacle lies across the swept corridor."""
+    distance: float
+    """[m] along-track distance from the frame origin to the obstruction front (inf when none)."""
+    clusters: np.ndarray
+    """[m] (c, 2) lateral extents [lo, hi] of the obstacle clusters on the obstruction line."""
+    isolated: np.ndarray
+    """[m] (k, 2) clusters treated as isolated obstacles (left to the APF)."""
+    intervals: np.ndarray
+    """[m] (g, 2) free lateral intervals [lo, hi] (±inf where a wall ends inside the window)."""
+    chosen: int
+    """Index into ``intervals`` of the gap the path uses (-1: none)."""
+    width: float
+    """[m] W, the width of the chosen interval (inf when open or not obstructed, 0 when no interval exists)."""
+    lateral_centre: float
+    """[m] lateral coordinate of the chosen gap's middle (for a half-open interval: a formation half-width
+    plus clearance beyond its finite edge; 0 when not obstructed)."""
+    depth: float
+    """[m] along-track depth of the obstruction at the chosen gap's edges (wall thickness seen by the LiDAR)."""
+    origin: np.ndarray
+    """[m] world-frame origin of the travel frame."""
+    heading: float
+    """[rad] heading of the travel frame."""
+
+    @property
+    def gap_centre(self) -> np.ndarray | None:
+        """[m] world point at the middle of the chosen gap on the obstruction front (None when not obstructed)."""
+        if not self.obstructed or self.chosen < 0:
+            return None
+        u, n = travel_frame(self.heading)
+        return self.origin + self.distance * u + self.lateral_centre * n
+
+
+def _clusters(l_sorted: np.ndarray, min_gap: float) -> np.ndarray:
+    if len(l_sorted) == 0:
+        return np.zeros((0, 2))
+    br = np.flatnonzero(np.diff(l_sorted) > min_gap)
+    lo = np.concatenate([[l_sorted[0]], l_sorted[br + 1]])
+    hi = np.concatenate([l_sorted[br], [l_sorted[-1]]])
+    return np.column_stack([lo, hi])
+
+
+def _intervals(cl: np.ndarray, window_lo: float, window_hi: float, min_gap: float) -> np.ndarray:
+    """Free intervals between clusters; open (±inf) where a cluster stops short of the window edge."""
+    if len(cl) == 0:
+        return np.array([[-np.inf, np.inf]])
+    iv = np.column_stack([cl[:-1, 1], cl[1:, 0]])
+    parts = []
+    if cl[0, 0] - window_lo > min_gap:
+        parts.append([[-np.inf, cl[0, 0]]])
+    parts.append(iv)
+    if window_hi - cl[-1, 1] > min_gap:
+        parts.append([[cl[-1, 1], np.inf]])
+    return np.concatenate(parts).reshape(-1, 2)
+
+
+def _examine_band(a, l, a_obs, band_depth, centre_l, half_width, p: FormationParams, side_required,
+                  slack: float = 0.0):
+    """Clusters / intervals of the band at ``a_obs`` (lateral window centred on ``centre_l``)."""
+    inb = (a >= a_obs - slack) & (a <= a_obs + band_depth) & (np.abs(l - centre_l) <= p.lateral_window)
+    lb = np.sort(l[inb])
+    ab = a[inb][np.argsort(l[inb])]
+    win_lo, win_hi = centre_l - p.lateral_window, centre_l + p.lateral_window
+    cl = _clusters(lb, p.min_gap)
+    iv = _intervals(cl, win_lo, win_hi, p.min_gap)
+    # isolated obstacles: narrow cluster with room for the whole formation on both sides
+    iso = np.zeros(len(cl), dtype=bool)
+    if len(cl):
+        w_left = np.full(len(cl), -np.inf)
+        w_right = np.full(len(cl), -np.inf)
+        # neighbour intervals: left of cluster k ends at cl[k,0]; right starts at cl[k,1]
+        left_match = iv[:, 1][None, :] == cl[:, 0][:, None]
+        right_match = iv[:, 0][None, :] == cl[:, 1][:, None]
+        widths = iv[:, 1] - iv[:, 0]
+        w_left = np.where(left_match.any(1), np.where(left_match, widths[None, :], -np.inf).max(1), -np.inf)
+        w_right = np.where(right_match.any(1), np.where(right_match, widths[None, :], -np.inf).max(1), -np.inf)
+        iso = ((cl[:, 1] - cl[:, 0]) <= p.isolated_max_width) & (w_left >= side_required) & (w_right >= side_required)
+    kept = cl[~iso]
+    iv = _intervals(kept, win_lo, win_hi, p.min_gap) if iso.any() else iv
+    across = bool(np.any((kept[:, 1] >= centre_l - half_width) & (kept[:, 0] <= centre_l + half_width))) if len(kept) else False
+    return kept, cl[iso], iv, across, lb, ab
+
+
+def _choose(iv: np.ndarray, target_l: float) -> int:
+    if len(iv) == 0:
+        return -1
+    dist = np.maximum(0.0, np.maximum(iv[:, 0] - target_l, target_l - iv[:, 1]))
+    return int(np.argmin(dist))  # ties: the first (lower lateral), deterministic
+
+
+def find_gaps(points, origin, heading: float, *, formation_width: float, params: FormationParams = FormationParams(),
+              a_min: float = 0.0, distance: float | None = None, target_lateral: float = 0.0) -> GapScan:
+    """Detect the obstruction ahead and the free intervals in it (module docstring, steps 2–6).
+
+    ``points`` (K, 2) world-frame returns; ``origin`` (2,) frame origin (the
+    formation centre); ``heading`` [rad] direction of travel;
+    ``formation_width`` [m] the formation's width *including bodies*
+    perpendicular to the heading; ``a_min`` [m] along-track coordinate
+    beyond which obstructions are looked for (the leaders' front);
+    ``distance`` [m]: examine the obstruction line at this along-track
+    distance instead of detecting it (tracking a known obstruction);
+    ``target_lateral`` [m]: lateral coordinate the chosen gap should be
+    nearest to (0 = the centre line; a tracked gap's centre when tracking).
+    """
+    P = _points(points)
+    o = _point("origin", origin)
+    h = float(heading)
+    if not math.isfinite(h):
+        raise ControllerValueError(f"heading must be finite, got {heading!r}")
+    fw = float(formation_width)
+    if not (math.isfinite(fw) and fw > 0):
+        raise ControllerValueError(f"formation_width must be a positive number of metres, got {formation_width!r}")
+    p = params
+    u, n = travel_frame(h)
+    rel = P - o
+    a, l = rel @ u, rel @ n
+    half = 0.5 * fw + p.corridor_margin
+    side_required = fw + p.clearance
+    empty = np.zeros((0, 2))
+
+    def result(obstructed, d, kept, iso, iv, chosen, lb, ab):
+        if not obstructed:
+            return GapScan(obstructed=False, distance=math.inf if distance is None else float(distance),
+                           clusters=_ro(kept), isolated=_ro(iso), intervals=_ro(iv), chosen=-1, width=math.inf,
+                           lateral_centre=0.0, depth=0.0, origin=_ro(o), heading=h)
+        if chosen < 0:
+            return GapScan(obstructed=True, distance=d, clusters=_ro(kept), isolated=_ro(iso), intervals=_ro(iv),
+                           chosen=-1, width=0.0, lateral_centre=0.0, depth=0.0, origin=_ro(o), heading=h)
+        lo, hi = iv[chosen]
+        W = float(hi - lo)
+        if math.isfinite(lo) and math.isfinite(hi):
+            lc = 0.5 * (lo + hi)
+        elif math.isfinite(lo):
+            lc = lo + 0.5 * fw + p.clearance
+        elif math.isfinite(hi):
+            lc = hi - 0.5 * fw - p.clearance
+        else:
+            lc = 0.0
+        near_edge = np.zeros(len(lb), dtype=bool)
+        for e in (lo, hi):
+            if math.isfinite(e):
+                near_edge |= np.abs(lb - e) <= p.min_gap
+        depth = float(ab[near_edge].max() - d) if near_edge.any() else 0.0
+        return GapScan(obstructed=True, distance=d, clusters=_ro(kept), isolated=_ro(iso), intervals=_ro(iv),
+                       chosen=chosen, width=W, lateral_centre=float(lc), depth=max(0.0, depth), origin=_ro(o), heading=h)
+
+    if distance is not None:
+        d = float(distance)
+        kept, iso, iv, across, lb, ab = _examine_band(a, l, d, p.band_depth, target_lateral, half, p, side_required,
+                                                      slack=_BAND_SLACK)
+        if len(kept) == 0:
+            return result(False, d, kept, iso, iv, -1, lb, ab)
+        return result(True, d, kept, iso, iv, _choose(iv, target_lateral), lb, ab)
+
+    start = float(a_min)
+    iso_all = [empty]
+    for _ in range(_MAX_LOOKS):
+        corr = (a > start) & (a <= float(a_min) + p.lookahead) & (np.abs(l - target_lateral) <= half)
+        if not corr.any():
+            break
+        d = float(a[corr].min())
+        kept, iso, iv, across, lb, ab = _examine_band(a, l, d, p.band_depth, target_lateral, half, p, side_required)
+        iso_all.append(iso)
+        if across:
+            return result(True, d, kept, np.concatenate(iso_all), iv, _choose(iv, target_lateral), lb, ab)
+        start = d + p.band_depth
+    return result(False, math.inf, empty, np.concatenate(iso_all), np.array([[-np.inf, np.inf]]), -1,
+                  np.zeros(0), np.zeros(0))
+
+
+def min_shaping_scale(offsets, heading: float, params: FormationParams = FormationParams()) -> float:
+    """Smallest leader-edge scale s in (0, 1] at which no two agents of the shaped formation
+    (lateral × s, along-track × s**p) are closer than ``params.separation`` (bisection over all pairs).
+
+    Returns 1 when the unscaled formation already violates the separation.
+    """
+    P = as_offsets(offsets)
+    if len(P) < 2:
+        return 0.0
+    u, n = travel_frame(float(heading))
+    i, j = np.triu_indices(len(P), 1)
+    dl = np.abs((P[i] - P[j]) @ n)
+    da = np.abs((P[i] - P[j]) @ u)
+    sep = params.separation
+    pe = params.p
+
+    def dist(s):
+        return np.hypot(s * dl, s ** pe * da)
+
+    if np.any(dist(np.ones(1)) < sep):
+        return 1.0
+    lo = np.zeros(len(dl))
+    hi = np.ones(len(dl))
+    for _ in range(60):  # dist(s) is increasing in s for every pair: bisection, all pairs at once
+        mid = 0.5 * (lo + hi)
+        ok = dist(mid) >= sep
+        hi = np.where(ok, mid, hi)
+        lo = np.where(ok, lo, mid)
+    return float(hi.max())
+
+
+def shaping_scales(W: float, lateral_extent: float, params: FormationParams = FormationParams()) -> tuple[float, float]:
+    """``(s_f, s_f**p)`` for a passage of width ``W`` [m] and the formation's lateral centre-to-centre
+    extent ``lateral_extent`` [m]: ``s_f = clip((W - clearance - 2·body_radius)/lateral_extent, 0, 1)``."""
+    W = float(W)
+    if math.isnan(W) or W < 0:
+        raise ControllerValueError(f"W must be a width >= 0 m (inf for no constraint), got {W}")
+    w = float(lateral_extent)
+    if w <= 0 or not math.isfinite(W):
+        return 1.0, 1.0
+    s = min(1.0, max(0.0, (W - params.clearance - 2.0 * params.body_radius) / w))
+    return s, s ** params.p
+
+
+@dataclass(frozen=True, kw_only=True)
+class ShapeCommand:
+    """What the formation should do now (output of :meth:`GapShaper.update`)."""
+
+    scale_leader: float
+    """[1] s_f, scale of the lateral offset components (the leader–leader edge), rate-limited; 1 = nominal."""
+    scale_other: float
+    """[1] s_f**p, scale of the along-track offset components (the other edges)."""
+    W: float
+    """[m] width of the passage the path uses (inf when nothing constrains the formation)."""
+    state: str
+    """``clear`` | ``shaping`` | ``expanding`` | ``impassable``."""
+    impassable: bool
+    """True when the passage ahead is narrower than the formation can shrink to (SPEC: report it)."""
+    heading: float
+    """[rad] travel heading the scales refer to (frozen at detection while shaping)."""
+    target_scale: float
+    """[1] the s_f the rate limiter is moving towards."""
+    gap_centre: np.ndarray | None = None
+    """[m] world point at the middle of the gap being passed (None when none): an aim point for the VL."""
+
+    def apply(self, offsets) -> np.ndarray:
+        """The shaped offsets (n, 2): lateral × scale_leader, along-track × scale_other in this heading's frame."""
+        return shape_offsets(offsets, self.heading, self.scale_leader, self.scale_other)
+
+
+class GapShaper:
+    """State machine for shaping through gaps (SPEC §5.2); see the module docstring.
+
+    Parameters
+    ----------
+    offsets : (n, 2) nominal desired offsets (the unshaped formation).
+    leaders : indices (or bool mask) of the current leaders.
+    params : :class:`FormationParams`.
+    required_width : [m] passage width below which the shaper engages; default the formation's width
+        (bodies included) plus clearance.  Give ``M_1`` when the continuously variable formation consumes
+        ``W`` (its scales are then ignored).
+    """
+
+    def __init__(self, offsets, leaders, params: FormationParams = FormationParams(), *,
+                 required_width: float | None = None):
+        if not isinstance(params, FormationParams):
+            raise ControllerValueError(f"params must be a FormationParams, got {type(params).__name__}")
+        self.params = params
+        self._required = None
+        if required_width is not None:
+            r = float(required_width)
+            if not (math.isfinite(r) and r > 0):
+                raise ControllerValueError(f"required_width must be a positive number of metres, got {required_width!r}")
+            self._required = r
+        self.reset(offsets, leaders)
+
+    # ------------------------------------------------------------------ state
+    def reset(self, offsets=None, leaders=None) -> None:
+        """Forget any tracked gap and return to the nominal formation (call at each goal / leader change)."""
+        if offsets is not None:
+            self.offsets = as_offsets(offsets)
+        n = len(self.offsets)
+        if leaders is not None:
+            L = np.asarray(leaders)
+            if L.dtype == bool:
+                if L.shape != (n,):
+                    raise ControllerValueError(f"a leader mask needs {n} entries, got shape {L.shape}")
+                L = np.flatnonzero(L)
+            L = L.reshape(-1)
+            if L.size == 0 or not np.issubdtype(L.dtype, np.integer) or L.min() < 0 or L.max() >= n:
+                raise ControllerValueError(f"leaders must be a non-empty set of indices in 0..{n - 1}, got {L.tolist()}")
+            self.leaders = np.unique(L)
+        self.state = CLEAR
+        self.scale = 1.0
+        self.target = 1.0
+        self.W = math.inf
+        self.last_scan: GapScan | None = None
+        self._heading = 0.0  # [rad] heading the current scales refer to
+        self._track = None  # (origin on the obstruction front, heading, lateral centre, depth)
+
+    # ------------------------------------------------------------------ helpers
+    def _geometry(self, heading: float):
+        u, n = travel_frame(heading)
+        lat = self.offsets @ n
+        w_c = float(lat.max() - lat.min())
+        width = w_c + 2.0 * self.params.body_radius
+        need = width + self.params.clearance if self._required is None else self._required
+        return w_c, width, need
+
+    def _target_for(self, W: float, heading: float, w_c: float, need: float) -> tuple[float, bool]:
+        if not W < need:
+            return 1.0, False
+        s_min = min_shaping_scale(self.offsets, heading, self.params) if w_c > 0 else 1.0
+        p = self.params
+        w_min = p.clearance + 2.0 * p.body_radius + s_min * w_c
+        if W < w_min:
+            return 1.0, True
+        s, _ = shaping_scales(W, w_c, p) if w_c > 0 else (1.0, 1.0)
+        return max(s, s_min), False
+
+    # ------------------------------------------------------------------ update
+    def update(self, points, centre, heading: float, leader_positions, *, dt: float | None = None,
+               team_positions=None) -> ShapeCommand:
+        """Process one merged scan; returns the :class:`ShapeCommand` to apply now.
+
+        ``points`` (K, 2) world-frame LiDAR returns of (at least) the leaders;
+        ``centre`` (2,) formation centre (or its estimate); ``heading`` [rad]
+        direction of travel (towards the goal / along the VL velocity);
+        ``leader_positions`` (L, 2) actual leader positions; ``dt`` [s] time
+        since the previous update (None: no rate limit); ``team_positions``
+        (M, 2): returns within ``body_radius + team_exclusion`` of these are
+        dropped (the team's own bodies).
+        """
+        p = self.params
+        P = _points(points)
+        c = _point("centre", centre)
+        h = float(heading)
+        if not math.isfinite(h):
+            raise ControllerValueError(f"heading must be finite, got {heading!r}")
+        LP = np.asarray(leader_positions, dtype=float).reshape(-1, 2)
+        if len(LP) == 0 or not np.all(np.isfinite(LP)):
+            raise ControllerValueError("leader_positions must be a non-empty finite (L, 2) array")
+        T = None if team_positions is None else np.asarray(team_positions, dtype=float).reshape(-1, 2)
+        if T is not None and not np.all(np.isfinite(T)):
+            raise ControllerValueError("team_positions must be a finite (M, 2) array")
+        if T is not None and len(P):
+            if len(T):
+                d2 = ((P[:, None, :] - T[None, :, :]) ** 2).sum(-1).min(axis=1)
+                P = P[d2 > (p.body_radius + p.team_exclusion) ** 2]
+
+        if self.state == SHAPING and self._track is not None:
+            o, th, lc, depth = self._track
+            w_c, width, need = self._geometry(th)
+            scan = find_gaps(P, o, th, formation_width=width, params=p, distance=0.0, target_lateral=lc)
+            self.last_scan = scan
+            if scan.obstructed and scan.chosen >= 0 and math.isfinite(scan.width):
+                self.W = scan.width
+                self._track = (o, th, scan.lateral_centre, max(depth, scan.depth))
+            u, _ = travel_frame(th)
+            who = T if (p.expand_after_all and T is not None and len(T)) else LP
+            past = float(((who - o) @ u).min())
+            if past > self._track[3] + p.body_radius + p.pass_margin:
+                self.state, self.target, self.W, self._track = EXPANDING, 1.0, math.inf, None
+            else:
+                self.target, imp = self._target_for(self.W, th, w_c, need)
+                if imp:
+                    self.state, self.target, self._track = IMPASSABLE, 1.0, None
+        else:
+            w_c, width, need = self._geometry(h)
+            u, _ = travel_frame(h)
+            a_lead = float(((LP - c) @ u).min())
+            scan = find_gaps(P, c, h, formation_width=width, params=p, a_min=a_lead)
+            self.last_scan = scan
+            W = scan.width if scan.obstructed else math.inf
+            target, imp = self._target_for(W, h, w_c, need)
+            self.W = W
+            if imp:
+                self.state, self.target = IMPASSABLE, 1.0
+            elif target < 1.0:
+                self.state, self.target = SHAPING, target
+                self._track = (c + scan.distance * u, h, scan.lateral_centre, scan.depth)
+                self._heading = h
+            else:
+                self.target = 1.0
+                if self.state != EXPANDING:
+                    self.state = CLEAR
+            if self.state in (CLEAR, IMPASSABLE):
+                self._heading = h
+        # rate limit (the scale moves towards the target at <= scale_rate)
+        if dt is None or not math.isfinite(p.scale_rate):
+            self.scale = self.target
+        else:
+            step = float(dt)
+            if not (math.isfinite(step) and step >= 0):
+                raise ControllerValueError(f"dt must be a finite time >= 0 s, got {dt!r}")
+            self.scale += float(np.clip(self.target - self.scale, -p.scale_rate * step, p.scale_rate * step))
+        if self.state == EXPANDING and self.scale >= 1.0 - 1e-12:
+            self.scale, self.state = 1.0, CLEAR
+        if self.state == CLEAR and self.scale < 1.0:  # a wide gap ahead while still narrow: keep expanding
+            self.state = EXPANDING
+        cmd_heading = self._heading
+        gap_c = None
+        if self.state == SHAPING and self._track is not None:
+            o, th, lc, _ = self._track
+            gap_c = o + lc * travel_frame(th)[1]
+        return ShapeCommand(scale_leader=self.scale, scale_other=self.scale ** p.p, W=self.W, state=self.state,
+                            impassable=self.state == IMPASSABLE, heading=cmd_heading, target_scale=self.target,
+                            gap_centre=None if gap_c is None else _ro(gap_c))
