@@ -114,7 +114,7 @@ class ApfValueError(ApfError, ControllerValueError):
 __all__ = [
     "ApfParams", "ApfError", "ApfValueError", "LidarApf", "ObstacleApf", "METHODS",
     "heading_factor", "time_factor", "velocity_factor", "repulsion_magnitude", "shift_term",
-    "evaluate_terms", "TermEval",
+    "evaluate_terms", "TermEval", "make_apf", "apf_from_scenario", "ApfRecorder", "VARIANTS",
 ]
 
 METHODS = ("novel", "classic")
@@ -127,22 +127,25 @@ _DEG = math.pi / 180.0
 class ApfParams:
     """Gains of the classic and novel APF (SPEC §4).  Thesis defaults where it gives them."""
 
-    field_radius: float = 0.6
-    """[m] field radius P_r, measured from the body surface to the obstacle surface; 0.3–1.0. Same for
-    classic and novel in every comparison.  Larger reacts earlier but detours more."""
-    omega_r: float = 0.02
-    """[m²] repulsion weight ω_R of one obstacle term, U = ω_R (1/d − 1/P_r)² [dimensionless]; 0.005–0.2.
-    Larger keeps the robot farther from obstacles (and makes the classic APF detour more)."""
-    k_l: float = 0.3
-    """[m/s] conversion gain of the repulsion onto the linear speed, Δv = k_l F·ĥ; 0.05–1."""
-    k_alpha: float = 1.5
-    """[rad/s] conversion gain of the repulsion onto the turn rate, Δω = k_α F·n̂; 0.2–5.
+    field_radius: float = 0.8
+    """[m] field radius P_r, measured from the body surface to the obstacle surface; 0.3–1.5. Same for
+    classic and novel in every comparison.  Larger reacts earlier but detours more (U falls off as
+    (1/d − 1/P_r)², so most of the push acts within ~0.3 m whatever P_r)."""
+    omega_r: float = 0.03
+    """[m²] repulsion weight ω_R of one obstacle term, U = ω_R (1/d − 1/P_r)² [dimensionless]; 0.005–0.3.
+    Larger keeps the robot farther from obstacles (and makes the classic APF detour more).  Tuned so the
+    novel APF passes ~10 cm from the obstacle of Table 4.1's simulation 1 (thesis: 9.6 cm)."""
+    k_l: float = 0.5
+    """[m/s] conversion gain of the repulsion onto the linear speed, Δv = k_l F·ĥ; 0.1–2."""
+    k_alpha: float = 3.0
+    """[rad/s] conversion gain of the repulsion onto the turn rate, Δω = k_α F·n̂; 0.5–8.
     Larger turns away from side obstacles harder (and can chatter)."""
     d_min: float = 0.01
     """[m] floor on the surface distance used in 1/d (contact keeps the term finite); 0.001–0.05."""
-    beam_weight: float = 0.04
-    """[–] weight of one LiDAR beam term relative to one obstacle term (LiDAR variant only); 0.01–1.
-    A cylinder covers tens of beams, so the LiDAR sum is scaled down to a comparable strength."""
+    beam_weight: float = 0.02
+    """[–] weight of one LiDAR beam term relative to one obstacle term (LiDAR variant only); 0.005–1.
+    A 1 m cylinder covers 30–90 beams at the ranges that matter, so the LiDAR sum is scaled down to about
+    the strength of one obstacle term (0.02 gives paths within ~1 cm of the obstacle-based variant's)."""
     # -- heading factor
     heading: bool = True
     """[–] use the heading factor k_H (4.15)."""
@@ -769,3 +772,73 @@ def _inside(P, verts):
     with np.errstate(divide="ignore", invalid="ignore"):
         xint = x0 + (y - y0) * (x1 - x0) / (y1 - y0)
     return (np.count_nonzero(crosses & (x < xint), axis=1) % 2) == 1
+
+
+# --------------------------------------------------------------------------- factories and recording
+VARIANTS = ("lidar", "obstacle")
+
+
+def make_apf(method: str = "novel", *, variant: str = "lidar", world=None, params: ApfParams | None = None,
+             overrides=None, body_radius=0.105, lidar=None):
+    """An avoidance hook for :class:`controllers.simulate.Simulation` (or any caller of the protocol).
+
+    ``method`` ``"novel"`` | ``"classic"``; ``variant`` ``"lidar"`` (angle-based, needs scans) |
+    ``"obstacle"`` (known primitives of ``world``); ``params`` a base :class:`ApfParams` (default: the
+    defaults) updated by the mapping ``overrides`` (e.g. a scenario's ``parameters.apf`` section; unknown
+    names raise); ``lidar`` an object with ``range_min``/``range_max``/``period`` (a
+    :class:`maps.raycast.LidarSpec`) for the LiDAR variant.
+    """
+    if method not in METHODS:
+        raise ApfValueError(f"unknown APF method {method!r}; expected one of {', '.join(METHODS)}")
+    if variant not in VARIANTS:
+        raise ApfValueError(f"unknown APF variant {variant!r}; expected one of {', '.join(VARIANTS)}")
+    p = params if params is not None else ApfParams()
+    if overrides:
+        names = {f.name for f in fields(ApfParams)}
+        bad = sorted(set(overrides) - names)
+        if bad:
+            raise ApfValueError(f"unknown APF parameter(s) {bad}; known: {sorted(names)}")
+        p = replace(p, **dict(overrides))
+    if variant == "lidar":
+        return LidarApf(p, method, body_radius=body_radius, sensor=lidar)
+    return ObstacleApf(p, world, method, body_radius=body_radius)
+
+
+def apf_from_scenario(scenario, method: str = "novel", *, variant: str = "lidar", overrides=None, lidar=None):
+    """:func:`make_apf` for a :class:`maps.scenario.Scenario`: its ``apf`` parameter section, the ground
+    robots' body radii (file order) and world.  ``overrides`` apply after the scenario's section."""
+    over = dict(scenario.section("apf")) if hasattr(scenario, "section") else {}
+    over.update(overrides or {})
+    radii = [a.radius for a in scenario.agents if getattr(a, "is_ground", True)]
+    return make_apf(method, variant=variant, world=scenario.world, overrides=over,
+                    body_radius=radii if radii else 0.105, lidar=lidar)
+
+
+class ApfRecorder:
+    """Wraps an APF hook and keeps a copy of its per-sample internals (``.samples``: one dict per new
+    scan/evaluation with ``t``, ``k_t``, ``k_h``, ``k_d``, ``u``, ``in_field``, ``shift``, ``f_world``...).
+    Forwards the avoidance protocol unchanged; for plots of the factors over a run (thesis Fig 4.13)."""
+
+    def __init__(self, apf):
+        self.apf = apf
+        apf.record = True
+        self.samples: list[dict] = []
+
+    @property
+    def scan_period(self) -> float:
+        return self.apf.scan_period
+
+    @property
+    def needs_scan(self) -> bool:
+        return self.apf.needs_scan
+
+    def reset(self, n: int) -> None:
+        self.apf.reset(n)
+        self.samples = []
+
+    def __call__(self, t, poses, v, goals, ranges):
+        out = self.apf(t, poses, v, goals, ranges)
+        last = self.apf.last
+        if last is not None and (not self.samples or self.samples[-1] is not last):
+            self.samples.append(last)
+        return out

@@ -231,7 +231,8 @@ def test_shift_turns_away_from_the_obstacle_side_and_breaks_ties_deterministical
     def dw(centre, goal):
         apf = LidarApf(p)
         apf.reset(1)
-        return _call(apf, 0.0, (0, 0, 0), 0.1, goal, _scan_of_circle((0, 0, 0), centre, 0.5))[1][0]
+        # radius 0.47: no beam grazes the circle (a tangent beam at ±30° could hit on one side only)
+        return _call(apf, 0.0, (0, 0, 0), 0.1, goal, _scan_of_circle((0, 0, 0), centre, 0.47))[1][0]
     assert dw((1.0, 0.05), (5, 0)) < 0       # obstacle slightly left -> turn right
     assert dw((1.0, -0.05), (5, 0)) > 0      # slightly right -> turn left
     # obstacle exactly ahead (symmetric scan: beams k and 360 - k): the goal's side decides
