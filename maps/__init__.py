@@ -12,3 +12,10 @@ __all__ = [
     "CollisionError", "MapError", "MapFileNotFoundError", "MapFormatError", "MapValueError", "ScenarioError",
     "Circle", "Polygon", "Rectangle", "Wall", "wrap_angle", "OccupancyGrid", "SignedDistanceField", "World",
 ]
+
+# ray casting (LiDAR) and ROS map_server files
+from .raycast import LidarSpec, RayCaster, cast_rays, scan, scan_to_points  # noqa: E402
+from .mapserver import MapServerMap, read_grid, read_map, write_map  # noqa: E402
+
+__all__ += ["LidarSpec", "RayCaster", "cast_rays", "scan", "scan_to_points",
+            "MapServerMap", "read_grid", "read_map", "write_map"]

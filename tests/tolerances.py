@@ -14,3 +14,12 @@ UNICYCLE_RK4 = 1e-5
 # Clearance constraint uses a cubic B-spline of the SDF lattice, checks use the bilinear SDF:
 # they agree at lattice points and differ by O(res^2 * curvature) ~ 1e-3 m at 5 cm cells
 SDF_BSPLINE_VS_BILINEAR = 5e-3
+# Sphere-tracing reference for ray hits: it stops 1e-10 m from the surface, which along a ray at
+# grazing incidence leaves up to ~sqrt(2·r·1e-10) ~ 1e-5 m for radii <= 1 m; 1e-4 m covers it
+RAY_TRACE_ORACLE = 1e-4
+# Gap width from 1°-resolution LiDAR returns: a gap edge is only known to within the spacing of
+# neighbouring beams on the wall, range·Δθ at the scan distance (the issue's acceptance bound), in
+# units of beam steps
+LIDAR_BEAM_STEPS = 1.0
+# (5.2) with p = 0.33: the thesis/issue quotes s_f = 0.5 -> 0.795 (0.5**0.33 = 0.79554 rounds to it)
+SHAPING_QUOTED = 1e-3
