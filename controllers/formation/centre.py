@@ -240,6 +240,27 @@ class LeaderConsensus:
         self._c_hist = np.repeat(self.conf[None], L, axis=0)
         self.t = 0
 
+    def update_own(self, confidences, choices=None) -> None:
+        """Re-rate the agents' own choices mid-round (e.g. after their centre estimates improved).
+
+        Agents currently holding their own message take the new confidence;
+        copies of their old message still travelling are echoes to them and
+        are ignored when they come back.
+        """
+        if self.choices is None:
+            raise ControllerValueError("call reset(choices, confidences) before update_own()")
+        c = np.asarray(confidences, dtype=float).reshape(-1)
+        if c.shape != (self.n,) or not np.all(np.isfinite(c)):
+            raise ControllerValueError(f"confidences must be ({self.n},) finite")
+        if choices is not None:
+            ch = np.asarray(choices, dtype=bool)
+            if ch.shape != (self.n, self.n):
+                raise ControllerValueError(f"choices must be ({self.n}, {self.n}) bool")
+            self.choices = ch.copy()
+        self.own_conf = c.copy()
+        mine = self.origin == np.arange(self.n)
+        self.conf = np.where(mine, c, self.conf)
+
     def step(self) -> np.ndarray:
         """One exchange; returns the origin whose choice each agent now holds (n,)."""
         if self.choices is None:

@@ -90,7 +90,7 @@ def _candidate_mask(candidates, n: int) -> np.ndarray:
         if idx.size and (not np.issubdtype(idx.dtype, np.integer) or idx.min() < 0 or idx.max() >= n):
             raise ControllerValueError(f"candidate indices must be integers in 0..{n - 1}, got {c.tolist()}")
         m = np.zeros(n, dtype=bool)
-        m[idx] = True
+        m[idx.astype(np.int64)] = True
     if not m.any():
         raise ControllerValueError("no leader candidates: give at least one agent that may lead")
     return m
@@ -271,7 +271,7 @@ def build_topology(offsets, leaders, *, n_neighbours: int = 2, leader_links: boo
         if L.size and (not np.issubdtype(L.dtype, np.integer) or L.min() < 0 or L.max() >= n):
             raise ControllerValueError(f"leader indices must be integers in 0..{n - 1}, got {L.tolist()}")
         lead = np.zeros(n, dtype=bool)
-        lead[L] = True
+        lead[L.astype(np.int64)] = True
     if not lead.any():
         raise GraphError("no leaders: at least one agent must be pinned to the virtual leader", unreachable=tuple(range(n)))
     if isinstance(n_neighbours, bool) or not isinstance(n_neighbours, (int, np.integer)) or n_neighbours < 1:
