@@ -274,7 +274,7 @@ class RayCaster:
     :func:`scan` / :func:`cast_rays` in place of the World.
     """
 
-    __slots__ = ("_world", "_cc", "_cr", "_ea", "_ee", "_grid", "__weakref__")
+    __slots__ = ("_world", "_cc", "_cr", "_ea", "_ee", "_neg_inv_l2", "_grid", "__weakref__")
 
     def __init__(self, world: World):
         if not isinstance(world, World):
@@ -291,6 +291,7 @@ class RayCaster:
             a = b = np.zeros((0, 2))
         self._ea = np.ascontiguousarray(a)
         self._ee = np.ascontiguousarray(b - a)
+        self._neg_inv_l2 = -1.0 / np.maximum((self._ee ** 2).sum(axis=1), 1e-300)  # polygons have no 0-length edge
         self._grid = None
         g = world.grid
         if g is not None:
@@ -393,8 +394,12 @@ class RayCaster:
         be finite.
         """
         o = _origins(origins)
-        h = np.broadcast_to(np.asarray(headings, dtype=float).reshape(-1), (len(o),))
-        if not np.all(np.isfinite(h)):
+        h = np.asarray(headings, dtype=float).reshape(-1)
+        if h.size == 1 and len(o) > 1:
+            h = np.full(len(o), h[0])
+        if h.shape != (len(o),):
+            raise MapValueError(f"headings must be one per origin ({len(o)}), got shape {np.shape(headings)}")
+        if not np.isfinite(h).all():
             raise MapValueError("headings contain NaN or inf")
         rmax = _max_range(max_range)
         if not np.isfinite(rmax):
@@ -402,6 +407,10 @@ class RayCaster:
         nb, inc = int(n_beams), float(increment)
         if nb < 1 or not inc > 0 or nb * inc > _TWO_PI * (1 + 1e-9):
             raise MapValueError(f"need n_beams >= 1 and 0 < increment with n_beams·increment <= 2π, got {nb}, {inc}")
+        return self._uniform(o, h, nb, inc, rmax, agents, self_index)
+
+    def _uniform(self, o, h, nb, inc, rmax, agents, self_index) -> np.ndarray:
+        """cast_uniform on validated input: o (N, 2), h (N,), finite rmax."""
         n = len(o)
         ang = h[:, None] + inc * np.arange(nb)
         dxf, dyf = np.cos(ang).ravel(), np.sin(ang).ravel()
@@ -439,7 +448,7 @@ class RayCaster:
             wy = ea[:, 1] - o[:, 1:2]
             ex, ey = ee[:, 0], ee[:, 1]
             # range culling by the distance from the origin to the segment
-            s = np.clip((wx * ex + wy * ey) / -(ex * ex + ey * ey), 0.0, 1.0)
+            s = np.minimum(np.maximum((wx * ex + wy * ey) * self._neg_inv_l2, 0.0), 1.0)
             qx, qy = wx + s * ex, wy + s * ey
             eni, eei = np.nonzero(qx * qx + qy * qy <= rmax * rmax)
             wxk, wyk, exk, eyk = wx[eni, eei], wy[eni, eei], ex[eei], ey[eei]
@@ -611,8 +620,8 @@ def scan(pose, world, spec: LidarSpec = LidarSpec(), other_agents=None, *, self_
     if not isinstance(spec, LidarSpec):
         raise MapValueError(f"spec must be a LidarSpec, got {type(spec).__name__}")
     p, single = _poses(pose)
-    r = _caster(world).cast_uniform(p[:, :2], p[:, 2], spec.n_beams, spec.angle_increment,
-                                     max_range=spec.range_max, agents=other_agents, self_index=self_index)
+    r = _caster(world)._uniform(p[:, :2], p[:, 2], spec.n_beams, spec.angle_increment, spec.range_max,
+                                other_agents, self_index)
     r[r < spec.range_min] = np.inf
     return r[0] if single else r
 
