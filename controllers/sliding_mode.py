@@ -1,0 +1,387 @@
+"""Sliding-mode formation controllers (SPEC §3), vectorised over agents (and axes).
+
+Every law uses the smoothing function ``sat(s) = s / (|s| + β)`` in place of
+``sign(s)`` and the reaching law ``ṡ = -η sat(s) - k s`` (``k = 0`` is the
+thesis' pure constant-rate law; ``k > 0`` adds the usual proportional
+"exponential reaching" term).
+
+Quadrotor (per horizontal axis, local errors ``e_p, e_v, e_θ`` of SPEC §2,
+``ff = Σ_j a_ij θ̇_j + b_i θ̇_VL``):
+
+* :func:`quad_smc` (3.1, consistent form): ``s = λ0 e_p + λ1 e_v + g e_θ``,
+  ``u = [(-η sat(s) - k s - λ1 g e_θ - λ0 e_v)/g + ff] / (γ c_B) - c_A θ / c_B``.
+* :func:`quad_tsmc` (3.3, sign fixed): ``s = c1 e_p + c2 e_v + e_θ + c3 σ(e_p)``
+  with the fast-terminal term ``σ(e) = sig(e)^{q/p}``,
+  ``u = [-η sat(s) - k s - c1 e_v - c2 g e_θ - c3 σ'(e_p) e_v + ff] / (γ c_B) - c_A θ / c_B``.
+  **Regularisation**: inside ``|e_p| < ε`` the terminal term is replaced by
+  its secant ``σ(e) = ε^{q/p-1} e`` (continuous at ±ε, slope bounded by
+  ``ε^{q/p-1}``), and σ' is the exact derivative of that surface, so the
+  reaching law holds everywhere and u is finite for every input.
+
+  Both use ``ė_v = g e_θ``: the neighbours' accelerations are taken as
+  ``g θ_j``.  A 2WMR neighbour has no θ; its θ-equivalent (horizontal
+  acceleration / g) and θ̇ terms are **dropped** (a kinematic unicycle's
+  acceleration is an impulse train at every velocity step), so a 2WMR
+  neighbour's acceleration acts as a bounded matched disturbance.
+
+2WMR:
+
+* :func:`ground_smc` (3.2, corrected): hand point ``h``, ``s = e_h``,
+  ``u = (Σ_j a_ij ḣ_j + b_i ṗ_VL - η sat(s) - k s) / γ``, mapped to (v, ω) by (2.2).
+* :func:`ground_tsmc` (3.4): tracks a desired point ``p_d`` with velocity
+  ``v_d`` and acceleration ``a_d`` (a trajectory, or the neighbours' consensus
+  point ``p_i - e_i/γ_i``).  Angular surface ``s_α = μ θ_e + w (1 - μ + λ) α_p``:
+
+  - ``θ_e = wrap(θ_d - θ)``, ``θ_d`` the heading of ``v_d``, ``ω_d = (v_d × a_d)/|v_d|²``;
+    ``μ = |v_d|² / (|v_d|² + v_0²)`` fades the heading requirement out when the
+    reference stops (a goal point has no heading: then θ_d is the bearing
+    itself, which is what the ``(1 - μ)`` share of the bearing term means);
+  - ``α_p = wrap(atan2(c - p) - θ)`` the bearing to the carrot
+    ``c = p_d + τ v_d`` (a lookahead of τ seconds keeps the bearing well
+    defined on a moving reference; the bearing term is what corrects lateral
+    error on rectilinear references, where ω_d = 0);
+  - ``w = d² / (d² + r_g²)`` (d = distance to the carrot) switches the bearing
+    term off smoothly inside the goal radius r_g, so the robot stops at a goal
+    point instead of circling it.
+
+  ``ω = (μ ω_d + w (1 - μ + λ) ω_b + η sat(s_α) + k_α s_α) / (1 + λ)`` gives
+  ``ṡ_α = -η sat(s_α) - k_α s_α`` (μ, w slowly varying), ω_b the bearing rate.
+  Linear speed: ``v = |v_d| cos θ_e + k1 x_e + k2 sig(x_e)^{q/p}`` on the
+  along-track error x_e (robot frame) to ``p_d``; clamped at 0 unless
+  ``allow_reverse``.  The thesis' ``z = y_e - x_e`` surface (3.47–3.51) does
+  not define a stable law (SPEC §3.4) and is not used.
+
+Parameter dataclasses carry the thesis defaults (η = 0.1, β = 0.001, c = 1).
+"""
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass, fields, replace
+
+import numpy as np
+
+from .errors import ControllerValueError
+from .models import QuadrotorModel
+
+__all__ = [
+    "sat", "sig", "QuadSMCParams", "QuadTSMCParams", "GroundSMCParams", "GroundTSMCParams", "ControllerConfig",
+    "make_controller", "quad_smc", "quad_tsmc", "ground_smc", "ground_tsmc", "ground_smc_complex",
+    "ground_tsmc_complex", "CONTROLLER_KINDS",
+]
+
+CONTROLLER_KINDS = ("smc", "tsmc")
+
+
+def sat(s, beta: float):
+    """Smoothing function ``s / (|s| + β)`` (SPEC §3; (1.3) with the absolute value)."""
+    return s / (np.abs(s) + beta)
+
+
+def sig(x, r: float):
+    """``|x|^r sign(x)``."""
+    return np.sign(x) * np.abs(x) ** r
+
+
+def _check(obj, positive=(), nonneg=()):
+    for f in positive:
+        v = float(getattr(obj, f))
+        if not math.isfinite(v) or v <= 0:
+            raise ControllerValueError(f"{type(obj).__name__}.{f} must be a positive finite number, got {getattr(obj, f)!r}")
+        object.__setattr__(obj, f, v)
+    for f in nonneg:
+        v = float(getattr(obj, f))
+        if not math.isfinite(v) or v < 0:
+            raise ControllerValueError(f"{type(obj).__name__}.{f} must be a non-negative finite number, got {getattr(obj, f)!r}")
+        object.__setattr__(obj, f, v)
+
+
+def _check_ratio(obj):
+    q, p = getattr(obj, "q"), getattr(obj, "p")
+    if int(q) != q or int(p) != p or q <= 0 or p <= 0 or q % 2 == 0 or p % 2 == 0 or not q < p:
+        raise ControllerValueError(f"{type(obj).__name__}: q and p must be odd positive integers with q < p "
+                                   f"(0 < q/p < 1, e.g. 5/7), got q={q!r}, p={p!r}")
+    object.__setattr__(obj, "q", int(q))
+    object.__setattr__(obj, "p", int(p))
+
+
+# ---------------------------------------------------------------- parameters
+@dataclass(frozen=True, kw_only=True)
+class QuadSMCParams:
+    """Classical SMC for the quadrotor (SPEC §3.1)."""
+
+    eta: float = 0.1
+    """[m/s³] reaching gain η (thesis 0.1); ṡ = -η sat(s). Larger: faster reaching, larger tilt and chattering."""
+    beta: float = 0.001
+    """[m/s²] boundary-layer width β of sat(s) (thesis 0.001); larger for slower update rates, less chattering."""
+    lambda0: float = 1.0
+    """[1/s²] surface weight on the position error (thesis c1 = 1); with lambda1 sets the sliding dynamics."""
+    lambda1: float = 1.0
+    """[1/s] surface weight on the velocity error (thesis c2 = 1); e_p'' + λ1 e_p' + λ0 e_p = 0 on s = 0."""
+    k: float = 0.0
+    """[1/s] proportional reaching gain (0 = thesis' constant-rate law); shortens reaching from large errors."""
+
+    def __post_init__(self):
+        _check(self, positive=("eta", "beta", "lambda0", "lambda1"), nonneg=("k",))
+
+
+@dataclass(frozen=True, kw_only=True)
+class QuadTSMCParams:
+    """Fast terminal SMC for the quadrotor (SPEC §3.3)."""
+
+    eta: float = 0.1
+    """[1/s] reaching gain η (thesis 0.1); s is in rad (attitude-error units)."""
+    beta: float = 0.001
+    """[rad] boundary-layer width β of sat(s) (thesis δ = 0.001)."""
+    c1: float = 1.0
+    """[rad/m] surface weight on the position error (thesis 1)."""
+    c2: float = 1.0
+    """[rad·s/m] surface weight on the velocity error (thesis 1)."""
+    c3: float = 1.0
+    """[rad/m^(q/p)] weight of the terminal term sig(e_p)^(q/p) (thesis 1); larger: faster final convergence."""
+    q: int = 5
+    """[1] odd numerator of the terminal exponent q/p (0 < q/p < 1)."""
+    p: int = 7
+    """[1] odd denominator of the terminal exponent q/p."""
+    eps: float = 1e-3
+    """[m] regularisation: below |e_p| < eps the terminal term is its secant (bounds the gain by eps^(q/p-1))."""
+    k: float = 0.0
+    """[1/s] proportional reaching gain (0 = thesis)."""
+
+    def __post_init__(self):
+        _check(self, positive=("eta", "beta", "c1", "c2", "eps"), nonneg=("c3", "k"))
+        _check_ratio(self)
+
+
+@dataclass(frozen=True, kw_only=True)
+class GroundSMCParams:
+    """Classical SMC on the 2WMR hand point (SPEC §3.2)."""
+
+    eta: float = 0.1
+    """[m/s] reaching gain η (thesis 0.1): the hand point closes the local error at up to η/γ per axis."""
+    beta: float = 0.001
+    """[m] boundary-layer width β of sat(s) (thesis 0.001)."""
+    L: float = 0.1
+    """[m] hand-point distance ahead of the wheel axle (SPEC default 0.1); smaller: larger ω for lateral motion."""
+    k: float = 0.0
+    """[1/s] proportional reaching gain (0 = thesis)."""
+
+    def __post_init__(self):
+        _check(self, positive=("eta", "beta", "L"), nonneg=("k",))
+
+
+@dataclass(frozen=True, kw_only=True)
+class GroundTSMCParams:
+    """TSMC for the 2WMR with the bearing term (SPEC §3.4)."""
+
+    eta: float = 0.1
+    """[rad/s] reaching gain η of the angular surface (thesis 0.1)."""
+    beta: float = 0.001
+    """[rad] boundary-layer width β of sat(s_α) (thesis 0.001)."""
+    lam: float = 1.0
+    """[1] weight λ of the bearing term λ α_p (corrects lateral error on straight references); 0.5–3."""
+    k_alpha: float = 1.0
+    """[1/s] proportional reaching gain on s_α (0 = thesis' pure η law, which turns at only ~η/(1+λ) rad/s)."""
+    k1: float = 0.5
+    """[1/s] linear along-track gain on x_e."""
+    k2: float = 0.2
+    """[m^(1-q/p)/s] fast-terminal along-track gain on sig(x_e)^(q/p) (finite-time final approach)."""
+    q: int = 5
+    """[1] odd numerator of q/p."""
+    p: int = 7
+    """[1] odd denominator of q/p."""
+    lookahead: float = 2.0
+    """[s] carrot lookahead τ along the reference velocity; larger: smoother, slower lateral convergence."""
+    goal_radius: float = 0.05
+    """[m] radius r_g inside which the bearing term fades out (stop at a goal point without circling)."""
+    v0: float = 0.01
+    """[m/s] reference speed scale below which the heading requirement θ_d fades out (goal point)."""
+    allow_reverse: bool = False
+    """Allow v < 0 (the along-track law backs up when the point is behind); off: v ≥ 0."""
+
+    def __post_init__(self):
+        _check(self, positive=("eta", "beta", "goal_radius", "v0"), nonneg=("lam", "k_alpha", "k1", "k2", "lookahead"))
+        _check_ratio(self)
+        object.__setattr__(self, "allow_reverse", bool(self.allow_reverse))
+
+
+@dataclass(frozen=True, kw_only=True)
+class ControllerConfig:
+    """A formation controller for a heterogeneous team: one law per agent kind."""
+
+    kind: str
+    """``smc`` or ``tsmc``."""
+    quad: QuadSMCParams | QuadTSMCParams
+    """Parameters of the quadrotor law."""
+    ground: GroundSMCParams | GroundTSMCParams
+    """Parameters of the 2WMR law."""
+
+    def __post_init__(self):
+        if self.kind not in CONTROLLER_KINDS:
+            raise ControllerValueError(f"controller kind must be one of {', '.join(CONTROLLER_KINDS)}, got {self.kind!r}")
+        want = (QuadSMCParams, GroundSMCParams) if self.kind == "smc" else (QuadTSMCParams, GroundTSMCParams)
+        if not isinstance(self.quad, want[0]) or not isinstance(self.ground, want[1]):
+            raise ControllerValueError(f"{self.kind} needs {want[0].__name__} and {want[1].__name__} parameters")
+
+    def to_dict(self) -> dict:
+        return {"kind": self.kind,
+                "quad": {f.name: getattr(self.quad, f.name) for f in fields(self.quad)},
+                "ground": {f.name: getattr(self.ground, f.name) for f in fields(self.ground)}}
+
+
+def make_controller(kind: str = "tsmc", overrides: Mapping | None = None) -> ControllerConfig:
+    """Default controller of ``kind`` with flat overrides.
+
+    A plain name (``eta``) sets that field in every law that has it; a
+    prefixed name (``quad_eta``, ``ground_k1``) only in that law.  Unknown
+    names raise, listing the valid ones.
+    """
+    if kind not in CONTROLLER_KINDS:
+        raise ControllerValueError(f"controller kind must be one of {', '.join(CONTROLLER_KINDS)}, got {kind!r}")
+    quad, ground = (QuadSMCParams(), GroundSMCParams()) if kind == "smc" else (QuadTSMCParams(), GroundTSMCParams())
+    qn = {f.name for f in fields(quad)}
+    gn = {f.name for f in fields(ground)}
+    qkw, gkw = {}, {}
+    for name, val in (overrides or {}).items():
+        if name.startswith("quad_") and name[5:] in qn:
+            qkw[name[5:]] = val
+        elif name.startswith("ground_") and name[7:] in gn:
+            gkw[name[7:]] = val
+        elif name in qn or name in gn:
+            if name in qn:
+                qkw[name] = val
+            if name in gn:
+                gkw[name] = val
+        else:
+            valid = sorted(qn | gn | {f"quad_{x}" for x in qn} | {f"ground_{x}" for x in gn})
+            raise ControllerValueError(f"unknown {kind} controller parameter {name!r}; valid: {', '.join(valid)}")
+    try:
+        return ControllerConfig(kind=kind, quad=replace(quad, **qkw), ground=replace(ground, **gkw))
+    except (TypeError, ValueError) as exc:
+        if isinstance(exc, ControllerValueError):
+            raise
+        raise ControllerValueError(f"bad controller parameter value: {exc}") from exc
+
+
+# ---------------------------------------------------------------- quadrotor
+# The laws below are written to minimise the number of numpy calls: a step of a
+# six-agent team is a few dozen tiny-array operations, so call overhead, not
+# arithmetic, is the cost.  2WMR vectors are complex numbers x + i y (rotation
+# into the robot frame = one multiplication by conj(e^{iθ}), bearing = angle).
+
+def _inv_gain(gamma, c_B):
+    return 1.0 / (np.asarray(gamma, dtype=float).reshape(-1, 1) * c_B)
+
+
+def quad_smc(ep, ev, eth, theta, gamma, ff, prm: QuadSMCParams, model: QuadrotorModel, *, inv_gain=None):
+    """Classical SMC, all quadrotors and both axes at once.
+
+    ``ep, ev, eth, theta, ff``: (m, 2) local errors, own attitude and
+    ``Σ a_ij θ̇_j + b θ̇_VL``; ``gamma``: (m,) (or pass ``inv_gain`` =
+    1/(γ c_B) as (m, 1)).  Returns (u, s), both (m, 2).
+    """
+    g = model.g
+    if inv_gain is None:
+        inv_gain = _inv_gain(gamma, model.c_B)
+    s = prm.lambda0 * ep + prm.lambda1 * ev + g * eth
+    reach = prm.eta * s / (np.abs(s) + prm.beta)
+    if prm.k:
+        reach = reach + prm.k * s
+    u = (ff - (reach + prm.lambda1 * g * eth + prm.lambda0 * ev) / g) * inv_gain - (model.c_A / model.c_B) * theta
+    return u, s
+
+
+def quad_tsmc(ep, ev, eth, theta, gamma, ff, prm: QuadTSMCParams, model: QuadrotorModel, *, inv_gain=None):
+    """Fast terminal SMC (sign-corrected, regularised), all quadrotors and both axes; returns (u, s)."""
+    r = prm.q / prm.p
+    if inv_gain is None:
+        inv_gain = _inv_gain(gamma, model.c_B)
+    a = np.abs(ep)
+    pw = np.maximum(a, prm.eps) ** (r - 1.0)  # |e|^(r-1), clamped at eps^(r-1) inside the secant region
+    sigma = ep * pw  # sig(e)^r outside, secant eps^(r-1) e inside: continuous at |e| = eps
+    dsigma = np.where(a >= prm.eps, r * pw, pw)  # exact slope of that surface
+    s = prm.c1 * ep + prm.c2 * ev + eth + prm.c3 * sigma
+    reach = prm.eta * s / (np.abs(s) + prm.beta)
+    if prm.k:
+        reach = reach + prm.k * s
+    u = (ff - reach - (prm.c1 + prm.c3 * dsigma) * ev - (prm.c2 * model.g) * eth) * inv_gain \
+        - (model.c_A / model.c_B) * theta
+    return u, s
+
+
+# ---------------------------------------------------------------- 2WMR
+def ground_smc_complex(ep, ff_vel, inv_gamma, heading, prm: GroundSMCParams):
+    """Hand-point SMC on complex headings: ``ep, ff_vel`` real (k, 2), ``inv_gamma`` (k, 1), ``heading`` e^{iθ} (k,).
+
+    Returns (v, ω, s) with s = ep (the hand-point local error).
+    """
+    reach = prm.eta * ep / (np.abs(ep) + prm.beta)
+    if prm.k:
+        reach = reach + prm.k * ep
+    u = np.ascontiguousarray((ff_vel - reach) * inv_gamma).view(complex)[:, 0]
+    body = u * heading.conj()  # (v, L ω) in the robot frame
+    return body.real, body.imag / prm.L, ep
+
+
+def ground_smc(ep, ff_vel, gamma, poses, prm: GroundSMCParams):
+    """Hand-point SMC for k robots: ``ep`` (k, 2) local hand errors, ``ff_vel`` (k, 2) = Σ a ḣ_j + b ṗ_VL.
+
+    Returns (v, ω, s, u) with s = ep and u the hand-point velocity command (k, 2).
+    """
+    ep = np.asarray(ep, dtype=float)
+    inv = 1.0 / np.asarray(gamma, dtype=float).reshape(-1, 1)
+    reach = prm.eta * ep / (np.abs(ep) + prm.beta) + prm.k * ep
+    u = (np.asarray(ff_vel, dtype=float) - reach) * inv
+    v, w, _ = ground_smc_complex(ep, ff_vel, inv, np.exp(1j * poses[:, 2]), prm)
+    return v, w, ep, u
+
+
+def ground_tsmc_complex(pos, heading, v_now, p_d, v_d, a_d, prm: GroundTSMCParams):
+    """TSMC for k robots, complex form: ``pos, heading (e^{iθ}), p_d, v_d, a_d`` complex (k,), ``v_now`` (k,).
+
+    Returns (v, ω, s_α, x_e).
+    """
+    hc = heading.conj()
+    tau = prm.lookahead
+    e_r = (p_d - pos) * hc  # desired point in the robot frame: x_e + i y_e
+    vd_r = v_d * hc
+    q_r = e_r + tau * vd_r  # carrot
+    rv_r = vd_r + tau * (a_d * hc) - v_now  # carrot velocity relative to the robot
+    alpha = np.angle(q_r)  # bearing α_p (already wrapped)
+    th_e = np.angle(vd_r)  # θ_d - θ (wrapped); 0 for a reference at rest
+    d2 = q_r.real * q_r.real + q_r.imag * q_r.imag
+    d2r = d2 + prm.goal_radius * prm.goal_radius
+    spd2 = vd_r.real * vd_r.real + vd_r.imag * vd_r.imag
+    den = spd2 + prm.v0 * prm.v0
+    mu = spd2 / den
+    mu_wd = (v_d.conj() * a_d).imag / den  # μ ω_d = (v_d × a_d) / (|v_d|² + v0²)
+    w_wb = (q_r.conj() * rv_r).imag / d2r  # w ω_b
+    one_m = (1.0 + prm.lam) - mu
+    s = mu * th_e + one_m * (d2 / d2r) * alpha
+    reach = prm.eta * s / (np.abs(s) + prm.beta)
+    if prm.k_alpha:
+        reach = reach + prm.k_alpha * s
+    omega = (mu_wd + one_m * w_wb + reach) * (1.0 / (1.0 + prm.lam))
+    xe = e_r.real
+    v = vd_r.real + prm.k1 * xe  # |v_d| cos θ_e = along-track component of v_d
+    if prm.k2:
+        v = v + prm.k2 * np.sign(xe) * np.abs(xe) ** (prm.q / prm.p)
+    if not prm.allow_reverse:
+        v = np.maximum(v, 0.0)
+    return v, omega, s, xe
+
+
+def ground_tsmc(poses, v_now, p_d, v_d, a_d, prm: GroundTSMCParams):
+    """TSMC for k robots tracking desired points.
+
+    ``poses`` (k, 3); ``v_now`` (k,) current forward speeds; ``p_d, v_d, a_d``
+    (k, 2) desired position, velocity, acceleration.  Returns
+    (v, ω, s_α, x_e, y_e), each (k,).
+    """
+    poses = np.asarray(poses, dtype=float)
+    c = lambda a: np.asarray(a, dtype=float)[:, 0] + 1j * np.asarray(a, dtype=float)[:, 1]  # noqa: E731
+    pos = poses[:, 0] + 1j * poses[:, 1]
+    h = np.exp(1j * poses[:, 2])
+    v, w, s, xe = ground_tsmc_complex(pos, h, np.asarray(v_now, dtype=float), c(p_d), c(v_d), c(a_d), prm)
+    ye = ((c(p_d) - pos) * h.conj()).imag
+    return v, w, s, xe, ye
