@@ -71,14 +71,14 @@ def run() -> str:
     w = arena(50)
     rc = RayCaster.of(w)
     pose = np.array([5.0, 5.0, 0.3])
-    t = median_time(lambda: scan(pose, rc), repeat=50, min_time=0.02)
+    t = median_time(lambda: scan(pose, rc), repeat=100, min_time=0.05)
     rows.append(_row("scan 360 beams, 50 primitives", 0.0003, t,
                      f"{rc.n_circles} circles + {rc.n_edges} edges, fast path"))
     spec = LidarSpec()
     ang = pose[2] + spec.beam_angles
     t = median_time(lambda: cast_rays(pose[:2], ang, rc, max_range=spec.range_max), repeat=30, min_time=0.02)
     rows.append(_row("cast_rays 360 arbitrary rays, 50 primitives", None, t, "dense path (every ray × obstacle)"))
-    t = median_time(lambda: scan(pose, w), repeat=50, min_time=0.02)
+    t = median_time(lambda: scan(pose, w), repeat=100, min_time=0.05)
     rows.append(_row("scan 360 beams, 50 primitives, World passed", None, t, "RayCaster cache lookup included"))
 
     g = w.rasterise(0.05)
