@@ -23,3 +23,10 @@ RAY_TRACE_ORACLE = 1e-4
 LIDAR_BEAM_STEPS = 1.0
 # (5.2) with p = 0.33: the thesis/issue quotes s_f = 0.5 -> 0.795 (0.5**0.33 = 0.79554 rounds to it)
 SHAPING_QUOTED = 1e-3
+# GPMP2 obstacle hinge is a soft cost (σ_obs = 0.02 m): at the optimum the body may sit inside the
+# ε band by the amount where the hinge gradient balances the GP-prior/formation terms; observed
+# ≤ 1.6 cm on the bundled ch5_gp cases, 3 cm leaves margin for platform float differences
+GPMP2_EPS_BAND = 0.03
+# Planner optimum vs an analytic optimum (straight line / recovered velocity): LM stops at a relative
+# cost decrease of 1e-3 and the tight end priors (σ = 1e-3 m) leave ~σ² relative offsets: 1e-4 m
+GPMP2_OPTIMUM = 1e-4

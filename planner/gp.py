@@ -1,0 +1,168 @@
+"""Gaussian-process motion prior of GPMP2 (constant velocity / white noise on acceleration).
+
+Pure numpy.  State layout (GPMP2's convention): ``x = [p; v]`` with ``p, v``
+in R^dim, so a state has ``2·dim`` entries, positions first.
+
+The prior is the linear time-invariant SDE ``ẍ = w(t)``, ``w ~ GP(0, Qc δ(t-t'))``
+with power-spectral density ``Qc`` (a ``dim × dim`` symmetric positive
+definite matrix, units m²/s³).  Between two times ``Δt`` apart:
+
+* :func:`transition`  ``Φ(Δt) = [[I, Δt I], [0, I]]``,
+* :func:`process_covariance`
+  ``Q(Δt) = [[Δt³/3 Qc, Δt²/2 Qc], [Δt²/2 Qc, Δt Qc]]``,
+* :func:`interpolation` at ``τ ∈ [0, Δt]``:
+  ``x(τ) = Λ(τ) x_k + Ψ(τ) x_{k+1}`` with
+  ``Ψ = Q(τ) Φ(Δt-τ)ᵀ Q(Δt)⁻¹`` and ``Λ = Φ(τ) - Ψ Φ(Δt)``.
+
+**How ``Qc`` is given** (the same for every function here):
+
+* a ``(dim, dim)`` matrix: used as is (must be symmetric positive definite);
+* a ``(dim,)`` vector: the diagonal of ``Qc``;
+* a scalar ``q``: ``q · I``; the dimension is ``dim`` if the keyword is given,
+  else 1 (so ``process_covariance(dt, 2.0)`` is the 2×2 one-axis matrix and
+  ``process_covariance(dt, 2.0, dim=2)`` the 4×4 planar one).
+
+Λ and Ψ do not depend on Qc at all (Qc cancels in ``Q(τ) … Q(Δt)⁻¹`` because
+every block of Q is a scalar multiple of Qc), so :func:`interpolation` only
+uses ``Qc`` for its dimension and validation; the posterior mean between two
+support states is the cubic Hermite curve through their positions and
+velocities.  ``τ`` may be an array: the results are then stacked along a
+leading axis.
+"""
+from __future__ import annotations
+
+import numbers
+
+import numpy as np
+
+from .errors import InvalidParameterError
+
+__all__ = ["transition", "process_covariance", "interpolation"]
+
+
+def _check_dt(dt, name: str = "dt", *, allow_zero: bool = False) -> float:
+    try:
+        v = float(dt)
+    except (TypeError, ValueError):
+        raise InvalidParameterError(f"{name} must be a number of seconds, got {dt!r}") from None
+    if not np.isfinite(v) or v < 0 or (v == 0 and not allow_zero):
+        kind = "non-negative" if allow_zero else "positive"
+        raise InvalidParameterError(f"{name} must be a {kind} finite number of seconds, got {dt!r}")
+    return v
+
+
+def _qc_matrix(Qc, dim: int | None) -> np.ndarray:
+    """Normalise Qc (scalar / diagonal / matrix) to a validated (dim, dim) SPD matrix."""
+    if isinstance(Qc, numbers.Number) or np.ndim(Qc) == 0:
+        q = float(Qc)
+        if not np.isfinite(q) or q <= 0:
+            raise InvalidParameterError(f"Qc must be a positive finite power spectral density [m²/s³], got {Qc!r}")
+        d = 1 if dim is None else int(dim)
+        return q * np.eye(d)
+    a = np.asarray(Qc, dtype=float)
+    if a.ndim == 1:
+        a = np.diag(a)
+    if a.ndim != 2 or a.shape[0] != a.shape[1] or a.shape[0] < 1:
+        raise InvalidParameterError(f"Qc must be a scalar, a (dim,) diagonal or a (dim, dim) matrix, got shape {a.shape}")
+    if dim is not None and a.shape[0] != int(dim):
+        raise InvalidParameterError(f"Qc has dimension {a.shape[0]} but dim={dim} was requested")
+    if not np.all(np.isfinite(a)):
+        raise InvalidParameterError("Qc must be finite (found NaN or inf)")
+    if not np.allclose(a, a.T, rtol=1e-12, atol=1e-12 * max(1.0, float(np.abs(a).max()))):
+        raise InvalidParameterError("Qc must be symmetric")
+    if np.linalg.eigvalsh(a).min() <= 0:
+        raise InvalidParameterError("Qc must be positive definite (all eigenvalues > 0)")
+    return a
+
+
+def _check_dim(dim) -> int:
+    if isinstance(dim, bool) or not isinstance(dim, numbers.Integral) or dim < 1:
+        raise InvalidParameterError(f"dim must be a positive integer (2 planar, 3 spatial), got {dim!r}")
+    return int(dim)
+
+
+def transition(dt, dim) -> np.ndarray:
+    """State transition ``Φ(Δt) = [[I, Δt I], [0, I]]``, shape ``(2·dim, 2·dim)``.
+
+    ``dt`` [s] ≥ 0 is the time step (Φ(0) = I); ``dim`` the position dimension.
+    """
+    d = _check_dim(dim)
+    t = _check_dt(dt, allow_zero=True)
+    phi = np.eye(2 * d)
+    phi[:d, d:] = t * np.eye(d)
+    return phi
+
+
+def process_covariance(dt, Qc, *, dim: int | None = None) -> np.ndarray:
+    """Process noise covariance ``Q(Δt)`` of the constant-velocity prior, ``(2·dim, 2·dim)``.
+
+    ``Q = [[Δt³/3 Qc, Δt²/2 Qc], [Δt²/2 Qc, Δt Qc]]`` for ``dt`` [s] ≥ 0 (Q(0) = 0);
+    see the module doc for how ``Qc`` [m²/s³] and ``dim`` are given.
+    """
+    t = _check_dt(dt, allow_zero=True)
+    qc = _qc_matrix(Qc, None if dim is None else _check_dim(dim))
+    q1 = np.array([[t**3 / 3.0, t**2 / 2.0], [t**2 / 2.0, t]])
+    return np.kron(q1, qc)
+
+
+def _interp_1d(dt: float, tau: np.ndarray):
+    """One-axis Λ(τ), Ψ(τ) and their τ-derivatives for an array of τ: four (M, 2, 2) arrays."""
+    t = tau
+    z = np.zeros_like(t)
+    o = np.ones_like(t)
+    # Q1(τ), Φ1(Δt-τ)ᵀ = [[1, 0], [Δt-τ, 1]], Q1(Δt)⁻¹
+    q_tau = np.stack([np.stack([t**3 / 3, t**2 / 2], -1), np.stack([t**2 / 2, t], -1)], -2)
+    s = dt - t
+    phi_t_T = np.stack([np.stack([o, z], -1), np.stack([s, o], -1)], -2)
+    q_inv = np.array([[12.0 / dt**3, -6.0 / dt**2], [-6.0 / dt**2, 4.0 / dt]])
+    phi_dt = np.array([[1.0, dt], [0.0, 1.0]])
+    psi = q_tau @ phi_t_T @ q_inv
+    phi_tau = np.stack([np.stack([o, t], -1), np.stack([z, o], -1)], -2)
+    lam = phi_tau - psi @ phi_dt
+    # derivatives in τ
+    dq = np.stack([np.stack([t**2, t], -1), np.stack([t, o], -1)], -2)
+    dphi_t_T = np.stack([np.stack([z, z], -1), np.stack([-o, z], -1)], -2)
+    dpsi = (dq @ phi_t_T + q_tau @ dphi_t_T) @ q_inv
+    dphi_tau = np.stack([np.stack([z, o], -1), np.stack([z, z], -1)], -2)
+    dlam = dphi_tau - dpsi @ phi_dt
+    return lam, psi, dlam, dpsi
+
+
+def _check_tau(dt: float, tau) -> np.ndarray:
+    a = np.asarray(tau, dtype=float)
+    if not np.all(np.isfinite(a)):
+        raise InvalidParameterError(f"tau must be finite, got {tau!r}")
+    tol = 1e-12 * dt
+    if np.any(a < -tol) or np.any(a > dt + tol):
+        raise InvalidParameterError(f"tau must lie in [0, dt] = [0, {dt}] s, got {tau!r}")
+    return np.clip(a, 0.0, dt)
+
+
+def interpolation(dt, tau, Qc, *, dim: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """GP interpolation matrices ``(Λ(τ), Ψ(τ))`` so that ``x(τ) = Λ x_k + Ψ x_{k+1}``.
+
+    ``dt`` [s] interval length, ``tau`` [s] in ``[0, dt]`` (scalar, or an
+    array: results get a leading axis of the same shape), ``Qc`` as in the
+    module doc (it fixes ``dim``).  Each matrix is ``(2·dim, 2·dim)``.
+    Endpoints: ``Λ(0) = I, Ψ(0) = 0`` and ``Λ(Δt) = 0, Ψ(Δt) = I``.
+    """
+    t = _check_dt(dt)
+    qc = _qc_matrix(Qc, None if dim is None else _check_dim(dim))
+    d = qc.shape[0]
+    a = _check_tau(t, tau)
+    lam1, psi1, _, _ = _interp_1d(t, a.reshape(-1))
+    eye = np.eye(d)
+    lam = np.einsum("mij,kl->mikjl", lam1, eye).reshape(-1, 2 * d, 2 * d)
+    psi = np.einsum("mij,kl->mikjl", psi1, eye).reshape(-1, 2 * d, 2 * d)
+    shape = a.shape + (2 * d, 2 * d)
+    return lam.reshape(shape), psi.reshape(shape)
+
+
+def _interpolation_rates(dt: float, tau):
+    """One-axis (Λ, Ψ, dΛ/dτ, dΨ/dτ) for an array of τ, each (M, 2, 2).  Internal (trajectory sampling).
+
+    The full matrices are ``kron(·, I_dim)`` of these, so callers apply them
+    blockwise to ``[p; v]`` without building the ``2·dim`` matrices."""
+    t = _check_dt(dt)
+    a = _check_tau(t, tau).reshape(-1)
+    return _interp_1d(t, a)

@@ -1,0 +1,582 @@
+"""GPMP2 planning of one or more agents on a signed distance field: parameters, problem, result, ``plan()``.
+
+``plan(problem) -> PlanResult``: validate (specific :class:`PlannerError`
+subclasses before any solving), build the joint factor graph
+(:mod:`planner.graph`), optimise (:mod:`planner.solve`), then check the
+dense GP-interpolated trajectories against the SDF and each other and report
+honestly.  Solver outcomes are statuses, not exceptions; a failed result
+still carries its trajectories.
+
+Time grid: ``n_support`` support states per agent at ``t_k = k Δt``,
+``Δt = total_time / (n_support - 1)``.  ``total_time = None`` picks
+``max(longest start→goal distance / nominal_speed, min_total_time)``.
+
+:func:`compare_formation` plans a problem with and without its formation
+factors and returns the numbers SPEC §7.2 asks for (figure:
+:func:`planner.plots.plot_formation_comparison`).
+"""
+from __future__ import annotations
+
+import dataclasses
+import enum
+import math
+import numbers
+import time
+from dataclasses import dataclass, field
+from typing import Callable, Mapping
+
+import numpy as np
+
+from maps.sdf import SignedDistanceField
+
+from .errors import (GoalInCollisionError, GoalOutsideMapError, InvalidHorizonError, InvalidParameterError,
+                     InvalidProblemError, NonFiniteInputError, StartInCollisionError, StartOutsideMapError)
+from .graph import FACTOR_MODES, INITIALISATIONS, build_graph, values_to_states
+from .solve import OPTIMIZERS, Progress, optimize
+from .trajectory import Trajectory
+
+__all__ = [
+    "PlannerParams", "PlanAgent", "FormationEdge", "PlanProblem", "PlanStatus", "PlanResult", "Planner",
+    "plan", "validate", "horizon", "dense_check", "FormationMetrics", "FormationComparison",
+    "formation_metrics", "compare_formation", "Progress",
+]
+
+
+# --------------------------------------------------------------------------- helpers
+def _pos(name: str, v, *, allow_none=False, allow_zero=False):
+    if v is None and allow_none:
+        return None
+    if isinstance(v, bool) or not isinstance(v, numbers.Real):
+        raise InvalidParameterError(f"{name} must be a number, got {v!r}")
+    f = float(v)
+    if math.isnan(f) or math.isinf(f):
+        raise NonFiniteInputError(f"{name} must be finite, got {v!r}")
+    if f < 0 or (f == 0 and not allow_zero):
+        raise InvalidParameterError(f"{name} must be {'>= 0' if allow_zero else '> 0'}, got {v!r}")
+    return f
+
+
+def _vec(name: str, v, n: int | None = None) -> np.ndarray:
+    try:
+        a = np.array(v, dtype=float).reshape(-1)
+    except (TypeError, ValueError):
+        raise InvalidProblemError(f"{name} must be a sequence of numbers, got {v!r}") from None
+    if n is not None and a.shape != (n,):
+        raise InvalidProblemError(f"{name} must have {n} entries, got {a.shape[0]} ({v!r})")
+    if not np.all(np.isfinite(a)):
+        raise NonFiniteInputError(f"{name} must be finite (found NaN or inf): {v!r}")
+    a.setflags(write=False)
+    return a
+
+
+# --------------------------------------------------------------------------- parameters
+@dataclass(frozen=True, kw_only=True)
+class PlannerParams:
+    """GPMP2 parameters (in the spirit of GPMP2's parameter guide).  Units in brackets."""
+
+    qc: float = 1e-3
+    """[m²/s³] GP power spectral density Qc (isotropic, Qc·I); 1e-4–1e-1 for ground robots at ~0.2 m/s.
+    Larger lets the trajectory accelerate/turn more freely (obstacle and formation terms dominate; at
+    ≥ 0.1 paths get kinks and speed bursts), smaller keeps it closer to the rest-to-rest straight line."""
+    sigma_obs: float = 0.02
+    """[m] obstacle hinge noise σ_obs; 0.005–0.1. Smaller pushes harder out of the ε band
+    (more obstacle-averse, stiffer problem); larger tolerates penetration of the band."""
+    epsilon: float = 0.2
+    """[m] obstacle hinge safety distance ε (cost starts when body clearance < ε); 0.05–0.5.
+    Larger keeps paths farther from obstacles but closes narrow gaps."""
+    check_inter: int = 5
+    """[-] GP-interpolated obstacle checks per interval (besides the support state); 0–20.
+    More catches thin obstacles between support states at linear extra cost."""
+    n_support: int = 50
+    """[-] support states per agent including start and goal (N+1); 10–400. More resolves
+    sharper manoeuvres; cost per iteration grows linearly."""
+    total_time: float | None = None
+    """[s] planning horizon; None = max(longest straight-line distance / nominal_speed, min_total_time)."""
+    nominal_speed: float = 0.15
+    """[m/s] speed used to derive total_time when it is None; below the robots' v_max."""
+    min_total_time: float = 1.0
+    """[s] lower bound for the derived total_time."""
+    sigma_start: float = 1e-3
+    """[m] start position prior σ (tight: the start is fixed)."""
+    sigma_start_velocity: float | None = 1e-3
+    """[m/s] start velocity prior σ (towards the agent's start_velocity, default 0); None = free."""
+    sigma_goal: float = 1e-3
+    """[m] goal position prior σ (tight)."""
+    sigma_goal_velocity: float | None = 1e-3
+    """[m/s] goal velocity prior σ (towards goal_velocity, default 0 = arrive at rest); None = free."""
+    use_formation: bool = True
+    """[-] add the formation factors of the problem (False = plan leaders independently of each other)."""
+    sigma_formation: float = 0.1
+    """[m] formation displacement noise σ_f (isotropic); 0.02–1. Smaller holds the shape more rigidly,
+    larger lets obstacles squeeze it; keep it several times σ_obs so obstacles win in a gap."""
+    use_separation: bool = True
+    """[-] add inter-agent separation hinges between every pair of planned agents."""
+    separation_radius: float | None = None
+    """[m] radius r in the separation hinge ‖p_a − p_b‖ − 2r; None = use r_a + r_b (each agent's radius)."""
+    separation_epsilon: float = 0.1
+    """[m] separation safety margin ε_sep (cost starts when the bodies are closer than this); 0–0.5."""
+    sigma_separation: float = 0.02
+    """[m] separation hinge noise σ_sep."""
+    velocity_limit: bool = False
+    """[-] add soft speed limits ‖v_k‖ ≤ v_max at support states for agents that have v_max."""
+    sigma_velocity: float = 0.01
+    """[m/s] speed-limit hinge noise."""
+    initialisation: str = "gp_mean"
+    """[-] "gp_mean": straight line from start to goal timed by the GP prior mean between the end states
+    (rest-to-rest with the default velocity priors; the obstacle-free optimum); "constant_velocity":
+    GPMP2's straight line at constant velocity (conflicts with zero end-velocity priors)."""
+    optimizer: str = "levenberg_marquardt"
+    """[-] "levenberg_marquardt" (robust default), "gauss_newton" (fastest when well initialised) or "dogleg"."""
+    max_iterations: int = 100
+    """[-] iteration limit; reaching it gives NOT_CONVERGED."""
+    relative_tolerance: float = 1e-3
+    """[-] stop when the relative error decrease of an iteration is below this (1e-3: later iterations
+    move support states by millimetres)."""
+    absolute_tolerance: float = 1e-6
+    """[-] stop when the absolute error decrease of an iteration is below this."""
+    lm_lambda_initial: float = 1e-3
+    """[-] initial Levenberg–Marquardt damping λ."""
+    lm_diagonal_damping: bool = True
+    """[-] LM damps with the Hessian diagonal (Marquardt scaling) instead of the identity: fewer iterations here."""
+    time_budget_s: float | None = None
+    """[s] wall-time budget for the optimiser (checked between iterations); None = unlimited."""
+    factor_mode: str = "batched"
+    """[-] "batched" (fast, default), "interval" or "naive" (slow baseline); same cost, see planner.graph."""
+    collision_margin: float = 0.0
+    """[m] the dense check reports IN_COLLISION when any body clearance is below this."""
+    dense_check_step: float | None = None
+    """[m] maximal travel between dense-check samples; None = half the SDF resolution."""
+
+    def __post_init__(self):
+        for name in ("qc", "sigma_obs", "nominal_speed", "min_total_time", "sigma_start", "sigma_goal",
+                     "sigma_formation", "sigma_separation", "sigma_velocity"):
+            object.__setattr__(self, name, _pos(name, getattr(self, name)))
+        for name in ("epsilon", "separation_epsilon", "collision_margin"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, numbers.Real) or not math.isfinite(float(v)):
+                raise InvalidParameterError(f"{name} must be a finite number of metres, got {v!r}")
+            object.__setattr__(self, name, float(v))
+        if self.epsilon < 0 or self.separation_epsilon < 0:
+            raise InvalidParameterError("epsilon and separation_epsilon must be >= 0 m")
+        for name in ("sigma_start_velocity", "sigma_goal_velocity", "separation_radius", "dense_check_step"):
+            object.__setattr__(self, name, _pos(name, getattr(self, name), allow_none=True))
+        tt = self.total_time
+        if tt is not None:
+            if isinstance(tt, bool) or not isinstance(tt, numbers.Real) or math.isnan(float(tt)):
+                raise InvalidHorizonError(f"total_time must be a positive number of seconds or None, got {tt!r}")
+            if not float(tt) > 0 or math.isinf(float(tt)):
+                raise InvalidHorizonError(f"total_time must be a positive finite number of seconds, got {tt!r}")
+            object.__setattr__(self, "total_time", float(tt))
+        for name, lo in (("n_support", 2), ("check_inter", 0), ("max_iterations", 1)):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, numbers.Integral):
+                raise InvalidParameterError(f"{name} must be an integer, got {v!r}")
+            if v < lo:
+                exc = InvalidHorizonError if name == "n_support" else InvalidParameterError
+                raise exc(f"{name} must be >= {lo}, got {v}" + (" (start and goal are support states)" if name == "n_support" else ""))
+        if self.n_support > 100_000:
+            raise InvalidHorizonError(f"n_support {self.n_support} is unreasonably large (max 100000)")
+        for name in ("relative_tolerance", "absolute_tolerance"):
+            object.__setattr__(self, name, _pos(name, getattr(self, name), allow_zero=True))
+        if self.time_budget_s is not None:
+            object.__setattr__(self, "time_budget_s", _pos("time_budget_s", self.time_budget_s))
+        if self.optimizer not in OPTIMIZERS:
+            raise InvalidParameterError(f"optimizer must be one of {OPTIMIZERS}, got {self.optimizer!r}")
+        if self.factor_mode not in FACTOR_MODES:
+            raise InvalidParameterError(f"factor_mode must be one of {FACTOR_MODES}, got {self.factor_mode!r}")
+        if self.initialisation not in INITIALISATIONS:
+            raise InvalidParameterError(f"initialisation must be one of {INITIALISATIONS}, got {self.initialisation!r}")
+        object.__setattr__(self, "lm_lambda_initial", _pos("lm_lambda_initial", self.lm_lambda_initial))
+        for name in ("use_formation", "use_separation", "velocity_limit", "lm_diagonal_damping"):
+            if not isinstance(getattr(self, name), bool):
+                raise InvalidParameterError(f"{name} must be true or false, got {getattr(self, name)!r}")
+
+    @classmethod
+    def from_dict(cls, d: Mapping) -> "PlannerParams":
+        """Build from a mapping (e.g. a scenario's ``parameters.planner`` section); unknown keys are errors."""
+        names = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(d) - names)
+        if unknown:
+            raise InvalidParameterError(f"unknown planner parameter(s) {unknown}; known: {sorted(names)}")
+        kw = dict(d)
+        for name in ("n_support", "check_inter", "max_iterations"):  # YAML/JSON numbers may arrive as floats
+            v = kw.get(name)
+            if isinstance(v, float) and v.is_integer():
+                kw[name] = int(v)
+        return cls(**kw)
+
+
+# --------------------------------------------------------------------------- problem
+@dataclass(frozen=True, kw_only=True)
+class PlanAgent:
+    """One planned agent (a leader role): start, goal and body."""
+
+    id: str
+    """Identifier (unique in the problem)."""
+    start: np.ndarray
+    """[m] start position (dim,) — dim 2 (planar) or 3 (x, y, z)."""
+    goal: np.ndarray
+    """[m] goal position (dim,)."""
+    radius: float = 0.105
+    """[m] body radius (one disc at the centre unless ``spheres`` is given; used by the separation hinge)."""
+    spheres: tuple | None = None
+    """Optional body spheres ((S, 2) world-frame offsets [m], (S,) radii [m]) replacing the single disc."""
+    start_velocity: np.ndarray | None = None
+    """[m/s] start velocity (dim,); None = at rest."""
+    goal_velocity: np.ndarray | None = None
+    """[m/s] goal velocity (dim,); None = at rest."""
+    v_max: float | None = None
+    """[m/s] speed limit used when PlannerParams.velocity_limit is on."""
+
+    def __post_init__(self):
+        if not isinstance(self.id, str) or not self.id:
+            raise InvalidProblemError(f"agent id must be a non-empty string, got {self.id!r}")
+        s = _vec(f"agent {self.id!r} start", self.start)
+        if s.shape[0] not in (2, 3):
+            raise InvalidProblemError(f"agent {self.id!r} start must be (x, y) or (x, y, z), got {s.shape[0]} numbers")
+        dim = s.shape[0]
+        object.__setattr__(self, "start", s)
+        object.__setattr__(self, "goal", _vec(f"agent {self.id!r} goal", self.goal, dim))
+        for name in ("start_velocity", "goal_velocity"):
+            v = getattr(self, name)
+            object.__setattr__(self, name, _vec(f"agent {self.id!r} {name}", np.zeros(dim) if v is None else v, dim))
+        object.__setattr__(self, "radius", _pos(f"agent {self.id!r} radius", self.radius))
+        object.__setattr__(self, "v_max", _pos(f"agent {self.id!r} v_max", self.v_max, allow_none=True))
+        if self.spheres is not None:
+            try:
+                off, rad = self.spheres
+            except (TypeError, ValueError):
+                raise InvalidProblemError(f"agent {self.id!r} spheres must be (offsets (S,2), radii (S,))") from None
+            off = np.array(off, dtype=float).reshape(-1, 2)
+            rad = np.array(rad, dtype=float).reshape(-1)
+            if len(off) != len(rad) or len(rad) == 0:
+                raise InvalidProblemError(f"agent {self.id!r}: {len(off)} sphere offsets but {len(rad)} radii")
+            if not (np.all(np.isfinite(off)) and np.all(np.isfinite(rad))):
+                raise NonFiniteInputError(f"agent {self.id!r} sphere offsets/radii must be finite")
+            if np.any(rad <= 0):
+                raise InvalidProblemError(f"agent {self.id!r} sphere radii must be > 0")
+            off.setflags(write=False)
+            rad.setflags(write=False)
+            object.__setattr__(self, "spheres", (off, rad))
+
+    @property
+    def dim(self) -> int:
+        return self.start.shape[0]
+
+    @property
+    def sphere_offsets(self) -> np.ndarray:
+        return np.zeros((1, 2)) if self.spheres is None else self.spheres[0]
+
+    @property
+    def sphere_radii(self) -> np.ndarray:
+        return np.array([self.radius]) if self.spheres is None else self.spheres[1]
+
+
+@dataclass(frozen=True, kw_only=True)
+class FormationEdge:
+    """Desired displacement ``δ_ab = p_a − p_b`` between two planned agents (world frame)."""
+
+    a: str
+    b: str
+    delta: np.ndarray
+    """[m] desired displacement of a from b (dim,)."""
+
+    def __post_init__(self):
+        if self.a == self.b:
+            raise InvalidProblemError(f"formation edge needs two different agents, got {self.a!r} twice")
+        object.__setattr__(self, "delta", _vec(f"formation delta {self.a}-{self.b}", self.delta))
+
+
+@dataclass(frozen=True, kw_only=True)
+class PlanProblem:
+    """Everything :func:`plan` needs: the SDF, the planned agents, optional formation and parameters."""
+
+    sdf: SignedDistanceField
+    """Signed distance field of the map (maps.SignedDistanceField); its extent is the map."""
+    agents: tuple
+    """Planned agents (:class:`PlanAgent`), all with the same dim."""
+    formation: tuple = ()
+    """Formation edges (:class:`FormationEdge`), or a mapping {(a, b): δ_ab}."""
+    params: PlannerParams = field(default_factory=PlannerParams)
+    """Planner parameters."""
+    initial: Mapping | None = None
+    """Optional warm start {agent id: (n_support, 2·dim) states}; default the straight line."""
+
+    def __post_init__(self):
+        if not isinstance(self.sdf, SignedDistanceField):
+            raise InvalidProblemError(f"sdf must be a maps.SignedDistanceField, got {type(self.sdf).__name__}")
+        agents = tuple(self.agents)
+        if not agents:
+            raise InvalidProblemError("a plan problem needs at least one agent")
+        for a in agents:
+            if not isinstance(a, PlanAgent):
+                raise InvalidProblemError(f"agents must be PlanAgent instances, got {type(a).__name__}")
+        ids = [a.id for a in agents]
+        dup = sorted({i for i in ids if ids.count(i) > 1})
+        if dup:
+            raise InvalidProblemError(f"duplicate agent ids {dup}")
+        dims = {a.dim for a in agents}
+        if len(dims) > 1:
+            raise InvalidProblemError(f"all agents of one problem must share the position dimension, got {sorted(dims)}")
+        object.__setattr__(self, "agents", agents)
+        form = self.formation
+        if isinstance(form, Mapping):
+            form = tuple(FormationEdge(a=a, b=b, delta=d) for (a, b), d in form.items())
+        form = tuple(form)
+        dim = agents[0].dim
+        for e in form:
+            if not isinstance(e, FormationEdge):
+                raise InvalidProblemError(f"formation entries must be FormationEdge, got {type(e).__name__}")
+            missing = [x for x in (e.a, e.b) if x not in ids]
+            if missing:
+                raise InvalidProblemError(f"formation edge {e.a}-{e.b} names unknown agent(s) {missing}; agents are {ids}")
+            if e.delta.shape[0] != dim:
+                raise InvalidProblemError(f"formation delta {e.a}-{e.b} must have {dim} entries, got {e.delta.shape[0]}")
+        object.__setattr__(self, "formation", form)
+        if not isinstance(self.params, PlannerParams):
+            raise InvalidProblemError("params must be a PlannerParams")
+        if self.initial is not None:
+            init = {}
+            for k, v in dict(self.initial).items():
+                if k not in ids:
+                    raise InvalidProblemError(f"initial trajectory for unknown agent {k!r}")
+                a = np.array(v, dtype=float)
+                if a.shape != (self.params.n_support, 2 * dim):
+                    raise InvalidProblemError(f"initial states of {k!r} must be ({self.params.n_support}, {2 * dim}), got {a.shape}")
+                if not np.all(np.isfinite(a)):
+                    raise NonFiniteInputError(f"initial states of {k!r} contain NaN or inf")
+                init[k] = a
+            object.__setattr__(self, "initial", init)
+
+    @property
+    def dim(self) -> int:
+        return self.agents[0].dim
+
+
+def horizon(problem: PlanProblem) -> tuple[float, float]:
+    """``(total_time, dt)`` [s] of the problem's time grid."""
+    p = problem.params
+    if p.total_time is not None:
+        T = p.total_time
+    else:
+        dist = max(float(np.linalg.norm(a.goal - a.start)) for a in problem.agents)
+        T = max(dist / p.nominal_speed, p.min_total_time)
+    dt = T / (p.n_support - 1)
+    if not dt > 0:  # pragma: no cover - guarded by the params' validation
+        raise InvalidHorizonError(f"time step must be > 0 s, got {dt}")
+    return T, dt
+
+
+def _clearance(sdf, agent: PlanAgent, xy: np.ndarray) -> np.ndarray:
+    """(M,) minimal body clearance of ``agent`` at positions xy (M, 2)."""
+    c = xy[:, None, :] + agent.sphere_offsets[None]
+    d = sdf.distance(c.reshape(-1, 2)).reshape(len(xy), -1) - agent.sphere_radii[None]
+    return d.min(axis=1)
+
+
+def validate(problem: PlanProblem) -> None:
+    """Raise the specific :class:`PlannerError` for a start/goal outside the map or in collision."""
+    sdf = problem.sdf
+    x0, y0, x1, y1 = sdf.extent
+    for a in problem.agents:
+        for what, p, out_err, col_err in (("start", a.start, StartOutsideMapError, StartInCollisionError),
+                                          ("goal", a.goal, GoalOutsideMapError, GoalInCollisionError)):
+            if not sdf.contains(p[:2])[0]:
+                raise out_err(f"agent {a.id!r} {what} ({p[0]:.3f}, {p[1]:.3f}) is outside the map "
+                              f"x ∈ [{x0:.3f}, {x1:.3f}], y ∈ [{y0:.3f}, {y1:.3f}]; move it inside")
+            cl = float(_clearance(sdf, a, p[None, :2])[0])
+            if cl < 0:
+                raise col_err(f"agent {a.id!r} {what} ({p[0]:.3f}, {p[1]:.3f}) is in collision: body clearance "
+                              f"{cl:.3f} m < 0 (radius {a.radius} m); move it at least {-cl:.3f} m away from the obstacle")
+
+
+# --------------------------------------------------------------------------- result
+class PlanStatus(str, enum.Enum):
+    SUCCEEDED = "SUCCEEDED"
+    NOT_CONVERGED = "NOT_CONVERGED"
+    IN_COLLISION = "IN_COLLISION"
+    TIMED_OUT = "TIMED_OUT"
+    CANCELLED = "CANCELLED"
+
+    def __str__(self) -> str:
+        return self.value
+
+
+@dataclass(frozen=True, kw_only=True)
+class PlanResult:
+    """Outcome of :func:`plan` (a failed result still carries its trajectories)."""
+
+    status: PlanStatus
+    trajectories: dict
+    """{agent id: Trajectory} in the problem's agent order."""
+    iterations: int
+    """[-] optimiser iterations done."""
+    initial_error: float
+    """[-] factor-graph error of the initialisation."""
+    final_error: float
+    """[-] factor-graph error of the returned trajectories."""
+    solve_time_s: float
+    """[s] wall time of graph building + optimisation + dense check."""
+    min_clearance_m: float
+    """[m] smallest body clearance to obstacles along the dense interpolated trajectories."""
+    message: str = ""
+    min_separation_m: float = math.inf
+    """[m] smallest ‖p_a − p_b‖ − (r_a + r_b) over agent pairs along the dense trajectories (inf for one agent)."""
+    clearance_by_agent: dict = field(default_factory=dict)
+    """{agent id: min clearance [m]}."""
+    errors: tuple = ()
+    """[-] graph error after each iteration."""
+    total_time_s: float = 0.0
+    """[s] planning horizon of the trajectories."""
+    factor_counts: dict = field(default_factory=dict)
+
+    @property
+    def succeeded(self) -> bool:
+        return self.status is PlanStatus.SUCCEEDED
+
+
+def dense_check(problem: PlanProblem, trajectories: Mapping[str, Trajectory], step: float | None = None):
+    """Minimal obstacle clearance per agent and minimal pairwise separation along dense samples.
+
+    Samples every interval so that no agent moves more than ``step`` [m]
+    (default half the SDF resolution) between samples.  Returns
+    ``(clearance_by_agent, min_separation, times)``.
+    """
+    step = step if step is not None else 0.5 * problem.sdf.resolution
+    trajs = [trajectories[a.id] for a in problem.agents]
+    seg = max(float(np.max(np.linalg.norm(np.diff(t.positions, axis=0), axis=1), initial=0.0)) for t in trajs)
+    vmax = max(float(np.max(np.linalg.norm(t.velocities, axis=1), initial=0.0)) for t in trajs)
+    dtm = max(float(np.max(np.diff(t.times))) for t in trajs)
+    # the cubic between two states travels at most ~ max(chord, 1.5·|v|·dt) (Hermite bound, generous)
+    travel = max(seg, 1.5 * vmax * dtm)
+    per = int(min(max(math.ceil(travel / step), 1), 400))
+    pos = {}
+    clear = {}
+    for a, t in zip(problem.agents, trajs):
+        times, p = t.dense_positions(per)
+        pos[a.id] = p
+        clear[a.id] = float(_clearance(problem.sdf, a, p[:, :2]).min())
+    sep = math.inf
+    ags = problem.agents
+    for i in range(len(ags)):
+        for j in range(i + 1, len(ags)):
+            d = np.linalg.norm(pos[ags[i].id] - pos[ags[j].id], axis=1) - (ags[i].radius + ags[j].radius)
+            sep = min(sep, float(d.min()))
+    return clear, sep, times
+
+
+def plan(problem: PlanProblem, *, cancel=None, progress: Callable[[Progress], object] | None = None,
+         use_formation: bool | None = None) -> PlanResult:
+    """Plan all agents of ``problem`` jointly; see the module doc.
+
+    ``cancel``: None, a ``threading.Event`` or a callable returning True to
+    stop (checked between iterations).  ``progress``: called with a
+    :class:`planner.solve.Progress` after every iteration.
+    ``use_formation`` overrides ``params.use_formation``.
+    """
+    t0 = time.perf_counter()
+    validate(problem)
+    p = problem.params
+    T, dt = horizon(problem)
+    uf = p.use_formation if use_formation is None else bool(use_formation)
+    built = build_graph(problem, p, total_time=T, use_formation=uf)
+    out = optimize(built.graph, built.initial, optimizer=p.optimizer, max_iterations=p.max_iterations,
+                   relative_tolerance=p.relative_tolerance, absolute_tolerance=p.absolute_tolerance,
+                   time_budget_s=p.time_budget_s, cancel=cancel, progress=progress,
+                   lm_lambda_initial=p.lm_lambda_initial, lm_diagonal_damping=p.lm_diagonal_damping)
+    X = values_to_states(out.values, built.layout)
+    times = built.layout.times
+    trajs = {a.id: Trajectory(agent_id=a.id, times=times, states=X[i]) for i, a in enumerate(problem.agents)}
+    clear, sep, _ = dense_check(problem, trajs, p.dense_check_step)
+    min_clear = min(clear.values())
+    collide = min_clear < p.collision_margin or sep < 0
+    if out.stop == "cancelled":
+        status, msg = PlanStatus.CANCELLED, f"cancelled after {out.iterations} iterations"
+    elif out.stop == "timed_out":
+        status, msg = PlanStatus.TIMED_OUT, f"time budget {p.time_budget_s} s used up after {out.iterations} iterations"
+    elif collide:
+        worst = min(clear, key=clear.get)
+        status = PlanStatus.IN_COLLISION
+        msg = (f"dense check: agent {worst!r} clearance {clear[worst]:.3f} m" if min_clear < p.collision_margin
+               else f"dense check: agents come {-sep:.3f} m too close to each other")
+    elif not out.converged:
+        why = "Gauss–Newton step increased the error" if out.stop == "diverged" else f"no convergence within {p.max_iterations} iterations"
+        status, msg = PlanStatus.NOT_CONVERGED, why
+    else:
+        status, msg = PlanStatus.SUCCEEDED, f"converged in {out.iterations} iterations"
+    return PlanResult(status=status, trajectories=trajs, iterations=out.iterations, initial_error=out.initial_error,
+                      final_error=out.final_error, solve_time_s=time.perf_counter() - t0, min_clearance_m=min_clear,
+                      message=msg, min_separation_m=sep, clearance_by_agent=clear, errors=out.errors,
+                      total_time_s=T, factor_counts=built.counts)
+
+
+class Planner:
+    """Convenience holder of default parameters and callbacks: ``Planner(params).plan(problem)``."""
+
+    def __init__(self, params: PlannerParams | None = None, *, cancel=None, progress=None):
+        self.params = params
+        self.cancel = cancel
+        self.progress = progress
+
+    def plan(self, problem: PlanProblem, **kw) -> PlanResult:
+        if self.params is not None:
+            problem = dataclasses.replace(problem, params=self.params)
+        kw.setdefault("cancel", self.cancel)
+        kw.setdefault("progress", self.progress)
+        return plan(problem, **kw)
+
+
+# --------------------------------------------------------------------------- formation comparison
+@dataclass(frozen=True, kw_only=True)
+class FormationMetrics:
+    rms_displacement_error_m: float
+    """[m] RMS over dense time samples and formation edges of ‖(p_a − p_b) − δ_ab‖."""
+    max_displacement_error_m: float
+    """[m] the maximum of the same."""
+    min_leader_spacing_m: float
+    """[m] smallest centre distance between any two planned agents."""
+    min_clearance_m: float
+    """[m] smallest body clearance to obstacles."""
+
+
+@dataclass(frozen=True, kw_only=True)
+class FormationComparison:
+    with_formation: PlanResult
+    without_formation: PlanResult
+    metrics_with: FormationMetrics
+    metrics_without: FormationMetrics
+
+    def table(self) -> list[list]:
+        """Rows [label, rms, max, min spacing, clearance, status] for reports."""
+        rows = []
+        for label, m, r in (("with formation", self.metrics_with, self.with_formation),
+                            ("without formation", self.metrics_without, self.without_formation)):
+            rows.append([label, f"{m.rms_displacement_error_m:.3f}", f"{m.max_displacement_error_m:.3f}",
+                         f"{m.min_leader_spacing_m:.3f}", f"{m.min_clearance_m:.3f}", str(r.status)])
+        return rows
+
+
+def formation_metrics(problem: PlanProblem, result: PlanResult, samples_per_interval: int = 10) -> FormationMetrics:
+    """Formation numbers of SPEC §7.2 for one result (edges taken from ``problem.formation``)."""
+    trajs = result.trajectories
+    pos = {k: tr.dense_positions(samples_per_interval)[1] for k, tr in trajs.items()}
+    errs = [np.linalg.norm(pos[e.a] - pos[e.b] - e.delta, axis=1) for e in problem.formation]
+    allerr = np.concatenate(errs) if errs else np.zeros(1)
+    ids = list(trajs)
+    spacing = math.inf
+    for i in range(len(ids)):
+        for j in range(i + 1, len(ids)):
+            spacing = min(spacing, float(np.linalg.norm(pos[ids[i]] - pos[ids[j]], axis=1).min()))
+    return FormationMetrics(rms_displacement_error_m=float(np.sqrt(np.mean(allerr**2))),
+                            max_displacement_error_m=float(allerr.max()), min_leader_spacing_m=spacing,
+                            min_clearance_m=result.min_clearance_m)
+
+
+def compare_formation(problem: PlanProblem, **plan_kw) -> FormationComparison:
+    """Plan ``problem`` with and without its formation factors (everything else identical)."""
+    if not problem.formation:
+        raise InvalidProblemError("compare_formation needs a problem with formation edges")
+    rw = plan(problem, use_formation=True, **plan_kw)
+    ro = plan(problem, use_formation=False, **plan_kw)
+    return FormationComparison(with_formation=rw, without_formation=ro,
+                               metrics_with=formation_metrics(problem, rw), metrics_without=formation_metrics(problem, ro))
