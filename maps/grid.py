@@ -4,7 +4,7 @@ Convention (shared with :mod:`maps.sdf`, GPMP2's): array rows index y,
 columns index x, and ``origin`` is the world position of the *centre* of
 cell (0, 0).  Cell (r, c) therefore has its centre at
 ``origin + (c * resolution, r * resolution)``.  (ROS map_server's origin is
-the lower-left *corner* of the lower-left pixel; :mod:`maps.io` converts.)
+the lower-left *corner* of the lower-left pixel; :mod:`maps.mapserver` converts.)
 
 Cell values follow nav_msgs/OccupancyGrid: 0 free, 100 occupied, -1 unknown,
 1..99 a probability in percent (``mode: scale`` maps).
