@@ -107,3 +107,17 @@ def test_load_from_path_round_trip(tmp_path):
     assert sc.agent("b").radius == pytest.approx(0.22)  # waffle default
     with pytest.raises(ScenarioError, match="unknown agent"):
         sc.agent("zz")
+
+
+def test_map_server_scenario_matches_primitive_twin():
+    """map_arena5 is ch5_decentralised rasterised at 5 cm: distances agree within ~one cell."""
+    grid_sc = load_scenario("map_arena5")
+    prim_sc = load_scenario("ch5_decentralised")
+    assert grid_sc.world.grid is not None and not grid_sc.world.primitives
+    rng = np.random.default_rng(3)
+    pts = rng.uniform([-0.8, -2.3], [3.8, 2.3], size=(500, 2))
+    d_prim = prim_sc.world.distance(pts)
+    d_grid = grid_sc.world.distance(pts)
+    near = np.abs(d_prim) < 1.0
+    # rasterisation (cell centre test) + EDT between centres: at most ~1.5 cells apart
+    assert np.max(np.abs(d_grid[near] - d_prim[near])) <= 1.5 * 0.05 + 1e-9
