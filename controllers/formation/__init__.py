@@ -11,7 +11,7 @@
 """
 from .centre import CentreEstimator, LeaderConsensus, decentralised_choices, leader_confidence, share_weights
 from .gaps import (CLEAR, EXPANDING, IMPASSABLE, SHAPING, GapScan, GapShaper, ShapeCommand, find_gaps,
-                   min_shaping_scale, shaping_scales)
+                   min_shaping_scale, shaping_scales, variable_gap_shaper)
 from .leaders import (TABLE_5_1_SIDES, LeaderFaces, build_topology, goal_direction, hull_vertices, select_leaders,
                       select_leaders_batch, table_5_1_quadrant)
 from .params import FormationParams
@@ -28,7 +28,7 @@ __all__ = [
     "hexagon", "grid", "custom", "formation_from_scenario",
     "LeaderFaces", "select_leaders", "select_leaders_batch", "hull_vertices", "table_5_1_quadrant",
     "TABLE_5_1_SIDES", "build_topology", "goal_direction",
-    "GapScan", "ShapeCommand", "GapShaper", "find_gaps", "shaping_scales", "min_shaping_scale",
+    "GapScan", "ShapeCommand", "GapShaper", "variable_gap_shaper", "find_gaps", "shaping_scales", "min_shaping_scale",
     "CLEAR", "SHAPING", "EXPANDING", "IMPASSABLE",
     "CentreEstimator", "LeaderConsensus", "share_weights", "leader_confidence", "decentralised_choices",
     "zeta_from_width", "progress_from_width", "blend_offsets", "height_from_zeta", "VariableCommand",

@@ -38,7 +38,7 @@ the result, not raised.
 
 :class:`GapShaper` is the state machine around this: ``clear`` →
 ``shaping`` (gap tracked in a frame frozen at detection, W re-measured on
-every scan) → ``expanding`` once every leader is past the obstruction's
+every scan and the narrowest measurement kept) → ``expanding`` once every leader is past the obstruction's
 back by ``body_radius + pass_margin`` (SPEC: expand back once the leaders
 have passed) → ``clear`` when the scale is back at 1; ``impassable`` while
 the only way ahead is too narrow.  Scale changes are rate-limited by
@@ -47,7 +47,7 @@ the only way ahead is too narrow.  Scale changes are rate-limited by
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -55,7 +55,7 @@ from ..errors import ControllerValueError
 from .params import FormationParams
 from .shapes import as_offsets, shape_offsets, travel_frame
 
-__all__ = ["GapScan", "ShapeCommand", "GapShaper", "find_gaps", "shaping_scales", "min_shaping_scale",
+__all__ = ["GapScan", "ShapeCommand", "GapShaper", "variable_gap_shaper", "find_gaps", "shaping_scales", "min_shaping_scale",
            "CLEAR", "SHAPING", "EXPANDING", "IMPASSABLE"]
 
 CLEAR, SHAPING, EXPANDING, IMPASSABLE = "clear", "shaping", "expanding", "impassable"
@@ -148,28 +148,26 @@ def _intervals(cl: np.ndarray, window_lo: float, window_hi: float, min_gap: floa
 
 
 def _examine_band(a, l, a_obs, band_depth, centre_l, half_width, p: FormationParams, side_required,
-                  slack: float = 0.0):
+                  min_gap: float, slack: float = 0.0):
     """Clusters / intervals of the band at ``a_obs`` (lateral window centred on ``centre_l``)."""
     inb = (a >= a_obs - slack) & (a <= a_obs + band_depth) & (np.abs(l - centre_l) <= p.lateral_window)
     lb = np.sort(l[inb])
     ab = a[inb][np.argsort(l[inb])]
     win_lo, win_hi = centre_l - p.lateral_window, centre_l + p.lateral_window
-    cl = _clusters(lb, p.min_gap)
-    iv = _intervals(cl, win_lo, win_hi, p.min_gap)
+    cl = _clusters(lb, min_gap)
+    iv = _intervals(cl, win_lo, win_hi, min_gap)
     # isolated obstacles: narrow cluster with room for the whole formation on both sides
     iso = np.zeros(len(cl), dtype=bool)
     if len(cl):
-        w_left = np.full(len(cl), -np.inf)
-        w_right = np.full(len(cl), -np.inf)
         # neighbour intervals: left of cluster k ends at cl[k,0]; right starts at cl[k,1]
         left_match = iv[:, 1][None, :] == cl[:, 0][:, None]
         right_match = iv[:, 0][None, :] == cl[:, 1][:, None]
         widths = iv[:, 1] - iv[:, 0]
-        w_left = np.where(left_match.any(1), np.where(left_match, widths[None, :], -np.inf).max(1), -np.inf)
-        w_right = np.where(right_match.any(1), np.where(right_match, widths[None, :], -np.inf).max(1), -np.inf)
+        w_left = np.where(left_match, widths[None, :], -np.inf).max(axis=1, initial=-np.inf)
+        w_right = np.where(right_match, widths[None, :], -np.inf).max(axis=1, initial=-np.inf)
         iso = ((cl[:, 1] - cl[:, 0]) <= p.isolated_max_width) & (w_left >= side_required) & (w_right >= side_required)
     kept = cl[~iso]
-    iv = _intervals(kept, win_lo, win_hi, p.min_gap) if iso.any() else iv
+    iv = _intervals(kept, win_lo, win_hi, min_gap) if iso.any() else iv
     across = bool(np.any((kept[:, 1] >= centre_l - half_width) & (kept[:, 0] <= centre_l + half_width))) if len(kept) else False
     return kept, cl[iso], iv, across, lb, ab
 
@@ -182,7 +180,8 @@ def _choose(iv: np.ndarray, target_l: float) -> int:
 
 
 def find_gaps(points, origin, heading: float, *, formation_width: float, params: FormationParams = FormationParams(),
-              a_min: float = 0.0, distance: float | None = None, target_lateral: float = 0.0) -> GapScan:
+              a_min: float = 0.0, distance: float | None = None, target_lateral: float = 0.0,
+              min_gap: float | None = None) -> GapScan:
     """Detect the obstruction ahead and the free intervals in it (module docstring, steps 2–6).
 
     ``points`` (K, 2) world-frame returns; ``origin`` (2,) frame origin (the
@@ -193,7 +192,9 @@ def find_gaps(points, origin, heading: float, *, formation_width: float, params:
     ``distance`` [m]: examine the obstruction line at this along-track
     distance instead of detecting it (tracking a known obstruction);
     ``target_lateral`` [m]: lateral coordinate the chosen gap should be
-    nearest to (0 = the centre line; a tracked gap's centre when tracking).
+    nearest to (0 = the centre line; a tracked gap's centre when tracking);
+    ``min_gap`` [m]: narrowest free interval that counts as a gap (default
+    ``params.min_gap``, one robot plus clearance).
     """
     P = _points(points)
     o = _point("origin", origin)
@@ -209,6 +210,9 @@ def find_gaps(points, origin, heading: float, *, formation_width: float, params:
     a, l = rel @ u, rel @ n
     half = 0.5 * fw + p.corridor_margin
     side_required = fw + p.clearance
+    mg = p.min_gap if min_gap is None else float(min_gap)
+    if not (math.isfinite(mg) and mg > 0):
+        raise ControllerValueError(f"min_gap must be a positive number of metres, got {min_gap!r}")
     empty = np.zeros((0, 2))
 
     def result(obstructed, d, kept, iso, iv, chosen, lb, ab):
@@ -232,7 +236,7 @@ def find_gaps(points, origin, heading: float, *, formation_width: float, params:
         near_edge = np.zeros(len(lb), dtype=bool)
         for e in (lo, hi):
             if math.isfinite(e):
-                near_edge |= np.abs(lb - e) <= p.min_gap
+                near_edge |= np.abs(lb - e) <= mg
         depth = float(ab[near_edge].max() - d) if near_edge.any() else 0.0
         return GapScan(obstructed=True, distance=d, clusters=_ro(kept), isolated=_ro(iso), intervals=_ro(iv),
                        chosen=chosen, width=W, lateral_centre=float(lc), depth=max(0.0, depth), origin=_ro(o), heading=h)
@@ -240,7 +244,7 @@ def find_gaps(points, origin, heading: float, *, formation_width: float, params:
     if distance is not None:
         d = float(distance)
         kept, iso, iv, across, lb, ab = _examine_band(a, l, d, p.band_depth, target_lateral, half, p, side_required,
-                                                      slack=_BAND_SLACK)
+                                                      mg, slack=_BAND_SLACK)
         if len(kept) == 0:
             return result(False, d, kept, iso, iv, -1, lb, ab)
         return result(True, d, kept, iso, iv, _choose(iv, target_lateral), lb, ab)
@@ -252,7 +256,7 @@ def find_gaps(points, origin, heading: float, *, formation_width: float, params:
         if not corr.any():
             break
         d = float(a[corr].min())
-        kept, iso, iv, across, lb, ab = _examine_band(a, l, d, p.band_depth, target_lateral, half, p, side_required)
+        kept, iso, iv, across, lb, ab = _examine_band(a, l, d, p.band_depth, target_lateral, half, p, side_required, mg)
         iso_all.append(iso)
         if across:
             return result(True, d, kept, np.concatenate(iso_all), iv, _choose(iv, target_lateral), lb, ab)
@@ -341,11 +345,13 @@ class GapShaper:
     params : :class:`FormationParams`.
     required_width : [m] passage width below which the shaper engages; default the formation's width
         (bodies included) plus clearance.  Give ``M_1`` when the continuously variable formation consumes
-        ``W`` (its scales are then ignored).
+        ``W`` (its scales are then ignored; see :func:`variable_gap_shaper`).
+    impassable_width : [m] passages narrower than this are impassable; default from shrinking the formation
+        (:func:`min_shaping_scale`).  Give ``M_n`` for the continuously variable formation.
     """
 
     def __init__(self, offsets, leaders, params: FormationParams = FormationParams(), *,
-                 required_width: float | None = None):
+                 required_width: float | None = None, impassable_width: float | None = None):
         if not isinstance(params, FormationParams):
             raise ControllerValueError(f"params must be a FormationParams, got {type(params).__name__}")
         self.params = params
@@ -355,6 +361,16 @@ class GapShaper:
             if not (math.isfinite(r) and r > 0):
                 raise ControllerValueError(f"required_width must be a positive number of metres, got {required_width!r}")
             self._required = r
+        self._impassable = None
+        if impassable_width is not None:
+            r = float(impassable_width)
+            if not (math.isfinite(r) and r >= 0):
+                raise ControllerValueError(f"impassable_width must be a number of metres >= 0, got {impassable_width!r}")
+            self._impassable = r
+        # a passage the formation could use must count as a gap: with a variable formation that is M_n; 10 %
+        # below it so that a passage of exactly M_n, which the LiDAR may see a little narrower, still splits
+        self._min_gap = params.min_gap if self._impassable is None else \
+            min(params.min_gap, max(0.9 * self._impassable, 1e-3))
         self.reset(offsets, leaders)
 
     # ------------------------------------------------------------------ state
@@ -390,16 +406,20 @@ class GapShaper:
         need = width + self.params.clearance if self._required is None else self._required
         return w_c, width, need
 
-    def _target_for(self, W: float, heading: float, w_c: float, need: float) -> tuple[float, bool]:
+    def _target_for(self, W: float, heading: float, w_c: float, need: float) -> tuple[float, bool, bool]:
+        """``(target scale, impassable, engaged)`` for a passage of width W (engaged: W < need)."""
         if not W < need:
-            return 1.0, False
-        s_min = min_shaping_scale(self.offsets, heading, self.params) if w_c > 0 else 1.0
+            return 1.0, False, False
         p = self.params
-        w_min = p.clearance + 2.0 * p.body_radius + s_min * w_c
-        if W < w_min:
-            return 1.0, True
+        if self._impassable is not None:
+            w_min = self._impassable
+        else:
+            s_min = min_shaping_scale(self.offsets, heading, p) if w_c > 0 else 1.0
+            w_min = p.clearance + 2.0 * p.body_radius + s_min * w_c
+        if W < w_min * (1.0 - 1e-9):  # float noise of a measured width is not 'narrower'
+            return 1.0, True, False
         s, _ = shaping_scales(W, w_c, p) if w_c > 0 else (1.0, 1.0)
-        return max(s, s_min), False
+        return s, False, True
 
     # ------------------------------------------------------------------ update
     def update(self, points, centre, heading: float, leader_positions, *, dt: float | None = None,
@@ -434,10 +454,13 @@ class GapShaper:
         if self.state == SHAPING and self._track is not None:
             o, th, lc, depth = self._track
             w_c, width, need = self._geometry(th)
-            scan = find_gaps(P, o, th, formation_width=width, params=p, distance=0.0, target_lateral=lc)
+            scan = find_gaps(P, o, th, formation_width=width, params=p, distance=0.0, target_lateral=lc,
+                             min_gap=self._min_gap)
             self.last_scan = scan
             if scan.obstructed and scan.chosen >= 0 and math.isfinite(scan.width):
-                self.W = scan.width
+                # a gap does not widen as it is approached: missing returns (sparse beams, occlusion,
+                # points dropped near team members) only make it look wider, so keep the narrowest
+                self.W = min(self.W, scan.width)
                 self._track = (o, th, scan.lateral_centre, max(depth, scan.depth))
             u, _ = travel_frame(th)
             who = T if (p.expand_after_all and T is not None and len(T)) else LP
@@ -445,21 +468,21 @@ class GapShaper:
             if past > self._track[3] + p.body_radius + p.pass_margin:
                 self.state, self.target, self.W, self._track = EXPANDING, 1.0, math.inf, None
             else:
-                self.target, imp = self._target_for(self.W, th, w_c, need)
+                self.target, imp, _ = self._target_for(self.W, th, w_c, need)
                 if imp:
                     self.state, self.target, self._track = IMPASSABLE, 1.0, None
         else:
             w_c, width, need = self._geometry(h)
             u, _ = travel_frame(h)
             a_lead = float(((LP - c) @ u).min())
-            scan = find_gaps(P, c, h, formation_width=width, params=p, a_min=a_lead)
+            scan = find_gaps(P, c, h, formation_width=width, params=p, a_min=a_lead, min_gap=self._min_gap)
             self.last_scan = scan
             W = scan.width if scan.obstructed else math.inf
-            target, imp = self._target_for(W, h, w_c, need)
+            target, imp, engaged = self._target_for(W, h, w_c, need)
             self.W = W
             if imp:
                 self.state, self.target = IMPASSABLE, 1.0
-            elif target < 1.0:
+            elif engaged:
                 self.state, self.target = SHAPING, target
                 self._track = (c + scan.distance * u, h, scan.lateral_centre, scan.depth)
                 self._heading = h
@@ -489,3 +512,23 @@ class GapShaper:
         return ShapeCommand(scale_leader=self.scale, scale_other=self.scale ** p.p, W=self.W, state=self.state,
                             impassable=self.state == IMPASSABLE, heading=cmd_heading, target_scale=self.target,
                             gap_centre=None if gap_c is None else _ro(gap_c))
+
+
+def variable_gap_shaper(formation_set, leaders, params: FormationParams = FormationParams(), *,
+                        expand_after_all: bool = True) -> GapShaper:
+    """A :class:`GapShaper` that measures W for a :class:`~controllers.formation.VariableFormation`.
+
+    It watches the widest formation's corridor, engages below ``M_1``,
+    tracks the gap until the leaders are through (so W stays finite while
+    the team is in it) and reports impassable below ``M_n``; feed its
+    ``ShapeCommand.W`` to ``VariableFormation.update(W, dt)`` and ignore its
+    scales.  By default W stays finite until *every* team member
+    (``team_positions``) is through: a column is mostly behind its leaders,
+    so widening once the leaders are out would push the rest into the gap's
+    sides (SPEC §6 does not say when to widen; ``expand_after_all=False``
+    gives Chapter 5's leader rule).
+    """
+    params = replace(params, expand_after_all=bool(expand_after_all))
+    return GapShaper(formation_set.shapes[0].offsets, leaders, params,
+                     required_width=float(formation_set.min_widths[0]),
+                     impassable_width=float(formation_set.min_widths[-1]))

@@ -69,8 +69,9 @@ class FormationParams:
     """[1] neighbours each follower receives from in the auto topology (nearest already-connected agents); >= 1."""
     rotate_with_reference: bool = False
     """Rotate the desired offsets with the reference heading (used by the simulator for circular references)."""
-    team_exclusion: float = 0.05
-    """[m] LiDAR points within body_radius + this of a team member are dropped before gap detection."""
+    team_exclusion: float = 0.03
+    """[m] LiDAR points within body_radius + this of a team member are dropped before gap detection
+    (its own returns); small, as wall points next to a member are dropped too."""
 
     def __post_init__(self):
         for f in fields(self):

@@ -35,6 +35,8 @@ from ..errors import ControllerValueError
 from .params import FormationParams
 from .shapes import FormationSet
 
+_SNAP = 1e-9  # [1] relative: widths this close to an M_i are snapped to it (float noise of measured widths)
+
 __all__ = ["zeta_from_width", "progress_from_width", "blend_offsets", "height_from_zeta", "VariableCommand",
            "VariableFormation"]
 
@@ -59,10 +61,14 @@ def zeta_from_width(W, min_widths):
     ``i`` is the 0-based segment (blend of F_{i+1} and F_{i+2} in the thesis'
     1-based numbering, i.e. ``shapes[i]`` and ``shapes[i+1]``), ``ζ`` ∈ [0, 1]
     the weight of ``shapes[i]``.  ``W >= M_1`` gives (0, 1, False); ``W < M_n``
-    gives (n-2, 0, True).  Vectorised over W (returns arrays for array W).
+    gives (n-2, 0, True).  W within 1e-9 (relative) of an M_i counts as M_i.
+    Vectorised over W (returns arrays for array W).
     """
     m = _widths(min_widths)
     w = _W(W)
+    # a width within float noise of some M_i (e.g. a gap measured as 0.4999999999999999 m) is that M_i
+    near = np.abs(w[..., None] - m) <= _SNAP * m
+    w = np.where(near.any(axis=-1), np.where(near, m, 0.0).max(axis=-1, initial=0.0), w)
     nseg = len(m) - 1
     # segment i has M[i+1] <= W < M[i]; count of M entries > W, minus one
     k = np.sum(w[..., None] < m, axis=-1)  # number of M_j with W < M_j (0..n)

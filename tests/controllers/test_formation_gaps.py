@@ -204,3 +204,33 @@ def test_shaper_input_errors():
         sh.update(np.zeros((0, 2)), (0, 0), 0.0, [[0.5, 0.5]], dt=-1.0)
     cmd = sh.update(np.zeros((0, 2)), (0, 0), 0.0, [[0.5, 0.5]])  # nothing seen: nothing to do
     assert cmd.state == CLEAR and cmd.W == math.inf
+
+
+def test_variable_formation_driven_by_measured_widths_in_ch6_hetero():
+    from controllers.formation import VariableFormation, variable_gap_shaper
+
+    sc = load_scenario("ch6_hetero")
+    _, _, fs = formation_from_scenario(sc)
+    prm = FormationParams.from_section(sc.section("formation"))
+    c = np.zeros(2)
+    lead = select_leaders(fs.shapes[0].offsets, c, sc.goals[0])
+    sh = variable_gap_shaper(fs, lead, prm)
+    vf = VariableFormation(fs, prm)
+    off = fs.shapes[0].offsets
+    dt, v = 0.25, 0.2
+    log = []
+    while c[0] < 13.0:
+        pos = c + off
+        pts = _cloud(sc.world, pos, lead, bodies=True)
+        cmd = sh.update(pts, c, 0.0, pos[lead], dt=dt, team_positions=pos)
+        vc = vf.update(cmd.W, dt)
+        off = vc.offsets
+        log.append((c[0], cmd, vc, float(sc.world.distance(c + off).min())))
+        c = c + [v * dt, 0.0]
+    assert not any(cmd.impassable or vc.impassable for _, cmd, vc, _ in log)
+    in_gap1 = [vc for x, _, vc, _ in log if 3.9 <= x <= 4.1]
+    in_gap2 = [vc for x, _, vc, _ in log if 9.9 <= x <= 10.1]
+    assert all(vc.zeta == pytest.approx(0.5, abs=1e-9) and vc.height == pytest.approx(0.75) for vc in in_gap1)
+    assert all(vc.progress == pytest.approx(1.0) and vc.height == pytest.approx(0.5) for vc in in_gap2)  # full line
+    assert min(d for *_, d in log) > R  # W is held until the whole column is through: no wall contact
+    assert log[-1][2].progress < 0.5  # widening again after the second gap

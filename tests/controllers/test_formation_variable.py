@@ -23,6 +23,12 @@ def test_zeta_check_value_of_spec():
     assert z == pytest.approx(0.3, abs=EXACT)  # 70 % of the way to the narrow formation
 
 
+def test_width_within_float_noise_of_m_i_snaps_to_it():
+    assert zeta_from_width(0.5 - 1e-15, M2) == (0, 0.0, False)
+    assert zeta_from_width(1.5 - 1e-15, M2) == (0, 1.0, False)
+    assert zeta_from_width(0.5 - 1e-6, M2)[2]
+
+
 def test_zeta_segments_and_ends():
     assert zeta_from_width(2.0, M2) == (0, 1.0, False)
     assert zeta_from_width(math.inf, M2) == (0, 1.0, False)
@@ -46,7 +52,7 @@ def test_zeta_is_clipped_and_progress_continuous_and_monotone(ms, w1, w2):
     for w in (w1, w2):
         i, z, imp = zeta_from_width(w, M)
         assert 0.0 <= z <= 1.0 and 0 <= i <= len(M) - 2
-        assert imp == (w < M[-1])
+        assert imp == (w < M[-1] * (1 - 1e-9))  # widths within float noise of M_n snap to it
         if w >= M[0]:
             assert (i, z) == (0, 1.0)
         if w < M[-1]:
