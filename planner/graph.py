@@ -125,7 +125,8 @@ class BatchEvaluator:
     pattern (blocks of states a row does not depend on) never changes.
     """
 
-    def __init__(self, layout: Layout, sdf, offsets, radii, n_spheres, eps_obs, pairs, radius_sum, eps_sep, coef):
+    def __init__(self, layout: Layout, sdf, offsets, radii, n_spheres, eps_obs, pairs, radius_sum, eps_sep, coef,
+                 v_max=None):
         self.L = layout
         A, N, D, dim = layout.n_agents, layout.n_support - 1, layout.D, layout.dim
         self.sdf = sdf
@@ -154,8 +155,14 @@ class BatchEvaluator:
         self.sep_a = np.repeat(self.pairs[:, 0], T)
         self.sep_b = np.repeat(self.pairs[:, 1], T)
         self.sep_coef = np.tile(coef, (P, 1))[:, :, None]                         # (P·T, 4, 1)
-        self.Ro, self.R = Ro, Ro + P * T
-        self.rows_last = self.R + Re + P
+        # speed-limit rows (agents with a finite v_max): state x_{a,k} in slice k, and x_{a,N} in the last
+        vm = np.full(A, np.inf) if v_max is None else np.asarray(v_max, dtype=float)
+        self.vel_agent = np.flatnonzero(np.isfinite(vm))
+        self.vel_max = vm[self.vel_agent]
+        Av = len(self.vel_agent)
+        self.Ro, self.Rs = Ro, Ro + P * T
+        self.R = self.Rs + Av
+        self.rows_last = self.R + Re + P + Av
         self.e = np.zeros((N, self.R))
         self.J = np.zeros((N, 2 * A, self.R, D))
         self.e_last = np.zeros(self.rows_last)
@@ -164,6 +171,8 @@ class BatchEvaluator:
         self._rs = Ro + np.arange(P * T)
         self._re = self.R + np.arange(Re)
         self._rp = self.R + Re + np.arange(P)
+        self._rv = self.Rs + np.arange(Av)
+        self._rv_end = self.R + Re + P + np.arange(Av)
         self._bytes = None
         self._slice_len = 2 * A * D * 8
         self.refreshes = 0
@@ -192,7 +201,7 @@ class BatchEvaluator:
             diff = interpolate_positions(X0[:, ia] - X0[:, ib], X1[:, ia] - X1[:, ib], self.coef)   # (N, P, T, dim)
             es, Gs = separation_hinge(diff, self.rsum, self.eps_sep)
             rs, sa, sb, c = self._rs, self.sep_a, self.sep_b, self.sep_coef
-            self.e[:, Ro:] = es.reshape(N, -1)
+            self.e[:, Ro:self.Rs] = es.reshape(N, -1)
             Gs = Gs.reshape(N, -1, dim)
             for col, sign in ((2 * sa, 1.0), (2 * sb, -1.0)):
                 J[:, col, rs, :dim] = sign * c[:, 0] * Gs
@@ -200,6 +209,16 @@ class BatchEvaluator:
                 J[:, col + 1, rs, :dim] = sign * c[:, 2] * Gs
                 J[:, col + 1, rs, dim:] = sign * c[:, 3] * Gs
             ep, Gp = separation_hinge(xN[ia, :dim] - xN[ib, :dim], self.rsum[:, 0], self.eps_sep)
+        # speed limits at support states
+        if len(self.vel_agent):
+            va = self.vel_agent
+            V = X[:, va, dim:]                                         # (N+1, Av, dim)
+            sp = np.sqrt((V * V).sum(axis=-1))
+            act = sp > self.vel_max
+            ev = np.where(act, sp - self.vel_max, 0.0)
+            Gv = V * (np.where(act, 1.0, 0.0) / np.where(sp > 0, sp, 1.0))[..., None]
+            self.e[:, self._rv] = ev[:-1]
+            J[:, 2 * va, self._rv, dim:] = Gv[:-1]
         # the last slice: its interval rows, then the final-state rows
         R = self.R
         self.e_last[:R] = self.e[-1]
@@ -210,6 +229,9 @@ class BatchEvaluator:
             self.e_last[self._rp] = ep
             self.J_last[2 * ia + 1, self._rp, :dim] = Gp
             self.J_last[2 * ib + 1, self._rp, :dim] = -Gp
+        if len(self.vel_agent):
+            self.e_last[self._rv_end] = ev[-1]
+            self.J_last[2 * self.vel_agent + 1, self._rv_end, dim:] = Gv[-1]
         # states of every slice in callback key order, as one byte string
         self._bytes = np.stack([X[:-1], X[1:]], axis=2).tobytes()
         self.refreshes += 1
@@ -350,8 +372,9 @@ def build_graph(problem, params, *, total_time: float, init_states: np.ndarray |
     batch = None
     if mode == "batched":
         _, coef1 = check_coefficients(dt, params.check_inter)
+        vmax = [ag.v_max if (params.velocity_limit and ag.v_max is not None) else np.inf for ag in agents]
         batch = BatchEvaluator(L, sdf, offsets, radii, n_sph, params.epsilon, pairs, rsum, params.separation_epsilon,
-                               coef1)
+                               coef1, vmax)
 
     obs_noise = {}
     def noise(rows, sigma):
@@ -399,10 +422,10 @@ def build_graph(problem, params, *, total_time: float, init_states: np.ndarray |
                         g.add(base.custom(noise(nS, params.sigma_obs), [k0, k1], fn))
                     counts["obstacle"] += 1
         # speed limit
-        if params.velocity_limit and ag.v_max is not None:
+        if params.velocity_limit and ag.v_max is not None and mode != "batched":  # batched: in the slice factors
             vm = float(ag.v_max)
             vn = gtsam.noiseModel.Isotropic.Sigma(1, params.sigma_velocity)
-            for k in range(1, N1 - 1):
+            for k in range(N1):
                 g.add(base.custom(vn, [int(kk[k])], lambda x, jac, vm=vm: velocity_limit_error(x, vm, jac=jac)))
                 counts["velocity_limit"] += 1
 
@@ -425,8 +448,11 @@ def build_graph(problem, params, *, total_time: float, init_states: np.ndarray |
 
     # ---- batched: one time-slice factor per interval (obstacles of all agents + separation of all pairs)
     if mode == "batched":
-        sig = np.concatenate([np.full(batch.Ro, params.sigma_obs), np.full(batch.R - batch.Ro, params.sigma_separation)])
-        sig_last = np.concatenate([sig, np.full(len(batch._re), params.sigma_obs), np.full(len(batch._rp), params.sigma_separation)])
+        nv = len(batch.vel_agent)
+        sig = np.concatenate([np.full(batch.Ro, params.sigma_obs), np.full(batch.Rs - batch.Ro, params.sigma_separation),
+                              np.full(nv, params.sigma_velocity)])
+        sig_last = np.concatenate([sig, np.full(len(batch._re), params.sigma_obs), np.full(len(batch._rp), params.sigma_separation),
+                                   np.full(nv, params.sigma_velocity)])
         n_main = gtsam.noiseModel.Diagonal.Sigmas(sig)
         n_last = gtsam.noiseModel.Diagonal.Sigmas(sig_last)
         for k in range(N1 - 1):

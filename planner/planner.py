@@ -117,9 +117,10 @@ class PlannerParams:
     """[m] separation safety margin ε_sep (cost starts when the bodies are closer than this); 0–0.5."""
     sigma_separation: float = 0.02
     """[m] separation hinge noise σ_sep."""
-    velocity_limit: bool = False
-    """[-] add soft speed limits ‖v_k‖ ≤ v_max at support states for agents that have v_max."""
-    sigma_velocity: float = 0.01
+    velocity_limit: bool = True
+    """[-] soft speed limits ‖v_k‖ ≤ v_max at support states for agents that have a v_max (rest-to-rest
+    timing peaks at 1.5× the mean speed, so a tight total_time otherwise exceeds the robots' limits)."""
+    sigma_velocity: float = 0.005
     """[m/s] speed-limit hinge noise."""
     initialisation: str = "gp_mean"
     """[-] "gp_mean": straight line from start to goal timed by the GP prior mean between the end states

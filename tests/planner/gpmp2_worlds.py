@@ -24,9 +24,9 @@ def gap_world(gap: float = 1.2) -> World:
         Rectangle(center=[4.0, 6.0 - h / 2], size=[0.4, h])))
 
 
-def two_leaders(sdf, params=None, *, formation=True, spacing=1.0, y=3.0, **kw) -> PlanProblem:
-    ag = (PlanAgent(id="L1", start=[1.0, y + spacing / 2], goal=[9.0, y + spacing / 2]),
-          PlanAgent(id="L2", start=[1.0, y - spacing / 2], goal=[9.0, y - spacing / 2]))
+def two_leaders(sdf, params=None, *, formation=True, spacing=1.0, y=3.0, v_max=None, **kw) -> PlanProblem:
+    ag = (PlanAgent(id="L1", start=[1.0, y + spacing / 2], goal=[9.0, y + spacing / 2], v_max=v_max),
+          PlanAgent(id="L2", start=[1.0, y - spacing / 2], goal=[9.0, y - spacing / 2], v_max=v_max))
     form = {("L1", "L2"): [0.0, spacing]} if formation else {}
     return PlanProblem(sdf=sdf, agents=ag, formation=form, params=params or PlannerParams(**kw))
 
@@ -43,7 +43,7 @@ def fd_jacobian(f, x, h=1e-6):
     return J
 
 
-def scenario_leaders_problem(name: str, **overrides) -> PlanProblem:
+def scenario_leaders_problem(name: str, *, v_max=None, **overrides) -> PlanProblem:
     """The two front agents of a bundled ch5_gp scenario as planned leaders (r1, r2: offsets facing +x)."""
     import dataclasses
 
@@ -53,7 +53,8 @@ def scenario_leaders_problem(name: str, **overrides) -> PlanProblem:
     off = sc.formation.offsets
     goal = np.asarray(sc.goals[0], dtype=float)
     spec = {a.id: a for a in sc.agents}
-    ag = tuple(PlanAgent(id=i, start=spec[i].start[:2], goal=goal + off[i], radius=spec[i].radius) for i in ("r1", "r2"))
+    ag = tuple(PlanAgent(id=i, start=spec[i].start[:2], goal=goal + off[i], radius=spec[i].radius,
+                         v_max=spec[i].v_max if v_max else None) for i in ("r1", "r2"))
     params = dataclasses.replace(PlannerParams.from_dict(sc.section("planner")), **overrides)
     return PlanProblem(sdf=sc.world.sdf(sc.resolution), agents=ag, formation={("r1", "r2"): off["r1"] - off["r2"]},
                        params=params)

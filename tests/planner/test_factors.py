@@ -167,7 +167,7 @@ def modes_graphs():
     sdf = blob_world().sdf(0.1)
     out = {}
     for mode in ("batched", "interval", "naive"):
-        pr = two_leaders(sdf, n_support=8, check_inter=3, factor_mode=mode, total_time=20.0)
+        pr = two_leaders(sdf, n_support=8, check_inter=3, factor_mode=mode, total_time=20.0, v_max=0.3)
         T, _ = horizon(pr)
         out[mode] = build_graph(pr, pr.params, total_time=T)
     return out
@@ -185,7 +185,8 @@ def _perturbed(built, rng, scale=0.3):
 
 
 def test_factor_modes_give_the_same_cost_and_gradient(modes_graphs, rng):
-    """batched (one shared vectorised evaluation) == interval == naive per-point factors."""
+    """batched (one shared vectorised evaluation) == interval == naive per-point factors (speed limits active)."""
+    assert modes_graphs["batched"].batch.vel_agent.tolist() == [0, 1]
     for _ in range(3):
         v = _perturbed(modes_graphs["batched"], rng)
         errs = {m: b.graph.error(v) for m, b in modes_graphs.items()}

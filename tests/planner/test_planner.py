@@ -107,6 +107,15 @@ def test_bundled_gp_scenarios_succeed_with_clearance(name):
         assert p1[k, 1] > 3.75 and p2[j, 1] < 2.95
 
 
+def test_speed_limit_at_support_states():
+    """Rest-to-rest over the scenario's 45 s peaks above v_max = 0.22 m/s; the soft limit pulls it back."""
+    free = plan(scenario_leaders_problem("ch5_gp_case1"))
+    lim = plan(scenario_leaders_problem("ch5_gp_case1", v_max=True))
+    speed = lambda r: max(np.linalg.norm(t.velocities, axis=1).max() for t in r.trajectories.values())
+    assert speed(free) > 0.25
+    assert lim.succeeded and speed(lim) <= 0.22 + 0.005  # soft hinge, σ_v = 5 mm/s
+
+
 def test_many_agents_swapping_sides_keep_separation(open_sdf):
     ags = tuple(PlanAgent(id=f"a{i}", start=[2.0, 1.0 + i], goal=[8.0, 4.0 - i]) for i in range(4))
     r = plan(PlanProblem(sdf=open_sdf, agents=ags, params=PlannerParams(n_support=25, total_time=40.0)))

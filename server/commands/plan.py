@@ -1,0 +1,104 @@
+"""`tvf plan SCENARIO --out traj.json [--plot plan.png] [--no-formation] [--refine]`: offline map → trajectory.
+
+Plans the scenario's leader roles with GPMP2 (server.planning), writes the
+``tvf.trajectory/1`` document (docs/trajectory.md) and prints one summary
+line.  Exit codes: 0 the plan (and, with ``--refine``, every refinement)
+succeeded; 1 it did not (the file is still written: a failed plan carries
+its trajectories); 2 bad input (unknown scenario, start/goal in collision,
+bad parameter).  A per-iteration progress line goes to stderr only when it
+is a terminal.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("plan", help="plan the leaders' trajectories of a scenario with GPMP2 (writes trajectory JSON)",
+                       description=__doc__.split("\n\n")[0])
+    p.add_argument("scenario", help="bundled scenario name (e.g. ch5_gp_case1) or path to a scenario YAML")
+    p.add_argument("--out", required=True, metavar="JSON", help="where to write the tvf.trajectory/1 document")
+    p.add_argument("--plot", metavar="PNG", help="also write a figure: SDF, obstacles, paths, formation snapshots")
+    p.add_argument("--no-formation", action="store_true", help="plan without the formation factor")
+    p.add_argument("--refine", action="store_true",
+                   help="refine each ground leader into a unicycle trajectory (CasADi/IPOPT, planner.refine)")
+    p.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
+                   help="override a planner parameter (PlannerParams field), e.g. --set n_support=100; repeatable")
+    p.set_defaults(func=run)
+
+
+def _parse_overrides(items) -> dict:
+    out = {}
+    for it in items:
+        if "=" not in it:
+            raise ValueError(f"--set expects NAME=VALUE, got {it!r}")
+        k, v = it.split("=", 1)
+        k, v = k.strip(), v.strip()
+        low = v.lower()
+        if low in ("true", "false"):
+            out[k] = low == "true"
+        elif low in ("none", "null"):
+            out[k] = None
+        else:
+            try:
+                out[k] = int(v)
+            except ValueError:
+                try:
+                    out[k] = float(v)
+                except ValueError:
+                    out[k] = v
+    return out
+
+
+def _progress_printer():
+    if not sys.stderr.isatty():
+        return None
+
+    def show(p):
+        print(f"\r  iteration {p.iteration:3d}  error {p.error:12.4f}  {p.elapsed_s * 1e3:7.1f} ms", end="",
+              file=sys.stderr, flush=True)
+    return show
+
+
+def run(args) -> int:
+    from maps.errors import MapError
+    from maps.scenario import load_scenario
+    from planner.errors import PlannerError
+    from server.planning import plan_scenario
+
+    try:
+        overrides = _parse_overrides(args.set)
+        sc = load_scenario(args.scenario)
+        prog = _progress_printer()
+        out = plan_scenario(sc, use_formation=not args.no_formation, overrides=overrides, refine=args.refine,
+                            progress=prog)
+        if prog is not None:
+            print(file=sys.stderr)
+    except (PlannerError, MapError, ValueError) as exc:
+        print(f"tvf plan: error: {exc}", file=sys.stderr)
+        return 2
+    r = out.result
+    path = Path(args.out)
+    if path.parent and not path.parent.exists():
+        path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(out.document, indent=1))
+    roles = ", ".join(f"{a}={out.setup.roles[a]}" for a in out.setup.leaders)
+    line = (f"{sc.name}: {r.status} in {r.iterations} iterations, {r.solve_time_s * 1e3:.0f} ms, "
+            f"min clearance {r.min_clearance_m:.3f} m ({roles}"
+            f"{', no formation factor' if args.no_formation else ''}) -> {path}")
+    ok = r.succeeded
+    if args.refine:
+        ref = ", ".join(f"{a} {x.status}" for a, x in out.refined.items()) or "no ground leaders"
+        line += f"; refined: {ref}"
+        ok = ok and all(x.success for x in out.refined.values())
+    print(line)
+    if args.plot:
+        from planner.plots import plot_plan
+
+        plot_plan(args.plot, out.setup.problem, r, roles=out.setup.roles,
+                  title=f"{sc.name}: {r.status}, {r.iterations} it, {r.solve_time_s * 1e3:.0f} ms, "
+                        f"clearance {r.min_clearance_m:.3f} m{' (no formation factor)' if args.no_formation else ''}")
+    return 0 if ok else 1
