@@ -1,0 +1,319 @@
+"""Plan-request client and late-joiner helpers.
+
+``plan(request, timeout_s)`` sends a ``tvf.plan_request/1`` to one planner
+and returns its :class:`~server.schema.PlanReply`, or raises:
+
+* :class:`PlanRejected` — the planner answered with ``reply_err``
+  (``code``, ``name``, ``message``; for unsuccessful plans ``result`` holds
+  the full :class:`PlanReply` with its trajectories);
+* :class:`PlanTimeout` — no answer before the deadline;
+* :class:`NoPlannerAvailable` — no planner liveliness token was seen.
+
+Zenoh does not load-balance, so the client picks one planner from the
+liveliness set ``<p>/alive/planner/*`` (random order) and queries
+``<p>/planners/<id>/plan``.  It fails over to the next planner when the
+chosen one disappears (its token goes away or the query ends without a
+reply), times out (per-attempt budget ``attempt_timeout_s``), or answers
+``SERVICE_BUSY`` / ``SHUTTING_DOWN``; other errors are final (another
+planner would say the same).  Planners that appear meanwhile are picked up.
+
+:func:`fetch_latest` and :class:`LatestFollower` give a late joiner the
+newest value of the team keys (the planner serves them from its cache).
+"""
+from __future__ import annotations
+
+import random
+import threading
+import time
+from typing import Any, Callable
+
+from .errors import BY_NAME, ServerError
+from .keyexpr import DEFAULT_PREFIX, Keys
+from .schema import ErrorReply, Message, PlanReply, PlanRequest, dumps_json, loads_json, parse
+from .transport import DEFAULT_ENDPOINT, TransportConfig, open_session
+
+__all__ = ["PlanClientError", "PlanRejected", "PlanTimeout", "NoPlannerAvailable", "plan", "list_planners",
+           "make_request", "fetch_latest", "LatestFollower", "RETRY_ELSEWHERE"]
+
+RETRY_ELSEWHERE = ("SERVICE_BUSY", "SHUTTING_DOWN")
+JSON = "application/json"
+
+
+class PlanClientError(ServerError):
+    """Base of the errors :func:`plan` raises."""
+
+
+class PlanRejected(PlanClientError, RuntimeError):
+    """The planner replied with an error ``{code, name, message}``."""
+
+    def __init__(self, err: ErrorReply):
+        self.error = err
+        self.code = err.code
+        self.name = err.name
+        self.message = err.message
+        self.result: PlanReply | None = err.result
+        self.planner_id = err.planner_id
+        super().__init__(f"{err.name} ({err.code:03d}): {err.message}")
+
+
+class PlanTimeout(PlanClientError, TimeoutError):
+    """No reply before the deadline."""
+
+
+class NoPlannerAvailable(PlanClientError, LookupError):
+    """No planner service is alive (no ``alive/planner/*`` token)."""
+
+
+def make_request(request, **kw) -> PlanRequest:
+    """Accept a :class:`PlanRequest`, a dict (parsed strictly) or a scenario name/path (``kw`` → fields)."""
+    if isinstance(request, PlanRequest):
+        return request
+    if isinstance(request, dict):
+        d = dict(request)
+        d.setdefault("schema", PlanRequest.SCHEMA)
+        return PlanRequest.from_dict(d)
+    if isinstance(request, str):
+        return PlanRequest.from_dict({"schema": PlanRequest.SCHEMA, "scenario": request, **kw})
+    raise TypeError(f"request must be a PlanRequest, dict or scenario name, got {type(request).__name__}")
+
+
+def list_planners(session, *, prefix: str = DEFAULT_PREFIX, timeout_s: float = 1.0) -> list[str]:
+    """Ids of the planners whose liveliness token is currently visible."""
+    keys = Keys(prefix)
+    out = []
+    for rep in session.liveliness().get(keys.alive_planners, timeout=timeout_s):
+        if rep.ok is not None:
+            pid = keys.planner_id_of(str(rep.ok.key_expr))
+            if pid and pid not in out:
+                out.append(pid)
+    return out
+
+
+class _Attempt:
+    """One query to one planner; finishes on reply, on end-of-query, or when the planner's token disappears."""
+
+    def __init__(self):
+        self.done = threading.Event()
+        self.reply = None  # ("ok", bytes) | ("err", bytes)
+        self.gone = False
+
+    def on_reply(self, rep):
+        if self.reply is None:
+            ok = rep.ok
+            if ok is not None:
+                self.reply = ("ok", ok.payload.to_bytes())
+            else:
+                self.reply = ("err", rep.err.payload.to_bytes())
+        self.done.set()
+
+    def on_end(self):
+        self.done.set()
+
+
+def plan(request, timeout_s: float = 60.0, *, session=None, planner_id: str | None = None,
+         prefix: str = DEFAULT_PREFIX, connect: tuple[str, ...] = (DEFAULT_ENDPOINT,),
+         attempt_timeout_s: float | None = None, discovery_timeout_s: float = 2.0,
+         max_attempts: int = 6) -> PlanReply:
+    """Send one plan request and return the :class:`PlanReply` (see the module docstring for errors).
+
+    ``session``: an open Zenoh session (else a client session to ``connect`` is opened and closed).
+    ``planner_id``: ask this planner only (no fail-over).  ``attempt_timeout_s``: per-planner budget
+    (default: the whole remaining time with one planner alive, half of it with more).
+    """
+    import zenoh
+
+    if not (timeout_s > 0):
+        raise ValueError(f"timeout_s must be > 0, got {timeout_s!r}")
+    req = make_request(request)
+    body = dumps_json(req.to_dict())
+    own = session is None
+    if own:
+        session = open_session(TransportConfig(mode="client", connect=tuple(connect)))
+    keys = Keys(prefix)
+    deadline = time.monotonic() + timeout_s
+    gone_ids: set[str] = set()
+    current: dict[str, _Attempt] = {}
+    lock = threading.Lock()
+
+    def on_liveliness(sample):
+        if sample.kind == zenoh.SampleKind.DELETE:
+            pid = keys.planner_id_of(str(sample.key_expr))
+            with lock:
+                if pid:
+                    gone_ids.add(pid)
+                att = current.get(pid)
+            if att is not None:
+                att.gone = True
+                att.done.set()
+        else:
+            pid = keys.planner_id_of(str(sample.key_expr))
+            with lock:
+                gone_ids.discard(pid)
+
+    sub = session.liveliness().declare_subscriber(keys.alive_planners, zenoh.handlers.Callback(on_liveliness))
+    try:
+        tried: list[str] = []
+        last_issue = "no planner answered"
+        for _ in range(max_attempts):
+            remaining = deadline - time.monotonic()
+            if remaining <= 0:
+                break
+            if planner_id is not None:
+                alive = [planner_id]
+                cands = [planner_id] if not tried else []
+            else:
+                alive = _discover(session, keys, min(remaining, discovery_timeout_s), deadline)
+                with lock:
+                    alive = [p for p in alive if p not in gone_ids]
+                fresh = [p for p in alive if p not in tried]
+                random.shuffle(fresh)
+                cands = fresh or [p for p in alive if p in tried][:1]
+                if not alive and not tried:
+                    raise NoPlannerAvailable(f"no planner alive under {keys.alive_planners} "
+                                             f"(waited {min(timeout_s, discovery_timeout_s):.1f} s); start tvf serve")
+            if not cands:
+                break
+            pid = cands[0]
+            tried.append(pid)
+            remaining = deadline - time.monotonic()
+            if attempt_timeout_s is not None:
+                budget = min(remaining, attempt_timeout_s)
+            else:
+                budget = remaining if (planner_id is not None or len(alive) <= 1) else remaining / 2
+            att = _Attempt()
+            with lock:
+                current[pid] = att
+            try:
+                session.get(keys.planner_plan(pid), zenoh.handlers.Callback(att.on_reply, att.on_end),
+                            payload=body, encoding=JSON, timeout=max(budget, 0.001),
+                            target=zenoh.QueryTarget.ALL)
+                att.done.wait(budget + 0.5)
+            finally:
+                with lock:
+                    current.pop(pid, None)
+            if att.reply is not None:
+                kind, data = att.reply
+                if kind == "ok":
+                    return PlanReply.from_dict(loads_json(data))
+                err = _error_from(data, pid)
+                if err.name in RETRY_ELSEWHERE and planner_id is None:
+                    last_issue = f"planner {pid} answered {err.name}"
+                    time.sleep(min(0.05, max(0.0, deadline - time.monotonic())))
+                    continue
+                raise PlanRejected(err)
+            last_issue = (f"planner {pid} disappeared" if att.gone or pid in gone_ids
+                          else f"planner {pid} did not answer within {budget:.1f} s")
+            if planner_id is not None and not att.gone and time.monotonic() >= deadline - 1e-3:
+                break
+        if time.monotonic() >= deadline:
+            raise PlanTimeout(f"no plan reply within {timeout_s:.1f} s ({last_issue}; tried {', '.join(tried) or '-'})")
+        if planner_id is not None:
+            raise NoPlannerAvailable(f"planner {planner_id} is not available ({last_issue})")
+        raise NoPlannerAvailable(f"no planner could answer ({last_issue}; tried {', '.join(tried)})")
+    finally:
+        _quiet(sub.undeclare)
+        if own:
+            _quiet(session.close)
+
+
+def _discover(session, keys: Keys, wait_s: float, deadline: float) -> list[str]:
+    """Alive planner ids; polls (bounded by ``wait_s``) until one appears."""
+    end = min(deadline, time.monotonic() + max(wait_s, 0.0))
+    while True:
+        ids = list_planners(session, prefix=keys.prefix, timeout_s=max(0.05, min(1.0, end - time.monotonic())))
+        if ids or time.monotonic() >= end:
+            return ids
+        time.sleep(0.05)
+
+
+def _error_from(data: bytes, pid: str) -> ErrorReply:
+    try:
+        return ErrorReply.from_dict(loads_json(data))
+    except Exception as exc:  # a non-tvf replier: report what came back
+        c = BY_NAME["INTERNAL_ERROR"]
+        return ErrorReply(code=c.code, name=c.name, message=f"planner {pid} sent an unreadable error ({exc}): "
+                                                              f"{data[:200]!r}")
+
+
+def _quiet(fn):
+    try:
+        fn()
+    except Exception:
+        pass
+
+
+# --------------------------------------------------------------------------- late joiners
+def _stamp_of(m: Message) -> tuple:
+    return (getattr(m, "stamp", 0.0), getattr(m, "generation", 0))
+
+
+def fetch_latest(session, key_expr: str, *, timeout_s: float = 1.0) -> dict[str, Message]:
+    """``key -> newest message`` for every key matching ``key_expr`` (e.g. ``tvf/v1/teams/T/trajectory/*``),
+    asked from the planners' caches; with several planners answering, the newest ``stamp`` wins."""
+    import zenoh
+
+    out: dict[str, Message] = {}
+    for rep in session.get(key_expr, timeout=timeout_s, consolidation=zenoh.ConsolidationMode.NONE):
+        s = rep.ok
+        if s is None:
+            continue
+        try:
+            m = parse(s.payload.to_bytes())
+        except Exception:
+            continue
+        k = str(s.key_expr)
+        if k not in out or _stamp_of(m) > _stamp_of(out[k]):
+            out[k] = m
+    return out
+
+
+class LatestFollower:
+    """Follow keys with last-value semantics: subscribe, then fetch the cached values; ``callback(key, msg)``
+    is called only for messages newer (``stamp``) than the last one seen on that key.  ``latest`` holds them."""
+
+    def __init__(self, session, key_expr: str, callback: Callable[[str, Message], Any] | None = None, *,
+                 fetch_timeout_s: float = 1.0):
+        import zenoh
+
+        self.latest: dict[str, Message] = {}
+        self._cb = callback
+        self._lock = threading.Lock()
+        self._sub = session.declare_subscriber(key_expr, zenoh.handlers.Callback(self._on_sample))
+        for k, m in fetch_latest(session, key_expr, timeout_s=fetch_timeout_s).items():
+            self._offer(k, m)
+
+    def _on_sample(self, s):
+        try:
+            m = parse(s.payload.to_bytes())
+        except Exception:
+            return
+        self._offer(str(s.key_expr), m)
+
+    def _offer(self, key: str, m: Message):
+        with self._lock:
+            old = self.latest.get(key)
+            if old is not None and _stamp_of(m) <= _stamp_of(old):
+                return
+            self.latest[key] = m
+        if self._cb is not None:
+            self._cb(key, m)
+
+    def wait_for(self, pred: Callable[[dict], bool], timeout_s: float) -> bool:
+        """Poll ``pred(latest)`` until true or ``timeout_s`` passes (bounded)."""
+        end = time.monotonic() + timeout_s
+        while time.monotonic() < end:
+            with self._lock:
+                snap = dict(self.latest)
+            if pred(snap):
+                return True
+            time.sleep(0.01)
+        return False
+
+    def close(self):
+        _quiet(self._sub.undeclare)
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()

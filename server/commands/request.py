@@ -1,0 +1,97 @@
+"""`tvf request SCENARIO` — send one plan request over Zenoh and print the reply summary (or write it)."""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+from ._common import add_endpoint_args
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("request", help="send one plan request to the planner services over Zenoh")
+    p.add_argument("scenario", help="bundled scenario name, a scenario path on the planner's allowed map folders, "
+                                    "or --inline: a local scenario file sent inline")
+    p.add_argument("--inline", action="store_true", help="read SCENARIO locally (YAML/JSON) and send it inline")
+    add_endpoint_args(p, listen=False)
+    p.add_argument("--timeout", type=float, default=60.0, metavar="S", help="overall timeout (default 60 s)")
+    p.add_argument("--planner-timeout", type=float, default=None, metavar="S",
+                   help="planning time budget sent as options.timeout_s")
+    p.add_argument("--planner-id", default=None, help="ask this planner only (no fail-over)")
+    p.add_argument("--team", default=None, help="team id for the publish keys (default: the scenario name)")
+    p.add_argument("--no-publish", action="store_true", help="do not publish trajectories/roles on the team keys")
+    p.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
+                   help="planner parameter override, e.g. --set n_support=40 (repeatable; VALUE parsed as JSON)")
+    p.add_argument("--out", default=None, metavar="JSON", help="write the full reply (or error) to this file")
+    p.set_defaults(func=run)
+
+
+def _request_dict(args) -> dict:
+    from server.errors import InvalidMessageError
+
+    d = {"schema": "tvf.plan_request/1"}
+    if args.inline:
+        import yaml
+
+        path = Path(args.scenario)
+        if not path.is_file():
+            raise InvalidMessageError(f"scenario file {path} not found")
+        d["inline"] = yaml.safe_load(path.read_text())
+    else:
+        d["scenario"] = args.scenario
+    if args.team:
+        d["team"] = args.team
+    opts: dict = {}
+    if args.planner_timeout is not None:
+        opts["timeout_s"] = args.planner_timeout
+    if args.no_publish:
+        opts["publish"] = False
+    over = {}
+    for s in args.set:
+        if "=" not in s:
+            raise InvalidMessageError(f"--set expects NAME=VALUE, got {s!r}")
+        k, v = s.split("=", 1)
+        try:
+            over[k.strip()] = json.loads(v)
+        except json.JSONDecodeError:
+            over[k.strip()] = v
+    if over:
+        opts["planner"] = over
+    if opts:
+        d["options"] = opts
+    return d
+
+
+def run(args) -> int:
+    from server import client
+    from server.errors import RequestError, ServerError, TransportError
+    from server.keyexpr import DEFAULT_PREFIX
+    from server.transport import DEFAULT_ENDPOINT
+
+    try:
+        req = client.make_request(_request_dict(args))
+    except (RequestError, ValueError) as exc:
+        print(f"tvf request: error: {exc}", file=sys.stderr)
+        return 2
+    try:
+        reply = client.plan(req, args.timeout, planner_id=args.planner_id, prefix=args.prefix or DEFAULT_PREFIX,
+                            connect=tuple(args.connect or (DEFAULT_ENDPOINT,)))
+    except client.PlanRejected as exc:
+        print(f"tvf request: {exc}", file=sys.stderr)
+        if args.out:
+            Path(args.out).write_text(json.dumps(exc.error.to_dict(), indent=1))
+        return 1 if exc.name.startswith("PLAN_") else 2
+    except (client.PlanTimeout, client.NoPlannerAvailable, TransportError) as exc:
+        print(f"tvf request: error: {exc}", file=sys.stderr)
+        return 3
+    except ServerError as exc:
+        print(f"tvf request: error: {exc}", file=sys.stderr)
+        return 2
+    mc = "-" if reply.min_clearance_m is None else f"{reply.min_clearance_m:.3f} m"
+    print(f"{reply.status}: {reply.scenario} planned by {reply.planner_id} in {reply.solve_time_s:.3f} s "
+          f"({reply.iterations} iterations, min clearance {mc}); plan {reply.plan_id}, team {reply.team}"
+          f"{', published' if reply.published else ''}")
+    if args.out:
+        Path(args.out).write_text(json.dumps(reply.to_dict(), indent=1))
+    return 0

@@ -1,0 +1,35 @@
+"""`tvf router [--listen tcp/127.0.0.1:7447]` — a Python Zenoh router for multi-process set-ups."""
+from __future__ import annotations
+
+import argparse
+import sys
+
+from ._common import lifetime_arg, stop_event_on_signals
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("router", help="run a Zenoh router (Python session in router mode) on loopback")
+    p.add_argument("--listen", action="append", metavar="ENDPOINT", default=None,
+                   help="endpoint to listen on (repeatable; default tcp/127.0.0.1:7447)")
+    p.add_argument("--connect", action="append", metavar="ENDPOINT", default=None,
+                   help="another router to connect to (repeatable)")
+    lifetime_arg(p)
+    p.set_defaults(func=run)
+
+
+def run(args) -> int:
+    from server.errors import ConfigError, TransportError
+    from server.router import run_router
+    from server.transport import DEFAULT_ENDPOINT
+
+    listen = tuple(args.listen or (DEFAULT_ENDPOINT,))
+    stop = stop_event_on_signals()
+    try:
+        return run_router(listen, tuple(args.connect or ()), stop=stop, lifetime_s=args.lifetime,
+                          on_ready=lambda: print(f"tvf router: listening on {', '.join(listen)}", flush=True))
+    except ConfigError as exc:
+        print(f"tvf router: error: {exc}", file=sys.stderr)
+        return 2
+    except TransportError as exc:
+        print(f"tvf router: error: {exc}", file=sys.stderr)
+        return 3

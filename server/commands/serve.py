@@ -1,0 +1,87 @@
+"""`tvf serve [--id ID] [--config FILE]` — run a planner service (server.planner_service) until SIGINT/SIGTERM."""
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+
+from ._common import add_endpoint_args, lifetime_arg, stop_event_on_signals
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("serve", help="run a planner service on Zenoh (queryables tvf/v1/plan, tvf/v1/planners/ID/plan)")
+    p.add_argument("--id", default=None, help="planner id [A-Za-z0-9_]+ (default: from the config, else planner_<pid>)")
+    p.add_argument("--config", default=None, metavar="FILE", help="service config, YAML or JSON (see docs/wire.md)")
+    add_endpoint_args(p)
+    p.add_argument("--workers", type=int, default=None, help="planning worker threads (default 2)")
+    p.add_argument("--map-folder", action="append", default=None, metavar="DIR",
+                   help="folder whose scenario/map files requests may name (repeatable)")
+    p.add_argument("--planner", choices=("gpmp2", "fake"), default="gpmp2",
+                   help="gpmp2 (default) or fake: a zero-time straight-line stand-in for tests and benchmarks")
+    p.add_argument("--ros2", action="store_true", help="also publish nav_msgs/Path (ROS 2 CDR) on <agent>/plan")
+    lifetime_arg(p)
+    p.set_defaults(func=run)
+
+
+def build_config(args):
+    from server.config import ServiceConfig, load_config
+
+    cfg = load_config(args.config) if args.config else ServiceConfig()
+    kw = {}
+    if args.id:
+        kw["id"] = args.id
+    if args.prefix:
+        kw["prefix"] = args.prefix
+    if args.workers is not None:
+        kw["workers"] = args.workers
+        if cfg.max_pending < args.workers:
+            kw["max_pending"] = args.workers
+    if args.map_folder:
+        kw["map_folders"] = tuple(cfg.map_folders) + tuple(args.map_folder)
+    if args.ros2:
+        kw["ros2"] = True
+    t = {}
+    if args.connect is not None:
+        t["connect"] = tuple(args.connect)
+    if args.listen is not None:
+        t["listen"] = tuple(args.listen)
+        if args.connect is None:
+            t["connect"] = ()
+    if t:
+        kw["transport"] = cfg.transport.with_(**t)
+    return cfg.with_(**kw) if kw else cfg
+
+
+def run(args) -> int:
+    from server.errors import ConfigError, InvalidIdError, TransportError
+    from server.planner_service import PlannerService, default_planner
+    from server.transport import open_session
+
+    try:
+        cfg = build_config(args)
+        planner = default_planner(args.planner)
+    except (ConfigError, InvalidIdError) as exc:
+        print(f"tvf serve: error: {exc}", file=sys.stderr)
+        return 2
+    stop = stop_event_on_signals()
+    try:
+        session = open_session(cfg.transport)
+    except TransportError as exc:
+        print(f"tvf serve: error: {exc}", file=sys.stderr)
+        return 3
+    try:
+        with PlannerService(session, cfg, planner=planner) as svc:
+            where = ", ".join([f"connect {e}" for e in cfg.transport.connect] + [f"listen {e}" for e in cfg.transport.listen])
+            print(f"tvf serve: planner {svc.id} ready on {svc.keys.plan} and {svc.keys.planner_plan(svc.id)} "
+                  f"({args.planner}; {where})", flush=True)
+            end = None if args.lifetime is None else time.monotonic() + args.lifetime
+            while not stop.is_set():
+                wait = 0.5 if end is None else min(0.5, end - time.monotonic())
+                if wait <= 0:
+                    break
+                stop.wait(wait)
+            print(f"tvf serve: planner {svc.id} stopping ({svc.stats['replied']} plans, "
+                  f"{svc.stats['errors']} errors)", flush=True)
+    finally:
+        session.close()
+    return 0

@@ -1,0 +1,62 @@
+"""``tvf router``: a Python Zenoh session in ``mode: "router"`` for multi-process set-ups.
+
+No ``zenohd`` binary is available from our registries, so planners,
+trackers and clients of a run connect to this router (``tcp/127.0.0.1:7447``
+by default).  Scouting is off like every tvf session; the router listens on
+explicit loopback endpoints only (unless the config allows remote ones).
+"""
+from __future__ import annotations
+
+import threading
+import time
+
+from .transport import DEFAULT_ENDPOINT, TransportConfig, open_session
+
+__all__ = ["Router", "run_router"]
+
+
+class Router:
+    """An in-process router session; a context manager (tests use it as a fixture)."""
+
+    def __init__(self, listen: tuple[str, ...] = (DEFAULT_ENDPOINT,), connect: tuple[str, ...] = (), *,
+                 allow_remote: bool = False, zenoh_config_file: str | None = None):
+        self.config = TransportConfig(mode="router", listen=tuple(listen), connect=tuple(connect),
+                                      allow_remote=allow_remote, zenoh_config_file=zenoh_config_file)
+        self.session = None
+
+    @property
+    def endpoints(self) -> tuple[str, ...]:
+        return self.config.listen
+
+    def start(self) -> "Router":
+        self.session = open_session(self.config)
+        return self
+
+    def close(self) -> None:
+        if self.session is not None:
+            try:
+                self.session.close()
+            finally:
+                self.session = None
+
+    def __enter__(self):
+        return self.start()
+
+    def __exit__(self, *exc):
+        self.close()
+
+
+def run_router(listen=(DEFAULT_ENDPOINT,), connect=(), *, stop: threading.Event | None = None,
+               lifetime_s: float | None = None, on_ready=None, allow_remote: bool = False) -> int:
+    """Run a router until ``stop`` is set or ``lifetime_s`` passes; returns 0."""
+    stop = stop or threading.Event()
+    with Router(tuple(listen), tuple(connect), allow_remote=allow_remote):
+        if on_ready is not None:
+            on_ready()
+        end = None if lifetime_s is None else time.monotonic() + lifetime_s
+        while not stop.is_set():
+            wait = 0.5 if end is None else min(0.5, end - time.monotonic())
+            if wait <= 0:
+                break
+            stop.wait(wait)
+    return 0

@@ -1,0 +1,635 @@
+"""Wire messages (JSON, versioned) and their JSON Schemas.
+
+Every top-level message carries ``"schema": "tvf.<name>/<version>"``.
+Parsing is strict: unknown keys, missing required keys, wrong types, NaN or
+infinite numbers and a wrong ``schema`` are errors
+(:class:`~server.errors.InvalidMessageError`,
+:class:`~server.errors.NonFiniteError`,
+:class:`~server.errors.SchemaVersionError`) whose message names the field
+(``options.timeout_s``).  The JSON Schema of each message is generated from
+the same dataclass definitions (:meth:`Message.json_schema`,
+:func:`all_json_schemas`), so the documentation cannot drift from the code.
+
+Messages
+--------
+=====================  ==========================  ==========================================
+class                  ``schema``                  where
+=====================  ==========================  ==========================================
+PlanRequest            ``tvf.plan_request/1``      query payload on ``…/plan``
+PlanReply              ``tvf.plan_reply/1``        reply to a plan query
+ErrorReply             ``tvf.error/1``             ``reply_err`` payload: ``{code, name, message}``
+AgentTrajectory        ``tvf.agent_trajectory/1``  ``…/teams/<team>/trajectory/<agent>``
+RoleAssignment         ``tvf.roles/1``             ``…/teams/<team>/roles``
+RobotState             ``tvf.robot_state/1``       ``…/robots/<agent>/state``
+=====================  ==========================  ==========================================
+
+``PlanReply.trajectory`` is the ``tvf.trajectory/1`` document (the same
+content ``tvf plan`` writes to ``traj.json``); it is produced by the
+planning layer and checked here for its ``schema`` tag and per-agent
+entries (``t, x, y, vx, vy`` [, ``z, vz``, ``role``]).  Each agent's entry
+is also published on its own key as an :class:`AgentTrajectory`.
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import types
+import typing
+from dataclasses import MISSING, dataclass, field
+from typing import Any, ClassVar, Literal
+
+from .errors import (InvalidMessageError, MalformedJSONError, NonFiniteError, RequestTooLargeError,
+                     SchemaVersionError)
+from .keyexpr import ID_PATTERN, MAX_ID_LEN
+
+__all__ = [
+    "Message", "F", "JsonObject", "loads_json", "dumps_json", "parse", "PLAN_STATUSES", "TRAJECTORY_SCHEMA",
+    "PlanOptions", "PlanRequest", "PlanReply", "ErrorReply", "AgentTrajectory", "RoleAssignment", "RobotState",
+    "MESSAGES", "all_json_schemas", "check_trajectory_document",
+]
+
+JsonObject = dict[str, Any]
+"""Any JSON object (finite numbers only), e.g. an inline scenario document."""
+PLAN_STATUSES = ("SUCCEEDED", "NOT_CONVERGED", "IN_COLLISION", "TIMED_OUT", "CANCELLED")
+TRAJECTORY_SCHEMA = "tvf.trajectory/1"
+_ID = f"^{ID_PATTERN}$"
+_MAX_DEPTH = 32
+
+
+def F(doc: str, default=MISSING, *, factory=MISSING, minimum=None, maximum=None, exclusive_minimum=None,
+      pattern: str | None = None, max_length: int | None = None, max_items: int | None = None):
+    """A message field with its documentation and JSON-Schema constraints."""
+    meta = {"doc": doc, "minimum": minimum, "maximum": maximum, "exclusiveMinimum": exclusive_minimum,
+            "pattern": pattern, "maxLength": max_length, "maxItems": max_items}
+    meta = {k: v for k, v in meta.items() if v is not None}
+    if factory is not MISSING:
+        return field(default_factory=factory, metadata=meta)
+    return field(default=default, metadata=meta)
+
+
+# --------------------------------------------------------------------------- JSON bytes
+def _reject_constant(name: str):
+    raise NonFiniteError(f"{name} is not allowed; send finite numbers")
+
+
+def _finite_float(s: str) -> float:
+    x = float(s)
+    if not math.isfinite(x):
+        raise NonFiniteError(f"number {s} overflows to infinity; send finite numbers")
+    return x
+
+
+def loads_json(data: bytes | bytearray | memoryview | str, *, max_bytes: int | None = None) -> Any:
+    """Decode UTF-8 JSON strictly: size limit, no NaN/Infinity literals, no overflowing numbers."""
+    if isinstance(data, str):
+        raw = data.encode("utf-8")
+    else:
+        raw = bytes(data)
+    if max_bytes is not None and len(raw) > max_bytes:
+        raise RequestTooLargeError(f"payload of {len(raw)} bytes exceeds the limit of {max_bytes} bytes")
+    try:
+        text = raw.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise MalformedJSONError(f"payload is not UTF-8: {exc}") from None
+    try:
+        return json.loads(text, parse_constant=_reject_constant, parse_float=_finite_float)
+    except json.JSONDecodeError as exc:
+        raise MalformedJSONError(f"payload is not valid JSON: {exc}") from None
+    except RecursionError:
+        raise MalformedJSONError("payload nests too deeply") from None
+
+
+def dumps_json(obj: Any) -> bytes:
+    """Compact UTF-8 JSON (NaN/inf refused)."""
+    try:
+        return json.dumps(obj, separators=(",", ":"), allow_nan=False).encode("utf-8")
+    except ValueError as exc:
+        raise NonFiniteError(f"cannot encode a NaN or infinite number: {exc}") from None
+
+
+# --------------------------------------------------------------------------- conversion
+def _bad(path: str, msg: str) -> InvalidMessageError:
+    return InvalidMessageError(msg, path=path or "<message>")
+
+
+def _numbers_ok(v) -> bool:
+    """Fast path: a list of finite ints/floats (no bools)."""
+    for x in v:
+        t = type(x)
+        if t is not float and t is not int:
+            return False
+    try:
+        return math.isfinite(math.fsum(v))
+    except (OverflowError, ValueError):
+        return False
+
+
+def _check_json(v, path: str, depth: int = 0):
+    if depth > _MAX_DEPTH:
+        raise _bad(path, f"nests deeper than {_MAX_DEPTH} levels")
+    if v is None or isinstance(v, (bool, str)):
+        return v
+    if isinstance(v, int):
+        return v
+    if isinstance(v, float):
+        if not math.isfinite(v):
+            raise NonFiniteError(f"expected a finite number, got {v!r}", path=path)
+        return v
+    if isinstance(v, list):
+        if _numbers_ok(v):
+            return v
+        return [_check_json(x, f"{path}[{i}]", depth + 1) for i, x in enumerate(v)]
+    if isinstance(v, dict):
+        out = {}
+        for k, x in v.items():
+            if not isinstance(k, str):
+                raise _bad(path, f"object keys must be strings, got {k!r}")
+            out[k] = _check_json(x, f"{path}.{k}" if path else k, depth + 1)
+        return out
+    raise _bad(path, f"not a JSON value: {type(v).__name__}")
+
+
+def _constraints(v, path: str, meta: dict):
+    if isinstance(v, (int, float)) and not isinstance(v, bool):
+        if "minimum" in meta and v < meta["minimum"]:
+            raise _bad(path, f"must be >= {meta['minimum']}, got {v!r}")
+        if "exclusiveMinimum" in meta and v <= meta["exclusiveMinimum"]:
+            raise _bad(path, f"must be > {meta['exclusiveMinimum']}, got {v!r}")
+        if "maximum" in meta and v > meta["maximum"]:
+            raise _bad(path, f"must be <= {meta['maximum']}, got {v!r}")
+    if isinstance(v, str):
+        if "maxLength" in meta and len(v) > meta["maxLength"]:
+            raise _bad(path, f"must be at most {meta['maxLength']} characters, got {len(v)}")
+        if "pattern" in meta:
+            import re
+
+            if not re.search(meta["pattern"], v):
+                raise _bad(path, f"must match {meta['pattern']}, got {v!r}")
+    if isinstance(v, (tuple, list)) and "maxItems" in meta and len(v) > meta["maxItems"]:
+        raise _bad(path, f"must have at most {meta['maxItems']} items, got {len(v)}")
+
+
+def _args(tp):
+    return typing.get_args(tp)
+
+
+def _is_optional(tp) -> bool:
+    return typing.get_origin(tp) in (typing.Union, types.UnionType) and type(None) in _args(tp)
+
+
+def _convert(tp, v, path: str, meta: dict):
+    origin = typing.get_origin(tp)
+    if origin in (typing.Union, types.UnionType):
+        opts = [a for a in _args(tp) if a is not type(None)]
+        if v is None and type(None) in _args(tp):
+            return None
+        if len(opts) == 1:
+            return _convert(opts[0], v, path, meta)
+        raise TypeError(f"unsupported union {tp}")  # pragma: no cover - not used by the messages
+    if tp is Any:
+        return _check_json(v, path)
+    if origin is Literal:
+        if v not in _args(tp) or isinstance(v, bool):
+            raise _bad(path, f"expected one of {', '.join(map(repr, _args(tp)))}, got {v!r}")
+        return v
+    if tp is bool:
+        if not isinstance(v, bool):
+            raise _bad(path, f"expected true or false, got {v!r}")
+        return v
+    if tp is int:
+        if isinstance(v, bool) or not isinstance(v, int):
+            raise _bad(path, f"expected an integer, got {v!r}")
+        _constraints(v, path, meta)
+        return v
+    if tp is float:
+        if isinstance(v, bool) or not isinstance(v, (int, float)):
+            raise _bad(path, f"expected a number, got {v!r}")
+        x = float(v)
+        if not math.isfinite(x):
+            raise NonFiniteError(f"expected a finite number, got {v!r}", path=path)
+        _constraints(x, path, meta)
+        return x
+    if tp is str:
+        if not isinstance(v, str):
+            raise _bad(path, f"expected a string, got {v!r}")
+        _constraints(v, path, meta)
+        return v
+    if origin is tuple:
+        if not isinstance(v, (list, tuple)):
+            raise _bad(path, f"expected a list, got {type(v).__name__}")
+        _constraints(v, path, meta)
+        (inner, _ell) = _args(tp)
+        if inner is float and _numbers_ok(v):
+            return tuple(map(float, v))
+        return tuple(_convert(inner, x, f"{path}[{i}]", {}) for i, x in enumerate(v))
+    if origin is dict:
+        if not isinstance(v, dict):
+            raise _bad(path, f"expected an object, got {type(v).__name__}")
+        kt, vt = _args(tp)
+        out = {}
+        for k, x in v.items():
+            if not isinstance(k, str):
+                raise _bad(path, f"object keys must be strings, got {k!r}")
+            if "pattern" in meta:
+                _constraints(k, f"{path}.{k}", {"pattern": meta["pattern"]})
+            out[k] = _convert(vt, x, f"{path}.{k}", {})
+        return out
+    if isinstance(tp, type) and issubclass(tp, Message):
+        return tp.from_dict(v, path=path)
+    raise TypeError(f"unsupported field type {tp}")  # pragma: no cover
+
+
+def _to_json(v):
+    if isinstance(v, Message):
+        return v.to_dict()
+    if isinstance(v, tuple):
+        if all(type(x) in (float, int, str) for x in v):
+            return list(v)
+        return [_to_json(x) for x in v]
+    if isinstance(v, dict):
+        return {k: _to_json(x) for k, x in v.items()}
+    return v
+
+
+def _schema_of(tp, meta: dict, defs: dict) -> dict:
+    origin = typing.get_origin(tp)
+    if origin in (typing.Union, types.UnionType):
+        opts = [a for a in _args(tp) if a is not type(None)]
+        inner = _schema_of(opts[0], meta, defs)
+        return {"anyOf": [inner, {"type": "null"}]}
+    s: dict = {}
+    if tp is Any:
+        s = {}
+    elif origin is Literal:
+        s = {"enum": list(_args(tp))}
+    elif tp is bool:
+        s = {"type": "boolean"}
+    elif tp is int:
+        s = {"type": "integer"}
+    elif tp is float:
+        s = {"type": "number"}
+    elif tp is str:
+        s = {"type": "string"}
+    elif origin is tuple:
+        s = {"type": "array", "items": _schema_of(_args(tp)[0], {}, defs)}
+    elif origin is dict:
+        s = {"type": "object", "additionalProperties": _schema_of(_args(tp)[1], {}, defs)}
+        if "pattern" in meta:
+            s["propertyNames"] = {"pattern": meta["pattern"]}
+    elif isinstance(tp, type) and issubclass(tp, Message):
+        defs.setdefault(tp.__name__, None)
+        if defs[tp.__name__] is None:
+            defs[tp.__name__] = tp._object_schema(defs)
+        return {"$ref": f"#/$defs/{tp.__name__}"}
+    for k in ("minimum", "maximum", "exclusiveMinimum", "pattern", "maxLength", "maxItems"):
+        if k in meta and not (k == "pattern" and origin is dict):
+            s[k] = meta[k]
+    return s
+
+
+# --------------------------------------------------------------------------- base
+@dataclass(frozen=True, kw_only=True)
+class Message:
+    """Base of the wire messages: strict ``from_dict`` / ``to_dict`` and a generated JSON Schema."""
+
+    SCHEMA: ClassVar[str | None] = None
+
+    def __post_init__(self):
+        self._check()
+
+    def _check(self):
+        """Cross-field validation (raise :class:`InvalidMessageError`)."""
+
+    @classmethod
+    def _hints(cls) -> dict:
+        cache = cls.__dict__.get("_hints_cache")
+        if cache is None:
+            cache = typing.get_type_hints(cls)
+            type.__setattr__(cls, "_hints_cache", cache)
+        return cache
+
+    @classmethod
+    def from_dict(cls, d, *, path: str = ""):
+        """Parse a decoded JSON object strictly."""
+        if not isinstance(d, dict):
+            raise _bad(path, f"expected a JSON object ({cls.__name__}), got {type(d).__name__}")
+        hints = cls._hints()
+        flds = {f.name: f for f in dataclasses.fields(cls)}
+        if cls.SCHEMA is not None:
+            got = d.get("schema", MISSING)
+            if got is MISSING:
+                raise SchemaVersionError(f"missing 'schema'; expected {cls.SCHEMA!r}", path=path or "schema")
+            if got != cls.SCHEMA:
+                base = cls.SCHEMA.rsplit("/", 1)[0]
+                hint = (f"this service speaks {cls.SCHEMA!r}" if isinstance(got, str) and got.startswith(base + "/")
+                        else f"expected {cls.SCHEMA!r}")
+                raise SchemaVersionError(f"schema {got!r} is not supported; {hint}",
+                                         path=f"{path}.schema" if path else "schema")
+        unknown = [k for k in d if k not in flds and not (k == "schema" and cls.SCHEMA is not None)]
+        if unknown:
+            raise _bad(path, f"unknown key(s) {', '.join(map(repr, unknown))}; allowed: {', '.join(flds)}")
+        kw = {}
+        for name, f in flds.items():
+            sub = f"{path}.{name}" if path else name
+            if name not in d:
+                if f.default is MISSING and f.default_factory is MISSING:
+                    raise _bad(sub, "missing required key")
+                continue
+            v = d[name]
+            if v is None and not _is_optional(hints[name]):
+                raise _bad(sub, "must not be null")
+            kw[name] = _convert(hints[name], v, sub, dict(f.metadata))
+        try:
+            return cls(**kw)
+        except InvalidMessageError as exc:
+            if path and not exc.path.startswith(path):
+                raise type(exc)(str(exc.args[0]).split(": ", 1)[-1], path=f"{path}.{exc.path}") from None
+            raise
+
+    def to_dict(self) -> dict:
+        """Plain JSON-able dict; optional fields that are None are left out."""
+        out = {"schema": self.SCHEMA} if self.SCHEMA is not None else {}
+        for f in dataclasses.fields(self):
+            v = getattr(self, f.name)
+            if v is None:
+                continue
+            out[f.name] = _to_json(v)
+        return out
+
+    def to_json(self) -> bytes:
+        return dumps_json(self.to_dict())
+
+    @classmethod
+    def from_json(cls, data, *, max_bytes: int | None = None):
+        """Decode bytes and parse strictly (see :func:`loads_json`)."""
+        return cls.from_dict(loads_json(data, max_bytes=max_bytes))
+
+    @classmethod
+    def _object_schema(cls, defs: dict) -> dict:
+        hints = cls._hints()
+        props, required = {}, []
+        if cls.SCHEMA is not None:
+            props["schema"] = {"const": cls.SCHEMA, "description": "message type and version"}
+            required.append("schema")
+        for f in dataclasses.fields(cls):
+            s = _schema_of(hints[f.name], dict(f.metadata), defs)
+            if "doc" in f.metadata:
+                s = {**s, "description": f.metadata["doc"]}
+            if f.default is not MISSING and f.default is not None:
+                s["default"] = _to_json(f.default)
+            props[f.name] = s
+            if f.default is MISSING and f.default_factory is MISSING:
+                required.append(f.name)
+        doc = (cls.__doc__ or "").strip().split("\n\n")[0].replace("\n", " ")
+        return {"type": "object", "title": cls.__name__, "description": doc, "properties": props,
+                "required": required, "additionalProperties": False}
+
+    @classmethod
+    def json_schema(cls) -> dict:
+        """JSON Schema (draft 2020-12) of this message, generated from the dataclass fields."""
+        defs: dict = {}
+        s = cls._object_schema(defs)
+        head = {"$schema": "https://json-schema.org/draft/2020-12/schema"}
+        if cls.SCHEMA is not None:
+            head["$id"] = cls.SCHEMA
+        out = {**head, **s}
+        if defs:
+            out["$defs"] = defs
+        return out
+
+
+def _ids(doc: str, **kw):
+    return F(doc, pattern=_ID, max_length=MAX_ID_LEN, **kw)
+
+
+# --------------------------------------------------------------------------- messages
+@dataclass(frozen=True, kw_only=True)
+class PlanOptions(Message):
+    """Options of a plan request."""
+
+    timeout_s: float | None = F("[s] planning time budget; null = the service's default_timeout_s; at most max_timeout_s",
+                                None, exclusive_minimum=0)
+    publish: bool = F("publish the trajectories and roles on the team's keys when the plan succeeds", True)
+    include_trajectory: bool = F("include the trajectory document in the reply (false: summary only)", True)
+    planner: dict[str, Any] = F("planner parameter overrides (PlannerParams names, e.g. n_support); merged over "
+                                "the scenario's parameters.planner; names are checked by the planner",
+                                factory=dict, pattern=r"^[A-Za-z_][A-Za-z0-9_]*$")
+    t0: float | None = F("[s] time origin of the trajectory on the team clock (copied to AgentTrajectory.t0); "
+                         "null = trackers start it on receipt", None)
+
+
+@dataclass(frozen=True, kw_only=True)
+class PlanRequest(Message):
+    """A planning request: a bundled scenario name (or a scenario path in an allowed folder) or an inline scenario."""
+
+    SCHEMA: ClassVar[str] = "tvf.plan_request/1"
+    request_id: str | None = _ids("client-chosen id echoed in the reply; null = the service makes one", default=None)
+    scenario: str | None = F("bundled scenario name (e.g. ch5_gp_case1) or a scenario file path inside an allowed "
+                             "map folder", None, max_length=4096)
+    inline: JsonObject | None = F("inline scenario document (schema tvf.scenario/1, see docs/scenarios.md); a "
+                                  "world.map reference must name a bundled map or a file in an allowed folder", None)
+    team: str | None = _ids("team id used for the publish keys; null = the scenario's name", default=None)
+    options: PlanOptions = F("plan options", factory=PlanOptions)
+
+    def _check(self):
+        if (self.scenario is None) == (self.inline is None):
+            raise _bad("scenario", "give exactly one of 'scenario' (a name or path) and 'inline' (a document)")
+
+
+@dataclass(frozen=True, kw_only=True)
+class PlanReply(Message):
+    """The outcome of a plan request (also carried, for unsuccessful statuses, inside an ErrorReply's ``result``)."""
+
+    SCHEMA: ClassVar[str] = "tvf.plan_reply/1"
+    request_id: str = _ids("the request's id (or the one the service made)")
+    planner_id: str = _ids("id of the planner service that answered")
+    plan_id: str = _ids("unique id of this plan (also on the published AgentTrajectory / RoleAssignment)")
+    team: str = _ids("team id used for the publish keys")
+    scenario: str = F("scenario name", max_length=256)
+    status: Literal["SUCCEEDED", "NOT_CONVERGED", "IN_COLLISION", "TIMED_OUT", "CANCELLED"] = F("solver outcome")
+    agents: tuple[str, ...] = F("agent ids of the team, in scenario order", factory=tuple)
+    iterations: int = F("[-] optimiser iterations", 0, minimum=0)
+    solve_time_s: float = F("[s] time spent in the planner", 0.0, minimum=0)
+    service_time_s: float = F("[s] time from receiving the query to sending the reply, solve time included", 0.0,
+                              minimum=0)
+    min_clearance_m: float | None = F("[m] smallest body clearance to obstacles along the dense trajectory", None)
+    message: str = F("human-readable summary", "")
+    published: bool = F("whether trajectories and roles were published on the team's keys", False)
+    roles: dict[str, str] = F("agent id -> role (e.g. L1, L2, F1)", factory=dict, pattern=_ID)
+    trajectory: JsonObject | None = F("the tvf.trajectory/1 document (same content as traj.json); null when "
+                                      "options.include_trajectory is false", None)
+
+    def _check(self):
+        if self.trajectory is not None:
+            check_trajectory_document(self.trajectory, path="trajectory")
+
+
+@dataclass(frozen=True, kw_only=True)
+class ErrorReply(Message):
+    """Error payload sent with ``reply_err``: a stable code and name (docs/wire.md) and a message that says how to fix it."""
+
+    SCHEMA: ClassVar[str] = "tvf.error/1"
+    code: int = F("stable error code: 0xx request, 1xx tracker, 2xx planner", minimum=0, maximum=999)
+    name: str = F("stable error name, e.g. UNKNOWN_SCENARIO", pattern=r"^[A-Z][A-Z0-9_]*$", max_length=64)
+    message: str = F("what is wrong and how to fix it", max_length=16384)
+    request_id: str | None = _ids("the request's id when it could be read", default=None)
+    planner_id: str | None = _ids("id of the planner service that answered", default=None)
+    result: PlanReply | None = F("for unsuccessful plans (2xx PLAN_*): the full result, trajectories included", None)
+
+
+@dataclass(frozen=True, kw_only=True)
+class AgentTrajectory(Message):
+    """One agent's planned trajectory: support times and states ``[p; v]`` (GP-interpolate between them)."""
+
+    SCHEMA: ClassVar[str] = "tvf.agent_trajectory/1"
+    team: str = _ids("team id")
+    agent: str = _ids("agent id")
+    plan_id: str = _ids("plan this trajectory belongs to")
+    planner_id: str = _ids("planner service that made it")
+    stamp: float = F("[s] wall-clock (Unix) time of publication; the newest stamp wins", minimum=0)
+    role: str | None = _ids("role the agent plays (e.g. L1)", default=None)
+    t0: float | None = F("[s] time origin on the team clock; null = start on receipt", None)
+    t: tuple[float, ...] = F("[s] support times, strictly increasing, at least 2")
+    x: tuple[float, ...] = F("[m] x positions at the support times")
+    y: tuple[float, ...] = F("[m] y positions")
+    z: tuple[float, ...] | None = F("[m] z positions (3-D trajectories only)", None)
+    vx: tuple[float, ...] = F("[m/s] x velocities")
+    vy: tuple[float, ...] = F("[m/s] y velocities")
+    vz: tuple[float, ...] | None = F("[m/s] z velocities (3-D trajectories only)", None)
+
+    def _check(self):
+        n = len(self.t)
+        if n < 2:
+            raise _bad("t", f"needs at least two support times, got {n}")
+        for k in ("x", "y", "vx", "vy", "z", "vz"):
+            v = getattr(self, k)
+            if v is not None and len(v) != n:
+                raise _bad(k, f"has {len(v)} entries, expected {n} (one per support time)")
+        if (self.z is None) != (self.vz is None):
+            raise _bad("z", "z and vz go together")
+        if any(b <= a for a, b in zip(self.t, self.t[1:])):
+            raise _bad("t", "support times must be strictly increasing")
+
+    @classmethod
+    def from_entry(cls, entry: dict, *, team: str, agent: str, plan_id: str, planner_id: str, stamp: float,
+                   t0: float | None = None) -> "AgentTrajectory":
+        """Build from one agent's entry of a tvf.trajectory/1 document (``planner.Trajectory.to_dict`` form)."""
+        kw = {k: entry[k] for k in ("t", "x", "y", "vx", "vy", "z", "vz") if k in entry}
+        d = {"schema": cls.SCHEMA, "team": team, "agent": agent, "plan_id": plan_id, "planner_id": planner_id,
+             "stamp": stamp, **kw}
+        if entry.get("role") is not None:
+            d["role"] = entry["role"]
+        if t0 is not None:
+            d["t0"] = t0
+        return cls.from_dict(d)
+
+    def entry(self) -> dict:
+        """The ``planner.Trajectory.to_dict`` form (``t, x, y, [z], vx, vy, [vz], [role]``)."""
+        d = {"t": list(self.t), "x": list(self.x), "y": list(self.y)}
+        if self.z is not None:
+            d["z"] = list(self.z)
+        d["vx"], d["vy"] = list(self.vx), list(self.vy)
+        if self.vz is not None:
+            d["vz"] = list(self.vz)
+        if self.role is not None:
+            d["role"] = self.role
+        return d
+
+    def to_planner_trajectory(self):
+        """A :class:`planner.Trajectory` (``sample(t)`` for the controllers' Reference protocol)."""
+        from planner.trajectory import Trajectory
+
+        return Trajectory.from_dict(self.agent, self.entry())
+
+
+@dataclass(frozen=True, kw_only=True)
+class RoleAssignment(Message):
+    """Which agent plays which role (E-CARGO GRA result), published per team; the newest stamp wins."""
+
+    SCHEMA: ClassVar[str] = "tvf.roles/1"
+    team: str = _ids("team id")
+    plan_id: str = _ids("plan the roles belong to")
+    planner_id: str = _ids("planner service (or role engine) that assigned them")
+    stamp: float = F("[s] wall-clock (Unix) time of publication", minimum=0)
+    generation: int = F("[-] increases with every reassignment of the same plan (agent failed or left)", 0, minimum=0)
+    roles: dict[str, str] = F("agent id -> role (e.g. L1, L2, F1)", pattern=_ID)
+    leaders: tuple[str, ...] = F("agents that follow a planned trajectory (leaders), in role order", factory=tuple)
+    formation: str | None = F("formation name", None, max_length=256)
+
+    def _check(self):
+        for a in self.leaders:
+            if a not in self.roles:
+                raise _bad("leaders", f"leader {a!r} has no role in 'roles'")
+
+
+@dataclass(frozen=True, kw_only=True)
+class RobotState(Message):
+    """A robot's state as a tracker publishes it (world frame)."""
+
+    SCHEMA: ClassVar[str] = "tvf.robot_state/1"
+    agent: str = _ids("agent id")
+    team: str | None = _ids("team id", default=None)
+    t: float = F("[s] time on the team clock (simulated time in the simulator)")
+    stamp: float = F("[s] wall-clock (Unix) time of publication", minimum=0)
+    x: float = F("[m] position x")
+    y: float = F("[m] position y")
+    z: float = F("[m] position z (height; 0 for ground robots)", 0.0)
+    yaw: float = F("[rad] heading θ")
+    vx: float = F("[m/s] velocity x (world frame)", 0.0)
+    vy: float = F("[m/s] velocity y (world frame)", 0.0)
+    vz: float = F("[m/s] velocity z", 0.0)
+    yaw_rate: float = F("[rad/s] turn rate ω", 0.0)
+    role: str | None = _ids("role the agent currently plays", default=None)
+    mode: str | None = F("tracker mode, e.g. tracking, holding, stopped", None, max_length=64)
+
+
+MESSAGES: tuple[type[Message], ...] = (PlanRequest, PlanReply, ErrorReply, AgentTrajectory, RoleAssignment, RobotState)
+_BY_SCHEMA = {m.SCHEMA: m for m in MESSAGES}
+
+
+def parse(data, *, max_bytes: int | None = None) -> Message:
+    """Decode any top-level message by its ``schema`` tag."""
+    d = loads_json(data, max_bytes=max_bytes)
+    if not isinstance(d, dict):
+        raise MalformedJSONError("payload must be a JSON object")
+    cls = _BY_SCHEMA.get(d.get("schema"))
+    if cls is None:
+        raise SchemaVersionError(f"unknown schema {d.get('schema')!r}; known: {', '.join(_BY_SCHEMA)}", path="schema")
+    return cls.from_dict(d)
+
+
+def all_json_schemas() -> dict[str, dict]:
+    """``schema tag -> JSON Schema`` for every top-level message."""
+    return {m.SCHEMA: m.json_schema() for m in MESSAGES}
+
+
+_ENTRY_KEYS = ("t", "x", "y", "z", "vx", "vy", "vz", "role")
+
+
+def check_trajectory_document(doc: dict, *, path: str = "trajectory") -> dict:
+    """Check a ``tvf.trajectory/1`` document: its schema tag and, under ``agents``, each agent entry
+    (``t, x, y, vx, vy`` equal-length finite lists, optional ``z, vz, role``).  Other top-level keys
+    belong to the planning layer and are only checked to be finite JSON.  Returns ``{agent: entry}``."""
+    _check_json(doc, path)
+    if doc.get("schema") != TRAJECTORY_SCHEMA:
+        raise SchemaVersionError(f"expected schema {TRAJECTORY_SCHEMA!r}, got {doc.get('schema')!r}",
+                                 path=f"{path}.schema")
+    agents = doc.get("agents")
+    if not isinstance(agents, dict) or not agents:
+        raise _bad(f"{path}.agents", "expected a non-empty object agent id -> trajectory entry")
+    for aid, e in agents.items():
+        p = f"{path}.agents.{aid}"
+        import re
+
+        if not re.fullmatch(ID_PATTERN, aid):
+            raise _bad(p, f"agent ids must match {ID_PATTERN}")
+        if not isinstance(e, dict):
+            raise _bad(p, "expected an object")
+        unknown = [k for k in e if k not in _ENTRY_KEYS]
+        if unknown:
+            raise _bad(p, f"unknown key(s) {', '.join(unknown)}; allowed: {', '.join(_ENTRY_KEYS)}")
+        for k in ("t", "x", "y", "vx", "vy"):
+            if k not in e:
+                raise _bad(f"{p}.{k}", "missing required key")
+    return agents
