@@ -601,11 +601,9 @@ class Simulation:
         from maps import raycast  # lazily: provided by the maps layer
 
         poses = self.poses
-        centres = poses[:, :2].copy()
-        radii = self.radius[self.m:]
-        if self.lidar is None:
-            return raycast.scan(poses, self.world, other_agents=(centres, radii))
-        return raycast.scan(poses, self.world, self.lidar, other_agents=(centres, radii))
+        others = (poses[:, :2].copy(), self.radius[self.m:])  # other 2WMRs' bodies (quadrotors fly above)
+        spec = self.lidar if self.lidar is not None else raycast.LidarSpec()
+        return raycast.scan(poses, self.world, spec, others, self_index=np.arange(self.kg))
 
     def _body_positions(self) -> np.ndarray:
         """(n,) complex body positions in internal order."""

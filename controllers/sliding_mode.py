@@ -36,8 +36,10 @@ Quadrotor (per horizontal axis, local errors ``e_p, e_v, e_θ`` of SPEC §2,
     ``μ = |v_d|² / (|v_d|² + v_0²)`` fades the heading requirement out when the
     reference stops (a goal point has no heading: then θ_d is the bearing
     itself, which is what the ``(1 - μ)`` share of the bearing term means);
-  - ``α_p = wrap(atan2(c - p) - θ)`` the bearing to the carrot
-    ``c = p_d + τ v_d`` (a lookahead of τ seconds keeps the bearing well
+  - ``α_p = wrap(atan2(c - p) - θ)`` the bearing to the carrot, taken on the
+    branch within π of θ_e (with the target behind the robot and moving away,
+    θ_e ≈ +π and α_p ≈ -π would otherwise cancel in s_α and freeze the robot);
+    the carrot ``c = p_d + τ v_d`` (a lookahead of τ seconds keeps the bearing well
     defined on a moving reference; the bearing term is what corrects lateral
     error on rectilinear references, where ω_d = 0);
   - ``w = d² / (d² + r_g²)`` (d = distance to the carrot) switches the bearing
@@ -71,6 +73,7 @@ __all__ = [
 ]
 
 CONTROLLER_KINDS = ("smc", "tsmc")
+_TWO_PI = 2.0 * np.pi
 
 
 def sat(s, beta: float):
@@ -347,8 +350,9 @@ def ground_tsmc_complex(pos, heading, v_now, p_d, v_d, a_d, prm: GroundTSMCParam
     vd_r = v_d * hc
     q_r = e_r + tau * vd_r  # carrot
     rv_r = vd_r + tau * (a_d * hc) - v_now  # carrot velocity relative to the robot
-    alpha = np.angle(q_r)  # bearing α_p (already wrapped)
     th_e = np.angle(vd_r)  # θ_d - θ (wrapped); 0 for a reference at rest
+    alpha = np.angle(q_r)  # bearing α_p, then taken on the branch within π of θ_e: two angles near ±π
+    alpha = alpha + _TWO_PI * np.rint((th_e - alpha) * (1.0 / _TWO_PI))  # must not cancel in s_α
     d2 = q_r.real * q_r.real + q_r.imag * q_r.imag
     d2r = d2 + prm.goal_radius * prm.goal_radius
     spd2 = vd_r.real * vd_r.real + vd_r.imag * vd_r.imag

@@ -1,0 +1,277 @@
+"""Figures of simulation results (matplotlib, Agg backend, imported lazily inside the functions).
+
+* :func:`plot_paths` — horizontal paths, × at the starts, ○ at the ends, targets dashed;
+* :func:`plot_errors` — formation error |p_i - target_i| vs time (and the team max);
+* :func:`plot_commands` — quadrotor inputs u_x, u_y and 2WMR v, ω;
+* :func:`plot_sliding` — sliding variables;
+* :func:`plot_tilt` — quadrotor roll / pitch with the ±10° validity band;
+* :func:`plot_summary` — all of the above in one figure; :func:`plot_all` — one PNG each;
+* :func:`plot_error_comparison` — team error of several runs (e.g. SMC vs TSMC);
+* :func:`animate` — GIF of the team moving (PillowWriter).
+
+Every function takes a :class:`controllers.simulate.SimResult`; the ``plot_*``
+panel functions draw into a given Axes (or a new figure) and return it.
+"""
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+
+__all__ = ["plot_paths", "plot_errors", "plot_commands", "plot_sliding", "plot_tilt", "plot_summary", "plot_all",
+           "plot_error_comparison", "animate"]
+
+
+def _plt():
+    import matplotlib
+
+    if matplotlib.get_backend().lower() != "agg":
+        matplotlib.use("Agg", force=True)
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def _colors(n):
+    plt = _plt()
+    cmap = plt.get_cmap("tab10")
+    return [cmap(i % 10) for i in range(n)]
+
+
+def _ax(ax):
+    if ax is None:
+        plt = _plt()
+        _, ax = plt.subplots(figsize=(6, 4.5))
+    return ax
+
+
+def _label(res, i):
+    kind = "quad" if res.types[i] == "crazyflie" else "2WMR"
+    return f"{res.ids[i]} ({kind})"
+
+
+def plot_paths(res, ax=None, *, world=None, show_targets: bool = True):
+    """Paths in the x-y plane; × = start, ○ = end; dashed = targets (reference + offsets)."""
+    ax = _ax(ax)
+    if world is not None:
+        _draw_world(ax, world)
+    cols = _colors(len(res.ids))
+    for i, c in enumerate(cols):
+        p = res.positions[:, i]
+        ax.plot(p[:, 0], p[:, 1], color=c, lw=1.4, label=_label(res, i))
+        ax.plot(p[0, 0], p[0, 1], "x", color=c, ms=9, mew=2)
+        ax.plot(p[-1, 0], p[-1, 1], "o", color=c, ms=8, mfc="none", mew=2)
+        if show_targets:
+            tg = res.targets[:, i]
+            if np.ptp(tg, axis=0).max() > 1e-9:
+                ax.plot(tg[:, 0], tg[:, 1], "--", color=c, lw=0.8, alpha=0.6)
+            else:
+                ax.plot(tg[-1, 0], tg[-1, 1], "+", color=c, ms=10, alpha=0.7)
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.set_xlabel("x [m]")
+    ax.set_ylabel("y [m]")
+    ax.set_title("paths (× start, ○ end)")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7, loc="best")
+    return ax
+
+
+def _draw_world(ax, world):
+    from matplotlib.patches import Circle as MCircle, Polygon as MPolygon
+
+    for prim in getattr(world, "primitives", ()):
+        if hasattr(prim, "radius") and hasattr(prim, "center"):
+            ax.add_patch(MCircle(prim.center, prim.radius, color="0.5", alpha=0.6))
+        elif hasattr(prim, "vertices"):
+            ax.add_patch(MPolygon(prim.vertices, closed=True, color="0.5", alpha=0.6))
+
+
+def plot_errors(res, ax=None, *, log: bool = False):
+    """Formation error norm per agent and the team max vs time."""
+    ax = _ax(ax)
+    e = np.sqrt((res.formation_errors ** 2).sum(-1))
+    for i, c in enumerate(_colors(len(res.ids))):
+        ax.plot(res.times, e[:, i], color=c, lw=1.0, label=res.ids[i])
+    ax.plot(res.times, e.max(axis=1), "k--", lw=1.0, label="team max")
+    tc = res.metrics.convergence_time_s
+    if tc is not None:
+        ax.axvline(tc, color="k", ls=":", lw=0.8)
+    if log:
+        ax.set_yscale("log")
+    ax.set_xlabel("t [s]")
+    ax.set_ylabel("|p - target| [m]")
+    ax.set_title("formation error" + (f" (converged {tc:.1f} s)" if tc is not None else ""))
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7, ncol=2)
+    return ax
+
+
+def plot_commands(res, axes=None):
+    """Quadrotor inputs (u_x, u_y) and 2WMR commands (v, ω); returns the two Axes."""
+    plt = _plt()
+    if axes is None:
+        _, axes = plt.subplots(2, 1, figsize=(6, 5), sharex=True)
+    q = res.quad_mask
+    cols = _colors(len(res.ids))
+    a0, a1 = axes
+    for i, c in enumerate(cols):
+        if q[i]:
+            a0.plot(res.times, res.commands[:, i, 0], color=c, lw=0.9, label=f"{res.ids[i]} u_x")
+            a0.plot(res.times, res.commands[:, i, 1], color=c, lw=0.9, ls="--", label=f"{res.ids[i]} u_y")
+        else:
+            a1.plot(res.times, res.commands[:, i, 0], color=c, lw=0.9, label=f"{res.ids[i]} v [m/s]")
+            a1.plot(res.times, res.commands[:, i, 1], color=c, lw=0.9, ls="--", label=f"{res.ids[i]} ω [rad/s]")
+    a0.set_ylabel("quadrotor u")
+    a1.set_ylabel("2WMR v, ω")
+    a1.set_xlabel("t [s]")
+    a0.set_title("control inputs")
+    for a in axes:
+        a.grid(alpha=0.3)
+        if a.lines:
+            a.legend(fontsize=6, ncol=2)
+    return axes
+
+
+def plot_sliding(res, ax=None):
+    """Sliding variables (quadrotor s_x, s_y; 2WMR SMC s_x, s_y or TSMC s_α)."""
+    ax = _ax(ax)
+    q = res.quad_mask
+    tsmc = res.controller.get("kind") == "tsmc"
+    for i, c in enumerate(_colors(len(res.ids))):
+        ax.plot(res.times, res.sliding[:, i, 0], color=c, lw=0.9, label=f"{res.ids[i]} " + ("s_x" if q[i] or not tsmc else "s_α"))
+        if q[i] or not tsmc:
+            ax.plot(res.times, res.sliding[:, i, 1], color=c, lw=0.9, ls="--")
+    ax.set_xlabel("t [s]")
+    ax.set_ylabel("s")
+    ax.set_title("sliding surfaces (dashed: y axis)")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=6, ncol=2)
+    return ax
+
+
+def plot_tilt(res, ax=None, *, limit_deg: float = 10.0):
+    """Quadrotor pitch (x axis) and roll (y axis) in degrees with the ±limit band."""
+    ax = _ax(ax)
+    q = np.flatnonzero(res.quad_mask)
+    cols = _colors(len(res.ids))
+    for i in q:
+        ax.plot(res.times, np.degrees(res.tilt[:, i, 0]), color=cols[i], lw=0.9, label=f"{res.ids[i]} pitch")
+        ax.plot(res.times, np.degrees(res.tilt[:, i, 1]), color=cols[i], lw=0.9, ls="--", label=f"{res.ids[i]} roll")
+    for s in (-1, 1):
+        ax.axhline(s * limit_deg, color="r", ls=":", lw=0.8)
+    ax.set_xlabel("t [s]")
+    ax.set_ylabel("angle [deg]")
+    peak = res.metrics.peak_tilt_deg
+    ax.set_title("roll / pitch" + (f" (peak {peak:.2f}°)" if peak is not None else " (no quadrotors)"))
+    ax.grid(alpha=0.3)
+    if ax.lines and len(q):
+        ax.legend(fontsize=6, ncol=2)
+    return ax
+
+
+def plot_summary(res, path, *, title: str | None = None, world=None):
+    """One figure: paths, errors, commands (2 panels), sliding variables, roll/pitch; saved to ``path``."""
+    plt = _plt()
+    fig = plt.figure(figsize=(15, 8.5))
+    gs = fig.add_gridspec(2, 3)
+    plot_paths(res, fig.add_subplot(gs[:, 0]), world=world)
+    plot_errors(res, fig.add_subplot(gs[0, 1]))
+    sub = gs[0, 2].subgridspec(2, 1, hspace=0.05)
+    a0 = fig.add_subplot(sub[0])
+    a1 = fig.add_subplot(sub[1], sharex=a0)
+    plot_commands(res, (a0, a1))
+    plot_sliding(res, fig.add_subplot(gs[1, 1]))
+    plot_tilt(res, fig.add_subplot(gs[1, 2]))
+    fig.suptitle(title or f"{res.controller.get('kind', '').upper()} — {res.status} at {res.t_end:.1f} s")
+    fig.tight_layout()
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
+    return Path(path)
+
+
+def plot_all(res, out_dir, prefix: str = "run", *, world=None) -> list[Path]:
+    """One PNG per figure kind in ``out_dir``: ``<prefix>_{paths,errors,commands,sliding,tilt}.png``."""
+    plt = _plt()
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    files = []
+    for name, fn in (("paths", lambda: plot_paths(res, world=world)), ("errors", lambda: plot_errors(res)),
+                     ("commands", lambda: plot_commands(res)), ("sliding", lambda: plot_sliding(res)),
+                     ("tilt", lambda: plot_tilt(res))):
+        r = fn()
+        fig = (r[0] if isinstance(r, (tuple, list, np.ndarray)) else r).figure
+        fig.tight_layout()
+        f = out / f"{prefix}_{name}.png"
+        fig.savefig(f, dpi=90)
+        plt.close(fig)
+        files.append(f)
+    return files
+
+
+def plot_error_comparison(results: dict, path, *, title: str = "formation error"):
+    """Team formation error (max over agents) of several runs, log scale; ``results`` = {label: SimResult}."""
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(7, 4))
+    for label, res in results.items():
+        e = np.sqrt((res.formation_errors ** 2).sum(-1)).max(axis=1)
+        ax.plot(res.times, np.maximum(e, 1e-6), lw=1.2, label=label)
+    ax.set_yscale("log")
+    ax.set_xlabel("t [s]")
+    ax.set_ylabel("team max |p - target| [m]")
+    ax.set_title(title)
+    ax.grid(alpha=0.3, which="both")
+    ax.legend()
+    fig.tight_layout()
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
+    return Path(path)
+
+
+def animate(res, path, *, fps: int = 15, max_frames: int = 300, world=None, trail: bool = True):
+    """GIF of the team (PillowWriter): agents as markers (quadrotors ▲, 2WMRs ● with heading), trails."""
+    plt = _plt()
+    from matplotlib.animation import FuncAnimation, PillowWriter
+
+    T = len(res.times)
+    idx = np.unique(np.linspace(0, T - 1, min(max_frames, T)).round().astype(int))
+    P = res.positions
+    lo = np.minimum(P.reshape(-1, 2).min(0), res.targets.reshape(-1, 2).min(0)) - 0.5
+    hi = np.maximum(P.reshape(-1, 2).max(0), res.targets.reshape(-1, 2).max(0)) + 0.5
+    fig, ax = plt.subplots(figsize=(6, 6))
+    if world is not None:
+        _draw_world(ax, world)
+    ax.set_xlim(lo[0], hi[0])
+    ax.set_ylim(lo[1], hi[1])
+    ax.set_aspect("equal")
+    ax.grid(alpha=0.3)
+    cols = _colors(len(res.ids))
+    q = res.quad_mask
+    trails = [ax.plot([], [], color=c, lw=1.0)[0] for c in cols]
+    marks = [ax.plot([], [], "^" if q[i] else "o", color=c, ms=8)[0] for i, c in enumerate(cols)]
+    heads = [ax.plot([], [], color=c, lw=2)[0] for c in cols]
+    tgt = ax.plot([], [], "k+", ms=9)[0]
+    txt = ax.set_title("")
+    scale = 0.03 * float(np.max(hi - lo))
+
+    def update(f):
+        k = idx[f]
+        for i in range(len(res.ids)):
+            if trail:
+                trails[i].set_data(P[:k + 1, i, 0], P[:k + 1, i, 1])
+            marks[i].set_data([P[k, i, 0]], [P[k, i, 1]])
+            if not q[i]:
+                th = res.headings[k, i]
+                heads[i].set_data([P[k, i, 0], P[k, i, 0] + scale * math.cos(th)],
+                                  [P[k, i, 1], P[k, i, 1] + scale * math.sin(th)])
+        tgt.set_data(res.targets[k, :, 0], res.targets[k, :, 1])
+        txt.set_text(f"t = {res.times[k]:.1f} s")
+        return trails + marks + heads + [tgt, txt]
+
+    anim = FuncAnimation(fig, update, frames=len(idx), blit=False)
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    anim.save(str(path), writer=PillowWriter(fps=fps))
+    plt.close(fig)
+    return Path(path)

@@ -1,0 +1,118 @@
+"""`tvf bench SUITE [--json PATH] [--md PATH] [--plot DIR] [--case NAME ...] [--controller ...] [--seed N]`.
+
+Runs a reproduction suite and writes its rows (JSON list, one per case,
+controller and variant), a Markdown table beside the thesis' numbers
+(printed, and written with ``--md``) and figures (``--plot``).
+
+Suites register in :data:`SUITES` as ``name -> "module:function"`` (lazily
+imported).  A suite function has the signature::
+
+    bench(*, cases=None, controllers=None | tuple, variants=None | tuple, seed=0, plot_dir=None,
+          overrides=None, progress=None) -> {"rows": [dict, ...], "markdown": str, ...}
+
+and lives in ``server/experiments/<suite>.py``; options it does not take are
+not passed when left at their defaults.  Exit codes: 0 ok, 1 some row did not
+converge / succeed, 2 bad input.
+"""
+from __future__ import annotations
+
+import argparse
+import importlib
+import inspect
+import json
+import sys
+import time
+from pathlib import Path
+
+SUITES = {
+    "ch3": "server.experiments.ch3:bench",
+}
+"""Suite name -> "module:function"; later suites (apf, formation) add one line each."""
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("bench", help="run a reproduction suite (ch3 ...) and write rows JSON, Markdown and figures",
+                       description=__doc__.split("\n\n")[0])
+    p.add_argument("suite", help=f"suite name: {', '.join(SUITES)}")
+    p.add_argument("--json", metavar="PATH", help="write the rows (JSON list) here")
+    p.add_argument("--md", metavar="PATH", help="write the Markdown table here")
+    p.add_argument("--plot", metavar="DIR", help="write figures into DIR")
+    p.add_argument("--case", action="append", default=None, metavar="NAME", help="run only this case (repeatable)")
+    p.add_argument("--controller", action="append", default=None, choices=("smc", "tsmc"),
+                   help="run only this controller (repeatable; default both)")
+    p.add_argument("--variant", action="append", default=None, metavar="NAME",
+                   help="parameter variant (ch3: thesis, tuned; repeatable; default all)")
+    p.add_argument("--seed", type=int, default=0, help="seed for random starts / disturbances (default 0)")
+    p.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
+                   help="override a controller parameter in every run (e.g. eta=0.2); repeatable")
+    p.set_defaults(func=run)
+
+
+def load_suite(name: str):
+    if name not in SUITES:
+        raise KeyError(f"unknown bench suite {name!r}; suites: {', '.join(SUITES)}")
+    mod, fn = SUITES[name].split(":")
+    return getattr(importlib.import_module(mod), fn)
+
+
+def _progress():
+    if not sys.stderr.isatty():
+        return None
+    t0 = time.perf_counter()
+
+    def show(label, f):
+        n = int(30 * f)
+        sys.stderr.write(f"\r{label:32s} [{'#' * n}{'.' * (30 - n)}] {100 * f:5.1f}% {time.perf_counter() - t0:6.1f} s")
+        if f >= 1.0:
+            sys.stderr.write("\n")
+        sys.stderr.flush()
+
+    return show
+
+
+def _clean(row: dict) -> dict:
+    return {k: v for k, v in row.items() if not str(k).startswith("_")}
+
+
+def run(args) -> int:
+    from controllers.errors import ControllerError
+
+    from .sim import parse_assignments
+
+    try:
+        fn = load_suite(args.suite)
+        overrides = parse_assignments(args.set)
+    except (KeyError, ValueError) as exc:
+        print(f"tvf bench: error: {exc.args[0] if exc.args else exc}", file=sys.stderr)
+        return 2
+    kw = {"cases": args.case, "seed": args.seed, "plot_dir": args.plot, "overrides": overrides or None,
+          "progress": _progress()}
+    if args.controller:
+        kw["controllers"] = tuple(dict.fromkeys(args.controller))
+    if args.variant:
+        kw["variants"] = tuple(dict.fromkeys(args.variant))
+    accepted = inspect.signature(fn).parameters
+    for k in list(kw):
+        if k not in accepted:
+            if kw[k] not in (None, False, 0) or k in ("controllers", "variants"):
+                print(f"tvf bench: error: suite {args.suite!r} does not take option {k}", file=sys.stderr)
+                return 2
+            del kw[k]
+    t0 = time.perf_counter()
+    try:
+        out = fn(**kw)
+    except (ControllerError, ValueError) as exc:
+        print(f"tvf bench: error: {exc}", file=sys.stderr)
+        return 2
+    rows = [_clean(r) for r in out["rows"]]
+    if args.json:
+        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.json).write_text(json.dumps(rows, indent=1, allow_nan=False) + "\n")
+    md = out.get("markdown", "")
+    if args.md:
+        Path(args.md).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.md).write_text(md)
+    print(md, end="" if md.endswith("\n") else "\n")
+    ok = sum(1 for r in rows if r.get("converged", r.get("status") in ("goal", "reached")))
+    print(f"{args.suite}: {len(rows)} rows, {ok} converged, {time.perf_counter() - t0:.1f} s")
+    return 0 if ok == len(rows) else 1
