@@ -95,6 +95,7 @@ on the current heading at every call.
 """
 from __future__ import annotations
 
+import cmath
 import math
 from dataclasses import dataclass, fields, replace
 
@@ -120,6 +121,7 @@ __all__ = [
 METHODS = ("novel", "classic")
 N_BEAMS = 360
 _DEG = math.pi / 180.0
+_BIG = 1e300  # "not in the field" marker of the per-beam entry times (finite: 0 · _BIG = 0)
 
 
 # --------------------------------------------------------------------------- parameters
@@ -332,7 +334,7 @@ def evaluate_terms(p: ApfParams, d, cos_b, sin_b, *, reversing=None, t_in=None, 
 
 
 # --------------------------------------------------------------------------- shared machinery
-def _check_inputs(t, poses, v, goals, n):
+def _check_inputs(t, poses, v, goals, n, check_goals=True):
     if not math.isfinite(t):
         raise ApfValueError(f"time must be finite, got {t!r}")
     poses = np.asarray(poses, dtype=float)
@@ -344,13 +346,15 @@ def _check_inputs(t, poses, v, goals, n):
             raise ApfValueError(f"expected poses (N, 3), v (N,), goals (N, 2) with N = {n} (call reset(n) first); "
                                 f"got {poses.shape}, {v.shape}, {goals.shape}")
     # a sum of finite numbers is finite unless it overflows (then the inputs are absurd anyway)
-    if not math.isfinite(poses.sum() + v.sum() + goals.sum()):
+    if not math.isfinite(poses.sum() + v.sum() + (goals.sum() if check_goals else 0.0)):
         raise ApfValueError("poses, v and goals must be finite (a NaN/inf state reached the APF)")
     return poses, v, goals
 
 
 def _goal_sin(poses, goals, rev):
     """Sine of the goal's bearing relative to the direction of motion (θ, or θ + π when reversing)."""
+    if not np.isfinite(goals).all():
+        raise ApfValueError("goals must be finite (x, y) points")
     dx, dy = goals[:, 0] - poses[:, 0], goals[:, 1] - poses[:, 1]
     c, s = np.cos(poses[:, 2]), np.sin(poses[:, 2])
     nrm = np.hypot(dx, dy)
@@ -460,13 +464,15 @@ class LidarApf(_ApfBase):
     def reset(self, n: int) -> None:
         super().reset(n)
         shape = (n, N_BEAMS)
-        self._d_prev = np.full(shape, np.nan)   # last surface distance per beam (NaN = invalid)
+        self._d_prev = np.full(shape, np.nan)   # last surface distance per beam (NaN = no valid sample)
         self._c_prev = np.full(shape, np.nan)   # last closing speed per beam (NaN = unknown)
-        self._te = np.full(shape, np.nan)       # time the beam entered the field (NaN = not in field)
+        self._ate = np.full(shape, _BIG)        # a · (time the beam entered the field); _BIG = not in field
         self._s_prev = np.zeros(n, dtype=np.int64)
-        self._shape = shape
         self._rows = np.arange(n)[:, None] * N_BEAMS
-        # scratch buffers
+        # beams beyond range_max (and inf) may be clamped to range_max instead of being marked invalid when
+        # that is outside every robot's field (then they can never contribute): one op instead of three
+        self._clamp_ok = self.params.field_radius + float(self.rb.max()) < self.range_max
+        self._rb_col = self.rb[:, None].copy()
         self._d = np.empty(shape)
         self._q = np.empty(shape)
         self._tmp = np.empty(shape)
@@ -474,112 +480,108 @@ class LidarApf(_ApfBase):
 
     def __call__(self, t, poses, v, goals, ranges):
         t = float(t)
-        poses, v, goals = _check_inputs(t, poses, v, goals, self.n)
-        if not self._is_new_sample(t):
-            return self._project(poses)
-        if ranges is None:
+        n = self.n
+        poses, v, goals = _check_inputs(t, poses, v, goals, n, check_goals=False)
+        if not self._is_new_sample(t) or ranges is None:
             if self._t_last is None:
                 raise ApfValueError("LidarApf needs a scan (ranges (N, 360)) on its first call")
             return self._project(poses)
         ranges = np.asarray(ranges, dtype=float)
-        if ranges.shape != (self.n, N_BEAMS):
-            raise ApfValueError(f"ranges must have shape ({self.n}, {N_BEAMS}), got {ranges.shape}")
-        if math.isnan(ranges.sum()):  # ranges are >= 0 or inf, so only a NaN makes the sum NaN
-            raise ApfValueError("ranges contain NaN; a beam without a return must be inf")
-        self._scan(t, poses, v, goals, ranges)
-        zr = self._zr
-        p = self.params
-        dw = zr.imag * p.k_alpha
-        dw += self._fs
-        return zr.real * p.k_l, dw
+        if ranges.shape != (n, N_BEAMS):
+            raise ApfValueError(f"ranges must have shape ({n}, {N_BEAMS}), got {ranges.shape}")
+        d = self._d
+        mn = ranges.min()  # NaN if any NaN
+        if self._clamp_ok and mn >= self.range_min:
+            np.minimum(ranges, self.range_max, out=d)
+            d -= self._rb_col
+        else:
+            if math.isnan(mn):
+                raise ApfValueError("ranges contain NaN; a beam without a return must be inf")
+            np.subtract(ranges, self._rb_col, out=d)
+            bad = ranges < self.range_min
+            bad |= ranges > self.range_max
+            np.copyto(d, np.nan, where=bad)      # outside the sensor's interval: ignored, no history
+        return self._scan(t, poses, v, goals, d, ranges)
 
-    def _scan(self, t, poses, v, goals, ranges):
+    def _scan(self, t, poses, v, goals, d, ranges):
         p = self.params
         n = self.n
         T = None if self._t_last is None else t - self._t_last
+        if T is not None and not T > 0:
+            T = None
         self._t_last = t
-        d, q, tmp, w = self._d, self._q, self._tmp, self._w
-        # surface distances of the valid beams; NaN for beams outside [range_min, range_max] (and inf)
-        np.subtract(ranges, self.rb[:, None], out=d)
-        bad = ranges < self.range_min
-        bad |= ranges > self.range_max
-        np.copyto(d, np.nan, where=bad)
-        # classic magnitude without ω_R: q = max(1/max(d, d_min) − 1/P_r, 0); U = q² (NaN -> 0)
+        q, tmp, w = self._q, self._tmp, self._w
+        # classic magnitude without ω_R: q = max(1/max(d, d_min) − 1/P_r, 0) (NaN d -> 0); U = q²
         np.maximum(d, p.d_min, out=q)
         np.reciprocal(q, out=q)
         q -= self._inv_pr
         np.fmax(q, 0.0, out=q)
         np.multiply(q, q, out=w)
         outside = q <= 0.0
-        rev = v < 0.0
         # re-align per-beam state from the previous scan's world bins to this scan's beams
         if n == 1:  # scalar fast path (same arithmetic)
             ri = 1 if v[0] < 0.0 else 0
-            s = int(round(float(poses[0, 2]) * (1.0 / _DEG)))
-            ds = np.array([(s - int(self._s_prev[0])) % N_BEAMS])
+            rev = None
+            th = float(poses[0, 2])
+            s = int(round(th * (1.0 / _DEG)))
+            ds = (s - int(self._s_prev[0])) % N_BEAMS
             self._s_prev[0] = s
-            turned = ds[0] != 0
+            if ds:
+                idx = self._roll[ds]
+                d_prev = self._d_prev.take(idx, axis=1)
+                c_prev = self._c_prev.take(idx, axis=1)
+                ate = self._ate.take(idx, axis=1)
+            else:
+                d_prev, c_prev, ate = self._d_prev, self._c_prev, self._ate
         else:
+            rev = v < 0.0
             ri = rev.view(np.int8)
             s = np.rint(poses[:, 2] * (1.0 / _DEG)).astype(np.int64)
             ds = (s - self._s_prev) % N_BEAMS
             self._s_prev = s
-            turned = ds.any()
-        if turned:
-            idx = (self._roll[ds] + self._rows).ravel()
-            d_prev = self._d_prev.ravel()[idx].reshape(n, N_BEAMS)
-            c_prev = self._c_prev.ravel()[idx].reshape(n, N_BEAMS)
-            te = self._te.ravel()[idx].reshape(n, N_BEAMS)
-        else:
-            d_prev, c_prev, te = self._d_prev, self._c_prev, self._te
-        rec = {} if self.record else None
-        if rec is None and outside.all():   # nothing in the field: keep the history, output zero
-            te.fill(np.nan)
-            if T is not None and T > 0:
-                np.subtract(d_prev, d, out=d_prev)
-                d_prev *= 1.0 / T
-                c_new = d_prev
-                np.copyto(c_new, np.nan, where=np.abs(c_new) > p.max_range_rate)
+            if ds.any():
+                idx = (self._roll[ds] + self._rows).ravel()
+                d_prev = self._d_prev.ravel()[idx].reshape(n, N_BEAMS)
+                c_prev = self._c_prev.ravel()[idx].reshape(n, N_BEAMS)
+                ate = self._ate.ravel()[idx].reshape(n, N_BEAMS)
             else:
-                c_new = np.full((n, N_BEAMS), np.nan)
-            self._zr = np.zeros(n, complex)
-            self._zw[:] = 0.0
-            self._fs[:] = 0.0
-            free = self._c_prev
-            self._d_prev, self._c_prev, self._te = d, c_new, te
-            self._d = free
-            return
-        # time factor
-        np.fmin(te, t, out=te)
-        np.copyto(te, np.nan, where=outside)
-        if p.time:
-            np.subtract(t, te, out=tmp)
-            tmp *= p.a
-            np.minimum(tmp, 1.0, out=tmp)
-            np.fmax(tmp, 0.0, out=tmp)
-            w *= tmp
-            if rec is not None:
-                rec["k_t"] = tmp.copy()
-        # velocity factor: closing speed and its derivative over the scan period (NaN = no history)
-        if T is not None and T > 0:
-            np.subtract(d_prev, d, out=d_prev)       # d_prev is consumed: it becomes the closing speed
-            d_prev *= 1.0 / T
-            c_new = d_prev
-            np.copyto(c_new, np.nan, where=np.abs(c_new) > p.max_range_rate)
-            if p.velocity:
-                np.subtract(c_new, c_prev, out=tmp)
-                tmp *= p.D / T
-                tmp += 1.0
-                np.fmax(tmp, 1.0, out=tmp)
-                if math.isfinite(p.k_d_max):
-                    np.minimum(tmp, p.k_d_max, out=tmp)
-                w *= tmp
-                if rec is not None:
-                    rec["k_d"] = tmp.copy()
+                d_prev, c_prev, ate = self._d_prev, self._c_prev, self._ate
+        rec = {} if self.record else None
+        # closing speed over the scan period (NaN = no history, or the beam jumped to another surface)
+        if T is not None:
+            c_new = d_prev                                  # consumed: becomes the closing speed
+            np.subtract(d_prev, d, out=c_new)
+            np.copyto(c_new, np.nan, where=np.abs(c_new) > p.max_range_rate * T)
+            c_new *= 1.0 / T
         else:
             c_new = np.full((n, N_BEAMS), np.nan)
-        if rec is not None and "k_d" not in rec:
-            rec["k_d"] = np.ones((n, N_BEAMS))
+        if rec is None and outside.all():   # nothing in the field: keep the history, output zero
+            ate.fill(_BIG)
+            self._store(d, c_new, ate)
+            self._zw[:] = 0.0
+            self._fs[:] = 0.0
+            return np.zeros(n), np.zeros(n)
+        # time factor k_T = min(a (t − t_enter), 1), with a·t_enter stored (outside: _BIG -> k_T·U = 0)
+        at = p.a * t
+        np.fmin(ate, at, out=ate)
+        np.copyto(ate, _BIG, where=outside)
+        if p.time:
+            np.subtract(at, ate, out=tmp)
+            np.minimum(tmp, 1.0, out=tmp)
+            w *= tmp
+            if rec is not None:
+                rec["k_t"] = np.fmax(tmp, 0.0)
+        # velocity factor k_D = 1 + max(D d/dt(closing speed), 0) (NaN -> 1)
+        if p.velocity and T is not None:
+            np.subtract(c_new, c_prev, out=tmp)
+            tmp *= p.D / T
+            np.fmax(tmp, 0.0, out=tmp)
+            if math.isfinite(p.k_d_max):
+                np.minimum(tmp, p.k_d_max - 1.0, out=tmp)
+            tmp += 1.0
+            w *= tmp
+            if rec is not None:
+                rec["k_d"] = tmp.copy()
         # heading factor (table lookup: forward or reversing)
         if p.heading:
             kh = self._kh_tab[ri]
@@ -587,28 +589,35 @@ class LidarApf(_ApfBase):
             if rec is not None:
                 rec["k_h"] = np.broadcast_to(kh, (n, N_BEAMS)).copy()
         # repulsion in the robot frame: beam k's unit vector (cos k°, sin k°) points at the obstacle, so
-        # F·ĥ + i F·n̂ = −Σ w e^{ik°}; rotate by e^{iθ} into the world frame and hold it
-        zr = (w @ self._cs).view(complex)[:, 0]          # Σ w cos k° + i Σ w sin k°
-        zr *= -self._wscale
-        self._zr = zr
-        np.multiply(zr, np.exp(1j * poses[:, 2]), out=self._zw)
-        # shift
+        # F·ĥ = −Σ w cos k°, F·n̂ = −Σ w sin k°
+        f = w @ self._cs
+        # shift: proximity 1 − d/P_r == q / (q + 1/P_r) inside the field (0 outside, also for NaN d)
         if p.shift:
-            # proximity 1 − d/P_r == q / (q + 1/P_r) inside the field (and 0 outside, also for NaN d)
             np.add(q, self._inv_pr, out=tmp)
             np.divide(q, tmp, out=tmp)
             tmp *= self._g_tab[ri]
             A = tmp.max(axis=1)
             bs = tmp @ self._s1                           # (n, 2): Σ g p sin k°, Σ g p
-            if n == 1:
+        if n == 1:
+            fh = -self._wscale * float(f[0, 0])
+            fn = -self._wscale * float(f[0, 1])
+            self._zw[0] = complex(fh, fn) * cmath.exp(1j * th)
+            fs = 0.0
+            if p.shift:
                 B, tot = float(bs[0, 0]), float(bs[0, 1])
                 if ri:
                     B = -B
+                a0 = float(A[0])
                 if abs(B) < 1e-9 * tot:               # a tie: the goal's side decides
-                    self._fs[0] = p.k_s * float(A[0]) * float(_shift_side(B, tot, _goal_sin(poses, goals, rev))[0])
+                    fs = p.k_s * a0 * float(_shift_side(B, tot, _goal_sin(poses, goals, v < 0.0))[0])
                 else:
-                    self._fs[0] = p.k_s * math.copysign(float(A[0]), -B)
-            else:
+                    fs = p.k_s * math.copysign(a0, -B)
+            self._fs[0] = fs
+            dv, dw = np.array([p.k_l * fh]), np.array([p.k_alpha * fn + fs])
+        else:
+            zr = f.view(complex)[:, 0] * -self._wscale      # F·ĥ + i F·n̂
+            np.multiply(zr, np.exp(1j * poses[:, 2]), out=self._zw)
+            if p.shift:
                 B = np.where(rev, -bs[:, 0], bs[:, 0])
                 if (np.abs(B) < 1e-9 * bs[:, 1]).any():
                     side = _shift_side(B, bs[:, 1], _goal_sin(poses, goals, rev))
@@ -616,18 +625,23 @@ class LidarApf(_ApfBase):
                 else:
                     np.copysign(A, -B, out=self._fs)
                 self._fs *= p.k_s
-        # store state for the next scan (swap buffers: d becomes the previous distances)
-        free = self._c_prev                       # no longer referenced: recycle it as the next scratch
-        self._d_prev, self._c_prev, self._te = d, c_new, te
-        self._d = free
+            dv = zr.real * p.k_l
+            dw = zr.imag * p.k_alpha
+            dw += self._fs
+        self._store(d, c_new, ate)
         if rec is not None:
-            if "k_t" not in rec:
-                rec["k_t"] = np.ones((n, N_BEAMS))
-            if "k_h" not in rec:
-                rec["k_h"] = np.ones((n, N_BEAMS))
+            for key in ("k_t", "k_d", "k_h"):
+                rec.setdefault(key, np.ones((n, N_BEAMS)))
             rec.update(t=t, u=np.multiply(q, q) * p.omega_r, in_field=~outside, shift=self._fs.copy(),
                        f_world=self.f_world, ranges=ranges.copy(), d=d.copy())
             self.last = rec
+        return dv, dw
+
+    def _store(self, d, c_new, ate):
+        """Keep this scan's per-beam state; recycle the buffers that are no longer referenced."""
+        free = self._c_prev
+        self._d_prev, self._c_prev, self._ate = d, c_new, ate
+        self._d = free if free is not c_new else np.empty_like(d)
 
 
 # --------------------------------------------------------------------------- obstacle variant
