@@ -81,7 +81,13 @@ has turned by ``Δs`` whole degrees since the previous scan, the stored state
 is re-aligned by ``Δs`` bins before differencing, so turning on the spot does
 not masquerade as a closing speed.  Beams outside the sensor's range
 interval ``[range_min, range_max]`` (and ``inf`` = no return) are ignored:
-they contribute nothing and their state resets.
+they contribute nothing, are never "in the field" and carry no usable
+closing speed.  (Implementation: when ``P_r + body radius < range_max`` a
+return beyond ``range_max`` is clamped to ``range_max`` — outside every field,
+and a later return from it is a jump, i.e. a new obstacle — otherwise such
+beams are marked invalid; both give the same output.)  Entry times are stored
+as ``a·t_enter`` with a huge finite marker for "not in the field", so
+``k_T·U`` is an exact 0 there without an extra mask.
 
 Conversion to unicycle commands (SPEC §4.2)
 -------------------------------------------

@@ -1,0 +1,36 @@
+"""`tvf bench apf` entry points (server.experiments.apf.run_suite / add_arguments), quick mode."""
+from __future__ import annotations
+
+import argparse
+import json
+
+from server.experiments import apf as exp
+from maps.scenario import load_scenario
+
+
+def test_run_suite_quick_writes_rows_table_and_figures(tmp_path, capsys):
+    ap = argparse.ArgumentParser()
+    exp.add_arguments(ap)
+    args = ap.parse_args(["--quick", "--no-studies", "--json", str(tmp_path / "apf.json"), "--plot", str(tmp_path)])
+    rc = exp.run_suite(args)
+    out = capsys.readouterr().out
+    assert rc == 0, out
+    assert "| sim | setting | classic dist | novel dist" in out and "8.04 m" in out   # beside the thesis' table
+    doc = json.loads((tmp_path / "apf.json").read_text())
+    rows = doc["rows"]
+    assert {(r["sim"], r["method"]) for r in rows} == {(s, m) for s in (1, 2, 3, 4) for m in ("novel", "classic")}
+    for r in rows:
+        assert {"sim", "method", "status", "distance_m", "time_s", "min_clearance_m"} <= set(r)
+        assert r["status"] in ("reached", "stuck", "collision", "timeout")
+    assert all(c["holds"] for c in doc["checks"])
+    assert len({r["omega_r"] for r in doc["classic_sweep"]}) >= 3
+    for s in (1, 2, 3, 4):
+        assert (tmp_path / f"table4_1_sim{s}.png").stat().st_size > 10_000
+
+
+def test_bundled_scenarios_match_the_tuned_geometry_of_sims_1_and_2():
+    """Sims 1–2 use exactly the bundled obstacles (sims 3–4 were retuned; see the experiments' docstring)."""
+    for s in (1, 2):
+        bundled = load_scenario(f"ch4_sim{s}").world.primitives
+        ours = exp.ch4_scenario(s).world.primitives
+        assert [p.to_dict() for p in bundled] == [p.to_dict() for p in ours]
