@@ -5,7 +5,7 @@ Example (every key optional; unknown keys are errors)::
     prefix: tvf/v1                 # key prefix
     id: planner_a                  # planner id ([A-Za-z0-9_]+); default planner_<pid>
     transport:
-      mode: peer                   # peer | client | router
+      mode: client                 # client (via a router) | peer (listens itself) | router
       listen: []                   # e.g. [tcp/127.0.0.1:7450]
       connect: [tcp/127.0.0.1:7447]
       allow_remote: false          # true only for production endpoints that are not loopback

@@ -55,6 +55,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable
 
+from maps.errors import MapFileNotFoundError
+
 from . import errors as E
 from .config import ServiceConfig
 from .keyexpr import Keys, is_valid_id
@@ -124,11 +126,11 @@ class ScenarioResolver:
                 continue
             if r.is_file():
                 return r
-        if forbidden and len(forbidden) == len(cands):
+        if forbidden:  # nothing inside the allowed folders, and the reference reaches outside them
             raise E.MapPathForbiddenError(
                 f"{what} {ref!r} resolves outside the allowed map folders ({', '.join(map(str, self.roots))}); "
                 "name a bundled map/scenario or add the folder to map_folders in the service config")
-        raise E.MapFileNotFoundError(f"{what} {ref!r} not found in {', '.join(map(str, self.roots))}")
+        raise MapFileNotFoundError(f"{what} {ref!r} not found in {', '.join(map(str, self.roots))}")
 
     def _sanitize_map(self, doc: dict, base_dir: Path | None) -> dict:
         world = doc.get("world")
@@ -140,7 +142,7 @@ class ScenarioResolver:
         bases = ([base_dir] if base_dir else []) + [self.bundled / "maps"] + [Path(p) for p in self.config.map_folders]
         try:
             path = self._allowed_file(ref, bases, "map")
-        except E.MapFileNotFoundError:
+        except MapFileNotFoundError:
             if not ref.endswith((".yaml", ".yml")):
                 path = self._allowed_file(ref + ".yaml", bases, "map")
             else:

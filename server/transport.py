@@ -19,6 +19,7 @@ from __future__ import annotations
 import json
 import re
 import socket
+import time
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Mapping
@@ -68,8 +69,10 @@ def check_endpoint(ep: str, *, allow_remote: bool = False) -> str:
 class TransportConfig:
     """How to open a session."""
 
-    mode: str = "peer"
-    """Zenoh mode: ``peer`` (planner service, trackers), ``client`` (one-shot requests), ``router`` (``tvf router``)."""
+    mode: str = "client"
+    """Zenoh mode: ``client`` (everything that connects to a router: planner services, trackers, requests),
+    ``peer`` (a session that listens itself, e.g. a single planner without router), ``router`` (``tvf router``).
+    With scouting and gossip off, two *peers* behind one router do not reach each other — use clients."""
     listen: tuple[str, ...] = ()
     """Endpoints to listen on (``tcp/127.0.0.1:PORT``); empty = listen nowhere."""
     connect: tuple[str, ...] = (DEFAULT_ENDPOINT,)
@@ -88,10 +91,12 @@ class TransportConfig:
         object.__setattr__(self, "connect", tuple(self.connect))
         for ep in self.listen + self.connect:
             check_endpoint(ep, allow_remote=self.allow_remote)
+        if self.mode == "client" and self.listen:
+            raise ConfigError("a client session cannot listen; use mode 'peer' (or 'router') to listen on an endpoint")
         if not self.listen and not self.connect:
             raise ConfigError("a session needs at least one listen or connect endpoint")
         for k in self.extra:
-            if not isinstance(k, str) or k.startswith("scouting") or k.split("/")[0] in ("listen", "connect", "mode"):
+            if not isinstance(k, str) or k.startswith("scouting") or k in ("mode", "listen", "connect") or k.endswith("endpoints"):
                 raise ConfigError(f"transport.extra may not set {k!r} (mode, endpoints and scouting are managed by tvf)")
 
     def with_(self, **kw) -> "TransportConfig":
@@ -129,9 +134,10 @@ def make_zenoh_config(tc: TransportConfig):
     return cfg
 
 
-def open_session(tc: TransportConfig | None = None, **kw):
+def open_session(tc: TransportConfig | None = None, *, retry_s: float = 0.0, **kw):
     """Open a Zenoh session (``open_session(mode="client", connect=[endpoint(port)])``).
 
+    ``retry_s`` > 0 keeps retrying (every 0.1 s, bounded by ``retry_s``) while the router is not up yet.
     Raises :class:`TransportError` when Zenoh refuses (e.g. a client with no reachable router,
     a listen port already taken).
     """
@@ -141,9 +147,14 @@ def open_session(tc: TransportConfig | None = None, **kw):
         tc = TransportConfig(**kw)
     elif kw:
         tc = tc.with_(**kw)
-    cfg = make_zenoh_config(tc)
-    try:
-        return zenoh.open(cfg)
-    except Exception as exc:  # zenoh.ZError
-        where = ", ".join([f"listen {e}" for e in tc.listen] + [f"connect {e}" for e in tc.connect])
-        raise TransportError(f"cannot open zenoh {tc.mode} session ({where}): {exc}") from exc
+    end = time.monotonic() + max(0.0, retry_s)
+    while True:
+        cfg = make_zenoh_config(tc)
+        try:
+            return zenoh.open(cfg)
+        except Exception as exc:  # zenoh.ZError
+            if time.monotonic() + 0.1 < end:
+                time.sleep(0.1)
+                continue
+            where = ", ".join([f"listen {e}" for e in tc.listen] + [f"connect {e}" for e in tc.connect])
+            raise TransportError(f"cannot open zenoh {tc.mode} session ({where}): {exc}") from exc

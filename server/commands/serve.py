@@ -19,6 +19,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--planner", choices=("gpmp2", "fake"), default="gpmp2",
                    help="gpmp2 (default) or fake: a zero-time straight-line stand-in for tests and benchmarks")
     p.add_argument("--ros2", action="store_true", help="also publish nav_msgs/Path (ROS 2 CDR) on <agent>/plan")
+    p.add_argument("--connect-timeout", type=float, default=10.0, metavar="S",
+                   help="keep trying to reach the router for up to S seconds at start (default 10)")
     lifetime_arg(p)
     p.set_defaults(func=run)
 
@@ -43,8 +45,9 @@ def build_config(args):
     t = {}
     if args.connect is not None:
         t["connect"] = tuple(args.connect)
-    if args.listen is not None:
+    if args.listen is not None:  # a listening planner is a peer (clients and a router may connect to it)
         t["listen"] = tuple(args.listen)
+        t["mode"] = "peer"
         if args.connect is None:
             t["connect"] = ()
     if t:
@@ -65,7 +68,7 @@ def run(args) -> int:
         return 2
     stop = stop_event_on_signals()
     try:
-        session = open_session(cfg.transport)
+        session = open_session(cfg.transport, retry_s=args.connect_timeout)
     except TransportError as exc:
         print(f"tvf serve: error: {exc}", file=sys.stderr)
         return 3
