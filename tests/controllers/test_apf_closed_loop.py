@@ -107,3 +107,24 @@ def test_factories():
     with pytest.raises(ApfValueError, match="variant"):
         make_apf("novel", variant="sonar")
     assert set(CH4_OBSTACLES) == {1, 2, 3, 4}
+
+
+def test_other_agents_seen_in_the_scan_are_avoided():
+    """Two independent robots swapping places head-on: each sees the other in its LiDAR and both pass."""
+    from controllers.simulate import simulation_from_scenario
+    from maps.scenario import parse_scenario
+
+    doc = {"schema": "tvf.scenario/1", "name": "swap",
+           "world": {"bounds": [-1, -2, 5, 2], "resolution": 0.05, "obstacles": []},
+           "team": [{"id": "a", "type": "burger", "start": [0, 0, 0], "goals": [[4, 0]]},
+                    {"id": "b", "type": "burger", "start": [4, 0.05, math.pi], "goals": [[0, 0.05]]}],
+           "topology": {"a": [], "b": []}, "pinned": ["a", "b"],
+           "parameters": {"sim": {"dt": 0.02, "t_max": 60, "goal_tolerance": 0.07}}}
+    sc = parse_scenario(doc)
+    res = simulation_from_scenario(sc, avoidance=make_apf("novel", body_radius=[0.105, 0.105]),
+                                   sim_overrides={"stuck_window": 20}).run()
+    assert res.status == "goal", res.message
+    assert res.metrics.collisions == 0 and res.metrics.min_separation_m > 0.01
+    # without avoidance they drive through each other
+    bare = simulation_from_scenario(sc, sim_overrides={"stuck_window": 20}).run()
+    assert bare.status == "collision"
