@@ -96,6 +96,7 @@ class _Attempt:
         self.done = threading.Event()
         self.reply = None  # ("ok", bytes) | ("err", bytes)
         self.gone = False
+        self.timed_out = False
 
     def on_reply(self, rep):
         if self.reply is None:
@@ -103,7 +104,11 @@ class _Attempt:
             if ok is not None:
                 self.reply = ("ok", ok.payload.to_bytes())
             else:
-                self.reply = ("err", rep.err.payload.to_bytes())
+                data = rep.err.payload.to_bytes()
+                if data == b"Timeout":  # zenoh's own end-of-query marker, not a planner's answer
+                    self.timed_out = True
+                else:
+                    self.reply = ("err", data)
         self.done.set()
 
     def on_end(self):

@@ -421,8 +421,9 @@ class PlannerService:
                 return
             out = self.process(data, t_recv=t_recv)
             try:
-                for key, body in out.publish:
-                    self.session.put(key, body, encoding=JSON)
+                for key, body in out.publish:  # tvf keys carry JSON; ROS 2 bridge keys carry CDR
+                    enc = JSON if key.startswith(self.keys.prefix + "/") else "application/cdr"
+                    self.session.put(key, body, encoding=enc)
                 if out.ok:
                     query.reply(reply_key, out.payload, encoding=JSON)
                 else:
