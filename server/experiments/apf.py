@@ -422,9 +422,12 @@ def run_suite(args) -> int:
         out["c_sweep"] = [public(r) for r in cs]
         _progress("chattering")
         ch = chattering(p, dt=dt, variant=variant)
+        other = "obstacle" if variant == "lidar" else "lidar"
+        ch2 = chattering(p, dt=dt, variant=other)   # the other formulation: separates c from the 5 Hz hold
         studies["chattering"] = ch
-        out["chattering"] = [{"c": r["c"], "rms_domega_dt": r["rms_domega_dt"], "status": r["status"],
-                              "distance_m": r["distance_m"]} for r in ch]
+        out["chattering"] = [{"c": r["c"], "variant": r["variant"], "rms_domega_dt": r["rms_domega_dt"],
+                              "status": r["status"], "distance_m": r["distance_m"],
+                              "min_clearance_m": r["min_clearance_m"]} for r in ch + ch2]
         for name in FACTOR_SWEEPS:
             _progress(f"{name} sweep")
             vals = None if not quick else FACTOR_SWEEPS[name][::2]
@@ -437,9 +440,12 @@ def run_suite(args) -> int:
                md_table(["c", "status", "distance", "time", "min clearance"],
                         [[f"{r['c']:.2f}", r["status"], f"{r['distance_m']:.3f} m", f"{r['time_s']:.1f} s",
                           f"{r['min_clearance_m']:.3f} m"] for r in cs]),
-               "### Chattering (sim 3 layout): RMS of dω/dt", "",
-               md_table(["c", "status", "RMS dω/dt [rad/s²]"],
-                        [[f"{r['c']:.2f}", r["status"], f"{r['rms_domega_dt']:.3f}"] for r in ch])]
+               "### Chattering (sim 3 layout): RMS of dω/dt of the applied turn rate", "",
+               md_table(["c", "variant", "status", "distance", "min clearance", "RMS dω/dt [rad/s²]"],
+                        [[f"{r['c']:.2f}", r["variant"], r["status"], f"{r['distance_m']:.3f} m",
+                          f"{r['min_clearance_m']:.3f} m", f"{r['rms_domega_dt']:.3f}"] for r in ch + ch2]),
+               "(The LiDAR variant's dω/dt is dominated by the steps of the 5 Hz update; the obstacle-based "
+               "variant is evaluated every control step.)", ""]
         for name in FACTOR_SWEEPS:
             md += [f"### Sweep of {name} (sim 1)", "",
                    md_table([name, "status", "distance", "time", "min clearance"],
