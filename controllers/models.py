@@ -240,8 +240,8 @@ class AltitudePID:
     """Altitude hold (Assumption 3.4): PID on the commanded height driving ``z̈ = a``."""
 
     kp: float = 4.0
-    """[1/s²] proportional gain (with kd = 4 critically damped, ~1 s time constant)."""
-    ki: float = 0.5
+    """[1/s²] proportional gain; with kd = 4, ki = 1 the closed-loop poles are -2.62, -1, -0.38 1/s."""
+    ki: float = 1.0
     """[1/s³] integral gain (removes a constant vertical bias)."""
     kd: float = 4.0
     """[1/s] derivative gain (on the measured vertical speed, no derivative kick)."""

@@ -626,6 +626,8 @@ class Simulation:
                 adv = self.has_goals & (dist < cfg.goal_tolerance) & (self.goal_idx < self._last_goal)
                 if adv.any():
                     self.goal_idx[adv] += 1
+                    dist = np.where(adv, np.inf, dist)  # distance to the new waypoint is measured next step
+                    self._best[adv] = np.inf  # and its stuck timer restarts
         if cfg.collision != "off":
             self._collisions(t)
             if self.status is not None:

@@ -37,8 +37,9 @@ Quadrotor (per horizontal axis, local errors ``e_p, e_v, e_θ`` of SPEC §2,
     reference stops (a goal point has no heading: then θ_d is the bearing
     itself, which is what the ``(1 - μ)`` share of the bearing term means);
   - ``α_p = wrap(atan2(c - p) - θ)`` the bearing to the carrot, taken on the
-    branch within π of θ_e (with the target behind the robot and moving away,
-    θ_e ≈ +π and α_p ≈ -π would otherwise cancel in s_α and freeze the robot);
+    branch within π of θ_e while μ > 1/2 (with the target behind the robot and
+    moving away, θ_e ≈ +π and α_p ≈ -π would otherwise cancel in s_α and
+    freeze the robot);
     the carrot ``c = p_d + τ v_d`` (a lookahead of τ seconds keeps the bearing well
     defined on a moving reference; the bearing term is what corrects lateral
     error on rectilinear references, where ω_d = 0);
@@ -350,14 +351,15 @@ def ground_tsmc_complex(pos, heading, v_now, p_d, v_d, a_d, prm: GroundTSMCParam
     vd_r = v_d * hc
     q_r = e_r + tau * vd_r  # carrot
     rv_r = vd_r + tau * (a_d * hc) - v_now  # carrot velocity relative to the robot
-    th_e = np.angle(vd_r)  # θ_d - θ (wrapped); 0 for a reference at rest
-    alpha = np.angle(q_r)  # bearing α_p, then taken on the branch within π of θ_e: two angles near ±π
-    alpha = alpha + _TWO_PI * np.rint((th_e - alpha) * (1.0 / _TWO_PI))  # must not cancel in s_α
-    d2 = q_r.real * q_r.real + q_r.imag * q_r.imag
-    d2r = d2 + prm.goal_radius * prm.goal_radius
+    th_e = np.angle(vd_r + 0.0)  # θ_d - θ (wrapped); +0.0 turns -0 into +0 so a reference at rest gives 0, not π
     spd2 = vd_r.real * vd_r.real + vd_r.imag * vd_r.imag
     den = spd2 + prm.v0 * prm.v0
     mu = spd2 / den
+    alpha = np.angle(q_r)  # bearing α_p; while the heading term dominates (μ > 1/2) take it on the branch
+    centre = th_e * (mu > 0.5)  # within π of θ_e, so two angles near ±π cannot cancel in s_α
+    alpha = alpha + _TWO_PI * np.rint((centre - alpha) * (1.0 / _TWO_PI))
+    d2 = q_r.real * q_r.real + q_r.imag * q_r.imag
+    d2r = d2 + prm.goal_radius * prm.goal_radius
     mu_wd = (v_d.conj() * a_d).imag / den  # μ ω_d = (v_d × a_d) / (|v_d|² + v0²)
     w_wb = (q_r.conj() * rv_r).imag / d2r  # w ω_b
     one_m = (1.0 + prm.lam) - mu

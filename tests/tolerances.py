@@ -30,3 +30,11 @@ GPMP2_EPS_BAND = 0.03
 # Planner optimum vs an analytic optimum (straight line / recovered velocity): LM stops at a relative
 # cost decrease of 1e-3 and the tight end priors (σ = 1e-3 m) leave ~σ² relative offsets: 1e-4 m
 GPMP2_OPTIMUM = 1e-4
+# Quadrotor axis: exact ZOH discretisation (matrix exponential) vs RK4 with h = 1e-4 s over 2 s:
+# RK4 global error ~ h^4 * |A|^5 * T ~ 1e-16 * 5^5 * 2 ~ 1e-12; plus rounding over 2e4 steps ~ 1e-12
+QUAD_ZOH_VS_RK4 = 1e-9
+# SPEC §3.5 acceptance: 2WMR stops within 2 cm of the goal point; lateral error on y = x below 1 cm
+GOAL_STOP_M = 0.02
+LINE_LATERAL_M = 0.01
+# SPEC §1.2: linear quadrotor model valid while |roll|, |pitch| < 10°
+TILT_LIMIT_DEG = 10.0

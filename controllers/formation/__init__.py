@@ -8,6 +8,7 @@
 * :mod:`.centre` — decentralised centre estimation under random bounded delays and confidence-based
   leader consensus ((5.6)–(5.9)).
 * :mod:`.variable` — continuously variable formation ((6.1)–(6.3)), rate-limited, quadrotor height.
+* :mod:`.supervisor` — the per-step glue a closed loop calls (goals, leaders, topology, shaping).
 """
 from .centre import CentreEstimator, LeaderConsensus, decentralised_choices, leader_confidence, share_weights
 from .gaps import (CLEAR, EXPANDING, IMPASSABLE, SHAPING, GapScan, GapShaper, ShapeCommand, find_gaps,
@@ -18,6 +19,7 @@ from .params import FormationParams
 from .shapes import (FormationSet, FormationShape, as_offsets, custom, formation_from_scenario, formation_length,
                      formation_width, grid, hexagon, line, regular_polygon, rotate_offsets, scale_offsets,
                      shape_offsets, square, travel_frame, triangle)
+from .supervisor import FormationStep, FormationSupervisor
 from .variable import (VariableCommand, VariableFormation, blend_offsets, height_from_zeta, progress_from_width,
                        zeta_from_width)
 
@@ -32,5 +34,5 @@ __all__ = [
     "CLEAR", "SHAPING", "EXPANDING", "IMPASSABLE",
     "CentreEstimator", "LeaderConsensus", "share_weights", "leader_confidence", "decentralised_choices",
     "zeta_from_width", "progress_from_width", "blend_offsets", "height_from_zeta", "VariableCommand",
-    "VariableFormation",
+    "VariableFormation", "FormationStep", "FormationSupervisor",
 ]

@@ -61,6 +61,12 @@ __all__ = ["GapScan", "ShapeCommand", "GapShaper", "variable_gap_shaper", "find_
 CLEAR, SHAPING, EXPANDING, IMPASSABLE = "clear", "shaping", "expanding", "impassable"
 _BAND_SLACK = 0.05   # [m] points this far in front of a tracked obstruction line still belong to it
 _MAX_LOOKS = 6       # obstructions examined per scan when nearer ones turn out to be isolated obstacles
+_LINE_FIT_TOL = 0.05  # [m] half-thickness of the band used to fit the obstruction line's angle
+_SQUARE_PREFERENCE = 0.8  # a tilted obstruction line must hold > 1/0.8 times the square one's returns
+_LINE_LOCAL = 1.0     # [m] the line fit uses returns within this distance (along the line) of the nearest one
+_LINE_BIN = 0.05      # [m] bin length for the line coverage measure
+# [deg] candidate angles of the obstruction line from the lateral axis, smallest |angle| first
+_WALL_ANGLES = np.array(sorted(np.arange(-60.0, 60.0 + 1e-9, 1.0), key=lambda x: (abs(x), x)))
 
 
 def _ro(a):
@@ -94,7 +100,8 @@ class GapScan:
     obstructed: bool
     """True when something that is not an isolated obstacle lies across the swept corridor."""
     distance: float
-    """[m] along-track distance from the frame origin to the obstruction front (inf when none)."""
+    """[m] along-track distance from the frame origin to the obstruction line at the chosen gap's lateral
+    centre (at the centre line when no gap is chosen; inf when not obstructed)."""
     clusters: np.ndarray
     """[m] (c, 2) lateral extents [lo, hi] of the obstacle clusters on the obstruction line."""
     isolated: np.ndarray
@@ -109,7 +116,9 @@ class GapScan:
     """[m] lateral coordinate of the chosen gap's middle (for a half-open interval: a formation half-width
     plus clearance beyond its finite edge; 0 when not obstructed)."""
     depth: float
-    """[m] along-track depth of the obstruction at the chosen gap's edges (wall thickness seen by the LiDAR)."""
+    """[m] depth of the obstruction behind its front line at the chosen gap's edges (wall thickness seen)."""
+    wall_angle: float
+    """[rad] angle of the obstruction line from the lateral axis (0: square to the direction of travel)."""
     origin: np.ndarray
     """[m] world-frame origin of the travel frame."""
     heading: float
@@ -147,12 +156,79 @@ def _intervals(cl: np.ndarray, window_lo: float, window_hi: float, min_gap: floa
     return np.concatenate(parts).reshape(-1, 2)
 
 
-def _examine_band(a, l, a_obs, band_depth, centre_l, half_width, p: FormationParams, side_required,
-                  min_gap: float, slack: float = 0.0):
-    """Clusters / intervals of the band at ``a_obs`` (lateral window centred on ``centre_l``)."""
-    inb = (a >= a_obs - slack) & (a <= a_obs + band_depth) & (np.abs(l - centre_l) <= p.lateral_window)
-    lb = np.sort(l[inb])
-    ab = a[inb][np.argsort(l[inb])]
+def _line_coords(a, l, a0, l0, beta):
+    """(ν, l') of points: ν = distance behind the line through (a0, l0) at angle β from the lateral axis,
+    l' = lateral coordinate of the point's foot on that line (lateral-equivalent position along the wall)."""
+    cb, sb = math.cos(beta), math.sin(beta)
+    da, dl = a - a0, l - l0
+    nu = da * cb + dl * sb
+    lp = l0 + (dl * cb - da * sb) * cb
+    return nu, lp
+
+
+def _fit_wall_line(a, l, a0, l0) -> tuple[float, float, float]:
+    """The obstruction line through its nearest point (a0, l0): ``(a_pivot, l_pivot, β)``.
+
+    For every grid angle, measure how much of the line through (a0, l0) —
+    within ``_LINE_LOCAL`` of the pivot along it (a local fit: far returns of
+    other obstacles that happen to lie on a tilted line do not count) — is
+    covered by returns within a thin band; the best-covered angle wins — but 0 (square to the
+    travel) unless a tilted line holds clearly more (1/0.8 times; an arc fits
+    many angles about equally).  A total-least-squares refit through the
+    winner's returns removes the grid step, which would otherwise tilt a long
+    oblique wall out of the band at its far ends.
+    """
+    ang = np.radians(_WALL_ANGLES)
+    cb, sb = np.cos(ang)[:, None], np.sin(ang)[:, None]
+    da, dl = (a - a0)[None, :], (l - l0)[None, :]
+    nu = da * cb + dl * sb
+    s = dl * cb - da * sb  # along the line, 0 at the pivot
+    inl = (np.abs(nu) <= _LINE_FIT_TOL) & (np.abs(s) <= _LINE_LOCAL)
+    # support = length of line covered (occupied 5 cm bins), not the number of returns: returns crowd
+    # near the scanner, so counting them favours any line through that crowd
+    nb = int(round(2 * _LINE_LOCAL / _LINE_BIN)) + 1
+    bins = np.clip(np.floor((s + _LINE_LOCAL) / _LINE_BIN).astype(np.int64), 0, nb - 1)
+    occ = np.zeros((len(ang), nb), dtype=bool)
+    rows = np.broadcast_to(np.arange(len(ang))[:, None], bins.shape)
+    occ[rows[inl], bins[inl]] = True
+    support = occ.sum(axis=1)
+    best = int(np.argmax(support))
+    if support[0] >= _SQUARE_PREFERENCE * support[best]:  # _WALL_ANGLES[0] == 0
+        best = 0
+    beta = float(ang[best])
+    if best == 0 or inl[best].sum() < 3:  # square to the travel: exactly (a refit would pick up corner returns)
+        return a0, l0, beta
+
+    def band(pa, pl, b):
+        nu1, lp1 = _line_coords(a, l, pa, pl, b)
+        s1 = (lp1 - pl) / math.cos(b)
+        m1 = (np.abs(nu1) <= _LINE_FIT_TOL) & (np.abs(s1) <= _LINE_LOCAL)
+        cover = np.unique(np.floor(s1[m1] / _LINE_BIN)).size
+        return m1, cover
+
+    pa, pl, b = a0, l0, beta
+    m, cover0 = band(pa, pl, b)
+    for _ in range(3):  # refit the line through its inliers, then re-select them (removes the grid step)
+        qa, ql = a[m].mean(), l[m].mean()
+        _, v = np.linalg.eigh(np.cov(np.vstack([a[m] - qa, l[m] - ql])))
+        d = v[:, 1] if v[1, 1] >= 0 else -v[:, 1]  # principal direction (d_a, d_l) = (-sin β, cos β)
+        nb_ = math.atan2(-d[0], d[1])
+        if abs(nb_) >= math.radians(_WALL_ANGLES.max()) + 1e-9:
+            break
+        m2, cover = band(qa, ql, nb_)
+        if cover < cover0 or m2.sum() < 3:
+            break
+        pa, pl, b, m, cover0 = float(qa), float(ql), float(nb_), m2, cover
+    return pa, pl, b
+
+
+def _examine_band(nu, lp, band_depth, centre_l, half_width, p: FormationParams, side_required, min_gap: float,
+                  slack: float = 0.0):
+    """Clusters / intervals of the band 0 <= ν <= band_depth (lateral window centred on ``centre_l``)."""
+    inb = (nu >= -slack) & (nu <= band_depth) & (np.abs(lp - centre_l) <= p.lateral_window)
+    order = np.argsort(lp[inb])
+    lb = lp[inb][order]
+    ab = nu[inb][order]
     win_lo, win_hi = centre_l - p.lateral_window, centre_l + p.lateral_window
     cl = _clusters(lb, min_gap)
     iv = _intervals(cl, win_lo, win_hi, min_gap)
@@ -180,8 +256,8 @@ def _choose(iv: np.ndarray, target_l: float) -> int:
 
 
 def find_gaps(points, origin, heading: float, *, formation_width: float, params: FormationParams = FormationParams(),
-              a_min: float = 0.0, distance: float | None = None, target_lateral: float = 0.0,
-              min_gap: float | None = None) -> GapScan:
+              a_min: float = 0.0, distance: float | None = None, wall_angle: float | None = None,
+              target_lateral: float = 0.0, min_gap: float | None = None) -> GapScan:
     """Detect the obstruction ahead and the free intervals in it (module docstring, steps 2–6).
 
     ``points`` (K, 2) world-frame returns; ``origin`` (2,) frame origin (the
@@ -189,12 +265,19 @@ def find_gaps(points, origin, heading: float, *, formation_width: float, params:
     ``formation_width`` [m] the formation's width *including bodies*
     perpendicular to the heading; ``a_min`` [m] along-track coordinate
     beyond which obstructions are looked for (the leaders' front);
-    ``distance`` [m]: examine the obstruction line at this along-track
-    distance instead of detecting it (tracking a known obstruction);
-    ``target_lateral`` [m]: lateral coordinate the chosen gap should be
-    nearest to (0 = the centre line; a tracked gap's centre when tracking);
-    ``min_gap`` [m]: narrowest free interval that counts as a gap (default
-    ``params.min_gap``, one robot plus clearance).
+    ``distance`` [m]: examine the obstruction line crossing the centre line
+    at this along-track distance instead of detecting it (tracking a known
+    obstruction), at ``wall_angle`` [rad] from the lateral axis (default 0;
+    when detecting, ``None`` fits the angle); ``target_lateral`` [m]:
+    lateral coordinate the chosen gap should be nearest to (0 = the centre
+    line; a tracked gap's centre when tracking); ``min_gap`` [m]: narrowest
+    free interval that counts as a gap (default ``params.min_gap``, one
+    robot plus clearance).
+
+    Lateral positions on an oblique obstruction line are the lateral
+    coordinates of the points' feet on the line, so widths are what the
+    formation sees across its direction of travel (the along-wall width
+    times cos β).
     """
     P = _points(points)
     o = _point("origin", origin)
@@ -204,6 +287,8 @@ def find_gaps(points, origin, heading: float, *, formation_width: float, params:
     fw = float(formation_width)
     if not (math.isfinite(fw) and fw > 0):
         raise ControllerValueError(f"formation_width must be a positive number of metres, got {formation_width!r}")
+    if wall_angle is not None and not (math.isfinite(float(wall_angle)) and abs(float(wall_angle)) < math.pi / 2 - 1e-3):
+        raise ControllerValueError(f"wall_angle must be a finite angle in (-π/2, π/2), got {wall_angle!r}")
     p = params
     u, n = travel_frame(h)
     rel = P - o
@@ -215,14 +300,18 @@ def find_gaps(points, origin, heading: float, *, formation_width: float, params:
         raise ControllerValueError(f"min_gap must be a positive number of metres, got {min_gap!r}")
     empty = np.zeros((0, 2))
 
-    def result(obstructed, d, kept, iso, iv, chosen, lb, ab):
+    def result(obstructed, a0, l0, beta, kept, iso, iv, chosen, lb, ab):
+        def a_at(lat):  # along-track coordinate of the obstruction line at lateral ``lat``
+            return a0 - (lat - l0) * math.tan(beta)
+
+        base = dict(clusters=_ro(kept), isolated=_ro(iso), intervals=_ro(iv), wall_angle=float(beta), origin=_ro(o),
+                    heading=h)
         if not obstructed:
-            return GapScan(obstructed=False, distance=math.inf if distance is None else float(distance),
-                           clusters=_ro(kept), isolated=_ro(iso), intervals=_ro(iv), chosen=-1, width=math.inf,
-                           lateral_centre=0.0, depth=0.0, origin=_ro(o), heading=h)
+            return GapScan(obstructed=False, distance=math.inf if distance is None else float(a_at(0.0)), chosen=-1,
+                           width=math.inf, lateral_centre=0.0, depth=0.0, **base)
         if chosen < 0:
-            return GapScan(obstructed=True, distance=d, clusters=_ro(kept), isolated=_ro(iso), intervals=_ro(iv),
-                           chosen=-1, width=0.0, lateral_centre=0.0, depth=0.0, origin=_ro(o), heading=h)
+            return GapScan(obstructed=True, distance=float(a_at(0.0)), chosen=-1, width=0.0, lateral_centre=0.0,
+                           depth=0.0, **base)
         lo, hi = iv[chosen]
         W = float(hi - lo)
         if math.isfinite(lo) and math.isfinite(hi):
@@ -237,17 +326,19 @@ def find_gaps(points, origin, heading: float, *, formation_width: float, params:
         for e in (lo, hi):
             if math.isfinite(e):
                 near_edge |= np.abs(lb - e) <= mg
-        depth = float(ab[near_edge].max() - d) if near_edge.any() else 0.0
-        return GapScan(obstructed=True, distance=d, clusters=_ro(kept), isolated=_ro(iso), intervals=_ro(iv),
-                       chosen=chosen, width=W, lateral_centre=float(lc), depth=max(0.0, depth), origin=_ro(o), heading=h)
+        depth = float(ab[near_edge].max()) if near_edge.any() else 0.0
+        return GapScan(obstructed=True, distance=float(a_at(lc)), chosen=chosen, width=W, lateral_centre=float(lc),
+                       depth=max(0.0, depth), **base)
 
     if distance is not None:
-        d = float(distance)
-        kept, iso, iv, across, lb, ab = _examine_band(a, l, d, p.band_depth, target_lateral, half, p, side_required,
+        a0, l0 = float(distance), 0.0
+        beta = 0.0 if wall_angle is None else float(wall_angle)
+        nu, lp = _line_coords(a, l, a0, l0, beta)
+        kept, iso, iv, across, lb, ab = _examine_band(nu, lp, p.band_depth, target_lateral, half, p, side_required,
                                                       mg, slack=_BAND_SLACK)
         if len(kept) == 0:
-            return result(False, d, kept, iso, iv, -1, lb, ab)
-        return result(True, d, kept, iso, iv, _choose(iv, target_lateral), lb, ab)
+            return result(False, a0, l0, beta, kept, iso, iv, -1, lb, ab)
+        return result(True, a0, l0, beta, kept, iso, iv, _choose(iv, target_lateral), lb, ab)
 
     start = float(a_min)
     iso_all = [empty]
@@ -255,13 +346,21 @@ def find_gaps(points, origin, heading: float, *, formation_width: float, params:
         corr = (a > start) & (a <= float(a_min) + p.lookahead) & (np.abs(l - target_lateral) <= half)
         if not corr.any():
             break
-        d = float(a[corr].min())
-        kept, iso, iv, across, lb, ab = _examine_band(a, l, d, p.band_depth, target_lateral, half, p, side_required, mg)
+        k = np.flatnonzero(corr)[np.argmin(a[corr])]
+        a0, l0 = float(a[k]), float(l[k])
+        # the line's fit and band use every return: an oblique wall continues behind the leaders' front
+        if wall_angle is None:
+            a0, l0, beta = _fit_wall_line(a, l, a0, l0)
+        else:
+            beta = float(wall_angle)
+        nu, lp = _line_coords(a, l, a0, l0, beta)
+        kept, iso, iv, across, lb, ab = _examine_band(nu, lp, p.band_depth, target_lateral, half, p, side_required, mg,
+                                                      slack=_BAND_SLACK)
         iso_all.append(iso)
         if across:
-            return result(True, d, kept, np.concatenate(iso_all), iv, _choose(iv, target_lateral), lb, ab)
-        start = d + p.band_depth
-    return result(False, math.inf, empty, np.concatenate(iso_all), np.array([[-np.inf, np.inf]]), -1,
+            return result(True, a0, l0, beta, kept, np.concatenate(iso_all), iv, _choose(iv, target_lateral), lb, ab)
+        start = a0 + p.band_depth
+    return result(False, math.inf, 0.0, 0.0, empty, np.concatenate(iso_all), np.array([[-np.inf, np.inf]]), -1,
                   np.zeros(0), np.zeros(0))
 
 
@@ -395,7 +494,15 @@ class GapShaper:
         self.W = math.inf
         self.last_scan: GapScan | None = None
         self._heading = 0.0  # [rad] heading the current scales refer to
-        self._track = None  # (origin on the obstruction front, heading, lateral centre, depth)
+        self._track = None  # (line point at l = 0, heading, wall angle, lateral centre, depth)
+
+    def set_offsets(self, offsets) -> None:
+        """Replace the nominal offsets without forgetting a tracked gap (e.g. offsets rotating with a
+        circular reference, ``rotate_with_reference``); same number of agents."""
+        off = as_offsets(offsets)
+        if off.shape != self.offsets.shape:
+            raise ControllerValueError(f"offsets must keep the shape {self.offsets.shape}, got {off.shape}")
+        self.offsets = off
 
     # ------------------------------------------------------------------ helpers
     def _geometry(self, heading: float):
@@ -452,20 +559,21 @@ class GapShaper:
                 P = P[d2 > (p.body_radius + p.team_exclusion) ** 2]
 
         if self.state == SHAPING and self._track is not None:
-            o, th, lc, depth = self._track
+            o, th, beta, lc, depth = self._track
             w_c, width, need = self._geometry(th)
-            scan = find_gaps(P, o, th, formation_width=width, params=p, distance=0.0, target_lateral=lc,
-                             min_gap=self._min_gap)
+            scan = find_gaps(P, o, th, formation_width=width, params=p, distance=0.0, wall_angle=beta,
+                             target_lateral=lc, min_gap=self._min_gap)
             self.last_scan = scan
             if scan.obstructed and scan.chosen >= 0 and math.isfinite(scan.width):
                 # a gap does not widen as it is approached: missing returns (sparse beams, occlusion,
                 # points dropped near team members) only make it look wider, so keep the narrowest
                 self.W = min(self.W, scan.width)
-                self._track = (o, th, scan.lateral_centre, max(depth, scan.depth))
-            u, _ = travel_frame(th)
+                self._track = (o, th, beta, scan.lateral_centre, max(depth, scan.depth))
+            u, nl = travel_frame(th)
             who = T if (p.expand_after_all and T is not None and len(T)) else LP
-            past = float(((who - o) @ u).min())
-            if past > self._track[3] + p.body_radius + p.pass_margin:
+            rel = who - o
+            past = float((rel @ u * math.cos(beta) + rel @ nl * math.sin(beta)).min())  # distance behind the line
+            if past > self._track[4] + p.body_radius + p.pass_margin:
                 self.state, self.target, self.W, self._track = EXPANDING, 1.0, math.inf, None
             else:
                 self.target, imp, _ = self._target_for(self.W, th, w_c, need)
@@ -484,7 +592,8 @@ class GapShaper:
                 self.state, self.target = IMPASSABLE, 1.0
             elif engaged:
                 self.state, self.target = SHAPING, target
-                self._track = (c + scan.distance * u, h, scan.lateral_centre, scan.depth)
+                a_line0 = scan.distance + scan.lateral_centre * math.tan(scan.wall_angle)  # the line at l = 0
+                self._track = (c + a_line0 * u, h, scan.wall_angle, scan.lateral_centre, scan.depth)
                 self._heading = h
             else:
                 self.target = 1.0
@@ -507,8 +616,9 @@ class GapShaper:
         cmd_heading = self._heading
         gap_c = None
         if self.state == SHAPING and self._track is not None:
-            o, th, lc, _ = self._track
-            gap_c = o + lc * travel_frame(th)[1]
+            o, th, beta, lc, _ = self._track
+            u, nl = travel_frame(th)
+            gap_c = o - lc * math.tan(beta) * u + lc * nl
         return ShapeCommand(scale_leader=self.scale, scale_other=self.scale ** p.p, W=self.W, state=self.state,
                             impassable=self.state == IMPASSABLE, heading=cmd_heading, target_scale=self.target,
                             gap_centre=None if gap_c is None else _ro(gap_c))

@@ -191,7 +191,7 @@ class LeaderFaces:
             out = np.zeros(len(g), dtype=np.int64)
         else:
             s = g @ self.normals.T  # (m, F)
-            tie = s >= s.max(axis=1, keepdims=True) - 1e-12
+            tie = s >= s.max(axis=1, keepdims=True) - 1e-9  # same tolerance as the ranking rule's
             out = np.where(tie, self.priority[None, :], np.iinfo(np.int64).max).argmin(axis=1)
         return int(out[0]) if single else out
 

@@ -34,9 +34,9 @@ class FormationParams:
     lookahead: float = 2.5
     """[m] how far ahead of the leaders an obstruction is looked for; 1–3.5 (LDS-01 range 3.5).
     Longer gives more time to shrink; beyond the LiDAR range it sees nothing."""
-    band_depth: float = 0.4
-    """[m] along-track depth of the band of points taken as the obstruction line (must cover a wall's
-    thickness); 0.2–0.8. Larger merges obstacles at different depths into one line."""
+    band_depth: float = 0.3
+    """[m] depth of the band of points behind the obstruction's front line taken as the obstruction (covers
+    the gap's side faces); 0.2–0.6. Larger also catches obstacles just behind a gap (they narrow W)."""
     lateral_window: float = 2.5
     """[m] half-width of the lateral window in which gaps and wall ends are searched; 1–3.
     Larger sees farther wall ends but sparse far returns can look like false gaps."""
