@@ -1,0 +1,121 @@
+"""ROS 2 CDR adapter: Path / Odometry round trips through rosbags' serializers, and over loopback Zenoh."""
+from __future__ import annotations
+
+import math
+import time
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from server.keyexpr import Keys
+from server.ros2 import (Ros2Publisher, odometry_cdr_to_state, path_cdr_to_arrays, quaternion_to_yaw,
+                         state_to_odometry_cdr, trajectory_to_path_cdr, typestore, yaw_to_quaternion)
+from server.schema import AgentTrajectory, RobotState
+
+# CDR stores float64 exactly; the only losses are the stamp's nanosecond rounding and the
+# quaternion/atan2 round trip of the yaw (a few ulps).
+STAMP_TOL = 1e-9
+ANGLE_TOL = 1e-12
+
+
+def _traj(**kw):
+    t = [0.0, 0.5, 1.0, 1.5]
+    d = dict(team="t1", agent="a1", plan_id="p1", planner_id="pa", stamp=1.0, t=t, x=[0, 1, 2, 2], y=[0, 0, 1, 2],
+             vx=[1.0, 1.0, 1.0, 0.0], vy=[0.0, 0.0, 1.0, 0.0], role="L1", t0=100.25)
+    d.update(kw)
+    return AgentTrajectory(**d)
+
+
+def test_path_round_trip_positions_times_and_headings():
+    tr = _traj()
+    data = trajectory_to_path_cdr(tr)
+    assert data[:4] == b"\x00\x01\x00\x00"  # CDR little-endian encapsulation header
+    d = path_cdr_to_arrays(data)
+    assert d["frame_id"] == "map"
+    np.testing.assert_allclose(d["t"], np.array(tr.t) + 100.25, atol=STAMP_TOL)
+    np.testing.assert_array_equal(d["xyz"], np.column_stack([tr.x, tr.y, np.zeros(4)]))
+    # heading of the velocity; the last (standing) state keeps the previous heading
+    np.testing.assert_allclose(d["yaw"], [0.0, 0.0, math.pi / 4, math.pi / 4], atol=ANGLE_TOL)
+
+
+def test_path_3d_uses_z():
+    tr = _traj(z=[1.0, 1.1, 1.2, 1.3], vz=[0.1] * 4, t0=None)
+    d = path_cdr_to_arrays(trajectory_to_path_cdr(tr))
+    np.testing.assert_array_equal(d["xyz"][:, 2], [1.0, 1.1, 1.2, 1.3])
+    np.testing.assert_allclose(d["t"], tr.t, atol=STAMP_TOL)
+
+
+def test_path_is_a_real_nav_msgs_path():
+    m = typestore().deserialize_cdr(trajectory_to_path_cdr(_traj()), "nav_msgs/msg/Path")
+    assert m.__msgtype__ == "nav_msgs/msg/Path" and len(m.poses) == 4
+    assert m.poses[1].header.stamp.sec == 100 and m.poses[1].header.stamp.nanosec == 750_000_000
+
+
+@settings(max_examples=60, deadline=None)
+@given(x=st.floats(-1e3, 1e3), y=st.floats(-1e3, 1e3), z=st.floats(0, 10), yaw=st.floats(-math.pi + 1e-6, math.pi - 1e-6),
+       vx=st.floats(-5, 5), vy=st.floats(-5, 5), w=st.floats(-3, 3), t=st.floats(0, 1e5))
+def test_odometry_round_trip(x, y, z, yaw, vx, vy, w, t):
+    s = RobotState(agent="r2", team="t", t=t, stamp=5.0, x=x, y=y, z=z, yaw=yaw, vx=vx, vy=vy, vz=0.25, yaw_rate=w)
+    back = odometry_cdr_to_state(state_to_odometry_cdr(s), team="t", stamp=5.0)
+    assert back.agent == "r2" and back.team == "t"
+    assert (back.x, back.y, back.z, back.vz, back.yaw_rate) == (x, y, z, 0.25, w)  # float64 copied exactly
+    assert abs(back.t - t) <= 1e-9 * max(1.0, t) + STAMP_TOL
+    assert abs(back.yaw - yaw) <= 1e-12
+    # body-frame twist rotated back: a few ulps of |v|
+    assert math.isclose(back.vx, vx, abs_tol=1e-12 * (1 + abs(vx) + abs(vy)))
+    assert math.isclose(back.vy, vy, abs_tol=1e-12 * (1 + abs(vx) + abs(vy)))
+
+
+def test_odometry_twist_is_in_body_frame():
+    s = RobotState(agent="r1", t=1.0, stamp=1.0, x=0, y=0, yaw=math.pi / 2, vx=0.0, vy=0.2, yaw_rate=0.1)
+    m = typestore().deserialize_cdr(state_to_odometry_cdr(s), "nav_msgs/msg/Odometry")
+    assert m.child_frame_id == "r1/base_link" and m.header.frame_id == "map"
+    assert math.isclose(m.twist.twist.linear.x, 0.2, abs_tol=1e-15) and abs(m.twist.twist.linear.y) < 1e-15
+
+
+@pytest.mark.parametrize("yaw", [-3.0, -1.0, 0.0, 0.5, 3.1])
+def test_quaternion_yaw(yaw):
+    assert abs(quaternion_to_yaw(*yaw_to_quaternion(yaw)) - yaw) < ANGLE_TOL
+
+
+def test_publish_over_zenoh_on_bridge_keys(sessions, zu):
+    a, b = sessions(), sessions()
+    keys = Keys(ros2_namespace="sim")
+    got = {}
+    sub = b.declare_subscriber("sim/*/*", lambda s: got.setdefault(str(s.key_expr), (s.payload.to_bytes(), str(s.encoding))))
+    try:
+        time.sleep(0.1)
+        pub = Ros2Publisher(a, keys)
+        assert pub.publish_trajectory(_traj()) == "sim/a1/plan"
+        st_ = RobotState(agent="a1", t=2.0, stamp=2.0, x=1, y=2, yaw=0.3)
+        assert pub.publish_state(st_) == "sim/a1/odom"
+        assert zu.wait_until(lambda: len(got) == 2, 10)
+    finally:
+        sub.undeclare()
+    assert path_cdr_to_arrays(got["sim/a1/plan"][0])["xyz"].shape == (4, 3)
+    assert odometry_cdr_to_state(got["sim/a1/odom"][0]).yaw == pytest.approx(0.3, abs=ANGLE_TOL)
+    assert got["sim/a1/odom"][1].startswith("application/cdr")
+
+
+def test_service_ros2_flag_publishes_paths(make_service, client_session, zu):
+    import json
+
+    make_service("pa", ros2=True)
+    s = client_session
+    assert zu.wait_planners(s, ["pa"])
+    got = {}
+    sub = s.declare_subscriber("*/plan", lambda smp: got.setdefault(str(smp.key_expr), smp.payload.to_bytes()))
+    try:
+        time.sleep(0.1)
+        rep = [r for r in s.get(Keys().plan, payload=json.dumps({"schema": "tvf.plan_request/1",
+                                                                   "scenario": "ch5_gp_case1"}).encode(), timeout=10)]
+        assert rep[0].ok is not None
+        assert zu.wait_until(lambda: len(got) == 4, 10)
+    finally:
+        sub.undeclare()
+    assert sorted(got) == ["r1/plan", "r2/plan", "r3/plan", "r4/plan"]
+    traj = json.loads(rep[0].ok.payload.to_bytes())["trajectory"]["agents"]["r1"]
+    d = path_cdr_to_arrays(got["r1/plan"])
+    np.testing.assert_array_equal(d["xyz"][:, 0], traj["x"])
