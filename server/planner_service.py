@@ -260,14 +260,19 @@ def straight_line_planner(job: PlanJob) -> dict:
 
 
 def gpmp2_planner(job: PlanJob) -> dict:
-    """The real planner, through :mod:`server.planning` (owned by the planning helper)."""
-    from . import planning  # noqa: F401 - imported lazily: pulls in gtsam
+    """The real planner: :func:`server.planning.plan_scenario` (leader selection, E-CARGO roles, GPMP2 with the
+    formation factor) with the request's planner overrides, the time budget ``min(time_budget_s, timeout_s)``
+    and the service's cancel event."""
+    from .planning import plan_scenario  # imported lazily: pulls in gtsam
 
-    fn = getattr(planning, "plan_for_service", None)
-    if fn is None:
-        raise E.ServerError("server.planning.plan_for_service(job) is not available yet; "
-                            "run tvf serve --planner fake or wire the planner")
-    return fn(job)
+    over = dict(job.request.options.planner)
+    budget = over.get("time_budget_s")
+    over["time_budget_s"] = job.timeout_s if not isinstance(budget, (int, float)) else min(float(budget), job.timeout_s)
+    out = plan_scenario(job.scenario, overrides=over, cancel=job.cancel)
+    r, doc = out.result, out.document
+    return {"status": getattr(r.status, "name", str(r.status)), "trajectory": doc, "roles": dict(doc.get("roles") or {}),
+            "leaders": list(doc.get("leaders") or ()), "iterations": int(r.iterations),
+            "solve_time_s": float(r.solve_time_s), "min_clearance_m": r.min_clearance_m, "message": r.message}
 
 
 def default_planner(name: str = "gpmp2") -> PlannerFn:
@@ -528,7 +533,7 @@ class PlannerService:
                     from .ros2 import trajectory_to_path_cdr
 
                     publish.append((self.keys.ros2_plan(agent), trajectory_to_path_cdr(msg)))
-            leaders = sorted(entries, key=lambda a: (roles.get(a, "~"), a))
+            leaders = list(res.get("leaders") or sorted(entries, key=lambda a: (roles.get(a, "~"), a)))
             ra = RoleAssignment(team=team, plan_id=plan_id, planner_id=self.id, stamp=stamp, roles=roles,
                                 leaders=tuple(a for a in leaders if a in roles),
                                 formation=sc.formation.name if sc.formation is not None else None)

@@ -364,3 +364,32 @@ def test_liveliness_token_follows_service_lifetime(make_service, client_session)
     assert "pz" in list_planners(client_session)
     svc.close()
     assert wait_planners(client_session, ["pz"], present=False)
+
+
+# ---------------------------------------------------------------- the real planner
+def test_real_planner_end_to_end(make_service, sessions):
+    """GPMP2 through the service on ch5_gp_case1: leaders planned and published, the whole team's roles
+    published, trajectories start at the leaders' starts (start prior σ = 1 mm)."""
+    from maps.scenario import load_scenario
+    from server.planner_service import gpmp2_planner
+
+    make_service("preal", planner=gpmp2_planner)
+    s = sessions()
+    assert wait_planners(s, ["preal"])
+    kind, d = ask(s, {"schema": REQ, "scenario": "ch5_gp_case1", "options": {"timeout_s": 30}}, timeout=60)
+    assert kind == "ok", d
+    rep = PlanReply.from_dict(d)
+    assert rep.status == "SUCCEEDED" and rep.min_clearance_m > 0
+    assert sorted(rep.roles.values()) == ["F1", "F2", "L1", "L2"]
+    leaders = [a for a, r in rep.roles.items() if r.startswith("L")]
+    latest = fetch_latest(s, KEYS.team_trajectories("ch5_gp_case1"))
+    assert sorted(latest) == sorted(KEYS.trajectory("ch5_gp_case1", a) for a in leaders)
+    sc = load_scenario("ch5_gp_case1")
+    for m in latest.values():
+        start = sc.agent(m.agent).start
+        assert abs(m.x[0] - start[0]) < 0.01 and abs(m.y[0] - start[1]) < 0.01  # 10 σ of the start prior
+    (ra,) = fetch_latest(s, KEYS.roles("ch5_gp_case1")).values()
+    assert ra.roles == rep.roles and list(ra.leaders) == rep.trajectory["leaders"]
+    err = expect_error(s, {"schema": REQ, "scenario": "ch5_gp_case1", "options": {"planner": {"bogus": 1}}},
+                       "INVALID_PLANNER_PARAMETER")
+    assert "bogus" in err.message
