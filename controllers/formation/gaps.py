@@ -9,19 +9,27 @@ Pipeline, per LiDAR update (all vectorised over points):
 3. **Obstruction**: the nearest point ahead of the leaders (``a > a_lead``,
    within ``lookahead``) inside the formation's swept corridor
    (``|l| <= width/2 + corridor_margin``, width including bodies).  The
-   *obstruction line* is the band ``a_obs <= a <= a_obs + band_depth``.
-4. **Gaps**: the band points inside ``|l| <= lateral_window`` are sorted by
-   ``l`` and split wherever consecutive points are more than ``min_gap``
-   (one robot diameter plus clearance) apart: the pieces are obstacle
-   *clusters*, the spaces between them free *intervals*.  A cluster that
-   stops short of the window edge by more than ``min_gap`` leaves an open
-   interval (the end of a wall), reported with an infinite bound.
+   *obstruction line* goes through it, square to the travel (β = 0) unless
+   a tilted line (|β| <= 60°) is clearly better covered by returns near it
+   — an oblique wall — in which case the angle is refined by a
+   least-squares fit.  The band ``0 <= ν <= band_depth`` behind the line
+   (ν measured along its normal) is the obstruction.
+4. **Gaps**: the band points inside the lateral window are placed at the
+   lateral coordinate of their foot on the line (for β = 0 simply ``l``;
+   on an oblique wall the along-wall width times cos β, the width the
+   formation sees across its travel), sorted, and split wherever
+   consecutive points are more than ``min_gap`` (one robot diameter plus
+   clearance) apart: the pieces are obstacle *clusters*, the spaces between
+   them free *intervals*.  A cluster that stops short of the window edge by
+   more than ``min_gap`` leaves an open interval (the end of a wall),
+   reported with an infinite bound.
 5. **Isolated obstacles**: a cluster narrower than ``isolated_max_width``
    whose free intervals on *both* sides are at least the formation's width
    plus clearance is a single obstacle, not the side of a gap (thesis: left
    to the APF, only the agents it affects move).  Such clusters are
    removed and the intervals merged; if nothing is left across the corridor
-   the next obstruction farther ahead is examined.
+   the obstacle's returns are set aside and the next obstruction farther
+   ahead is examined.
 6. **The gap the path uses**: the free interval containing the centre line
    (``l = 0``), else the nearest one.  Its width is W (``inf`` when open).
 
@@ -37,12 +45,20 @@ than ``agent_separation``; a gap narrower than ``clearance + 2r + s_min·w_c``
 the result, not raised.
 
 :class:`GapShaper` is the state machine around this: ``clear`` →
-``shaping`` (gap tracked in a frame frozen at detection, W re-measured on
-every scan and the narrowest measurement kept) → ``expanding`` once every leader is past the obstruction's
-back by ``body_radius + pass_margin`` (SPEC: expand back once the leaders
-have passed) → ``clear`` when the scale is back at 1; ``impassable`` while
-the only way ahead is too narrow.  Scale changes are rate-limited by
-``scale_rate`` when ``dt`` is given.
+``shaping`` (the obstruction line frozen at detection, W re-measured on
+every scan and the narrowest measurement kept) → ``expanding`` once every
+leader (with ``expand_after_all``: every team member) is past the
+obstruction's back by ``body_radius + pass_margin`` (SPEC: expand back once
+the leaders have passed) → ``clear`` when the scale is back at 1;
+``impassable`` while the only way ahead is too narrow.  Scale changes are
+rate-limited by ``scale_rate`` when ``dt`` is given.
+
+Known limits: beyond the LiDAR range a long wall looks as if it ended (an
+open interval); very close to a wall, sparse oblique returns far to the
+side can look like gaps (the chosen gap is the one nearest the path, and a
+tracked gap is followed by its lateral position, so these rarely matter);
+the corridor is straight (curved paths are approximated by the current
+heading).
 """
 from __future__ import annotations
 
@@ -64,7 +80,7 @@ _MAX_LOOKS = 6       # obstructions examined per scan when nearer ones turn out 
 _LINE_FIT_TOL = 0.05  # [m] half-thickness of the band used to fit the obstruction line's angle
 _SQUARE_PREFERENCE = 0.8  # a tilted obstruction line must hold > 1/0.8 times the square one's returns
 _LINE_LOCAL = 1.0     # [m] the line fit uses returns within this distance (along the line) of the nearest one
-_LINE_BIN = 0.05      # [m] bin length for the line coverage measure
+_LINE_BIN = 0.1       # [m] bin length for the line coverage measure (single empty bins are bridged)
 # [deg] candidate angles of the obstruction line from the lateral axis, smallest |angle| first
 _WALL_ANGLES = np.array(sorted(np.arange(-60.0, 60.0 + 1e-9, 1.0), key=lambda x: (abs(x), x)))
 
@@ -166,15 +182,35 @@ def _line_coords(a, l, a0, l0, beta):
     return nu, lp
 
 
+def _run_cover(s: np.ndarray, inl: np.ndarray) -> np.ndarray:
+    """Per row: length (in ``_LINE_BIN`` bins) of the run of occupied bins around s = 0, single empty bins
+    bridged (sparse far returns), for along-line coordinates ``s`` (R, K) of the inliers ``inl``."""
+    nb = 2 * int(round(_LINE_LOCAL / _LINE_BIN)) + 1
+    piv = nb // 2
+    bins = np.clip(np.floor(s / _LINE_BIN + 0.5).astype(np.int64) + piv, 0, nb - 1)
+    occ = np.zeros((s.shape[0], nb), dtype=bool)
+    rows = np.broadcast_to(np.arange(s.shape[0])[:, None], bins.shape)
+    occ[rows[inl], bins[inl]] = True
+    occ[:, piv] = True  # the pivot is a return
+    filled = occ.copy()
+    filled[:, 1:-1] |= occ[:, :-2] & occ[:, 2:]
+    idx = np.arange(nb)[None, :]
+    left = np.where(~filled & (idx < piv), idx, -1).max(axis=1) + 1
+    right = np.where(~filled & (idx > piv), idx, nb).min(axis=1) - 1
+    return right - left + 1
+
+
 def _fit_wall_line(a, l, a0, l0) -> tuple[float, float, float]:
     """The obstruction line through its nearest point (a0, l0): ``(a_pivot, l_pivot, β)``.
 
-    For every grid angle, measure how much of the line through (a0, l0) —
-    within ``_LINE_LOCAL`` of the pivot along it (a local fit: far returns of
-    other obstacles that happen to lie on a tilted line do not count) — is
-    covered by returns within a thin band; the best-covered angle wins — but 0 (square to the
-    travel) unless a tilted line holds clearly more (1/0.8 times; an arc fits
-    many angles about equally).  A total-least-squares refit through the
+    For every grid angle, measure the length of the line through (a0, l0)
+    covered *contiguously from the pivot* by returns within a thin band
+    (:func:`_run_cover`; within ``_LINE_LOCAL``): returns of other obstacles
+    that happen to lie on a tilted line are not contiguous with the pivot,
+    and lengths, unlike counts, do not favour lines through the crowd of
+    returns near a scanner.  The longest wins — but 0 (square to the travel)
+    unless a tilted run is clearly longer (1/0.8 times; an arc fits many
+    angles about equally).  A total-least-squares refit through the
     winner's returns removes the grid step, which would otherwise tilt a long
     oblique wall out of the band at its far ends.
     """
@@ -184,14 +220,7 @@ def _fit_wall_line(a, l, a0, l0) -> tuple[float, float, float]:
     nu = da * cb + dl * sb
     s = dl * cb - da * sb  # along the line, 0 at the pivot
     inl = (np.abs(nu) <= _LINE_FIT_TOL) & (np.abs(s) <= _LINE_LOCAL)
-    # support = length of line covered (occupied 5 cm bins), not the number of returns: returns crowd
-    # near the scanner, so counting them favours any line through that crowd
-    nb = int(round(2 * _LINE_LOCAL / _LINE_BIN)) + 1
-    bins = np.clip(np.floor((s + _LINE_LOCAL) / _LINE_BIN).astype(np.int64), 0, nb - 1)
-    occ = np.zeros((len(ang), nb), dtype=bool)
-    rows = np.broadcast_to(np.arange(len(ang))[:, None], bins.shape)
-    occ[rows[inl], bins[inl]] = True
-    support = occ.sum(axis=1)
+    support = _run_cover(s, inl)
     best = int(np.argmax(support))
     if support[0] >= _SQUARE_PREFERENCE * support[best]:  # _WALL_ANGLES[0] == 0
         best = 0
@@ -203,8 +232,7 @@ def _fit_wall_line(a, l, a0, l0) -> tuple[float, float, float]:
         nu1, lp1 = _line_coords(a, l, pa, pl, b)
         s1 = (lp1 - pl) / math.cos(b)
         m1 = (np.abs(nu1) <= _LINE_FIT_TOL) & (np.abs(s1) <= _LINE_LOCAL)
-        cover = np.unique(np.floor(s1[m1] / _LINE_BIN)).size
-        return m1, cover
+        return m1, int(_run_cover(s1[None, :], m1[None, :])[0])
 
     pa, pl, b = a0, l0, beta
     m, cover0 = band(pa, pl, b)
@@ -342,24 +370,32 @@ def find_gaps(points, origin, heading: float, *, formation_width: float, params:
 
     start = float(a_min)
     iso_all = [empty]
+    gone = np.zeros(len(a), dtype=bool)  # returns of obstacles already judged isolated
     for _ in range(_MAX_LOOKS):
-        corr = (a > start) & (a <= float(a_min) + p.lookahead) & (np.abs(l - target_lateral) <= half)
+        corr = ~gone & (a > start) & (a <= float(a_min) + p.lookahead) & (np.abs(l - target_lateral) <= half)
         if not corr.any():
             break
         k = np.flatnonzero(corr)[np.argmin(a[corr])]
         a0, l0 = float(a[k]), float(l[k])
         # the line's fit and band use every return: an oblique wall continues behind the leaders' front
         if wall_angle is None:
-            a0, l0, beta = _fit_wall_line(a, l, a0, l0)
+            a0, l0, beta = _fit_wall_line(a[~gone], l[~gone], a0, l0)
         else:
             beta = float(wall_angle)
         nu, lp = _line_coords(a, l, a0, l0, beta)
+        nu = np.where(gone, -np.inf, nu)
         kept, iso, iv, across, lb, ab = _examine_band(nu, lp, p.band_depth, target_lateral, half, p, side_required, mg,
                                                       slack=_BAND_SLACK)
         iso_all.append(iso)
         if across:
             return result(True, a0, l0, beta, kept, np.concatenate(iso_all), iv, _choose(iv, target_lateral), lb, ab)
-        start = a0 + p.band_depth
+        # drop the isolated obstacles' returns (their whole body: they are narrow, so no deeper than wide)
+        before = gone.sum()
+        for lo, hi in iso:
+            gone |= (lp >= lo - _BAND_SLACK) & (lp <= hi + _BAND_SLACK) & (nu >= -_BAND_SLACK) & \
+                (nu <= p.band_depth + p.isolated_max_width)
+        if gone.sum() == before:
+            start = a0 + p.band_depth
     return result(False, math.inf, 0.0, 0.0, empty, np.concatenate(iso_all), np.array([[-np.inf, np.inf]]), -1,
                   np.zeros(0), np.zeros(0))
 

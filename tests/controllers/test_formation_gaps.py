@@ -234,3 +234,40 @@ def test_variable_formation_driven_by_measured_widths_in_ch6_hetero():
     assert all(vc.progress == pytest.approx(1.0) and vc.height == pytest.approx(0.5) for vc in in_gap2)  # full line
     assert min(d for *_, d in log) > R  # W is held until the whole column is through: no wall contact
     assert log[-1][2].progress < 0.5  # widening again after the second gap
+
+
+@pytest.mark.parametrize("beta_deg", [-30.0, 15.0, 25.0])
+def test_gap_in_an_oblique_wall_is_measured_across_the_travel(beta_deg):
+    beta = math.radians(beta_deg)
+    d = np.array([-math.sin(beta), math.cos(beta)])  # wall direction, β from the lateral axis (heading +x)
+    g0 = np.array([3.0, 0.0])
+    walls = (Wall(start=g0 + 0.6 * d, end=g0 + 4.0 * d, thickness=0.1), Wall(start=g0 - 0.6 * d, end=g0 - 4.0 * d, thickness=0.1))
+    world = World(bounds=(-2, -6, 9, 6), primitives=walls)
+    off = square(1.0).offsets
+    c = np.array([1.0, 0.0])
+    pos = c + off
+    lead = np.array([0, 3])
+    g = find_gaps(_cloud(world, pos, lead), c, 0.0, formation_width=1.21, a_min=0.5)
+    edges = np.array([g0 + 0.6 * d, g0 - 0.6 * d])
+    rng = np.hypot(*(edges[None] - pos[lead][:, None]).transpose(2, 0, 1)).max()
+    tol = LIDAR_BEAM_STEPS * rng * SPEC.angle_increment
+    assert g.obstructed
+    assert abs(g.wall_angle - beta) <= math.radians(2.0)
+    assert abs(g.width - 1.2 * math.cos(beta)) <= tol  # the gap as the formation sees it across its travel
+    assert np.hypot(*(g.gap_centre - g0)) <= 0.1
+
+
+def test_ch5_decentralised_first_gap_seen_obliquely():
+    sc = load_scenario("ch5_decentralised")
+    _, shape, _ = formation_from_scenario(sc)
+    prm = FormationParams.from_section(sc.section("formation"))
+    c = np.zeros(2)
+    goal = np.asarray(sc.goals[0])
+    h = math.atan2(goal[1], goal[0])  # towards goal 1: the wall at x = 1 is 21.8° oblique
+    lead = select_leaders(shape.offsets, c, goal)
+    pos = c + shape.offsets
+    sh = GapShaper(shape.offsets, lead, prm)
+    cmd = sh.update(_cloud(sc.world, pos, lead, heading=h, bodies=True), c, h, pos[lead], team_positions=pos)
+    assert cmd.state == SHAPING
+    assert cmd.W == pytest.approx(1.2 * math.cos(h), abs=2.0 * SPEC.angle_increment)  # scans from ≤ 2 m
+    assert np.hypot(*(cmd.gap_centre - [0.95, 0.0])) <= 0.1  # aim the VL here
