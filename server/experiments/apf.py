@@ -65,7 +65,7 @@ import numpy as np
 __all__ = [
     "CH4_OBSTACLES", "HEAD_ON_OBSTACLE", "THESIS_TABLE_4_1", "CLASSIC_OMEGA_SWEEP", "ch4_scenario", "run_case",
     "classic_sweep", "select_classic", "table_4_1", "check_ordering", "c_sweep", "chattering", "factor_sweep",
-    "factor_traces", "run_suite", "add_arguments", "markdown_table",
+    "factor_traces", "run_suite", "add_arguments", "markdown_table", "suite", "bench", "write_figures",
 ]
 
 CIRCLE_R = 0.5
@@ -224,12 +224,13 @@ def table_4_1(params=None, *, variant="lidar", dt=None, sweep_omegas=CLASSIC_OME
     from controllers.apf import ApfParams
 
     p = params if params is not None else ApfParams()
-    novel = [run_case(s, "novel", params=p, variant=variant, dt=dt) for s in sims]
-    sweep = classic_sweep(p, sims=sims, omegas=sweep_omegas, variant=variant, dt=dt)
+    run_sims = sorted(set(sims) | {1, 2})   # sims 1–2 always run: they define the classic's tuning
+    novel = [run_case(s, "novel", params=p, variant=variant, dt=dt) for s in run_sims]
+    sweep = classic_sweep(p, sims=run_sims, omegas=sweep_omegas, variant=variant, dt=dt)
     w, why = select_classic(sweep, novel)
-    classic = [r for r in sweep if r["omega_r"] == w]
-    return {"novel": novel, "classic": classic, "sweep": sweep, "classic_omega_r": w, "classic_reason": why,
-            "params": _params_dict(p)}
+    classic = [r for r in sweep if r["omega_r"] == w and r["sim"] in sims]
+    return {"novel": [r for r in novel if r["sim"] in sims], "classic": classic, "sweep": sweep,
+            "classic_omega_r": w, "classic_reason": why, "params": _params_dict(p)}
 
 
 def check_ordering(novel: list[dict], classic: list[dict]) -> list[tuple[str, bool]]:
@@ -379,19 +380,29 @@ def _progress(msg: str) -> None:
         print(f"[apf] {msg}", file=sys.stderr, flush=True)
 
 
-def run_suite(args) -> int:
-    """``tvf bench apf``: Table 4.1 (+ classic sweep) and the parameter studies.  Prints Markdown; exit 0
-    when the thesis' ordering holds, 1 when it does not."""
+def suite(*, variant: str = "lidar", quick: bool = False, studies: bool = True, sims=(1, 2, 3, 4),
+          overrides=None, progress=None) -> dict:
+    """Table 4.1 (+ the classic sweep) and, with ``studies``, the parameter studies.
+
+    Returns ``{"json": <JSON-friendly document>, "markdown": str, "table": ..., "studies": ..., "checks": ...}``
+    (``table``/``studies`` keep the arrays for the figures).  ``overrides``: ApfParams fields for every run.
+    ``progress(label, fraction)`` is called between the parts.
+    """
+    from bench.timing import md_table
     from controllers.apf import ApfParams
 
+    def prog(label, f):
+        if progress is not None:
+            progress(label, f)
+
     p = ApfParams()
-    quick = bool(getattr(args, "quick", False))
+    if overrides:
+        p = replace(p, **dict(overrides))
     dt = 0.05 if quick else None
-    variant = getattr(args, "variant", "lidar")
-    t0 = time.perf_counter()
-    _progress("Table 4.1 and classic sweep")
+    sims = tuple(sorted({int(s) for s in sims}))
+    prog("apf: Table 4.1 + classic sweep", 0.0)
     omegas = CLASSIC_OMEGA_SWEEP if not quick else (0.01, 0.03, 0.08, 0.2)
-    tab = table_4_1(p, variant=variant, dt=dt, sweep_omegas=omegas)
+    tab = table_4_1(p, variant=variant, dt=dt, sweep_omegas=omegas, sims=sims)
     checks = check_ordering(tab["novel"], tab["classic"])
     out = {"schema": "tvf.bench.apf/1", "variant": variant, "quick": quick, "params": tab["params"],
            "classic_omega_r": tab["classic_omega_r"], "classic_reason": tab["classic_reason"],
@@ -407,35 +418,32 @@ def run_suite(args) -> int:
           markdown_table(tab["novel"], tab["classic"]), "",
           "Ordering checks: " + "; ".join(f"{s}: {'yes' if ok else 'NO'}" for s, ok in checks), "",
           "### Classic APF gain sweep (same P_r, k_l, k_α)", "", sweep_markdown(tab["sweep"])]
-    studies = {}
-    if not getattr(args, "no_studies", False):
-        _progress("factor traces")
+    st = {}
+    if studies:
+        prog("apf: factor traces", 0.4)
         ft = factor_traces(p, dt=dt)
-        studies["factor_traces"] = ft
+        st["factor_traces"] = ft
+        tr = ft["traces"]
         out["factor_traces"] = {"run": public(ft["run"]),
-                                "max_k_d": float(np.nanmax(np.where(ft["traces"]["in_field"], ft["traces"]["k_d"], np.nan))),
-                                "min_k_h_in_field": float(np.nanmin(np.where(ft["traces"]["in_field"], ft["traces"]["k_h"], np.nan)))}
-        _progress("c sweep")
-        cvals = None if not quick else (0.0, 0.25, 0.5, 1.0)
-        cs = c_sweep(p, values=cvals, dt=dt, variant=variant)
-        studies["c_sweep"] = cs
+                                "max_k_d": float(np.nanmax(np.where(tr["in_field"], tr["k_d"], np.nan))),
+                                "min_k_h_in_field": float(np.nanmin(np.where(tr["in_field"], tr["k_h"], np.nan)))}
+        prog("apf: c sweep", 0.5)
+        cs = c_sweep(p, values=None if not quick else (0.0, 0.25, 0.5, 1.0), dt=dt, variant=variant)
+        st["c_sweep"] = cs
         out["c_sweep"] = [public(r) for r in cs]
-        _progress("chattering")
+        prog("apf: chattering", 0.7)
         ch = chattering(p, dt=dt, variant=variant)
         other = "obstacle" if variant == "lidar" else "lidar"
         ch2 = chattering(p, dt=dt, variant=other)   # the other formulation: separates c from the 5 Hz hold
-        studies["chattering"] = ch
+        st["chattering"] = ch
         out["chattering"] = [{"c": r["c"], "variant": r["variant"], "rms_domega_dt": r["rms_domega_dt"],
                               "status": r["status"], "distance_m": r["distance_m"],
                               "min_clearance_m": r["min_clearance_m"]} for r in ch + ch2]
-        for name in FACTOR_SWEEPS:
-            _progress(f"{name} sweep")
-            vals = None if not quick else FACTOR_SWEEPS[name][::2]
-            fs = factor_sweep(name, vals, p, dt=dt, variant=variant)
-            studies[name] = fs
+        for i, name in enumerate(FACTOR_SWEEPS):
+            prog(f"apf: {name} sweep", 0.8 + 0.06 * i)
+            fs = factor_sweep(name, None if not quick else FACTOR_SWEEPS[name][::2], p, dt=dt, variant=variant)
+            st[name] = fs
             out[f"{name}_sweep"] = [public(r) for r in fs]
-        from bench.timing import md_table
-
         md += ["", "### Heading offset c (sim 1): distance travelled", "",
                md_table(["c", "status", "distance", "time", "min clearance"],
                         [[f"{r['c']:.2f}", r["status"], f"{r['distance_m']:.3f} m", f"{r['time_s']:.1f} s",
@@ -450,40 +458,105 @@ def run_suite(args) -> int:
             md += [f"### Sweep of {name} (sim 1)", "",
                    md_table([name, "status", "distance", "time", "min clearance"],
                             [[f"{r[name]:g}", r["status"], f"{r['distance_m']:.3f} m", f"{r['time_s']:.1f} s",
-                              f"{r['min_clearance_m']:.3f} m"] for r in studies[name]])]
+                              f"{r['min_clearance_m']:.3f} m"] for r in st[name]])]
         md += ["### Factors over sim 1 (obstacle-based, thesis Fig 4.13)", "",
                f"k_D peak {out['factor_traces']['max_k_d']:.3f}, k_H minimum in the field "
                f"{out['factor_traces']['min_k_h_in_field']:.3f} (= c), k_T ramps to 1 in 1/a = {1 / p.a:g} s."]
-    out["wall_s"] = round(time.perf_counter() - t0, 2)
-    text = "\n".join(md) + "\n"
-    print(text)
+    prog("apf: done", 1.0)
+    return {"json": out, "markdown": "\n".join(md) + "\n", "table": tab, "studies": st, "checks": checks}
+
+
+def write_figures(result: dict, plot_dir) -> list[Path]:
+    """Figures of a :func:`suite` result into ``plot_dir``; returns the files."""
+    from controllers import apf_plots
+
+    d = Path(plot_dir)
+    d.mkdir(parents=True, exist_ok=True)
+    tab, st = result["table"], result["studies"]
+    files = []
+    for s in sorted({r["sim"] for r in tab["novel"]}):
+        n = next(r for r in tab["novel"] if r["sim"] == s)
+        c = next(r for r in tab["classic"] if r["sim"] == s)
+        f = d / f"table4_1_sim{s}.png"
+        apf_plots.paths_figure(ch4_scenario(s).world, [("novel", n), (f"classic ω_R={c['omega_r']:g}", c)], f,
+                               title=f"Table 4.1 sim {s}: {SIM_DESCRIPTIONS[s]}", goal=GOAL)
+        files.append(f)
+    files.append(d / "classic_sweep.png")
+    apf_plots.classic_sweep_figure(tab["sweep"], files[-1])
+    if st:
+        files.append(d / "factor_traces_sim1.png")
+        apf_plots.factor_traces_figure(st["factor_traces"]["traces"], files[-1])
+        files.append(d / "c_sweep_paths.png")
+        apf_plots.sweep_figure(ch4_scenario(1).world, st["c_sweep"], "c", files[-1], goal=GOAL)
+        files.append(d / "c_sweep_distance.png")
+        apf_plots.distance_vs_figure(st["c_sweep"], "c", files[-1])
+        files.append(d / "chattering_c.png")
+        apf_plots.chattering_figure(st["chattering"], files[-1])
+        for name in FACTOR_SWEEPS:
+            files.append(d / f"{name}_sweep.png")
+            apf_plots.sweep_figure(ch4_scenario(1).world, st[name], name, files[-1], goal=GOAL)
+    return files
+
+
+def run_suite(args) -> int:
+    """``tvf bench apf`` (argparse front end, see :func:`add_arguments`): prints the Markdown, writes
+    ``--json`` (the whole document) and ``--plot`` figures.  Exit 0 when the thesis' ordering holds, else 1."""
+    res = suite(variant=getattr(args, "variant", "lidar"), quick=bool(getattr(args, "quick", False)),
+                studies=not getattr(args, "no_studies", False),
+                progress=(lambda label, f: _progress(f"{label} {100 * f:.0f}%")))
+    print(res["markdown"])
     if getattr(args, "json", None):
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.json).write_text(json.dumps(out, indent=1, allow_nan=False, default=_json_default) + "\n")
+        Path(args.json).write_text(json.dumps(res["json"], indent=1, allow_nan=False, default=_json_default) + "\n")
     if getattr(args, "plot", None):
-        from controllers import apf_plots
+        write_figures(res, args.plot)
+    failed = [s for s, h in res["checks"] if not h]
+    if failed:
+        print("apf: the thesis' ordering does NOT hold: " + "; ".join(failed), file=sys.stderr)
+    return 1 if failed else 0
 
-        d = Path(args.plot)
-        d.mkdir(parents=True, exist_ok=True)
-        for s in sorted({r["sim"] for r in tab["novel"]}):
-            n = next(r for r in tab["novel"] if r["sim"] == s)
-            c = next(r for r in tab["classic"] if r["sim"] == s)
-            apf_plots.paths_figure(ch4_scenario(s).world, [("novel", n), (f"classic ω_R={c['omega_r']:g}", c)],
-                                   d / f"table4_1_sim{s}.png", title=f"Table 4.1 sim {s}: {SIM_DESCRIPTIONS[s]}",
-                                   goal=GOAL)
-        apf_plots.classic_sweep_figure(tab["sweep"], d / "classic_sweep.png")
-        if studies:
-            tr = studies["factor_traces"]["traces"]
-            apf_plots.factor_traces_figure(tr, d / "factor_traces_sim1.png")
-            apf_plots.sweep_figure(ch4_scenario(1).world, studies["c_sweep"], "c", d / "c_sweep_paths.png", goal=GOAL)
-            apf_plots.distance_vs_figure(studies["c_sweep"], "c", d / "c_sweep_distance.png")
-            apf_plots.chattering_figure(studies["chattering"], d / "chattering_c.png")
-            for name in FACTOR_SWEEPS:
-                apf_plots.sweep_figure(ch4_scenario(1).world, studies[name], name, d / f"{name}_sweep.png", goal=GOAL)
-    ok = all(h for _, h in checks)
-    if not ok:
-        print("apf: the thesis' ordering does NOT hold: " + "; ".join(s for s, h in checks if not h), file=sys.stderr)
-    return 0 if ok else 1
+
+def bench(*, cases=None, variants=None, plot_dir=None, overrides=None, progress=None) -> dict:
+    """Adapter for ``server.commands.bench`` (``SUITES["apf"] = "server.experiments.apf:bench"``).
+
+    ``cases``: any of ``sim1`` … ``sim4`` (Table 4.1 simulations; default all) and ``studies`` (the c, D,
+    a, K_S sweeps, chattering and factor traces; default on when no case is given; ``quick`` runs the
+    coarse smoke version).  ``variants``: ``lidar`` (default) and/or ``obstacle``.  ``overrides``: ApfParams
+    fields.  Returns ``{"rows", "markdown", "document"}``; ``rows`` are the Table 4.1 rows (sim, method,
+    variant, status, distance_m, time_s, min_clearance_m, …) with ``converged`` = *the outcome the thesis
+    reports* (reached, except the classic APF's local minimum in sim 3), so the dispatcher's exit code is 0
+    exactly when the ordering is reproduced.  The full document (sweeps, studies) is written to
+    ``plot_dir/apf_bench.json`` when ``plot_dir`` is given.
+    """
+    cases = list(cases or [])
+    bad = [c for c in cases if c not in ("sim1", "sim2", "sim3", "sim4", "studies", "quick")]
+    if bad:
+        raise ValueError(f"unknown apf case(s) {bad}; cases: sim1, sim2, sim3, sim4, studies, quick")
+    sims = tuple(int(c[3]) for c in cases if c.startswith("sim")) or (1, 2, 3, 4)
+    studies = "studies" in cases or not [c for c in cases if c != "quick"]
+    quick = "quick" in cases
+    variants = tuple(variants or ("lidar",))
+    for v in variants:
+        if v not in ("lidar", "obstacle"):
+            raise ValueError(f"unknown apf variant {v!r}; variants: lidar, obstacle")
+    rows, md, docs = [], [], {}
+    for v in variants:
+        res = suite(variant=v, quick=quick, studies=studies and v == variants[0], sims=sims, overrides=overrides,
+                    progress=progress)
+        ok = dict(res["checks"])
+        for r in res["json"]["rows"]:
+            expected = "stuck" if (r["method"] == "classic" and r["sim"] == 3) else "reached"
+            rows.append({**r, "expected_status": expected, "converged": r["status"] == expected})
+        md.append(res["markdown"])
+        docs[v] = res["json"]
+        docs[v]["ordering_holds"] = all(ok.values())
+        if plot_dir is not None:
+            write_figures(res, Path(plot_dir) / v if len(variants) > 1 else plot_dir)
+    if plot_dir is not None:
+        Path(plot_dir).mkdir(parents=True, exist_ok=True)
+        (Path(plot_dir) / "apf_bench.json").write_text(
+            json.dumps(docs, indent=1, allow_nan=False, default=_json_default) + "\n")
+    return {"rows": rows, "markdown": "\n".join(md), "document": docs}
 
 
 def _json_default(o):

@@ -34,3 +34,18 @@ def test_bundled_scenarios_match_the_tuned_geometry_of_sims_1_and_2():
         bundled = load_scenario(f"ch4_sim{s}").world.primitives
         ours = exp.ch4_scenario(s).world.primitives
         assert [p.to_dict() for p in bundled] == [p.to_dict() for p in ours]
+
+
+def test_bench_adapter_for_the_dispatcher(tmp_path):
+    """`SUITES["apf"] = "server.experiments.apf:bench"`: rows with `converged` = outcome the thesis reports."""
+    import pytest
+
+    out = exp.bench(cases=["quick", "sim1", "sim3"], plot_dir=str(tmp_path))
+    rows = out["rows"]
+    assert {(r["sim"], r["method"]) for r in rows} == {(1, "novel"), (1, "classic"), (3, "novel"), (3, "classic")}
+    assert all(r["converged"] for r in rows)
+    assert next(r for r in rows if r["sim"] == 3 and r["method"] == "classic")["status"] == "stuck"
+    assert "Table 4.1" in out["markdown"]
+    assert (tmp_path / "apf_bench.json").is_file() and (tmp_path / "table4_1_sim3.png").is_file()
+    with pytest.raises(ValueError, match="unknown apf case"):
+        exp.bench(cases=["sim9"])
