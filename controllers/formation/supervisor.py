@@ -92,8 +92,9 @@ class FormationSupervisor:
     formation_set : optional :class:`FormationSet` (continuously variable formation).
     goal_tolerance : [m] distance at which a goal counts as reached.
     n_leaders, candidates : leader selection options (:func:`select_leaders`).
-    leaders, adjacency, pinning : a fixed team (e.g. a scenario's explicit topology); leaders default
-        to the pinned agents; then no selection happens.
+    leaders, adjacency, pinning : a fixed team (e.g. a scenario's explicit topology / pinned list):
+        with ``adjacency``, leaders default to the pinned agents (and pinning to the leaders); with
+        only ``leaders``, the topology is built from them once.  No leader selection then happens.
     """
 
     def __init__(self, shape: FormationShape, params: FormationParams = FormationParams(), *, goals=(),
@@ -115,16 +116,27 @@ class FormationSupervisor:
         self.goal_tolerance = tol
         self.n_leaders = n_leaders
         self.candidates = candidates
-        self._fixed = adjacency is not None
+        self._fixed = adjacency is not None or leaders is not None
         if self._fixed:
-            A = np.asarray(adjacency, dtype=float)
-            b = np.zeros(shape.n) if pinning is None else np.asarray(pinning, dtype=float).reshape(-1)
-            if A.shape != (shape.n, shape.n) or b.shape != (shape.n,):
-                raise ControllerValueError(f"adjacency must be ({shape.n}, {shape.n}) and pinning ({shape.n},)")
-            L = np.flatnonzero(b > 0) if leaders is None else np.asarray(leaders, dtype=np.int64).reshape(-1)
-            if L.size == 0:
-                raise ControllerValueError("a fixed topology needs leaders (pinned agents)")
-            self._A, self._b, self._L = A, b, np.unique(L)
+            if leaders is not None:
+                L = np.unique(np.asarray(leaders, dtype=np.int64).reshape(-1))
+            elif pinning is not None:
+                L = np.flatnonzero(np.asarray(pinning, dtype=float).reshape(-1) > 0)
+            else:
+                L = np.zeros(0, dtype=np.int64)
+            if L.size == 0 or L.min() < 0 or L.max() >= shape.n:
+                raise ControllerValueError(f"a fixed team needs leaders (indices in 0..{shape.n - 1} or pinned agents)")
+            if adjacency is None:
+                A, b = build_topology(formation_set.shapes[0].offsets if formation_set is not None else shape.offsets,
+                                      L, n_neighbours=params.n_neighbours)
+            else:
+                A = np.asarray(adjacency, dtype=float)
+                b = np.zeros(shape.n) if pinning is None else np.asarray(pinning, dtype=float).reshape(-1)
+                if pinning is None:
+                    b[L] = 1.0
+                if A.shape != (shape.n, shape.n) or b.shape != (shape.n,):
+                    raise ControllerValueError(f"adjacency must be ({shape.n}, {shape.n}) and pinning ({shape.n},)")
+            self._A, self._b, self._L = A, b, L
         self.goal_index = 0
         self.leader_changes = 0
         self._started = False
