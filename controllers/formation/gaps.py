@@ -214,6 +214,8 @@ def _fit_wall_line(a, l, a0, l0) -> tuple[float, float, float]:
     winner's returns removes the grid step, which would otherwise tilt a long
     oblique wall out of the band at its far ends.
     """
+    near = (a - a0) ** 2 + (l - l0) ** 2 <= (_LINE_LOCAL + _LINE_FIT_TOL) ** 2  # only these can be inliers
+    a, l = a[near], l[near]
     ang = np.radians(_WALL_ANGLES)
     cb, sb = np.cos(ang)[:, None], np.sin(ang)[:, None]
     da, dl = (a - a0)[None, :], (l - l0)[None, :]
