@@ -10,12 +10,20 @@ factors (listed edges, interior support states) and separation hinges
 **Factor modes** (``PlannerParams.factor_mode``) — same cost, different speed:
 
 ``"batched"`` (default)
-    One ``CustomFactor`` per interval per agent (all its check points and
-    body spheres stacked) and one per interval per agent pair; their
-    callbacks share a cache that evaluates *every* check of *every* agent in
-    one vectorised numpy call (:class:`BatchEvaluator`) whenever GTSAM asks
-    for values it has not seen, so each callback is a slice lookup.  Linear
-    factors (GP prior, priors, formation) are native GTSAM factors.
+    One ``CustomFactor`` per *group* of consecutive intervals carrying every
+    obstacle check (support states, interpolated points, all spheres) of
+    every agent, every pair's separation checks and the speed limits in
+    those intervals; the callbacks share a cache that evaluates *all* checks
+    of the graph in one vectorised numpy pass (:class:`BatchEvaluator`)
+    whenever GTSAM asks for states it has not seen, so a callback is a
+    lookup.  Linear factors (GP prior, priors, formation) are native GTSAM
+    factors (no Python at all).  Why groups: GTSAM's Python binding copies
+    the whole ``Values`` into every CustomFactor callback (measured: ~0.3 µs
+    per stored state, so O(agents·N) per callback), so the number of
+    callbacks — not the numpy work — dominates; grouping trades that against
+    denser Jacobian blocks (:func:`auto_group`).  Merging the GP prior into
+    the Python factor was not done: it is already native, merging would only
+    add Python work.
 ``"interval"``
     The same factor layout, each callback evaluating its own interval.
 ``"naive"``
@@ -126,7 +134,7 @@ class BatchEvaluator:
     """
 
     def __init__(self, layout: Layout, sdf, offsets, radii, n_spheres, eps_obs, pairs, radius_sum, eps_sep, coef,
-                 v_max=None):
+                 v_max=None, group: int = 1):
         self.L = layout
         A, N, D, dim = layout.n_agents, layout.n_support - 1, layout.D, layout.dim
         self.sdf = sdf
@@ -174,8 +182,22 @@ class BatchEvaluator:
         self._rv = self.Rs + np.arange(Av)
         self._rv_end = self.R + Re + P + np.arange(Av)
         self._bytes = None
-        self._slice_len = 2 * A * D * 8
         self.refreshes = 0
+        # groups of `group` consecutive intervals form one factor (keys time-major: x_{0,k}, …, x_{A-1,k}, x_{0,k+1}, …)
+        M = max(1, min(int(group), N))
+        starts = list(range(0, N, M))
+        self.groups = [(k0, min(k0 + M, N)) for k0 in starts]
+        self.M = M
+        self.n_full = len(self.groups) - 1              # all but the last group have exactly M intervals
+        self.GJ = np.zeros((self.n_full, M + 1, A, M, self.R, D))
+        self.Ge = np.zeros((self.n_full, M * self.R))
+        k0L, k1L = self.groups[-1]
+        ML = k1L - k0L
+        self.ML = ML
+        self.rows_group_last = (ML - 1) * self.R + self.rows_last
+        self.GJL = np.zeros((ML + 1, A, self.rows_group_last, D))
+        self.GeL = np.zeros(self.rows_group_last)
+        self._state_bytes = A * D * 8                    # bytes of one time step (all agents)
 
     def refresh(self, values) -> None:
         A, N, P, D, dim = self.A, self.N, self.P, self.D, self.dim
@@ -232,18 +254,42 @@ class BatchEvaluator:
         if len(self.vel_agent):
             self.e_last[self._rv_end] = ev[-1]
             self.J_last[2 * self.vel_agent + 1, self._rv_end, dim:] = Gv[-1]
-        # states of every slice in callback key order, as one byte string
-        self._bytes = np.stack([X[:-1], X[1:]], axis=2).tobytes()
+        # regroup the slices into the group factors' Jacobians
+        M, G, R = self.M, self.n_full, self.R
+        if G:
+            Jr = J[:G * M].reshape(G, M, 2 * A, R, D)
+            s = np.arange(M)
+            self.GJ[:, s, :, s] = np.moveaxis(Jr[:, :, 0::2], 1, 0)
+            self.GJ[:, s + 1, :, s] = np.moveaxis(Jr[:, :, 1::2], 1, 0)
+            self.Ge[:] = self.e[:G * M].reshape(G, -1)
+        k0L = self.groups[-1][0]
+        for s in range(self.ML - 1):
+            k = k0L + s
+            self.GJL[s, :, s * R:(s + 1) * R] = J[k, 0::2]
+            self.GJL[s + 1, :, s * R:(s + 1) * R] = J[k, 1::2]
+            self.GeL[s * R:(s + 1) * R] = self.e[k]
+        r0 = (self.ML - 1) * R
+        self.GJL[self.ML - 1, :, r0:] = self.J_last[0::2]
+        self.GJL[self.ML, :, r0:] = self.J_last[1::2]
+        self.GeL[r0:] = self.e_last
+        # all states in callback key order (time-major), as one byte string
+        self._bytes = X.tobytes()
         self.refreshes += 1
 
-    def slice(self, values, k: int, state_bytes: bytes):
-        n = self._slice_len
+    def group_keys(self, g: int) -> list[int]:
+        k0, k1 = self.groups[g]
+        return [int(self.L.keys[a, j]) for j in range(k0, k1 + 1) for a in range(self.A)]
+
+    def group(self, values, g: int, state_bytes: bytes):
+        """(e, [J per key]) of group factor ``g``; refreshes the cache when its states are not the cached ones."""
+        k0, k1 = self.groups[g]
+        n = self._state_bytes
         b = self._bytes
-        if b is None or b[k * n:(k + 1) * n] != state_bytes:
+        if b is None or b[k0 * n:(k1 + 1) * n] != state_bytes:
             self.refresh(values)
-        if k == self.N - 1:
-            return self.e_last, self.J_last
-        return self.e[k], self.J[k]
+        if g == len(self.groups) - 1:
+            return self.GeL, self.GJL
+        return self.Ge[g], self.GJ[g]
 
 
 @dataclass
@@ -303,20 +349,40 @@ def initial_states(problem, params, total_time: float) -> np.ndarray:
     return np.stack(out)
 
 
+def auto_group(n_agents: int, n_intervals: int) -> int:
+    """Intervals per batched factor when ``slice_intervals`` is None.
+
+    Empirical (bench/bench_planner.py, 2-core Xeon): GTSAM's binding copies
+    the whole Values into every callback (cost ∝ agents × support states per
+    callback), so one or two agents group 4 intervals (8 beyond 100
+    intervals); with three or more agents the all-pairs separation rows make
+    the dense blocks of a grouped factor the larger cost, so every interval
+    is its own factor."""
+    if n_agents >= 3:
+        return 1
+    return int(min(n_intervals, 4 if n_intervals <= 100 else 8))
+
+
 def values_to_states(values: gtsam.Values, layout: Layout) -> np.ndarray:
     """(A, n_support, 2·dim) states from a solution."""
     return gtsam.utilities.extractVectors(values, K.STATE_CHAR).reshape(layout.n_agents, layout.n_support, layout.D)
 
 
-def _slice_cb(batch: BatchEvaluator, k: int, keys):
-    n = len(keys)
+def _group_cb(batch: BatchEvaluator, g: int, keys):
+    A = batch.A
+    idx = [(i // A, i % A) for i in range(len(keys))]
+    last = g == len(batch.groups) - 1
 
     def cb(this, values, H):
         xs = [values.atVector(key) for key in keys]
-        e, J = batch.slice(values, k, b"".join([x.tobytes() for x in xs]))
+        e, J = batch.group(values, g, b"".join([x.tobytes() for x in xs]))
         if H is not None:
-            for i in range(n):
-                H[i] = J[i]
+            if last:
+                for i, (j, a) in enumerate(idx):
+                    H[i] = J[j, a]
+            else:
+                for i, (j, a) in enumerate(idx):
+                    H[i] = J[j, a].reshape(-1, J.shape[-1])
         return e
     return cb
 
@@ -373,8 +439,9 @@ def build_graph(problem, params, *, total_time: float, init_states: np.ndarray |
     if mode == "batched":
         _, coef1 = check_coefficients(dt, params.check_inter)
         vmax = [ag.v_max if (params.velocity_limit and ag.v_max is not None) else np.inf for ag in agents]
+        group = params.slice_intervals if params.slice_intervals is not None else auto_group(A, N1 - 1)
         batch = BatchEvaluator(L, sdf, offsets, radii, n_sph, params.epsilon, pairs, rsum, params.separation_epsilon,
-                               coef1, vmax)
+                               coef1, vmax, group=group)
 
     obs_noise = {}
     def noise(rows, sigma):
@@ -453,12 +520,12 @@ def build_graph(problem, params, *, total_time: float, init_states: np.ndarray |
                               np.full(nv, params.sigma_velocity)])
         sig_last = np.concatenate([sig, np.full(len(batch._re), params.sigma_obs), np.full(len(batch._rp), params.sigma_separation),
                                    np.full(nv, params.sigma_velocity)])
-        n_main = gtsam.noiseModel.Diagonal.Sigmas(sig)
-        n_last = gtsam.noiseModel.Diagonal.Sigmas(sig_last)
-        for k in range(N1 - 1):
-            ks = [int(L.keys[a, j]) for a in range(A) for j in (k, k + 1)]
-            g.add(gtsam.CustomFactor(n_last if k == N1 - 2 else n_main, ks, _slice_cb(batch, k, ks)))
-            counts["slice"] = counts.get("slice", 0) + 1
+        n_full = gtsam.noiseModel.Diagonal.Sigmas(np.tile(sig, batch.M))
+        n_last = gtsam.noiseModel.Diagonal.Sigmas(np.concatenate([np.tile(sig, batch.ML - 1), sig_last]))
+        for gi in range(len(batch.groups)):
+            ks = batch.group_keys(gi)
+            g.add(gtsam.CustomFactor(n_last if gi == len(batch.groups) - 1 else n_full, ks, _group_cb(batch, gi, ks)))
+            counts["slice_group"] = counts.get("slice_group", 0) + 1
 
     # ---- formation factors (interior support states; the ends are fixed by the priors)
     if use_formation:

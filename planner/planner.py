@@ -143,6 +143,10 @@ class PlannerParams:
     """[s] wall-time budget for the optimiser (checked between iterations); None = unlimited."""
     factor_mode: str = "batched"
     """[-] "batched" (fast, default), "interval" or "naive" (slow baseline); same cost, see planner.graph."""
+    slice_intervals: int | None = None
+    """[-] intervals per batched factor (batched mode); None = automatic (≈16 / agents). GTSAM's Python
+    binding copies the whole Values into every CustomFactor callback, so fewer, larger factors are
+    cheaper until their dense Jacobian blocks (all agents × slice_intervals+1 time steps) dominate."""
     collision_margin: float = 0.0
     """[m] the dense check reports IN_COLLISION when any body clearance is below this."""
     dense_check_step: float | None = None
@@ -168,6 +172,10 @@ class PlannerParams:
             if not float(tt) > 0 or math.isinf(float(tt)):
                 raise InvalidHorizonError(f"total_time must be a positive finite number of seconds, got {tt!r}")
             object.__setattr__(self, "total_time", float(tt))
+        if self.slice_intervals is not None and (isinstance(self.slice_intervals, bool) or
+                                                 not isinstance(self.slice_intervals, numbers.Integral) or
+                                                 self.slice_intervals < 1):
+            raise InvalidParameterError(f"slice_intervals must be a positive integer or None, got {self.slice_intervals!r}")
         for name, lo in (("n_support", 2), ("check_inter", 0), ("max_iterations", 1)):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, numbers.Integral):
@@ -200,7 +208,7 @@ class PlannerParams:
         if unknown:
             raise InvalidParameterError(f"unknown planner parameter(s) {unknown}; known: {sorted(names)}")
         kw = dict(d)
-        for name in ("n_support", "check_inter", "max_iterations"):  # YAML/JSON numbers may arrive as floats
+        for name in ("n_support", "check_inter", "max_iterations", "slice_intervals"):  # YAML/JSON numbers may arrive as floats
             v = kw.get(name)
             if isinstance(v, float) and v.is_integer():
                 kw[name] = int(v)

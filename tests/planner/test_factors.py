@@ -166,8 +166,9 @@ def test_custom_wrapper_whitens_like_gtsam():
 def modes_graphs():
     sdf = blob_world().sdf(0.1)
     out = {}
-    for mode in ("batched", "interval", "naive"):
-        pr = two_leaders(sdf, n_support=8, check_inter=3, factor_mode=mode, total_time=20.0, v_max=0.3)
+    for mode, group in (("batched", None), ("batched1", 1), ("batched3", 3), ("interval", None), ("naive", None)):
+        pr = two_leaders(sdf, n_support=8, check_inter=3, factor_mode=mode.rstrip("13"), total_time=20.0, v_max=0.3,
+                         slice_intervals=group)
         T, _ = horizon(pr)
         out[mode] = build_graph(pr, pr.params, total_time=T)
     return out
@@ -193,16 +194,18 @@ def test_factor_modes_give_the_same_cost_and_gradient(modes_graphs, rng):
         assert errs["batched"] > 0
         assert errs["interval"] == pytest.approx(errs["batched"], rel=1e-10)
         assert errs["naive"] == pytest.approx(errs["batched"], rel=1e-10)
+        assert errs["batched1"] == pytest.approx(errs["batched"], rel=1e-10)
+        assert errs["batched3"] == pytest.approx(errs["batched"], rel=1e-10)
         H = {m: b.graph.linearize(v).hessian() for m, b in modes_graphs.items()}
         # same ordering of variables (keys sorted) in all three
-        for m in ("interval", "naive"):
+        for m in ("batched1", "batched3", "interval", "naive"):  # 7 intervals: groups of 7, 1×7, 3+3+1
             np.testing.assert_allclose(H[m][0], H["batched"][0], rtol=1e-9, atol=1e-6)
             np.testing.assert_allclose(H[m][1], H["batched"][1], rtol=1e-9, atol=1e-6)
 
 
 def test_batched_cache_is_order_independent(modes_graphs, rng):
     """Alternating evaluations at two different points never serve stale slices."""
-    b = modes_graphs["batched"]
+    b = modes_graphs["batched3"]
     ref = modes_graphs["interval"]
     v1, v2 = _perturbed(b, rng), _perturbed(b, rng)
     for v in (v1, v2, v1, v1, v2):
