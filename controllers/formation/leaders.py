@@ -124,7 +124,7 @@ def hull_vertices(offsets) -> np.ndarray:
     return np.flatnonzero(keep)
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, kw_only=True)
 class LeaderFaces:
     """The leading-side faces of a formation, precomputed once for many goal directions."""
 

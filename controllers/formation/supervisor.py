@@ -212,7 +212,9 @@ class FormationSupervisor:
             height = self.params.height_max
             imp = cmd.impassable
         self._last_heading = h
-        return FormationStep(offsets=_ro(off), leaders=self.leaders.copy(), adjacency=_ro(self.adjacency),
+        leaders = self.leaders.copy()
+        leaders.setflags(write=False)
+        return FormationStep(offsets=_ro(off), leaders=leaders, adjacency=_ro(self.adjacency),
                              pinning=_ro(self.pinning), centre=_ro(c), heading=h, goal=None if goal is None else _ro(goal),
                              goal_index=self.goal_index, leaders_changed=changed, shape=cmd, variable=vc,
                              height=float(height), impassable=bool(imp), done=done)

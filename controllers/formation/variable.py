@@ -164,7 +164,9 @@ class VariableFormation:
         i, z = _split_progress(self.progress, nf)
         zt = 1.0 - self.progress / (nf - 1)
         tgt = self.progress if target is None else target
-        return VariableCommand(offsets=blend_offsets(self._stack, self.progress), zeta=z, index=i,
+        off = blend_offsets(self._stack, self.progress)
+        off.setflags(write=False)
+        return VariableCommand(offsets=off, zeta=z, index=i,
                                progress=self.progress, target_progress=tgt, zeta_total=zt,
                                height=height_from_zeta(zt, self.params), impassable=impassable, W=float(W),
                                settled=abs(tgt - self.progress) <= 1e-12)
