@@ -37,7 +37,7 @@ from planner import FormationEdge, PlanAgent, PlannerParams, PlanProblem, PlanRe
 from planner.errors import InvalidProblemError
 
 __all__ = ["PlanSetup", "PlanOutcome", "build_problem", "plan_scenario", "trajectory_document", "assign_roles_hook",
-           "select_leader_slots"]
+           "select_leader_slots", "formation_comparison"]
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -237,3 +237,21 @@ def plan_scenario(scenario, *, use_formation: bool = True, overrides: dict | Non
     doc = trajectory_document(setup, result, refined)
     doc["stats"]["wall_time_s"] = time.perf_counter() - t0
     return PlanOutcome(setup=setup, result=result, document=doc, refined=refined)
+
+
+def formation_comparison(scenario, *, overrides: dict | None = None, plot_path=None):
+    """SPEC §7.2 with/without comparison on a scenario: ``(setup, planner.FormationComparison)``.
+
+    Writes the figure (:func:`planner.plots.plot_formation_comparison`) when
+    ``plot_path`` is given.  Numbers: ``comparison.table()`` rows or the
+    ``metrics_with`` / ``metrics_without`` fields.
+    """
+    from planner import compare_formation
+
+    setup = build_problem(scenario, use_formation=True, overrides=overrides)
+    cmp = compare_formation(setup.problem)
+    if plot_path is not None:
+        from planner.plots import plot_formation_comparison
+
+        plot_formation_comparison(plot_path, setup.problem, cmp, title=f"{scenario.name}: formation factor on / off")
+    return setup, cmp

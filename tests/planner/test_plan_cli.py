@@ -90,3 +90,14 @@ def test_build_problem_leaders_roles_and_goals():
         np.testing.assert_allclose(a.start, sc.agent(a.id).start[:2])
     (e,) = pr.formation
     np.testing.assert_allclose(e.delta, setup.offsets[e.a] - setup.offsets[e.b])
+
+
+def test_formation_comparison_on_bundled_scenario(tmp_path):
+    from server.planning import formation_comparison
+
+    png = tmp_path / "cmp.png"
+    setup, cmp = formation_comparison(load_scenario("ch5_gp_case2"), plot_path=png)
+    assert cmp.with_formation.succeeded and cmp.without_formation.succeeded
+    # case 2: both leaders shift down together with the factor; independently they drift apart
+    assert cmp.metrics_with.rms_displacement_error_m < 0.5 * cmp.metrics_without.rms_displacement_error_m
+    assert png.stat().st_size > 10_000
