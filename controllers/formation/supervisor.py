@@ -92,6 +92,9 @@ class FormationSupervisor:
     formation_set : optional :class:`FormationSet` (continuously variable formation).
     goal_tolerance : [m] distance at which a goal counts as reached.
     n_leaders, candidates : leader selection options (:func:`select_leaders`).
+    leader_fn : optional ``callable(centre, goal) -> leader indices`` used instead of
+        :func:`select_leaders` at every goal (e.g. the decentralised choice agreed by
+        :class:`LeaderConsensus` from the agents' own centre estimates).
     leaders, adjacency, pinning : a fixed team (e.g. a scenario's explicit topology / pinned list):
         with ``adjacency``, leaders default to the pinned agents (and pinning to the leaders); with
         only ``leaders``, the topology is built from them once.  No leader selection then happens.
@@ -99,7 +102,8 @@ class FormationSupervisor:
 
     def __init__(self, shape: FormationShape, params: FormationParams = FormationParams(), *, goals=(),
                  formation_set: FormationSet | None = None, goal_tolerance: float = 0.15,
-                 n_leaders: int | None = None, candidates=None, leaders=None, adjacency=None, pinning=None):
+                 n_leaders: int | None = None, candidates=None, leaders=None, adjacency=None, pinning=None,
+                 leader_fn=None):
         if not isinstance(shape, FormationShape):
             raise ControllerValueError(f"shape must be a FormationShape, got {type(shape).__name__}")
         if formation_set is not None and formation_set.n_agents != shape.n:
@@ -116,6 +120,9 @@ class FormationSupervisor:
         self.goal_tolerance = tol
         self.n_leaders = n_leaders
         self.candidates = candidates
+        if leader_fn is not None and not callable(leader_fn):
+            raise ControllerValueError("leader_fn must be callable(centre, goal) -> leader indices")
+        self.leader_fn = leader_fn
         self._fixed = adjacency is not None or leaders is not None
         if self._fixed:
             if leaders is not None:
@@ -153,7 +160,13 @@ class FormationSupervisor:
 
     def _select(self, centre, goal):
         if not self._fixed:
-            self.leaders = select_leaders(self.nominal, centre, goal, self.n_leaders, candidates=self.candidates)
+            if self.leader_fn is not None:
+                L = np.unique(np.asarray(self.leader_fn(np.array(centre), np.array(goal)), dtype=np.int64).reshape(-1))
+                if L.size == 0 or L.min() < 0 or L.max() >= self.shape.n:
+                    raise ControllerValueError(f"leader_fn returned {L.tolist()}; expected indices in 0..{self.shape.n - 1}")
+                self.leaders = L
+            else:
+                self.leaders = select_leaders(self.nominal, centre, goal, self.n_leaders, candidates=self.candidates)
             self.adjacency, self.pinning = build_topology(self.nominal, self.leaders, n_neighbours=self.params.n_neighbours)
         if self.set is not None:
             self.shaper = variable_gap_shaper(self.set, self.leaders, self.params)

@@ -96,3 +96,29 @@ def test_supervisor_input_errors():
     assert st.leaders.tolist() == [0, 1] and st.pinning.tolist() == [1, 1, 0, 0]
     with pytest.raises(ControllerValueError, match="fixed team"):
         FormationSupervisor(sq, adjacency=A)  # no pinning, no leaders
+
+
+def test_decentralised_leader_choice_through_leader_fn():
+    from controllers.formation import CentreEstimator, LeaderConsensus, decentralised_choices
+
+    sc = load_scenario("ch5_decentralised")
+    ids, shape, _ = formation_from_scenario(sc)
+    A = np.ones((4, 4)) - np.eye(4)
+    X = np.array([a.start[:2] for a in sc.agents])  # a vertical line, not yet the square
+    est = CentreEstimator(shape.offsets, A, dt=0.02, params=FormationParams(delay_max=0.5), rng=1, positions=X)
+    for _ in range(200):
+        est.step(X)
+    cons = LeaderConsensus(A, delay_steps=est.delay_steps, rng=2)
+
+    def agreed(centre, goal):
+        masks, C = decentralised_choices(shape.offsets, est.estimates, goal)
+        cons.reset(masks, C)
+        cons.run(500)
+        assert cons.agreed
+        return np.flatnonzero(cons.held_choices()[0])
+
+    sup = FormationSupervisor(shape, goals=sc.goals, leader_fn=agreed)
+    st = sup.step(X, np.zeros((0, 2)), dt=0.02)
+    assert st.leaders.tolist() == select_leaders(shape.offsets, X.mean(axis=0), sc.goals[0]).tolist()
+    with pytest.raises(ControllerValueError, match="leader_fn returned"):
+        FormationSupervisor(shape, goals=sc.goals, leader_fn=lambda c, g: [9]).step(X, np.zeros((0, 2)), dt=0.02)
