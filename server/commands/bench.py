@@ -26,6 +26,7 @@ from pathlib import Path
 
 SUITES = {
     "ch3": "server.experiments.ch3:bench",
+    "apf": "server.experiments.apf:bench",
 }
 """Suite name -> "module:function"; later suites (apf, formation) add one line each."""
 

@@ -9,9 +9,9 @@ the goal within 20 s) / ``collision`` / ``timeout``.
 
 Geometry (the thesis prints no coordinates; SPEC §4.3 describes them)
 --------------------------------------------------------------------
-These are the worlds tuned against (all cylinders 1 m diameter, r = 0.5 m);
-the experiments build them from the constants below (:data:`CH4_OBSTACLES`),
-so the results do not depend on the bundled YAML files.
+These are the worlds tuned against (all cylinders 1 m diameter, r = 0.5 m),
+bundled as ``maps/data/scenarios/ch4_sim1..4.yaml`` (the experiments load
+those files, so there is one source of the geometry).
 
 * sim 1 — one cylinder nearly head-on: centre (2.45, 2.55) (0.07 m left of
   the straight line);
@@ -19,11 +19,10 @@ so the results do not depend on the bundled YAML files.
 * sim 3 — three cylinders funnelling to a narrow gap: (1.45, 1.75) just
   left of the line, then the pair (3.73, 2.67) and (2.67, 3.73) placed
   symmetrically about the diagonal with a **0.50 m** gap between their
-  surfaces (0.145 m clearance each side of the robot in the middle).  The
-  bundled ``ch4_sim3.yaml`` has a 0.61 m gap; at 0.61 m a classic APF tuned
-  to keep the novel APF's clearance still squeezes through, at 0.50 m it
-  gets trapped (the local minimum the thesis describes) while the novel APF
-  passes;
+  surfaces (0.145 m clearance each side of the robot in the middle).  At a
+  0.61 m gap a classic APF tuned to keep the novel APF's clearance still
+  squeezes through; at 0.50 m it gets trapped (the local minimum the thesis
+  describes) while the novel APF passes;
 * sim 4 — a long wall (2.82 m, 0.1 m thick) from (0.3, 2.2) to (2.8, 0.9)
   across the direct route, *oblique* to it (the thesis: "the agent gradually
   approaches the wall until a sufficiently large force causes it to align
@@ -33,7 +32,7 @@ so the results do not depend on the bundled YAML files.
   ``ch4_sim4.yaml``) is a dead end for any purely reactive method with this
   tracker: facing along the wall the goal is more than 90° off the heading,
   so the TSMC's along-track speed is 0 and the robot stops there (we
-  measured it: ``stuck`` for every gain tried).
+  measured it: ``stuck`` for every gain tried), hence the oblique wall.
 
 The chattering check uses sim 3's layout.  The head-on check (an obstacle
 exactly on the line) uses :data:`HEAD_ON_OBSTACLE` (2.5, 2.5).
@@ -63,23 +62,21 @@ from pathlib import Path
 import numpy as np
 
 __all__ = [
-    "CH4_OBSTACLES", "HEAD_ON_OBSTACLE", "THESIS_TABLE_4_1", "CLASSIC_OMEGA_SWEEP", "ch4_scenario", "run_case",
+    "ch4_obstacles", "HEAD_ON_OBSTACLE", "THESIS_TABLE_4_1", "CLASSIC_OMEGA_SWEEP", "ch4_scenario", "run_case",
     "classic_sweep", "select_classic", "table_4_1", "check_ordering", "c_sweep", "chattering", "factor_sweep",
     "factor_traces", "run_suite", "add_arguments", "markdown_table", "suite", "bench", "write_figures",
 ]
 
 CIRCLE_R = 0.5
-CH4_OBSTACLES = {
-    1: ({"type": "circle", "center": [2.45, 2.55], "radius": CIRCLE_R},),
-    2: ({"type": "circle", "center": [1.95, 2.55], "radius": CIRCLE_R},),
-    3: ({"type": "circle", "center": [1.45, 1.75], "radius": CIRCLE_R},
-        {"type": "circle", "center": [3.73, 2.67], "radius": CIRCLE_R},
-        {"type": "circle", "center": [2.67, 3.73], "radius": CIRCLE_R}),
-    4: ({"type": "wall", "start": [0.3, 2.2], "end": [2.8, 0.9], "thickness": 0.1},
-        {"type": "circle", "center": [3.9, 2.6], "radius": CIRCLE_R},
-        {"type": "circle", "center": [3.8, 4.1], "radius": CIRCLE_R}),
-}
-"""Obstacles of Table 4.1's simulations 1–4 as scenario-file entries (see the module docstring)."""
+
+
+def ch4_obstacles(sim: int) -> tuple:
+    """Obstacles of Table 4.1's simulation ``sim`` (1–4) as scenario-file entries, read from the bundled file."""
+    from maps.scenario import load_scenario
+
+    return tuple(p.to_dict() for p in load_scenario(f"ch4_sim{sim}").world.primitives)
+
+
 HEAD_ON_OBSTACLE = ({"type": "circle", "center": [2.5, 2.5], "radius": CIRCLE_R},)
 SIM_DESCRIPTIONS = {
     1: "one obstacle nearly head-on",
@@ -120,8 +117,10 @@ def ch4_scenario(sim, obstacles=None):
     if obstacles is None:
         if sim == "head_on":
             obstacles = HEAD_ON_OBSTACLE
-        elif sim in CH4_OBSTACLES:
-            obstacles = CH4_OBSTACLES[sim]
+        elif sim in (1, 2, 3, 4):
+            from maps.scenario import load_scenario
+
+            return load_scenario(f"ch4_sim{sim}")
         else:
             raise ValueError(f"unknown Table 4.1 simulation {sim!r}; expected 1, 2, 3, 4 or 'head_on'")
     name = f"ch4_sim{sim}" if sim != "head_on" else "ch4_head_on"
@@ -132,7 +131,7 @@ def scenario_yaml(sim) -> str:
     """The scenario file text for ``sim`` (what the bundled ``ch4_sim<k>.yaml`` should contain)."""
     import yaml
 
-    return yaml.safe_dump(_doc(f"ch4_sim{sim}", CH4_OBSTACLES[sim], SIM_DESCRIPTIONS[sim]), sort_keys=False)
+    return yaml.safe_dump(_doc(f"ch4_sim{sim}", ch4_obstacles(sim), SIM_DESCRIPTIONS[sim]), sort_keys=False)
 
 
 # --------------------------------------------------------------------------- one run
@@ -411,7 +410,7 @@ def suite(*, variant: str = "lidar", quick: bool = False, studies: bool = True, 
            "checks": [{"statement": s, "holds": ok} for s, ok in checks],
            "thesis_table_4_1": {str(k): dict(zip(("classic_dist_m", "novel_dist_m", "classic_time_s", "novel_time_s"), v))
                                 for k, v in THESIS_TABLE_4_1.items()},
-           "geometry": {str(k): list(v) for k, v in CH4_OBSTACLES.items()}}
+           "geometry": {str(k): list(ch4_obstacles(k)) for k in (1, 2, 3, 4)}}
     md = ["## APF: Table 4.1 reproduction (`tvf bench apf`)", "",
           f"Variant: {variant}; classic ω_R = {tab['classic_omega_r']:g} m² ({tab['classic_reason']}); "
           f"novel ω_R = {p.omega_r:g} m²; field radius P_r = {p.field_radius:g} m for both.", "",

@@ -28,12 +28,19 @@ def test_run_suite_quick_writes_rows_table_and_figures(tmp_path, capsys):
         assert (tmp_path / f"table4_1_sim{s}.png").stat().st_size > 10_000
 
 
-def test_bundled_scenarios_match_the_tuned_geometry_of_sims_1_and_2():
-    """Sims 1–2 use exactly the bundled obstacles (sims 3–4 were retuned; see the experiments' docstring)."""
-    for s in (1, 2):
-        bundled = load_scenario(f"ch4_sim{s}").world.primitives
-        ours = exp.ch4_scenario(s).world.primitives
-        assert [p.to_dict() for p in bundled] == [p.to_dict() for p in ours]
+def test_bundled_geometry_has_the_properties_the_tuning_relies_on():
+    """Sim 3's pair leaves a 0.50 m gap on the diagonal; sim 4's wall is oblique to the direct route."""
+    import numpy as np
+
+    c = [np.array(p.center) for p in load_scenario("ch4_sim3").world.primitives]
+    gap = np.linalg.norm(c[1] - c[2]) - 1.0
+    assert abs(gap - 0.50) < 0.01
+    mid = 0.5 * (c[1] + c[2])
+    assert abs(mid[0] - mid[1]) < 1e-9  # centred on the line y = x
+    wall = load_scenario("ch4_sim4").world.primitives[0]
+    d = np.array(wall.end) - np.array(wall.start)
+    cos = abs(d @ np.array([1.0, 1.0])) / (np.linalg.norm(d) * np.sqrt(2))
+    assert 0.1 < cos < 0.9  # neither perpendicular (dead end) nor parallel to the route
 
 
 def test_bench_adapter_for_the_dispatcher(tmp_path):

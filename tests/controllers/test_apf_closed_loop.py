@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from controllers.apf import ApfParams, ApfValueError, LidarApf, ObstacleApf, apf_from_scenario, make_apf
-from server.experiments.apf import (CH4_OBSTACLES, ch4_scenario, check_ordering, run_case, select_classic)
+from server.experiments.apf import (ch4_obstacles, ch4_scenario, check_ordering, run_case, select_classic)
 
 DT = 0.05
 
@@ -106,7 +106,7 @@ def test_factories():
         make_apf("novel", overrides={"cc": 1})
     with pytest.raises(ApfValueError, match="variant"):
         make_apf("novel", variant="sonar")
-    assert set(CH4_OBSTACLES) == {1, 2, 3, 4}
+    assert [o["type"] for o in ch4_obstacles(4)] == ["wall", "circle", "circle"]
 
 
 def test_other_agents_seen_in_the_scan_are_avoided():

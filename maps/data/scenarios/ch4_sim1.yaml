@@ -10,4 +10,4 @@ world:
 team:
   - {id: r1, type: burger, start: [0.0, 0.0, 0.7853981634], limits: {v_max: 0.22, omega_max: 1.8}, goals: [[5.0, 5.0]]}
 parameters:
-  sim: {dt: 0.02, t_max: 120.0, goal_tolerance: 0.07}
+  sim: {dt: 0.02, t_max: 150.0, goal_tolerance: 0.07, stuck_window: 20.0, stuck_threshold: 0.05}
