@@ -94,6 +94,7 @@ class _Attempt:
 
     def __init__(self):
         self.done = threading.Event()
+        self.wake = threading.Event()
         self.reply = None  # ("ok", bytes) | ("err", bytes)
         self.gone = False
         self.timed_out = False
@@ -110,9 +111,11 @@ class _Attempt:
                 else:
                     self.reply = ("err", data)
         self.done.set()
+        self.wake.set()
 
     def on_end(self):
         self.done.set()
+        self.wake.set()
 
 
 def plan(request, timeout_s: float = 60.0, *, session=None, planner_id: str | None = None,
@@ -136,26 +139,22 @@ def plan(request, timeout_s: float = 60.0, *, session=None, planner_id: str | No
         session = open_session(TransportConfig(mode="client", connect=tuple(connect)))
     keys = Keys(prefix)
     deadline = time.monotonic() + timeout_s
-    gone_ids: set[str] = set()
     current: dict[str, _Attempt] = {}
     lock = threading.Lock()
 
     def on_liveliness(sample):
+        # A DELETE is only a hint to re-check at once; liveliness *queries* decide (see _wait_attempt), which
+        # also covers a lost or mis-keyed DELETE.
         if sample.kind == zenoh.SampleKind.DELETE:
-            pid = keys.planner_id_of(str(sample.key_expr))
             with lock:
-                if pid:
-                    gone_ids.add(pid)
-                att = current.get(pid)
-            if att is not None:
-                att.gone = True
-                att.done.set()
-        else:
-            pid = keys.planner_id_of(str(sample.key_expr))
-            with lock:
-                gone_ids.discard(pid)
+                atts = list(current.values())
+            for att in atts:
+                att.wake.set()
 
-    sub = session.liveliness().declare_subscriber(keys.alive_planners, zenoh.handlers.Callback(on_liveliness))
+    # history=True: without it, zenoh 1.10.2 may deliver the DELETE of a token that existed before the
+    # subscriber under another token's key (reproduced: ~45 % of closes of a sibling client session)
+    sub = session.liveliness().declare_subscriber(keys.alive_planners, zenoh.handlers.Callback(on_liveliness),
+                                                  history=True)
     try:
         tried: list[str] = []
         last_issue = "no planner answered"
@@ -168,8 +167,6 @@ def plan(request, timeout_s: float = 60.0, *, session=None, planner_id: str | No
                 cands = [planner_id] if not tried else []
             else:
                 alive = _discover(session, keys, min(remaining, discovery_timeout_s), deadline)
-                with lock:
-                    alive = [p for p in alive if p not in gone_ids]
                 fresh = [p for p in alive if p not in tried]
                 random.shuffle(fresh)
                 cands = fresh or [p for p in alive if p in tried][:1]
@@ -192,7 +189,7 @@ def plan(request, timeout_s: float = 60.0, *, session=None, planner_id: str | No
                 session.get(keys.planner_plan(pid), zenoh.handlers.Callback(att.on_reply, att.on_end),
                             payload=body, encoding=JSON, timeout=max(budget, 0.001),
                             target=zenoh.QueryTarget.ALL)
-                att.done.wait(budget + 0.5)
+                _wait_attempt(session, keys, pid, att, budget + 0.5)
             finally:
                 with lock:
                     current.pop(pid, None)
@@ -206,7 +203,7 @@ def plan(request, timeout_s: float = 60.0, *, session=None, planner_id: str | No
                     time.sleep(min(0.05, max(0.0, deadline - time.monotonic())))
                     continue
                 raise PlanRejected(err)
-            last_issue = (f"planner {pid} disappeared" if att.gone or pid in gone_ids
+            last_issue = (f"planner {pid} disappeared" if att.gone
                           else f"planner {pid} did not answer within {budget:.1f} s")
             if planner_id is not None and not att.gone and time.monotonic() >= deadline - 1e-3:
                 break
@@ -219,6 +216,28 @@ def plan(request, timeout_s: float = 60.0, *, session=None, planner_id: str | No
         _quiet(sub.undeclare)
         if own:
             _quiet(session.close)
+
+
+LIVENESS_POLL_S = 0.5
+"""[s] while waiting for a reply, how often the chosen planner's liveliness token is re-checked."""
+
+
+def _wait_attempt(session, keys: Keys, pid: str, att: "_Attempt", wait_s: float) -> None:
+    """Wait for the attempt to finish; every LIVENESS_POLL_S (or at once on a DELETE hint) check that the planner's
+    token is still there and give up on the attempt when it is not (the planner died or left)."""
+    end = time.monotonic() + wait_s
+    while not att.done.is_set():
+        left = end - time.monotonic()
+        if left <= 0:
+            return
+        att.wake.wait(min(LIVENESS_POLL_S, left))
+        att.wake.clear()
+        if att.done.is_set():
+            return
+        if pid not in list_planners(session, prefix=keys.prefix, timeout_s=min(0.5, max(0.05, left))):
+            if not att.done.is_set():
+                att.gone = True
+            return
 
 
 def _discover(session, keys: Keys, wait_s: float, deadline: float) -> list[str]:

@@ -109,7 +109,13 @@ def test_failover_when_chosen_planner_disappears_mid_request(make_service, sessi
     s = sessions("client")
     assert wait_planners(s, ["pa"])
     result = {}
-    t = threading.Thread(target=lambda: result.update(r=client.plan("ch5_gp_case1", 20, session=s)))
+
+    def run():
+        try:
+            result["r"] = client.plan("ch5_gp_case1", 20, session=s)
+        except Exception as exc:  # reported by the assertion below
+            result["r"] = exc
+    t = threading.Thread(target=run)
     t.start()
     assert entered.wait(10)  # the request is running on pa, the only planner
     make_service("pb")
@@ -118,6 +124,7 @@ def test_failover_when_chosen_planner_disappears_mid_request(make_service, sessi
     sa.close()  # pa vanishes without answering: its token and queryables go away
     t.join(WAIT_S)
     assert not t.is_alive()
+    assert isinstance(result["r"], PlanReply), result["r"]
     assert result["r"].planner_id == "pb"
     assert time.monotonic() - t0 < 10  # failed over on the token going away, not on a timeout
 
