@@ -361,6 +361,7 @@ class Simulation:
         self.Z = np.zeros((n, 8))
         self.Zc = self.Z.view(complex)
         self.Xq = self.Z[:m, :6].reshape(m, 3, 2)  # quadrotor plant state lives in Z: [p; v; θ] x [x, y]
+        self.Zq4 = self.Z[:m, :8].reshape(m, 4, 2)  # ... followed by the last command u
         for r in range(m):
             self.Xq[r, 0] = agents[r].start[:2]
         self.uq = np.zeros((m, 2))
@@ -392,7 +393,7 @@ class Simulation:
         self._zfull[:m] = self.zq
         self._can = self._can_collide()
         self._any_pair_hit = False
-        self._in_pair = np.zeros((n, n), dtype=bool)
+        self._in_pair = np.zeros(len(self._pair_i), dtype=bool)
         self._in_obst = np.zeros(n, dtype=bool)
         self.collisions = 0
         self.events: list = []
@@ -411,13 +412,28 @@ class Simulation:
         self.t = 0.0
         self.status = None
         self.message = ""
+        self._noise_on = self.noise is not None and self.noise.active
+        self._rec_every = cfg.record_every
         self._alloc_recording()
         self._update_ground_comm()
+        self._prepare_fast()
 
     def _can_collide(self) -> np.ndarray:
+        """Pairs that can collide (|Δz| < z_separation), as a matrix and as upper-triangle index arrays."""
         z = self._zfull
         can = np.abs(z[:, None] - z[None, :]) < self.config.z_separation
         np.fill_diagonal(can, False)
+        i, j = np.nonzero(np.triu(can, 1))
+        m = self.m
+        self._pair_i, self._pair_j = i, j
+        self._pair_rsum = self.radius[i] + self.radius[j]
+        # which positions array the pairs need: 2WMR centres only, quadrotors only, or both
+        if len(i) and np.all(i >= m):
+            self._pair_src, self._pair_i, self._pair_j = "g", i - m, j - m
+        elif len(i) and np.all(j < m):
+            self._pair_src = "q"
+        else:
+            self._pair_src = "all"
         return can
 
     def _alloc_recording(self):
@@ -463,63 +479,76 @@ class Simulation:
         return Rn
 
     # ------------------------------------------------------------- the loop
+    def _prepare_fast(self):
+        """Locals of the inner loop: 0-d arrays for scalars (cheaper numpy operands than floats), laws, slices."""
+        cfg, model, ctrl = self.config, self.model, self.controller
+        m, kg = self.m, self.kg
+        dt = cfg.dt
+        c = lambda x: np.array(float(x))  # noqa: E731
+        Phi_aug = np.zeros((3, 4))
+        Phi_aug[:, :3] = self._Phi
+        Phi_aug[:, 3] = self._Gu[:, 0]
+        self._series_ok = bool(kg == 0 or float(self.wmax.max()) * dt * 0.5 < 0.05)
+        self._fast = (
+            m, kg, m + kg, self._MA, self._D, self._bcol, self._inv_gcb, self._invg[m:].copy(), Phi_aug, self._Gd,
+            c(model.c_A), c(model.c_B), c(dt), c(0.5 * dt), c(model.g), self.vmax, -self.vmax, self.wmax, -self.wmax,
+            quad_smc if ctrl.kind == "smc" else quad_tsmc, ctrl.kind == "smc", ctrl.quad, ctrl.ground, model,
+            self.use_hand, c(self._L), c(1.0), c(1.0 / 6.0), c(1.0 / 120.0),
+        )
+
     def step(self) -> bool:
         """Advance one control step; returns False once the run has ended (status set)."""
         if self.status is not None:
             return False
-        m, kg = self.m, self.kg
-        n = m + kg
+        (m, kg, n, MA, D, bcol, inv_gcb, invg_g, Phi_aug, Gd, cA, cB, dt, halfdt, g, vmax, nvmax, wmax, nwmax,
+         quad_law, smc, qprm, gprm, model, use_hand, L, one, c6, c120) = self._fast
         k = self.k
-        dt = self.config.dt
-        ctrl = self.controller
         Z = self.Z
-        if self.noise is not None and self.noise.active:
+        if self._noise_on:
             Z = self._noisy(Z)
-        R = self._rows(k)
-        bR = self._bcol * R
-        Y = self._MA @ (Z - self._D)
+        R = self._R[k] if not self._any_goals else self._rows(k)
+        # communicated θ̇_j = c_A θ_j + c_B u_j: Z[:, 6:8] holds each quadrotor's last command u_j
+        # (0 for 2WMRs), so Σ a_ij θ̇_j = c_A (A θ)_i + c_B (A u)_i comes out of the same product
+        bR = bcol * R
+        Y = MA @ (Z - D)
         E = Y[:n] - bR  # local errors [e_p, e_v, e_θ, ·]
-        F = Y[n:]  # Σ a_ij (x_j - δ_j) ... only velocity / θ̇ columns are used
+        chk = 0.0
         if m:
-            law = quad_smc if ctrl.kind == "smc" else quad_tsmc
-            u, sq = law(E[:m, 0:2], E[:m, 2:4], E[:m, 4:6], Z[:m, 4:6], None, F[:m, 6:8] + bR[:m, 6:8],
-                        ctrl.quad, self.model, inv_gain=self._inv_gcb)
-            if not math.isfinite(u.sum()):
-                bad = [self.ids_int[r] for r in np.flatnonzero(~np.isfinite(u).all(axis=1))]
-                raise InvalidCommandError(f"non-finite quadrotor command for agent(s) {bad}; check states and parameters")
-            if self.model.u_max < math.inf:
-                u = np.clip(u, -self.model.u_max, self.model.u_max)
+            F = Y[n:n + m]
+            u, sq = quad_law(E[:m, 0:2], E[:m, 2:4], E[:m, 4:6], Z[:m, 4:6], None,
+                             cA * F[:, 4:6] + cB * F[:, 6:8] + bR[:m, 6:8], qprm, model, inv_gain=inv_gcb)
+            if model.u_max < math.inf:
+                u = np.clip(u, -model.u_max, model.u_max)
+            chk = u.sum()
             self.uq = u
         if kg:
-            ig = self._invg[m:]
-            if ctrl.kind == "smc":
-                vc, wc, sg = ground_smc_complex(E[m:, 0:2], F[m:, 2:4] + bR[m:, 2:4], ig, self.h, ctrl.ground)
+            if smc:
+                vc, wc, sg = ground_smc_complex(E[m:, 0:2], Y[n + m:, 2:4] + bR[m:, 2:4], invg_g, self.h, gprm)
                 pd = None
             else:
-                Dd = (Z[m:, 0:6] - E[m:, 0:6] * ig).view(complex)  # desired [p, v, a/g] (k, 3)
+                Dd = (Z[m:, 0:6] - E[m:, 0:6] * invg_g).view(complex)  # desired [p, v, a/g] (k, 3)
                 pd = Dd[:, 0]
-                vc, wc, sg, xe = ground_tsmc_complex(self.pc, self.h, self.v, pd, Dd[:, 1], self.model.g * Dd[:, 2],
-                                                     ctrl.ground)
+                vc, wc, sg, xe = ground_tsmc_complex(self.pc, self.h, self.v, pd, Dd[:, 1], g * Dd[:, 2], gprm)
             if self.avoidance is not None:
                 if pd is None:
-                    pd = (Z[m:, 0:2] - E[m:, 0:2] * ig).view(complex)[:, 0]
-                dv, dw = self._avoid(pd - (self._L * self.h if self.use_hand else 0.0))
+                    pd = (Z[m:, 0:2] - E[m:, 0:2] * invg_g).view(complex)[:, 0]
+                dv, dw = self._avoid(pd - (self._L * self.h if use_hand else 0.0))
                 vc = vc + dv
                 wc = wc + dw
-            vmax, wmax = self.vmax, self.wmax
-            vs = np.minimum(np.maximum(vc, -vmax), vmax)
-            ws = np.minimum(np.maximum(wc, -wmax), wmax)
-            if not math.isfinite(vs @ vs + ws @ ws):
-                saturate_unicycle(vc, wc, vmax, wmax, self.ids_int[m:])  # raises with the agent names
+            vs = np.minimum(np.maximum(vc, nvmax), vmax)
+            ws = np.minimum(np.maximum(wc, nwmax), wmax)
+            chk = chk + (vs @ vs + ws @ ws)
+        if not math.isfinite(chk):
+            self._reject(vc if kg else None, wc if kg else None)
         # ---- record the state at t_k with the command applied over [t_k, t_k+1)
-        if k % self.config.record_every == 0:  # minimal state; errors / sliding variables are recomputed later
+        if k % self._rec_every == 0:  # minimal state; errors / sliding variables are recomputed later
             j = self.rec_n
             self._rt[j] = self.t
             self._rZ[j] = self.Z
             if self._rZn is not None:
                 self._rZn[j] = Z
             if m:
-                self._ru[j] = self.uq
+                self._ru[j] = u
                 self._rz[j] = self.zq
             if kg:
                 self._rp[j] = self.pc
@@ -532,32 +561,45 @@ class Simulation:
         # ---- plants
         Z = self.Z
         if m:
-            Xq = self.Xq
-            Xn = self._Phi @ Xq + self._Gu * self.uq[:, None, :]
+            Z[:m, 6:8] = u
+            Xn = Phi_aug @ self.Zq4  # exact ZOH: [p, v, θ]⁺ = Φ [p, v, θ] + Γ_u u, all quadrotors and axes
             if self._dist is not None:
-                Xn += self._Gd * self._dist[k][:, None, :]
-            Xq[...] = Xn
-            Z[:m, 6:8] = self.model.c_A * Z[:m, 4:6] + self.model.c_B * self.uq
+                Xn += Gd * self._dist[k][:, None, :]
+            self.Xq[...] = Xn
             if self._alt_active:
-                self._altitude(dt)
+                self._altitude(self.config.dt)
         if kg:
-            half = ws * (0.5 * dt)
-            x2 = half * half
-            sinc = 1.0 - x2 * (1.0 / 6.0 - x2 * (1.0 / 120.0))  # sin(x)/x to < 1e-15 for |x| < 0.015
-            if x2.max(initial=0.0) > 1e-2:
+            half = ws * halfdt
+            if self._series_ok:
+                x2 = half * half
+                sinc = one - x2 * (c6 - x2 * c120)  # sin(x)/x to < 1e-13 for |x| < 0.05
+            else:
                 sinc = np.sinc(half / np.pi)
-            rot = np.exp(1j * half)
-            self.pc = self.pc + (vs * dt * sinc) * self.h * rot
-            h = self.h * (rot * rot)
+            rot = np.exp(half * 1j)
+            hr = self.h * rot
+            pc = self.pc + ((vs * sinc) * dt) * hr  # exact arc for (v, ω) held over dt
+            h = hr * rot
             if k & 63 == 63:
                 h = h / np.abs(h)
-            self.h = h
-            self.v, self.w = vs, ws
-            self._update_ground_comm()
-        self.k = k + 1
-        self.t = self.k * dt
+            self.pc, self.h, self.v, self.w = pc, h, vs, ws
+            Zc = self.Zc
+            if use_hand:
+                Zc[m:, 0] = pc + L * h
+                Zc[m:, 1] = (vs + (L * ws) * 1j) * h
+            else:
+                Zc[m:, 0] = pc
+                Zc[m:, 1] = vs * h
+        k += 1
+        self.k = k
+        self.t = k * self.config.dt
         self._checks()
         return self.status is None
+
+    def _reject(self, vc, wc):
+        if self.m and not np.all(np.isfinite(self.uq)):
+            bad = [self.ids_int[r] for r in np.flatnonzero(~np.isfinite(self.uq).all(axis=1))]
+            raise InvalidCommandError(f"non-finite quadrotor command for agent(s) {bad}; check states and parameters")
+        saturate_unicycle(vc, wc, self.vmax, self.wmax, self.ids_int[self.m:])  # raises naming the agents
 
     def _noisy(self, Z):
         nz = self.noise
@@ -574,7 +616,11 @@ class Simulation:
         self.zq, self.zq_dot, self.zq_int = altitude_step(self.zq, self.zq_dot, self.zq_int, self.zq_cmd,
                                                           self.altitude, dt)
         self._zfull[:self.m] = self.zq
+        before = (self._pair_src, self._pair_i.tolist(), self._pair_j.tolist())
         self._can = self._can_collide()
+        if before != (self._pair_src, self._pair_i.tolist(), self._pair_j.tolist()):
+            self._in_pair = np.zeros(len(self._pair_i), dtype=bool)  # new pair set: onsets restart
+            self._any_pair_hit = False
         if np.all(np.abs(self.zq_cmd - self.zq) < 1e-9) and np.all(np.abs(self.zq_dot) < 1e-9):
             self._alt_active = False
 
@@ -658,7 +704,6 @@ class Simulation:
             self.status, self.message = "timeout", f"t_max = {cfg.t_max} s reached"
 
     def _collisions(self, t):
-        n = self.team.n
         B = None
         if self._has_obstacles:
             B = self._body_positions()
@@ -672,20 +717,22 @@ class Simulation:
                 who = tuple(self.ids_int[i] for i in np.flatnonzero(new))
                 self.collisions += int(new.sum())
                 self.events.append((round(t, 6), "obstacle", who))
-        if n > 1 and self._can.any():
-            if B is None:
-                B = self._body_positions()
-            gap = np.abs(B[:, None] - B[None, :]) - self._rsum
-            gmin = float(np.where(self._can, gap, np.inf).min())
+        if len(self._pair_i):
+            src = self._pair_src
+            B = self.pc if src == "g" else (self.Zc[:self.m, 0] if src == "q" else self._body_positions())
+            gaps = np.abs(B[self._pair_i] - B[self._pair_j]) - self._pair_rsum
+            gmin = float(gaps.min())
             if gmin < self.min_separation:
                 self.min_separation = gmin
             if gmin <= 0.0 or self._any_pair_hit:
-                hit = self._can & (gap <= 0.0)
-                new = np.triu(hit & ~self._in_pair, 1)
+                hit = gaps <= 0.0
+                new = hit & ~self._in_pair
                 self._in_pair = hit
                 self._any_pair_hit = bool(hit.any())
                 if new.any():
-                    for i, j in zip(*np.nonzero(new)):
+                    off = self.m if src == "g" else 0
+                    for q in np.flatnonzero(new):
+                        i, j = self._pair_i[q] + off, self._pair_j[q] + off
                         self.events.append((round(t, 6), "agent", (self.ids_int[i], self.ids_int[j])))
                     self.collisions += int(new.sum())
         if self.collisions and self.config.collision == "stop":
@@ -764,7 +811,8 @@ class Simulation:
             f2 = lambda a: a.reshape(T * m, 2)  # noqa: E731
             ig = np.broadcast_to(self._inv_gcb[None], (T, m, 1)).reshape(T * m, 1)
             _, sq = law(f2(E[:, :m, 0:2]), f2(E[:, :m, 2:4]), f2(E[:, :m, 4:6]), f2(Zs[:, :m, 4:6]), None,
-                        f2(F[:, :m, 6:8] + bR[:, :m, 6:8]), ctrl.quad, model, inv_gain=ig)
+                        f2(model.c_A * F[:, :m, 4:6] + model.c_B * F[:, :m, 6:8] + bR[:, :m, 6:8]), ctrl.quad, model,
+                        inv_gain=ig)
             S[:, :m] = sq.reshape(T, m, 2)
             positions[:, :m] = Z[:, :m, 0:2]
             vel[:, :m] = Z[:, :m, 2:4]

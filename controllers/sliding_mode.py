@@ -270,8 +270,22 @@ def make_controller(kind: str = "tsmc", overrides: Mapping | None = None) -> Con
 # ---------------------------------------------------------------- quadrotor
 # The laws below are written to minimise the number of numpy calls: a step of a
 # six-agent team is a few dozen tiny-array operations, so call overhead, not
-# arithmetic, is the cost.  2WMR vectors are complex numbers x + i y (rotation
-# into the robot frame = one multiplication by conj(e^{iθ}), bearing = angle).
+# arithmetic, is the cost.  Scalar parameters are cached on the (frozen)
+# parameter object as 0-d arrays (a 0-d array operand is ~40 % cheaper than a
+# Python float), and 2WMR vectors are complex numbers x + i y (rotation into
+# the robot frame = one multiplication by conj(e^{iθ}), bearing = one arctan2).
+
+def _f(*xs):
+    return tuple(np.array(float(x)) for x in xs)
+
+
+def _cached(prm, key, build):
+    c = prm.__dict__.get("_consts")
+    if c is None or c[0] is not key:
+        c = (key, build())
+        object.__setattr__(prm, "_consts", c)
+    return c[1]
+
 
 def _inv_gain(gamma, c_B):
     return 1.0 / (np.asarray(gamma, dtype=float).reshape(-1, 1) * c_B)
@@ -284,32 +298,33 @@ def quad_smc(ep, ev, eth, theta, gamma, ff, prm: QuadSMCParams, model: Quadrotor
     ``Σ a_ij θ̇_j + b θ̇_VL``; ``gamma``: (m,) (or pass ``inv_gain`` =
     1/(γ c_B) as (m, 1)).  Returns (u, s), both (m, 2).
     """
-    g = model.g
+    l0, l1, g, eta, beta, k, l1g, inv_g, cacb = _cached(prm, model, lambda: _f(
+        prm.lambda0, prm.lambda1, model.g, prm.eta, prm.beta, prm.k, prm.lambda1 * model.g, 1.0 / model.g,
+        model.c_A / model.c_B))
     if inv_gain is None:
         inv_gain = _inv_gain(gamma, model.c_B)
-    s = prm.lambda0 * ep + prm.lambda1 * ev + g * eth
-    reach = prm.eta * s / (np.abs(s) + prm.beta)
-    if prm.k:
-        reach = reach + prm.k * s
-    u = (ff - (reach + prm.lambda1 * g * eth + prm.lambda0 * ev) / g) * inv_gain - (model.c_A / model.c_B) * theta
+    ge = g * eth
+    s = l0 * ep + l1 * ev + ge
+    reach = s * (eta / (np.abs(s) + beta) + k)
+    u = (ff - (reach + l1 * ge + l0 * ev) * inv_g) * inv_gain - cacb * theta
     return u, s
 
 
 def quad_tsmc(ep, ev, eth, theta, gamma, ff, prm: QuadTSMCParams, model: QuadrotorModel, *, inv_gain=None):
     """Fast terminal SMC (sign-corrected, regularised), all quadrotors and both axes; returns (u, s)."""
     r = prm.q / prm.p
+    c1, c2, c3, eta, beta, k, eps, rm1, rr, c2g, cacb = _cached(prm, model, lambda: _f(
+        prm.c1, prm.c2, prm.c3, prm.eta, prm.beta, prm.k, prm.eps, r - 1.0, r, prm.c2 * model.g,
+        model.c_A / model.c_B))
     if inv_gain is None:
         inv_gain = _inv_gain(gamma, model.c_B)
     a = np.abs(ep)
-    pw = np.maximum(a, prm.eps) ** (r - 1.0)  # |e|^(r-1), clamped at eps^(r-1) inside the secant region
+    pw = np.maximum(a, eps) ** rm1  # |e|^(r-1), clamped at eps^(r-1) inside the secant region
     sigma = ep * pw  # sig(e)^r outside, secant eps^(r-1) e inside: continuous at |e| = eps
-    dsigma = np.where(a >= prm.eps, r * pw, pw)  # exact slope of that surface
-    s = prm.c1 * ep + prm.c2 * ev + eth + prm.c3 * sigma
-    reach = prm.eta * s / (np.abs(s) + prm.beta)
-    if prm.k:
-        reach = reach + prm.k * s
-    u = (ff - reach - (prm.c1 + prm.c3 * dsigma) * ev - (prm.c2 * model.g) * eth) * inv_gain \
-        - (model.c_A / model.c_B) * theta
+    dsigma = np.where(a >= eps, rr * pw, pw)  # exact slope of that surface
+    s = c1 * ep + c2 * ev + eth + c3 * sigma
+    reach = s * (eta / (np.abs(s) + beta) + k)
+    u = (ff - reach - (c1 + c3 * dsigma) * ev - c2g * eth) * inv_gain - cacb * theta
     return u, s
 
 
@@ -319,12 +334,11 @@ def ground_smc_complex(ep, ff_vel, inv_gamma, heading, prm: GroundSMCParams):
 
     Returns (v, ω, s) with s = ep (the hand-point local error).
     """
-    reach = prm.eta * ep / (np.abs(ep) + prm.beta)
-    if prm.k:
-        reach = reach + prm.k * ep
-    u = np.ascontiguousarray((ff_vel - reach) * inv_gamma).view(complex)[:, 0]
+    eta, beta, k, inv_L = _cached(prm, None, lambda: _f(prm.eta, prm.beta, prm.k, 1.0 / prm.L))
+    reach = ep * (eta / (np.abs(ep) + beta) + k)
+    u = ((ff_vel - reach) * inv_gamma).view(complex)[:, 0]
     body = u * heading.conj()  # (v, L ω) in the robot frame
-    return body.real, body.imag / prm.L, ep
+    return body.real, body.imag * inv_L, ep
 
 
 def ground_smc(ep, ff_vel, gamma, poses, prm: GroundSMCParams):
@@ -345,35 +359,36 @@ def ground_tsmc_complex(pos, heading, v_now, p_d, v_d, a_d, prm: GroundTSMCParam
 
     Returns (v, ω, s_α, x_e).
     """
+    (tau, r2, v02, onel, inv1l, eta, beta, ka, k1, k2, rm1, zero, half, two_pi, inv_2pi, tiny) = _cached(
+        prm, None, lambda: _f(prm.lookahead, prm.goal_radius ** 2, prm.v0 ** 2, 1.0 + prm.lam, 1.0 / (1.0 + prm.lam),
+                              prm.eta, prm.beta, prm.k_alpha, prm.k1, prm.k2, prm.q / prm.p - 1.0, 0.0, 0.5,
+                              2 * np.pi, 0.5 / np.pi, 1e-300))
     hc = heading.conj()
-    tau = prm.lookahead
     e_r = (p_d - pos) * hc  # desired point in the robot frame: x_e + i y_e
     vd_r = v_d * hc
+    ad_r = a_d * hc
     q_r = e_r + tau * vd_r  # carrot
-    rv_r = vd_r + tau * (a_d * hc) - v_now  # carrot velocity relative to the robot
-    th_e = np.angle(vd_r + 0.0)  # θ_d - θ (wrapped); +0.0 turns -0 into +0 so a reference at rest gives 0, not π
-    spd2 = vd_r.real * vd_r.real + vd_r.imag * vd_r.imag
-    den = spd2 + prm.v0 * prm.v0
+    rv_r = vd_r + tau * ad_r - v_now  # carrot velocity relative to the robot
+    vre, vim = vd_r.real, vd_r.imag
+    th_e = np.arctan2(vim, vre + zero)  # θ_d - θ (wrapped); + 0 turns -0 into +0: a reference at rest gives 0, not π
+    spd2 = vre * vre + vim * vim
+    den = spd2 + v02
     mu = spd2 / den
-    alpha = np.angle(q_r)  # bearing α_p; while the heading term dominates (μ > 1/2) take it on the branch
-    centre = th_e * (mu > 0.5)  # within π of θ_e, so two angles near ±π cannot cancel in s_α
-    alpha = alpha + _TWO_PI * np.rint((centre - alpha) * (1.0 / _TWO_PI))
-    d2 = q_r.real * q_r.real + q_r.imag * q_r.imag
-    d2r = d2 + prm.goal_radius * prm.goal_radius
-    mu_wd = (v_d.conj() * a_d).imag / den  # μ ω_d = (v_d × a_d) / (|v_d|² + v0²)
+    qre, qim = q_r.real, q_r.imag
+    alpha = np.arctan2(qim, qre)  # bearing α_p; while the heading term dominates (μ > 1/2) take it on the branch
+    alpha = alpha + two_pi * np.rint((th_e * (mu > half) - alpha) * inv_2pi)  # within π of θ_e (no cancelling at ±π)
+    d2 = qre * qre + qim * qim
+    d2r = d2 + r2
+    mu_wd = (vd_r.conj() * ad_r).imag / den  # μ ω_d = (v_d × a_d) / (|v_d|² + v0²), rotation-invariant
     w_wb = (q_r.conj() * rv_r).imag / d2r  # w ω_b
-    one_m = (1.0 + prm.lam) - mu
+    one_m = onel - mu
     s = mu * th_e + one_m * (d2 / d2r) * alpha
-    reach = prm.eta * s / (np.abs(s) + prm.beta)
-    if prm.k_alpha:
-        reach = reach + prm.k_alpha * s
-    omega = (mu_wd + one_m * w_wb + reach) * (1.0 / (1.0 + prm.lam))
+    reach = s * (eta / (np.abs(s) + beta) + ka)
+    omega = (mu_wd + one_m * w_wb + reach) * inv1l
     xe = e_r.real
-    v = vd_r.real + prm.k1 * xe  # |v_d| cos θ_e = along-track component of v_d
-    if prm.k2:
-        v = v + prm.k2 * np.sign(xe) * np.abs(xe) ** (prm.q / prm.p)
+    v = vre + k1 * xe + k2 * xe * (np.abs(xe) + tiny) ** rm1  # |v_d| cos θ_e + k1 x_e + k2 sig(x_e)^{q/p}
     if not prm.allow_reverse:
-        v = np.maximum(v, 0.0)
+        v = np.maximum(v, zero)
     return v, omega, s, xe
 
 
