@@ -230,7 +230,7 @@ def plot_error_comparison(results: dict, path, *, title: str = "formation error"
     return Path(path)
 
 
-def animate(res, path, *, fps: int = 15, max_frames: int = 300, world=None, trail: bool = True):
+def animate(res, path, *, fps: int = 15, max_frames: int = 150, world=None, trail: bool = True, dpi: int = 60):
     """GIF of the team (PillowWriter): agents as markers (quadrotors ▲, 2WMRs ● with heading), trails."""
     plt = _plt()
     from matplotlib.animation import FuncAnimation, PillowWriter
@@ -240,7 +240,7 @@ def animate(res, path, *, fps: int = 15, max_frames: int = 300, world=None, trai
     P = res.positions
     lo = np.minimum(P.reshape(-1, 2).min(0), res.targets.reshape(-1, 2).min(0)) - 0.5
     hi = np.maximum(P.reshape(-1, 2).max(0), res.targets.reshape(-1, 2).max(0)) + 0.5
-    fig, ax = plt.subplots(figsize=(6, 6))
+    fig, ax = plt.subplots(figsize=(5, 5))
     if world is not None:
         _draw_world(ax, world)
     ax.set_xlim(lo[0], hi[0])
@@ -272,6 +272,6 @@ def animate(res, path, *, fps: int = 15, max_frames: int = 300, world=None, trai
 
     anim = FuncAnimation(fig, update, frames=len(idx), blit=False)
     Path(path).parent.mkdir(parents=True, exist_ok=True)
-    anim.save(str(path), writer=PillowWriter(fps=fps))
+    anim.save(str(path), writer=PillowWriter(fps=fps), dpi=dpi)
     plt.close(fig)
     return Path(path)

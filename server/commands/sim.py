@@ -27,6 +27,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--arrays", action="store_true", help="include the recorded arrays in --out (decimated to 2000 samples)")
     p.add_argument("--plot", metavar="DIR", help="write figures into DIR (created if missing)")
     p.add_argument("--animate", metavar="GIF", help="write an animation of the run (GIF)")
+    p.add_argument("--frames", type=int, default=150, metavar="N", help="at most N animation frames (default 150)")
     p.add_argument("--seed", type=int, default=None, help="seed of the disturbance / noise generator (default: scenario or 0)")
     p.add_argument("--t-max", type=float, default=None, metavar="S", help="override the timeout [s]")
     p.add_argument("--dt", type=float, default=None, metavar="S", help="override the control step [s]")
@@ -125,7 +126,7 @@ def run(args) -> int:
                                title=f"{sc.name} — {args.controller.upper()}", world=sc.world)
             files.append(Path(args.plot) / f"{sc.name}_{args.controller}_summary.png")
         if args.animate:
-            plots.animate(res, args.animate, world=sc.world)
+            plots.animate(res, args.animate, world=sc.world, max_frames=max(2, args.frames))
     avoid = "" if method == "none" else f" + {method} APF"
     print(f"{sc.name} {args.controller}{avoid}: {res.summary()}")
     return 0 if res.ok else 1
