@@ -139,22 +139,7 @@ def plan(request, timeout_s: float = 60.0, *, session=None, planner_id: str | No
         session = open_session(TransportConfig(mode="client", connect=tuple(connect)))
     keys = Keys(prefix)
     deadline = time.monotonic() + timeout_s
-    current: dict[str, _Attempt] = {}
-    lock = threading.Lock()
 
-    def on_liveliness(sample):
-        # A DELETE is only a hint to re-check at once; liveliness *queries* decide (see _wait_attempt), which
-        # also covers a lost or mis-keyed DELETE.
-        if sample.kind == zenoh.SampleKind.DELETE:
-            with lock:
-                atts = list(current.values())
-            for att in atts:
-                att.wake.set()
-
-    # history=True: without it, zenoh 1.10.2 may deliver the DELETE of a token that existed before the
-    # subscriber under another token's key (reproduced: ~45 % of closes of a sibling client session)
-    sub = session.liveliness().declare_subscriber(keys.alive_planners, zenoh.handlers.Callback(on_liveliness),
-                                                  history=True)
     try:
         tried: list[str] = []
         last_issue = "no planner answered"
@@ -183,16 +168,9 @@ def plan(request, timeout_s: float = 60.0, *, session=None, planner_id: str | No
             else:
                 budget = remaining if (planner_id is not None or len(alive) <= 1) else remaining / 2
             att = _Attempt()
-            with lock:
-                current[pid] = att
-            try:
-                session.get(keys.planner_plan(pid), zenoh.handlers.Callback(att.on_reply, att.on_end),
-                            payload=body, encoding=JSON, timeout=max(budget, 0.001),
-                            target=zenoh.QueryTarget.ALL)
-                _wait_attempt(session, keys, pid, att, budget + 0.5)
-            finally:
-                with lock:
-                    current.pop(pid, None)
+            session.get(keys.planner_plan(pid), _callback(att.on_reply, att.on_end),
+                        payload=body, encoding=JSON, timeout=max(budget, 0.001), target=zenoh.QueryTarget.ALL)
+            _wait_attempt(session, keys, pid, att, budget + 0.5)
             if att.reply is not None:
                 kind, data = att.reply
                 if kind == "ok":
@@ -213,13 +191,14 @@ def plan(request, timeout_s: float = 60.0, *, session=None, planner_id: str | No
             raise NoPlannerAvailable(f"planner {planner_id} is not available ({last_issue})")
         raise NoPlannerAvailable(f"no planner could answer ({last_issue}; tried {', '.join(tried)})")
     finally:
-        _quiet(sub.undeclare)
         if own:
             _quiet(session.close)
 
 
-LIVENESS_POLL_S = 0.5
-"""[s] while waiting for a reply, how often the chosen planner's liveliness token is re-checked."""
+LIVENESS_POLL_S = 0.25
+"""[s] while waiting for a reply, how often the chosen planner's liveliness token is re-checked (a liveliness
+query, ~0.1 ms on loopback).  Polling rather than a liveliness subscriber: a per-call subscriber costs latency
+spikes, and zenoh 1.10.2 can deliver a DELETE under a sibling token's key to a subscriber without history."""
 
 
 def _wait_attempt(session, keys: Keys, pid: str, att: "_Attempt", wait_s: float) -> None:
@@ -257,6 +236,17 @@ def _error_from(data: bytes, pid: str) -> ErrorReply:
         c = BY_NAME["INTERNAL_ERROR"]
         return ErrorReply(code=c.code, name=c.name, message=f"planner {pid} sent an unreadable error ({exc}): "
                                                               f"{data[:200]!r}")
+
+
+def _callback(fn, drop=None):
+    """A direct zenoh callback (runs on the zenoh thread: ~2 ms less latency than the default indirect one).
+    Our callbacks only parse, set fields and events, or hand work to a pool."""
+    import zenoh
+
+    try:
+        return zenoh.handlers.Callback(fn, drop, indirect=False)
+    except TypeError:  # pragma: no cover - older zenoh without the flag
+        return zenoh.handlers.Callback(fn, drop)
 
 
 def _quiet(fn):
@@ -302,7 +292,7 @@ class LatestFollower:
         self.latest: dict[str, Message] = {}
         self._cb = callback
         self._lock = threading.Lock()
-        self._sub = session.declare_subscriber(key_expr, zenoh.handlers.Callback(self._on_sample))
+        self._sub = session.declare_subscriber(key_expr, _callback(self._on_sample))
         for k, m in fetch_latest(session, key_expr, timeout_s=fetch_timeout_s).items():
             self._offer(k, m)
 

@@ -60,6 +60,7 @@ from maps.errors import MapFileNotFoundError
 from . import errors as E
 from .config import ServiceConfig
 from .keyexpr import Keys, is_valid_id
+from .client import _callback
 from .schema import (AgentTrajectory, ErrorReply, PlanReply, PlanRequest, RoleAssignment, check_trajectory_document,
                      dumps_json, loads_json)
 
@@ -339,9 +340,9 @@ class PlannerService:
 
         s = self.session
         for key in (self.keys.plan, self.keys.planner_plan(self.id)):
-            self._entities.append(s.declare_queryable(key, zenoh.handlers.Callback(self._on_query)))
+            self._entities.append(s.declare_queryable(key, _callback(self._on_query)))
         for key in (self.keys.all_trajectories, self.keys.all_roles):
-            self._entities.append(s.declare_queryable(key, zenoh.handlers.Callback(self._on_cache_query)))
+            self._entities.append(s.declare_queryable(key, _callback(self._on_cache_query)))
         self._ros2_pub = None
         self._token = s.liveliness().declare_token(self.keys.alive_planner(self.id))
         log.info("planner %s serving %s and %s", self.id, self.keys.plan, self.keys.planner_plan(self.id))
