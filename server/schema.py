@@ -633,3 +633,7 @@ def check_trajectory_document(doc: dict, *, path: str = "trajectory") -> dict:
             if k not in e:
                 raise _bad(f"{p}.{k}", "missing required key")
     return agents
+
+
+if __name__ == "__main__":  # pragma: no cover - `python -m server.schema` prints every JSON Schema
+    print(json.dumps(all_json_schemas(), indent=2))
