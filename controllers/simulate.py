@@ -338,8 +338,11 @@ class Simulation:
         P, V, A, J = sample_reference(self.reference, ts)
         g = model.g
         self._R = np.concatenate((P, V, A / g, J / g), axis=1)  # (T+1, 8) VL rows [p, v, θ_eq, θ̇_eq]
+        self._R4 = np.ascontiguousarray(self._R.reshape(-1, 4, 1, 2))  # per step (4, 1, 2), broadcast over agents
         self.ref_duration = reference_duration(self.reference)
         self._dist = sample_disturbance(self.disturbance, ts, m, self.rng)
+        if self._dist is not None:
+            self._dist = np.ascontiguousarray(self._dist.reshape(len(ts), 2 * m))
         Phi, Gu, Gd = model.discretise(cfg.dt)
         self._Phi, self._Gu, self._Gd = Phi, Gu.reshape(3, 1), Gd.reshape(3, 1)
         graph = team.graph
@@ -354,14 +357,20 @@ class Simulation:
         self._invg = (1.0 / gamma).reshape(-1, 1)
         self._inv_gcb = (1.0 / (gamma[:m] * model.c_B)).reshape(-1, 1)
         self._cAcB = model.c_A / model.c_B
-        self._D = np.zeros((n, 8))
-        self._D[:, 0:2] = team.offsets[perm]
+        self._D8 = np.zeros((n, 8))
+        self._D8[:, 0:2] = team.offsets[perm]
+        self._D = np.ascontiguousarray(self._D8.reshape(n, 4, 2).transpose(1, 0, 2))  # (4, n, 2) layout of Z
         self._offsets = team.offsets[perm]
         # communicated state Z = [p, v, θ_eq, θ̇_eq] (x, y pairs) and its complex view
-        self.Z = np.zeros((n, 8))
-        self.Zc = self.Z.view(complex)
-        self.Xq = self.Z[:m, :6].reshape(m, 3, 2)  # quadrotor plant state lives in Z: [p; v; θ] x [x, y]
-        self.Zq4 = self.Z[:m, :8].reshape(m, 4, 2)  # ... followed by the last command u
+        # Z[q, i, axis] with q = 0 position, 1 velocity, 2 θ-equivalent, 3 last quadrotor command u (2WMR: 0):
+        # each (n, 2) block and each agent-kind sub-block is contiguous (strided views cost numpy ~2.5x per op)
+        self.Z = np.zeros((4, n, 2))
+        self.Zc0 = self.Z[0].view(complex)[:, 0]  # positions x + iy
+        self.Zc1 = self.Z[1].view(complex)[:, 0]  # velocities
+        self.Xq = self.Z[0:3, :m].transpose(1, 0, 2)  # (m, 3, 2) view: quadrotor plant state [p; v; θ] x [x, y]
+        self._Zq = self.Z[:, :m].reshape(4, 2 * m)  # (4, 2m) view: [p; v; θ; u] rows for one ZOH product
+        if m:
+            assert np.shares_memory(self._Zq, self.Z) and np.shares_memory(self.Xq, self.Z)
         for r in range(m):
             self.Xq[r, 0] = agents[r].start[:2]
         self.uq = np.zeros((m, 2))
@@ -441,14 +450,14 @@ class Simulation:
         n, m, kg = self.team.n, self.m, self.kg
         self.rec_n = 0
         self._rt = np.zeros(T)
-        self._rZ = np.zeros((T, n, 8))  # communicated state as the controller saw it
+        self._rZ = np.zeros((T, 4, n, 2))  # communicated state (layout of Z)
         self._ru = np.zeros((T, m, 2))
         self._rz = np.zeros((T, m))
         self._rp = np.zeros((T, kg), dtype=complex)
         self._rh = np.zeros((T, kg), dtype=complex)
         self._rvw = np.zeros((T, kg, 2))  # 2WMR commands before saturation (incl. avoidance)
-        self._rR = np.zeros((T, n, 8)) if self._any_goals else None
-        self._rZn = np.zeros((T, n, 8)) if (self.noise is not None and self.noise.active) else None
+        self._rR = np.zeros((T, 4, n, 2)) if self._any_goals else None
+        self._rZn = np.zeros((T, 4, n, 2)) if (self.noise is not None and self.noise.active) else None
 
     # ------------------------------------------------------------- state views
     @property
@@ -459,23 +468,22 @@ class Simulation:
     def _update_ground_comm(self):
         m = self.m
         if self.kg:
-            Zc = self.Zc
             if self.use_hand:
-                Zc[m:, 0] = self.pc + self._L * self.h
-                Zc[m:, 1] = (self.v + 1j * self._L * self.w) * self.h
+                self.Zc0[m:] = self.pc + self._L * self.h
+                self.Zc1[m:] = (self.v + 1j * self._L * self.w) * self.h
             else:
-                Zc[m:, 0] = self.pc
-                Zc[m:, 1] = self.v * self.h
+                self.Zc0[m:] = self.pc
+                self.Zc1[m:] = self.v * self.h
 
     def _rows(self, k):
-        """VL rows for step k: (8,) shared, or (n, 8) when agents have their own goals."""
-        R = self._R[k]
+        """VL rows for step k in the layout of Z: (4, 1, 2) shared, or (4, n, 2) when agents have own goals."""
+        R = self._R4[k]
         if not self._any_goals:
             return R
-        Rn = np.broadcast_to(R, (self.team.n, 8)).copy()
+        Rn = np.broadcast_to(R, (4, self.team.n, 2)).copy()
         for i in np.flatnonzero(self.has_goals):
-            Rn[i, :] = 0.0
-            Rn[i, 0:2] = self._goals[i][self.goal_idx[i]] - self._offsets[i]
+            Rn[:, i] = 0.0
+            Rn[0, i] = self._goals[i][self.goal_idx[i]] - self._offsets[i]
         return Rn
 
     # ------------------------------------------------------------- the loop
@@ -490,7 +498,7 @@ class Simulation:
         Phi_aug[:, 3] = self._Gu[:, 0]
         self._series_ok = bool(kg == 0 or float(self.wmax.max()) * dt * 0.5 < 0.05)
         self._fast = (
-            m, kg, m + kg, self._MA, self._D, self._bcol, self._inv_gcb, self._invg[m:].copy(), Phi_aug, self._Gd,
+            m, kg, m + kg, self._MA, self._D, self._bcol, self._inv_gcb, self._invg[m:].copy(), Phi_aug, self._Gd.copy(),
             c(model.c_A), c(model.c_B), c(dt), c(0.5 * dt), c(model.g), self.vmax, -self.vmax, self.wmax, -self.wmax,
             quad_smc if ctrl.kind == "smc" else quad_tsmc, ctrl.kind == "smc", ctrl.quad, ctrl.ground, model,
             self.use_hand, c(self._L), c(1.0), c(1.0 / 6.0), c(1.0 / 120.0),
@@ -506,32 +514,31 @@ class Simulation:
         Z = self.Z
         if self._noise_on:
             Z = self._noisy(Z)
-        R = self._R[k] if not self._any_goals else self._rows(k)
-        # communicated θ̇_j = c_A θ_j + c_B u_j: Z[:, 6:8] holds each quadrotor's last command u_j
-        # (0 for 2WMRs), so Σ a_ij θ̇_j = c_A (A θ)_i + c_B (A u)_i comes out of the same product
+        R = self._R4[k] if not self._any_goals else self._rows(k)
+        # communicated θ̇_j = c_A θ_j + c_B u_j: Z[3] holds each quadrotor's last command u_j (0 for
+        # 2WMRs), so Σ a_ij θ̇_j = c_A (A θ)_i + c_B (A u)_i comes out of the same product
         bR = bcol * R
-        Y = MA @ (Z - D)
-        E = Y[:n] - bR  # local errors [e_p, e_v, e_θ, ·]
+        Y = np.matmul(MA, Z - D)  # (4, 2n, 2): rows :n are M x̃, rows n: are A x̃
+        E = Y[:, :n] - bR  # local errors [e_p, e_v, e_θ, ·], each (n, 2) block contiguous
         chk = 0.0
         if m:
-            F = Y[n:n + m]
-            u, sq = quad_law(E[:m, 0:2], E[:m, 2:4], E[:m, 4:6], Z[:m, 4:6], None,
-                             cA * F[:, 4:6] + cB * F[:, 6:8] + bR[:m, 6:8], qprm, model, inv_gain=inv_gcb)
+            u, sq = quad_law(E[0, :m], E[1, :m], E[2, :m], Z[2, :m], None,
+                             cA * Y[2, n:n + m] + cB * Y[3, n:n + m] + bR[3, :m], qprm, model, inv_gain=inv_gcb)
             if model.u_max < math.inf:
                 u = np.clip(u, -model.u_max, model.u_max)
             chk = u.sum()
             self.uq = u
         if kg:
             if smc:
-                vc, wc, sg = ground_smc_complex(E[m:, 0:2], Y[n + m:, 2:4] + bR[m:, 2:4], invg_g, self.h, gprm)
+                vc, wc, sg = ground_smc_complex(E[0, m:], Y[1, n + m:] + bR[1, m:], invg_g, self.h, gprm)
                 pd = None
             else:
-                Dd = (Z[m:, 0:6] - E[m:, 0:6] * invg_g).view(complex)  # desired [p, v, a/g] (k, 3)
-                pd = Dd[:, 0]
-                vc, wc, sg, xe = ground_tsmc_complex(self.pc, self.h, self.v, pd, Dd[:, 1], g * Dd[:, 2], gprm)
+                Dd = (Z[0:3, m:] - E[0:3, m:] * invg_g).view(complex)  # desired [p, v, a/g], (3, k, 1)
+                pd = Dd[0, :, 0]
+                vc, wc, sg, xe = ground_tsmc_complex(self.pc, self.h, self.v, pd, Dd[1, :, 0], g * Dd[2, :, 0], gprm)
             if self.avoidance is not None:
                 if pd is None:
-                    pd = (Z[m:, 0:2] - E[m:, 0:2] * invg_g).view(complex)[:, 0]
+                    pd = (Z[0, m:] - E[0, m:] * invg_g).view(complex)[:, 0]
                 dv, dw = self._avoid(pd - (self._L * self.h if use_hand else 0.0))
                 vc = vc + dv
                 wc = wc + dw
@@ -561,11 +568,12 @@ class Simulation:
         # ---- plants
         Z = self.Z
         if m:
-            Z[:m, 6:8] = u
-            Xn = Phi_aug @ self.Zq4  # exact ZOH: [p, v, θ]⁺ = Φ [p, v, θ] + Γ_u u, all quadrotors and axes
+            Zq = self._Zq
+            Zq[3] = u.reshape(-1)
+            Xn = Phi_aug @ Zq  # exact ZOH: [p, v, θ]⁺ = Φ [p, v, θ] + Γ_u u, all quadrotors and axes at once
             if self._dist is not None:
-                Xn += Gd * self._dist[k][:, None, :]
-            self.Xq[...] = Xn
+                Xn += Gd * self._dist[k]
+            Zq[0:3] = Xn
             if self._alt_active:
                 self._altitude(self.config.dt)
         if kg:
@@ -582,13 +590,12 @@ class Simulation:
             if k & 63 == 63:
                 h = h / np.abs(h)
             self.pc, self.h, self.v, self.w = pc, h, vs, ws
-            Zc = self.Zc
             if use_hand:
-                Zc[m:, 0] = pc + L * h
-                Zc[m:, 1] = (vs + (L * ws) * 1j) * h
+                self.Zc0[m:] = pc + L * h
+                self.Zc1[m:] = (vs + (L * ws) * 1j) * h
             else:
-                Zc[m:, 0] = pc
-                Zc[m:, 1] = vs * h
+                self.Zc0[m:] = pc
+                self.Zc1[m:] = vs * h
         k += 1
         self.k = k
         self.t = k * self.config.dt
@@ -604,12 +611,13 @@ class Simulation:
     def _noisy(self, Z):
         nz = self.noise
         Zn = Z.copy()
+        n = Z.shape[1]
         if nz.position_std:
-            Zn[:, 0:2] += self.rng.normal(0.0, nz.position_std, (len(Z), 2))
+            Zn[0] += self.rng.normal(0.0, nz.position_std, (n, 2))
         if nz.velocity_std:
-            Zn[:, 2:4] += self.rng.normal(0.0, nz.velocity_std, (len(Z), 2))
+            Zn[1] += self.rng.normal(0.0, nz.velocity_std, (n, 2))
         if nz.angle_std and self.m:
-            Zn[:self.m, 4:6] += self.rng.normal(0.0, nz.angle_std, (self.m, 2))
+            Zn[2, :self.m] += self.rng.normal(0.0, nz.angle_std, (self.m, 2))
         return Zn
 
     def _altitude(self, dt):
@@ -654,10 +662,10 @@ class Simulation:
     def _body_positions(self) -> np.ndarray:
         """(n,) complex body positions in internal order."""
         if not self.kg:
-            return self.Zc[:, 0].copy()
+            return self.Zc0.copy()
         if not self.m:
             return self.pc
-        return np.concatenate((self.Zc[:self.m, 0], self.pc))
+        return np.concatenate((self.Zc0[:self.m], self.pc))
 
     def _checks(self):
         cfg = self.config
@@ -665,8 +673,8 @@ class Simulation:
         need_dist = self._any_goals or cfg.stuck_window > 0 or (cfg.stop_on_goal and t >= self.ref_duration - 1e-9)
         if need_dist:
             R = self._rows(min(self.k, self.n_steps))
-            tgt = (R[:, 0:2] if R.ndim == 2 else R[0:2]) + self._offsets
-            dvec = self.Z[:, 0:2] - tgt
+            tgt = R[0] + self._offsets
+            dvec = self.Z[0] - tgt
             dist = np.sqrt((dvec * dvec).sum(axis=1))
             if self._any_goals:
                 adv = self.has_goals & (dist < cfg.goal_tolerance) & (self.goal_idx < self._last_goal)
@@ -719,7 +727,7 @@ class Simulation:
                 self.events.append((round(t, 6), "obstacle", who))
         if len(self._pair_i):
             src = self._pair_src
-            B = self.pc if src == "g" else (self.Zc[:self.m, 0] if src == "q" else self._body_positions())
+            B = self.pc if src == "g" else (self.Zc0[:self.m] if src == "q" else self._body_positions())
             gaps = np.abs(B[self._pair_i] - B[self._pair_j]) - self._pair_rsum
             gmin = float(gaps.min())
             if gmin < self.min_separation:
@@ -786,16 +794,17 @@ class Simulation:
         """
         T, m, kg, n = self.rec_n, self.m, self.kg, self.team.n
         ctrl, model = self.controller, self.model
-        Z = self._rZ[:T]  # true state
-        Zs = Z if self._rZn is None else self._rZn[:T]  # what the controllers saw
+        to8 = lambda a: a.transpose(0, 2, 1, 3).reshape(a.shape[0], a.shape[2], 8)  # noqa: E731  (T, n, 8)
+        Z = to8(self._rZ[:T])  # true state, columns [p, v, θ_eq, u]
+        Zs = Z if self._rZn is None else to8(self._rZn[:T])  # what the controllers saw
         times = self._rt[:T].copy()
         if self._rR is not None:
-            R = self._rR[:T]
+            R = to8(self._rR[:T])
         else:
             idx = np.minimum(np.rint(times / self.config.dt).astype(int), self.n_steps)
             R = self._R[idx][:, None, :]
         bR = self._bcol[None] * R
-        Y = np.matmul(self._MA[None], Zs - self._D[None])
+        Y = np.matmul(self._MA[None], Zs - self._D8[None])
         E = Y[:, :n] - bR
         F = Y[:, n:]
         S = np.zeros((T, n, 2))

@@ -14,9 +14,11 @@ Quadrotor (per horizontal axis, local errors ``e_p, e_v, e_θ`` of SPEC §2,
   with the fast-terminal term ``σ(e) = sig(e)^{q/p}``,
   ``u = [-η sat(s) - k s - c1 e_v - c2 g e_θ - c3 σ'(e_p) e_v + ff] / (γ c_B) - c_A θ / c_B``.
   **Regularisation**: inside ``|e_p| < ε`` the terminal term is replaced by
-  its secant ``σ(e) = ε^{q/p-1} e`` (continuous at ±ε, slope bounded by
-  ``ε^{q/p-1}``), and σ' is the exact derivative of that surface, so the
-  reaching law holds everywhere and u is finite for every input.
+  the odd cubic ``σ(e) = e (a + b e²)`` with ``a = (3 - r)/2 ε^{r-1}``,
+  ``b = (r - 1)/2 ε^{r-3}`` (r = q/p), which matches sig(e)^r in value *and*
+  slope at ±ε (C¹: no kick in u when e_p crosses ±ε) and has its largest
+  slope ``a`` at 0; σ' is the exact derivative of that surface, so the
+  reaching law holds everywhere and u is finite and bounded for every input.
 
   Both use ``ė_v = g e_θ``: the neighbours' accelerations are taken as
   ``g θ_j``.  A 2WMR neighbour has no θ; its θ-equivalent (horizontal
@@ -148,7 +150,7 @@ class QuadTSMCParams:
     p: int = 7
     """[1] odd denominator of the terminal exponent q/p."""
     eps: float = 1e-3
-    """[m] regularisation: below |e_p| < eps the terminal term is its secant (bounds the gain by eps^(q/p-1))."""
+    """[m] regularisation: below |e_p| < eps the terminal term is a C¹ cubic (bounds its slope by 1.15 eps^(q/p-1))."""
     k: float = 0.0
     """[1/s] proportional reaching gain (0 = thesis)."""
 
@@ -304,6 +306,11 @@ def quad_smc(ep, ev, eth, theta, gamma, ff, prm: QuadSMCParams, model: Quadrotor
     if inv_gain is None:
         inv_gain = _inv_gain(gamma, model.c_B)
     ge = g * eth
+    if prm.lambda0 == 1.0 and prm.lambda1 == 1.0:  # thesis gains: skip the unit multiplications
+        s = ep + ev + ge
+        reach = s * (eta / (np.abs(s) + beta) + k)
+        u = (ff - (reach + ge + ev) * inv_g) * inv_gain - cacb * theta
+        return u, s
     s = l0 * ep + l1 * ev + ge
     reach = s * (eta / (np.abs(s) + beta) + k)
     u = (ff - (reach + l1 * ge + l0 * ev) * inv_g) * inv_gain - cacb * theta
@@ -313,15 +320,23 @@ def quad_smc(ep, ev, eth, theta, gamma, ff, prm: QuadSMCParams, model: Quadrotor
 def quad_tsmc(ep, ev, eth, theta, gamma, ff, prm: QuadTSMCParams, model: QuadrotorModel, *, inv_gain=None):
     """Fast terminal SMC (sign-corrected, regularised), all quadrotors and both axes; returns (u, s)."""
     r = prm.q / prm.p
-    c1, c2, c3, eta, beta, k, eps, rm1, rr, c2g, cacb = _cached(prm, model, lambda: _f(
-        prm.c1, prm.c2, prm.c3, prm.eta, prm.beta, prm.k, prm.eps, r - 1.0, r, prm.c2 * model.g,
-        model.c_A / model.c_B))
+    e = prm.eps
+    c1, c2, c3, eta, beta, k, eps, eps2, hrm1, rr, c2g, cacb, ca, cb, cb3 = _cached(prm, model, lambda: _f(
+        prm.c1, prm.c2, prm.c3, prm.eta, prm.beta, prm.k, e, e * e, 0.5 * (r - 1.0), r, prm.c2 * model.g,
+        model.c_A / model.c_B, 0.5 * (3.0 - r) * e ** (r - 1.0), 0.5 * (r - 1.0) * e ** (r - 3.0),
+        1.5 * (r - 1.0) * e ** (r - 3.0)))
     if inv_gain is None:
         inv_gain = _inv_gain(gamma, model.c_B)
-    a = np.abs(ep)
-    pw = np.maximum(a, eps) ** rm1  # |e|^(r-1), clamped at eps^(r-1) inside the secant region
-    sigma = ep * pw  # sig(e)^r outside, secant eps^(r-1) e inside: continuous at |e| = eps
-    dsigma = np.where(a >= eps, rr * pw, pw)  # exact slope of that surface
+    big = np.abs(ep) >= eps
+    ee = ep * ep
+    pw = np.maximum(ee, eps2) ** hrm1  # |e|^(r-1) outside the regularisation region
+    sigma = ep * np.where(big, pw, ca + cb * ee)  # sig(e)^r outside, C¹ cubic e (a + b e²) inside
+    dsigma = np.where(big, rr * pw, ca + cb3 * ee)  # exact slope of that surface (continuous)
+    if prm.c1 == 1.0 and prm.c2 == 1.0 and prm.c3 == 1.0:  # thesis gains: skip the unit multiplications
+        s = ep + ev + eth + sigma
+        reach = s * (eta / (np.abs(s) + beta) + k)
+        u = (ff - reach - (1.0 + dsigma) * ev - c2g * eth) * inv_gain - cacb * theta
+        return u, s
     s = c1 * ep + c2 * ev + eth + c3 * sigma
     reach = s * (eta / (np.abs(s) + beta) + k)
     u = (ff - reach - (c1 + c3 * dsigma) * ev - c2g * eth) * inv_gain - cacb * theta
@@ -370,14 +385,14 @@ def ground_tsmc_complex(pos, heading, v_now, p_d, v_d, a_d, prm: GroundTSMCParam
     q_r = e_r + tau * vd_r  # carrot
     rv_r = vd_r + tau * ad_r - v_now  # carrot velocity relative to the robot
     vre, vim = vd_r.real, vd_r.imag
-    th_e = np.arctan2(vim, vre + zero)  # θ_d - θ (wrapped); + 0 turns -0 into +0: a reference at rest gives 0, not π
-    spd2 = vre * vre + vim * vim
+    th_e = np.arctan2(vim, vre)  # θ_d - θ (wrapped); arbitrary (0 or ±π) for a reference at rest, where μ = 0
+    spd2 = np.square(np.abs(vd_r))
     den = spd2 + v02
     mu = spd2 / den
     qre, qim = q_r.real, q_r.imag
     alpha = np.arctan2(qim, qre)  # bearing α_p; while the heading term dominates (μ > 1/2) take it on the branch
     alpha = alpha + two_pi * np.rint((th_e * (mu > half) - alpha) * inv_2pi)  # within π of θ_e (no cancelling at ±π)
-    d2 = qre * qre + qim * qim
+    d2 = np.square(np.abs(q_r))
     d2r = d2 + r2
     mu_wd = (vd_r.conj() * ad_r).imag / den  # μ ω_d = (v_d × a_d) / (|v_d|² + v0²), rotation-invariant
     w_wb = (q_r.conj() * rv_r).imag / d2r  # w ω_b

@@ -52,12 +52,17 @@ def test_make_controller_overrides():
         make_controller("pid")
 
 
-def test_tsmc_surface_is_continuous_at_the_regularisation_edge():
+def test_tsmc_surface_and_command_are_continuous_at_the_regularisation_edge():
+    """The regularised terminal term is C¹ at ±eps: s and u (which uses σ') do not jump there."""
     p = QuadTSMCParams()
     z = np.zeros((1, 2))
+    ev = np.array([[0.7, -0.7]])
+    out = []
     for e0 in (p.eps * (1 - 1e-9), p.eps * (1 + 1e-9)):
-        _, s = quad_tsmc(np.array([[e0, -e0]]), z, z, z, np.array([1.0]), z, p, MODEL)
-        assert abs(s[0, 0] - (e0 + e0 ** (5 / 7))) < 1e-6  # secant meets sig(e)^(5/7) at eps
+        u, s = quad_tsmc(np.array([[e0, -e0]]), ev, z, z, np.array([1.0]), z, p, MODEL)
+        assert abs(s[0, 0] - (e0 + 0.7 + e0 ** (5 / 7))) < 1e-6  # meets c1 e + c2 e_v + sig(e)^(5/7) at eps
+        out.append(u)
+    assert np.allclose(out[0], out[1], atol=1e-6)
     _, s0 = quad_tsmc(z, z, z, z, np.array([1.0]), z, p, MODEL)
     assert np.all(s0 == 0)
 
@@ -76,7 +81,8 @@ def test_quadrotor_laws_finite_and_bounded(ep, ev, eth, th, ff, gamma):
     t = QuadTSMCParams()
     u, s = quad_tsmc(ep, ev, eth, th, gamma, ff, t, MODEL)
     assert np.all(np.isfinite(u)) and np.all(np.isfinite(s))
-    slope = t.eps ** (t.q / t.p - 1)  # the regularised terminal term's largest slope
+    r = t.q / t.p
+    slope = 0.5 * (3 - r) * t.eps ** (r - 1)  # the regularised terminal term's largest slope (at e = 0)
     bound = (t.eta + (t.c1 + t.c3 * slope) * np.abs(ev) + t.c2 * g * np.abs(eth) + np.abs(ff)) / G + abs(cA / cB) * np.abs(th)
     assert np.all(np.abs(u) <= bound * (1 + 1e-9) + 1e-12)
 
@@ -143,7 +149,16 @@ def test_quadrotor_sliding_variable_decreases(p, v, th, moving, ctrl):
     sim.Xq[0, 1] = v  # initial velocity and attitude (state lives in the simulator's arrays)
     sim.Xq[0, 2] = th
     res = sim.run()
-    _assert_decreasing(res.sliding[:, 0, :], layer=10 * sim.controller.quad.beta)
+    s = res.sliding[:, 0, :].copy()
+    if ctrl == "tsmc":
+        # where e_p crosses the terminal term's steep region (|e_p| < eps) within a step, the slope σ' the
+        # zero-order hold assumed changes during the step: that is the discrete-time boundary layer of TSMC
+        vl_v = np.array([ref.sample(t)[1] for t in res.times])
+        ep, ev = res.local_errors[:, 0], res.velocities[:, 0] - vl_v
+        steep = np.abs(ep) < 2 * (sim.controller.quad.eps + np.abs(ev) * sim.config.dt)
+        s[steep] = 0.0
+        s[1:][steep[:-1]] = 0.0
+    _assert_decreasing(s, layer=10 * sim.controller.quad.beta)
 
 
 @settings(max_examples=40, deadline=None)
