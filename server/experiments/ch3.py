@@ -30,7 +30,9 @@ Choices where the thesis is silent or physically inconsistent:
 * The thesis' disturbance "constant force of 1 N" would be 37 m/s² on a 27 g
   Crazyflie (far outside the linear model); we apply 0.05 m/s², i.e. 1.35 mN,
   below the reaching gain η = 0.1 so the sliding mode can reject it.
-* Convergence tolerance 0.1 m on the team formation error (max over agents).
+* Convergence tolerance 0.1 m on the team formation error (max over agents);
+  0.2 m for ``moving_disturbed`` (the gusts keep kicking the team, so the
+  error lives in a band rather than settling).
 
 Why our times differ from the thesis' (≈50 s SMC / ≈30 s TSMC consensus,
 ≈65 s formation): with the reaching law ``ṡ = -η sat(s)`` and η = 0.1 the
@@ -38,11 +40,25 @@ sliding variable falls at most 0.1 per second, so an agent whose surface
 starts at |s(0)| needs at least |s(0)| / η seconds; s ≈ e_p (SMC) or
 e_p + |e_p|^{5/7} (TSMC), so TSMC's reaching phase is the longer one for
 errors above ~1 m, and the 16 m from q1's start to (-5, -10) take ≥ 140 s.
-Each row reports that bound (``reaching_bound_s``).
+Each row reports that bound (``reaching_bound_s``).  The SMC 2WMRs are
+slower still: the hand-point law closes its local error at η/γ = 0.05 m/s
+per axis (γ = 2 neighbours), which is what sets the SMC consensus time.  The
+``tuned`` variant adds a proportional reaching term (ṡ = -η sat(s) - 0.05 s)
+and lands near the thesis' times with the tilt still below 10°.
+
+Under the constant push the TSMC quadrotors hold their slots to ~1 mm while
+the SMC ones sit ~5 cm off: holding against d needs a steady tilt θ = -d/g,
+which the SMC surface λ0 e_p + λ1 e_v + g e_θ can only balance with
+e_p = d/λ0, whereas the terminal term c3 sig(e_p)^{5/7} balances it with
+e_p ≈ (d/g)^{7/5}.  The 2WMRs' residual error in the disturbed moving case
+comes from their speed limit (0.22 m/s against a 0.2 m/s reference: the
+plant clips the velocity feed-forward's positive excursions but not the
+negative ones).
 """
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -72,6 +88,8 @@ HEIGHTS = {"q1": 1.0, "q2": 1.5, "q3": 2.0}
 Q1_GOAL = (-5.0, -10.0)
 LINE_DIR = math.atan2(2.0, 1.0)  # x = y / 2
 TOL = 0.1
+TOL_DISTURBED = 0.2  # [m] the gusts keep kicking the team: convergence = entering (and staying in) a 0.2 m band
+STEADY_WINDOW = 50.0  # [s] steady-state errors are means over the last 50 s
 # parameter variants: the thesis' gains, and the same laws with a proportional reaching term k s
 # (ṡ = -η sat(s) - k s), which removes the |s(0)|/η reaching-time floor while the tilt stays < 10°
 VARIANTS = {
@@ -147,6 +165,7 @@ def build_case(name: str, controller: str = "tsmc", *, variant: str = "thesis", 
     dist = None
     if name == "moving_disturbed":
         dist = Disturbance(constant=(0.05, 0.0), gust_rate=0.05, gust_amplitude=0.2, gust_duration=0.5)
+        cfg = replace(cfg, convergence_tolerance=TOL_DISTURBED)
     return Simulation(team, ctrl, ref, config=cfg, disturbance=dist), info
 
 
@@ -192,6 +211,10 @@ def run_case(name: str, controller: str = "tsmc", *, variant: str = "thesis", se
         if tc is not None:
             row["max_error_after_convergence_m"] = _r(float(fe[t >= tc].max()), 5)
         row["reaching_bound_s"] = _r(_reaching_bound(res, sim.controller.quad.eta), 1)
+        last = t >= t[-1] - STEADY_WINDOW
+        q = res.quad_mask
+        row["steady_error_quad_m"] = _r(float(fe[last][:, q].mean()), 5)
+        row["steady_error_ground_m"] = _r(float(fe[last][:, ~q].mean()), 5)
     return res, row
 
 
@@ -214,6 +237,9 @@ def markdown_table(rows: list[dict]) -> str:
             notes.append(f"lateral ≤ {100 * r['lateral_error_max_after_transient_m']:.3f} cm after {r['transient_s']:.0f} s")
         if r.get("max_error_after_convergence_m") is not None:
             notes.append(f"max error after conv. {r['max_error_after_convergence_m']:.3f} m")
+        if r.get("steady_error_quad_m") is not None:
+            notes.append(f"last {STEADY_WINDOW:.0f} s mean error quad {100 * r['steady_error_quad_m']:.2f} cm, "
+                         f"2WMR {100 * r['steady_error_ground_m']:.2f} cm")
         if r.get("tilt_exceeded"):
             notes.append("tilt > 10°!")
         f = lambda x, fmt: "–" if x is None else format(x, fmt)  # noqa: E731
@@ -264,6 +290,7 @@ def bench(*, cases=None, controllers=("smc", "tsmc"), variants=("thesis", "tuned
     md = ("## Chapter 3 reproduction (SMC vs TSMC)\n\n"
           "`thesis`: η = 0.1, β = 0.001, c = 1 (reaching law ṡ = -η sat(s)); `tuned`: the same laws with an added "
           "proportional reaching term 0.05 s (quadrotors, and the SMC hand point). Convergence: team formation "
-          f"error (max over agents) stays below {TOL} m; the reaching bound is max |s(0)|/η over the quadrotors.\n\n"
+          f"error (max over agents) stays below {TOL} m ({TOL_DISTURBED} m with gusts); the reaching bound is max |s(0)|/η "
+          "over the quadrotors.\n\n"
           + markdown_table(rows))
     return {"rows": rows, "markdown": md, "results": results}

@@ -49,11 +49,19 @@ def test_six_agent_cases_converge_with_bounded_error_and_small_tilt(case, ctrl):
     res, row = ch3.run_case(case, ctrl)
     assert row["converged"], row
     assert row["peak_tilt_deg"] < TILT_LIMIT_DEG and not row["tilt_exceeded"]
-    assert row["max_error_after_convergence_m"] <= ch3.TOL  # stays bounded once formed
+    tol = ch3.TOL_DISTURBED if case == "moving_disturbed" else ch3.TOL
+    assert row["max_error_after_convergence_m"] <= tol  # stays bounded once formed
     if case == "formation":
         assert np.hypot(*(res.positions[-1, 0] - ch3.Q1_GOAL)) < ch3.TOL  # quadrotor 1 at (-5, -10)
     if case.startswith("moving"):
         p = res.positions[-1, 0]
-        assert abs(p[0] - p[1] / 2) < ch3.TOL  # q1 on x = y/2
+        assert abs(p[0] - p[1] / 2) < tol  # q1 on x = y/2
     # the reaching-time bound |s(0)|/η explains the convergence time: it is a lower bound for the quadrotors
     assert row["convergence_time_s"] >= 0.9 * row["reaching_bound_s"]
+
+
+def test_tsmc_rejects_the_constant_disturbance_better_than_smc():
+    """Holding against a constant push needs a steady tilt; SMC pays e_p = d/λ0, TSMC ~ (d/g)^(7/5)."""
+    rows = {c: ch3.run_case("moving_disturbed", c, variant="tuned")[1] for c in ("smc", "tsmc")}
+    assert rows["tsmc"]["steady_error_quad_m"] < 0.1 * rows["smc"]["steady_error_quad_m"]
+    assert abs(rows["smc"]["steady_error_quad_m"] - 0.05) < 0.01  # d / λ0 = 0.05 m/s² / 1 s⁻²
