@@ -6,8 +6,9 @@ a ``(2,)`` array in the world frame.  Planned trajectories (``planner``)
 satisfy it without importing this module.  Two optional members are used
 when present:
 
-* ``duration`` [s]: time after which the reference is at rest (``inf`` when
-  it never stops); the simulator's goal test waits for it;
+* ``duration`` [s] (or ``end_time``, preferred when present): time after
+  which the reference is at rest (``inf`` when it never stops); the
+  simulator's goal test waits for it;
 * ``sample_many(ts) -> (P, V, A)`` with ``(T, 2)`` arrays, a vectorised
   :meth:`sample` (the simulator samples the whole horizon once up front).
 
@@ -228,8 +229,11 @@ def reference_from_dict(d: Mapping) -> Reference:
 
 
 def reference_duration(ref) -> float:
-    """[s] when ``ref`` comes to rest (``inf`` when unknown or never)."""
-    d = getattr(ref, "duration", math.inf)
+    """[s] when ``ref`` comes to rest (``inf`` when unknown or never): its ``end_time`` if it has one
+    (a planned trajectory), else its ``duration``."""
+    d = getattr(ref, "end_time", None)
+    if d is None:
+        d = getattr(ref, "duration", math.inf)
     try:
         d = float(d)
     except (TypeError, ValueError):
@@ -250,8 +254,15 @@ def sample_reference(ref, ts: np.ndarray, *, jerk_step: float | None = None) -> 
         if hasattr(ref, "sample_many"):
             P, V, A = ref.sample_many(t)
             return np.asarray(P, float).reshape(-1, 2), np.asarray(V, float).reshape(-1, 2), np.asarray(A, float).reshape(-1, 2)
+        try:  # many trajectories (e.g. planner.Trajectory) accept an array of times
+            out = ref.sample(t)
+            arrs = tuple(np.asarray(o, float) for o in out)
+            if len(arrs) == 3 and all(a.ndim == 2 and a.shape[0] == len(t) and a.shape[1] >= 2 for a in arrs):
+                return tuple(np.ascontiguousarray(a[:, :2]) for a in arrs)
+        except (TypeError, ValueError):
+            pass
         out = [ref.sample(float(x)) for x in t]
-        return tuple(np.array([np.asarray(o[i], float).reshape(2) for o in out]).reshape(-1, 2) for i in range(3))
+        return tuple(np.array([np.asarray(o[i], float).reshape(-1)[:2] for o in out]).reshape(-1, 2) for i in range(3))
 
     P, V, A = many(ts)
     for name, X in (("position", P), ("velocity", V), ("acceleration", A)):

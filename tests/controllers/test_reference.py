@@ -78,3 +78,22 @@ def test_sample_reference_duck_typed_and_jerk():
     _, _, A1, J1 = sample_reference(s, ts)
     assert np.allclose(J1[1:-1], np.gradient(A1, ts, axis=0)[1:-1], atol=1e-6)
     assert reference_duration(PointReference(point=(0, 0))) == 0.0
+
+
+def test_array_sampling_references_are_sampled_in_one_call():
+    """A planned trajectory's sample() takes an array of times (planner.Trajectory does): one call, and its
+    end_time (not its duration) is when it comes to rest."""
+    class Planned:
+        calls = 0
+        start_time, end_time, duration = 5.0, 15.0, 10.0
+
+        def sample(self, t):
+            Planned.calls += 1
+            t = np.asarray(t, dtype=float)
+            p = np.stack([t, 2 * t, np.zeros_like(t)], axis=-1)  # a third column (e.g. heading) is ignored
+            return p, np.ones_like(p), np.zeros_like(p)
+
+    ts = np.linspace(0, 20, 2001)
+    P, V, A, J = sample_reference(Planned(), ts)
+    assert Planned.calls == 1 and P.shape == (2001, 2) and np.allclose(P[:, 1], 2 * ts)
+    assert reference_duration(Planned()) == 15.0
