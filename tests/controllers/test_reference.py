@@ -81,8 +81,8 @@ def test_sample_reference_duck_typed_and_jerk():
 
 
 def test_array_sampling_references_are_sampled_in_one_call():
-    """A planned trajectory's sample() takes an array of times (planner.Trajectory does): one call, and its
-    end_time (not its duration) is when it comes to rest."""
+    """A planned trajectory's sample() takes an array of times (planner.Trajectory does): one call per time grid
+    (the grid and its ±h shifts for the jerk), and its end_time (not its duration) is when it comes to rest."""
     class Planned:
         calls = 0
         start_time, end_time, duration = 5.0, 15.0, 10.0
@@ -95,5 +95,5 @@ def test_array_sampling_references_are_sampled_in_one_call():
 
     ts = np.linspace(0, 20, 2001)
     P, V, A, J = sample_reference(Planned(), ts)
-    assert Planned.calls == 1 and P.shape == (2001, 2) and np.allclose(P[:, 1], 2 * ts)
+    assert Planned.calls == 3 and P.shape == (2001, 2) and np.allclose(P[:, 1], 2 * ts)
     assert reference_duration(Planned()) == 15.0
