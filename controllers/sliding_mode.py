@@ -13,11 +13,11 @@ Quadrotor (per horizontal axis, local errors ``e_p, e_v, e_θ`` of SPEC §2,
 * :func:`quad_tsmc` (3.3, sign fixed): ``s = c1 e_p + c2 e_v + e_θ + c3 σ(e_p)``
   with the fast-terminal term ``σ(e) = sig(e)^{q/p}``,
   ``u = [-η sat(s) - k s - c1 e_v - c2 g e_θ - c3 σ'(e_p) e_v + ff] / (γ c_B) - c_A θ / c_B``.
-  **Regularisation**: inside ``|e_p| < ε`` the terminal term is replaced by
-  the odd cubic ``σ(e) = e (a + b e²)`` with ``a = (3 - r)/2 ε^{r-1}``,
-  ``b = (r - 1)/2 ε^{r-3}`` (r = q/p), which matches sig(e)^r in value *and*
-  slope at ±ε (C¹: no kick in u when e_p crosses ±ε) and has its largest
-  slope ``a`` at 0; σ' is the exact derivative of that surface, so the
+  **Regularisation**: the terminal term is ``σ(e) = e (e² + ε²)^{(r-1)/2}``
+  (r = q/p), a smooth (C^∞) odd function equal to sig(e)^r to within 0.15 %
+  for |e| ≥ 10 ε, whose slope ``σ'(e) = (e² + ε²)^{(r-3)/2} (r e² + ε²)`` is
+  largest, ε^{r-1}, at e = 0 (no singularity, and no kink that would kick u
+  when e_p crosses zero); σ' is the exact derivative of that surface, so the
   reaching law holds everywhere and u is finite and bounded for every input.
 
   Both use ``ė_v = g e_θ``: the neighbours' accelerations are taken as
@@ -150,7 +150,7 @@ class QuadTSMCParams:
     p: int = 7
     """[1] odd denominator of the terminal exponent q/p."""
     eps: float = 1e-3
-    """[m] regularisation: below |e_p| < eps the terminal term is a C¹ cubic (bounds its slope by 1.15 eps^(q/p-1))."""
+    """[m] regularisation ε of the terminal term e (e² + ε²)^((q/p-1)/2): bounds its slope by ε^(q/p-1) (7.2 here)."""
     k: float = 0.0
     """[1/s] proportional reaching gain (0 = thesis)."""
 
@@ -320,18 +320,16 @@ def quad_smc(ep, ev, eth, theta, gamma, ff, prm: QuadSMCParams, model: Quadrotor
 def quad_tsmc(ep, ev, eth, theta, gamma, ff, prm: QuadTSMCParams, model: QuadrotorModel, *, inv_gain=None):
     """Fast terminal SMC (sign-corrected, regularised), all quadrotors and both axes; returns (u, s)."""
     r = prm.q / prm.p
-    e = prm.eps
-    c1, c2, c3, eta, beta, k, eps, eps2, hrm1, rr, c2g, cacb, ca, cb, cb3 = _cached(prm, model, lambda: _f(
-        prm.c1, prm.c2, prm.c3, prm.eta, prm.beta, prm.k, e, e * e, 0.5 * (r - 1.0), r, prm.c2 * model.g,
-        model.c_A / model.c_B, 0.5 * (3.0 - r) * e ** (r - 1.0), 0.5 * (r - 1.0) * e ** (r - 3.0),
-        1.5 * (r - 1.0) * e ** (r - 3.0)))
+    c1, c2, c3, eta, beta, k, eps2, hrm1, rr, c2g, cacb = _cached(prm, model, lambda: _f(
+        prm.c1, prm.c2, prm.c3, prm.eta, prm.beta, prm.k, prm.eps ** 2, 0.5 * (r - 1.0), r, prm.c2 * model.g,
+        model.c_A / model.c_B))
     if inv_gain is None:
         inv_gain = _inv_gain(gamma, model.c_B)
-    big = np.abs(ep) >= eps
     ee = ep * ep
-    pw = np.maximum(ee, eps2) ** hrm1  # |e|^(r-1) outside the regularisation region
-    sigma = ep * np.where(big, pw, ca + cb * ee)  # sig(e)^r outside, C¹ cubic e (a + b e²) inside
-    dsigma = np.where(big, rr * pw, ca + cb3 * ee)  # exact slope of that surface (continuous)
+    a2 = ee + eps2
+    pw = a2 ** hrm1  # (e² + ε²)^((r-1)/2)
+    sigma = ep * pw  # smooth sig(e)^r
+    dsigma = pw * (rr * ee + eps2) / a2  # its exact derivative, largest (ε^(r-1)) at e = 0
     if prm.c1 == 1.0 and prm.c2 == 1.0 and prm.c3 == 1.0:  # thesis gains: skip the unit multiplications
         s = ep + ev + eth + sigma
         reach = s * (eta / (np.abs(s) + beta) + k)

@@ -52,19 +52,32 @@ def test_make_controller_overrides():
         make_controller("pid")
 
 
-def test_tsmc_surface_and_command_are_continuous_at_the_regularisation_edge():
-    """The regularised terminal term is C¹ at ±eps: s and u (which uses σ') do not jump there."""
+def test_tsmc_terminal_term_is_regular_and_its_slope_exact():
+    """σ(e) = e (e² + ε²)^((r-1)/2): ≈ sig(e)^r away from 0, finite slope ε^(r-1) at 0, and the law uses its exact
+    derivative (checked through s and u: u must cancel ds/dt = σ'(e_p) e_v + ...)."""
     p = QuadTSMCParams()
+    r = p.q / p.p
     z = np.zeros((1, 2))
-    ev = np.array([[0.7, -0.7]])
-    out = []
-    for e0 in (p.eps * (1 - 1e-9), p.eps * (1 + 1e-9)):
-        u, s = quad_tsmc(np.array([[e0, -e0]]), ev, z, z, np.array([1.0]), z, p, MODEL)
-        assert abs(s[0, 0] - (e0 + 0.7 + e0 ** (5 / 7))) < 1e-6  # meets c1 e + c2 e_v + sig(e)^(5/7) at eps
-        out.append(u)
-    assert np.allclose(out[0], out[1], atol=1e-6)
-    _, s0 = quad_tsmc(z, z, z, z, np.array([1.0]), z, p, MODEL)
+    one = np.array([1.0])
+    e = np.array([[10 * p.eps, -0.3]])
+    _, s = quad_tsmc(e, z, z, z, one, z, p, MODEL)
+    assert np.allclose(s, e + np.sign(e) * np.abs(e) ** r, rtol=2e-3)  # within 0.15 % of sig(e)^r at 10 ε
+    _, s0 = quad_tsmc(z, z, z, z, one, z, p, MODEL)
     assert np.all(s0 == 0)
+    h = 1e-9
+    reach = lambda x: p.eta * x / (abs(x) + p.beta)  # noqa: E731  (k = 0)
+    ev = np.array([[1.0, 0.0]])
+    for e0 in (0.0, 0.3 * p.eps, p.eps, 4.0):
+        ep = np.array([[e0, 0.0]])
+        sp = quad_tsmc(ep + [[h, 0]], z, z, z, one, z, p, MODEL)[1][0, 0]
+        sm = quad_tsmc(ep - [[h, 0]], z, z, z, one, z, p, MODEL)[1][0, 0]
+        slope_fd = (sp - sm) / (2 * h) - p.c1  # dσ/de by finite differences of the surface
+        u1, s1 = quad_tsmc(ep, ev, z, z, one, z, p, MODEL)
+        u0, s0 = quad_tsmc(ep, z, z, z, one, z, p, MODEL)
+        # γ c_B Δu = -(reach(s1) - reach(s0)) - (c1 + c3 σ') · 1: the slope the law used
+        slope_law = (-(u1[0, 0] - u0[0, 0]) * MODEL.c_B - (reach(s1[0, 0]) - reach(s0[0, 0])) - p.c1) / p.c3
+        assert abs(slope_fd - slope_law) < 1e-4 * max(1.0, abs(slope_fd)), (e0, slope_fd, slope_law)
+        assert slope_fd <= p.eps ** (r - 1) * (1 + 1e-6)
 
 
 @settings(max_examples=300, deadline=None)
@@ -82,7 +95,7 @@ def test_quadrotor_laws_finite_and_bounded(ep, ev, eth, th, ff, gamma):
     u, s = quad_tsmc(ep, ev, eth, th, gamma, ff, t, MODEL)
     assert np.all(np.isfinite(u)) and np.all(np.isfinite(s))
     r = t.q / t.p
-    slope = 0.5 * (3 - r) * t.eps ** (r - 1)  # the regularised terminal term's largest slope (at e = 0)
+    slope = t.eps ** (r - 1)  # the regularised terminal term's largest slope (at e = 0)
     bound = (t.eta + (t.c1 + t.c3 * slope) * np.abs(ev) + t.c2 * g * np.abs(eth) + np.abs(ff)) / G + abs(cA / cB) * np.abs(th)
     assert np.all(np.abs(u) <= bound * (1 + 1e-9) + 1e-12)
 
