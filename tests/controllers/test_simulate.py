@@ -184,3 +184,24 @@ def test_simulation_from_scenarios():
         simulation_from_scenario(sc, "smc", sim_overrides={"tmax": 3})
     with pytest.raises(ControllerValueError, match="unknown smc controller parameter"):
         simulation_from_scenario(sc, "smc", controller_overrides={"lam": 3})
+
+
+def test_sensor_noise_perturbs_the_loop_but_not_the_recorded_truth():
+    from controllers.models import SensorNoise
+
+    team = one("crazyflie", start=(1.0, 1.0, 0.0))
+    cfg = SimConfig(t_max=30.0, stop_on_goal=False, seed=5)
+    clean = simulate(team, "tsmc", PointReference(point=(0, 0)), config=cfg)
+    noisy = simulate(team, "tsmc", PointReference(point=(0, 0)), config=cfg, noise=SensorNoise(position_std=0.01))
+    assert not np.array_equal(clean.commands, noisy.commands)
+    # recorded positions are the plant's (smooth: steps bounded by |v| dt), not the noisy measurements
+    step = np.hypot(*np.diff(noisy.positions[:, 0], axis=0).T)
+    assert step.max() <= np.hypot(*noisy.velocities[:, 0].T).max() * cfg.dt * 1.01 + 1e-12
+    assert noisy.metrics.final_error_m < 0.1 and clean.metrics.final_error_m < 1e-3
+
+
+def test_altitude_loop_climbs_to_the_commanded_height():
+    a = AgentConfig(id="q", type="crazyflie", start=(0, 0, 0), z=0.0, z_command=1.5)
+    r = simulate(Team(agents=(a,), graph=CommGraph.independent(("q",))), "smc", PointReference(point=(0, 0)),
+                 config=SimConfig(t_max=20.0, stop_on_goal=False))
+    assert r.z[0, 0] == 0.0 and abs(r.z[-1, 0] - 1.5) < 0.01 and r.z.max() < 1.5 * 1.2  # no wild overshoot
