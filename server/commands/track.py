@@ -1,0 +1,112 @@
+"""`tvf track --agent ID --scenario NAME_OR_PATH [...]` — one tracker client (server.tracker) until SIGINT/SIGTERM.
+
+The robot follows its role from ``<p>/teams/<team>/roles``: a leader its planned trajectory, a follower its
+formation slot from its neighbours' published states (TSMC + novel LiDAR APF on the built-in simulated
+plant by default).  Prints one ready line and, at the end, one summary line.  Exit codes: 0 stopped by a
+signal or ``--lifetime``; 2 bad input (unknown agent or scenario, bad flag); 3 the router cannot be reached.
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+
+from ._common import add_endpoint_args, lifetime_arg, stop_event_on_signals
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("track", help="run a tracker client: one robot following its role (leader trajectory or "
+                                     "formation slot) on Zenoh", description=__doc__.split("\n\n")[0])
+    p.add_argument("--agent", required=True, help="agent id of the scenario's team")
+    p.add_argument("--scenario", required=True, metavar="NAME_OR_PATH",
+                   help="bundled scenario name or scenario YAML (the shared world, team and formation)")
+    p.add_argument("--team", default=None, help="team id of the keys (default: the scenario name)")
+    add_endpoint_args(p, listen=False)
+    p.add_argument("--time-scale", type=float, default=1.0, metavar="K",
+                   help="simulated seconds per wall second, the same for every process of a run (default 1)")
+    p.add_argument("--epoch", type=float, default=None, metavar="WALL_T0",
+                   help="Unix time at which the team clock is 0, the same for every process of a run (default: now)")
+    p.add_argument("--rate", type=float, default=20.0, metavar="HZ", help="state publication rate, wall Hz (default 20)")
+    p.add_argument("--stale", type=float, default=2.0, metavar="S",
+                   help="team-clock age after which a neighbour's state is not used; a follower without fresh "
+                        "neighbours brakes to a stop (default 2 s)")
+    p.add_argument("--dt", type=float, default=None, metavar="S", help="control step, team time (default: scenario sim.dt)")
+    p.add_argument("--no-avoid", action="store_true", help="switch the LiDAR APF off")
+    p.add_argument("--ros2", action="store_true",
+                   help="also publish nav_msgs/Odometry on <agent>/odom and the followed nav_msgs/Path on <agent>/plan")
+    p.add_argument("--ros2-namespace", default="", metavar="NS", help="namespace before <agent>/odom, /plan, /cmd_vel")
+    p.add_argument("--state-source", choices=("sim", "zenoh"), default="sim",
+                   help="sim: built-in simulated plant (default); zenoh: odometry from --odom-key, commands on --cmd-key")
+    p.add_argument("--odom-key", default=None, help="odometry key of --state-source zenoh (default <agent>/odom; "
+                                                    "nav_msgs/Odometry CDR or tvf.robot_state/1 JSON)")
+    p.add_argument("--cmd-key", default=None, help="command key of --state-source zenoh (default <agent>/cmd_vel, Twist CDR)")
+    p.add_argument("--start", default=None, metavar="X,Y[,YAW]",
+                   help="start pose of the simulated robot (default: resume from the team's last state of this "
+                        "agent, else the scenario start)")
+    p.add_argument("--no-resume", action="store_true", help="do not resume from the team's last state of this agent")
+    p.add_argument("--no-role-manager", action="store_true",
+                   help="do not take part in E-CARGO reassignment when an agent disappears")
+    p.add_argument("--reassign-grace", type=float, default=3.0, metavar="S",
+                   help="wall seconds an agent must be gone before its role is reassigned (default 3)")
+    p.add_argument("--log", default=None, metavar="JSON", help="write the run log (every control step) here at exit")
+    p.add_argument("--connect-timeout", type=float, default=10.0, metavar="S",
+                   help="keep trying to reach the router for up to S seconds at start (default 10)")
+    lifetime_arg(p)
+    p.set_defaults(func=run)
+
+
+def build_config(args):
+    from server.keyexpr import DEFAULT_PREFIX
+    from server.tracker import TrackerConfig
+    from server.transport import DEFAULT_ENDPOINT
+
+    start = None
+    if args.start:
+        try:
+            start = tuple(float(x) for x in args.start.split(","))
+        except ValueError:
+            from server.errors import ConfigError
+
+            raise ConfigError(f"--start expects X,Y[,YAW] numbers, got {args.start!r}") from None
+    return TrackerConfig(agent=args.agent, scenario=args.scenario, team=args.team,
+                         connect=tuple(args.connect or (DEFAULT_ENDPOINT,)), prefix=args.prefix or DEFAULT_PREFIX,
+                         time_scale=args.time_scale, epoch=args.epoch, rate_hz=args.rate, stale_s=args.stale,
+                         dt=args.dt, avoid=not args.no_avoid, ros2=args.ros2, ros2_namespace=args.ros2_namespace,
+                         state_source=args.state_source, odom_key=args.odom_key, cmd_key=args.cmd_key, start=start,
+                         resume=not args.no_resume, role_manager=not args.no_role_manager,
+                         reassign_grace_s=args.reassign_grace, log_path=args.log,
+                         connect_timeout_s=args.connect_timeout)
+
+
+def run(args) -> int:
+    from maps.errors import MapError
+    from server.errors import ConfigError, InvalidIdError, TransportError
+    from server.tracker import Tracker
+
+    try:
+        cfg = build_config(args)
+        tr = Tracker(cfg)
+    except (ConfigError, InvalidIdError, MapError) as exc:
+        print(f"tvf track: error: {exc}", file=sys.stderr)
+        return 2
+    stop = stop_event_on_signals()
+    try:
+        tr.start()
+    except TransportError as exc:
+        print(f"tvf track: error: {exc}", file=sys.stderr)
+        tr.close()
+        return 3
+    try:
+        smp = tr.source.state()
+        where = f"({smp.x:.2f}, {smp.y:.2f})" if smp is not None else "(waiting for odometry)"
+        print(f"tvf track: {tr.agent} of team {tr.team} ready at {where}{' resumed' if tr.stats['resumed'] else ''}; "
+              f"time scale x{tr.clock.scale:g}, dt {tr.dt:g} s, {cfg.rate_hz:g} Hz; mode {tr.mode}", flush=True)
+        tr.run(stop, lifetime_s=args.lifetime)
+    finally:
+        tr.close()
+    s = tr.stats
+    mc = s["min_clearance_m"]
+    clr = f", min clearance {mc:.3f} m" if mc != float("inf") else ""
+    print(f"tvf track: {tr.agent} stopping in mode {tr.mode} (role {tr.view.role or '-'}): {s['steps']} steps, "
+          f"{s['published']} states published, collisions {s['collisions_obstacle']} obstacle / "
+          f"{s['collisions_agent']} agent{clr}", flush=True)
+    return 0

@@ -1,0 +1,207 @@
+"""Where a tracker's robot state comes from and where its commands go (the pluggable state source).
+
+:class:`StateSource` is the interface a tracker drives once per control step::
+
+    kind: "ground" | "quad"
+    state() -> RobotSample | None      # the robot's current state (None until known)
+    apply(command, dt) -> None         # hold ``command`` for ``dt`` seconds of team time
+
+* :class:`SimulatedUnicycle` (default for burger / waffle): the 2WMR plant of :mod:`controllers.models` —
+  commands ``(v, ω)`` saturated by the plant (:func:`~controllers.models.saturate_unicycle`; NaN raises),
+  exact arc integration (:func:`~controllers.models.unicycle_step`).
+* :class:`SimulatedQuadrotor` (crazyflie): both horizontal axes of the linear Crazyflie model integrated
+  exactly (ZOH, :meth:`~controllers.models.QuadrotorModel.discretise`); command = attitude command
+  ``(u_x, u_y)``; the height is held at the commanded z (altitude is decoupled, Assumption 3.4).
+* :class:`ZenohOdometrySource` (``--state-source zenoh``, ground robots): the state is the latest odometry
+  on a key — ``nav_msgs/Odometry`` in ROS 2 CDR (bridge style, default ``<agent>/odom``) or a
+  ``tvf.robot_state/1`` JSON — and commands go out as ``geometry_msgs/Twist`` CDR on ``<agent>/cmd_vel``.
+  A real robot (or a ROS 2 simulator behind zenoh-bridge-ros2dds) plugs in here.
+"""
+from __future__ import annotations
+
+import math
+import threading
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+__all__ = ["RobotSample", "StateSource", "SimulatedUnicycle", "SimulatedQuadrotor", "ZenohOdometrySource",
+           "twist_cdr", "twist_from_cdr"]
+
+
+@dataclass(frozen=True, slots=True)
+class RobotSample:
+    """A robot state in the world frame."""
+
+    x: float
+    y: float
+    yaw: float
+    v: float = 0.0
+    """[m/s] forward speed (ground robots)."""
+    w: float = 0.0
+    """[rad/s] turn rate."""
+    vx: float = 0.0
+    vy: float = 0.0
+    z: float = 0.0
+    stamp: float = 0.0
+    """[s, Unix] when the sample was taken (external sources)."""
+
+
+class StateSource:
+    """Base of the state sources (see the module docstring)."""
+
+    kind = "ground"
+
+    def state(self) -> RobotSample | None:  # pragma: no cover - interface
+        raise NotImplementedError
+
+    def apply(self, command, dt: float) -> None:  # pragma: no cover - interface
+        raise NotImplementedError
+
+    def close(self) -> None:
+        pass
+
+
+class SimulatedUnicycle(StateSource):
+    """Built-in 2WMR plant: saturation in the plant, exact arcs."""
+
+    kind = "ground"
+
+    def __init__(self, start, *, v_max: float, omega_max: float, agent: str = "robot"):
+        self.pose = np.array(start, dtype=float).reshape(1, 3)
+        self.v_max = np.array([float(v_max)])
+        self.w_max = np.array([float(omega_max)])
+        self.v = 0.0
+        self.w = 0.0
+        self._ids = (agent,)
+
+    def state(self) -> RobotSample:
+        x, y, th = self.pose[0]
+        c, s = math.cos(th), math.sin(th)
+        return RobotSample(x=float(x), y=float(y), yaw=float(th), v=self.v, w=self.w, vx=self.v * c, vy=self.v * s)
+
+    def apply(self, command, dt: float) -> None:
+        from controllers.models import saturate_unicycle, unicycle_step
+
+        v, w = command
+        vs, ws, _ = saturate_unicycle(np.array([float(v)]), np.array([float(w)]), self.v_max, self.w_max, self._ids)
+        self.pose = unicycle_step(self.pose, vs, ws, float(dt))
+        self.v, self.w = float(vs[0]), float(ws[0])
+
+
+class SimulatedQuadrotor(StateSource):
+    """Built-in Crazyflie horizontal plant (both axes), height held at its command."""
+
+    kind = "quad"
+
+    def __init__(self, start, *, z: float = 1.0, model=None, dt: float = 0.02):
+        from controllers.models import QuadrotorModel
+
+        self.model = model or QuadrotorModel()
+        self.X = np.zeros((3, 2))  # rows p, v, θ; columns x, y
+        self.X[0] = np.asarray(start, dtype=float)[:2]
+        self.z = float(z)
+        self._dt = None
+        self._disc(dt)
+        self.u = np.zeros(2)
+
+    def _disc(self, dt):
+        if self._dt != dt:
+            Phi, Gu, _ = self.model.discretise(dt)
+            self._Phi, self._Gu, self._dt = Phi, Gu.reshape(3, 1), dt
+
+    def state(self) -> RobotSample:
+        (px, py), (vx, vy) = self.X[0], self.X[1]
+        return RobotSample(x=float(px), y=float(py), yaw=0.0, vx=float(vx), vy=float(vy), z=self.z,
+                           v=math.hypot(vx, vy))
+
+    @property
+    def attitude(self) -> np.ndarray:
+        """[rad] (pitch, roll) = θ of the x and y axes."""
+        return self.X[2].copy()
+
+    def apply(self, command, dt: float) -> None:
+        u = np.asarray(command, dtype=float).reshape(2)
+        if not np.all(np.isfinite(u)):
+            from controllers.errors import InvalidCommandError
+
+            raise InvalidCommandError(f"non-finite quadrotor command {u.tolist()}; check the state and parameters")
+        if self.model.u_max < math.inf:
+            u = np.clip(u, -self.model.u_max, self.model.u_max)
+        self._disc(float(dt))
+        self.X = self._Phi @ self.X + self._Gu * u[None, :]
+        self.u = u
+
+
+def twist_cdr(v: float, w: float) -> bytes:
+    """``geometry_msgs/Twist`` (linear.x = v, angular.z = ω) in ROS 2 CDR."""
+    from server.ros2 import typestore
+
+    ty = typestore().types
+    T, V3 = ty["geometry_msgs/msg/Twist"], ty["geometry_msgs/msg/Vector3"]
+    msg = T(linear=V3(x=float(v), y=0.0, z=0.0), angular=V3(x=0.0, y=0.0, z=float(w)))
+    return bytes(typestore().serialize_cdr(msg, "geometry_msgs/msg/Twist"))
+
+
+def twist_from_cdr(data: bytes) -> tuple[float, float]:
+    from server.ros2 import typestore
+
+    m = typestore().deserialize_cdr(bytes(data), "geometry_msgs/msg/Twist")
+    return float(m.linear.x), float(m.angular.z)
+
+
+class ZenohOdometrySource(StateSource):
+    """External ground robot on Zenoh: odometry in, ``cmd_vel`` out (module docstring)."""
+
+    kind = "ground"
+
+    def __init__(self, session, odom_key: str, cmd_key: str):
+        from server.client import _callback
+
+        self.session = session
+        self.odom_key, self.cmd_key = odom_key, cmd_key
+        self._lock = threading.Lock()
+        self._last: RobotSample | None = None
+        self.received = 0
+        self._sub = session.declare_subscriber(odom_key, _callback(self._on))
+        self._pub = session.declare_publisher(cmd_key, encoding="application/cdr")
+
+    def _on(self, sample):
+        data = sample.payload.to_bytes()
+        try:
+            if data[:1] == b"{":
+                from server.schema import RobotState
+
+                st = RobotState.from_json(data)
+            else:
+                from server.ros2 import odometry_cdr_to_state
+
+                st = odometry_cdr_to_state(data)
+        except Exception:
+            return
+        c, s = math.cos(st.yaw), math.sin(st.yaw)
+        smp = RobotSample(x=st.x, y=st.y, yaw=st.yaw, v=c * st.vx + s * st.vy, w=st.yaw_rate, vx=st.vx, vy=st.vy,
+                          z=st.z, stamp=time.time())
+        with self._lock:
+            self._last = smp
+            self.received += 1
+
+    def state(self) -> RobotSample | None:
+        with self._lock:
+            return self._last
+
+    def apply(self, command, dt: float) -> None:
+        v, w = command
+        if not (math.isfinite(v) and math.isfinite(w)):
+            from controllers.errors import InvalidCommandError
+
+            raise InvalidCommandError(f"non-finite command v={v}, ω={w}")
+        self._pub.put(twist_cdr(v, w))
+
+    def close(self) -> None:
+        for e in (self._sub, self._pub):
+            try:
+                e.undeclare()
+            except Exception:
+                pass
