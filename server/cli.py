@@ -41,9 +41,15 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     from maps.errors import MapError
 
+    input_errors: tuple = (MapError,)
+    for mod, name in (("controllers.errors", "ControllerError"), ("planner.errors", "PlannerError")):
+        try:
+            input_errors += (getattr(importlib.import_module(mod), name),)
+        except (ImportError, AttributeError):  # pragma: no cover - packages are installed together
+            pass
     try:
         return int(args.func(args) or 0)
-    except MapError as exc:  # input errors of every package are reported the same way
+    except input_errors as exc:  # input errors of every package are reported the same way
         print(f"tvf {args.command}: error: {exc}", file=sys.stderr)
         return EXIT_USAGE
     except KeyboardInterrupt:

@@ -31,8 +31,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--seed", type=int, default=None, help="seed of the disturbance / noise generator (default: scenario or 0)")
     p.add_argument("--t-max", type=float, default=None, metavar="S", help="override the timeout [s]")
     p.add_argument("--dt", type=float, default=None, metavar="S", help="override the control step [s]")
-    p.add_argument("--avoid", choices=("auto", "none", "novel", "classic"), default="auto",
-                   help="2WMR obstacle avoidance (controllers.apf): auto = novel APF when the map has obstacles")
+    p.add_argument("--apf", "--avoid", dest="avoid", choices=("auto", "none", "novel", "classic"), default="auto",
+                   help="2WMR obstacle avoidance (controllers.apf): auto = novel APF when the map has obstacles; "
+                        "classic uses the gain chosen by the Table 4.1 tuning sweep unless the scenario sets omega_r")
     p.add_argument("--avoid-variant", choices=("lidar", "obstacle"), default="lidar",
                    help="APF input: simulated LiDAR scans (default) or the map's known obstacles")
     p.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
@@ -107,7 +108,12 @@ def run(args) -> int:
         if method != "none":
             from controllers.apf import apf_from_scenario
 
-            hook = apf_from_scenario(sc, method, variant=args.avoid_variant)
+            over = {}
+            if method == "classic" and "omega_r" not in sc.section("apf"):
+                from server.experiments.apf import TUNED_CLASSIC_OMEGA_R
+
+                over["omega_r"] = TUNED_CLASSIC_OMEGA_R
+            hook = apf_from_scenario(sc, method, variant=args.avoid_variant, overrides=over)
         sim = simulation_from_scenario(sc, args.controller, seed=args.seed, sim_overrides=sim_over,
                                        controller_overrides=ctrl_over, avoidance=hook)
         res = sim.run(progress=progress_bar(f"{sc.name} {args.controller}"))

@@ -90,6 +90,10 @@ THESIS_TABLE_4_1 = {  # sim: (classic dist, novel dist, classic time, novel time
     3: (None, 7.78, None, 38.5),
     4: (None, None, None, None),
 }
+TUNED_CLASSIC_OMEGA_R = 0.2
+"""[m²] the classic APF's ω_R chosen by :func:`select_classic` on the full sweep (equal-safety rule, see the
+module docstring); `tvf sim --apf classic` uses it so a single run matches the Table 4.1 rows.  The bench
+re-derives it every run and reports any difference."""
 CLASSIC_OMEGA_SWEEP = (0.005, 0.01, 0.02, 0.03, 0.05, 0.08, 0.12, 0.2, 0.3)
 STRAIGHT_M, STRAIGHT_S = 7.00, 31.8
 START = (0.0, 0.0, math.pi / 4)
