@@ -152,6 +152,10 @@ class RoleManager:
         return out
 
     def _loop(self):
+        try:  # import the GRA solver now (~0.6 s), not when an agent has just disappeared
+            import planner.roles  # noqa: F401
+        except Exception as exc:  # pragma: no cover
+            log.warning("planner.roles unavailable: %s", exc)
         while not self._stop.is_set():
             self._wake.wait(self.poll_s)
             self._wake.clear()

@@ -38,3 +38,12 @@ GOAL_STOP_M = 0.02
 LINE_LATERAL_M = 0.01
 # SPEC §1.2: linear quadrotor model valid while |roll|, |pitch| < 10°
 TILT_LIMIT_DEG = 10.0
+# Tracker follower on loopback Zenoh at x12 sim time: neighbour states arrive every 50 ms wall (0.6 s team
+# time) and are extrapolated with their velocity; observed slot error while moving <= 5 cm; 0.15 m keeps the
+# check well below the 1 m formation spacing
+FOLLOWER_OFFSET_MOVING_M = 0.15
+# Follower at rest on its final slot: TSMC goal radius 5 cm plus the neighbours' own stop errors (<= 5 cm)
+FOLLOWER_OFFSET_FINAL_M = 0.1
+# External (zenoh) state source: odometry and commands each cross Zenoh (a few ms wall = tens of ms team
+# time at x12) on top of the TSMC goal radius: 0.1 m
+EXTERNAL_SOURCE_END_M = 0.1

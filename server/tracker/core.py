@@ -611,18 +611,24 @@ class Tracker:
         if mode == "stopping" and d is None and abs(smp.v) < 1e-3 and math.hypot(smp.vx, smp.vy) < 1e-3:
             mode = "stopped"
         self._set_mode(mode, smp.x, smp.y, t)
-        if d is None and mode in ("waiting", "idle", "stopped"):
+        if d is None and mode in ("waiting", "idle"):
             hx, hy = self._hold
             d = (hx, hy, 0.0, 0.0, 0.0, 0.0)
         bodies = None
         if self.is_ground:
-            if d is None:  # stopping: brake along the current heading, no turning
+            if mode == "stopped":  # no fresh data: stay stopped (no law, no APF: nothing to act on)
+                cmd = (0.0, 0.0)
+            elif d is None:  # stopping: brake along the current heading, no turning
                 v = max(0.0, smp.v - self.config.brake * self.dt) if smp.v >= 0 else min(0.0, smp.v + self.config.brake * self.dt)
                 cmd = (v, 0.0)
             else:
                 cmd = self._ground_law(t, smp, d)
         else:
-            cmd = self._quad_law(smp, d if d is not None else (smp.x, smp.y, 0.0, 0.0, 0.0, 0.0))
+            if d is None:  # stopping / stopped: hold the current point (a quadrotor brakes by itself)
+                if self._hold is None or mode == "stopping":
+                    self._hold = (smp.x, smp.y)
+                d = (self._hold[0], self._hold[1], 0.0, 0.0, 0.0, 0.0)
+            cmd = self._quad_law(smp, d)
         src.apply(cmd, self.dt)
         self._last_cmd = cmd
         self._account(t + self.dt, bodies)
