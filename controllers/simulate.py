@@ -37,6 +37,30 @@ Avoidance protocol (the APF module implements it)::
 
 ``goals`` are the 2WMRs' current desired points (their target, or the
 neighbours' consensus point when following a formation).
+
+Formation protocol (time-varying formations; :mod:`controllers.formation_loop`
+implements it)::
+
+    needs_points: bool   # True -> the merged world-frame LiDAR cloud of the 2WMRs is passed on every new scan
+    scan_period: float   # [s] scan period when no avoidance hook schedules scans (0.2 at 5 Hz)
+    def reset(self, sim) -> None     # start of a run (sim.team, sim.world, sim.config, sim.reference, sim.times)
+    def __call__(self, t, positions (n,2), headings (n,), points (K,2) | None) -> FormationUpdate | None
+
+It is called at the start of every control step, before the local errors,
+with the formation points and 2WMR headings (0 for quadrotors) in the team's
+order; ``points`` is None between scans (one scan serves both hooks).  A
+returned :class:`FormationUpdate` swaps, from this step on, the desired
+offsets (and their rates, the velocity feed-forward), the communication
+graph (``M``, ``b`` and the gains are precomputed once per distinct graph and
+switched, not rebuilt), the reference (one shared virtual leader or one row
+per agent, e.g. leaders pinned to their own planned trajectories) and the
+quadrotors' commanded heights; ``done`` (every formation goal reached) makes
+the goal test ignore the precomputed reference's rest time: the run stops
+once every agent is within ``goal_tolerance`` of its target (for
+``goal_hold``); ``impassable`` held for ``impassable_hold`` ends the run with
+status ``impassable``.  The recording then holds the offsets, graph and
+reference of every sample, so local errors and targets are those the loop
+used.
 """
 from __future__ import annotations
 
@@ -56,9 +80,10 @@ from .models import (AgentConfig, AltitudePID, Disturbance, QuadrotorModel, Sens
 from .reference import PointReference, WaypointReference, reference_duration, reference_from_dict, sample_reference
 from .sliding_mode import ControllerConfig, ground_smc_complex, ground_tsmc_complex, make_controller, quad_smc, quad_tsmc
 
-__all__ = ["SimConfig", "Team", "Simulation", "SimResult", "simulate", "simulation_from_scenario", "STATUSES"]
+__all__ = ["SimConfig", "Team", "Simulation", "SimResult", "FormationUpdate", "simulate", "simulation_from_scenario",
+           "STATUSES"]
 
-STATUSES = ("goal", "timeout", "collision", "stuck")
+STATUSES = ("goal", "timeout", "collision", "stuck", "impassable")
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -91,6 +116,14 @@ class SimConfig:
     """2WMR point used in the formation: ``auto`` (hand under SMC, centre under TSMC), ``hand`` or ``centre``."""
     seed: int = 0
     """Seed of the numpy Generator for gusts and sensor noise."""
+    ground_acceleration: bool = False
+    """Communicate each 2WMR's centripetal acceleration ``v·ω`` (over g, last command) as its θ-equivalent
+    instead of dropping it, so that a 2WMR following neighbours on a curve gets their acceleration as
+    feed-forward (the along-track part ``v̇`` is still dropped: for a kinematic unicycle it is an impulse
+    train).  Off by default (SPEC §2's 'drop that term'); formation scenarios on curved paths turn it on."""
+    impassable_hold: float = 2.0
+    """[s] how long a formation hook must report the way ahead impassable before the run ends (status
+    ``impassable``); brief misdetections while a gap comes into view do not end it."""
 
     def __post_init__(self):
         for f, lo in (("dt", 0.0), ("t_max", 0.0), ("goal_tolerance", 0.0), ("z_separation", 0.0),
@@ -99,7 +132,7 @@ class SimConfig:
             if not math.isfinite(v) or v <= lo:
                 raise ControllerValueError(f"SimConfig.{f} must be a positive finite number, got {getattr(self, f)!r}")
             object.__setattr__(self, f, v)
-        for f in ("goal_hold", "stuck_window"):
+        for f in ("goal_hold", "stuck_window", "impassable_hold"):
             v = float(getattr(self, f))
             if not math.isfinite(v) or v < 0:
                 raise ControllerValueError(f"SimConfig.{f} must be a non-negative finite number, got {getattr(self, f)!r}")
@@ -114,6 +147,7 @@ class SimConfig:
         if self.formation_point not in ("auto", "hand", "centre"):
             raise ControllerValueError(f"SimConfig.formation_point must be auto, hand or centre, got {self.formation_point!r}")
         object.__setattr__(self, "stop_on_goal", bool(self.stop_on_goal))
+        object.__setattr__(self, "ground_acceleration", bool(self.ground_acceleration))
         object.__setattr__(self, "seed", int(self.seed))
 
     @classmethod
@@ -181,6 +215,84 @@ class Team:
         return len(self.agents)
 
 
+@dataclass(frozen=True, kw_only=True)
+class FormationUpdate:
+    """What a formation hook changes from the current control step on (team order; None = keep).
+
+    Built once per control step, so it is checked lightly here (shapes and
+    finiteness are checked by the simulator when it applies the update).
+    """
+
+    offsets: np.ndarray | None = None
+    """[m] (n, 2) desired offsets δ_i from the reference."""
+    offset_rates: np.ndarray | None = None
+    """[m/s] (n, 2) dδ_i/dt, the velocity feed-forward of changing offsets (None with new offsets: zeros)."""
+    graph: CommGraph | None = None
+    """New communication graph (same ids and order as the team)."""
+    reference: tuple | None = None
+    """``(p, v, a)`` [m, m/s, m/s²]: each (2,) (one virtual leader for every pinned agent) or (n, 2) (one row
+    per agent: a pinned agent tracks its own row); replaces the precomputed reference until the next one."""
+    heights: np.ndarray | None = None
+    """[m] (n,) commanded heights (quadrotor entries are used)."""
+    done: bool = False
+    """Every formation goal is reached: the run stops once every agent holds its target."""
+    impassable: bool = False
+    """The way ahead is narrower than the formation can become (SPEC §5.2, §6)."""
+
+
+class _Clearance:
+    """Exact signed distance to a world's primitives, vectorised over all circles and polygon edges at once.
+
+    The same quantity as :meth:`maps.World.primitive_distance` (minimum over circles of
+    ``|p - c| - r`` and over polygons of the edge distance, negative inside by the even-odd rule), but
+    one set of array operations for every primitive instead of one call per polygon (the per-step
+    collision test is then ~20× cheaper for walls).  Polygons are padded to a common vertex count by
+    repeating their last vertex: a zero-length edge neither lowers the distance nor crosses a ray.
+    A world with an occupancy grid falls back to :meth:`maps.World.distance`.
+    """
+
+    def __init__(self, world):
+        self.world = world
+        self.grid = getattr(world, "grid", None) is not None
+        cen, rad = world.circles
+        self.cen = np.asarray(cen, dtype=float).reshape(-1, 2) @ np.array([1.0, 1j])
+        self.rad = np.asarray(rad, dtype=float).reshape(-1)
+        polys = [np.asarray(p.vertices, dtype=float) for p in world.polygons]
+        self.n_poly = len(polys)
+        if polys:
+            K = max(len(v) for v in polys)
+            V = np.stack([np.vstack([v, np.repeat(v[-1:], K - len(v), axis=0)]) for v in polys])  # (P, K, 2)
+            a = V.reshape(-1, 2)
+            b = np.roll(V, -1, axis=1).reshape(-1, 2)
+            self.K = K
+            self.a = a @ np.array([1.0, 1j])
+            self.d = (b - a) @ np.array([1.0, 1j])
+            L2 = np.abs(self.d) ** 2
+            self.inv_L2 = np.where(L2 > 0, 1.0 / np.where(L2 > 0, L2, 1.0), 0.0)
+            self.y0, self.y1 = a[:, 1], b[:, 1]
+            self.x0 = a[:, 0]
+            dy = b[:, 1] - a[:, 1]
+            self.slope = np.where(dy != 0, (b[:, 0] - a[:, 0]) / np.where(dy != 0, dy, 1.0), 0.0)
+
+    def __call__(self, P: np.ndarray) -> np.ndarray:
+        """(n,) signed distance of the complex points P (n,)."""
+        if self.grid:
+            return self.world.distance(np.stack((P.real, P.imag), axis=1))
+        out = np.full(len(P), np.inf)
+        if len(self.rad):
+            out = (np.abs(P[:, None] - self.cen[None]) - self.rad[None]).min(axis=1)
+        if self.n_poly:
+            rel = P[:, None] - self.a[None]  # (n, E)
+            t = (rel * self.d.conj()).real * self.inv_L2
+            np.clip(t, 0.0, 1.0, out=t)
+            dist = np.abs(rel - t * self.d).reshape(len(P), self.n_poly, self.K).min(axis=2)
+            y = P.imag[:, None]
+            hit = ((self.y0 > y) != (self.y1 > y)) & (P.real[:, None] < self.x0 + (y - self.y0) * self.slope)
+            inside = (hit.reshape(len(P), self.n_poly, self.K).sum(axis=2) % 2) == 1
+            out = np.minimum(out, np.where(inside, -dist, dist).min(axis=1))
+        return out
+
+
 # ------------------------------------------------------------------ result
 @dataclass(frozen=True, kw_only=True)
 class SimResult:
@@ -230,7 +342,13 @@ class SimResult:
     """(T, n) bool: the plant clipped this 2WMR command."""
     metrics: Metrics
     events: tuple = ()
-    """(t, kind, ids) collision events."""
+    """(t, kind, ids) collision (and ``impassable``) events."""
+    offsets: np.ndarray | None = None
+    """[m] (T, n, 2) desired offsets δ_i(t) the loop used (constant without a formation hook)."""
+    height_commands: np.ndarray | None = None
+    """[m] (T, n) commanded heights (quadrotors; 0 for 2WMRs)."""
+    formation: dict | None = None
+    """The formation hook's report (``hook.report()`` when it has one): leader events, ζ, W, ..."""
 
     @property
     def ok(self) -> bool:
@@ -257,10 +375,14 @@ class SimResult:
              "ids": list(self.ids), "types": list(self.types), "controller": self.controller,
              "reference_at_rest": self.reference_at_rest, "metrics": self.metrics.to_dict(),
              "events": [{"t": t, "kind": k, "ids": list(i)} for t, k, i in self.events]}
+        if self.formation is not None:
+            d["formation"] = self.formation
         if arrays:
             step = max(1, int(math.ceil(len(self.times) / max(1, max_samples))))
             for name in ("times", "positions", "z", "headings", "velocities", "commands", "local_errors", "sliding",
-                         "tilt", "formation_errors", "targets"):
+                         "tilt", "formation_errors", "targets", "offsets", "height_commands"):
+                if getattr(self, name) is None:
+                    continue
                 a = getattr(self, name)[::step]
                 d[name] = np.round(a, 6).tolist()
         return d
@@ -283,7 +405,9 @@ class Simulation:
     the origin); ``world`` a :class:`maps.World` for obstacle collisions and
     ray casting; ``disturbance`` / ``noise`` for the quadrotors / all agents;
     ``avoidance`` the 2WMR hook described in the module docstring; ``lidar``
-    passed to ``maps.raycast.scan`` as its spec.
+    passed to ``maps.raycast.scan`` as its spec; ``formation`` the formation
+    hook described in the module docstring (time-varying offsets, graph,
+    reference and heights).
 
     Internally agents are ordered quadrotors first, then 2WMRs (slices instead
     of index arrays); every array handed out (results, ``poses``) is in the
@@ -293,7 +417,7 @@ class Simulation:
     def __init__(self, team: Team, controller: ControllerConfig | str = "tsmc", reference=None, *, world=None,
                  config: SimConfig | None = None, model: QuadrotorModel | None = None,
                  altitude: AltitudePID | None = None, disturbance: Disturbance | None = None,
-                 noise: SensorNoise | None = None, avoidance=None, lidar=None):
+                 noise: SensorNoise | None = None, avoidance=None, lidar=None, formation=None):
         if not isinstance(team, Team):
             raise ControllerValueError(f"team must be a Team, got {type(team).__name__}")
         self.team = team
@@ -311,6 +435,11 @@ class Simulation:
         self.noise = noise
         self.avoidance = avoidance
         self.lidar = lidar
+        if formation is not None and not callable(formation):
+            raise ControllerValueError("formation must be a hook: reset(sim) and __call__(t, positions, headings, points)")
+        if formation is not None and team.goals:
+            raise ControllerValueError("a formation hook drives the reference itself; give no per-agent goals with it")
+        self.formation = formation
         agents = team.agents
         quad = [i for i, a in enumerate(agents) if not a.is_ground]
         ground = [i for i, a in enumerate(agents) if a.is_ground]
@@ -323,6 +452,7 @@ class Simulation:
             raise ControllerValueError("formation_point 'hand' is only meaningful with the SMC (hand-point) law")
         self._has_obstacles = world is not None and (len(getattr(world, "primitives", ())) > 0
                                                      or getattr(world, "grid", None) is not None)
+        self._clearance = _Clearance(world) if self._has_obstacles else None
         self.reset()
 
     # ---------------------------------------------------------------- setup
@@ -330,6 +460,7 @@ class Simulation:
         """Put every agent back at its start; resample the reference and disturbances (same seed -> same run)."""
         cfg, team, model = self.config, self.team, self.model
         n, m, kg, perm = team.n, self.m, self.kg, self.perm
+        self._fast = None
         agents = [team.agents[i] for i in perm]
         self._agents_int = agents
         self.rng = np.random.default_rng(cfg.seed)
@@ -345,28 +476,22 @@ class Simulation:
             self._dist = np.ascontiguousarray(self._dist.reshape(len(ts), 2 * m))
         Phi, Gu, Gd = model.discretise(cfg.dt)
         self._Phi, self._Gu, self._Gd = Phi, Gu.reshape(3, 1), Gd.reshape(3, 1)
-        graph = team.graph
-        Mp = graph.M[np.ix_(perm, perm)]
-        Ap = graph.adjacency[np.ix_(perm, perm)]
-        self._MA = np.ascontiguousarray(np.vstack((Mp, Ap)))
-        b = graph.pinning[perm]
-        self._b = b
-        self._bcol = b.reshape(-1, 1).copy()
-        gamma = graph.gamma[perm]
-        self._gamma = gamma
-        self._invg = (1.0 / gamma).reshape(-1, 1)
-        self._inv_gcb = (1.0 / (gamma[:m] * model.c_B)).reshape(-1, 1)
+        self._graphs: dict = {}  # (adjacency, pinning) bytes -> index into self._graph_list
+        self._graph_list: list = []  # (MA, bcol, invg, inv_gcb) per distinct graph, internal order
+        self._gi = -1
+        self._set_graph(team.graph)
         self._cAcB = model.c_A / model.c_B
         self._D8 = np.zeros((n, 8))
         self._D8[:, 0:2] = team.offsets[perm]
         self._D = np.ascontiguousarray(self._D8.reshape(n, 4, 2).transpose(1, 0, 2))  # (4, n, 2) layout of Z
-        self._offsets = team.offsets[perm]
+        self._offsets = self._D[0]  # view: a formation hook writes new offsets into _D in place
         # communicated state Z = [p, v, θ_eq, θ̇_eq] (x, y pairs) and its complex view
         # Z[q, i, axis] with q = 0 position, 1 velocity, 2 θ-equivalent, 3 last quadrotor command u (2WMR: 0):
         # each (n, 2) block and each agent-kind sub-block is contiguous (strided views cost numpy ~2.5x per op)
         self.Z = np.zeros((4, n, 2))
         self.Zc0 = self.Z[0].view(complex)[:, 0]  # positions x + iy
         self.Zc1 = self.Z[1].view(complex)[:, 0]  # velocities
+        self.Zc2 = self.Z[2].view(complex)[:, 0]  # θ-equivalents (2WMRs: 0, or v·ω/g with ground_acceleration)
         self.Xq = self.Z[0:3, :m].transpose(1, 0, 2)  # (m, 3, 2) view: quadrotor plant state [p; v; θ] x [x, y]
         self._Zq = self.Z[:, :m].reshape(4, 2 * m)  # (4, 2m) view: [p; v; θ; u] rows for one ZOH product
         if m:
@@ -412,20 +537,57 @@ class Simulation:
         self._best = np.full(n, np.inf)
         self._t_best = np.zeros(n)
         self._goal_since = None
-        # avoidance
+        # avoidance and formation hooks (one LiDAR scan schedule serves both)
         self._ranges = None
         self._next_scan = 0.0
+        self._avoid_scans = self.avoidance is not None and bool(getattr(self.avoidance, "needs_scan", False))
+        fh = self.formation
+        self._form_points = fh is not None and bool(getattr(fh, "needs_points", False))
+        src = self.avoidance if self._avoid_scans else fh
+        self._scan_period = float(getattr(src, "scan_period", 0.0) or 0.0) if src is not None else 0.0
         if self.avoidance is not None:
             self.avoidance.reset(kg)
+        self._Rf = None  # reference rows supplied by the formation hook (None: the precomputed reference)
+        self._fdone = False
+        self._fimp_since = None
+        self._fstatic = fh is None
         self.k = 0
         self.t = 0.0
         self.status = None
         self.message = ""
         self._noise_on = self.noise is not None and self.noise.active
+        self._gacc = bool(cfg.ground_acceleration) and kg > 0
+        self._inv_g = 1.0 / model.g
         self._rec_every = cfg.record_every
         self._alloc_recording()
         self._update_ground_comm()
         self._prepare_fast()
+        if fh is not None:
+            fh.reset(self)
+
+    def _set_graph(self, graph: CommGraph) -> None:
+        """Make ``graph`` the active one; its matrices are computed once per distinct graph."""
+        if graph.ids != self.team.ids:
+            raise ControllerValueError(f"graph ids {graph.ids} must be the team's ids {self.team.ids} (same order)")
+        key = (graph.adjacency.tobytes(), graph.pinning.tobytes())
+        gi = self._graphs.get(key)
+        if gi is None:
+            perm, m = self.perm, self.m
+            Mp = graph.M[np.ix_(perm, perm)]
+            Ap = graph.adjacency[np.ix_(perm, perm)]
+            b = graph.pinning[perm]
+            gamma = graph.gamma[perm]
+            entry = (np.ascontiguousarray(np.vstack((Mp, Ap))), b.reshape(-1, 1).copy(), (1.0 / gamma).reshape(-1, 1),
+                     (1.0 / (gamma[:m] * self.model.c_B)).reshape(-1, 1), b, gamma)
+            gi = len(self._graph_list)
+            self._graph_list.append(entry)
+            self._graphs[key] = gi
+        if gi == self._gi:
+            return
+        self._gi = gi
+        self._MA, self._bcol, self._invg, self._inv_gcb, self._b, self._gamma = self._graph_list[gi]
+        if self._fast is not None:
+            self._prepare_fast()
 
     def _can_collide(self) -> np.ndarray:
         """Pairs that can collide (|Δz| < z_separation), as a matrix and as upper-triangle index arrays."""
@@ -456,8 +618,12 @@ class Simulation:
         self._rp = np.zeros((T, kg), dtype=complex)
         self._rh = np.zeros((T, kg), dtype=complex)
         self._rvw = np.zeros((T, kg, 2))  # 2WMR commands before saturation (incl. avoidance)
-        self._rR = np.zeros((T, 4, n, 2)) if self._any_goals else None
+        hook = self.formation is not None
+        self._rR = np.zeros((T, 4, n, 2)) if (self._any_goals or hook) else None
         self._rZn = np.zeros((T, 4, n, 2)) if (self.noise is not None and self.noise.active) else None
+        self._rD = np.zeros((T, 2, n, 2)) if hook else None  # offsets and their rates
+        self._rG = np.zeros(T, dtype=np.int64) if hook else None  # index of the active graph
+        self._rH = np.zeros((T, m)) if hook else None  # commanded heights
 
     # ------------------------------------------------------------- state views
     @property
@@ -476,7 +642,10 @@ class Simulation:
                 self.Zc1[m:] = self.v * self.h
 
     def _rows(self, k):
-        """VL rows for step k in the layout of Z: (4, 1, 2) shared, or (4, n, 2) when agents have own goals."""
+        """VL rows for step k in the layout of Z: (4, 1, 2) shared, or (4, n, 2) when agents have own goals
+        (or a formation hook supplies per-agent rows)."""
+        if self._Rf is not None:
+            return self._Rf
         R = self._R4[k]
         if not self._any_goals:
             return R
@@ -514,7 +683,11 @@ class Simulation:
         Z = self.Z
         if self._noise_on:
             Z = self._noisy(Z)
-        R = self._R4[k] if not self._any_goals else self._rows(k)
+        if self.formation is not None:
+            self._formation_step()
+            R = self._rows(k)
+        else:
+            R = self._R4[k] if not self._any_goals else self._rows(k)
         # communicated θ̇_j = c_A θ_j + c_B u_j: Z[3] holds each quadrotor's last command u_j (0 for
         # 2WMRs), so Σ a_ij θ̇_j = c_A (A θ)_i + c_B (A u)_i comes out of the same product
         bR = bcol * R
@@ -564,6 +737,10 @@ class Simulation:
                 self._rvw[j, :, 1] = wc
             if self._rR is not None:
                 self._rR[j] = R
+                if self._rD is not None:
+                    self._rD[j] = self._D[0:2]
+                    self._rG[j] = self._gi
+                    self._rH[j] = self.zq_cmd
             self.rec_n = j + 1
         # ---- plants
         Z = self.Z
@@ -596,11 +773,75 @@ class Simulation:
             else:
                 self.Zc0[m:] = pc
                 self.Zc1[m:] = vs * h
+            if self._gacc:
+                self.Zc2[m:] = ((vs * ws) * self._inv_g * 1j) * h  # centripetal acceleration / g
         k += 1
         self.k = k
         self.t = k * self.config.dt
         self._checks()
         return self.status is None
+
+    def _formation_step(self):
+        """Call the formation hook and apply its :class:`FormationUpdate` (module docstring)."""
+        pts = None
+        if self._form_points and self.kg:
+            if self._update_scan():
+                from maps import raycast  # lazily: provided by the maps layer
+
+                spec = self.lidar if self.lidar is not None else raycast.LidarSpec()
+                pts = raycast.scan_to_points(self.poses, self._ranges, spec)
+        ip = self.inv_perm
+        pos = np.stack((self.Zc0.real, self.Zc0.imag), axis=1)[ip]
+        hd = np.zeros(self.team.n)
+        if self.kg:
+            hd[self.m:] = np.angle(self.h)
+        upd = self.formation(self.t, pos, hd[ip], pts)
+        if upd is None:
+            return
+        n, perm = self.team.n, self.perm
+        if upd.offsets is not None:
+            off = np.asarray(upd.offsets, dtype=float)
+            if off.shape != (n, 2) or not np.all(np.isfinite(off)):
+                raise ControllerValueError(f"formation hook: offsets must be a finite ({n}, 2) array, got {off.shape}")
+            self._D[0] = off[perm]
+            if upd.offset_rates is None:
+                self._D[1] = 0.0
+        if upd.offset_rates is not None:
+            rate = np.asarray(upd.offset_rates, dtype=float)
+            if rate.shape != (n, 2) or not np.all(np.isfinite(rate)):
+                raise ControllerValueError(f"formation hook: offset_rates must be a finite ({n}, 2) array")
+            self._D[1] = rate[perm]
+        if upd.graph is not None:
+            self._set_graph(upd.graph)
+        if upd.reference is not None:
+            p, v, a = (np.asarray(x, dtype=float) for x in upd.reference)
+            if p.shape == (2,) and v.shape == (2,) and a.shape == (2,):
+                R = np.zeros((4, 1, 2))
+                R[0, 0], R[1, 0], R[2, 0] = p, v, a / self.model.g
+            elif p.shape == (n, 2) and v.shape == (n, 2) and a.shape == (n, 2):
+                R = np.zeros((4, n, 2))
+                R[0], R[1], R[2] = p[perm], v[perm], a[perm] / self.model.g
+            else:
+                raise ControllerValueError(f"formation hook: reference (p, v, a) must be three (2,) or three ({n}, 2) "
+                                           f"arrays, got shapes {p.shape}, {v.shape}, {a.shape}")
+            if not np.all(np.isfinite(R)):
+                raise ControllerValueError("formation hook: the reference must be finite")
+            self._Rf = R
+        if upd.heights is not None and self.m:
+            hz = np.asarray(upd.heights, dtype=float).reshape(-1)
+            if hz.shape != (n,) or not np.all(np.isfinite(hz)) or np.any(hz[perm[:self.m]] < 0):
+                raise ControllerValueError(f"formation hook: heights must be ({n},) finite, quadrotors' >= 0")
+            hq = hz[perm[:self.m]]
+            if not np.array_equal(hq, self.zq_cmd):
+                self.zq_cmd = hq
+                self._alt_active = True
+        self._fdone = bool(upd.done)
+        if upd.impassable:
+            if self._fimp_since is None:
+                self._fimp_since = self.t
+                self.events.append((round(self.t, 6), "impassable", ()))
+        else:
+            self._fimp_since = None
 
     def _reject(self, vc, wc):
         if self.m and not np.all(np.isfinite(self.uq)):
@@ -632,14 +873,21 @@ class Simulation:
         if np.all(np.abs(self.zq_cmd - self.zq) < 1e-9) and np.all(np.abs(self.zq_dot) < 1e-9):
             self._alt_active = False
 
+    def _update_scan(self) -> bool:
+        """Cast new LiDAR scans when one is due (``scan_period`` of the avoidance hook, else of the formation
+        hook); returns True when ``self._ranges`` was renewed this call."""
+        period = self._scan_period
+        if self._ranges is None or period <= 0 or self.t >= self._next_scan - 1e-12:
+            self._ranges = self._scan()
+            self._next_scan = self.t + period
+            return True
+        return False
+
     def _avoid(self, goals_c):
         av = self.avoidance
         ranges = None
-        if getattr(av, "needs_scan", False):
-            period = float(getattr(av, "scan_period", 0.0) or 0.0)
-            if self._ranges is None or period <= 0 or self.t >= self._next_scan - 1e-12:
-                self._ranges = self._scan()
-                self._next_scan = self.t + period
+        if self._avoid_scans:
+            self._update_scan()
             ranges = self._ranges
         goals = np.stack((goals_c.real, goals_c.imag), axis=1)
         dv, dw = av(self.t, self.poses, self.v.copy(), goals, ranges)
@@ -670,7 +918,9 @@ class Simulation:
     def _checks(self):
         cfg = self.config
         t = self.t
-        need_dist = self._any_goals or cfg.stuck_window > 0 or (cfg.stop_on_goal and t >= self.ref_duration - 1e-9)
+        hook = self.formation is not None
+        need_dist = (self._any_goals or cfg.stuck_window > 0 or (cfg.stop_on_goal and t >= self.ref_duration - 1e-9)
+                     or (hook and self._fdone))
         if need_dist:
             R = self._rows(min(self.k, self.n_steps))
             tgt = R[0] + self._offsets
@@ -686,8 +936,16 @@ class Simulation:
             self._collisions(t)
             if self.status is not None:
                 return
+        if hook and self._fimp_since is not None and t - self._fimp_since >= cfg.impassable_hold - 1e-9:
+            self.status = "impassable"
+            self.message = (f"the formation hook has reported the way ahead impassable since t = {self._fimp_since:.2f} s "
+                            "(narrower than the formation can become); re-plan another route")
+            return
         if need_dist and cfg.stop_on_goal:
-            ref_rest = t >= self.ref_duration - 1e-9 or bool(self.has_goals.all())
+            if hook:
+                ref_rest = self._fdone
+            else:
+                ref_rest = t >= self.ref_duration - 1e-9 or bool(self.has_goals.all())
             at_goal = ref_rest and bool(np.all(self.goal_idx == self._last_goal)) and bool(np.all(dist < cfg.goal_tolerance))
             if at_goal:
                 if self._goal_since is None:
@@ -715,8 +973,7 @@ class Simulation:
         B = None
         if self._has_obstacles:
             B = self._body_positions()
-            pts = np.stack((B.real, B.imag), axis=1)
-            clear = self.world.distance(pts) - self.radius
+            clear = self._clearance(B) - self.radius
             self.min_clearance = min(self.min_clearance, float(clear.min()))
             inside = clear <= 0.0
             new = inside & ~self._in_obst
@@ -781,6 +1038,10 @@ class Simulation:
             self._rvw[j, :, 1] = self.w
         if self._rR is not None:
             self._rR[j] = self._rows(min(self.k, self.n_steps))
+        if self._rD is not None:
+            self._rD[j] = self._D[0:2]
+            self._rG[j] = self._gi
+            self._rH[j] = self.zq_cmd
         if self._rZn is not None:
             self._rZn[j] = self.Z
         self.rec_n = j + 1
@@ -803,8 +1064,20 @@ class Simulation:
         else:
             idx = np.minimum(np.rint(times / self.config.dt).astype(int), self.n_steps)
             R = self._R[idx][:, None, :]
-        bR = self._bcol[None] * R
-        Y = np.matmul(self._MA[None], Zs - self._D8[None])
+        if self._rD is None:  # one graph and constant offsets: broadcast
+            MA, bcol, invg, inv_gcb = self._MA[None], self._bcol[None], self._invg[None], self._inv_gcb[None]
+            D8 = self._D8[None]
+            offsets = np.broadcast_to(self._offsets[None], (T, n, 2))
+        else:  # a formation hook: the graph and offsets of every sample
+            gi = self._rG[:T]
+            stack = lambda k: np.stack([g[k] for g in self._graph_list])[gi]  # noqa: E731
+            MA, bcol, invg, inv_gcb = stack(0), stack(1), stack(2), stack(3)
+            D8 = np.zeros((T, n, 8))
+            D8[:, :, 0:2] = self._rD[:T, 0]
+            D8[:, :, 2:4] = self._rD[:T, 1]
+            offsets = self._rD[:T, 0]
+        bR = bcol * R
+        Y = np.matmul(MA, Zs - D8)
         E = Y[:, :n] - bR
         F = Y[:, n:]
         S = np.zeros((T, n, 2))
@@ -818,7 +1091,7 @@ class Simulation:
         if m and T:
             law = quad_smc if ctrl.kind == "smc" else quad_tsmc
             f2 = lambda a: a.reshape(T * m, 2)  # noqa: E731
-            ig = np.broadcast_to(self._inv_gcb[None], (T, m, 1)).reshape(T * m, 1)
+            ig = np.broadcast_to(inv_gcb, (T, m, 1)).reshape(T * m, 1)
             _, sq = law(f2(E[:, :m, 0:2]), f2(E[:, :m, 2:4]), f2(E[:, :m, 4:6]), f2(Zs[:, :m, 4:6]), None,
                         f2(model.c_A * F[:, :m, 4:6] + model.c_B * F[:, :m, 6:8] + bR[:, :m, 6:8]), ctrl.quad, model,
                         inv_gain=ig)
@@ -848,16 +1121,20 @@ class Simulation:
             else:
                 Zc = np.ascontiguousarray(Z[:, m:, 0:6]).view(complex)  # formation point, velocity, θ_eq
                 v_prev = (Zc[..., 1] * h.conj()).real
-                Dd = np.ascontiguousarray(Zs[:, m:, 0:6] - E[:, m:, 0:6] * self._invg[None, m:]).view(complex)
+                Dd = np.ascontiguousarray(Zs[:, m:, 0:6] - E[:, m:, 0:6] * invg[:, m:]).view(complex)
                 _, _, sg, xe = ground_tsmc_complex(p.ravel(), h.ravel(), v_prev.ravel(), Dd[..., 0].ravel(),
                                                    Dd[..., 1].ravel(), model.g * Dd[..., 2].ravel(), ctrl.ground)
                 S[:, m:, 0] = sg.reshape(T, kg)
                 S[:, m:, 1] = xe.reshape(T, kg)
-        targets = np.broadcast_to(R[..., 0:2] + self._offsets[None], (T, n, 2)).copy()
+        targets = np.broadcast_to(R[..., 0:2] + offsets, (T, n, 2)).copy()
         fe = Z[:, :, 0:2] - targets
+        hc = np.zeros((T, n))
+        if m:
+            hc[:, :m] = self._rH[:T] if self._rH is not None else self.zq_cmd[None]
         out = {"times": times, "positions": positions, "z": z, "headings": headings, "velocities": vel,
                "commands": cmd, "local_errors": np.ascontiguousarray(E[:, :, 0:2]), "sliding": S, "tilt": tilt,
-               "formation_errors": fe, "targets": targets, "saturated": sat}
+               "formation_errors": fe, "targets": targets, "saturated": sat, "offsets": np.array(offsets),
+               "height_commands": hc}
         ip = self.inv_perm
         for key, a in out.items():
             if a.ndim >= 2:
@@ -895,8 +1172,17 @@ class Simulation:
         return SimResult(
             status=self.status or "timeout", message=self.message, t_end=self.t, steps=self.k, wall_time_s=wall,
             dt=cfg.dt, ids=self.team.ids, types=tuple(a.type for a in self.team.agents),
-            controller=self.controller.to_dict(), reference_at_rest=bool(self.t >= self.ref_duration - 1e-9),
-            metrics=metrics, events=tuple(self.events), **rec)
+            controller=self.controller.to_dict(), reference_at_rest=self._reference_at_rest(),
+            metrics=metrics, events=tuple(self.events), formation=self._formation_report(), **rec)
+
+    def _reference_at_rest(self) -> bool:
+        if self.formation is not None and (self._fdone or self._Rf is not None):
+            return self._fdone
+        return bool(self.t >= self.ref_duration - 1e-9)
+
+    def _formation_report(self):
+        rep = getattr(self.formation, "report", None)
+        return rep() if callable(rep) else None
 
 
 def simulate(team: Team, controller: ControllerConfig | str = "tsmc", reference=None, **kwargs) -> SimResult:
@@ -909,7 +1195,7 @@ def simulate(team: Team, controller: ControllerConfig | str = "tsmc", reference=
 def simulation_from_scenario(scenario, controller: str = "tsmc", *, seed: int | None = None,
                              sim_overrides: Mapping | None = None, controller_overrides: Mapping | None = None,
                              disturbance: Disturbance | None = None, avoidance=None, lidar=None,
-                             reference_speed: float | None = None) -> Simulation:
+                             reference_speed: float | None = None, formation=None) -> Simulation:
     """A :class:`Simulation` for a :class:`maps.scenario.Scenario`.
 
     * agents from the scenario's team (file order);
@@ -923,7 +1209,10 @@ def simulation_from_scenario(scenario, controller: str = "tsmc", *, seed: int | 
       quadrotors only); else agents with their own ``goals`` track them;
       else the start centroid (hold position);
     * parameters: the ``controller`` and ``sim`` sections (unknown names raise),
-      then ``controller_overrides`` / ``sim_overrides``.
+      then ``controller_overrides`` / ``sim_overrides``;
+    * ``formation``: a formation hook (module docstring), e.g. from
+      :func:`controllers.formation_loop.formation_hook_from_scenario`; it then
+      supplies offsets, topology and reference, and per-agent goals are not used.
     """
     agents = tuple(AgentConfig.from_spec(a) for a in scenario.agents)
     ids = tuple(a.id for a in agents)
@@ -949,7 +1238,7 @@ def simulation_from_scenario(scenario, controller: str = "tsmc", *, seed: int | 
             vg = [a.v_max for a in agents if a.is_ground]
             reference_speed = 0.8 * min(vg) if vg else 0.5
         reference = WaypointReference(points=pts, speed=reference_speed)
-    elif any(len(a.goals) for a in scenario.agents):
+    elif any(len(a.goals) for a in scenario.agents) and formation is None:
         reference = PointReference(point=starts.mean(axis=0))
         goals = tuple(tuple(a.goals) for a in scenario.agents)
         b = np.array(graph.pinning, dtype=float)
@@ -968,5 +1257,5 @@ def simulation_from_scenario(scenario, controller: str = "tsmc", *, seed: int | 
     config = SimConfig.from_overrides(sim_over, **base)
     team = Team(agents=agents, graph=graph, offsets=offsets, goals=goals)
     return Simulation(team, ctrl, reference, world=scenario.world, config=config, disturbance=disturbance,
-                      avoidance=avoidance, lidar=lidar)
+                      avoidance=avoidance, lidar=lidar, formation=formation)
 

@@ -27,6 +27,7 @@ from pathlib import Path
 SUITES = {
     "ch3": "server.experiments.ch3:bench",
     "apf": "server.experiments.apf:bench",
+    "formation": "server.experiments.formation:bench",
 }
 """Suite name -> "module:function"; later suites (apf, formation) add one line each."""
 

@@ -9,6 +9,15 @@ prints one summary line.  Exit codes: 0 the run succeeded (goal reached, or a
 never-resting reference tracked to the end with the formation converged);
 1 it did not (collision, stuck, timeout before the goal); 2 bad input.  A
 progress bar goes to stderr only when it is a terminal.
+
+Time-varying formations (``--formation``, default ``auto``): a scenario with
+a formation set, or with a formation, team goals and ``topology: auto``, runs
+with the formation hook of :mod:`controllers.formation_loop` (leader
+selection, gap shaping / continuously variable formation, virtual leader);
+one that also has a ``planner`` section (the GP cases) plans its leaders with
+GPMP2 and lets the followers keep the formation
+(:mod:`server.experiments.formation`).  The summary then adds the formation
+metrics, and ``--plot`` the snapshot, shape-error and ζ/height figures.
 """
 from __future__ import annotations
 
@@ -36,6 +45,10 @@ def register(sub: argparse._SubParsersAction) -> None:
                         "classic uses the gain chosen by the Table 4.1 tuning sweep unless the scenario sets omega_r")
     p.add_argument("--avoid-variant", choices=("lidar", "obstacle"), default="lidar",
                    help="APF input: simulated LiDAR scans (default) or the map's known obstacles")
+    p.add_argument("--formation", choices=("auto", "off", "supervised", "planned"), default="auto",
+                   help="time-varying formation logic: auto = planned for scenarios with a planner section and a "
+                        "formation with goals, supervised for a formation set or a formation with goals and "
+                        "topology auto, else off")
     p.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
                    help="override a controller parameter (e.g. eta=0.2, quad_k=0.05, ground_lam=2); repeatable")
     p.add_argument("--sim-set", action="append", default=[], metavar="NAME=VALUE",
@@ -103,6 +116,29 @@ def run(args) -> int:
     if method == "auto":
         has_obst = len(sc.world.primitives) > 0 or sc.world.grid is not None
         method = "novel" if has_obst and any(a.is_ground for a in sc.agents) else "none"
+    from controllers.formation_loop import wants_formation_hook
+
+    fmode = args.formation
+    if fmode == "auto":
+        if not wants_formation_hook(sc):
+            fmode = "off"
+        elif "planner" in sc.parameters and sc.goals and not sc.formation_set:
+            fmode = "planned"
+        else:
+            fmode = "supervised"
+    try:
+        fhook = None
+        if fmode == "supervised":
+            from controllers.formation_loop import formation_hook_from_scenario
+
+            fhook = formation_hook_from_scenario(sc, seed=args.seed or 0)
+        elif fmode == "planned":
+            from server.experiments.formation import planned_hook
+
+            fhook, _info = planned_hook(sc)
+    except Exception as exc:  # planner / formation input problems
+        print(f"tvf sim: error: cannot set up the formation logic: {exc}", file=sys.stderr)
+        return 2
     try:
         hook = None
         if method != "none":
@@ -115,7 +151,7 @@ def run(args) -> int:
                 over["omega_r"] = TUNED_CLASSIC_OMEGA_R
             hook = apf_from_scenario(sc, method, variant=args.avoid_variant, overrides=over)
         sim = simulation_from_scenario(sc, args.controller, seed=args.seed, sim_overrides=sim_over,
-                                       controller_overrides=ctrl_over, avoidance=hook)
+                                       controller_overrides=ctrl_over, avoidance=hook, formation=fhook)
         res = sim.run(progress=progress_bar(f"{sc.name} {args.controller}"))
     except ControllerError as exc:
         print(f"tvf sim: error: {exc}", file=sys.stderr)
@@ -131,8 +167,23 @@ def run(args) -> int:
             plots.plot_summary(res, Path(args.plot) / f"{sc.name}_{args.controller}_summary.png",
                                title=f"{sc.name} — {args.controller.upper()}", world=sc.world)
             files.append(Path(args.plot) / f"{sc.name}_{args.controller}_summary.png")
+            if fhook is not None:
+                from controllers import formation_plots as fp
+
+                members = getattr(fhook, "members", None)
+                pre = Path(args.plot) / f"{sc.name}_{args.controller}"
+                fp.plot_snapshots(res, f"{pre}_snapshots.png", world=sc.world, members=members, title=sc.name)
+                fp.plot_formation_errors(res, f"{pre}_shape_errors.png", members=members)
+                if sc.formation_set:
+                    fp.plot_zeta_height(res, f"{pre}_zeta_height.png", title=sc.name)
         if args.animate:
             plots.animate(res, args.animate, world=sc.world, max_frames=max(2, args.frames))
     avoid = "" if method == "none" else f" + {method} APF"
-    print(f"{sc.name} {args.controller}{avoid}: {res.summary()}")
+    form = "" if fhook is None else f" + {fmode} formation"
+    print(f"{sc.name} {args.controller}{avoid}{form}: {res.summary()}")
+    if fhook is not None:
+        from controllers.formation_loop import formation_metrics
+
+        fm = formation_metrics(res, getattr(fhook, "members", None))
+        print("formation: " + ", ".join(f"{k} {v}" for k, v in fm.items() if k not in ("status",)))
     return 0 if res.ok else 1

@@ -31,5 +31,5 @@ formation:
     r4: [-0.75, -0.75]
 topology: auto
 parameters:
-  formation: {clearance: 0.3, p: 0.33, delay_max: 0.5}
+  formation: {clearance: 0.3, p: 0.33, expand_after_all: true, delay_max: 0.5}
   sim: {dt: 0.02, t_max: 150.0, goal_tolerance: 0.15}

@@ -24,5 +24,5 @@ formation:
     r4: [-0.5, -0.5]
 topology: auto
 parameters:
-  formation: {clearance: 0.3, p: 0.33}
+  formation: {clearance: 0.3, p: 0.33, expand_after_all: true}
   sim: {dt: 0.02, t_max: 120.0, goal_tolerance: 0.1}

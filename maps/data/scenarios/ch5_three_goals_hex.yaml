@@ -28,5 +28,5 @@ formation:
     r6: [0.5, -0.866]
 topology: auto
 parameters:
-  formation: {clearance: 0.3, p: 0.33}
+  formation: {clearance: 0.3, p: 0.33, expand_after_all: true}
   sim: {dt: 0.02, t_max: 240.0, goal_tolerance: 0.15}

@@ -28,4 +28,4 @@ formation:
 topology: auto
 parameters:
   formation: {zeta_rate: 0.2, rotate_with_reference: true}
-  sim: {dt: 0.02, t_max: 160.0}
+  sim: {dt: 0.02, t_max: 160.0, ground_acceleration: true, convergence_tolerance: 0.15}
