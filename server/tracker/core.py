@@ -127,6 +127,8 @@ class TrackerConfig:
     """Answer get on the team's roles / trajectories / states with the last values this tracker knows."""
     log_path: str | None = None
     """Write the run log (every control step) as JSON here on close."""
+    max_publish: int | None = None
+    """Stop the run loop after this many state publications (load tests: a bounded, known count); None = no limit."""
     max_burst: int = 400
     """[steps] at most this many control steps in one catch-up burst before I/O is serviced."""
     connect_timeout_s: float = 10.0
@@ -163,6 +165,8 @@ class TrackerConfig:
             if len(s) != 3 or not all(math.isfinite(x) for x in s):
                 raise ConfigError(f"start must be finite x, y[, yaw], got {self.start!r}")
             object.__setattr__(self, "start", s)
+        if self.max_publish is not None and (int(self.max_publish) != self.max_publish or self.max_publish < 1):
+            raise ConfigError(f"max_publish must be a positive integer or None, got {self.max_publish!r}")
         if int(self.max_burst) != self.max_burst or self.max_burst < 1:
             raise ConfigError(f"max_burst must be a positive integer, got {self.max_burst!r}")
         Keys(self.prefix, self.ros2_namespace)  # validates both
@@ -239,7 +243,7 @@ class Tracker:
         self.events: list[dict] = []
         self.stats = {"steps": 0, "published": 0, "states_received": 0, "collisions_obstacle": 0,
                       "collisions_agent": 0, "min_clearance_m": math.inf, "min_separation_m": math.inf,
-                      "max_lag_s": 0.0, "bursts_capped": 0, "resumed": False, "trajectories": 0, "roles": 0}
+                      "max_lag_s": 0.0, "late_publications": 0, "bursts_capped": 0, "resumed": False, "trajectories": 0, "roles": 0}
         self._in_obst = False
         self._in_agent = False
         self._ranges = None
@@ -758,22 +762,27 @@ class Tracker:
             self.start()
         if on_ready is not None:
             on_ready(self)
+        if self.stats["steps"] == 0:  # started a while ago but never stepped: the robot begins now, at rest
+            self.sim_t = self.clock.now()
         period = 1.0 / self.config.rate_hz
         next_pub = time.monotonic()
         end = None if lifetime_s is None else time.monotonic() + lifetime_s
         quantum = 0.01
         while not stop.is_set():
             now_t = self.clock.now()
-            self.spin(now_t)
-            lag = now_t - self.sim_t
+            lag = now_t - self.sim_t - self.dt  # how late this wake-up is (team time)
             if lag > self.stats["max_lag_s"]:
                 self.stats["max_lag_s"] = lag
+            self.spin(now_t)
             m = time.monotonic()
             if m >= next_pub:
                 self.publish_state()
                 next_pub += period
-                if next_pub < m:
+                if next_pub < m:  # more than one period late: skip ahead instead of bursting
                     next_pub = m + period
+                    self.stats["late_publications"] += 1
+                if self.config.max_publish is not None and self.stats["published"] >= self.config.max_publish:
+                    break
             if end is not None and m >= end:
                 break
             nxt_step = self.clock.wall_of_team(self.sim_t + self.dt) - time.time()

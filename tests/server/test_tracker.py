@@ -296,6 +296,27 @@ def test_reassign_roles_fills_the_leader_role_of_a_gone_agent():
                           role_positions=rpos) == roles
 
 
+def test_simulated_unicycle_matches_the_controllers_plant():
+    """The tracker's scalar plant equals controllers.models (saturate_unicycle + unicycle_step) step by step,
+    saturation included; 1e-12: the same closed-form arc in double precision."""
+    from controllers.errors import InvalidCommandError
+    from controllers.models import saturate_unicycle, unicycle_step
+    from server.tracker import SimulatedUnicycle
+
+    rng = np.random.default_rng(7)
+    sim = SimulatedUnicycle((1.0, 2.0, 3.0), v_max=0.22, omega_max=2.84)
+    pose = np.array([[1.0, 2.0, 3.0]])
+    for _ in range(300):
+        v, w, dt = rng.uniform(-0.4, 0.4), rng.uniform(-4, 4) * (rng.random() > 0.1), rng.uniform(0.005, 0.1)
+        sim.apply((v, w), dt)
+        vs, ws, _ = saturate_unicycle(np.array([v]), np.array([w]), np.array([0.22]), np.array([2.84]))
+        pose = unicycle_step(pose, vs, ws, dt)
+        np.testing.assert_allclose(sim.pose, pose, atol=1e-12)
+        assert sim.v == vs[0] and sim.w == ws[0]
+    with pytest.raises(InvalidCommandError, match="non-finite"):
+        sim.apply((float("nan"), 0.0), 0.02)
+
+
 @pytest.mark.parametrize("kw, msg", [
     ({"connect": ("tcp/10.1.2.3:7447",)}, "not loopback"),
     ({"rate_hz": 0.0}, "rate_hz"),
