@@ -47,3 +47,6 @@ FOLLOWER_OFFSET_FINAL_M = 0.1
 # External (zenoh) state source: odometry and commands each cross Zenoh (a few ms wall = tens of ms team
 # time at x12) on top of the TSMC goal radius: 0.1 m
 EXTERNAL_SOURCE_END_M = 0.1
+# Quadrotor tracker (fast TSMC, thesis gains) 10 s of team time after its trajectory came to rest: observed
+# < 1e-7 m (finite-time convergence); 1 cm leaves room for a loaded machine (late control steps)
+QUAD_TRACKER_END_M = 0.01

@@ -494,3 +494,28 @@ def _track_cli_flags(router, tmp_path, capsys, main, free_port, json):
     assert "ready at (1.50, 2.00)" in out and "stopping in mode waiting" in out
     d = json.loads(log.read_text())
     assert d["agent"] == "r1" and d["dt"] == 0.05 and d["samples"]["t"] and d["stats"]["published"] >= 1
+
+
+def test_quadrotor_tracker_follows_its_trajectory(router, sessions, make_service, tmp_path):
+    """A crazyflie's tracker runs the built-in quadrotor plant (linear Crazyflie axes, exact ZOH) with the
+    fast TSMC of SPEC §3.3 towards its trajectory and ends near its end point, flying above the ground."""
+    from server.planner_service import straight_line_planner
+
+    doc = {"schema": "tvf.scenario/1", "name": TEAM, "world": {"bounds": [0, 0, 6, 4], "resolution": 0.1},
+           "team": [{"id": "q1", "type": "crazyflie", "start": [1.0, 1.0], "z": 1.0, "goals": [[4.0, 2.5]]}],
+           "parameters": {"planner": {"total_time": 12.0, "n_support": 13}, "sim": {"dt": 0.02}}}
+    env = TeamEnv(router, sessions, tmp_path, doc=doc)
+    make_service(id="pq", planner=straight_line_planner)
+    try:
+        q = env.start("q1")
+        assert env.wait_alive(["q1"])
+        env.plan()
+        assert wait_until(lambda: q.tracker.view.kind == "leader", 5.0)
+        track = q.tracker.view.track
+        env.team_time_wait(track.t_end + 10.0)
+        st = q.tracker.current_state()
+        assert st.z == 1.0 and q.tracker.mode == "holding"
+        assert math.hypot(st.x - 4.0, st.y - 2.5) < tol.QUAD_TRACKER_END_M
+        assert np.max(np.abs(q.tracker.source.attitude)) < math.radians(10.0)  # linear-model validity
+    finally:
+        env.close()
