@@ -264,6 +264,10 @@ class SupervisedFormation:
         self._t_cmd = 0.0
         self._ramp = self.scan_period
         self.rate = np.zeros((self.n, 2))
+        self._zero_rate = np.zeros((self.n, 2))
+        self._ramping = False
+        self._height_sent = None
+        self.impassable = False
         self._t_sup = None
         self.st = None
         self.graph = None
@@ -344,52 +348,59 @@ class SupervisedFormation:
         return graph
 
     def _drive_vl(self, X, t):
-        """Advance the virtual leader by one control step (module docstring)."""
+        """Advance the virtual leader by one control step (module docstring); scalar maths, it runs every step."""
         st, lp, dt = self.st, self.loop, self.dt
-        goal = st.goal if st.goal is not None else self.goals[-1]
-        aim = goal
-        if st.shape.state == "shaping" and st.shape.gap_centre is not None:
-            th = st.shape.heading
-            u = np.array([math.cos(th), math.sin(th)])
-            gc = np.asarray(st.shape.gap_centre)
-            a_goal = float((goal - gc) @ u)
+        g = st.goal if st.goal is not None else self.goals[-1]
+        vx, vy = float(self.vl[0]), float(self.vl[1])
+        gx, gy = float(g[0]), float(g[1])
+        ax, ay = gx, gy
+        on_goal = True
+        sh = st.shape
+        if sh.state == "shaping" and sh.gap_centre is not None:
+            ux, uy = math.cos(sh.heading), math.sin(sh.heading)
+            cx, cy = float(sh.gap_centre[0]), float(sh.gap_centre[1])
+            a_goal = (gx - cx) * ux + (gy - cy) * uy
             if a_goal > 0.0:  # the goal lies beyond the gap: pass it along its line ...
                 scan = getattr(self.sup.shaper, "last_scan", None)
                 depth = max(float(getattr(scan, "depth", 0.0) or 0.0), 0.0) if scan is not None else 0.0
-                rear = float(np.max(-(self.off[self.members] @ u)))
+                om = self.off[self.members]
+                rear = float(np.max(-(om[:, 0] * ux + om[:, 1] * uy)))
                 # ... until the whole formation is past the obstruction's back (or level with the goal)
                 a_pass = min(depth + rear + self.params.body_radius + self.params.pass_margin, a_goal)
-                a = float((self.vl - gc) @ u)
+                a = (vx - cx) * ux + (vy - cy) * uy
                 if a < a_pass - 0.05:
-                    aim = gc + min(max(a, 0.0) + lp.gap_lookahead, a_pass) * u
-        d = aim - self.vl
-        dist_goal = float(np.hypot(*(goal - self.vl)))
+                    s_ = min(max(a, 0.0) + lp.gap_lookahead, a_pass)
+                    ax, ay, on_goal = cx + s_ * ux, cy + s_ * uy, False
+        dx, dy = ax - vx, ay - vy
+        dist_goal = math.hypot(gx - vx, gy - vy)
         err = 0.0
-        if np.hypot(*d) > 1e-9:
-            want = math.atan2(d[1], d[0])
+        if math.hypot(dx, dy) > 1e-9:
+            want = math.atan2(dy, dx)
             err = math.remainder(want - self.vl_heading, 2 * math.pi)
             if self.vl_speed < 1e-3:  # at rest the VL turns on the spot
                 self.vl_heading, err = want, 0.0
             else:
                 self.vl_heading += max(-lp.turn_rate * dt, min(lp.turn_rate * dt, err))
         # leash: the worst member's tracking error
-        e = float(np.max(np.hypot(*(X - (self.vl + self.off[self.members])).T)))
+        E = X - self.off[self.members]
+        E -= self.vl
+        e = math.sqrt(float((E * E).sum(axis=1).max()))
         k_leash = min(1.0, max(0.0, (lp.leash_stop - e) / (lp.leash_stop - lp.leash_full)))
         v_goal = self.v_cruise * min(1.0, dist_goal / lp.arrive_radius)
         v_want = min(self.v_cruise * k_leash, v_goal, math.sqrt(2.0 * lp.accel * dist_goal)) * max(0.0, math.cos(err))
         v_new = self.vl_speed + max(-lp.accel * dt, min(lp.accel * dt, v_want - self.vl_speed))
-        h = np.array([math.cos(self.vl_heading), math.sin(self.vl_heading)])
+        hx, hy = math.cos(self.vl_heading), math.sin(self.vl_heading)
         step = v_new * dt
         if st.done or dist_goal <= 1e-9:
             step, v_new = 0.0, 0.0
-        elif step >= dist_goal and aim is goal:
+        elif step >= dist_goal and on_goal:
             step, v_new = dist_goal, 0.0
-            h = (goal - self.vl) / dist_goal
-        vel = v_new * h
-        self.vl_acc = (vel - self.vl_vel) / dt
-        self.vl_vel = vel
+            hx, hy = (gx - vx) / dist_goal, (gy - vy) / dist_goal
+        wx, wy = v_new * hx, v_new * hy
+        self.vl_acc = np.array([(wx - self.vl_vel[0]) / dt, (wy - self.vl_vel[1]) / dt])
+        self.vl_vel = np.array([wx, wy])
         self.vl_speed = v_new
-        self.vl = self.vl + step * h
+        self.vl = np.array([vx + step * hx, vy + step * hy])
 
     def __call__(self, t, positions, headings, points):
         X = np.asarray(positions, dtype=float)[self.members]
@@ -401,22 +412,28 @@ class SupervisedFormation:
             if self.estimator is not None:
                 true = (X - self.off[self.members]).mean(axis=0)
                 self.trace["centre_error"].append(float(np.hypot(*(self.estimator.estimates.mean(axis=0) - true))))
-        # offsets: linear ramp towards the last command over one scan period
-        a = min(1.0, (t - self._t_cmd) / self._ramp) if self._ramp > 0 else 1.0
-        if a >= 1.0:
-            self.off = self._off_to.copy()
-            rate = np.zeros((self.n, 2))
-        else:
-            self.off = self._off_from + a * (self._off_to - self._off_from)
-            rate = self.rate
+        # offsets: linear ramp towards the last command over one scan period (sent only while they change)
+        off = rate = None
+        if graph is not None or self._ramping or not np.array_equal(self._off_to, self.off):
+            a = min(1.0, (t - self._t_cmd) / self._ramp) if self._ramp > 0 else 1.0
+            if a >= 1.0:
+                self.off = self._off_to.copy()
+                rate = self._zero_rate
+                self._ramping = False
+            else:
+                self.off = self._off_from + a * (self._off_to - self._off_from)
+                rate = self.rate
+                self._ramping = True
+            off = self.off
         ref = None
         if self.mode == "vl":
             self._drive_vl(X, t)
-            ref = (self.vl.copy(), self.vl_vel.copy(), self.vl_acc.copy())
+            ref = (self.vl, self.vl_vel, self.vl_acc)  # fresh arrays every step
         heights = None
-        if self.height is not None and self.quad.any():
+        if self.height is not None and self.quad.any() and self.height != self._height_sent:
             heights = np.where(self.quad, self.height, 0.0)
-        return FormationUpdate(offsets=self.off, offset_rates=rate, graph=graph, reference=ref, heights=heights,
+            self._height_sent = self.height
+        return FormationUpdate(offsets=off, offset_rates=rate, graph=graph, reference=ref, heights=heights,
                                done=self.st.done, impassable=self.impassable)
 
     # ------------------------------------------------------------------ report

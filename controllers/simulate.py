@@ -3,17 +3,21 @@
 One :class:`Simulation` advances every agent at once with array operations
 (no per-agent objects in the loop).  Per control step ``t_k = k dt``:
 
+0. optional formation hook (below): new offsets, graph, reference rows,
+   quadrotor heights for this step (LiDAR cloud on every new scan);
 1. every agent's *communicated* state (formation point p, velocity v,
    θ-equivalent and θ̇) is assembled into ``(n, 2)`` arrays.  A quadrotor's
    formation point is its horizontal position; a 2WMR's is its hand point
    under SMC (the controlled point) and its centre under TSMC.  Neighbours'
    θ̇ and a 2WMR's velocity come from the previous step's commands (one
    control period of communication delay, which also avoids an algebraic
-   loop).  2WMR θ-equivalents are dropped (see :mod:`controllers.sliding_mode`);
+   loop).  2WMR θ-equivalents are dropped (see :mod:`controllers.sliding_mode`),
+   or with ``ground_acceleration`` carry the centripetal acceleration ``v·ω/g``;
 2. local errors ``e = M (x - δ) - b x_VL`` for position, velocity and θ;
 3. the quadrotor law (both axes, all quadrotors) and the 2WMR law;
 4. optional avoidance hook ``(Δv, Δω)`` for the 2WMRs (added before the plant
-   saturates), fed with LiDAR scans re-cast every ``scan_period``;
+   saturates), fed with LiDAR scans re-cast every ``scan_period`` (with
+   ``lidar_ignores_team`` the returns off teammates' bodies dropped);
 5. the plants: exact ZOH for the quadrotor axes (with disturbance), altitude
    PID, exact unicycle arcs with saturation (NaN commands raise);
 6. recording (every ``record_every`` steps), then the stop tests at
@@ -22,11 +26,13 @@ One :class:`Simulation` advances every agent at once with array operations
    quadrotors within ``z_separation``), goal (reference at rest and every
    agent within ``goal_tolerance`` of its target for ``goal_hold``), stuck
    (distance to target not improved by ``stuck_threshold`` within
-   ``stuck_window``), timeout.
+   ``stuck_window``), timeout.  The obstacle clearance is exact (all
+   primitives in one vectorised evaluation) and skipped on steps where no
+   body can have reached an obstacle or a new minimum clearance.
 
 The virtual leader is sampled over the whole horizon before the loop (it does
-not depend on the state), as are the disturbances, so a run is deterministic
-for a given seed.
+not depend on the state; a formation hook may replace it step by step), as
+are the disturbances, so a run is deterministic for a given seed.
 
 Avoidance protocol (the APF module implements it)::
 
@@ -121,6 +127,11 @@ class SimConfig:
     instead of dropping it, so that a 2WMR following neighbours on a curve gets their acceleration as
     feed-forward (the along-track part ``v̇`` is still dropped: for a kinematic unicycle it is an impulse
     train).  Off by default (SPEC §2's 'drop that term'); formation scenarios on curved paths turn it on."""
+    lidar_ignores_team: bool = False
+    """Drop LiDAR returns that hit another 2WMR of the team (matched against its known position and body
+    radius) before the hooks see a scan: the APF then avoids obstacles only and the formation controller
+    alone keeps the agents apart (a column of 2WMRs would otherwise brake on the robot ahead).  The
+    teammate still occludes what is behind it (those beams report no return)."""
     impassable_hold: float = 2.0
     """[s] how long a formation hook must report the way ahead impassable before the run ends (status
     ``impassable``); brief misdetections while a gap comes into view do not end it."""
@@ -148,6 +159,7 @@ class SimConfig:
             raise ControllerValueError(f"SimConfig.formation_point must be auto, hand or centre, got {self.formation_point!r}")
         object.__setattr__(self, "stop_on_goal", bool(self.stop_on_goal))
         object.__setattr__(self, "ground_acceleration", bool(self.ground_acceleration))
+        object.__setattr__(self, "lidar_ignores_team", bool(self.lidar_ignores_team))
         object.__setattr__(self, "seed", int(self.seed))
 
     @classmethod
@@ -254,6 +266,8 @@ class _Clearance:
     def __init__(self, world):
         self.world = world
         self.grid = getattr(world, "grid", None) is not None
+        # bound on |d(p) - d(q)| / |p - q|: 1 for exact distances, √2 for a bilinear grid SDF (conservative)
+        self.lipschitz = math.sqrt(2.0) if self.grid else 1.0
         cen, rad = world.circles
         self.cen = np.asarray(cen, dtype=float).reshape(-1, 2) @ np.array([1.0, 1j])
         self.rad = np.asarray(rad, dtype=float).reshape(-1)
@@ -273,6 +287,8 @@ class _Clearance:
             self.x0 = a[:, 0]
             dy = b[:, 1] - a[:, 1]
             self.slope = np.where(dy != 0, (b[:, 0] - a[:, 0]) / np.where(dy != 0, dy, 1.0), 0.0)
+            self.lo = V.min(axis=1)  # (P, 2) bounding boxes: the even-odd test only runs for points inside one
+            self.hi = V.max(axis=1)
 
     def __call__(self, P: np.ndarray) -> np.ndarray:
         """(n,) signed distance of the complex points P (n,)."""
@@ -286,10 +302,12 @@ class _Clearance:
             t = (rel * self.d.conj()).real * self.inv_L2
             np.clip(t, 0.0, 1.0, out=t)
             dist = np.abs(rel - t * self.d).reshape(len(P), self.n_poly, self.K).min(axis=2)
-            y = P.imag[:, None]
-            hit = ((self.y0 > y) != (self.y1 > y)) & (P.real[:, None] < self.x0 + (y - self.y0) * self.slope)
-            inside = (hit.reshape(len(P), self.n_poly, self.K).sum(axis=2) % 2) == 1
-            out = np.minimum(out, np.where(inside, -dist, dist).min(axis=1))
+            x, y = P.real[:, None], P.imag[:, None]
+            if ((x >= self.lo[:, 0]) & (x <= self.hi[:, 0]) & (y >= self.lo[:, 1]) & (y <= self.hi[:, 1])).any():
+                hit = ((self.y0 > y) != (self.y1 > y)) & (x < self.x0 + (y - self.y0) * self.slope)
+                inside = (hit.reshape(len(P), self.n_poly, self.K).sum(axis=2) % 2) == 1
+                dist = np.where(inside, -dist, dist)
+            out = np.minimum(out, dist.min(axis=1))
         return out
 
 
@@ -526,9 +544,12 @@ class Simulation:
         self._zfull = np.zeros(n)
         self._zfull[:m] = self.zq
         self._can = self._can_collide()
+        self._can_key = None
         self._any_pair_hit = False
         self._in_pair = np.zeros(len(self._pair_i), dtype=bool)
         self._in_obst = np.zeros(n, dtype=bool)
+        self._clear_last = np.full(n, -np.inf)  # exact clearances at the last evaluation (-inf: evaluate)
+        self._clear_at = np.zeros(n, dtype=complex)
         self.collisions = 0
         self.events: list = []
         self.min_clearance = math.inf
@@ -550,7 +571,7 @@ class Simulation:
         self._Rf = None  # reference rows supplied by the formation hook (None: the precomputed reference)
         self._fdone = False
         self._fimp_since = None
-        self._fstatic = fh is None
+        self._hd = np.zeros(n)  # headings handed to the formation hook (quadrotors: 0)
         self.k = 0
         self.t = 0.0
         self.status = None
@@ -791,8 +812,8 @@ class Simulation:
                 spec = self.lidar if self.lidar is not None else raycast.LidarSpec()
                 pts = raycast.scan_to_points(self.poses, self._ranges, spec)
         ip = self.inv_perm
-        pos = np.stack((self.Zc0.real, self.Zc0.imag), axis=1)[ip]
-        hd = np.zeros(self.team.n)
+        pos = self.Z[0][ip]
+        hd = self._hd
         if self.kg:
             hd[self.m:] = np.angle(self.h)
         upd = self.formation(self.t, pos, hd[ip], pts)
@@ -801,14 +822,14 @@ class Simulation:
         n, perm = self.team.n, self.perm
         if upd.offsets is not None:
             off = np.asarray(upd.offsets, dtype=float)
-            if off.shape != (n, 2) or not np.all(np.isfinite(off)):
+            if off.shape != (n, 2) or not math.isfinite(off.sum()):
                 raise ControllerValueError(f"formation hook: offsets must be a finite ({n}, 2) array, got {off.shape}")
             self._D[0] = off[perm]
             if upd.offset_rates is None:
                 self._D[1] = 0.0
         if upd.offset_rates is not None:
             rate = np.asarray(upd.offset_rates, dtype=float)
-            if rate.shape != (n, 2) or not np.all(np.isfinite(rate)):
+            if rate.shape != (n, 2) or not math.isfinite(rate.sum()):
                 raise ControllerValueError(f"formation hook: offset_rates must be a finite ({n}, 2) array")
             self._D[1] = rate[perm]
         if upd.graph is not None:
@@ -817,14 +838,14 @@ class Simulation:
             p, v, a = (np.asarray(x, dtype=float) for x in upd.reference)
             if p.shape == (2,) and v.shape == (2,) and a.shape == (2,):
                 R = np.zeros((4, 1, 2))
-                R[0, 0], R[1, 0], R[2, 0] = p, v, a / self.model.g
+                R[0, 0], R[1, 0], R[2, 0] = p, v, a * self._inv_g
             elif p.shape == (n, 2) and v.shape == (n, 2) and a.shape == (n, 2):
                 R = np.zeros((4, n, 2))
                 R[0], R[1], R[2] = p[perm], v[perm], a[perm] / self.model.g
             else:
                 raise ControllerValueError(f"formation hook: reference (p, v, a) must be three (2,) or three ({n}, 2) "
                                            f"arrays, got shapes {p.shape}, {v.shape}, {a.shape}")
-            if not np.all(np.isfinite(R)):
+            if not math.isfinite(R.sum()):
                 raise ControllerValueError("formation hook: the reference must be finite")
             self._Rf = R
         if upd.heights is not None and self.m:
@@ -865,11 +886,15 @@ class Simulation:
         self.zq, self.zq_dot, self.zq_int = altitude_step(self.zq, self.zq_dot, self.zq_int, self.zq_cmd,
                                                           self.altitude, dt)
         self._zfull[:self.m] = self.zq
-        before = (self._pair_src, self._pair_i.tolist(), self._pair_j.tolist())
-        self._can = self._can_collide()
-        if before != (self._pair_src, self._pair_i.tolist(), self._pair_j.tolist()):
-            self._in_pair = np.zeros(len(self._pair_i), dtype=bool)  # new pair set: onsets restart
-            self._any_pair_hit = False
+        # the pair set can only change when some quadrotor's |Δz| to another agent crosses z_separation
+        key = (np.abs(self.zq[:, None] - self._zfull[None, :]) < self.config.z_separation).tobytes()
+        if key != getattr(self, "_can_key", None):
+            self._can_key = key
+            before = (self._pair_src, self._pair_i.tolist(), self._pair_j.tolist())
+            self._can = self._can_collide()
+            if before != (self._pair_src, self._pair_i.tolist(), self._pair_j.tolist()):
+                self._in_pair = np.zeros(len(self._pair_i), dtype=bool)  # new pair set: onsets restart
+                self._any_pair_hit = False
         if np.all(np.abs(self.zq_cmd - self.zq) < 1e-9) and np.all(np.abs(self.zq_dot) < 1e-9):
             self._alt_active = False
 
@@ -905,7 +930,39 @@ class Simulation:
         poses = self.poses
         others = (poses[:, :2].copy(), self.radius[self.m:])  # other 2WMRs' bodies (quadrotors fly above)
         spec = self.lidar if self.lidar is not None else raycast.LidarSpec()
-        return raycast.scan(poses, self.world, spec, others, self_index=np.arange(self.kg))
+        ranges = raycast.scan(poses, self.world, spec, others, self_index=np.arange(self.kg))
+        if self.config.lidar_ignores_team and self.kg > 1:
+            ranges = self._drop_team_returns(ranges, spec)
+        return ranges
+
+    def _drop_team_returns(self, ranges, spec):
+        """``ranges`` with the returns that hit another 2WMR's body set to inf (``lidar_ignores_team``).
+
+        Only the beams inside the angular window a teammate subtends (plus one beam) can hit it, so each
+        robot tests those windows only: a return hits teammate j when its point is within j's radius."""
+        kg, inc, nb = self.kg, spec.angle_increment, spec.n_beams
+        ar = np.arange(kg)
+        pc, h, rg = self.pc, self.h, self.radius[self.m:]
+        rel = pc[None, :] - pc[:, None]  # (i, j): from robot i to robot j
+        ang = np.angle(rel * h.conj()[:, None])  # bearing of j in i's frame
+        kc = np.rint(ang / inc).astype(np.int64)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            w = np.arcsin(np.clip((rg[None, :] + 1e-6) / np.abs(rel), 0.0, 1.0)) / inc
+        w[ar, ar] = 0.0
+        W = int(np.ceil(np.nan_to_num(w).max())) + 1
+        idx = (kc[..., None] + np.arange(-W, W + 1)) % nb  # (i, j, window) beam indices
+        ii = np.broadcast_to(ar[:, None, None], idx.shape)
+        r = ranges[ii, idx]
+        fin = np.isfinite(r)
+        beams = np.exp(1j * inc * idx)
+        dist = np.abs(np.where(fin, r, 0.0) * (h[:, None, None] * beams) - rel[..., None])
+        hit = fin & (dist <= rg[None, :, None] + 1e-6)
+        hit[ar, ar] = False
+        if not hit.any():
+            return ranges
+        out = ranges.copy()
+        out[ii[hit], idx[hit]] = np.inf
+        return out
 
     def _body_positions(self) -> np.ndarray:
         """(n,) complex body positions in internal order."""
@@ -973,7 +1030,14 @@ class Simulation:
         B = None
         if self._has_obstacles:
             B = self._body_positions()
+            # a body moves at most |B - B_last| closer to any obstacle: while every such lower bound stays above
+            # both 0 and the minimum clearance so far, no agent can touch an obstacle or set a new minimum,
+            # and the exact evaluation is skipped (the result is the same as evaluating every step)
+            lb = self._clear_last - self._clearance.lipschitz * np.abs(B - self._clear_at)
+            if lb.min() > max(self.min_clearance, 0.0):
+                return self._pair_collisions(t, B)
             clear = self._clearance(B) - self.radius
+            self._clear_last, self._clear_at = clear, B.copy()
             self.min_clearance = min(self.min_clearance, float(clear.min()))
             inside = clear <= 0.0
             new = inside & ~self._in_obst
@@ -982,6 +1046,9 @@ class Simulation:
                 who = tuple(self.ids_int[i] for i in np.flatnonzero(new))
                 self.collisions += int(new.sum())
                 self.events.append((round(t, 6), "obstacle", who))
+        self._pair_collisions(t, B)
+
+    def _pair_collisions(self, t, B):
         if len(self._pair_i):
             src = self._pair_src
             B = self.pc if src == "g" else (self.Zc0[:self.m] if src == "q" else self._body_positions())

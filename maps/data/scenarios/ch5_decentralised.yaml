@@ -5,6 +5,7 @@ description: >
   centred at the origin, compress through a 1.2 m gap towards goal 1, expand, then pass an obstacle
   that affects only the left side on the way to goal 2. The formation centre is estimated
   decentrally under random bounded delays.
+  Closed loop (tvf bench formation): the formation section's delay_max asks for the decentralised centre estimate and leader consensus; expand_after_all, ground_acceleration and lidar_ignores_team (see ch5_gap). Geometry unchanged.
 world:
   bounds: [-1.0, -2.5, 4.0, 2.5]
   resolution: 0.02
@@ -32,4 +33,4 @@ formation:
 topology: auto
 parameters:
   formation: {clearance: 0.3, p: 0.33, expand_after_all: true, delay_max: 0.5}
-  sim: {dt: 0.02, t_max: 150.0, goal_tolerance: 0.15}
+  sim: {dt: 0.02, t_max: 150.0, goal_tolerance: 0.15, ground_acceleration: true, lidar_ignores_team: true}

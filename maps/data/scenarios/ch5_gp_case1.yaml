@@ -3,6 +3,7 @@ name: ch5_gp_case1
 description: >
   Figs 5.12-5.15 (case 1): a 1.2 m gap in a wall, then a small block centred between the leaders' paths; the formation shrinks through the gap and widens around the block.
   Leaders L1, L2 are planned by GPMP2 with the formation factor; followers keep the square with TSMC.
+  Closed loop (tvf bench formation): ground_acceleration (centripetal feed-forward for followers on curved paths); the APF keeps seeing teammates here (the waffle follower needs the push from its neighbour in the gap). Geometry unchanged.
 world:
   bounds: [0, 0, 10, 6]
   resolution: 0.05
@@ -26,4 +27,4 @@ formation:
 topology: auto
 parameters:
   planner: {n_support: 50, check_inter: 5, total_time: 45.0}
-  sim: {dt: 0.02, t_max: 90.0, goal_tolerance: 0.15}
+  sim: {dt: 0.02, t_max: 90.0, goal_tolerance: 0.15, ground_acceleration: true}

@@ -3,6 +3,7 @@ name: ch5_gp_case2
 description: >
   Figs 5.16-5.17 (case 2): the gap, then a square block on the top leader's side; both leaders shift down together to keep the formation.
   Leaders L1, L2 are planned by GPMP2 with the formation factor; followers keep the square with TSMC.
+  Closed loop (tvf bench formation): ground_acceleration, as in ch5_gp_case1. Geometry unchanged.
 world:
   bounds: [0, 0, 10, 6]
   resolution: 0.05
@@ -26,4 +27,4 @@ formation:
 topology: auto
 parameters:
   planner: {n_support: 50, check_inter: 5, total_time: 45.0}
-  sim: {dt: 0.02, t_max: 90.0, goal_tolerance: 0.15}
+  sim: {dt: 0.02, t_max: 90.0, goal_tolerance: 0.15, ground_acceleration: true}

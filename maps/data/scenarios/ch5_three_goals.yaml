@@ -3,6 +3,7 @@ name: ch5_three_goals
 description: >
   Fig 5.9: four 2WMRs (square, 1 m sides) start in a vertical line, pass a 1.2 m gap in a wall and
   then reach three goals in sequence (open motion); leaders are re-selected at every goal.
+  Closed loop (tvf bench formation): expand_after_all, ground_acceleration and lidar_ignores_team (see ch5_gap). Geometry unchanged.
 world:
   bounds: [-2, -3, 11, 8]
   resolution: 0.02
@@ -25,4 +26,4 @@ formation:
 topology: auto
 parameters:
   formation: {clearance: 0.3, p: 0.33, expand_after_all: true}
-  sim: {dt: 0.02, t_max: 200.0, goal_tolerance: 0.15}
+  sim: {dt: 0.02, t_max: 200.0, goal_tolerance: 0.15, ground_acceleration: true, lidar_ignores_team: true}

@@ -3,6 +3,7 @@ name: ch5_three_goals_hex
 description: >
   Fig 5.10: the environment and goals of ch5_three_goals with six 2WMRs in a hexagon (circumradius
   1 m) from scattered starts, to show the method for another team size.
+  Closed loop (tvf bench formation): expand_after_all, ground_acceleration and lidar_ignores_team (see ch5_gap). Geometry unchanged.
 world:
   bounds: [-2, -3, 11, 8]
   resolution: 0.02
@@ -29,4 +30,4 @@ formation:
 topology: auto
 parameters:
   formation: {clearance: 0.3, p: 0.33, expand_after_all: true}
-  sim: {dt: 0.02, t_max: 240.0, goal_tolerance: 0.15}
+  sim: {dt: 0.02, t_max: 240.0, goal_tolerance: 0.15, ground_acceleration: true, lidar_ignores_team: true}

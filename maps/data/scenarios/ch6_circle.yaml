@@ -4,6 +4,7 @@ description: >
   Fig 6.4: four 2WMRs in a square follow a circular reference (radius 4 m, 0.16 m/s) through a
   1.2 m passage between two obstacles (the formation narrows continuously), and later past one
   obstacle outside the circle that affects only the two outer agents (no formation change).
+  Closed loop (tvf bench formation): ground_acceleration (the curved reference needs the neighbours' centripetal feed-forward), lidar_ignores_team, and convergence_tolerance 0.15 m: on the 4 m circle at 0.16 m/s the 2WMRs trail their moving targets by 5-9 cm, so the run counts as tracked when the team error stays below 0.15 m. Geometry unchanged.
 world:
   bounds: [-6, -6, 6, 6]
   resolution: 0.02
@@ -28,4 +29,4 @@ formation:
 topology: auto
 parameters:
   formation: {zeta_rate: 0.2, rotate_with_reference: true}
-  sim: {dt: 0.02, t_max: 160.0, ground_acceleration: true, convergence_tolerance: 0.15}
+  sim: {dt: 0.02, t_max: 160.0, ground_acceleration: true, lidar_ignores_team: true, convergence_tolerance: 0.15}

@@ -4,6 +4,7 @@ description: >
   Figs 6.5-6.9: four 2WMRs switch continuously between a square (M1 = 1.5 m) and a line
   (M2 = 0.5 m); a quadrotor tracks the ground team's formation centre at 1.0 m and lowers its
   commanded height with zeta. Gap 1 is 1.0 m (zeta = 0.5), gap 2 is 0.5 m (full line).
+  Closed loop (tvf bench formation): ground_acceleration and lidar_ignores_team; gap 2 is exactly M2 wide, which the LiDAR measures a fraction of a mm narrower, so the loop accepts passages up to 1 cm below M_n (LoopParams.width_tolerance) instead of widening the gap. Geometry unchanged.
 world:
   bounds: [-2, -3, 16, 3]
   resolution: 0.02
@@ -31,4 +32,4 @@ formation:
 topology: auto
 parameters:
   formation: {zeta_rate: 0.2, height_max: 1.0, height_min: 0.5}
-  sim: {dt: 0.02, t_max: 150.0, goal_tolerance: 0.15}
+  sim: {dt: 0.02, t_max: 150.0, goal_tolerance: 0.15, ground_acceleration: true, lidar_ignores_team: true}

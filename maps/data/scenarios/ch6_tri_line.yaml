@@ -4,6 +4,7 @@ description: >
   Figs 6.1-6.3, 6.10: three agents; the leader follows a straight trajectory at constant speed while
   the followers move continuously between a triangle (M1 = 2.0 m) and a line (M2 = 0.6 m) through
   two gaps of 1.0 m and 0.7 m.
+  Closed loop (tvf bench formation): ground_acceleration and lidar_ignores_team (followers in a column would otherwise brake on the robot ahead). Geometry unchanged.
 world:
   bounds: [-2, -3, 14, 3]
   resolution: 0.02
@@ -30,4 +31,4 @@ topology: {r1: [], r2: [r1], r3: [r1, r2]}
 pinned: [r1]
 parameters:
   formation: {zeta_rate: 0.2}
-  sim: {dt: 0.02, t_max: 100.0, goal_tolerance: 0.15}
+  sim: {dt: 0.02, t_max: 100.0, goal_tolerance: 0.15, ground_acceleration: true, lidar_ignores_team: true}
