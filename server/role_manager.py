@@ -171,12 +171,12 @@ class RoleManager:
         """One poll: update the liveliness view; reassign and publish if this manager should."""
         tr = self.tracker
         cur = tr._roles
+        if cur is None:  # nothing to reassign yet (agents count as seen only once roles exist)
+            return None
         alive = self.alive()
         now = time.monotonic()
         for a in alive:
             self.last_seen[a] = now
-        if cur is None:
-            return None
         gone = [a for a in cur.roles if a not in alive and a in self.last_seen]
         if not gone:
             return None

@@ -523,10 +523,11 @@ class Tracker:
                 self._followed_key = key
                 self._event("trajectory", plan_id=view.track.plan_id, role=role, of=view.track.traj.agent,
                             t0=view.track.t0)
-                if self._ros is not None:
+                if self._ros is not None:  # the followed trajectory as nav_msgs/Path on <agent>/plan
+                    from ..ros2 import trajectory_to_path_cdr
+
                     try:
-                        self._session.put(self.keys.ros2_plan(self.agent),
-                                          __import__("server.ros2", fromlist=["x"]).trajectory_to_path_cdr(view.track.traj),
+                        self._session.put(self.keys.ros2_plan(self.agent), trajectory_to_path_cdr(view.track.traj),
                                           encoding="application/cdr")
                     except Exception as exc:  # pragma: no cover
                         log.debug("ros2 path publish failed: %s", exc)
@@ -575,10 +576,8 @@ class Tracker:
                 svx += pj[2] - dj[0]
                 svy += pj[3] - dj[1]
                 n += 1
-            if n == 0:
-                return ("stopped" if self.mode == "stopped" or (self.mode == "stopping" and abs(smp.v) < 1e-3
-                                                                and math.hypot(smp.vx, smp.vy) < 1e-3)
-                        else "stopping"), None
+            if n == 0:  # no fresh neighbour: brake (control_step turns "stopping" into "stopped" at rest)
+                return ("stopped" if self.mode == "stopped" else "stopping"), None
             oi = v.shape.offset(v.offset, t, frame) if v.shape is not None else v.offset
             di = v.shape.offset_rate(v.offset, t) if v.shape is not None else (0.0, 0.0)
             return "following", (oi[0] + sx / n, oi[1] + sy / n, di[0] + svx / n, di[1] + svy / n, 0.0, 0.0)
@@ -618,7 +617,6 @@ class Tracker:
         if d is None and mode in ("waiting", "idle"):
             hx, hy = self._hold
             d = (hx, hy, 0.0, 0.0, 0.0, 0.0)
-        bodies = None
         if self.is_ground:
             if mode == "stopped":  # no fresh data: stay stopped (no law, no APF: nothing to act on)
                 cmd = (0.0, 0.0)
@@ -635,7 +633,7 @@ class Tracker:
             cmd = self._quad_law(smp, d)
         src.apply(cmd, self.dt)
         self._last_cmd = cmd
-        self._account(t + self.dt, bodies)
+        self._account(t + self.dt)
 
     def _ground_law(self, t, smp, d):
         from controllers.sliding_mode import ground_tsmc_complex
@@ -672,7 +670,7 @@ class Tracker:
         u, _s = quad_tsmc(ep, ev, eth, theta, np.array([1.0]), np.zeros((1, 2)), self.ctrl.quad, self.quad_model)
         return u[0]
 
-    def _account(self, t, bodies):
+    def _account(self, t):
         smp = self._source.state()
         if smp is None:
             return

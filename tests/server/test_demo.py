@@ -77,6 +77,29 @@ def test_demo_end_to_end(tmp_path, capsys):
             os.waitpid(-1, os.WNOHANG)  # nothing to reap either
 
 
+@pytest.mark.skipif(not os.path.isdir("/proc"), reason="needs /proc to check for left-over processes")
+def test_demo_not_reached_exits_1_and_still_cleans_up(tmp_path, capsys):
+    """A budget too short to arrive: exit 1, reached false, summary still written, every process reaped
+    (also exercises --planner fake, --rate, --ros2, --no-plot, --quiet)."""
+    from server.cli import main
+
+    out = tmp_path / "short"
+    saved = {sig: signal.getsignal(sig) for sig in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        rc = main(["demo", "--out", str(out), "--planner", "fake", "--budget", "0.5", "--rate", "10", "--ros2",
+                   "--no-plot", "--quiet"])
+    finally:
+        for sig, h in saved.items():
+            signal.signal(sig, h)
+    text = capsys.readouterr().out
+    s = json.loads((out / "summary.json").read_text())
+    assert rc == 1 and s["reached"] is False and s["time_s"] is None and s["plan_status"] == "SUCCEEDED"
+    assert not (out / "paths.png").exists() and (out / "trajectory.json").is_file()
+    assert "demo:" not in text and "NOT reached" in text  # --quiet: only the summary line
+    for name, pid in s["pids"].items():
+        assert not _is_ours(pid, "server.cli"), f"{name} (pid {pid}) still exists"
+
+
 def test_demo_bad_scenario_is_a_usage_error(tmp_path, capsys):
     from server.cli import main
 

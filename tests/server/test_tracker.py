@@ -494,6 +494,28 @@ def _track_cli_flags(router, tmp_path, capsys, main, free_port, json):
     assert "ready at (1.50, 2.00)" in out and "stopping in mode waiting" in out
     d = json.loads(log.read_text())
     assert d["agent"] == "r1" and d["dt"] == 0.05 and d["samples"]["t"] and d["stats"]["published"] >= 1
+    # team, epoch, prefix and ROS 2 namespace: states on the custom prefix, odometry under the namespace
+    from server.transport import TransportConfig, open_session
+
+    s = open_session(TransportConfig(mode="client", connect=router.endpoints))
+    seen = {"state": 0, "odom": 0}
+    subs = [s.declare_subscriber("lab/v9/robots/r1/state", lambda _: seen.__setitem__("state", seen["state"] + 1)),
+            s.declare_subscriber("sim/r1/odom", lambda _: seen.__setitem__("odom", seen["odom"] + 1))]
+    try:
+        assert main(["track", "--agent", "r1", "--scenario", str(p), "--connect", router.endpoints[0], "--team", "blue",
+                     "--epoch", "1000", "--prefix", "lab/v9", "--ros2", "--ros2-namespace", "sim", "--lifetime", "0.8",
+                     "--rate", "20", "--log", str(log)]) == 0
+        time.sleep(0.2)
+    finally:
+        for x in subs:
+            x.undeclare()
+        s.close()
+    d = json.loads(log.read_text())
+    assert d["team"] == "blue" and d["epoch"] == 1000.0 and seen["state"] >= 3 and seen["odom"] >= 3
+    # an external state source without odometry: ready, waits, ends cleanly
+    assert main(["track", "--agent", "r1", "--scenario", str(p), "--connect", router.endpoints[0], "--state-source",
+                 "zenoh", "--odom-key", "ext/r1/odom", "--cmd-key", "ext/r1/cmd", "--lifetime", "0.3"]) == 0
+    assert "waiting for odometry" in capsys.readouterr().out
 
 
 def test_quadrotor_tracker_follows_its_trajectory(router, sessions, make_service, tmp_path):
