@@ -215,7 +215,7 @@ class SupervisedFormation:
         self.others = np.setdiff1d(np.arange(self.n), self.members)
         self.quad = np.array([not a.is_ground for a in team.agents])
         self.dt = sim.config.dt
-        tol = max(float(sim.config.goal_tolerance), 0.05)
+        tol = max(float(sim.config.goal_tolerance), 0.05)  # the centre's goal test: the run's tolerance, >= 5 cm
         self.nominal = self.set.shapes[0].offsets if self.set is not None else self.shape.offsets
         X0 = np.array([a.start[:2] for a in team.agents], dtype=float)
         Xm = X0[self.members]
@@ -274,7 +274,6 @@ class SupervisedFormation:
         self.height = None
         self.leader_events: list = []
         self.trace = {k: [] for k in ("t", "W", "scale", "state", "zeta", "zeta_total", "height", "centre_error")}
-        self.centre_errors = []
 
     # ------------------------------------------------------------------ graph
     def _graph(self, st) -> CommGraph:
@@ -328,7 +327,7 @@ class SupervisedFormation:
                                        "leaders": [self.ids[self.members[i]] for i in st.leaders]})
         target = self.off.copy()
         target[self.members] = st.offsets
-        if self._t_cmd is None or t == 0.0:
+        if len(self.trace["t"]) == 0:  # first command: no ramp
             self._off_from = target.copy()
         else:
             self._off_from = self.off.copy()

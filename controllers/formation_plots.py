@@ -50,15 +50,12 @@ def snapshot_times(result, k: int = 5, events=None) -> list[float]:
     """``k`` times for snapshots: evenly spread over the run, plus the leader-selection times (``events``,
     from the formation report) when given, at most ``k + 3`` in all."""
     t = result.times
-    base = list(np.linspace(t[0], t[-1], k))
-    for e in events or ():
-        if 0 < e["t"] < t[-1]:
-            base.append(float(e["t"]))
-    base = sorted(set(round(x, 2) for x in base))
-    if len(base) > k + 3:
-        idx = np.linspace(0, len(base) - 1, k + 3).round().astype(int)
-        base = [base[i] for i in idx]
-    return base
+    span = float(t[-1] - t[0])
+    chosen = [float(e["t"]) for e in events or () if t[0] < e["t"] < t[-1]][: k + 3]
+    for x in np.linspace(t[0], t[-1], k):  # evenly spread, skipping those too close to a chosen time
+        if all(abs(x - c) > 0.06 * span for c in chosen):
+            chosen.append(float(x))
+    return sorted(round(x, 2) for x in chosen)
 
 
 def _order(offsets):
@@ -114,13 +111,19 @@ def plot_snapshots(result, path, *, world=None, times=None, members=None, title=
     ax.grid(alpha=0.3)
     ax.legend(fontsize=7, loc="best")
     if title:
-        ax.set_title(title)
+        ax.set_title(_wrap(title), fontsize=10)
     fig.tight_layout()
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return path
+
+
+def _wrap(title: str, width: int = 80) -> str:
+    import textwrap
+
+    return "\n".join(textwrap.wrap(title, width))
 
 
 def plot_zeta_height(result, path, *, report=None, title=None):
@@ -153,7 +156,7 @@ def plot_zeta_height(result, path, *, report=None, title=None):
     for a in axes:
         a.grid(alpha=0.3)
     if title:
-        axes[0].set_title(title)
+        axes[0].set_title(_wrap(title), fontsize=10)
     fig.tight_layout()
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -182,7 +185,7 @@ def plot_formation_errors(result, path, *, members=None, report=None, title=None
     ax.grid(alpha=0.3)
     ax.legend(fontsize=7)
     if title:
-        ax.set_title(title)
+        ax.set_title(_wrap(title), fontsize=10)
     fig.tight_layout()
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)

@@ -132,6 +132,10 @@ class SimConfig:
     radius) before the hooks see a scan: the APF then avoids obstacles only and the formation controller
     alone keeps the agents apart (a column of 2WMRs would otherwise brake on the robot ahead).  The
     teammate still occludes what is behind it (those beams report no return)."""
+    lidar_team_keep_within: float = 0.0
+    """[m] with ``lidar_ignores_team``, teammate returns at a range below this are kept: the APF still pushes off
+    a teammate that comes this close (0 = drop them all).  0.3–0.45 for burgers keeps a safety margin
+    without braking a column whose spacing is larger."""
     impassable_hold: float = 2.0
     """[s] how long a formation hook must report the way ahead impassable before the run ends (status
     ``impassable``); brief misdetections while a gap comes into view do not end it."""
@@ -143,7 +147,7 @@ class SimConfig:
             if not math.isfinite(v) or v <= lo:
                 raise ControllerValueError(f"SimConfig.{f} must be a positive finite number, got {getattr(self, f)!r}")
             object.__setattr__(self, f, v)
-        for f in ("goal_hold", "stuck_window", "impassable_hold"):
+        for f in ("goal_hold", "stuck_window", "impassable_hold", "lidar_team_keep_within"):
             v = float(getattr(self, f))
             if not math.isfinite(v) or v < 0:
                 raise ControllerValueError(f"SimConfig.{f} must be a non-negative finite number, got {getattr(self, f)!r}")
@@ -805,7 +809,7 @@ class Simulation:
     def _formation_step(self):
         """Call the formation hook and apply its :class:`FormationUpdate` (module docstring)."""
         pts = None
-        if self._form_points and self.kg:
+        if self._form_points and self.kg and self._has_obstacles:
             if self._update_scan():
                 from maps import raycast  # lazily: provided by the maps layer
 
@@ -956,7 +960,7 @@ class Simulation:
         fin = np.isfinite(r)
         beams = np.exp(1j * inc * idx)
         dist = np.abs(np.where(fin, r, 0.0) * (h[:, None, None] * beams) - rel[..., None])
-        hit = fin & (dist <= rg[None, :, None] + 1e-6)
+        hit = fin & (dist <= rg[None, :, None] + 1e-6) & (r >= self.config.lidar_team_keep_within)
         hit[ar, ar] = False
         if not hit.any():
             return ranges

@@ -194,6 +194,9 @@ def test_lidar_ignores_team_drops_teammates_only():
     assert math.isinf(seen[True][0, 0])  # dropped (b occludes the wall behind it)
     assert seen[True][0, 90] == seen[False][0, 90]  # other beams unchanged
     assert seen[True][1, 0] == pytest.approx(seen[False][1, 0]) and np.isfinite(seen[True][1, 0])  # b sees the wall
+    near = Simulation(team, "tsmc", world=world,
+                      config=SimConfig(t_max=1.0, lidar_ignores_team=True, lidar_team_keep_within=0.6))._scan()
+    assert near[0, 0] == pytest.approx(ahead)  # a teammate closer than lidar_team_keep_within is still seen
 
 
 # ----------------------------------------------------------------- closed-loop scenarios (fast)

@@ -3,7 +3,7 @@ name: ch5_gap
 description: >
   Fig 5.8: four 2WMRs start in a vertical line, form a 1 m square and pass a 0.9 m gap in a wall,
   shrinking the formation, then expand back once the leaders (right side) are through.
-  Closed loop (tvf bench formation): expand_after_all (the rear row must be through before the square widens again, otherwise the followers are pushed into the wall's corners), the 2WMRs' centripetal acceleration is communicated (ground_acceleration) and teammates' LiDAR returns are dropped for the APF (lidar_ignores_team). Geometry unchanged.
+  Closed loop (tvf bench formation): expand_after_all (the rear row must be through before the square widens again, otherwise the followers are pushed into the wall's corners), the 2WMRs' centripetal acceleration is communicated (ground_acceleration) and teammates' LiDAR returns farther than 0.35 m are dropped for the APF (lidar_ignores_team, lidar_team_keep_within: a column does not brake on the robot ahead, a teammate that comes closer still repels). Geometry unchanged.
 world:
   bounds: [-2, -4, 8, 4]
   resolution: 0.02
@@ -26,4 +26,4 @@ formation:
 topology: auto
 parameters:
   formation: {clearance: 0.3, p: 0.33, expand_after_all: true}
-  sim: {dt: 0.02, t_max: 120.0, goal_tolerance: 0.1, ground_acceleration: true, lidar_ignores_team: true}
+  sim: {dt: 0.02, t_max: 120.0, goal_tolerance: 0.1, ground_acceleration: true, lidar_ignores_team: true, lidar_team_keep_within: 0.35}

@@ -29,4 +29,4 @@ formation:
 topology: auto
 parameters:
   formation: {zeta_rate: 0.2, rotate_with_reference: true}
-  sim: {dt: 0.02, t_max: 160.0, ground_acceleration: true, lidar_ignores_team: true, convergence_tolerance: 0.15}
+  sim: {dt: 0.02, t_max: 160.0, ground_acceleration: true, lidar_ignores_team: true, lidar_team_keep_within: 0.35, convergence_tolerance: 0.15}

@@ -32,4 +32,4 @@ formation:
 topology: auto
 parameters:
   formation: {zeta_rate: 0.2, height_max: 1.0, height_min: 0.5}
-  sim: {dt: 0.02, t_max: 150.0, goal_tolerance: 0.15, ground_acceleration: true, lidar_ignores_team: true}
+  sim: {dt: 0.02, t_max: 150.0, goal_tolerance: 0.15, ground_acceleration: true, lidar_ignores_team: true, lidar_team_keep_within: 0.35}

@@ -31,4 +31,4 @@ topology: {r1: [], r2: [r1], r3: [r1, r2]}
 pinned: [r1]
 parameters:
   formation: {zeta_rate: 0.2}
-  sim: {dt: 0.02, t_max: 100.0, goal_tolerance: 0.15, ground_acceleration: true, lidar_ignores_team: true}
+  sim: {dt: 0.02, t_max: 100.0, goal_tolerance: 0.15, ground_acceleration: true, lidar_ignores_team: true, lidar_team_keep_within: 0.35}
