@@ -338,3 +338,15 @@ def test_which_scenarios_get_the_formation_hook():
     assert formation_hook_from_scenario(load_scenario("ch5_decentralised")).decentralised
     assert not formation_hook_from_scenario(load_scenario("ch5_gap")).decentralised
 
+
+
+def test_a_reset_run_repeats_exactly():
+    """The hook is rebuilt on reset (supervisor, estimator delays from the seed): same run twice."""
+    sc = load_scenario("ch5_decentralised")
+    sim = simulation_from_scenario(sc, "tsmc", avoidance=apf_from_scenario(sc, "novel"),
+                                   formation=formation_hook_from_scenario(sc, seed=3), sim_overrides=dict(FAST, t_max=15.0))
+    r1 = sim.run()
+    sim.reset()
+    r2 = sim.run()
+    assert np.array_equal(r1.positions, r2.positions) and np.array_equal(r1.offsets, r2.offsets)
+    assert r1.formation["trace"]["centre_error"] == r2.formation["trace"]["centre_error"]
