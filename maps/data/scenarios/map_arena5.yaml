@@ -21,4 +21,5 @@ formation:
     r4: [-0.75, -0.75]
 topology: auto
 parameters:
-  sim: {dt: 0.02, t_max: 150.0, goal_tolerance: 0.15}
+  formation: {clearance: 0.3, p: 0.33, expand_after_all: true, delay_max: 0.5}
+  sim: {dt: 0.02, t_max: 150.0, goal_tolerance: 0.15, ground_acceleration: true, lidar_ignores_team: true, lidar_team_keep_within: 0.35}
