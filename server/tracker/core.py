@@ -468,13 +468,15 @@ class Tracker:
 
     def peer_position(self, agent: str, t: float) -> tuple[float, float, float, float, bool] | None:
         """``(x, y, vx, vy, fresh)`` of a peer at team time ``t``: extrapolated with its velocity while its
-        state is at most ``stale_s`` old, else its last position (at rest, ``fresh = False``)."""
+        state is at most ``stale_s`` old, else its last position (at rest, ``fresh = False``).  A state from
+        *later* than ``t`` (this tracker is catching up after its loop ran late) is taken back to ``t`` the same
+        way (by at most ``stale_s``), so a late tracker does not chase where its neighbours will be."""
         st = self.peer_state(agent)
         if st is None:
             return None
         age = t - st.t
         if age <= self.config.stale_s:
-            a = max(age, 0.0)
+            a = max(age, -self.config.stale_s)
             return st.x + st.vx * a, st.y + st.vy * a, st.vx, st.vy, True
         return st.x, st.y, 0.0, 0.0, False
 

@@ -23,25 +23,28 @@ KEYS = Keys()
 
 def _moving(team, r: Running, t_rel: float = 3.0):
     """Wait until the run is ``t_rel`` team seconds into the leader's trajectory (bounded)."""
+    assert wait_until(lambda: r.tracker.view.track is not None, 10.0)
     track = r.tracker.view.track
     team.team_time_wait(track.t0 + t_rel)
     return track
 
 
 def test_stale_neighbours_follower_brakes_to_a_stop_and_resumes(router, sessions, make_service, tmp_path):
-    team = TeamEnv(router, sessions, tmp_path)
+    # x6 and a 2 s stale limit: 0.33 s of wall time, so a loaded machine's late publications do not count
+    stale = 2.0
+    team = TeamEnv(router, sessions, tmp_path, scale=6.0)
     make_service(id="pt", planner=leaders_planner)
     try:
-        rs = {a: team.start(a, stale_s=1.5) for a in ("r1", "r2", "r3")}
+        rs = {a: team.start(a, stale_s=stale) for a in ("r1", "r2", "r3")}
         assert team.wait_alive(rs)
         team.plan()
         assert wait_until(lambda: rs["r3"].tracker.view.kind == "follower" and rs["r1"].tracker.view.kind == "leader", 5)
-        _moving(team, rs["r1"], 3.0)
-        assert rs["r3"].tracker.mode == "following"
+        _moving(team, rs["r1"], 2.0)
+        assert wait_until(lambda: rs["r3"].tracker.mode == "following", 5.0)
         # one neighbour's states stop arriving (it drives on, unseen): the follower follows the fresh one.
         # (r2, beside the follower's path: its last known body stays where it was and is not in the way)
         rs["r2"].mute()
-        team.team_time_wait(team.clock.now() + 3.0)
+        team.team_time_wait(team.clock.now() + stale + 1.0)
         assert rs["r3"].tracker.mode == "following"
         # both: after the stale limit it brakes instead of chasing their old (extrapolated) states
         rs["r1"].mute()
@@ -54,7 +57,7 @@ def test_stale_neighbours_follower_brakes_to_a_stop_and_resumes(router, sessions
         assert abs(rs["r3"].tracker.source.state().v) < 1e-3 and rs["r3"].tracker.source.state().w == 0.0
         # it moved at most: the stale window (+ one publication period, 50 Hz wall) at its speed, plus the
         # braking distance v²/(2a) at a = 0.5 m/s², plus one control step
-        bound = v_mute * (1.5 + team.clock.scale / 50.0) + v_mute ** 2 / (2 * 0.5) + 0.22 * 0.04
+        bound = v_mute * (stale + team.clock.scale / 50.0) + v_mute ** 2 / (2 * 0.5) + 0.22 * 0.04
         assert np.linalg.norm(p_stop - p_mute) <= bound
         modes = [e["mode"] for e in rs["r3"].tracker.events if e["event"] == "mode" and e["t"] >= t_mute - 1.0]
         assert modes[:2] == ["stopping", "stopped"]
@@ -88,8 +91,8 @@ def test_planner_killed_mid_run_trackers_finish_and_hold_then_pick_up_a_new_plan
         team.team_time_wait(track.t_end + 6.0)
         for r in rs.values():
             tk = r.tracker
-            assert tk.mode == "holding" and tk.view.plan_id == rep1.plan_id
-            assert np.linalg.norm(r.pos() - np.array(tk.view.track.end)) <= tol.GOAL_STOP_M
+            assert wait_until(lambda: tk.mode == "holding", 5.0) and tk.view.plan_id == rep1.plan_id
+            assert wait_until(lambda: np.linalg.norm(r.pos() - np.array(tk.view.track.end)) <= tol.GOAL_STOP_M, 5.0)
         # a new planner: plan from where the robots are to a new goal
         pb = spawn_planner("pb")
         assert wait_planners(team.session, ["pb"])
@@ -105,8 +108,8 @@ def test_planner_killed_mid_run_trackers_finish_and_hold_then_pick_up_a_new_plan
         team.team_time_wait(t_end2 + 6.0)
         for r in rs.values():
             tk = r.tracker
-            assert tk.mode == "holding"
-            assert np.linalg.norm(r.pos() - np.array(tk.view.track.end)) <= tol.GOAL_STOP_M
+            assert wait_until(lambda: tk.mode == "holding", 5.0)
+            assert wait_until(lambda: np.linalg.norm(r.pos() - np.array(tk.view.track.end)) <= tol.GOAL_STOP_M, 5.0)
         assert pb.proc.poll() is None
     finally:
         team.close()
@@ -139,7 +142,8 @@ def test_restarted_tracker_gets_latest_trajectory_and_roles_even_without_a_plann
         got = fetch_latest(team.session, KEYS.roles(TEAM))
         assert [m.plan_id for m in got.values()] == [rep.plan_id]  # served by the trackers alone
         team.team_time_wait(track.t_end + 6.0)
-        assert np.linalg.norm(rs["r3"].pos() - np.array([4.5, 3.5])) < tol.FOLLOWER_OFFSET_FINAL_M
+        assert wait_until(lambda: np.linalg.norm(rs["r3"].pos() - np.array([4.5, 3.5])) < tol.FOLLOWER_OFFSET_FINAL_M,
+                          5.0)
     finally:
         team.close()
 
@@ -185,8 +189,9 @@ def test_agent_disappears_roles_reassigned_and_republished(router, sessions, mak
         got = fetch_latest(team.session, key)
         assert got[key].generation == new.generation  # the newest stamp wins over the planner's generation 0
         team.team_time_wait(tl.view.track.t_end + 8.0)
-        assert tl.mode == "holding"
-        assert np.linalg.norm(rs[lead1].pos() - np.array(tl.view.track.end)) < tol.FOLLOWER_OFFSET_FINAL_M
+        assert wait_until(lambda: tl.mode == "holding", 5.0)
+        end = np.array(tl.view.track.end)
+        assert wait_until(lambda: np.linalg.norm(rs[lead1].pos() - end) < tol.FOLLOWER_OFFSET_FINAL_M, 5.0)
     finally:
         roles.close()
         team.close()

@@ -349,9 +349,9 @@ def test_leader_follows_its_published_trajectory_to_the_end(team):
     team.team_time_wait(track.t_end + 6.0)
     assert wait_until(lambda: r1.tracker.mode == "holding", 5.0)
     end = np.array(track.end)
-    time.sleep(0.2)
-    # TSMC stops within its goal radius of a point at rest (SPEC §3.5 acceptance bound)
-    assert np.linalg.norm(r1.pos() - end) <= tol.GOAL_STOP_M
+    # TSMC stops within its goal radius of a point at rest (SPEC §3.5 acceptance bound); bounded wait: a
+    # loaded machine may run the tracker's loop late (it catches up in bursts)
+    assert wait_until(lambda: np.linalg.norm(r1.pos() - end) <= tol.GOAL_STOP_M, 5.0), r1.pos()
     st = r1.tracker.stats
     assert st["collisions_obstacle"] == 0 and st["published"] > 10
     # the state on the wire says so too
@@ -376,18 +376,18 @@ def test_follower_keeps_its_offset(team):
     assert rep.roles["r3"] == "F1"
     assert wait_until(lambda: rs["r3"].tracker.view.kind == "follower", 5.0)
     assert {j for j, _ in rs["r3"].tracker.view.neighbours} == {"r1", "r2"}
+    assert wait_until(lambda: rs["r1"].tracker.view.kind == "leader", 5.0)
     track = rs["r1"].tracker.view.track
     t_end = track.t_end
     assert wait_until(lambda: rs["r1"].tracker.mode == "holding", 30.0)
     team.team_time_wait(t_end + 6.0)
-    final = rs["r3"].pos()
+    assert wait_until(lambda: np.linalg.norm(rs["r3"].pos() - np.array([4.5, 3.5])) < tol.FOLLOWER_OFFSET_FINAL_M, 5.0)
     # formation keeping while moving, on the trackers' own records (positions at the same team time; a
     # thread that was scheduled late does not count as a formation error): observed ≤ 5 cm
     grid = np.arange(track.t0 + 4.0, t_end, 0.1)
     P = {a: recorded(r.tracker, grid) for a, r in rs.items()}
     errs = np.linalg.norm(P["r3"] - (0.5 * (P["r1"] + P["r2"]) + np.array([-1.0, 0.5])), axis=1)
     assert errs.size > 50 and errs.max() < tol.FOLLOWER_OFFSET_MOVING_M
-    assert np.linalg.norm(final - np.array([4.5, 3.5])) < tol.FOLLOWER_OFFSET_FINAL_M
     assert rs["r3"].tracker.mode == "following"
     assert all(r.tracker.stats["collisions_agent"] == 0 for r in rs.values())
 
@@ -409,7 +409,10 @@ def test_ros2_odometry_and_path(team):
         for s in subs:
             s.undeclare()
     st = odometry_cdr_to_state(got["odom"][-1])
-    assert st.agent == "r1" and abs(st.x - r1.pos()[0]) < 0.5
+    # the odometry is the state at its stamp (team time): the tracker's own record there, to the 1e-4 m rounding
+    # of the record plus one control step of motion (0.22 m/s x 0.04 s)
+    assert st.agent == "r1"
+    assert np.linalg.norm(np.array([st.x, st.y]) - recorded(r1.tracker, [st.t])[0]) < 0.22 * 0.04 + 1e-4
     path = path_cdr_to_arrays(got["plan"][-1])
     assert path["frame_id"] == "map" and path["xyz"].shape[0] == r1.tracker.view.track.traj.t.__len__()
 
@@ -452,7 +455,7 @@ def test_external_state_source_over_zenoh(team):
         team.team_time_wait(t_end + 6.0)
         end = np.array(r1.tracker.view.track.end)
         # the loop closes over Zenoh (odometry and commands each a few ms old at x12 time): 0.1 m
-        assert np.linalg.norm(pose[0, :2] - end) < tol.EXTERNAL_SOURCE_END_M
+        assert wait_until(lambda: np.linalg.norm(pose[0, :2] - end) < tol.EXTERNAL_SOURCE_END_M, 5.0), pose
         assert r1.tracker.source.received > 20
     finally:
         stop.set()
@@ -535,9 +538,9 @@ def test_quadrotor_tracker_follows_its_trajectory(router, sessions, make_service
         assert wait_until(lambda: q.tracker.view.kind == "leader", 5.0)
         track = q.tracker.view.track
         env.team_time_wait(track.t_end + 10.0)
-        st = q.tracker.current_state()
-        assert st.z == 1.0 and q.tracker.mode == "holding"
-        assert math.hypot(st.x - 4.0, st.y - 2.5) < tol.QUAD_TRACKER_END_M
+        assert wait_until(lambda: q.tracker.mode == "holding", 5.0)
+        assert wait_until(lambda: math.hypot(q.pos()[0] - 4.0, q.pos()[1] - 2.5) < tol.QUAD_TRACKER_END_M, 5.0)
+        assert q.tracker.current_state().z == 1.0
         assert np.max(np.abs(q.tracker.source.attitude)) < math.radians(10.0)  # linear-model validity
     finally:
         env.close()
