@@ -3,7 +3,8 @@
 The robot follows its role from ``<p>/teams/<team>/roles``: a leader its planned trajectory, a follower its
 formation slot from its neighbours' published states (TSMC + novel LiDAR APF on the built-in simulated
 plant by default).  Prints one ready line and, at the end, one summary line.  Exit codes: 0 stopped by a
-signal or ``--lifetime``; 2 bad input (unknown agent or scenario, bad flag); 3 the router cannot be reached.
+signal or ``--lifetime``; 1 the controller failed (e.g. a non-finite command); 2 bad input (unknown agent or
+scenario, bad flag); 3 the router cannot be reached.
 """
 from __future__ import annotations
 
@@ -78,6 +79,7 @@ def build_config(args):
 
 
 def run(args) -> int:
+    from controllers.errors import ControllerError
     from maps.errors import MapError
     from server.errors import ConfigError, InvalidIdError, TransportError
     from server.tracker import Tracker
@@ -101,6 +103,9 @@ def run(args) -> int:
         print(f"tvf track: {tr.agent} of team {tr.team} ready at {where}{' resumed' if tr.stats['resumed'] else ''}; "
               f"time scale x{tr.clock.scale:g}, dt {tr.dt:g} s, {cfg.rate_hz:g} Hz; mode {tr.mode}", flush=True)
         tr.run(stop, lifetime_s=args.lifetime)
+    except ControllerError as exc:  # e.g. a non-finite command: the robot is stopped, the run failed
+        print(f"tvf track: error: {exc}", file=sys.stderr)
+        return 1
     finally:
         tr.close()
     s = tr.stats
