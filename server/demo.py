@@ -183,6 +183,7 @@ def run_demo(cfg: DemoConfig) -> DemoResult:
                      "reached": False, "collisions": None}
     files = {}
     states: dict[str, RobotState] = {}
+    epoch = t0 = reached_at = None
     try:
         port = free_port()
         ep = endpoint(port)
@@ -238,8 +239,7 @@ def run_demo(cfg: DemoConfig) -> DemoResult:
             reply = client.plan({"scenario": cfg.scenario, "team": team, "request_id": "demo"}, 90.0, session=session)
         except client.PlanRejected as exc:
             summary.update(plan_status=exc.name, message=str(exc))
-            _say(cfg, f"planning failed: {exc}")
-            return DemoResult(summary=_finish_summary(summary, t_wall0), exit_code=1)
+            raise RuntimeError(f"planning failed: {exc}") from None
         rt = time.perf_counter() - t_req
         summary.update(plan_status=reply.status, plan_time_s=reply.solve_time_s, plan_round_trip_s=rt,
                        plan_id=reply.plan_id, roles=dict(reply.roles), planner_id=reply.planner_id,
@@ -313,7 +313,7 @@ def run_demo(cfg: DemoConfig) -> DemoResult:
         summary["pids"] = {p.name: p.pid for p in procs}
     # ---- analysis
     try:
-        if "plan_id" in summary:
+        if "plan_id" in summary and t0 is not None:
             met = analyse_logs(sc, logs, ids, roles=summary.get("roles", {}),
                                doc=json.loads((out / "trajectory.json").read_text()),
                                epoch=epoch, scale=cfg.time_scale, window=(t0, reached_at if reached_at is not None else None))
