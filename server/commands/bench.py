@@ -28,6 +28,7 @@ SUITES = {
     "ch3": "server.experiments.ch3:bench",
     "apf": "server.experiments.apf:bench",
     "formation": "server.experiments.formation:bench",
+    "refine": "server.experiments.refine:bench",
 }
 """Suite name -> "module:function"; later suites (apf, formation) add one line each."""
 
