@@ -15,6 +15,8 @@ import json
 import sys
 from pathlib import Path
 
+from .sim import parse_assignments
+
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("plan", help="plan the leaders' trajectories of a scenario with GPMP2 (writes trajectory JSON)",
@@ -28,29 +30,6 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
                    help="override a planner parameter (PlannerParams field), e.g. --set n_support=100; repeatable")
     p.set_defaults(func=run)
-
-
-def _parse_overrides(items) -> dict:
-    out = {}
-    for it in items:
-        if "=" not in it:
-            raise ValueError(f"--set expects NAME=VALUE, got {it!r}")
-        k, v = it.split("=", 1)
-        k, v = k.strip(), v.strip()
-        low = v.lower()
-        if low in ("true", "false"):
-            out[k] = low == "true"
-        elif low in ("none", "null"):
-            out[k] = None
-        else:
-            try:
-                out[k] = int(v)
-            except ValueError:
-                try:
-                    out[k] = float(v)
-                except ValueError:
-                    out[k] = v
-    return out
 
 
 def _progress_printer():
@@ -70,7 +49,7 @@ def run(args) -> int:
     from server.planning import plan_scenario
 
     try:
-        overrides = _parse_overrides(args.set)
+        overrides = parse_assignments(args.set)
         sc = load_scenario(args.scenario)
         prog = _progress_printer()
         out = plan_scenario(sc, use_formation=not args.no_formation, overrides=overrides, refine=args.refine,
