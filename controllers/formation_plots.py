@@ -112,6 +112,12 @@ def plot_snapshots(result, path, *, world=None, times=None, members=None, title=
     ax.legend(fontsize=7, loc="best")
     if title:
         ax.set_title(_wrap(title), fontsize=10)
+    return _save(fig, path)
+
+
+def _save(fig, path) -> Path:
+    import matplotlib.pyplot as plt
+
     fig.tight_layout()
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -157,12 +163,7 @@ def plot_zeta_height(result, path, *, report=None, title=None):
         a.grid(alpha=0.3)
     if title:
         axes[0].set_title(_wrap(title), fontsize=10)
-    fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return _save(fig, path)
 
 
 def plot_formation_errors(result, path, *, members=None, report=None, title=None):
@@ -186,9 +187,4 @@ def plot_formation_errors(result, path, *, members=None, report=None, title=None
     ax.legend(fontsize=7)
     if title:
         ax.set_title(_wrap(title), fontsize=10)
-    fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return _save(fig, path)
