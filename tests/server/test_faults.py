@@ -129,13 +129,16 @@ def test_restarted_tracker_gets_latest_trajectory_and_roles_even_without_a_plann
         assert wait_until(lambda: rs["r3"].tracker.view.kind == "follower", 5.0)
         track = _moving(team, rs["r1"], 5.0)
         rs["r3"].stop()
-        last = rs["r3"].pos()
+        time.sleep(0.2)  # its last publication reaches the others
+        held = rs["r1"].tracker.peer_state("r3")  # the last state of r3 the team holds
         svc.close()  # no planner from here on: only the trackers hold the team's last values
         assert wait_planners(team.session, ["pt"], present=False)
         tr = Tracker(team.config("r3", reassign_grace_s=20.0), clock=team.clock).start()
-        rs["r3"] = Running(tr)
+        rs["r3"] = team.running["r3"] = Running(tr)  # closed at teardown like the others
         assert tr.stats["resumed"]
-        assert np.linalg.norm(rs["r3"].pos() - last) < 0.05  # its last published state, not the scenario start
+        # its last published state (to the 1e-9 of a JSON round trip), not the scenario start
+        assert np.linalg.norm(rs["r3"].pos() - np.array([held.x, held.y])) < 1e-9
+        assert held.x > 1.5  # it had driven off its start (1.0, 3.5)
         assert wait_until(lambda: tr.view.kind == "follower", 5.0)
         assert tr.view.role == "F1" and tr.view.plan_id == rep.plan_id and tr.view.generation == 0
         assert set(tr.view.leader_tracks) == {"L1", "L2"} and tr.view.shape is not None
