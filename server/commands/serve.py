@@ -63,6 +63,13 @@ def run(args) -> int:
     try:
         cfg = build_config(args)
         planner = default_planner(args.planner)
+        if args.planner == "gpmp2":
+            # import GTSAM, the planner and the role solver before declaring readiness, so the first
+            # request does not pay for it (~2 s on this machine)
+            import importlib
+
+            for mod in ("planner.planner", "planner.roles", "server.planning"):
+                importlib.import_module(mod)
     except (ConfigError, InvalidIdError) as exc:
         print(f"tvf serve: error: {exc}", file=sys.stderr)
         return 2
