@@ -188,7 +188,7 @@ def test_agent_disappears_roles_reassigned_and_republished(router, sessions, mak
         assert wait_until(lambda: tf.view.generation >= 1, 5.0)
         assert tf.view.kind == "follower" and {j for j, _ in tf.view.neighbours} <= {"r2", lead1} and tf.view.neighbours
         assert any(e["event"] == "reassigned" for r in rs.values() for e in r.tracker.events)
-        assert all(r.tracker.view.roles == new.roles for r in rs.values())
+        assert wait_until(lambda: all(r.tracker.view.roles == new.roles for r in rs.values()), 5.0)
         got = fetch_latest(team.session, key)
         assert got[key].generation == new.generation  # the newest stamp wins over the planner's generation 0
         team.team_time_wait(tl.view.track.t_end + 8.0)
