@@ -19,6 +19,8 @@
 """
 from __future__ import annotations
 
+import abc
+
 import math
 import threading
 import time
@@ -48,16 +50,18 @@ class RobotSample:
     """[s, Unix] when the sample was taken (external sources)."""
 
 
-class StateSource:
+class StateSource(abc.ABC):
     """Base of the state sources (see the module docstring)."""
 
     kind = "ground"
 
-    def state(self) -> RobotSample | None:  # pragma: no cover - interface
-        raise NotImplementedError
+    @abc.abstractmethod
+    def state(self) -> RobotSample | None:
+        """The latest sample of the robot's state (None while none has arrived)."""
 
-    def apply(self, command, dt: float) -> None:  # pragma: no cover - interface
-        raise NotImplementedError
+    @abc.abstractmethod
+    def apply(self, command, dt: float) -> None:
+        """Apply ``command`` for ``dt`` seconds (a simulated plant integrates; a real robot is sent it)."""
 
     def close(self) -> None:
         pass
