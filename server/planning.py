@@ -28,7 +28,11 @@ A scenario without a formation plans every agent that has its own goals
 from __future__ import annotations
 
 import dataclasses
+import hashlib
+import json
+import threading
 import time
+from collections import OrderedDict
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -36,7 +40,7 @@ import numpy as np
 from planner import FormationEdge, PlanAgent, PlannerParams, PlanProblem, PlanResult, plan
 from planner.errors import InvalidProblemError
 
-__all__ = ["PlanSetup", "PlanOutcome", "build_problem", "plan_scenario", "trajectory_document", "assign_roles_hook",
+__all__ = ["PlanSetup", "PlanOutcome", "world_sdf", "build_problem", "plan_scenario", "trajectory_document", "assign_roles_hook",
            "select_leader_slots", "formation_comparison"]
 
 
@@ -99,13 +103,48 @@ def assign_roles_hook(agent_ids, positions, types, health, slot_ids, slot_positi
     return {a: s for a, s in zip(agent_ids, slot_ids)}, "file order (planner.roles not available)"
 
 
+_SDF_CACHE: "OrderedDict[tuple, object]" = OrderedDict()
+_SDF_CACHE_SIZE = 16
+_SDF_LOCK = threading.Lock()
+
+
+def _world_key(world, resolution: float) -> tuple:
+    """A key equal for equal worlds (bounds, primitives, grid cells) at the same resolution."""
+    prims = json.dumps([p.to_dict() for p in world.primitives], sort_keys=True)
+    grid = None
+    if world.grid is not None:
+        g = world.grid
+        grid = (g.shape, float(g.resolution), tuple(g.origin), hashlib.sha1(g.data.tobytes()).hexdigest())
+    return (tuple(world.bounds), prims, grid, float(resolution))
+
+
+def world_sdf(world, resolution: float):
+    """The world's SDF at ``resolution``, memoised (LRU, 16 worlds) across requests for equal worlds.
+
+    A service that parses the same bundled scenario on every request would otherwise rebuild the
+    same field each time (~40 ms for ch5_gp_case1).  SDFs are immutable, so sharing them is safe.
+    """
+    key = _world_key(world, resolution)
+    with _SDF_LOCK:
+        hit = _SDF_CACHE.get(key)
+        if hit is not None:
+            _SDF_CACHE.move_to_end(key)
+            return hit
+    sdf = world.sdf(resolution)
+    with _SDF_LOCK:
+        _SDF_CACHE[key] = sdf
+        while len(_SDF_CACHE) > _SDF_CACHE_SIZE:
+            _SDF_CACHE.popitem(last=False)
+    return sdf
+
+
 def build_problem(scenario, *, use_formation: bool = True, overrides: dict | None = None) -> PlanSetup:
     """The :class:`PlanSetup` for a scenario (see the module doc)."""
     sc = scenario
     prm = PlannerParams.from_dict({**sc.section("planner"), **(overrides or {})})
     if not use_formation:
         prm = dataclasses.replace(prm, use_formation=False)
-    sdf = sc.world.sdf(sc.resolution)
+    sdf = world_sdf(sc.world, sc.resolution)
     spec = {a.id: a for a in sc.agents}
     notes = []
     if sc.formation is None:

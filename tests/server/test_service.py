@@ -393,3 +393,18 @@ def test_real_planner_end_to_end(make_service, sessions):
     err = expect_error(s, {"schema": REQ, "scenario": "ch5_gp_case1", "options": {"planner": {"bogus": 1}}},
                        "INVALID_PLANNER_PARAMETER")
     assert "bogus" in err.message
+
+
+def test_world_sdf_is_shared_between_equal_worlds_only():
+    """server.planning.world_sdf: equal worlds (parsed twice) share one SDF; a changed obstacle does not."""
+    import numpy as np
+
+    from maps.scenario import load_scenario
+    from server.planning import world_sdf
+
+    a, b = load_scenario("ch5_gp_case1"), load_scenario("ch5_gp_case1")
+    c = load_scenario("ch5_gp_case3")
+    sa, sb, sc = world_sdf(a.world, a.resolution), world_sdf(b.world, b.resolution), world_sdf(c.world, c.resolution)
+    assert sa is sb and sa is not sc
+    assert np.array_equal(sa.values, a.world.sdf(a.resolution).values)
+    assert world_sdf(a.world, 0.1) is not sa  # resolution is part of the key
