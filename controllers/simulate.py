@@ -86,6 +86,8 @@ from .models import (AgentConfig, AltitudePID, Disturbance, QuadrotorModel, Sens
 from .reference import PointReference, WaypointReference, reference_duration, reference_from_dict, sample_reference
 from .sliding_mode import ControllerConfig, ground_smc_complex, ground_tsmc_complex, make_controller, quad_smc, quad_tsmc
 
+_add_reduce, _min_reduce, _dot = np.add.reduce, np.minimum.reduce, np.dot  # skip the ndarray-method wrappers
+
 __all__ = ["SimConfig", "Team", "Simulation", "SimResult", "FormationUpdate", "simulate", "simulation_from_scenario",
            "STATUSES"]
 
@@ -690,6 +692,7 @@ class Simulation:
         Phi_aug = np.zeros((3, 4))
         Phi_aug[:, :3] = self._Phi
         Phi_aug[:, 3] = self._Gu[:, 0]
+        self._gc = np.array(complex(model.g))
         self._series_ok = bool(kg == 0 or float(self.wmax.max()) * dt * 0.5 < 0.05)
         self._fast = (
             m, kg, m + kg, self._MA, self._D, self._bcol, self._inv_gcb, self._invg[m:].copy(), Phi_aug, self._Gd.copy(),
@@ -724,7 +727,7 @@ class Simulation:
                              cA * Y[2, n:n + m] + cB * Y[3, n:n + m] + bR[3, :m], qprm, model, inv_gain=inv_gcb)
             if model.u_max < math.inf:
                 u = np.clip(u, -model.u_max, model.u_max)
-            chk = u.sum()
+            chk = _add_reduce(u, None)  # only its finiteness is used (NaN / inf anywhere -> non-finite)
             self.uq = u
         if kg:
             if smc:
@@ -733,7 +736,8 @@ class Simulation:
             else:
                 Dd = (Z[0:3, m:] - E[0:3, m:] * invg_g).view(complex)  # desired [p, v, a/g], (3, k, 1)
                 pd = Dd[0, :, 0]
-                vc, wc, sg, xe = ground_tsmc_complex(self.pc, self.h, self.v, pd, Dd[1, :, 0], g * Dd[2, :, 0], gprm)
+                vc, wc, sg, xe = ground_tsmc_complex(self.pc, self.h, self.v, pd, Dd[1, :, 0], self._gc * Dd[2, :, 0],
+                                                     gprm)  # complex 0-d g: no real -> complex cast, same values
             if self.avoidance is not None:
                 if pd is None:
                     pd = (Z[0, m:] - E[0, m:] * invg_g).view(complex)[:, 0]
@@ -742,7 +746,7 @@ class Simulation:
                 wc = wc + dw
             vs = np.minimum(np.maximum(vc, nvmax), vmax)
             ws = np.minimum(np.maximum(wc, nwmax), wmax)
-            chk = chk + (vs @ vs + ws @ ws)
+            chk = chk + (_dot(vs, vs) + _dot(ws, ws))
         if not math.isfinite(chk):
             self._reject(vc if kg else None, wc if kg else None)
         # ---- record the state at t_k with the command applied over [t_k, t_k+1)
@@ -1057,7 +1061,7 @@ class Simulation:
             src = self._pair_src
             B = self.pc if src == "g" else (self.Zc0[:self.m] if src == "q" else self._body_positions())
             gaps = np.abs(B[self._pair_i] - B[self._pair_j]) - self._pair_rsum
-            gmin = float(gaps.min())
+            gmin = float(_min_reduce(gaps))
             if gmin < self.min_separation:
                 self.min_separation = gmin
             if gmin <= 0.0 or self._any_pair_hit:

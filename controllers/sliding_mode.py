@@ -320,9 +320,9 @@ def quad_smc(ep, ev, eth, theta, gamma, ff, prm: QuadSMCParams, model: Quadrotor
 def quad_tsmc(ep, ev, eth, theta, gamma, ff, prm: QuadTSMCParams, model: QuadrotorModel, *, inv_gain=None):
     """Fast terminal SMC (sign-corrected, regularised), all quadrotors and both axes; returns (u, s)."""
     r = prm.q / prm.p
-    c1, c2, c3, eta, beta, k, eps2, hrm1, rr, c2g, cacb = _cached(prm, model, lambda: _f(
+    c1, c2, c3, eta, beta, k, eps2, hrm1, rr, c2g, cacb, one = _cached(prm, model, lambda: _f(
         prm.c1, prm.c2, prm.c3, prm.eta, prm.beta, prm.k, prm.eps ** 2, 0.5 * (r - 1.0), r, prm.c2 * model.g,
-        model.c_A / model.c_B))
+        model.c_A / model.c_B, 1.0))
     if inv_gain is None:
         inv_gain = _inv_gain(gamma, model.c_B)
     ee = ep * ep
@@ -332,8 +332,8 @@ def quad_tsmc(ep, ev, eth, theta, gamma, ff, prm: QuadTSMCParams, model: Quadrot
     dsigma = pw * (rr * ee + eps2) / a2  # its exact derivative, largest (ε^(r-1)) at e = 0
     if prm.c1 == 1.0 and prm.c2 == 1.0 and prm.c3 == 1.0:  # thesis gains: skip the unit multiplications
         s = ep + ev + eth + sigma
-        reach = s * (eta / (np.abs(s) + beta) + k)
-        u = (ff - reach - (1.0 + dsigma) * ev - c2g * eth) * inv_gain - cacb * theta
+        reach = s * (eta / (np.abs(s) + beta) + k) if prm.k else s * (eta / (np.abs(s) + beta))  # x + 0.0 == x
+        u = (ff - reach - (one + dsigma) * ev - c2g * eth) * inv_gain - cacb * theta
         return u, s
     s = c1 * ep + c2 * ev + eth + c3 * sigma
     reach = s * (eta / (np.abs(s) + beta) + k)
@@ -373,14 +373,14 @@ def ground_tsmc_complex(pos, heading, v_now, p_d, v_d, a_d, prm: GroundTSMCParam
     Returns (v, ω, s_α, x_e).
     """
     (tau, r2, v02, onel, inv1l, eta, beta, ka, k1, k2, rm1, zero, half, two_pi, inv_2pi, tiny) = _cached(
-        prm, None, lambda: _f(prm.lookahead, prm.goal_radius ** 2, prm.v0 ** 2, 1.0 + prm.lam, 1.0 / (1.0 + prm.lam),
+        prm, None, lambda: (np.array(complex(prm.lookahead)),) + _f(prm.goal_radius ** 2, prm.v0 ** 2, 1.0 + prm.lam, 1.0 / (1.0 + prm.lam),
                               prm.eta, prm.beta, prm.k_alpha, prm.k1, prm.k2, prm.q / prm.p - 1.0, 0.0, 0.5,
                               2 * np.pi, 0.5 / np.pi, 1e-300))
     hc = heading.conj()
     e_r = (p_d - pos) * hc  # desired point in the robot frame: x_e + i y_e
     vd_r = v_d * hc
     ad_r = a_d * hc
-    q_r = e_r + tau * vd_r  # carrot
+    q_r = e_r + tau * vd_r  # carrot (τ a complex 0-d array: no real -> complex cast per call, same values)
     rv_r = vd_r + tau * ad_r - v_now  # carrot velocity relative to the robot
     vre, vim = vd_r.real, vd_r.imag
     th_e = np.arctan2(vim, vre)  # θ_d - θ (wrapped); arbitrary (0 or ±π) for a reference at rest, where μ = 0
@@ -389,14 +389,15 @@ def ground_tsmc_complex(pos, heading, v_now, p_d, v_d, a_d, prm: GroundTSMCParam
     mu = spd2 / den
     qre, qim = q_r.real, q_r.imag
     alpha = np.arctan2(qim, qre)  # bearing α_p; while the heading term dominates (μ > 1/2) take it on the branch
-    alpha = alpha + two_pi * np.rint((th_e * (mu > half) - alpha) * inv_2pi)  # within π of θ_e (no cancelling at ±π)
+    alpha = alpha + two_pi * np.rint((th_e * np.heaviside(mu - half, zero) - alpha) * inv_2pi)  # within π of θ_e
+    # (no cancelling at ±π); heaviside(μ - 1/2, 0) is the float (μ > 1/2): no bool -> float cast
     d2 = np.square(np.abs(q_r))
     d2r = d2 + r2
     mu_wd = (vd_r.conj() * ad_r).imag / den  # μ ω_d = (v_d × a_d) / (|v_d|² + v0²), rotation-invariant
     w_wb = (q_r.conj() * rv_r).imag / d2r  # w ω_b
     one_m = onel - mu
     s = mu * th_e + one_m * (d2 / d2r) * alpha
-    reach = s * (eta / (np.abs(s) + beta) + ka)
+    reach = s * (eta / (np.abs(s) + beta) + ka) if prm.k_alpha else s * (eta / (np.abs(s) + beta))
     omega = (mu_wd + one_m * w_wb + reach) * inv1l
     xe = e_r.real
     v = vre + k1 * xe + k2 * xe * (np.abs(xe) + tiny) ** rm1  # |v_d| cos θ_e + k1 x_e + k2 sig(x_e)^{q/p}
