@@ -164,11 +164,18 @@ def test_quadrotor_sliding_variable_decreases(p, v, th, moving, ctrl):
     res = sim.run()
     s = res.sliding[:, 0, :].copy()
     if ctrl == "tsmc":
-        # where e_p crosses the terminal term's steep region (|e_p| < eps) within a step, the slope σ' the
-        # zero-order hold assumed changes during the step: that is the discrete-time boundary layer of TSMC
+        # The law makes ṡ = −η sat(s) in continuous time; the zero-order hold keeps u fixed over a step while
+        # the terminal term's slope σ'(e_p) keeps changing.  The per-step error in ṡ is about
+        # c3 |σ''(e_p)| ė_p² dt, so the discrete-time boundary layer of TSMC is where that exceeds the
+        # reaching rate (here taken as η/2), plus where e_p crosses the regularised core (|e_p| < ε) within
+        # a step.  σ(e) ≈ sig(e)^r for |e| ≫ ε, so |σ''| ≈ r (1 − r) |e|^(r − 2).
+        qp = sim.controller.quad
+        r = qp.q / qp.p
         vl_v = np.array([ref.sample(t)[1] for t in res.times])
         ep, ev = res.local_errors[:, 0], res.velocities[:, 0] - vl_v
-        steep = np.abs(ep) < 2 * (sim.controller.quad.eps + np.abs(ev) * sim.config.dt)
+        curv = r * (1 - r) * np.maximum(np.abs(ep), qp.eps) ** (r - 2)
+        steep = (np.abs(ep) < 2 * (qp.eps + np.abs(ev) * sim.config.dt)) \
+            | (qp.c3 * curv * ev ** 2 * sim.config.dt > 0.5 * qp.eta)
         s[steep] = 0.0
         s[1:][steep[:-1]] = 0.0
     _assert_decreasing(s, layer=10 * sim.controller.quad.beta)
