@@ -9,7 +9,7 @@ STAMP := $(VENV)/.installed
 $(STAMP): pyproject.toml
 	@test -x $(VPY) || $(PY) -m venv $(VENV)
 	$(VPY) -m pip install --quiet --upgrade pip
-	$(VPY) -m pip install --quiet -e '.[dev,ros2]'
+	$(VPY) -m pip install --quiet -e '.[dev,ros2,bench]'
 	@touch $(STAMP)
 
 install: $(STAMP)

@@ -6,7 +6,7 @@ Public entry point: :func:`plan` on a :class:`PlanProblem`.
 from .errors import (GoalInCollisionError, GoalOutsideMapError, InCollisionError, InvalidHorizonError,
                      InvalidParameterError, InvalidProblemError, NonFiniteInputError, OutsideMapError, PlannerError,
                      PlannerValueError, StartInCollisionError, StartOutsideMapError)
-from .planner import (FormationComparison, FormationEdge, FormationMetrics, PlanAgent, Planner, PlannerParams,
+from .planner import (FormationComparison, FormationEdge, FormationMember, FormationMetrics, PlanAgent, Planner, PlannerParams,
                       PlanProblem, PlanResult, PlanStatus, compare_formation, dense_check, formation_metrics, horizon,
                       plan, validate)
 from .solve import Progress
@@ -16,7 +16,7 @@ __all__ = [
     "PlannerError", "PlannerValueError", "InvalidParameterError", "InvalidProblemError", "NonFiniteInputError",
     "InvalidHorizonError", "OutsideMapError", "StartOutsideMapError", "GoalOutsideMapError", "InCollisionError",
     "StartInCollisionError", "GoalInCollisionError",
-    "PlannerParams", "PlanAgent", "FormationEdge", "PlanProblem", "PlanResult", "PlanStatus", "Planner", "plan",
+    "PlannerParams", "PlanAgent", "FormationEdge", "FormationMember", "PlanProblem", "PlanResult", "PlanStatus", "Planner", "plan",
     "validate", "horizon", "dense_check", "FormationMetrics", "FormationComparison", "formation_metrics",
     "compare_formation", "Progress", "Trajectory",
 ]

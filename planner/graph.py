@@ -51,7 +51,7 @@ __all__ = ["FACTOR_MODES", "INITIALISATIONS", "Layout", "BuiltGraph", "BatchEval
            "gp_mean_line", "initial_states", "values_to_states"]
 
 FACTOR_MODES = ("batched", "interval", "naive")
-INITIALISATIONS = ("gp_mean", "constant_velocity")
+INITIALISATIONS = ("route", "gp_mean", "constant_velocity")
 _INACTIVE_RADIUS = -1e6  # padding sphere: clearance huge, hinge never active
 
 

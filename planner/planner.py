@@ -36,7 +36,7 @@ from .solve import OPTIMIZERS, Progress, optimize
 from .trajectory import Trajectory
 
 __all__ = [
-    "PlannerParams", "PlanAgent", "FormationEdge", "PlanProblem", "PlanStatus", "PlanResult", "Planner",
+    "PlannerParams", "PlanAgent", "FormationEdge", "FormationMember", "PlanProblem", "PlanStatus", "PlanResult", "Planner",
     "plan", "validate", "horizon", "dense_check", "FormationMetrics", "FormationComparison",
     "formation_metrics", "compare_formation", "Progress",
 ]
@@ -297,6 +297,28 @@ class FormationEdge:
 
 
 @dataclass(frozen=True, kw_only=True)
+class FormationMember:
+    """One member F_i of a formation set (SPEC §6): its leader displacements and its minimum passable width."""
+
+    name: str
+    """Formation name (e.g. "square", "line")."""
+    min_width: float
+    """[m] M_i: the narrowest free width this member can pass (its width plus clearance)."""
+    edges: tuple
+    """:class:`FormationEdge` per leader pair — the same (a, b) pairs as the problem's ``formation``."""
+
+    def __post_init__(self):
+        if not isinstance(self.name, str) or not self.name:
+            raise InvalidProblemError(f"formation member name must be a non-empty string, got {self.name!r}")
+        object.__setattr__(self, "min_width", _pos(f"formation member {self.name!r} min_width", self.min_width))
+        edges = tuple(self.edges)
+        for e in edges:
+            if not isinstance(e, FormationEdge):
+                raise InvalidProblemError(f"formation member {self.name!r} edges must be FormationEdge, got {type(e).__name__}")
+        object.__setattr__(self, "edges", edges)
+
+
+@dataclass(frozen=True, kw_only=True)
 class PlanProblem:
     """Everything :func:`plan` needs: the SDF, the planned agents, optional formation and parameters."""
 
@@ -310,6 +332,10 @@ class PlanProblem:
     """Planner parameters."""
     initial: Mapping | None = None
     """Optional warm start {agent id: (n_support, 2·dim) states}; default the straight line."""
+    formation_set: tuple = ()
+    """Optional formation set (:class:`FormationMember`, widest first, ``min_width`` strictly decreasing, each
+    with the same edge pairs as ``formation``): the planner then lets δ_ab(t) change along the route — the
+    widest member in open space, narrower ones where the route's free width is below M_i (SPEC §6)."""
 
     def __post_init__(self):
         if not isinstance(self.sdf, SignedDistanceField):
@@ -342,6 +368,23 @@ class PlanProblem:
             if e.delta.shape[0] != dim:
                 raise InvalidProblemError(f"formation delta {e.a}-{e.b} must have {dim} entries, got {e.delta.shape[0]}")
         object.__setattr__(self, "formation", form)
+        fset = tuple(self.formation_set)
+        if fset:
+            if len(fset) < 2:
+                raise InvalidProblemError("a formation set needs at least two members (widest first)")
+            pairs = sorted((e.a, e.b) for e in form)
+            for m in fset:
+                if not isinstance(m, FormationMember):
+                    raise InvalidProblemError(f"formation_set entries must be FormationMember, got {type(m).__name__}")
+                if sorted((e.a, e.b) for e in m.edges) != pairs:
+                    raise InvalidProblemError(f"formation member {m.name!r} must have the edges {pairs} of the problem's formation")
+                for e in m.edges:
+                    if e.delta.shape[0] != dim:
+                        raise InvalidProblemError(f"formation member {m.name!r} delta {e.a}-{e.b} must have {dim} entries")
+            widths = [m.min_width for m in fset]
+            if any(b >= a for a, b in zip(widths, widths[1:])):
+                raise InvalidProblemError(f"formation set min_width must strictly decrease (widest first), got {widths}")
+        object.__setattr__(self, "formation_set", fset)
         if not isinstance(self.params, PlannerParams):
             raise InvalidProblemError("params must be a PlannerParams")
         if self.initial is not None:
@@ -406,6 +449,8 @@ class PlanStatus(str, enum.Enum):
     IN_COLLISION = "IN_COLLISION"
     TIMED_OUT = "TIMED_OUT"
     CANCELLED = "CANCELLED"
+    NO_PATH = "NO_PATH"
+    """No collision-free route exists at some agent's body radius (the route search proved it)."""
 
     def __str__(self) -> str:
         return self.value
