@@ -122,8 +122,10 @@ class PlannerParams:
     timing peaks at 1.5× the mean speed, so a tight total_time otherwise exceeds the robots' limits)."""
     sigma_velocity: float = 0.005
     """[m/s] speed-limit hinge noise."""
-    initialisation: str = "gp_mean"
-    """[-] "gp_mean": straight line from start to goal timed by the GP prior mean between the end states
+    initialisation: str = "route"
+    """[-] "route" (default): the straight line first when it is free, else global route candidates
+    (planner.route) timed by the GP prior, each optimised, the best feasible one wins; NO_PATH when an
+    agent has no route at its body radius. "gp_mean": only the straight line from start to goal timed by the GP prior mean between the end states
     (rest-to-rest with the default velocity priors; the obstacle-free optimum); "constant_velocity":
     GPMP2's straight line at constant velocity (conflicts with zero end-velocity priors)."""
     optimizer: str = "levenberg_marquardt"
@@ -147,6 +149,21 @@ class PlannerParams:
     """[-] intervals per batched factor (batched mode); None = automatic (≈16 / agents). GTSAM's Python
     binding copies the whole Values into every CustomFactor callback, so fewer, larger factors are
     cheaper until their dense Jacobian blocks (all agents × slice_intervals+1 time steps) dominate."""
+    route_candidates: int = 3
+    """[-] global route candidates in distinct homotopy classes optimised when the straight line is blocked
+    (initialisation "route"); the best feasible one wins. More finds better detours at linear extra cost."""
+    local_obstacle_size: float = 2.0
+    """[m] the straight line is tried first when it crosses only obstacles whose extent (bounding-box
+    diagonal, inflated by the body) is at most this — GPMP2 finds its own way round those; 0 = only when
+    the straight line is free."""
+    route_spacing: float = 0.15
+    """[m] support-state spacing along a route: n_support = max(n_support, route length / this + 1)."""
+    max_support: int = 400
+    """[-] upper bound of the support states a route may ask for (long routes get coarser spacing)."""
+    route_margin: float = 0.0
+    """[m] clearance beyond the body radius that the route search demands (0: any passage the body fits)."""
+    time_scaling: bool = True
+    """[-] after optimising, stretch time uniformly so the densely sampled speed stays ≤ v_max (same path)."""
     collision_margin: float = 0.0
     """[m] the dense check reports IN_COLLISION when any body clearance is below this."""
     dense_check_step: float | None = None
@@ -176,7 +193,8 @@ class PlannerParams:
                                                  not isinstance(self.slice_intervals, numbers.Integral) or
                                                  self.slice_intervals < 1):
             raise InvalidParameterError(f"slice_intervals must be a positive integer or None, got {self.slice_intervals!r}")
-        for name, lo in (("n_support", 2), ("check_inter", 0), ("max_iterations", 1)):
+        for name, lo in (("n_support", 2), ("check_inter", 0), ("max_iterations", 1), ("route_candidates", 1),
+                         ("max_support", 2)):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, numbers.Integral):
                 raise InvalidParameterError(f"{name} must be an integer, got {v!r}")
@@ -196,7 +214,10 @@ class PlannerParams:
         if self.initialisation not in INITIALISATIONS:
             raise InvalidParameterError(f"initialisation must be one of {INITIALISATIONS}, got {self.initialisation!r}")
         object.__setattr__(self, "lm_lambda_initial", _pos("lm_lambda_initial", self.lm_lambda_initial))
-        for name in ("use_formation", "use_separation", "velocity_limit", "lm_diagonal_damping"):
+        object.__setattr__(self, "route_spacing", _pos("route_spacing", self.route_spacing))
+        object.__setattr__(self, "route_margin", _pos("route_margin", self.route_margin, allow_zero=True))
+        object.__setattr__(self, "local_obstacle_size", _pos("local_obstacle_size", self.local_obstacle_size, allow_zero=True))
+        for name in ("use_formation", "use_separation", "velocity_limit", "lm_diagonal_damping", "time_scaling"):
             if not isinstance(getattr(self, name), bool):
                 raise InvalidParameterError(f"{name} must be true or false, got {getattr(self, name)!r}")
 
@@ -208,7 +229,7 @@ class PlannerParams:
         if unknown:
             raise InvalidParameterError(f"unknown planner parameter(s) {unknown}; known: {sorted(names)}")
         kw = dict(d)
-        for name in ("n_support", "check_inter", "max_iterations", "slice_intervals"):  # YAML/JSON numbers may arrive as floats
+        for name in ("n_support", "check_inter", "max_iterations", "slice_intervals", "route_candidates", "max_support"):  # YAML/JSON numbers may arrive as floats
             v = kw.get(name)
             if isinstance(v, float) and v.is_integer():
                 kw[name] = int(v)
@@ -288,12 +309,26 @@ class FormationEdge:
     a: str
     b: str
     delta: np.ndarray
-    """[m] desired displacement of a from b (dim,)."""
+    """[m] desired displacement of a from b: (dim,), or (n_support, dim) for one per support state."""
 
     def __post_init__(self):
         if self.a == self.b:
             raise InvalidProblemError(f"formation edge needs two different agents, got {self.a!r} twice")
-        object.__setattr__(self, "delta", _vec(f"formation delta {self.a}-{self.b}", self.delta))
+        name = f"formation delta {self.a}-{self.b}"
+        d = np.asarray(self.delta, dtype=float) if not isinstance(self.delta, np.ndarray) else self.delta
+        if d.ndim == 2:  # one displacement per support state (time-varying formation)
+            if not np.all(np.isfinite(d)):
+                raise NonFiniteInputError(f"{name} must be finite (found NaN or inf)")
+            d = np.array(d, dtype=float)
+            d.setflags(write=False)
+            object.__setattr__(self, "delta", d)
+            return
+        object.__setattr__(self, "delta", _vec(name, self.delta))
+
+    @property
+    def varying(self) -> bool:
+        """True when ``delta`` holds one displacement per support state ((n_support, dim))."""
+        return self.delta.ndim == 2
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -365,8 +400,8 @@ class PlanProblem:
             missing = [x for x in (e.a, e.b) if x not in ids]
             if missing:
                 raise InvalidProblemError(f"formation edge {e.a}-{e.b} names unknown agent(s) {missing}; agents are {ids}")
-            if e.delta.shape[0] != dim:
-                raise InvalidProblemError(f"formation delta {e.a}-{e.b} must have {dim} entries, got {e.delta.shape[0]}")
+            if e.delta.shape[-1] != dim:
+                raise InvalidProblemError(f"formation delta {e.a}-{e.b} must have {dim} entries, got {e.delta.shape[-1]}")
         object.__setattr__(self, "formation", form)
         fset = tuple(self.formation_set)
         if fset:
@@ -483,6 +518,18 @@ class PlanResult:
     total_time_s: float = 0.0
     """[s] planning horizon of the trajectories."""
     factor_counts: dict = field(default_factory=dict)
+    peak_speed_m_s: float = 0.0
+    """[m/s] largest speed of any agent along the densely sampled (GP-interpolated) trajectories."""
+    peak_speed_by_agent: dict = field(default_factory=dict)
+    """{agent id: dense peak speed [m/s]}."""
+    time_scale: float = 1.0
+    """[-] factor by which time was stretched after optimisation to respect v_max densely (1 = none)."""
+    initialisation: str = ""
+    """Which candidate produced the result ("straight line", "route 2", ...)."""
+    n_support: int = 0
+    """[-] support states per agent of the returned trajectories."""
+    candidates: tuple = ()
+    """(initialisation, status, solve time [s]) of every candidate tried, in order."""
 
     @property
     def succeeded(self) -> bool:
@@ -519,6 +566,159 @@ def dense_check(problem: PlanProblem, trajectories: Mapping[str, Trajectory], st
     return clear, sep, times
 
 
+def _dense_speed(trajectories, per: int = 8) -> dict:
+    """{agent id: peak speed [m/s]} over ``per`` samples per interval (GP-interpolated velocities)."""
+    out = {}
+    for aid, t in trajectories.items():
+        times = t.dense_times(per)
+        v = t.sample(times)[1]
+        out[aid] = float(np.max(np.linalg.norm(v, axis=1), initial=0.0))
+    return out
+
+
+def _time_scale(problem: PlanProblem, trajectories: dict, peak: dict) -> tuple[dict, float, dict]:
+    """Stretch time uniformly so every agent's dense peak speed ≤ 0.995 v_max (the path is unchanged).
+
+    Scaling support times by c and velocities by 1/c leaves the cubic
+    Hermite curve of every interval unchanged (its shape depends on
+    ``Δt·v``), so the geometry — and with it clearance and separation — is
+    exactly that of the optimised path; speeds and accelerations drop by
+    c and c².  All agents share c so the team stays synchronised.
+    """
+    c = 1.0
+    for a in problem.agents:
+        if a.v_max is not None and peak.get(a.id, 0.0) > 0.995 * a.v_max:
+            c = max(c, peak[a.id] / (0.995 * a.v_max))
+    if c <= 1.0:
+        return trajectories, 1.0, peak
+    out = {}
+    for aid, t in trajectories.items():
+        X = np.array(t.states)
+        X[:, t.dim:] /= c
+        out[aid] = Trajectory(agent_id=aid, times=(t.times - t.times[0]) * c + t.times[0], states=X, role=t.role)
+    return out, c, {k: v / c for k, v in peak.items()}
+
+
+def _adaptive_check_inter(problem: PlanProblem, X0: np.ndarray, base: int) -> int:
+    """Interpolated checks per interval so that consecutive obstacle checks are ≤ r_min − optimism apart.
+
+    Two collision-free discs of radius r whose centres are ≤ 2r apart cover
+    the segment between them, so no obstacle can hide between checks; the
+    spacing is halved for the curvature of the interpolant and reduced by
+    the SDF's optimism bound.  Travel per interval is the largest chord of
+    the initial trajectory times 1.5 (the rest-to-rest peak-to-mean ratio).
+    """
+    r_min = min(float(np.min(a.sphere_radii)) for a in problem.agents)
+    opt = float(getattr(problem.sdf, "optimism_m", 0.0))
+    spacing = max(r_min - opt, 0.25 * r_min, 0.5 * problem.sdf.resolution)
+    chord = float(np.max(np.linalg.norm(np.diff(X0[:, :, :2], axis=1), axis=-1), initial=0.0))
+    need = int(math.ceil(1.5 * chord / spacing)) - 1
+    return int(min(max(base, need), 40))
+
+
+def _solve(problem: PlanProblem, params: PlannerParams, T: float, X0: np.ndarray | None, uf: bool, cancel, progress,
+           label: str) -> PlanResult:
+    """Build, optimise and check one candidate initialisation (``X0`` None = the params' own initialisation)."""
+    t0 = time.perf_counter()
+    if X0 is None:
+        from .graph import initial_states
+        X0 = initial_states(problem, params, T)
+    if problem.formation_set and uf:
+        from .formation_schedule import schedule_deltas
+        times = np.linspace(0.0, T, params.n_support)
+        deltas, _ = schedule_deltas(problem.sdf, times, X0[:, :, :2], problem.formation_set)
+        edges = tuple(FormationEdge(a=e.a, b=e.b, delta=deltas[(e.a, e.b)]) for e in problem.formation)
+        problem = dataclasses.replace(problem, formation=edges)
+    params = dataclasses.replace(params, check_inter=_adaptive_check_inter(problem, X0, params.check_inter))
+    built = build_graph(problem, params, total_time=T, init_states=X0, use_formation=uf)
+    out = optimize(built.graph, built.initial, optimizer=params.optimizer, max_iterations=params.max_iterations,
+                   relative_tolerance=params.relative_tolerance, absolute_tolerance=params.absolute_tolerance,
+                   time_budget_s=params.time_budget_s, cancel=cancel, progress=progress,
+                   lm_lambda_initial=params.lm_lambda_initial, lm_diagonal_damping=params.lm_diagonal_damping)
+    X = values_to_states(out.values, built.layout)
+    times = built.layout.times
+    trajs = {a.id: Trajectory(agent_id=a.id, times=times, states=X[i]) for i, a in enumerate(problem.agents)}
+    peak = _dense_speed(trajs)
+    scale = 1.0
+    if params.time_scaling:
+        trajs, scale, peak = _time_scale(problem, trajs, peak)
+    clear, sep, _ = dense_check(problem, trajs, params.dense_check_step)
+    min_clear = min(clear.values())
+    margin = params.collision_margin + float(getattr(problem.sdf, "optimism_m", 0.0))
+    collide = min_clear < margin or sep < 0
+    if out.stop == "cancelled":
+        status, msg = PlanStatus.CANCELLED, f"cancelled after {out.iterations} iterations"
+    elif out.stop == "timed_out":
+        status, msg = PlanStatus.TIMED_OUT, f"time budget {params.time_budget_s} s used up after {out.iterations} iterations"
+    elif collide:
+        worst = min(clear, key=clear.get)
+        status = PlanStatus.IN_COLLISION
+        msg = (f"dense check: agent {worst!r} clearance {clear[worst]:.3f} m (needs ≥ {margin:.3f} m)"
+               if min_clear < margin else f"dense check: agents come {-sep:.3f} m too close to each other")
+    elif not out.converged:
+        why = "Gauss–Newton step increased the error" if out.stop == "diverged" else f"no convergence within {params.max_iterations} iterations"
+        status, msg = PlanStatus.NOT_CONVERGED, why
+    else:
+        status, msg = PlanStatus.SUCCEEDED, f"converged in {out.iterations} iterations"
+    msg = f"{label}: {msg}"
+    if scale > 1.0:
+        msg += f"; time stretched ×{scale:.3f} to keep the dense speed ≤ v_max"
+    counts = dict(built.counts)
+    counts["check_inter"] = params.check_inter
+    return PlanResult(status=status, trajectories=trajs, iterations=out.iterations, initial_error=out.initial_error,
+                      final_error=out.final_error, solve_time_s=time.perf_counter() - t0, min_clearance_m=min_clear,
+                      message=msg, min_separation_m=sep, clearance_by_agent=clear, errors=out.errors,
+                      total_time_s=T * scale, factor_counts=counts, peak_speed_m_s=max(peak.values()),
+                      peak_speed_by_agent=peak, time_scale=scale, initialisation=label,
+                      n_support=params.n_support)
+
+
+def _path_length(result: PlanResult) -> float:
+    return float(sum(np.linalg.norm(np.diff(t.dense_positions(4)[1], axis=0), axis=1).sum()
+                     for t in result.trajectories.values()))
+
+
+def _straight_is_local(problem: PlanProblem, small: float) -> bool:
+    """True when every agent's straight line is free or crosses only *small* obstacles.
+
+    An obstacle is what the straight line crosses of a connected blocked
+    region of the SDF lattice at the agent's radius (plus the SDF's
+    optimism); it is small when its bounding box diagonal is ≤ ``small``.
+    GPMP2 pushes a straight line round small obstacles by itself (and keeps
+    the thesis' behaviour there, e.g. leaders passing a block on either
+    side); a long obstacle (a wall, a maze) needs a global route.
+    """
+    from scipy import ndimage
+
+    sdf = problem.sdf
+    opt = float(getattr(sdf, "optimism_m", 0.0))
+    labels = {}
+    for a in problem.agents:
+        r = float(np.max(a.sphere_radii)) + opt
+        seg = np.asarray(a.goal[:2] - a.start[:2])
+        n = max(2, int(math.ceil(np.linalg.norm(seg) / (0.5 * sdf.resolution))) + 1)
+        pts = a.start[:2] + np.linspace(0.0, 1.0, n)[:, None] * seg
+        hit = sdf.distance(pts) < r
+        if not hit.any():
+            continue
+        if small <= 0:
+            return False
+        if r not in labels:
+            lab, _ = ndimage.label(sdf.values < r, structure=np.ones((3, 3), bool))
+            labels[r] = (lab, ndimage.find_objects(lab))
+        lab, boxes = labels[r]
+        u = np.rint((pts[hit] - sdf.origin) / sdf.resolution).astype(int)
+        u[:, 0] = np.clip(u[:, 0], 0, lab.shape[1] - 1)
+        u[:, 1] = np.clip(u[:, 1], 0, lab.shape[0] - 1)
+        for k in np.unique(lab[u[:, 1], u[:, 0]]):
+            if k == 0:
+                continue
+            rs, cs = boxes[k - 1]
+            if math.hypot(rs.stop - rs.start, cs.stop - cs.start) * sdf.resolution > small:
+                return False
+    return True
+
+
 def plan(problem: PlanProblem, *, cancel=None, progress: Callable[[Progress], object] | None = None,
          use_formation: bool | None = None) -> PlanResult:
     """Plan all agents of ``problem`` jointly; see the module doc.
@@ -531,37 +731,67 @@ def plan(problem: PlanProblem, *, cancel=None, progress: Callable[[Progress], ob
     t0 = time.perf_counter()
     validate(problem)
     p = problem.params
-    T, dt = horizon(problem)
     uf = p.use_formation if use_formation is None else bool(use_formation)
-    built = build_graph(problem, p, total_time=T, use_formation=uf)
-    out = optimize(built.graph, built.initial, optimizer=p.optimizer, max_iterations=p.max_iterations,
-                   relative_tolerance=p.relative_tolerance, absolute_tolerance=p.absolute_tolerance,
-                   time_budget_s=p.time_budget_s, cancel=cancel, progress=progress,
-                   lm_lambda_initial=p.lm_lambda_initial, lm_diagonal_damping=p.lm_diagonal_damping)
-    X = values_to_states(out.values, built.layout)
-    times = built.layout.times
-    trajs = {a.id: Trajectory(agent_id=a.id, times=times, states=X[i]) for i, a in enumerate(problem.agents)}
-    clear, sep, _ = dense_check(problem, trajs, p.dense_check_step)
-    min_clear = min(clear.values())
-    collide = min_clear < p.collision_margin or sep < 0
-    if out.stop == "cancelled":
-        status, msg = PlanStatus.CANCELLED, f"cancelled after {out.iterations} iterations"
-    elif out.stop == "timed_out":
-        status, msg = PlanStatus.TIMED_OUT, f"time budget {p.time_budget_s} s used up after {out.iterations} iterations"
-    elif collide:
-        worst = min(clear, key=clear.get)
-        status = PlanStatus.IN_COLLISION
-        msg = (f"dense check: agent {worst!r} clearance {clear[worst]:.3f} m" if min_clear < p.collision_margin
-               else f"dense check: agents come {-sep:.3f} m too close to each other")
-    elif not out.converged:
-        why = "Gauss–Newton step increased the error" if out.stop == "diverged" else f"no convergence within {p.max_iterations} iterations"
-        status, msg = PlanStatus.NOT_CONVERGED, why
-    else:
-        status, msg = PlanStatus.SUCCEEDED, f"converged in {out.iterations} iterations"
-    return PlanResult(status=status, trajectories=trajs, iterations=out.iterations, initial_error=out.initial_error,
-                      final_error=out.final_error, solve_time_s=time.perf_counter() - t0, min_clearance_m=min_clear,
-                      message=msg, min_separation_m=sep, clearance_by_agent=clear, errors=out.errors,
-                      total_time_s=T, factor_counts=built.counts)
+    T, _ = horizon(problem)
+
+    def done(r: PlanResult, tried: list) -> PlanResult:
+        return dataclasses.replace(r, solve_time_s=time.perf_counter() - t0, candidates=tuple(tried))
+
+    if p.initialisation != "route" or problem.initial:
+        r = _solve(problem, p, T, None, uf, cancel, progress, "warm start" if problem.initial else p.initialisation)
+        return done(r, [(r.initialisation, str(r.status), r.solve_time_s)])
+    tried = []
+    best = None
+    # 1. the straight line, when it is free or blocked only by small obstacles: easy problems cost what they
+    #    always did
+    if _straight_is_local(problem, p.local_obstacle_size):
+        r = _solve(problem, p, T, None, uf, cancel, progress, "straight line")
+        tried.append((r.initialisation, str(r.status), r.solve_time_s))
+        if r.succeeded or r.status in (PlanStatus.CANCELLED, PlanStatus.TIMED_OUT):
+            return done(r, tried)
+        best = r
+    # 2. global routes per agent, tried in order of search cost; the first feasible one wins (later routes
+    #    are costlier homotopy classes); NO_PATH when one agent has none
+    from .route import NoRoute, RouteParams, iter_routes, time_route
+
+    rp = RouteParams(n_routes=p.route_candidates, margin=p.route_margin)
+    gens, last = {}, {}
+    for a in problem.agents:
+        gens[a.id] = iter_routes(problem.sdf, a.start, a.goal, float(np.max(a.sphere_radii)), rp, agent=a.id)
+        try:
+            last[a.id] = next(gens[a.id])
+        except NoRoute as exc:
+            base = best if best is not None else _solve(
+                problem, dataclasses.replace(p, max_iterations=1), T, None, uf, cancel, None, "straight line")
+            return done(dataclasses.replace(base, status=PlanStatus.NO_PATH, message=str(exc)), tried)
+    for k in range(p.route_candidates):
+        if k:
+            fresh = False
+            for a in problem.agents:
+                nxt = next(gens[a.id], None)
+                if nxt is not None:
+                    last[a.id], fresh = nxt, True
+            if not fresh:
+                break  # every agent's distinct routes are used up
+        picks = [last[a.id] for a in problem.agents]
+        L = max(r.length for r in picks)
+        Tk = p.total_time if p.total_time is not None else max(L / p.nominal_speed, p.min_total_time)
+        n = int(min(max(p.n_support, math.ceil(L / p.route_spacing) + 1), max(p.max_support, p.n_support)))
+        pk = dataclasses.replace(p, n_support=n)
+        X0 = np.stack([time_route(r.points, n, Tk, a.start_velocity, a.goal_velocity) for r, a in zip(picks, problem.agents)])
+        if problem.dim == 3:  # routes are planar: z moves rest-to-rest between the end heights
+            s = np.linspace(0.0, 1.0, n)
+            sig = 3 * s**2 - 2 * s**3
+            dsig = (6 * s - 6 * s**2) / Tk
+            X0 = np.stack([np.column_stack([X0[i, :, 0:2], a.start[2] + sig * (a.goal[2] - a.start[2]), X0[i, :, 2:4],
+                                            dsig * (a.goal[2] - a.start[2])]) for i, a in enumerate(problem.agents)])
+        r = _solve(problem, pk, Tk, X0, uf, cancel, progress, f"route {k + 1}")
+        tried.append((r.initialisation, str(r.status), r.solve_time_s))
+        if r.succeeded or r.status in (PlanStatus.CANCELLED, PlanStatus.TIMED_OUT):
+            return done(r, tried)
+        if best is None or r.min_clearance_m > best.min_clearance_m:
+            best = r
+    return done(best, tried)
 
 
 class Planner:
@@ -614,7 +844,13 @@ def formation_metrics(problem: PlanProblem, result: PlanResult, samples_per_inte
     """Formation numbers of SPEC §7.2 for one result (edges taken from ``problem.formation``)."""
     trajs = result.trajectories
     pos = {k: tr.dense_positions(samples_per_interval)[1] for k, tr in trajs.items()}
-    errs = [np.linalg.norm(pos[e.a] - pos[e.b] - e.delta, axis=1) for e in problem.formation]
+    def dense_delta(e, n_dense):
+        if not e.varying:
+            return e.delta
+        k = np.linspace(0.0, len(e.delta) - 1, n_dense)
+        return np.column_stack([np.interp(k, np.arange(len(e.delta)), e.delta[:, j]) for j in range(e.delta.shape[1])])
+
+    errs = [np.linalg.norm(pos[e.a] - pos[e.b] - dense_delta(e, len(pos[e.a])), axis=1) for e in problem.formation]
     allerr = np.concatenate(errs) if errs else np.zeros(1)
     ids = list(trajs)
     spacing = math.inf

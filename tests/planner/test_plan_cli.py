@@ -22,7 +22,8 @@ def test_plan_writes_document_and_summary(tmp_path, capsys):
     assert set(doc["agents"]) == {"r1", "r2"}
     for aid, e in doc["agents"].items():
         assert set(e) == {"t", "x", "y", "vx", "vy", "role"}
-        assert len(e["t"]) == 50 and e["role"] == doc["roles"][aid]
+        # the route's length sets the support count (route_spacing), never below n_support = 50
+        assert len(e["t"]) == len(e["x"]) >= 50 and e["role"] == doc["roles"][aid]
         tr = Trajectory.from_dict(aid, e)
         assert tr.duration == pytest.approx(45.0)
     assert doc["stats"]["iterations"] >= 1 and doc["stats"]["min_clearance_m"] > 0
@@ -35,7 +36,7 @@ def test_plan_writes_document_and_summary(tmp_path, capsys):
 def test_no_formation_plot_and_set(tmp_path, capsys):
     out, png = tmp_path / "t.json", tmp_path / "p.png"
     rc = main(["plan", "ch5_gp_case2", "--out", str(out), "--plot", str(png), "--no-formation",
-               "--set", "n_support=30", "--set", "check_inter=3"])
+               "--set", "n_support=30", "--set", "check_inter=3", "--set", "route_spacing=100"])
     assert rc == 0
     assert "no formation factor" in capsys.readouterr().out
     doc = json.loads(out.read_text())

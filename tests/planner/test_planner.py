@@ -98,7 +98,11 @@ def test_bundled_gp_scenarios_succeed_with_clearance(name):
         tr = r.trajectories[a.id]
         np.testing.assert_allclose(tr.positions[0], a.start, atol=1e-2)
         np.testing.assert_allclose(tr.positions[-1], a.goal, atol=1e-2)
-    if name == "ch5_gp_case3":  # the optimum goes around the block: one leader on each side (Fig 5.18)
+    if name == "ch5_gp_case3":
+        # The thesis' GPMP2 (straight-line initialisation) goes around the block with one leader on each
+        # side (Fig 5.18); the default route initialisation takes both leaders round one side (its own test).
+        r = plan(dataclasses.replace(pr, params=dataclasses.replace(pr.params, initialisation="gp_mean")))
+        assert r.status is PlanStatus.SUCCEEDED, r.message
         t = r.trajectories["r1"].times
         p1 = r.trajectories["r1"].sample(t)[0]
         p2 = r.trajectories["r2"].sample(t)[0]
@@ -138,7 +142,10 @@ def test_three_dimensional_agent():
 def test_other_optimizers(optimizer):
     sdf = blob_world().sdf(0.05)
     ag = (PlanAgent(id="a", start=[1.0, 3.0], goal=[9.0, 3.0]),)
-    r = plan(PlanProblem(sdf=sdf, agents=ag, params=PlannerParams(n_support=25, total_time=50.0, optimizer=optimizer)))
+    # from the straight line (undamped Gauss–Newton may reject its first step from a route that already
+    # sits in the hinge band; the route initialisation is tested with the default LM)
+    r = plan(PlanProblem(sdf=sdf, agents=ag, params=PlannerParams(n_support=25, total_time=50.0, optimizer=optimizer,
+                                                                 initialisation="gp_mean")))
     assert r.status in (PlanStatus.SUCCEEDED, PlanStatus.NOT_CONVERGED)
     assert r.final_error < r.initial_error
     assert r.min_clearance_m > 0
@@ -179,11 +186,26 @@ def test_time_budget_and_iteration_limit(gap_sdf):
 
 
 def test_unavoidable_wall_is_reported_in_collision():
+    """Straight-line-only GPMP2 (initialisation gp_mean) cannot cross the wall: an optimiser failure."""
+    w = World(bounds=(0, 0, 10, 6), primitives=(Rectangle(center=[5.0, 3.0], size=[0.3, 6.0]),))
+    ag = (PlanAgent(id="a", start=[1.0, 3.0], goal=[9.0, 3.0]),)
+    r = plan(PlanProblem(sdf=w.sdf(0.05), agents=ag, params=PlannerParams(n_support=20, total_time=40.0,
+                                                                          initialisation="gp_mean")))
+    assert r.status is PlanStatus.IN_COLLISION
+    assert r.min_clearance_m < 0 and "clearance" in r.message
+
+
+def test_unavoidable_wall_is_no_path_with_route_search():
+    """The default planner proves there is no route and says where the free space is cut."""
     w = World(bounds=(0, 0, 10, 6), primitives=(Rectangle(center=[5.0, 3.0], size=[0.3, 6.0]),))
     ag = (PlanAgent(id="a", start=[1.0, 3.0], goal=[9.0, 3.0]),)
     r = plan(PlanProblem(sdf=w.sdf(0.05), agents=ag, params=PlannerParams(n_support=20, total_time=40.0)))
-    assert r.status is PlanStatus.IN_COLLISION
-    assert r.min_clearance_m < 0 and "clearance" in r.message
+    assert r.status is PlanStatus.NO_PATH
+    assert "'a'" in r.message and "cut near" in r.message and "unreachable" in r.message
+    # the cut lies on the wall (x = 5 ± its half thickness + the body)
+    x = float(r.message.split("cut near (")[1].split(",")[0])
+    assert abs(x - 5.0) <= 0.15 + 0.105 + 0.05
+    assert r.trajectories["a"].positions.shape[0] == 20  # a failed result still carries trajectories
 
 
 # ------------------------------------------------------------------ bad input
