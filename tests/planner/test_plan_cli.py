@@ -25,7 +25,8 @@ def test_plan_writes_document_and_summary(tmp_path, capsys):
         # the route's length sets the support count (route_spacing), never below n_support = 50
         assert len(e["t"]) == len(e["x"]) >= 50 and e["role"] == doc["roles"][aid]
         tr = Trajectory.from_dict(aid, e)
-        assert tr.duration == pytest.approx(45.0)
+        # the scenario's 45 s horizon, stretched only as far as the dense speed limit needs (≤ 5 %)
+        assert tr.duration == pytest.approx(doc["stats"]["total_time_s"]) and 45.0 <= tr.duration <= 45.0 * 1.05
     assert doc["stats"]["iterations"] >= 1 and doc["stats"]["min_clearance_m"] > 0
     assert doc["formation"]["factor"] is True and doc["formation"]["edges"][0]["delta"] == [0.0, 1.0]
     from server.schema import check_trajectory_document  # the wire layer accepts it
