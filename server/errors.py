@@ -71,6 +71,8 @@ CODES: tuple[ErrorCode, ...] = (
     ErrorCode(211, "PLAN_IN_COLLISION", "the optimised trajectory collides; the error carries the result"),
     ErrorCode(212, "PLAN_TIMED_OUT", "the time budget ran out; the error carries the result"),
     ErrorCode(213, "PLAN_CANCELLED", "the plan was cancelled (service shutting down)"),
+    ErrorCode(214, "PLAN_NO_PATH", "no collision-free route exists at an agent's body radius (unreachable goal); "
+                                   "the message names the agent and where the free space is cut"),
     ErrorCode(220, "ROLE_ASSIGNMENT_FAILED", "role assignment is infeasible (more roles than qualified agents)"),
     ErrorCode(290, "SERVICE_BUSY", "the planner's queue is full; retry later or use another planner"),
     ErrorCode(291, "SHUTTING_DOWN", "the planner is shutting down; use another planner"),
@@ -126,6 +128,7 @@ STATUS_CODES: dict[str, str] = {
     "IN_COLLISION": "PLAN_IN_COLLISION",
     "TIMED_OUT": "PLAN_TIMED_OUT",
     "CANCELLED": "PLAN_CANCELLED",
+    "NO_PATH": "PLAN_NO_PATH",
 }
 
 assert all(v in BY_NAME for v in EXCEPTION_CODES.values()) and all(v in BY_NAME for v in STATUS_CODES.values())

@@ -447,7 +447,7 @@ class PlanReply(Message):
     plan_id: str = _ids("unique id of this plan (also on the published AgentTrajectory / RoleAssignment)")
     team: str = _ids("team id used for the publish keys")
     scenario: str = F("scenario name", max_length=256)
-    status: Literal["SUCCEEDED", "NOT_CONVERGED", "IN_COLLISION", "TIMED_OUT", "CANCELLED"] = F("solver outcome")
+    status: Literal["SUCCEEDED", "NOT_CONVERGED", "IN_COLLISION", "TIMED_OUT", "CANCELLED", "NO_PATH"] = F("solver outcome")
     agents: tuple[str, ...] = F("agent ids of the team, in scenario order", factory=tuple)
     iterations: int = F("[-] optimiser iterations", 0, minimum=0)
     solve_time_s: float = F("[s] time spent in the planner", 0.0, minimum=0)

@@ -395,6 +395,23 @@ def test_real_planner_end_to_end(make_service, sessions):
     assert "bogus" in err.message
 
 
+def test_real_planner_unreachable_goal_is_plan_no_path(make_service, sessions):
+    """A wall sealing the goal: the GPMP2 service answers PLAN_NO_PATH (214) naming the agent and the cut."""
+    from server.planner_service import gpmp2_planner
+
+    make_service("pnp", planner=gpmp2_planner)
+    s = sessions()
+    assert wait_planners(s, ["pnp"])
+    doc = inline_doc(world={"bounds": [0, 0, 4, 4], "resolution": 0.05,
+                            "obstacles": [{"type": "wall", "start": [2.0, 0.0], "end": [2.0, 4.0], "thickness": 0.1}]},
+                     goals=[[3.5, 2.0]], team=[{"id": "a1", "type": "burger", "start": [0.5, 2.0]}], formation=None)
+    doc.pop("formation")
+    doc["team"][0]["goals"] = doc.pop("goals")
+    err = expect_error(s, {"schema": REQ, "inline": doc, "options": {"timeout_s": 30}}, "PLAN_NO_PATH")
+    assert err.code == 214 and "'a1'" in err.message and "cut near" in err.message
+    assert err.result is not None and err.result.status == "NO_PATH" and err.result.published is False
+
+
 def test_world_sdf_is_shared_between_equal_worlds_only():
     """server.planning.world_sdf: equal worlds (parsed twice) share one SDF; a changed obstacle does not."""
     import numpy as np
