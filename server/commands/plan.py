@@ -1,12 +1,17 @@
 """`tvf plan SCENARIO --out traj.json [--plot plan.png] [--no-formation] [--refine]`: offline map → trajectory.
 
-Plans the scenario's leader roles with GPMP2 (server.planning), writes the
-``tvf.trajectory/1`` document (docs/trajectory.md) and prints one summary
-line.  Exit codes: 0 the plan (and, with ``--refine``, every refinement)
-succeeded; 1 it did not (the file is still written: a failed plan carries
-its trajectories); 2 bad input (unknown scenario, start/goal in collision,
-bad parameter).  A per-iteration progress line goes to stderr only when it
-is a terminal.
+Plans the scenario's leader roles with GPMP2 (server.planning): every team
+goal in order, a reference sampled into time-stamped waypoints, or each
+agent's own goals — one leg each, chained into one trajectory per agent.
+Writes the ``tvf.trajectory/1`` document (docs/trajectory.md) and prints one
+summary line (``…, N legs`` when there is more than one leg).  When no route
+exists at some agent's body radius (status ``NO_PATH``) a second line on
+stderr says ``unreachable`` with the planner's message (which agent, where
+the free space is cut; which leg).  Exit codes: 0 the plan (and, with
+``--refine``, every refinement) succeeded; 1 it did not (the file is still
+written: a failed plan carries its trajectories); 2 bad input (unknown
+scenario, start/goal in collision, bad parameter).  A per-iteration progress
+line goes to stderr only when it is a terminal.
 """
 from __future__ import annotations
 
@@ -37,7 +42,8 @@ def _progress_printer():
         return None
 
     def show(p):
-        print(f"\r  iteration {p.iteration:3d}  error {p.error:12.4f}  {p.elapsed_s * 1e3:7.1f} ms", end="",
+        leg = f"leg {p.leg + 1}/{p.n_legs}  " if getattr(p, "n_legs", 1) > 1 else ""
+        print(f"\r  {leg}iteration {p.iteration:3d}  error {p.error:12.4f}  {p.elapsed_s * 1e3:7.1f} ms", end="",
               file=sys.stderr, flush=True)
     return show
 
@@ -46,7 +52,8 @@ def run(args) -> int:
     from maps.errors import MapError
     from maps.scenario import load_scenario
     from planner.errors import PlannerError
-    from server.planning import plan_scenario
+    from planner import PlanStatus
+    from server.planning import display_problem, plan_scenario
 
     try:
         overrides = parse_assignments(args.set)
@@ -65,19 +72,23 @@ def run(args) -> int:
         path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(json.dumps(out.document, indent=1))
     roles = ", ".join(f"{a}={out.setup.roles[a]}" for a in out.setup.leaders)
+    n_legs = len(out.setup.legs)
     line = (f"{sc.name}: {r.status} in {r.iterations} iterations, {r.solve_time_s * 1e3:.0f} ms, "
             f"min clearance {r.min_clearance_m:.3f} m ({roles}"
-            f"{', no formation factor' if args.no_formation else ''}) -> {path}")
+            f"{', no formation factor' if args.no_formation else ''}){f', {n_legs} legs' if n_legs > 1 else ''} "
+            f"-> {path}")
     ok = r.succeeded
     if args.refine:
         ref = ", ".join(f"{a} {x.status}" for a, x in out.refined.items()) or "no ground leaders"
         line += f"; refined: {ref}"
         ok = ok and all(x.success for x in out.refined.values())
     print(line)
+    if r.status is PlanStatus.NO_PATH:
+        print(f"tvf plan: {sc.name}: unreachable: {r.message}", file=sys.stderr)
     if args.plot:
         from planner.plots import plot_plan
 
-        plot_plan(args.plot, out.setup.problem, r, roles=out.setup.roles,
+        plot_plan(args.plot, display_problem(out.setup, r), r, roles=out.setup.roles,
                   title=f"{sc.name}: {r.status}, {r.iterations} it, {r.solve_time_s * 1e3:.0f} ms, "
                         f"clearance {r.min_clearance_m:.3f} m{' (no formation factor)' if args.no_formation else ''}")
     return 0 if ok else 1
