@@ -8,7 +8,8 @@ ROOT = Path(__file__).resolve().parents[1]
 THIRD_PARTY_ALLOWED = {
     "maps": {"numpy", "scipy", "yaml"},
     "controllers": {"numpy", "scipy", "maps"},
-    "planner": {"numpy", "scipy", "gtsam", "casadi", "qpsolvers", "osqp", "maps"},
+    # skimage: the compiled minimum-cost-path search of planner.route (see BENCHMARKS.md, "Route search")
+    "planner": {"numpy", "scipy", "gtsam", "casadi", "qpsolvers", "osqp", "skimage", "maps"},
 }
 PROJECT = {"maps", "controllers", "planner", "server"}
 STDLIB_OK = set(__import__("sys").stdlib_module_names)
