@@ -75,6 +75,9 @@ class RouteParams:
     search_cell: float = 0.05
     """[m] lattice cell of the search: finer SDFs are searched on a block-min coarsening (NO_PATH is always
     decided on the SDF's own lattice)."""
+    max_search_cells: int = 1_000_000
+    """[-] the coarse search lattice has at most about this many cells (a 4000 × 4000 map is searched
+    coarsened by 4); the SDF's own lattice is searched only to prove NO_PATH."""
     smooth_iterations: int = 20
     """[-] clearance-preserving Laplacian smoothing steps on the resampled route."""
 
@@ -232,7 +235,8 @@ def iter_routes(sdf, start, goal, radius: float, params: RouteParams | None = No
     unreachable at ``radius``.
     """
     prm = params or RouteParams()
-    k = max(1, int(prm.search_cell / sdf.resolution + 1e-9))
+    k = max(1, int(prm.search_cell / sdf.resolution + 1e-9),
+            int(math.ceil(math.sqrt(sdf.values.size / prm.max_search_cells))))
     fine = _Lattice(values=sdf.values, origin=np.asarray(sdf.origin, float), resolution=sdf.resolution)
     gen = _search(sdf, _coarsen(sdf, k) if k > 1 else fine, start, goal, radius, prm, agent)
     try:
