@@ -12,7 +12,10 @@ imported).  A suite function has the signature::
 
 and lives in ``server/experiments/<suite>.py``; options it does not take are
 not passed when left at their defaults.  Exit codes: 0 ok, 1 some row did not
-converge / succeed, 2 bad input.
+converge / succeed, 2 bad input.  A suite whose rows are measurements rather
+than pass/fail runs (``planner``: one row per planner variant) returns
+``"ok": True`` when it ran, and the exit code follows that flag (0) instead of
+the rows' ``converged``.
 """
 from __future__ import annotations
 
@@ -29,6 +32,7 @@ SUITES = {
     "apf": "server.experiments.apf:bench",
     "formation": "server.experiments.formation:bench",
     "refine": "server.experiments.refine:bench",
+    "planner": "server.experiments.planner_suite:bench",
 }
 """Suite name -> "module:function"; later suites (apf, formation) add one line each."""
 
@@ -40,11 +44,13 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--json", metavar="PATH", help="write the rows (JSON list) here")
     p.add_argument("--md", metavar="PATH", help="write the Markdown table here")
     p.add_argument("--plot", metavar="DIR", help="write figures into DIR")
-    p.add_argument("--case", action="append", default=None, metavar="NAME", help="run only this case (repeatable)")
+    p.add_argument("--case", action="append", default=None, metavar="NAME",
+                   help="run only this case (repeatable; planner: size quick or full, and/or problem kinds)")
     p.add_argument("--controller", action="append", default=None, choices=("smc", "tsmc"),
                    help="run only this controller (repeatable; default both)")
     p.add_argument("--variant", action="append", default=None, metavar="NAME",
-                   help="parameter variant (ch3: thesis, tuned; repeatable; default all)")
+                   help="parameter variant (ch3: thesis, tuned; planner: tvf, straight_line, ompl_rrtconnect; "
+                        "repeatable; default all)")
     p.add_argument("--seed", type=int, default=0, help="seed for random starts / disturbances (default 0)")
     p.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
                    help="override a controller parameter in every run (e.g. eta=0.2); repeatable")
@@ -116,6 +122,9 @@ def run(args) -> int:
         Path(args.md).parent.mkdir(parents=True, exist_ok=True)
         Path(args.md).write_text(md)
     print(md, end="" if md.endswith("\n") else "\n")
+    if "ok" in out:  # measurement suites: the numbers are the result
+        print(f"{args.suite}: {len(rows)} rows, {time.perf_counter() - t0:.1f} s")
+        return 0 if out["ok"] else 1
     ok = sum(1 for r in rows if r.get("converged", r.get("status") in ("goal", "reached")))
     print(f"{args.suite}: {len(rows)} rows, {ok} converged, {time.perf_counter() - t0:.1f} s")
     return 0 if ok == len(rows) else 1
