@@ -1,39 +1,83 @@
-"""Build the joint GPMP2 factor graph and its initial values.
+"""Build the joint GPMP2 factor graph and its initial values; cull the separation factors between iterations.
 
 One graph for all planned agents (any number, one common position dimension
 ``dim`` ∈ {2, 3}).  Per agent: start/goal priors, a GP prior per interval,
 obstacle hinges at every support state and ``check_inter`` GP-interpolated
 points per interval, optional speed limits.  Between agents: formation
-factors (listed edges, interior support states) and separation hinges
-(every pair, at the same check points as the obstacle cost).
+factors (listed edges, interior support states; the displacement may be one
+``δ_ab`` or one per support state) and separation hinges (every pair that
+can come within reach, at the same check points as the obstacle cost).
 
 **Factor modes** (``PlannerParams.factor_mode``) — same cost, different speed:
 
 ``"batched"`` (default)
-    One ``CustomFactor`` per *group* of consecutive intervals carrying every
-    obstacle check (support states, interpolated points, all spheres) of
-    every agent, every pair's separation checks and the speed limits in
-    those intervals; the callbacks share a cache that evaluates *all* checks
-    of the graph in one vectorised numpy pass (:class:`BatchEvaluator`)
-    whenever GTSAM asks for states it has not seen, so a callback is a
-    lookup.  Linear factors (GP prior, priors, formation) are native GTSAM
-    factors (no Python at all).  Why groups: GTSAM's Python binding copies
-    the whole ``Values`` into every CustomFactor callback (measured: ~0.3 µs
-    per stored state, so O(agents·N) per callback), so the number of
-    callbacks — not the numpy work — dominates; grouping trades that against
-    denser Jacobian blocks (:func:`auto_group`).  Merging the GP prior into
-    the Python factor was not done: it is already native, merging would only
-    add Python work.
+    *Per-agent group factors*: one ``CustomFactor`` per agent and group of
+    ``M`` consecutive intervals (keys: that agent's ``M+1`` states only)
+    carrying the agent's obstacle checks (support states, interpolated
+    points, all spheres) and speed limits in those intervals.  *Per-pair
+    window factors*: one ``CustomFactor`` per agent pair and window of
+    ``M_p`` intervals (keys: the two agents' states in the window) carrying
+    that pair's separation checks — only for *active* (pair, window)s, see
+    culling below.  All callbacks share a cache that evaluates every check of
+    the graph in one vectorised numpy pass (:class:`BatchEvaluator`) whenever
+    GTSAM asks for states it has not seen, so a callback is a lookup.
+    Linear factors (GP prior, priors, formation) are native GTSAM factors.
 ``"interval"``
-    The same factor layout, each callback evaluating its own interval.
+    One self-evaluating CustomFactor per agent-interval (obstacles), per
+    support state (speed limit) and per pair-interval (separation).
 ``"naive"``
     One Python ``CustomFactor`` per check point and every factor (linear
     ones too) as a Python callback: the straightforward port of GPMP2 to
     Python, kept only as the benchmark baseline.
+
+Culling applies to every mode with the same (pair, window) partition, so the
+three modes give the same cost for the same active set.
+
+**Why this layout (measured, bench/bench_planner.py).**  The previous layout
+put every agent and every pair into one factor per group of intervals, so a
+factor had ``2·A·(M+1)`` keys and rows for all pairs: GTSAM forms ``JᵀJ`` of
+every factor densely (``rows × cols²``) and eliminates cliques of all its
+keys, so the linear solve, not Python, grew with agents² and, through the
+group size, with N.  Keys of one agent (or one pair) per factor keep the
+cliques small: the Hessian has the sparsity of the real couplings (the GP
+chain of each agent, formation edges, active pairs) and COLAMD orders it
+well.  Callbacks: GTSAM's binding hands a callback the ``Values`` by
+reference when Python owns it (``graph.error(v)`` from Python) but copies it
+into every callback when a C++ optimiser evaluates its internal iterates
+(~0.25 µs per stored state per callback: quadratic in the problem size), so
+:mod:`planner.solve` iterates LM in Python on Python-owned ``Values``; a
+callback then costs ~2 µs + ~1.5 µs per key whatever the problem size, and
+:meth:`BatchEvaluator.prepare` spares it reading its states.  Group
+sizes: :func:`auto_group`, :func:`auto_pair_group`.
+
+**Spatial culling of separation factors (conservative).**  Pair (a, b) in
+window w is *active* when, at the current values, the smallest distance
+between the two agents' centres over the window's check points (the points
+the separation hinge evaluates) is below the reach
+
+    ρ_ab = r_a + r_b + ε_sep + m_ab,   m_ab = max(m, μ_a + μ_b)
+
+where ``m`` is the culling margin (:data:`CULL_MARGIN`) and ``μ_a`` the
+largest movement of any of agent a's check points since the previous update
+(a step of the same size cannot bring a culled pair into its hinge band).
+An active window is dropped only beyond ``ρ_ab + m`` (hysteresis).  An
+inactive window's hinge is exactly zero (its distance exceeds ``r_a + r_b +
+ε_sep``), so the culled graph has the full cost and gradient at the values it
+was culled at.  :meth:`BuiltGraph.update_pairs` recomputes the set (bounding
+boxes of each agent's check points per window first, then the exact
+synchronous distances for the candidate pairs, all vectorised);
+:func:`planner.solve.optimize` calls it before the first and after every
+iteration and, when the set changed, continues from the current values on
+the new graph (same LM λ) and does not declare convergence on an iteration
+whose cost the change altered.  So at the returned values every pair with a
+non-zero separation cost is in the graph.  ``build_graph`` without
+``cull_pairs`` starts with every window active (the exact full cost at any
+values); the dense check in ``plan()`` remains the final arbiter.
 """
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Callable
 
 import gtsam
 import numpy as np
@@ -47,11 +91,16 @@ from .factors.priors import state_prior_factor, state_prior_linear_factor
 from .factors.separation import separation_error, separation_hinge
 from .factors.velocity_limit import velocity_limit_error
 
-__all__ = ["FACTOR_MODES", "INITIALISATIONS", "Layout", "BuiltGraph", "BatchEvaluator", "build_graph", "straight_line",
-           "gp_mean_line", "initial_states", "values_to_states"]
+__all__ = ["FACTOR_MODES", "INITIALISATIONS", "CULL_MARGIN", "Layout", "BuiltGraph", "BatchEvaluator", "build_graph",
+           "straight_line", "gp_mean_line", "initial_states", "values_to_states", "auto_group", "auto_pair_group",
+           "windows", "pair_window_distances"]
 
 FACTOR_MODES = ("batched", "interval", "naive")
 INITIALISATIONS = ("route", "gp_mean", "constant_velocity")
+CULL_MARGIN = 0.25
+"""[m] default separation-culling margin m (see the module doc): pairs farther apart than r_a + r_b + ε_sep + m
+at every check point of a window carry no separation factor there.  Larger keeps more pairs (more work per
+iteration, fewer graph rebuilds); the per-update movement term makes it safe for any value ≥ 0."""
 _INACTIVE_RADIUS = -1e6  # padding sphere: clearance huge, hinge never active
 
 
@@ -112,194 +161,538 @@ def _spheres(agents, dim):
     return O, R, np.array([len(r) for r in rads])
 
 
-class BatchEvaluator:
-    """All obstacle and separation checks of the graph in one vectorised evaluation, served per time slice.
+def windows(n_intervals: int, size: int) -> np.ndarray:
+    """(W, 2) ``[k0, k1)`` interval ranges of ``size`` consecutive intervals (the last may be shorter)."""
+    size = max(1, min(int(size), int(n_intervals)))
+    k0 = np.arange(0, n_intervals, size)
+    return np.stack([k0, np.minimum(k0 + size, n_intervals)], axis=1)
 
-    ``batched`` mode puts one ``CustomFactor`` on each interval ``k`` that
-    carries *every* agent's obstacle checks in that interval (support state
-    + interpolated points, all body spheres) and every pair's separation
-    checks; the last interval also carries the checks at the final support
-    states.  Keys of slice k: ``[x_{0,k}, x_{0,k+1}, x_{1,k}, x_{1,k+1}, …]``.
 
-    When a callback sees states that differ from the cached ones, the whole
-    cache is recomputed from the ``gtsam.Values`` GTSAM is evaluating
-    (``utilities.extractVectors`` — keys sort agent-major, see
-    :mod:`planner.keys`) in one numpy pass over all agents, intervals,
-    check points and spheres; the other callbacks of that sweep are then
-    slice lookups.  A slice is served only when the exact bytes of its
-    states match the cache, so any evaluation order is correct.  Jacobians
-    are computed with the errors (LM linearises at the point it has just
-    evaluated and accepted).  Result buffers are preallocated; their zero
-    pattern (blocks of states a row does not depend on) never changes.
+def auto_group(n_agents: int, n_intervals: int) -> int:
+    """Intervals per agent group factor (batched mode) when ``slice_intervals`` is None.
+
+    Empirical (bench/bench_planner.py, 2-core Xeon; a group factor has the
+    keys of one agent only, so the choice no longer depends on the number of
+    agents): a callback costs ~2 µs + ~1.5 µs per key and GTSAM's dense
+    ``JᵀJ`` of a factor costs rows × (keys·2·dim)²; 4 intervals per factor
+    (5 keys) is the minimum of the sum up to 100 intervals, 8 beyond (fewer
+    callbacks, the dense blocks still small)."""
+    del n_agents  # kept for the signature; per-agent factors make the optimum independent of it
+    return int(max(1, min(n_intervals, 4 if n_intervals <= 100 else 8)))
+
+
+def auto_pair_group(n_intervals: int) -> int:
+    """Intervals per pair window (separation factor and culling unit): 4 (a pair factor has 2·(4+1) keys)."""
+    return int(max(1, min(n_intervals, 4)))
+
+
+class _PairBlock:
+    """Separation rows of a set of (pair, window)s: flat Jacobian / error buffers and their scatter indices.
+
+    Factor q (pair ``p``, window ``w`` = intervals ``[k0, k1)``) has keys
+    ``x_{a,k0..k1}, x_{b,k0..k1}`` and ``(k1-k0)·T`` rows (check point t of
+    interval k0+s is row ``s·T + t``), plus one row for the final support
+    states when w is the last window.  Its (whitened) Jacobian is stored key
+    after key, each ``(rows, D)``, from ``off[q]`` in :attr:`J`; its errors
+    from ``eoff[q]`` in :attr:`e`.  The zero pattern never changes for one set.
     """
 
-    def __init__(self, layout: Layout, sdf, offsets, radii, n_spheres, eps_obs, pairs, radius_sum, eps_sep, coef,
-                 v_max=None, group: int = 1):
+    def __init__(self, ev: "BatchEvaluator", mask: np.ndarray):
+        T, D, W = ev.T, ev.D, len(ev.pair_windows)
+        q = np.argwhere(mask)
+        pq, wq = q[:, 0], q[:, 1]
+        Q = len(pq)
+        w0, w1 = ev.pair_windows[wq, 0], ev.pair_windows[wq, 1]
+        n_int = w1 - w0
+        last = wq == W - 1
+        nA = n_int + 1
+        rows = n_int * T + last.astype(int)
+        size = 2 * nA * rows
+        self.off = np.concatenate([[0], np.cumsum(size)])[:-1].astype(np.int64)
+        self.eoff = np.concatenate([[0], np.cumsum(rows)])[:-1].astype(np.int64)
+        self.J = np.zeros((int(size.sum()), D))
+        self.e = np.zeros(int(rows.sum()))
+        self.slot = {(int(p), int(w)): i for i, (p, w) in enumerate(zip(pq, wq))}
+        self._shape = [(int(o), int(eo), int(r), 2 * int(n)) for o, eo, r, n in zip(self.off, self.eoff, rows, nA)]
+        self._views = [None] * Q
+        # every interval of every factor: (Qi,) factor index, offset s in the window, agents, interval k
+        qi = np.repeat(np.arange(Q), n_int)
+        s = np.arange(len(qi)) - np.repeat(np.cumsum(n_int) - n_int, n_int)
+        self.ia = ev.pairs[pq[qi], 0]
+        self.ib = ev.pairs[pq[qi], 1]
+        self.k = w0[qi] + s
+        self.rsum = ev.rsum[pq[qi]][:, None]
+        t = np.arange(T)[None, :]
+        b, r, n, s = self.off[qi][:, None], rows[qi][:, None], nA[qi][:, None], s[:, None]
+        row = s * T + t
+        self.dA0, self.dA1 = b + s * r + row, b + (s + 1) * r + row
+        self.dB0, self.dB1 = b + (n + s) * r + row, b + (n + s + 1) * r + row
+        self.de = self.eoff[qi][:, None] + row
+        qe = np.flatnonzero(last)
+        self.ea, self.eb = ev.pairs[pq[qe], 0], ev.pairs[pq[qe], 1]
+        self.ersum = ev.rsum[pq[qe]]
+        re = n_int[qe] * T
+        self.dEA = self.off[qe] + (nA[qe] - 1) * rows[qe] + re
+        self.dEB = self.off[qe] + (2 * nA[qe] - 1) * rows[qe] + re
+        self.dEe = self.eoff[qe] + re
+        self.Q = Q
+
+    def fill(self, X: np.ndarray, coef: np.ndarray, eps: float, dim: int, w: float) -> None:
+        """Evaluate at states ``X`` (A, N+1, D); ``w`` = 1/σ_sep whitens the rows."""
+        if len(self.k):
+            k, ia, ib = self.k, self.ia, self.ib
+            d0 = (X[ia, k] - X[ib, k])[:, None, :]
+            d1 = (X[ia, k + 1] - X[ib, k + 1])[:, None, :]
+            diff = interpolate_positions(d0, d1, coef)                     # (Qi, T, dim)
+            es, Gs = separation_hinge(diff, self.rsum, eps)
+            Gs *= w
+            c = coef[None, :, :, None]                                      # (1, T, 4, 1)
+            Ja0 = np.concatenate([c[:, :, 0] * Gs, c[:, :, 1] * Gs], axis=-1)
+            Ja1 = np.concatenate([c[:, :, 2] * Gs, c[:, :, 3] * Gs], axis=-1)
+            J = self.J
+            J[self.dA0] = Ja0
+            J[self.dA1] = Ja1
+            J[self.dB0] = -Ja0
+            J[self.dB1] = -Ja1
+            self.e[self.de] = es * w
+        if len(self.ea):
+            N = X.shape[1] - 1
+            ep, Gp = separation_hinge(X[self.ea, N, :dim] - X[self.eb, N, :dim], self.ersum, eps)
+            self.J[self.dEA, :dim] = w * Gp
+            self.J[self.dEB, :dim] = -w * Gp
+            self.e[self.dEe] = w * ep
+
+    def factor(self, q: int):
+        """(e, [J per key]) views of factor slot q (made once per block)."""
+        v = self._views[q]
+        if v is None:
+            o, eo, r, n = self._shape[q]
+            v = self._views[q] = (self.e[eo:eo + r], [self.J[o + i * r:o + (i + 1) * r] for i in range(n)])
+        return v
+
+
+class BatchEvaluator:
+    """All obstacle, speed-limit and (active) separation checks of the graph in one vectorised evaluation.
+
+    Serves two kinds of ``CustomFactor`` (batched mode), both returning
+    *whitened* rows (``e/σ``, ``J/σ``) with a unit noise model, so GTSAM does
+    no per-factor whitening:
+
+    * agent group ``(a, g)``: keys ``x_{a,k0..k1}`` of agent a over the
+      intervals ``[k0, k1)`` of group g; per interval ``R = T·S + V`` rows
+      (check point t, sphere s at row ``t·S + s``; the speed limit of
+      ``x_{a,k}`` at row ``T·S`` when any agent has a ``v_max``, V = 1), and
+      in the last group ``S + V`` rows for ``x_{a,N}``.  Agents with fewer
+      spheres than the most get padding spheres that never activate, agents
+      without a ``v_max`` a speed row that is always 0 (rows of zeros add no
+      cost and no gradient);
+    * pair window ``(p, w)``: see :class:`_PairBlock` (only the active ones
+      are evaluated in the shared pass; an inactive one asked for anyway is
+      evaluated on its own).
+
+    When a callback sees states that differ from the cached ones, everything
+    is recomputed from the ``gtsam.Values`` GTSAM is evaluating
+    (``utilities.extractVectors`` — keys sort agent-major, see
+    :mod:`planner.keys`) in one numpy pass over agents, intervals, check
+    points and spheres, then scattered into the factors' preallocated
+    Jacobian buffers with precomputed indices; the other callbacks of the
+    sweep are slice lookups.  A factor is served only when the exact bytes of
+    its states match the cache, so any evaluation order is correct —
+    except for a ``Values`` handed to :meth:`prepare` (the optimiser's own
+    iterates, which it never mutates): callbacks given that very object are
+    served without reading its states (reading them costs ~1.5 µs a key).
+    Jacobians are computed with the errors (LM linearises at the point it has
+    just evaluated and accepted).
+    """
+
+    def __init__(self, layout: Layout, sdf, offsets, radii, eps_obs: float, coef, *, v_max=None, group: int = 4,
+                 pairs=(), radius_sum=(), eps_sep: float = 0.0, pair_windows=None, active=None,
+                 sigma_obs: float = 1.0, sigma_velocity: float = 1.0, sigma_separation: float = 1.0):
         self.L = layout
         A, N, D, dim = layout.n_agents, layout.n_support - 1, layout.D, layout.dim
         self.sdf = sdf
-        self.offsets = offsets[:, None]            # (A, 1, S, 2): broadcasts over (N, A, T)
-        self.radii = radii[:, None]                # (A, 1, S)
-        self.off_end, self.rad_end = offsets, radii
         self.eps_obs = float(eps_obs)
-        self.pairs = np.asarray(pairs, dtype=np.int64).reshape(-1, 2)
-        P = len(self.pairs)
-        self.rsum = np.asarray(radius_sum, dtype=float).reshape(P, 1)
-        self.eps_sep = float(eps_sep)
-        self.coef = coef                           # (T, 4) one interval's check coefficients
-        T = len(coef)
-        S = offsets.shape[1]
-        self.T, self.N, self.A, self.P, self.D, self.dim = T, N, A, P, D, dim
-        # obstacle rows: agent-major, then check point, then (real) sphere
-        real = np.arange(S)[None, :] < np.asarray(n_spheres)[:, None]            # (A, S)
-        self.obs_sel = np.flatnonzero(np.broadcast_to(real[:, None, :], (A, T, S)).reshape(-1))
-        ag = np.broadcast_to(np.arange(A)[:, None, None], (A, T, S)).reshape(-1)[self.obs_sel]
-        tt = np.broadcast_to(np.arange(T)[None, :, None], (A, T, S)).reshape(-1)[self.obs_sel]
-        self.obs_agent, self.obs_coef = ag, coef[tt][:, :, None]                  # (Ro, 4, 1)
-        Ro = len(ag)
-        self.end_sel = np.flatnonzero(real.reshape(-1))
-        self.end_agent = np.broadcast_to(np.arange(A)[:, None], (A, S)).reshape(-1)[self.end_sel]
-        Re = len(self.end_agent)
-        self.sep_a = np.repeat(self.pairs[:, 0], T)
-        self.sep_b = np.repeat(self.pairs[:, 1], T)
-        self.sep_coef = np.tile(coef, (P, 1))[:, :, None]                         # (P·T, 4, 1)
-        # speed-limit rows (agents with a finite v_max): state x_{a,k} in slice k, and x_{a,N} in the last
-        vm = np.full(A, np.inf) if v_max is None else np.asarray(v_max, dtype=float)
+        self.w_obs, self.w_vel, self.w_sep = 1.0 / sigma_obs, 1.0 / sigma_velocity, 1.0 / sigma_separation
+        self.coef = np.asarray(coef, dtype=float)            # (T, 4) one interval's check coefficients
+        T, S = len(self.coef), offsets.shape[1]
+        self.A, self.N, self.D, self.dim, self.T, self.S = A, N, D, dim, T, S
+        self._off = offsets[:, None, None]                    # (A, 1, 1, S, 2): broadcasts over (A, N, T, S)
+        self._rad = radii[:, None, None]
+        self._off_end, self._rad_end = offsets, radii
+        self._c = [self.w_obs * self.coef[:, i][:, None, None] for i in range(4)]   # (T, 1, 1) each, whitened
+        vm = np.full(A, np.inf) if v_max is None else np.asarray(v_max, dtype=float).reshape(A)
         self.vel_agent = np.flatnonzero(np.isfinite(vm))
-        self.vel_max = vm[self.vel_agent]
-        Av = len(self.vel_agent)
-        self.Ro, self.Rs = Ro, Ro + P * T
-        self.R = self.Rs + Av
-        self.rows_last = self.R + Re + P + Av
-        self.e = np.zeros((N, self.R))
-        self.J = np.zeros((N, 2 * A, self.R, D))
-        self.e_last = np.zeros(self.rows_last)
-        self.J_last = np.zeros((2 * A, self.rows_last, D))
-        self._ro = np.arange(Ro)
-        self._rs = Ro + np.arange(P * T)
-        self._re = self.R + np.arange(Re)
-        self._rp = self.R + Re + np.arange(P)
-        self._rv = self.Rs + np.arange(Av)
-        self._rv_end = self.R + Re + P + np.arange(Av)
+        self.v_max = vm
+        V = 1 if len(self.vel_agent) else 0
+        self.V = V
+        R, Re = T * S + V, S + V
+        self.R, self.Re = R, Re
+        # ---- agent groups
+        self.groups = windows(N, group)
+        G = len(self.groups)
+        self.M = int(self.groups[0, 1] - self.groups[0, 0])
+        n_int = self.groups[:, 1] - self.groups[:, 0]
+        rows = n_int * R
+        rows[-1] += Re
+        size = (n_int + 1) * rows
+        self.group_rows = rows
+        self.goff = np.concatenate([[0], np.cumsum(size)])[:-1].astype(np.int64)
+        self.geoff = np.concatenate([[0], np.cumsum(rows)])[:-1].astype(np.int64)
+        per, per_e = int(size.sum()), int(rows.sum())
+        self._per, self._per_e = per, per_e
+        self.J = np.zeros((A * per, D))
+        self.e = np.zeros(A * per_e)
+        k = np.arange(N)
+        g = k // self.M
+        s = k - self.groups[g, 0]
+        rg = rows[g]
+        ag = np.arange(A)[:, None]
+        base = ag * per + self.goff[g][None, :]                          # (A, N)
+        ebase = ag * per_e + self.geoff[g][None, :]
+        ro = (np.arange(T)[:, None] * S + np.arange(S)[None, :])        # (T, S) row of check t, sphere s
+        x4 = (slice(None), slice(None), None, None)
+        self._d0 = base[x4] + (s * rg + s * R)[None, :, None, None] + ro    # (A, N, T, S)
+        self._d1 = base[x4] + ((s + 1) * rg + s * R)[None, :, None, None] + ro
+        self._de = ebase[x4] + (s * R)[None, :, None, None] + ro
+        gl = G - 1
+        bl = np.arange(A) * per + self.goff[gl] + int(n_int[gl]) * rows[gl] + int(n_int[gl]) * R   # x_N is the last key
+        ebl = np.arange(A) * per_e + self.geoff[gl] + int(n_int[gl]) * R
+        self._dEo = bl[:, None] + np.arange(S)[None, :]                  # (A, S)
+        self._dEeo = ebl[:, None] + np.arange(S)[None, :]
+        if V:
+            self._dv = base + s * rg + s * R + T * S                     # (A, N): speed row, key x_{a,k} (slot s)
+            self._dev = ebase + s * R + T * S
+            self._dEv = bl + S
+            self._dEev = ebl + S
+        self._Jo0 = np.zeros((A, N, T, S, D))
+        self._Jo1 = np.zeros((A, N, T, S, D))
+        # ---- pairs
+        self.pairs = np.asarray(pairs, dtype=np.int64).reshape(-1, 2)
+        self.rsum = np.asarray(radius_sum, dtype=float).reshape(-1)
+        self.eps_sep = float(eps_sep)
+        self.pair_windows = windows(N, 4) if pair_windows is None else np.asarray(pair_windows, dtype=np.int64)
         self._bytes = None
+        self._X = None
+        self._trusted = None
+        self._nbytes = D * 8                                             # one state
         self.refreshes = 0
-        # groups of `group` consecutive intervals form one factor (keys time-major: x_{0,k}, …, x_{A-1,k}, x_{0,k+1}, …)
-        M = max(1, min(int(group), N))
-        starts = list(range(0, N, M))
-        self.groups = [(k0, min(k0 + M, N)) for k0 in starts]
-        self.M = M
-        self.n_full = len(self.groups) - 1              # all but the last group have exactly M intervals
-        self.GJ = np.zeros((self.n_full, M + 1, A, M, self.R, D))
-        self.Ge = np.zeros((self.n_full, M * self.R))
-        k0L, k1L = self.groups[-1]
-        ML = k1L - k0L
-        self.ML = ML
-        self.rows_group_last = (ML - 1) * self.R + self.rows_last
-        self.GJL = np.zeros((ML + 1, A, self.rows_group_last, D))
-        self.GeL = np.zeros(self.rows_group_last)
-        self._state_bytes = A * D * 8                    # bytes of one time step (all agents)
+        self.block = None
+        self.set_active(np.ones((len(self.pairs), len(self.pair_windows)), dtype=bool) if active is None else active)
+
+    # ------------------------------------------------------------------ active pair windows
+    def set_active(self, mask: np.ndarray) -> None:
+        """Evaluate exactly the (pair, window)s of ``mask`` (P, W) in the shared pass from now on."""
+        self.block = _PairBlock(self, np.asarray(mask, dtype=bool))
+        if self._X is not None:
+            self.block.fill(self._X, self.coef, self.eps_sep, self.dim, self.w_sep)
+
+    # ------------------------------------------------------------------ evaluation
+    def prepare(self, values) -> None:
+        """Evaluate at ``values`` now and serve callbacks given this very object without checking its states.
+
+        For an optimiser's own iterates: the caller must not mutate ``values`` afterwards (a reference is kept).
+        ``None`` drops the trust (the next callbacks check their states again).
+        """
+        if values is None:
+            self._trusted = None
+        elif values is not self._trusted:
+            self.refresh(values)
+            self._trusted = values
 
     def refresh(self, values) -> None:
-        A, N, P, D, dim = self.A, self.N, self.P, self.D, self.dim
-        X = gtsam.utilities.extractVectors(values, K.STATE_CHAR).reshape(A, N + 1, D).transpose(1, 0, 2)
-        X0 = X[:-1, :, None, :]                    # (N, A, 1, D)
-        X1 = X[1:, :, None, :]
+        A, N, D = self.A, self.N, self.D
+        self._compute(gtsam.utilities.extractVectors(values, K.STATE_CHAR).reshape(A, N + 1, D))
+        self._trusted = None
+
+    def _compute(self, X: np.ndarray) -> None:
+        N, dim = self.N, self.dim
+        # obstacles at all (agent, interval, check point, sphere)
+        p = interpolate_positions(X[:, :-1, None, :], X[:, 1:, None, :], self.coef)   # (A, N, T, dim)
+        self._P = p
+        e, G = hinge(p[..., :2], self.sdf, self._off, self._rad, self.eps_obs)      # (A, N, T, S), (..., 2)
+        c0, c1, c2, c3 = self._c
+        J0, J1 = self._Jo0, self._Jo1
+        J0[..., 0:2] = c0 * G
+        J0[..., dim:dim + 2] = c1 * G
+        J1[..., 0:2] = c2 * G
+        J1[..., dim:dim + 2] = c3 * G
         J = self.J
-        # obstacles at all (interval, agent, check point, sphere)
-        p = interpolate_positions(X0, X1, self.coef)                 # (N, A, T, dim)
-        e, G = hinge(p[..., :2], self.sdf, self.offsets, self.radii, self.eps_obs)
-        Ro, ro, ag, c = self.Ro, self._ro, self.obs_agent, self.obs_coef
-        self.e[:, :Ro] = e.reshape(N, -1)[:, self.obs_sel]
-        G = G.reshape(N, -1, 2)[:, self.obs_sel]                      # (N, Ro, 2)
-        J[:, 2 * ag, ro, 0:2] = c[:, 0] * G
-        J[:, 2 * ag, ro, dim:dim + 2] = c[:, 1] * G
-        J[:, 2 * ag + 1, ro, 0:2] = c[:, 2] * G
-        J[:, 2 * ag + 1, ro, dim:dim + 2] = c[:, 3] * G
+        J[self._d0] = J0
+        J[self._d1] = J1
+        self.e[self._de] = self.w_obs * e
         # obstacles at the final support states
-        xN = X[N]
-        ee, Ge = hinge(xN[:, :2], self.sdf, self.off_end, self.rad_end, self.eps_obs)   # (A, S), (A, S, 2)
-        if P:
-            ia, ib = self.pairs[:, 0], self.pairs[:, 1]
-            diff = interpolate_positions(X0[:, ia] - X0[:, ib], X1[:, ia] - X1[:, ib], self.coef)   # (N, P, T, dim)
-            es, Gs = separation_hinge(diff, self.rsum, self.eps_sep)
-            rs, sa, sb, c = self._rs, self.sep_a, self.sep_b, self.sep_coef
-            self.e[:, Ro:self.Rs] = es.reshape(N, -1)
-            Gs = Gs.reshape(N, -1, dim)
-            for col, sign in ((2 * sa, 1.0), (2 * sb, -1.0)):
-                J[:, col, rs, :dim] = sign * c[:, 0] * Gs
-                J[:, col, rs, dim:] = sign * c[:, 1] * Gs
-                J[:, col + 1, rs, :dim] = sign * c[:, 2] * Gs
-                J[:, col + 1, rs, dim:] = sign * c[:, 3] * Gs
-            ep, Gp = separation_hinge(xN[ia, :dim] - xN[ib, :dim], self.rsum[:, 0], self.eps_sep)
-        # speed limits at support states
-        if len(self.vel_agent):
-            va = self.vel_agent
-            V = X[:, va, dim:]                                         # (N+1, Av, dim)
-            sp = np.sqrt((V * V).sum(axis=-1))
-            act = sp > self.vel_max
-            ev = np.where(act, sp - self.vel_max, 0.0)
-            Gv = V * (np.where(act, 1.0, 0.0) / np.where(sp > 0, sp, 1.0))[..., None]
-            self.e[:, self._rv] = ev[:-1]
-            J[:, 2 * va, self._rv, dim:] = Gv[:-1]
-        # the last slice: its interval rows, then the final-state rows
-        R = self.R
-        self.e_last[:R] = self.e[-1]
-        self.J_last[:, :R] = J[-1]
-        self.e_last[self._re] = ee.reshape(-1)[self.end_sel]
-        self.J_last[2 * self.end_agent + 1, self._re, 0:2] = Ge.reshape(-1, 2)[self.end_sel]
-        if P:
-            self.e_last[self._rp] = ep
-            self.J_last[2 * ia + 1, self._rp, :dim] = Gp
-            self.J_last[2 * ib + 1, self._rp, :dim] = -Gp
-        if len(self.vel_agent):
-            self.e_last[self._rv_end] = ev[-1]
-            self.J_last[2 * self.vel_agent + 1, self._rv_end, dim:] = Gv[-1]
-        # regroup the slices into the group factors' Jacobians
-        M, G, R = self.M, self.n_full, self.R
-        if G:
-            Jr = J[:G * M].reshape(G, M, 2 * A, R, D)
-            s = np.arange(M)
-            self.GJ[:, s, :, s] = np.moveaxis(Jr[:, :, 0::2], 1, 0)
-            self.GJ[:, s + 1, :, s] = np.moveaxis(Jr[:, :, 1::2], 1, 0)
-            self.Ge[:] = self.e[:G * M].reshape(G, -1)
-        k0L = self.groups[-1][0]
-        for s in range(self.ML - 1):
-            k = k0L + s
-            self.GJL[s, :, s * R:(s + 1) * R] = J[k, 0::2]
-            self.GJL[s + 1, :, s * R:(s + 1) * R] = J[k, 1::2]
-            self.GeL[s * R:(s + 1) * R] = self.e[k]
-        r0 = (self.ML - 1) * R
-        self.GJL[self.ML - 1, :, r0:] = self.J_last[0::2]
-        self.GJL[self.ML, :, r0:] = self.J_last[1::2]
-        self.GeL[r0:] = self.e_last
-        # all states in callback key order (time-major), as one byte string
+        ee, Ge = hinge(X[:, N, :2], self.sdf, self._off_end, self._rad_end, self.eps_obs)   # (A, S), (A, S, 2)
+        J[self._dEo, 0:2] = self.w_obs * Ge
+        self.e[self._dEeo] = self.w_obs * ee
+        # speed limits at the support states
+        if self.V:
+            Vv = X[:, :, dim:]
+            sp = np.sqrt((Vv * Vv).sum(axis=-1))                                      # (A, N+1)
+            act = sp > self.v_max[:, None]
+            ev = self.w_vel * np.where(act, sp - np.where(act, self.v_max[:, None], 0.0), 0.0)
+            Gv = Vv * (self.w_vel * act / np.where(sp > 0, sp, 1.0))[..., None]
+            J[self._dv, dim:] = Gv[:, :-1]
+            self.e[self._dev] = ev[:, :-1]
+            J[self._dEv, dim:] = Gv[:, -1]
+            self.e[self._dEev] = ev[:, -1]
+        self._X = X
+        self.block.fill(X, self.coef, self.eps_sep, dim, self.w_sep)
         self._bytes = X.tobytes()
         self.refreshes += 1
 
-    def group_keys(self, g: int) -> list[int]:
+    def agent_group_keys(self, a: int, g: int) -> list[int]:
         k0, k1 = self.groups[g]
-        return [int(self.L.keys[a, j]) for j in range(k0, k1 + 1) for a in range(self.A)]
+        return [int(k) for k in self.L.keys[a, k0:k1 + 1]]
 
-    def group(self, values, g: int, state_bytes: bytes):
-        """(e, [J per key]) of group factor ``g``; refreshes the cache when its states are not the cached ones."""
-        k0, k1 = self.groups[g]
-        n = self._state_bytes
-        b = self._bytes
-        if b is None or b[k0 * n:(k1 + 1) * n] != state_bytes:
-            self.refresh(values)
-        if g == len(self.groups) - 1:
-            return self.GeL, self.GJL
-        return self.Ge[g], self.GJ[g]
+    def pair_window_keys(self, p: int, w: int) -> list[int]:
+        a, b = self.pairs[p]
+        k0, k1 = self.pair_windows[w]
+        return [int(k) for k in self.L.keys[a, k0:k1 + 1]] + [int(k) for k in self.L.keys[b, k0:k1 + 1]]
+
+    def agent_group_views(self, a: int, g: int):
+        """(e, [J per key]) views of agent a's group factor g into the shared buffers (valid for the evaluator's life)."""
+        k0, k1 = (int(x) for x in self.groups[g])
+        r = int(self.group_rows[g])
+        o = a * self._per + int(self.goff[g])
+        eo = a * self._per_e + int(self.geoff[g])
+        return self.e[eo:eo + r], [self.J[o + i * r:o + (i + 1) * r] for i in range(k1 - k0 + 1)]
+
+    def agent_group(self, values, a: int, g: int):
+        """(e, [J per key]) of agent a's group factor g at ``values`` (whitened)."""
+        if values is not self._trusted:
+            k0, k1 = (int(x) for x in self.groups[g])
+            keys = self.L.keys[a, k0:k1 + 1]
+            n = self._nbytes
+            i0 = (a * (self.N + 1) + k0) * n
+            b = self._bytes
+            if b is None or b[i0:i0 + len(keys) * n] != b"".join([values.atVector(int(k)).tobytes() for k in keys]):
+                self.refresh(values)
+        return self.agent_group_views(a, g)
+
+    def pair_window(self, values, p: int, w: int):
+        """(e, [J per key]) of pair p's window factor w at ``values`` (evaluated alone when the window is not active)."""
+        q = self.block.slot.get((p, w))
+        if q is None:  # not in the shared pass (someone evaluates a graph with a factor culled since)
+            mask = np.zeros((len(self.pairs), len(self.pair_windows)), dtype=bool)
+            mask[p, w] = True
+            blk = _PairBlock(self, mask)
+            X = gtsam.utilities.extractVectors(values, K.STATE_CHAR).reshape(self.A, self.N + 1, self.D)
+            blk.fill(X, self.coef, self.eps_sep, self.dim, self.w_sep)
+            e, J = blk.factor(0)
+            return e.copy(), [j.copy() for j in J]
+        if values is not self._trusted:
+            a, b = (int(x) for x in self.pairs[p])
+            k0, k1 = (int(x) for x in self.pair_windows[w])
+            n, N1 = self._nbytes, self.N + 1
+            m = (k1 - k0 + 1) * n
+            c = self._bytes
+            ka, kb = self.L.keys[a, k0:k1 + 1], self.L.keys[b, k0:k1 + 1]
+            ia, ib = (a * N1 + k0) * n, (b * N1 + k0) * n
+            if (c is None or c[ia:ia + m] != b"".join([values.atVector(int(k)).tobytes() for k in ka])
+                    or c[ib:ib + m] != b"".join([values.atVector(int(k)).tobytes() for k in kb])):
+                self.refresh(values)
+            q = self.block.slot[(p, w)]
+        return self.block.factor(q)
+
+
+def _agent_group_cb(batch: BatchEvaluator, a: int, g: int):
+    e, J = batch.agent_group_views(a, g)
+    n = len(J)
+
+    def cb(this, values, H):
+        if values is not batch._trusted:
+            batch.agent_group(values, a, g)
+        if H is not None:
+            for i in range(n):
+                H[i] = J[i]
+        return e
+    return cb
+
+
+def _pair_window_cb(batch: BatchEvaluator, p: int, w: int):
+    key = (p, w)
+
+    def cb(this, values, H):
+        if values is batch._trusted and key in batch.block.slot:
+            e, J = batch.block.factor(batch.block.slot[key])
+        else:
+            e, J = batch.pair_window(values, p, w)
+        if H is not None:
+            for i, Ji in enumerate(J):
+                H[i] = Ji
+        return e
+    return cb
+
+
+def check_positions(X: np.ndarray, coef: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Centre positions at the separation check points: ``(A, N, T, dim)`` in the intervals and ``(A, dim)`` at t_N."""
+    dim = X.shape[-1] // 2
+    return interpolate_positions(X[:, :-1, None, :], X[:, 1:, None, :], coef), X[:, -1, :dim]
+
+
+def pair_window_distances(P: np.ndarray, P_end: np.ndarray, pairs: np.ndarray, wins: np.ndarray,
+                          threshold: np.ndarray | float = np.inf) -> np.ndarray:
+    """(npairs, W) smallest synchronous centre distance of each pair over each window's check points.
+
+    ``P`` (A, N, T, dim) and ``P_end`` (A, dim) from :func:`check_positions`;
+    the last window also holds t_N.  Spatial culling in two vectorised
+    stages: per agent and window the bounding box of its check points; a
+    pair-window whose boxes are ``threshold`` (scalar or per pair) or more
+    apart gets that box distance (a lower bound of the true distance, which
+    is all a comparison against the threshold needs); the exact distances are
+    computed only for pairs with a window below it.
+    """
+    pairs = np.asarray(pairs, dtype=np.int64).reshape(-1, 2)
+    nP, W = len(pairs), len(wins)
+    if nP == 0:
+        return np.zeros((0, W))
+    k0 = wins[:, 0]
+    lo = np.minimum.reduceat(P.min(axis=2), k0, axis=1)                  # (A, W, dim)
+    hi = np.maximum.reduceat(P.max(axis=2), k0, axis=1)
+    lo[:, -1] = np.minimum(lo[:, -1], P_end)
+    hi[:, -1] = np.maximum(hi[:, -1], P_end)
+    a, b = pairs[:, 0], pairs[:, 1]
+    gap = np.maximum(np.maximum(lo[a] - hi[b], lo[b] - hi[a]), 0.0)
+    out = np.sqrt((gap * gap).sum(axis=-1))                               # (nP, W) lower bound
+    thr = np.broadcast_to(np.asarray(threshold, dtype=float), (nP,))
+    cand = np.flatnonzero((out < thr[:, None]).any(axis=1))
+    if len(cand):
+        ca, cb = a[cand], b[cand]
+        d = P[ca] - P[cb]
+        d = np.sqrt((d * d).sum(axis=-1)).min(axis=2)                     # (nc, N)
+        m = np.minimum.reduceat(d, k0, axis=1)                           # (nc, W)
+        de = P_end[ca] - P_end[cb]
+        m[:, -1] = np.minimum(m[:, -1], np.sqrt((de * de).sum(axis=-1)))
+        out[cand] = m
+    return out
 
 
 @dataclass
 class BuiltGraph:
+    """The graph of a problem, its initial values and the culled separation factors (:meth:`update_pairs`).
+
+    ``graph`` is replaced (a new ``NonlinearFactorGraph``: the fixed factors
+    plus the active pair factors, which are made once and reused) whenever
+    the active set changes; pass the whole object to
+    :func:`planner.solve.optimize_built` to keep it current while solving.
+    """
+
     graph: gtsam.NonlinearFactorGraph
     initial: gtsam.Values
     layout: Layout
     batch: BatchEvaluator | None = None
     counts: dict = field(default_factory=dict)
-    """Number of factors of each kind (for reports and benchmarks)."""
+    """Number of factors of each kind (for reports and benchmarks); ``separation`` / ``pair_window`` follow the active set."""
+    pairs: np.ndarray = field(default_factory=lambda: np.zeros((0, 2), dtype=np.int64))
+    """(P, 2) agent indices of every pair with a separation hinge."""
+    pair_windows: np.ndarray = field(default_factory=lambda: np.zeros((0, 2), dtype=np.int64))
+    """(W, 2) ``[k0, k1)`` interval ranges of the culling windows (one pair factor per active window in batched mode)."""
+    active: np.ndarray = field(default_factory=lambda: np.zeros((0, 0), dtype=bool))
+    """(P, W) which (pair, window)s carry separation factors now."""
+    radius_sum: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    separation_epsilon: float = 0.0
+    cull_margin: float = CULL_MARGIN
+    """[m] culling margin m (module doc)."""
+    rebuilds: int = 0
+    """Times :meth:`update_pairs` changed the graph."""
+    _base: gtsam.NonlinearFactorGraph | None = field(default=None, repr=False)
+    _make_pair: Callable | None = field(default=None, repr=False)
+    _pair_factors: dict = field(default_factory=dict, repr=False)
+    _last_pos: np.ndarray | None = field(default=None, repr=False)
+    _check_coef: np.ndarray | None = field(default=None, repr=False)
+
+    @property
+    def active_pairs(self) -> list[tuple[int, int]]:
+        """Agent index pairs with at least one active window."""
+        return [tuple(int(x) for x in self.pairs[p]) for p in np.flatnonzero(self.active.any(axis=1))] \
+            if self.active.size else []
+
+    def pair_distances(self, values) -> np.ndarray:
+        """(P, W) smallest check-point distance of each pair per window at ``values`` (exact for all pairs)."""
+        Pc, Pe = check_positions(self._states(values), self._coef())
+        return pair_window_distances(Pc, Pe, self.pairs, self.pair_windows)
+
+    def _states(self, values) -> np.ndarray:
+        if isinstance(values, np.ndarray):
+            return values.reshape(self.layout.n_agents, self.layout.n_support, self.layout.D)
+        return values_to_states(values, self.layout)
+
+    def _coef(self) -> np.ndarray:
+        return self._check_coef
+
+    def cull(self, values) -> np.ndarray:
+        """The active set the culling rule gives at ``values`` (states or ``gtsam.Values``), without applying it."""
+        return self._cull(values)[0]
+
+    def _check_positions(self, values):
+        b = self.batch
+        if b is not None and values is b._trusted:  # the evaluator has just interpolated them
+            return b._P, b._X[:, -1, :self.layout.dim]
+        return check_positions(self._states(values), self._coef())
+
+    def _cull(self, values):
+        Pc, Pe = self._check_positions(values)
+        pos = np.concatenate([Pc.reshape(len(Pc), -1, Pc.shape[-1]), Pe[:, None]], axis=1)   # (A, C, dim)
+        if not len(self.pairs):
+            return self.active.copy(), pos
+        if self._last_pos is None:
+            move = np.zeros(len(pos))
+        else:
+            dm = pos - self._last_pos
+            move = np.sqrt((dm * dm).sum(axis=-1)).max(axis=1)
+        a, b = self.pairs[:, 0], self.pairs[:, 1]
+        m = np.maximum(self.cull_margin, move[a] + move[b])
+        add = self.radius_sum + self.separation_epsilon + m                  # (P,)
+        drop = add + self.cull_margin
+        d = pair_window_distances(Pc, Pe, self.pairs, self.pair_windows, drop)
+        new = self.active | (d < add[:, None])
+        new &= ~(d > drop[:, None])
+        return new, pos
+
+    def update_pairs(self, values) -> bool:
+        """Recompute the active (pair, window)s at ``values``; rebuild :attr:`graph` when they changed.
+
+        Returns True when the graph changed (the optimiser must then continue
+        on the new :attr:`graph`).  See the module doc for the rule.
+        """
+        if not len(self.pairs) or self._make_pair is None:
+            return False
+        new, self._last_pos = self._cull(values)
+        if np.array_equal(new, self.active):
+            return False
+        self._apply(new)
+        self.rebuilds += 1
+        return True
+
+    def prepare(self, values) -> None:
+        """Hook for :func:`planner.solve.optimize`: evaluate the batched factors at an optimiser iterate now and
+        serve callbacks given this very (never to be mutated) ``Values`` without re-reading its states; ``None``
+        ends that."""
+        if self.batch is not None:
+            self.batch.prepare(values)
+
+    def rebuild(self, values):
+        """Hook for :func:`planner.solve.optimize`: the new graph if :meth:`update_pairs` changed it, else None."""
+        return self.graph if self.update_pairs(values) else None
+
+    def _apply(self, mask: np.ndarray) -> None:
+        self.active = np.asarray(mask, dtype=bool)
+        if self.batch is not None:
+            self.batch.set_active(self.active)
+        g = gtsam.NonlinearFactorGraph()
+        g.push_back(self._base)
+        n = 0
+        for p, w in np.argwhere(self.active):
+            key = (int(p), int(w))
+            fs = self._pair_factors.get(key)
+            if fs is None:
+                fs = self._pair_factors[key] = self._make_pair(*key)
+            for f in fs:
+                g.add(f)
+            n += len(fs)
+        self.graph = g
+        self.counts["pair_window"] = int(self.active.sum())
+        self.counts["separation"] = n if self.batch is None else 0
 
 
 def straight_line(start, goal, n_support: int, total_time: float) -> np.ndarray:
@@ -349,42 +742,9 @@ def initial_states(problem, params, total_time: float) -> np.ndarray:
     return np.stack(out)
 
 
-def auto_group(n_agents: int, n_intervals: int) -> int:
-    """Intervals per batched factor when ``slice_intervals`` is None.
-
-    Empirical (bench/bench_planner.py, 2-core Xeon): GTSAM's binding copies
-    the whole Values into every callback (cost ∝ agents × support states per
-    callback), so one or two agents group 4 intervals (8 beyond 100
-    intervals); with three or more agents the all-pairs separation rows make
-    the dense blocks of a grouped factor the larger cost, so every interval
-    is its own factor."""
-    if n_agents >= 3:
-        return 1
-    return int(min(n_intervals, 4 if n_intervals <= 100 else 8))
-
-
 def values_to_states(values: gtsam.Values, layout: Layout) -> np.ndarray:
     """(A, n_support, 2·dim) states from a solution."""
     return gtsam.utilities.extractVectors(values, K.STATE_CHAR).reshape(layout.n_agents, layout.n_support, layout.D)
-
-
-def _group_cb(batch: BatchEvaluator, g: int, keys):
-    A = batch.A
-    idx = [(i // A, i % A) for i in range(len(keys))]
-    last = g == len(batch.groups) - 1
-
-    def cb(this, values, H):
-        xs = [values.atVector(key) for key in keys]
-        e, J = batch.group(values, g, b"".join([x.tobytes() for x in xs]))
-        if H is not None:
-            if last:
-                for i, (j, a) in enumerate(idx):
-                    H[i] = J[j, a]
-            else:
-                for i, (j, a) in enumerate(idx):
-                    H[i] = J[j, a].reshape(-1, J.shape[-1])
-        return e
-    return cb
 
 
 def _local_obstacle_fn(coef, sdf, off, rad, eps):
@@ -403,19 +763,49 @@ def _local_separation_fn(coef, rsum, eps):
     return fn
 
 
+
+
+def _edge_deltas(edge, n_support: int, dim: int) -> np.ndarray:
+    """(n_support, dim) displacement δ_ab per support state from ``edge.delta``.
+
+    Accepted: one displacement (dim,), one per support state (n_support, dim),
+    or the latter flattened row by row (n_support·dim,) — unambiguous since
+    n_support ≥ 2 (``FormationEdge`` validation flattens arrays today).
+    """
+    d = np.asarray(edge.delta, dtype=float)
+    if d.shape == (dim,):
+        return np.broadcast_to(d, (n_support, dim))
+    if d.shape == (n_support, dim):
+        return d
+    if d.shape == (n_support * dim,):
+        return d.reshape(n_support, dim)
+    raise ValueError(f"formation delta {edge.a}-{edge.b} must be ({dim},) or (n_support={n_support}, {dim}), "
+                     f"got shape {d.shape}")
+
+
 def build_graph(problem, params, *, total_time: float, init_states: np.ndarray | None = None,
-                use_formation: bool = True) -> BuiltGraph:
+                use_formation: bool = True, cull_pairs: bool = False, cull_margin: float = CULL_MARGIN,
+                pair_intervals: int | None = None) -> BuiltGraph:
     """Factor graph + initial values for a validated :class:`planner.PlanProblem`.
 
-    ``init_states`` (A, n_support, 2·dim) overrides :func:`initial_states`.  ``use_formation`` false drops the formation factors.
+    ``init_states`` (A, n_support, 2·dim) overrides :func:`initial_states`.
+    ``use_formation`` false drops the formation factors.  ``cull_pairs``:
+    start with the separation windows culled at the initial values (else
+    every window is active: the full cost at any values); either way
+    :meth:`BuiltGraph.update_pairs` / :func:`planner.solve.optimize_built`
+    keep the set up to date.  ``cull_margin`` [m]: the margin m of the
+    culling rule.  ``pair_intervals``: intervals per culling window
+    (default :func:`auto_pair_group`).  A formation edge's ``delta`` is one
+    displacement (dim,) or one per support state (n_support, dim).
     """
     mode = params.factor_mode
     if mode not in FACTOR_MODES:
         raise ValueError(f"factor_mode must be one of {FACTOR_MODES}, got {mode!r}")
     agents = problem.agents
     A, N1, dim = len(agents), params.n_support, problem.dim
+    N = N1 - 1
     D = 2 * dim
-    dt = total_time / (N1 - 1)
+    dt = total_time / N
     L = make_layout(A, N1, dim, dt, params.check_inter)
     sdf = problem.sdf
     native = mode != "naive"
@@ -424,8 +814,9 @@ def build_graph(problem, params, *, total_time: float, init_states: np.ndarray |
     qc = params.qc
     offsets, radii, n_sph = _spheres(agents, dim)
     gp_blocks = gp_prior_blocks(dt, qc, dim)
+    _, coef1 = check_coefficients(dt, params.check_inter)
 
-    # ---- separation pairs
+    # ---- separation pairs and their culling windows
     pairs, rsum = [], []
     if params.use_separation:
         for a in range(A):
@@ -435,13 +826,10 @@ def build_graph(problem, params, *, total_time: float, init_states: np.ndarray |
                     rsum.append(2.0 * params.separation_radius)
                 else:
                     rsum.append(agents[a].radius + agents[b].radius)
-    batch = None
-    if mode == "batched":
-        _, coef1 = check_coefficients(dt, params.check_inter)
-        vmax = [ag.v_max if (params.velocity_limit and ag.v_max is not None) else np.inf for ag in agents]
-        group = params.slice_intervals if params.slice_intervals is not None else auto_group(A, N1 - 1)
-        batch = BatchEvaluator(L, sdf, offsets, radii, n_sph, params.epsilon, pairs, rsum, params.separation_epsilon,
-                               coef1, vmax, group=group)
+    pairs = np.asarray(pairs, dtype=np.int64).reshape(-1, 2)
+    rsum = np.asarray(rsum, dtype=float)
+    pwins = windows(N, pair_intervals if pair_intervals is not None else auto_pair_group(N))
+    X0 = initial_states(problem, params, total_time) if init_states is None else np.asarray(init_states, dtype=float)
 
     obs_noise = {}
     def noise(rows, sigma):
@@ -449,6 +837,26 @@ def build_graph(problem, params, *, total_time: float, init_states: np.ndarray |
         if key not in obs_noise:
             obs_noise[key] = gtsam.noiseModel.Isotropic.Sigma(rows, sigma)
         return obs_noise[key]
+
+    def unit(rows):  # the batched factors return whitened rows
+        key = (rows, None)
+        if key not in obs_noise:
+            obs_noise[key] = gtsam.noiseModel.Unit.Create(rows)
+        return obs_noise[key]
+
+    batch = None
+    if mode == "batched":
+        vmax = [ag.v_max if (params.velocity_limit and ag.v_max is not None) else np.inf for ag in agents]
+        group = params.slice_intervals if params.slice_intervals is not None else auto_group(A, N)
+        batch = BatchEvaluator(L, sdf, offsets, radii, params.epsilon, coef1, v_max=vmax, group=group, pairs=pairs,
+                               radius_sum=rsum, eps_sep=params.separation_epsilon, pair_windows=pwins,
+                               active=np.zeros((len(pairs), len(pwins)), dtype=bool), sigma_obs=params.sigma_obs,
+                               sigma_velocity=params.sigma_velocity, sigma_separation=params.sigma_separation)
+        for a in range(A):
+            for gi in range(len(batch.groups)):
+                ks = batch.agent_group_keys(a, gi)
+                g.add(gtsam.CustomFactor(unit(int(batch.group_rows[gi])), ks, _agent_group_cb(batch, a, gi)))
+                counts["agent_group"] = counts.get("agent_group", 0) + 1
 
     for a, ag in enumerate(agents):
         kk = L.keys[a]
@@ -458,20 +866,20 @@ def build_graph(problem, params, *, total_time: float, init_states: np.ndarray |
         g.add(prior(int(kk[-1]), ag.goal, ag.goal_velocity, params.sigma_goal, params.sigma_goal_velocity, dim))
         counts["prior"] += 2
         # GP priors
-        for k in range(N1 - 1):
+        for k in range(N):
             if native:
                 g.add(gp_prior_linear_factor(int(kk[k]), int(kk[k + 1]), dt, qc, dim, blocks=gp_blocks))
             else:
                 g.add(gp_prior_factor(int(kk[k]), int(kk[k + 1]), dt, qc, dim))
-        counts["gp_prior"] += N1 - 1
+        counts["gp_prior"] += N
+        if mode == "batched":
+            continue  # obstacles and speed limits are in the agent group factors above
         # obstacles
         nS = int(n_sph[a])
         off, rad = offsets[a, :nS], radii[a, :nS]
-        for k in range(N1 - 1):
+        for k in range(N):
             s, t = L.check_start[k], L.check_start[k + 1]
             k0, k1 = int(kk[k]), int(kk[k + 1])
-            if mode == "batched":
-                break  # one time-slice factor per interval for all agents, added below
             if mode == "interval":
                 fn = _local_obstacle_fn(L.coef[s:t], sdf, off, rad, params.epsilon)
                 g.add(base.custom(noise((t - s) * nS, params.sigma_obs), [k0, k1], fn))
@@ -489,63 +897,66 @@ def build_graph(problem, params, *, total_time: float, init_states: np.ndarray |
                         g.add(base.custom(noise(nS, params.sigma_obs), [k0, k1], fn))
                     counts["obstacle"] += 1
         # speed limit
-        if params.velocity_limit and ag.v_max is not None and mode != "batched":  # batched: in the slice factors
+        if params.velocity_limit and ag.v_max is not None:
             vm = float(ag.v_max)
             vn = gtsam.noiseModel.Isotropic.Sigma(1, params.sigma_velocity)
             for k in range(N1):
                 g.add(base.custom(vn, [int(kk[k])], lambda x, jac, vm=vm: velocity_limit_error(x, vm, jac=jac)))
                 counts["velocity_limit"] += 1
 
-    # ---- separation factors
-    for p, (a, b) in enumerate(pairs):
-        for k in range(N1 - 1):
-            s, t = L.check_start[k], L.check_start[k + 1]
-            ks = [int(L.keys[a, k]), int(L.keys[a, k + 1]), int(L.keys[b, k]), int(L.keys[b, k + 1])]
-            if mode == "batched":
-                break
-            if mode == "interval":
-                fn = _local_separation_fn(L.coef[s:t], rsum[p], params.separation_epsilon)
-                g.add(base.custom(noise(t - s, params.sigma_separation), ks, fn))
-                counts["separation"] += 1
-            else:
-                for c in range(s, t):
-                    fn = _local_separation_fn(L.coef[c:c + 1], rsum[p], params.separation_epsilon)
-                    g.add(base.custom(noise(1, params.sigma_separation), ks, fn))
-                    counts["separation"] += 1
-
-    # ---- batched: one time-slice factor per interval (obstacles of all agents + separation of all pairs)
-    if mode == "batched":
-        nv = len(batch.vel_agent)
-        sig = np.concatenate([np.full(batch.Ro, params.sigma_obs), np.full(batch.Rs - batch.Ro, params.sigma_separation),
-                              np.full(nv, params.sigma_velocity)])
-        sig_last = np.concatenate([sig, np.full(len(batch._re), params.sigma_obs), np.full(len(batch._rp), params.sigma_separation),
-                                   np.full(nv, params.sigma_velocity)])
-        n_full = gtsam.noiseModel.Diagonal.Sigmas(np.tile(sig, batch.M))
-        n_last = gtsam.noiseModel.Diagonal.Sigmas(np.concatenate([np.tile(sig, batch.ML - 1), sig_last]))
-        for gi in range(len(batch.groups)):
-            ks = batch.group_keys(gi)
-            g.add(gtsam.CustomFactor(n_last if gi == len(batch.groups) - 1 else n_full, ks, _group_cb(batch, gi, ks)))
-            counts["slice_group"] = counts.get("slice_group", 0) + 1
-
     # ---- formation factors (interior support states; the ends are fixed by the priors)
     if use_formation:
         ids = {ag.id: i for i, ag in enumerate(agents)}
+        Sel = np.eye(dim, D) / params.sigma_formation
         for edge in problem.formation:
             a, b = ids[edge.a], ids[edge.b]
-            if native:  # whitened blocks once per edge
-                Sel = np.eye(dim, D) / params.sigma_formation
-                blocks, wb = [Sel, -Sel], edge.delta / params.sigma_formation
+            delta = _edge_deltas(edge, N1, dim)
+            wb = delta / params.sigma_formation  # whitened, one row per support state
             for k in range(1, N1 - 1):
                 if native:
-                    g.add(base.linear([int(L.keys[a, k]), int(L.keys[b, k])], blocks, wb, whitened=True))
+                    g.add(base.linear([int(L.keys[a, k]), int(L.keys[b, k])], [Sel, -Sel], wb[k], whitened=True))
                 else:
-                    g.add(formation_factor(int(L.keys[a, k]), int(L.keys[b, k]), edge.delta, params.sigma_formation))
+                    g.add(formation_factor(int(L.keys[a, k]), int(L.keys[b, k]), delta[k], params.sigma_formation))
                 counts["formation"] += 1
 
+    # ---- separation: one factor (batched) or the interval / check-point factors per (pair, window), made on demand
+    eps_sep, sig_sep = params.separation_epsilon, params.sigma_separation
+
+    def make_pair(p: int, w: int) -> list:
+        a, b = (int(x) for x in pairs[p])
+        k0, k1 = (int(x) for x in pwins[w])
+        if mode == "batched":
+            ks = batch.pair_window_keys(p, w)
+            rows = (k1 - k0) * batch.T + (1 if k1 == N else 0)
+            return [gtsam.CustomFactor(unit(rows), ks, _pair_window_cb(batch, p, w))]
+        out = []
+        for k in range(k0, k1):
+            s, t = L.check_start[k], L.check_start[k + 1]
+            ks = [int(L.keys[a, k]), int(L.keys[a, k + 1]), int(L.keys[b, k]), int(L.keys[b, k + 1])]
+            if mode == "interval":
+                out.append(base.custom(noise(t - s, sig_sep), ks, _local_separation_fn(L.coef[s:t], rsum[p], eps_sep)))
+            else:
+                for c in range(s, t):
+                    out.append(base.custom(noise(1, sig_sep), ks, _local_separation_fn(L.coef[c:c + 1], rsum[p], eps_sep)))
+        return out
+
+    built = BuiltGraph(graph=g, initial=gtsam.Values(), layout=L, batch=batch, counts=counts, pairs=pairs,
+                       pair_windows=pwins, active=np.zeros((len(pairs), len(pwins)), dtype=bool), radius_sum=rsum,
+                       separation_epsilon=eps_sep, cull_margin=float(cull_margin), _base=g, _make_pair=make_pair,
+                       _check_coef=coef1)
+    counts["pair_window_total"] = int(len(pairs) * len(pwins))
+    if len(pairs):
+        if cull_pairs:
+            mask, built._last_pos = built._cull(X0)
+        else:
+            mask = np.ones((len(pairs), len(pwins)), dtype=bool)
+        built._apply(mask)
+    else:
+        counts["pair_window"] = 0
+
     # ---- initial values
-    X0 = initial_states(problem, params, total_time) if init_states is None else init_states
-    init = gtsam.Values()
+    init = built.initial
     for a in range(A):
         for k in range(N1):
             init.insert(int(L.keys[a, k]), np.array(X0[a, k], dtype=float))
-    return BuiltGraph(graph=g, initial=init, layout=L, batch=batch, counts=counts)
+    return built
