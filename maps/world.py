@@ -2,16 +2,43 @@
 
 A :class:`World` answers three questions for the rest of tvf:
 
-* exact signed distance to its primitives (:meth:`World.distance`), and via
-  the grid where it has one;
+* signed distance to its obstacles (:meth:`World.distance`): exact for the
+  primitives, and for a grid the conservative field of its cells (below);
 * rasterisation to an occupancy grid at a chosen resolution
   (:meth:`World.rasterise`: a cell is occupied when its centre is inside an
   obstacle or within ``inflate`` metres of one);
-* a signed distance field (:meth:`World.sdf`), computed exactly from the
-  primitives at the cell centres when the world has no grid, else from the
-  grid by the EDT (GPMP2's construction).
+* a signed distance field (:meth:`World.sdf`).
 
 The bounds are the map's extent (not walls: arena walls are primitives).
+
+SDF of a world with an occupancy grid (``method="cells"``, the default)
+-----------------------------------------------------------------------
+The grid's occupied cells — and its unknown ones, as
+:meth:`OccupancyGrid.occupied` counts them — are closed squares; the plane
+outside the grid is free (as for ray casting).  The field is built on the
+grid's **own lattice** (samples at the map cells' centres, the map's
+resolution) by :meth:`SignedDistanceField.from_cells`, **whatever resolution
+is asked for**: resampling a distance field onto another lattice can only add
+interpolation optimism, while the native lattice keeps the proven bound —
+the field never reads more than ``resolution/4`` above the true signed
+distance to the squares (``sdf.optimism_m``), and every occupied cell's
+centre reads ``< 0``.  (The earlier construction rasterised the world at the
+requested resolution on a lattice anchored at the bounds' corner, i.e. on the
+map cells' corners: an isolated occupied cell had all four corners free and
+vanished from the field.)  Check ``sdf.resolution``; it is the map's.
+
+The lattice covers the grid plus a one-cell free ring (so the grid's edge is
+interpolated, not extrapolated) and the bounds; :meth:`World.sdf` crops it
+to the smallest sample rectangle that contains the bounds (so every
+in-bounds point is on the field: ``sdf.contains``).  Primitives present in a
+grid world are combined by ``min`` with their exact distance at the same
+samples; a primitive's exact samples can interpolate ``resolution/√2`` high
+(a thin obstacle between samples), so such a field reports that bound.
+
+Memory and time, 4000 × 4000 cells (measured on a shared 2-core machine):
+6–9 s and a peak of about 0.5 GB of arrays including the 122 MB result
+(the previous construction: 18 s and 2.2 GB); see :mod:`maps.sdf` for the
+banding that bounds it.
 """
 from __future__ import annotations
 
@@ -22,11 +49,12 @@ import numpy as np
 from .errors import MapValueError
 from .geometry import Circle, Polygon, as_points
 from .grid import FREE, OCCUPIED, OccupancyGrid
-from .sdf import SignedDistanceField
+from .sdf import SAMPLED_OPTIMISM_CELLS, SignedDistanceField
 
 __all__ = ["World"]
 
 _CHUNK = 1 << 15  # points per vectorised block (bounds memory to ~ chunk x edges)
+_MAX_FIELD_CELLS = 100_000_000  # a grid world's SDF lattice (grid ∪ bounds at the map's resolution): 800 MB of values
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -88,18 +116,81 @@ class World:
         return out
 
     def distance(self, points, grid_sdf: SignedDistanceField | None = None) -> np.ndarray:
-        """(N,) signed distance to the nearest obstacle: exact for primitives, from the grid's SDF if any."""
+        """(N,) signed distance to the nearest obstacle: exact for primitives; for the grid, its cells' field.
+
+        The grid part is :meth:`SignedDistanceField.from_cells` on the grid's
+        lattice (cached): at most ``grid.resolution/4`` above the true
+        distance to the occupied squares, at most ``resolution/√2`` below it.
+        ``grid_sdf`` overrides that field.
+        """
         d = self.primitive_distance(points)
         if self.grid is not None:
             g = grid_sdf if grid_sdf is not None else self._grid_sdf()
             d = np.minimum(d, g.distance(points))
         return d
 
+    def _grid_lattice(self) -> tuple[int, int, int, int, int, int, int, int]:
+        """Grid-lattice indices (c0, r0, c1, r1) of the field's domain, then (bc0, br0, bc1, br1) of the bounds' cover.
+
+        Index (c, r) is the point ``grid.origin + (c, r) * grid.resolution``;
+        the cover is the smallest index rectangle whose points' hull contains
+        the bounds; the domain adds the grid and a one-cell ring around it.
+        """
+        g = self.grid
+        res = g.resolution
+        rows, cols = g.shape
+        x0, y0, x1, y1 = self.bounds
+        ox, oy = g.origin
+        bc0 = int(np.floor((x0 - ox) / res))  # no tolerance: a sample a hair inside the bounds would leave
+        br0 = int(np.floor((y0 - oy) / res))  # the edge off the field; an extra row costs nothing
+        bc1 = max(int(np.ceil((x1 - ox) / res)), bc0 + 1)
+        br1 = max(int(np.ceil((y1 - oy) / res)), br0 + 1)
+        return (min(-1, bc0), min(-1, br0), max(cols, bc1), max(rows, br1), bc0, br0, bc1, br1)
+
     def _grid_sdf(self) -> SignedDistanceField:
+        """The grid's cells' field on its own lattice over the grid (+ a free ring) and the bounds (cached)."""
         cache = self.__dict__.get("_grid_sdf_cache")
         if cache is None:
-            cache = SignedDistanceField.from_occupancy(self.grid.occupied(), self.grid.resolution, self.grid.origin)
+            g = self.grid
+            c0, r0, c1, r1 = self._grid_lattice()[:4]
+            shape = (r1 - r0 + 1, c1 - c0 + 1)
+            if shape[0] * shape[1] > _MAX_FIELD_CELLS:
+                raise MapValueError(f"the grid world's SDF would need {shape[0]} x {shape[1]} cells at the map's "
+                                    f"{g.resolution} m (grid {g.shape}, bounds {self.bounds}); crop the bounds to the "
+                                    f"map or coarsen the map")
+            occ = np.zeros(shape, bool)
+            occ[-r0:-r0 + g.shape[0], -c0:-c0 + g.shape[1]] = g.occupied()
+            origin = g.origin + np.array([c0, r0], dtype=float) * g.resolution
+            cache = SignedDistanceField.from_cells(occ, g.resolution, origin)
             object.__setattr__(self, "_grid_sdf_cache", cache)
+        return cache
+
+    def _cells_sdf(self) -> SignedDistanceField:
+        """World.sdf for a grid world: the grid field cropped to the bounds' cover, min the primitives (cached)."""
+        cache = self.__dict__.get("_cells_sdf_cache")
+        if cache is not None:
+            return cache
+        f = self._grid_sdf()
+        c0, r0, c1, r1, bc0, br0, bc1, br1 = self._grid_lattice()
+        res = f.resolution
+        full = (bc0, br0, bc1, br1) == (c0, r0, c1, r1)
+        if full and not self.primitives:
+            cache = f
+        else:
+            v = np.array(f.values[br0 - r0:br1 - r0 + 1, bc0 - c0:bc1 - c0 + 1])
+            origin = self.grid.origin + np.array([bc0, br0], dtype=float) * res
+            opt = f.optimism_m
+            if self.primitives:
+                xs = origin[0] + np.arange(v.shape[1]) * res
+                step = max(1, _CHUNK // v.shape[1])
+                for a in range(0, v.shape[0], step):  # row blocks bound the point array's memory
+                    ys = origin[1] + np.arange(a, min(v.shape[0], a + step)) * res
+                    X, Y = np.meshgrid(xs, ys)
+                    d = self.primitive_distance(np.column_stack([X.ravel(), Y.ravel()])).reshape(X.shape)
+                    np.minimum(v[a:a + len(ys)], d, out=v[a:a + len(ys)])
+                opt = max(opt, SAMPLED_OPTIMISM_CELLS * res)
+            cache = SignedDistanceField._owned(v, res, origin, opt)
+        object.__setattr__(self, "_cells_sdf_cache", cache)
         return cache
 
     # ------------------------------------------------------------ rasterise
@@ -124,24 +215,47 @@ class World:
         return OccupancyGrid(data=np.where(occ, OCCUPIED, FREE), resolution=resolution, origin=origin)
 
     def sdf(self, resolution: float, method: str = "auto") -> SignedDistanceField:
-        """Signed distance field over the bounds.
+        """Signed distance field over the bounds (``sdf.optimism_m`` says how far it can read high).
 
-        ``method``: ``"exact"`` evaluates the analytic distance at each cell
-        centre (primitives only); ``"edt"`` rasterises and uses the EDT;
-        ``"auto"`` picks exact without a grid and EDT with one.
+        ``method``:
+
+        * ``"cells"`` (grid worlds): the grid's occupied and unknown cells as
+          squares, on the **map's own lattice and resolution** —
+          ``resolution`` is checked but not used (see the module docstring);
+          ``optimism_m = map resolution / 4`` (``/√2`` with primitives too);
+        * ``"exact"`` (primitives-only worlds): the analytic distance at the
+          cells of a ``resolution`` lattice anchored at the bounds' corner;
+          ``optimism_m = resolution/√2``;
+        * ``"edt"``: GPMP2's construction — rasterise at ``resolution`` and
+          EDT between cell centres; thin obstacles can vanish, so
+          ``optimism_m = inf`` (kept for comparison);
+        * ``"auto"``: ``"cells"`` with a grid, ``"exact"`` without.
+
+        A world without obstacles gets ``optimism_m = 0``.
         """
-        if method not in ("auto", "exact", "edt"):
-            raise MapValueError(f"unknown SDF method {method!r}; expected auto, exact or edt")
-        origin, (rows, cols) = self.grid_geometry(resolution)
+        if method not in ("auto", "cells", "exact", "edt"):
+            raise MapValueError(f"unknown SDF method {method!r}; expected auto, cells, exact or edt")
+        res = float(resolution)
+        if not np.isfinite(res) or res <= 0:
+            raise MapValueError(f"resolution must be a positive number of metres per cell, got {resolution!r}")
         if method == "auto":
-            method = "edt" if self.grid is not None else "exact"
+            method = "cells" if self.grid is not None else "exact"
+        if method == "cells":
+            if self.grid is None:
+                raise MapValueError("the 'cells' SDF needs an occupancy grid; this world has none (use 'exact')")
+            return self._cells_sdf()
+        origin, (rows, cols) = self.grid_geometry(resolution)
         if method == "exact":
             if self.grid is not None:
-                raise MapValueError("exact SDF needs a primitives-only world; this world has an occupancy grid")
+                raise MapValueError("exact SDF needs a primitives-only world; this world has an occupancy grid "
+                                    "(use 'cells')")
             tmp = OccupancyGrid(data=np.zeros((rows, cols), np.int16), resolution=resolution, origin=origin)
             d = self.primitive_distance(tmp.cell_centers()).reshape(rows, cols)
             if not np.all(np.isfinite(d)):  # no obstacles at all
-                d = np.full((rows, cols), float(np.hypot(rows, cols)) * resolution)
-            return SignedDistanceField(d, resolution, origin)
+                return SignedDistanceField(np.full((rows, cols), float(np.hypot(rows, cols)) * resolution),
+                                           resolution, origin, optimism_m=0.0)
+            return SignedDistanceField(d, resolution, origin, optimism_m=SAMPLED_OPTIMISM_CELLS * res)
         occ = self.rasterise(resolution).occupied()
-        return SignedDistanceField.from_occupancy(occ, resolution, origin)
+        f = SignedDistanceField.from_occupancy(occ, resolution, origin)
+        empty = not self.primitives and (self.grid is None or not self.grid.occupied().any())
+        return SignedDistanceField._owned(f.values, res, origin, 0.0 if empty else float("inf"))
