@@ -912,11 +912,17 @@ def build_graph(problem, params, *, total_time: float, init_states: np.ndarray |
             a, b = ids[edge.a], ids[edge.b]
             delta = _edge_deltas(edge, N1, dim)
             wb = delta / params.sigma_formation  # whitened, one row per support state
+            wt = getattr(edge, "weight", None)
+            wt = np.ones(N1) if wt is None else np.asarray(wt, dtype=float)
             for k in range(1, N1 - 1):
+                if wt[k] < 1e-3:
+                    continue  # the formation is released here (a passage narrower than the formation)
                 if native:
-                    g.add(base.linear([int(L.keys[a, k]), int(L.keys[b, k])], [Sel, -Sel], wb[k], whitened=True))
+                    g.add(base.linear([int(L.keys[a, k]), int(L.keys[b, k])], [Sel * wt[k], -Sel * wt[k]],
+                                      wb[k] * wt[k], whitened=True))
                 else:
-                    g.add(formation_factor(int(L.keys[a, k]), int(L.keys[b, k]), delta[k], params.sigma_formation))
+                    g.add(formation_factor(int(L.keys[a, k]), int(L.keys[b, k]), delta[k],
+                                           params.sigma_formation / wt[k]))
                 counts["formation"] += 1
 
     # ---- separation: one factor (batched) or the interval / check-point factors per (pair, window), made on demand

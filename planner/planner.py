@@ -310,10 +310,19 @@ class FormationEdge:
     b: str
     delta: np.ndarray
     """[m] desired displacement of a from b: (dim,), or (n_support, dim) for one per support state."""
+    weight: np.ndarray | None = None
+    """[-] optional (n_support,) factor weights in [0, 1] (σ_f / w per support state; 0 = released there).
+    The planner sets them where a route's free width is below the formation's (see planner.planner)."""
 
     def __post_init__(self):
         if self.a == self.b:
             raise InvalidProblemError(f"formation edge needs two different agents, got {self.a!r} twice")
+        if self.weight is not None:
+            w = np.array(self.weight, dtype=float).reshape(-1)
+            if not np.all(np.isfinite(w)) or np.any(w < 0) or np.any(w > 1):
+                raise InvalidProblemError(f"formation weights {self.a}-{self.b} must lie in [0, 1]")
+            w.setflags(write=False)
+            object.__setattr__(self, "weight", w)
         name = f"formation delta {self.a}-{self.b}"
         d = np.asarray(self.delta, dtype=float) if not isinstance(self.delta, np.ndarray) else self.delta
         if d.ndim == 2:  # one displacement per support state (time-varying formation)
@@ -616,8 +625,39 @@ def _adaptive_check_inter(problem: PlanProblem, X0: np.ndarray, base: int) -> in
     return int(min(max(base, need), 40))
 
 
+def _release_weights(problem: PlanProblem, X0: np.ndarray, staggered: bool) -> tuple:
+    """Formation edges with weights that release the factor where the formation cannot be kept.
+
+    * Staggered initialisation (planner.stagger: agents pass a passage one
+      after the other): ``w = exp(−(‖d_k − δ_k‖ / s)²)``, ``d_k`` the initial
+      displacement, ``s = 0.25 ‖δ‖ + 0.1 m`` — 1 where the initial
+      trajectories keep the formation, ~0 where they are in single file (a
+      factor there would pull them back abreast into the walls).
+    * Otherwise, by the free width: the pair fits abreast where the SDF at
+      the midpoint of their initial positions is at least ``‖δ‖/2 + r``;
+      ``w = clip((sdf(mid) − r) / (‖δ‖/2 + 0.1 m), 0, 1)`` releases the factor
+      only in passages narrower than the pair (SPEC §7.2: the formation is
+      held in open space and may yield where obstacles demand).
+    """
+    ids = {a.id: i for i, a in enumerate(problem.agents)}
+    rad = {a.id: float(np.max(a.sphere_radii)) for a in problem.agents}
+    out = []
+    for e in problem.formation:
+        pa, pb = X0[ids[e.a], :, :problem.dim], X0[ids[e.b], :, :problem.dim]
+        delta = np.broadcast_to(e.delta, pa.shape)
+        size = np.linalg.norm(delta, axis=1)
+        if staggered:
+            w = np.exp(-(np.linalg.norm(pa - pb - delta, axis=1) / (0.25 * size + 0.1)) ** 2)
+        else:
+            mid = 0.5 * (pa + pb)[:, :2]
+            r = max(rad[e.a], rad[e.b])
+            w = np.clip((problem.sdf.distance(mid) - r) / (0.5 * size + 0.1), 0.0, 1.0)
+        out.append(dataclasses.replace(e, weight=w))
+    return tuple(out)
+
+
 def _solve(problem: PlanProblem, params: PlannerParams, T: float, X0: np.ndarray | None, uf: bool, cancel, progress,
-           label: str) -> PlanResult:
+           label: str, release_formation: bool = False, staggered: bool = False) -> PlanResult:
     """Build, optimise and check one candidate initialisation (``X0`` None = the params' own initialisation)."""
     t0 = time.perf_counter()
     if X0 is None:
@@ -629,6 +669,8 @@ def _solve(problem: PlanProblem, params: PlannerParams, T: float, X0: np.ndarray
         deltas, _ = schedule_deltas(problem.sdf, times, X0[:, :, :2], problem.formation_set)
         edges = tuple(FormationEdge(a=e.a, b=e.b, delta=deltas[(e.a, e.b)]) for e in problem.formation)
         problem = dataclasses.replace(problem, formation=edges)
+    if release_formation and problem.formation and uf:
+        problem = dataclasses.replace(problem, formation=_release_weights(problem, X0, staggered))
     params = dataclasses.replace(params, check_inter=_adaptive_check_inter(problem, X0, params.check_inter))
     built = build_graph(problem, params, total_time=T, init_states=X0, use_formation=uf)
     out = optimize(built.graph, built.initial, optimizer=params.optimizer, max_iterations=params.max_iterations,
@@ -671,6 +713,58 @@ def _solve(problem: PlanProblem, params: PlannerParams, T: float, X0: np.ndarray
                       total_time_s=T * scale, factor_counts=counts, peak_speed_m_s=max(peak.values()),
                       peak_speed_by_agent=peak, time_scale=scale, initialisation=label,
                       n_support=params.n_support)
+
+
+def _formation_centre_init(problem: PlanProblem, p: PlannerParams, rp):
+    """(X0, T, n) along the formation centre's first route, or None when the centre has no route.
+
+    Centre = mean of the starts → mean of the goals; each leader keeps its
+    offset from the centre (start offsets blended into goal offsets along
+    the route), scaled by ``s_k = clip((sdf(c_k) − r) / max‖o‖, s_min, 1)``
+    where the passage is narrower than the formation (``s_min`` keeps the
+    leaders a separation distance apart), the scale taking the minimum over
+    a window of the formation's size along the route so the shape has
+    shrunk before the narrow part.
+    """
+    from .route import NoRoute, iter_routes, time_route
+
+    A = problem.agents
+    starts = np.array([a.start[:2] for a in A])
+    goals = np.array([a.goal[:2] for a in A])
+    c0, c1 = starts.mean(axis=0), goals.mean(axis=0)
+    r = max(float(np.max(a.sphere_radii)) for a in A)
+    try:
+        route = next(iter_routes(problem.sdf, c0, c1, r, rp, agent="formation centre"))
+    except (NoRoute, StopIteration):
+        return None
+    L = route.length
+    Tk = p.total_time if p.total_time is not None else max(L / p.nominal_speed, p.min_total_time)
+    n = int(min(max(p.n_support, math.ceil(L / p.route_spacing) + 1), max(p.max_support, p.n_support)))
+    C = time_route(route.points, n, Tk)
+    tau = np.linspace(0.0, 1.0, n)
+    f = (3 * tau**2 - 2 * tau**3)[:, None, None]
+    O = (1 - f) * (starts - c0)[None] + f * (goals - c1)[None]              # (n, A, 2)
+    size = np.linalg.norm(O, axis=-1).max(axis=1)                            # (n,)
+    ia, ib = np.triu_indices(len(A), 1)
+    pair = np.linalg.norm(O[:, ia] - O[:, ib], axis=-1).min(axis=1)          # (n,)
+    min_sep = 2 * r + p.separation_epsilon
+    s_min = np.clip(min_sep / np.maximum(pair, 1e-9), 0.0, 1.0)
+    scale = np.clip((problem.sdf.distance(C[:, :2]) - r) / np.maximum(size, 1e-9), s_min, 1.0)
+    arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(C[:, :2], axis=0), axis=1))])
+    ext = float(size.max()) + r
+    lo = np.searchsorted(arc, arc - ext, side="left")
+    hi = np.searchsorted(arc, arc + ext, side="right")
+    scale = np.array([scale[a:b].min() for a, b in zip(lo, np.maximum(hi, lo + 1))])
+    P = C[:, None, :2] + scale[:, None, None] * O                           # (n, A, 2)
+    t = np.linspace(0.0, Tk, n)
+    V = np.gradient(P, t, axis=0)
+    V[0] = V[-1] = 0.0
+    X0 = np.concatenate([P, V], axis=-1).transpose(1, 0, 2)                  # (A, n, 4)
+    if problem.dim == 3:
+        sig, dsig = f[:, 0, 0], (6 * tau - 6 * tau**2) / Tk
+        X0 = np.stack([np.column_stack([X0[i, :, 0:2], a.start[2] + sig * (a.goal[2] - a.start[2]), X0[i, :, 2:4],
+                                        dsig * (a.goal[2] - a.start[2])]) for i, a in enumerate(A)])
+    return X0, Tk, n
 
 
 def _path_length(result: PlanResult) -> float:
@@ -764,6 +858,19 @@ def plan(problem: PlanProblem, *, cancel=None, progress: Callable[[Progress], ob
             base = best if best is not None else _solve(
                 problem, dataclasses.replace(p, max_iterations=1), T, None, uf, cancel, None, "straight line")
             return done(dataclasses.replace(base, status=PlanStatus.NO_PATH, message=str(exc)), tried)
+    # 2a. a formation: the formation centre's route with the leaders' offsets, shrunk where the passage is
+    #     narrower (the thesis' shaping through gaps, SPEC §5.2), formation factor held softly
+    if len(problem.agents) > 1 and problem.formation and uf:
+        init = _formation_centre_init(problem, p, rp)
+        if init is not None:
+            X0, Tk, n = init
+            r = _solve(problem, dataclasses.replace(p, n_support=n), Tk, X0, uf, cancel, progress, "formation route")
+            tried.append((r.initialisation, str(r.status), r.solve_time_s))
+            if r.succeeded or r.status in (PlanStatus.CANCELLED, PlanStatus.TIMED_OUT):
+                return done(r, tried)
+            if best is None or r.min_clearance_m > best.min_clearance_m:
+                best = r
+    # 2b. each agent's own routes (staggered where they meet)
     for k in range(p.route_candidates):
         if k:
             fresh = False
@@ -775,17 +882,37 @@ def plan(problem: PlanProblem, *, cancel=None, progress: Callable[[Progress], ob
                 break  # every agent's distinct routes are used up
         picks = [last[a.id] for a in problem.agents]
         L = max(r.length for r in picks)
-        Tk = p.total_time if p.total_time is not None else max(L / p.nominal_speed, p.min_total_time)
-        n = int(min(max(p.n_support, math.ceil(L / p.route_spacing) + 1), max(p.max_support, p.n_support)))
+        delays = np.zeros(len(picks))
+        if len(picks) > 1 and p.use_separation:   # who goes first where routes meet (planner.stagger)
+            from .stagger import stagger_routes
+            delays, durations = stagger_routes([r.points for r in picks], [float(np.max(a.sphere_radii)) for a in
+                                                                             problem.agents],
+                                               p.nominal_speed, p.separation_epsilon, min_duration=p.min_total_time)
+            T_need = float(np.max(delays + durations))
+        else:
+            T_need = max(L / p.nominal_speed, p.min_total_time)
+        Tk = p.total_time if p.total_time is not None else T_need
+        if p.total_time is not None and np.any(delays > 0):
+            delays, durations = delays * (Tk / T_need), durations * (Tk / T_need)
+        n = int(min(max(p.n_support, math.ceil(L / p.route_spacing) + 1 + math.ceil(np.max(delays) * p.nominal_speed /
+                                                                                     p.route_spacing)),
+                    max(p.max_support, p.n_support)))
         pk = dataclasses.replace(p, n_support=n)
-        X0 = np.stack([time_route(r.points, n, Tk, a.start_velocity, a.goal_velocity) for r, a in zip(picks, problem.agents)])
+        if np.any(delays > 0):
+            from .stagger import states_along
+            ts = np.linspace(0.0, Tk, n)
+            X0 = np.stack([states_along(r.points, ts, d, u) for r, d, u in zip(picks, delays, durations)])
+        else:
+            X0 = np.stack([time_route(r.points, n, Tk, a.start_velocity, a.goal_velocity)
+                           for r, a in zip(picks, problem.agents)])
         if problem.dim == 3:  # routes are planar: z moves rest-to-rest between the end heights
             s = np.linspace(0.0, 1.0, n)
             sig = 3 * s**2 - 2 * s**3
             dsig = (6 * s - 6 * s**2) / Tk
             X0 = np.stack([np.column_stack([X0[i, :, 0:2], a.start[2] + sig * (a.goal[2] - a.start[2]), X0[i, :, 2:4],
                                             dsig * (a.goal[2] - a.start[2])]) for i, a in enumerate(problem.agents)])
-        r = _solve(problem, pk, Tk, X0, uf, cancel, progress, f"route {k + 1}")
+        r = _solve(problem, pk, Tk, X0, uf, cancel, progress, f"route {k + 1}" + (" (staggered)" if np.any(delays > 0) else ""),
+                   release_formation=True, staggered=bool(np.any(delays > 0)))
         tried.append((r.initialisation, str(r.status), r.solve_time_s))
         if r.succeeded or r.status in (PlanStatus.CANCELLED, PlanStatus.TIMED_OUT):
             return done(r, tried)

@@ -86,7 +86,7 @@ def test_far_gap_is_planned_through_with_formation():
     assert straight.status is not PlanStatus.SUCCEEDED
     r = plan(PlanProblem(sdf=sdf, agents=ag, formation=form))
     assert r.status is PlanStatus.SUCCEEDED, r.message
-    assert r.initialisation.startswith("route")
+    assert "route" in r.initialisation  # a global route (formation centre or per agent), not the straight line
     for a in ag:
         assert exact_clearance(w, r.trajectories[a.id], R) >= 0.0
     assert r.min_separation_m >= 0
