@@ -7,6 +7,32 @@ dense GP-interpolated trajectories against the SDF and each other and report
 honestly.  Solver outcomes are statuses, not exceptions; a failed result
 still carries its trajectories.
 
+**Candidates** (``initialisation="route"``, the default).  GPMP2 is a local
+optimiser, so :func:`plan` tries initialisations in order and returns the
+first that optimises to SUCCEEDED (else the one with the best clearance):
+
+1. the straight line, when it is free or crosses only obstacles smaller
+   than ``local_obstacle_size`` (GPMP2 finds its own way round those; easy
+   problems cost what they always did);
+2. every agent's global route (:mod:`planner.route`, scikit-image's
+   minimum-cost path on the SDF lattice at the body radius) — when one
+   agent has none the result is ``NO_PATH`` with where the free space is
+   cut;
+3. for a formation, the formation centre's route with the leaders' offsets
+   shrunk where the passage is narrower (the formation factor held);
+4. each agent's own routes, up to ``route_candidates`` homotopy classes,
+   staggered in time where they meet (:mod:`planner.stagger`), the
+   formation factor released where the initialisation leaves the formation
+   (``FormationEdge.weight``).
+
+Route candidates derive the horizon from the route length
+(``nominal_speed``) and the support count from ``route_spacing``.  Every
+candidate gets interpolated obstacle checks close enough that no obstacle
+fits between two of them (:func:`_adaptive_check_inter`), a dense check
+against the same conservative SDF with its ``optimism_m`` as margin, and a
+time-scaling pass that keeps the densely sampled speed ≤ v_max without
+changing the path (``PlanResult.peak_speed_m_s``, ``time_scale``).
+
 Time grid: ``n_support`` support states per agent at ``t_k = k Δt``,
 ``Δt = total_time / (n_support - 1)``.  ``total_time = None`` picks
 ``max(longest start→goal distance / nominal_speed, min_total_time)``.
