@@ -58,7 +58,7 @@ from maps.sdf import SignedDistanceField
 from .errors import (GoalInCollisionError, GoalOutsideMapError, InvalidHorizonError, InvalidParameterError,
                      InvalidProblemError, NonFiniteInputError, StartInCollisionError, StartOutsideMapError)
 from .graph import FACTOR_MODES, INITIALISATIONS, build_graph, values_to_states
-from .solve import OPTIMIZERS, Progress, optimize
+from .solve import OPTIMIZERS, Progress, optimize_built
 from .trajectory import Trajectory
 
 __all__ = [
@@ -172,9 +172,8 @@ class PlannerParams:
     factor_mode: str = "batched"
     """[-] "batched" (fast, default), "interval" or "naive" (slow baseline); same cost, see planner.graph."""
     slice_intervals: int | None = None
-    """[-] intervals per batched factor (batched mode); None = automatic (≈16 / agents). GTSAM's Python
-    binding copies the whole Values into every CustomFactor callback, so fewer, larger factors are
-    cheaper until their dense Jacobian blocks (all agents × slice_intervals+1 time steps) dominate."""
+    """[-] intervals per agent group factor (batched mode); None = 4 (8 beyond 100 intervals). Fewer, larger
+    factors mean fewer Python callbacks but denser Jacobian blocks (see planner.graph)."""
     route_candidates: int = 3
     """[-] global route candidates in distinct homotopy classes optimised when the straight line is blocked
     (initialisation "route"); the best feasible one wins. More finds better detours at linear extra cost."""
@@ -698,8 +697,8 @@ def _solve(problem: PlanProblem, params: PlannerParams, T: float, X0: np.ndarray
     if release_formation and problem.formation and uf:
         problem = dataclasses.replace(problem, formation=_release_weights(problem, X0, staggered))
     params = dataclasses.replace(params, check_inter=_adaptive_check_inter(problem, X0, params.check_inter))
-    built = build_graph(problem, params, total_time=T, init_states=X0, use_formation=uf)
-    out = optimize(built.graph, built.initial, optimizer=params.optimizer, max_iterations=params.max_iterations,
+    built = build_graph(problem, params, total_time=T, init_states=X0, use_formation=uf, cull_pairs=True)
+    out = optimize_built(built, optimizer=params.optimizer, max_iterations=params.max_iterations,
                    relative_tolerance=params.relative_tolerance, absolute_tolerance=params.absolute_tolerance,
                    time_budget_s=params.time_budget_s, cancel=cancel, progress=progress,
                    lm_lambda_initial=params.lm_lambda_initial, lm_diagonal_damping=params.lm_diagonal_damping)
