@@ -35,7 +35,4 @@ def fmt_time(s: float) -> str:
     return f"{s:.2f} s"
 
 
-def md_table(headers: list[str], rows: list[list]) -> str:
-    lines = ["| " + " | ".join(headers) + " |", "|" + "---|" * len(headers)]
-    lines += ["| " + " | ".join(str(c) for c in r) + " |" for r in rows]
-    return "\n".join(lines) + "\n"
+from server.experiments.tables import md_table  # noqa: E402,F401  (one implementation, in the package)

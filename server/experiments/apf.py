@@ -260,7 +260,7 @@ def _fmt(x, unit):
 
 def markdown_table(novel: list[dict], classic: list[dict]) -> str:
     """Our Table 4.1 beside the thesis'."""
-    from bench.timing import md_table
+    from .tables import md_table
 
     N = {r["sim"]: r for r in novel}
     C = {r["sim"]: r for r in classic}
@@ -286,7 +286,7 @@ def markdown_table(novel: list[dict], classic: list[dict]) -> str:
 
 
 def sweep_markdown(sweep: list[dict]) -> str:
-    from bench.timing import md_table
+    from .tables import md_table
 
     sims = sorted({r["sim"] for r in sweep})
     rows = []
@@ -391,7 +391,7 @@ def suite(*, variant: str = "lidar", quick: bool = False, studies: bool = True, 
     (``table``/``studies`` keep the arrays for the figures).  ``overrides``: ApfParams fields for every run.
     ``progress(label, fraction)`` is called between the parts.
     """
-    from bench.timing import md_table
+    from .tables import md_table
     from controllers.apf import ApfParams
 
     def prog(label, f):
