@@ -14,12 +14,12 @@ first that optimises to SUCCEEDED (else the one with the best clearance):
 1. the straight line, when it is free or crosses only obstacles smaller
    than ``local_obstacle_size`` (GPMP2 finds its own way round those; easy
    problems cost what they always did);
-2. every agent's global route (:mod:`planner.route`, scikit-image's
-   minimum-cost path on the SDF lattice at the body radius) — when one
-   agent has none the result is ``NO_PATH`` with where the free space is
-   cut;
-3. for a formation, the formation centre's route with the leaders' offsets
-   shrunk where the passage is narrower (the formation factor held);
+2. for a formation, the formation centre's global route (:mod:`planner.route`,
+   scikit-image's minimum-cost path on the SDF lattice at the body radius)
+   with the leaders' offsets shrunk where the passage is narrower (the
+   formation factor held);
+3. every agent's own global route — when one agent has none the result is
+   ``NO_PATH`` with where the free space is cut;
 4. each agent's own routes, up to ``route_candidates`` homotopy classes,
    staggered in time where they meet (:mod:`planner.stagger`), the
    formation factor released where the initialisation leaves the formation
@@ -869,21 +869,12 @@ def plan(problem: PlanProblem, *, cancel=None, progress: Callable[[Progress], ob
         if r.succeeded or r.status in (PlanStatus.CANCELLED, PlanStatus.TIMED_OUT):
             return done(r, tried)
         best = r
-    # 2. global routes per agent, tried in order of search cost; the first feasible one wins (later routes
-    #    are costlier homotopy classes); NO_PATH when one agent has none
+    # global routes, tried in order of search cost; the first feasible candidate wins (later routes are
+    # costlier homotopy classes)
     from .route import NoRoute, RouteParams, iter_routes, time_route
 
     rp = RouteParams(n_routes=p.route_candidates, margin=p.route_margin)
-    gens, last = {}, {}
-    for a in problem.agents:
-        gens[a.id] = iter_routes(problem.sdf, a.start, a.goal, float(np.max(a.sphere_radii)), rp, agent=a.id)
-        try:
-            last[a.id] = next(gens[a.id])
-        except NoRoute as exc:
-            base = best if best is not None else _solve(
-                problem, dataclasses.replace(p, max_iterations=1), T, None, uf, cancel, None, "straight line")
-            return done(dataclasses.replace(base, status=PlanStatus.NO_PATH, message=str(exc)), tried)
-    # 2a. a formation: the formation centre's route with the leaders' offsets, shrunk where the passage is
+    # 2. a formation: the formation centre's route with the leaders' offsets, shrunk where the passage is
     #     narrower (the thesis' shaping through gaps, SPEC §5.2), formation factor held softly
     if len(problem.agents) > 1 and problem.formation and uf:
         init = _formation_centre_init(problem, p, rp)
@@ -895,7 +886,18 @@ def plan(problem: PlanProblem, *, cancel=None, progress: Callable[[Progress], ob
                 return done(r, tried)
             if best is None or r.min_clearance_m > best.min_clearance_m:
                 best = r
-    # 2b. each agent's own routes (staggered where they meet)
+    # 3. every agent's own route (NO_PATH when one agent has none; searched only now, as a formation plan
+    #    that succeeded proves the routes exist)
+    gens, last = {}, {}
+    for a in problem.agents:
+        gens[a.id] = iter_routes(problem.sdf, a.start, a.goal, float(np.max(a.sphere_radii)), rp, agent=a.id)
+        try:
+            last[a.id] = next(gens[a.id])
+        except NoRoute as exc:
+            base = best if best is not None else _solve(
+                problem, dataclasses.replace(p, max_iterations=1), T, None, uf, cancel, None, "straight line")
+            return done(dataclasses.replace(base, status=PlanStatus.NO_PATH, message=str(exc)), tried)
+    # 4. each agent's own routes (staggered where they meet)
     for k in range(p.route_candidates):
         if k:
             fresh = False
