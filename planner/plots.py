@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["draw_sdf", "draw_plan", "plot_plan", "plot_formation_comparison"]
+__all__ = ["draw_sdf", "draw_plan", "draw_refined", "plot_plan", "plot_formation_comparison"]
 
 _COLOURS = ("tab:red", "tab:green", "tab:blue", "tab:cyan", "tab:orange", "tab:purple", "tab:brown", "tab:pink")
 
@@ -62,8 +62,31 @@ def draw_plan(ax, problem, result, *, snapshots: int = 6, style: str = "-", labe
                 ax.plot([u[0], w[0]], [u[1], w[1]], "s", color="w", ms=3, alpha=0.9)
 
 
-def plot_plan(out_path, problem, result, *, snapshots: int = 6, title: str | None = None, roles=None) -> None:
-    """Write a figure of one plan to ``out_path`` (PNG/PDF by extension)."""
+def draw_refined(ax, refined, *, colours=_COLOURS, order=()):
+    """The refined unicycle trajectories (``{id: planner.refine.RefinedTrajectory}``) as dashed black-edged lines
+    with a heading arrow every few nodes; a failed refinement is drawn dotted and labelled with its status."""
+    ids = list(order) + [a for a in refined if a not in order]
+    for i, aid in enumerate(a for a in ids if a in refined):
+        r = refined[aid]
+        x, y = np.asarray(r.x, float), np.asarray(r.y, float)
+        if x.size == 0:
+            continue
+        c = colours[ids.index(aid) % len(colours)]
+        ls = "--" if r.success else ":"
+        ax.plot(x, y, ls, color="k", lw=2.6, alpha=0.8)
+        ax.plot(x, y, ls, color=c, lw=1.4, label=f"{aid} refined{'' if r.success else f' ({r.status})'}")
+        step = max(1, x.size // 12)
+        th = np.asarray(r.theta, float)[::step]
+        ax.quiver(x[::step], y[::step], np.cos(th), np.sin(th), color=c, scale=30, width=0.004, alpha=0.9)
+
+
+def plot_plan(out_path, problem, result, *, snapshots: int = 6, title: str | None = None, roles=None,
+              refined=None, leg_goals=None) -> None:
+    """Write a figure of one plan to ``out_path`` (PNG/PDF by extension).
+
+    ``refined``: ``{id: RefinedTrajectory}`` drawn over the GP paths (``tvf plan --refine``); ``leg_goals``:
+    the team goal of each leg of a sequence, drawn as numbered stars (every leg is in ``result``).
+    """
     import matplotlib
 
     matplotlib.use("Agg")
@@ -72,6 +95,12 @@ def plot_plan(out_path, problem, result, *, snapshots: int = 6, title: str | Non
     fig, ax = plt.subplots(figsize=(9, 5.5))
     draw_sdf(ax, problem.sdf)
     draw_plan(ax, problem, result, snapshots=snapshots, roles=roles)
+    if refined:
+        draw_refined(ax, refined, order=[a.id for a in problem.agents])
+    for k, g in enumerate(leg_goals or ()):
+        g = np.asarray(g, float)
+        ax.plot(g[0], g[1], "*", color="gold", mec="k", ms=13, label="leg goals" if k == 0 else None)
+        ax.annotate(str(k + 1), (g[0], g[1]), textcoords="offset points", xytext=(6, 6), fontsize=8, color="w")
     ax.set_title(title or f"{result.status}: {result.iterations} it, {result.solve_time_s * 1e3:.0f} ms, "
                           f"min clearance {result.min_clearance_m:.3f} m")
     ax.legend(loc="upper right", fontsize=8)

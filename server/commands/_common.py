@@ -27,3 +27,124 @@ def stop_event_on_signals() -> threading.Event:
 def lifetime_arg(p) -> None:
     p.add_argument("--lifetime", type=float, default=None, metavar="S",
                    help="exit by itself after S seconds (safety net for scripted runs)")
+
+
+# --------------------------------------------------------------------------- output paths, progress, files written
+# The one CLI error path (issue 14): a command checks every output path with check_output_path() *before* it starts
+# working; anything that still goes wrong (disk full, a folder removed meanwhile, a broken pipe) reaches the handler
+# in server.cli.main, which prints one line on stderr and returns the README's exit code (no traceback unless
+# --debug).  Commands list what they wrote with report_written().
+
+MAX_SCENARIO_BYTES = 4 * 1024 * 1024
+"""[bytes] largest scenario YAML a command parses (PyYAML needs ~1 s per 2.5 MB); bigger files are refused."""
+
+FIGURE_SUFFIXES = (".png", ".pdf", ".svg", ".svgz", ".jpg", ".jpeg", ".eps", ".ps", ".tif", ".tiff", ".webp")
+
+
+class UsageError(ValueError):
+    """A bad command line value (exit 2); the message names the flag and what it expects."""
+
+
+class OutputPathError(UsageError):
+    """An output path cannot be written (exit 2); the message names the flag, the path and the fix."""
+
+
+def check_output_path(path, what: str, *, kind: str = "file", suffixes: tuple = ()):
+    """Check (and prepare) an output path before any work: returns it as a :class:`~pathlib.Path`.
+
+    ``what`` names it in messages (e.g. ``"--out"``).  ``kind="file"``: the path must not be a folder, its
+    folder is created when missing (every command does the same) and must be writable, an existing file must
+    be writable; ``suffixes``: allowed file name endings (e.g. ``(".gif",)``).  ``kind="dir"``: the folder is
+    created when missing and must be writable.  Raises :class:`OutputPathError`.  A device such as
+    ``/dev/full`` passes; a full disk is reported when the write fails (by the handler in :mod:`server.cli`).
+    """
+    import os
+    from pathlib import Path
+
+    p = Path(path)
+    if str(path) == "":
+        raise OutputPathError(f"{what}: empty path; give a file name")
+    if kind == "dir":
+        if p.exists() and not p.is_dir():
+            raise OutputPathError(f"{what} {p}: exists and is not a folder; give a folder name")
+        try:
+            p.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise OutputPathError(f"{what} {p}: cannot create the folder: {exc.strerror or exc}; "
+                                  "choose a writable location") from None
+        if not os.access(p, os.W_OK | os.X_OK):
+            raise OutputPathError(f"{what} {p}: folder is not writable (permission denied); choose a writable location")
+        return p
+    if p.is_dir() or str(path).endswith(os.sep):
+        raise OutputPathError(f"{what} {p}: is a folder; give a file name, e.g. {p / ('out' + (suffixes[0] if suffixes else ''))}")
+    if suffixes and p.suffix.lower() not in suffixes:
+        raise OutputPathError(f"{what} {p}: expected a file name ending in {', '.join(suffixes)}")
+    parent = p.parent
+    if parent.exists() and not parent.is_dir():
+        raise OutputPathError(f"{what} {p}: {parent} is a file, not a folder; choose another location")
+    try:
+        parent.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise OutputPathError(f"{what} {p}: cannot create the folder {parent}: {exc.strerror or exc}; "
+                              "choose a writable location") from None
+    if p.exists():
+        if not os.access(p, os.W_OK):
+            raise OutputPathError(f"{what} {p}: file is not writable (permission denied); choose another file")
+    elif not os.access(parent, os.W_OK | os.X_OK):
+        raise OutputPathError(f"{what} {p}: folder {parent} is not writable (permission denied); "
+                              "choose a writable location")
+    return p
+
+
+def check_scenario_size(name_or_path) -> None:
+    """Refuse a scenario *file* over :data:`MAX_SCENARIO_BYTES` before it is parsed (MapValueError, exit 2)."""
+    import os
+
+    from maps.errors import MapValueError
+
+    try:
+        size = os.stat(name_or_path).st_size
+    except (OSError, ValueError, TypeError):
+        return  # a bundled name, or missing: the loader says which
+    if size > MAX_SCENARIO_BYTES:
+        raise MapValueError(f"scenario {name_or_path}: file is {size / 2**20:.1f} MiB, over the "
+                            f"{MAX_SCENARIO_BYTES // 2**20} MiB limit for scenario files; a scenario refers to its "
+                            "map (world.map) instead of embedding it")
+
+
+def load_scenario_arg(name_or_path, *, say=None):
+    """:func:`maps.scenario.load_scenario` with the size check first and a note on stderr while a large file
+    (> 256 KiB, scenario or its map) is parsed."""
+    import os
+
+    from maps.scenario import load_scenario
+
+    check_scenario_size(name_or_path)
+    try:
+        big = os.stat(name_or_path).st_size > 256 * 1024
+    except (OSError, ValueError, TypeError):
+        big = False
+    if big:
+        status(f"parsing {name_or_path} …")
+    return load_scenario(name_or_path)
+
+
+def status(msg: str, stream=None) -> None:
+    """One progress line on stderr (terminal or not: it says what the command is busy with)."""
+    import sys
+
+    stream = stream or sys.stderr
+    try:
+        stream.write(f"  {msg}\n")
+        stream.flush()
+    except (OSError, ValueError):
+        pass
+
+
+def report_written(paths, stream=None) -> None:
+    """Print the files a command wrote (one ``wrote PATH`` line each, on stdout)."""
+    import sys
+
+    stream = stream or sys.stdout
+    for p in paths:
+        print(f"wrote {p}", file=stream)

@@ -1,4 +1,8 @@
-"""`tvf maps list` and `tvf maps show NAME --plot out.png`."""
+"""`tvf maps list` and `tvf maps show NAME --plot out.png`.
+
+``--plot`` is checked before the scenario is loaded (a folder, a missing folder — created — or an unwritable
+place); the command ends by listing the file it wrote.  Exit codes: 0 ok, 2 bad input or output path.
+"""
 from __future__ import annotations
 
 import argparse
@@ -29,9 +33,10 @@ def _list(args) -> int:
 
 
 def _show(args) -> int:
-    from maps.scenario import load_scenario
+    from ._common import FIGURE_SUFFIXES, check_output_path, load_scenario_arg, report_written
 
-    sc = load_scenario(args.scenario)
+    plot = check_output_path(args.plot, "--plot", suffixes=FIGURE_SUFFIXES) if args.plot else None
+    sc = load_scenario_arg(args.scenario)
     x0, y0, x1, y1 = sc.world.bounds
     print(f"{sc.name}: {sc.description.strip()}")
     print(f"  world: [{x0}, {y0}] .. [{x1}, {y1}] m, {len(sc.world.primitives)} primitives"
@@ -42,9 +47,9 @@ def _show(args) -> int:
               f" v_max {a.v_max} m/s, radius {a.radius} m")
     if sc.goals:
         print("  goals: " + ", ".join(f"({g[0]:.2f}, {g[1]:.2f})" for g in sc.goals))
-    if args.plot:
+    if plot is not None:
         from server.plots import plot_scenario
 
-        plot_scenario(sc, args.plot, show_sdf=args.sdf)
-        print(f"  wrote {args.plot}")
+        plot_scenario(sc, plot, show_sdf=args.sdf)
+        report_written([plot])
     return 0

@@ -10,8 +10,12 @@ stderr says ``unreachable`` with the planner's message (which agent, where
 the free space is cut; which leg).  Exit codes: 0 the plan (and, with
 ``--refine``, every refinement) succeeded; 1 it did not (the file is still
 written: a failed plan carries its trajectories); 2 bad input (unknown
-scenario, start/goal in collision, bad parameter).  A per-iteration progress
-line goes to stderr only when it is a terminal.
+scenario, start/goal in collision, bad parameter, an output path that cannot
+be written — ``--out`` and ``--plot`` are checked, and missing folders
+created, before planning).  A per-iteration progress line goes to stderr on a
+terminal, one line per phase otherwise; the command ends by listing the files
+it wrote.  ``--plot`` draws every leg of the sequence and, with
+``--refine``, the refined unicycle trajectories over the GP paths.
 """
 from __future__ import annotations
 
@@ -49,34 +53,42 @@ def _progress_printer():
 
 
 def run(args) -> int:
-    from maps.errors import MapError
-    from maps.scenario import load_scenario
-    from planner.errors import PlannerError
     from planner import PlanStatus
     from server.planning import display_problem, plan_scenario
 
+    from ._common import FIGURE_SUFFIXES, UsageError, check_output_path, load_scenario_arg, report_written, status
+
+    out_path = check_output_path(args.out, "--out")
+    plot_path = check_output_path(args.plot, "--plot", suffixes=FIGURE_SUFFIXES) if args.plot else None
     try:
         overrides = parse_assignments(args.set)
-        sc = load_scenario(args.scenario)
-        prog = _progress_printer()
+    except ValueError as exc:
+        raise UsageError(str(exc)) from None
+    sc = load_scenario_arg(args.scenario)
+    prog = _progress_printer()
+    if prog is None:
+        status(f"planning {sc.name} ({len(sc.agents)} agents{', then refining' if args.refine else ''}) …")
+    from planner.errors import PlannerError
+
+    try:
         out = plan_scenario(sc, use_formation=not args.no_formation, overrides=overrides, refine=args.refine,
                             progress=prog)
+    except PlannerError:
+        raise
+    except ValueError as exc:  # a bad override value that the planner's parameter types refuse
+        raise UsageError(str(exc)) from exc
+    finally:
         if prog is not None:
             print(file=sys.stderr)
-    except (PlannerError, MapError, ValueError) as exc:
-        print(f"tvf plan: error: {exc}", file=sys.stderr)
-        return 2
     r = out.result
-    path = Path(args.out)
-    if path.parent and not path.parent.exists():
-        path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps(out.document, indent=1))
+    out_path.write_text(json.dumps(out.document, indent=1))
+    written = [out_path]
     roles = ", ".join(f"{a}={out.setup.roles[a]}" for a in out.setup.leaders)
     n_legs = len(out.setup.legs)
     line = (f"{sc.name}: {r.status} in {r.iterations} iterations, {r.solve_time_s * 1e3:.0f} ms, "
             f"min clearance {r.min_clearance_m:.3f} m ({roles}"
             f"{', no formation factor' if args.no_formation else ''}){f', {n_legs} legs' if n_legs > 1 else ''} "
-            f"-> {path}")
+            f"-> {out_path}")
     ok = r.succeeded
     if args.refine:
         ref = ", ".join(f"{a} {x.status}" for a, x in out.refined.items()) or "no ground leaders"
@@ -85,10 +97,18 @@ def run(args) -> int:
     print(line)
     if r.status is PlanStatus.NO_PATH:
         print(f"tvf plan: {sc.name}: unreachable: {r.message}", file=sys.stderr)
-    if args.plot:
+    if plot_path is not None:
         from planner.plots import plot_plan
 
-        plot_plan(args.plot, display_problem(out.setup, r), r, roles=out.setup.roles,
+        status(f"drawing {plot_path} …")
+        legs = f", {n_legs} legs" if n_legs > 1 else ""
+        refined = f", refined ({len(out.refined)} ground)" if args.refine else ""
+        goals = [leg.goal for leg in out.setup.legs if getattr(leg, "goal", None) is not None]
+        plot_plan(plot_path, display_problem(out.setup, r), r, roles=out.setup.roles,
+                  refined=out.refined if args.refine else None, leg_goals=goals if n_legs > 1 else None,
                   title=f"{sc.name}: {r.status}, {r.iterations} it, {r.solve_time_s * 1e3:.0f} ms, "
-                        f"clearance {r.min_clearance_m:.3f} m{' (no formation factor)' if args.no_formation else ''}")
+                        f"clearance {r.min_clearance_m:.3f} m{legs}{refined}"
+                        f"{' (no formation factor)' if args.no_formation else ''}")
+        written.append(plot_path)
+    report_written(written)
     return 0 if ok else 1
