@@ -10,12 +10,21 @@ when present:
   which the reference is at rest (``inf`` when it never stops); the
   simulator's goal test waits for it;
 * ``sample_many(ts) -> (P, V, A)`` with ``(T, 2)`` arrays, a vectorised
-  :meth:`sample` (the simulator samples the whole horizon once up front).
+  :meth:`sample` (the simulator samples the whole horizon once up front);
+* ``sample_heading(ts) -> (θ, ω)`` with ``(T,)`` arrays [rad, rad/s]: the
+  reference's own heading and turn rate (:class:`HeadingReference`), e.g. a
+  unicycle trajectory ``(x, y, θ, v, ω)(t)`` from the kinodynamic refinement.
+  The 2WMR TSMC then takes ``θ_d, ω_d`` from it instead of deriving them from
+  the direction of ``v`` and ``v × a`` (which loses a turn on the spot, where
+  ``v = 0``); see :func:`controllers.sliding_mode.ground_tsmc_complex`.
+  The built-in virtual leaders do not provide it (their heading is the
+  direction of their velocity, so nothing would change).
 
 Built-in virtual leaders: :class:`PointReference`, :class:`LineReference`,
 :class:`CircleReference`, :class:`SpiralReference`, :class:`WaypointReference`;
 :func:`reference_from_dict` builds one from a scenario's ``reference``
-mapping.
+mapping.  :class:`UnicycleReference` is a unicycle trajectory given by its
+nodes (the ``refined`` entries of a trajectory document), with a heading.
 """
 from __future__ import annotations
 
@@ -29,8 +38,9 @@ import numpy as np
 from .errors import ReferenceValueError
 
 __all__ = [
-    "Reference", "PointReference", "LineReference", "CircleReference", "SpiralReference", "WaypointReference",
-    "reference_from_dict", "sample_reference", "reference_duration",
+    "Reference", "HeadingReference", "PointReference", "LineReference", "CircleReference", "SpiralReference",
+    "WaypointReference", "UnicycleReference", "reference_from_dict", "sample_reference", "sample_heading",
+    "reference_duration",
 ]
 
 
@@ -39,6 +49,20 @@ class Reference(Protocol):
     """Anything with ``sample(t) -> (p, v, a)`` (three (2,) arrays: m, m/s, m/s²)."""
 
     def sample(self, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]: ...
+
+
+@runtime_checkable
+class HeadingReference(Protocol):
+    """A reference that also knows its heading: ``sample_heading(ts) -> (θ, ω)``, two ``(T,)`` arrays.
+
+    ``θ`` [rad] is the heading the robot should have at each time (any branch;
+    it is wrapped where used), ``ω`` [rad/s] its rate.  For a unicycle
+    trajectory the velocity of :meth:`Reference.sample` is ``v (cos θ, sin θ)``.
+    """
+
+    def sample(self, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]: ...
+
+    def sample_heading(self, ts) -> tuple[np.ndarray, np.ndarray]: ...
 
 
 def _vec2(name, v) -> np.ndarray:
@@ -212,6 +236,104 @@ class WaypointReference(_Base):
         return P, V, np.zeros_like(P)
 
 
+_SNAP_S = 1e-9
+"""[s] :class:`UnicycleReference`: a time this close before a node counts as the node (tick times that land
+just short of it by rounding)."""
+
+
+def _arc(x, y, th, v, w, tau):
+    """Exact unicycle motion for constant (v, ω) over τ (vectorised)."""
+    dth = w * tau
+    s = v * tau * np.sinc(dth / (2 * np.pi))  # chord length v τ sin(ωτ/2) / (ωτ/2)
+    mid = th + 0.5 * dth
+    return x + s * np.cos(mid), y + s * np.sin(mid), th + dth
+
+
+@dataclass(frozen=True, kw_only=True)
+class UnicycleReference(_Base):
+    """A unicycle trajectory ``(x, y, θ, v, ω)(t)`` given at nodes ``t_0 < … < t_{K-1}``.
+
+    The controls ``v[k], omega[k]`` hold on ``[t_k, t_{k+1})`` and the reference
+    follows their exact arc from node k (the form of ``planner.refine`` and of a
+    trajectory document's ``refined`` entries, docs/trajectory.md).  Before ``t_0``
+    it holds the first pose at rest, from ``t_{K-1}`` on the last pose (a time within 1 ns before a node counts
+    as the node).  Velocity
+    ``v (cos θ, sin θ)``, acceleration the centripetal ``v ω (−sin θ, cos θ)`` (the
+    control steps at the nodes are impulses, omitted); :meth:`sample_heading`
+    gives ``(θ, ω)``.  The nodes are taken as given (``x[k+1]`` is not checked to
+    lie on the arc from node k; within an interval the arc from node k is used).
+    """
+
+    t: np.ndarray
+    """[s] (K,) node times, strictly increasing, K ≥ 2."""
+    x: np.ndarray
+    """[m] (K,) x at the nodes."""
+    y: np.ndarray
+    """[m] (K,) y at the nodes."""
+    theta: np.ndarray
+    """[rad] (K,) heading at the nodes (any branch)."""
+    v: np.ndarray
+    """[m/s] (K,) forward speed held on [t_k, t_{k+1}) (the last entry is not used)."""
+    omega: np.ndarray
+    """[rad/s] (K,) turn rate held on [t_k, t_{k+1}) (the last entry is not used)."""
+
+    def __post_init__(self):
+        t = np.array(self.t, dtype=float).reshape(-1)
+        K = t.shape[0]
+        if K < 2 or not np.all(np.isfinite(t)) or not np.all(np.diff(t) > 0):
+            raise ReferenceValueError(f"a unicycle reference needs at least two finite, strictly increasing node "
+                                      f"times t, got {self.t!r}")
+        t.setflags(write=False)
+        object.__setattr__(self, "t", t)
+        for name in ("x", "y", "theta", "v", "omega"):
+            a = np.array(getattr(self, name), dtype=float).reshape(-1)
+            if a.shape != (K,) or not np.all(np.isfinite(a)):
+                raise ReferenceValueError(f"{name} must be {K} finite numbers (one per node time), got shape "
+                                          f"{a.shape}")
+            a.setflags(write=False)
+            object.__setattr__(self, name, a)
+
+    @classmethod
+    def from_dict(cls, d: Mapping) -> "UnicycleReference":
+        """From a mapping with ``t, x, y, theta, v, omega`` (a document's ``refined.<id>`` entry; other keys are
+        ignored)."""
+        try:
+            return cls(**{k: d[k] for k in ("t", "x", "y", "theta", "v", "omega")})
+        except KeyError as exc:
+            raise ReferenceValueError(f"a unicycle reference needs t, x, y, theta, v and omega; missing {exc}") from None
+
+    @property
+    def end_time(self) -> float:
+        """[s] time from which the reference rests at its last pose."""
+        return float(self.t[-1])
+
+    @property
+    def duration(self) -> float:  # type: ignore[override]
+        return float(self.t[-1])
+
+    def _state(self, ts):
+        ts = np.asarray(ts, dtype=float).reshape(-1)
+        t = self.t
+        k = np.clip(np.searchsorted(t, ts + _SNAP_S, side="right") - 1, 0, len(t) - 2)
+        end = ts + _SNAP_S >= t[-1]
+        active = (ts >= t[0]) & ~end
+        tau = np.where(active, np.maximum(ts - t[k], 0.0), 0.0)
+        v = np.where(active, self.v[k], 0.0)
+        w = np.where(active, self.omega[k], 0.0)
+        x, y, th = _arc(self.x[k], self.y[k], self.theta[k], v, w, tau)
+        return (np.where(end, self.x[-1], x), np.where(end, self.y[-1], y), np.where(end, self.theta[-1], th), v, w)
+
+    def sample_many(self, ts):
+        x, y, th, v, w = self._state(ts)
+        c, s = np.cos(th), np.sin(th)
+        return (np.column_stack([x, y]), np.column_stack([v * c, v * s]), np.column_stack([-v * w * s, v * w * c]))
+
+    def sample_heading(self, ts):
+        """(θ, ω) at times ``ts``: two (T,) arrays [rad, rad/s] (θ not wrapped)."""
+        _, _, th, _, w = self._state(ts)
+        return th, w
+
+
 def reference_from_dict(d: Mapping) -> Reference:
     """Build a built-in reference from a scenario ``reference`` mapping (``type`` + parameters)."""
     if not isinstance(d, Mapping) or "type" not in d:
@@ -277,3 +399,21 @@ def sample_reference(ref, ts: np.ndarray, *, jerk_step: float | None = None) -> 
         denom = np.where(ts - h >= (ts[0] if len(ts) else 0.0), 2 * h, h)[:, None]
         J = (Ap - Am) / denom
     return P, V, A, J
+
+
+def sample_heading(ref, ts: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+    """``(θ, ω)`` (two (T,) arrays) of a :class:`HeadingReference` at times ``ts``, or ``None`` when ``ref`` has no
+    ``sample_heading`` (its heading is the direction of its velocity)."""
+    fn = getattr(ref, "sample_heading", None)
+    if not callable(fn):
+        return None
+    ts = np.asarray(ts, dtype=float)
+    th, w = fn(ts)
+    th = np.asarray(th, dtype=float).reshape(-1)
+    w = np.asarray(w, dtype=float).reshape(-1)
+    if th.shape != ts.shape or w.shape != ts.shape:
+        raise ReferenceValueError(f"sample_heading must return two arrays of shape {ts.shape} (θ, ω), got "
+                                  f"{th.shape} and {w.shape}")
+    if not (np.all(np.isfinite(th)) and np.all(np.isfinite(w))):
+        raise ReferenceValueError("reference returned a non-finite heading or turn rate; check its parameters")
+    return th, w

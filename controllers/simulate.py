@@ -32,7 +32,11 @@ One :class:`Simulation` advances every agent at once with array operations
 
 The virtual leader is sampled over the whole horizon before the loop (it does
 not depend on the state; a formation hook may replace it step by step), as
-are the disturbances, so a run is deterministic for a given seed.
+are the disturbances, so a run is deterministic for a given seed.  A
+heading-aware reference (``sample_heading``, e.g. a refined unicycle
+trajectory) is sampled the same way and its ``θ_d, ω_d`` go to every 2WMR's
+TSMC (the heading of a translating formation is the leader's); not with
+per-agent goals or a formation hook, whose rows are not the reference's.
 
 Avoidance protocol (the APF module implements it)::
 
@@ -83,7 +87,8 @@ from .graph import CommGraph
 from .metrics import Metrics, convergence_time, path_lengths, rms_after, team_error
 from .models import (AgentConfig, AltitudePID, Disturbance, QuadrotorModel, SensorNoise, altitude_step,
                      sample_disturbance, saturate_unicycle)
-from .reference import PointReference, WaypointReference, reference_duration, reference_from_dict, sample_reference
+from .reference import (PointReference, WaypointReference, reference_duration, reference_from_dict, sample_heading,
+                        sample_reference)
 from .sliding_mode import ControllerConfig, ground_smc_complex, ground_tsmc_complex, make_controller, quad_smc, quad_tsmc
 
 _add_reduce, _min_reduce, _dot = np.add.reduce, np.minimum.reduce, np.dot  # skip the ndarray-method wrappers
@@ -494,6 +499,11 @@ class Simulation:
         g = model.g
         self._R = np.concatenate((P, V, A / g, J / g), axis=1)  # (T+1, 8) VL rows [p, v, θ_eq, θ̇_eq]
         self._R4 = np.ascontiguousarray(self._R.reshape(-1, 4, 1, 2))  # per step (4, 1, 2), broadcast over agents
+        # a heading-aware reference (sample_heading): the 2WMR TSMC takes θ_d, ω_d from it (every 2WMR shares the
+        # VL's heading: a translating formation); not with per-agent goals or a formation hook (their rows differ)
+        hw = sample_heading(self.reference, ts) if (self.controller.kind == "tsmc" and self.formation is None
+                                                     and not any(len(g) for g in (team.goals or ()))) else None
+        self._HW = None if hw is None else (np.exp(1j * hw[0]), hw[1])
         self.ref_duration = reference_duration(self.reference)
         self._dist = sample_disturbance(self.disturbance, ts, m, self.rng)
         if self._dist is not None:
@@ -736,8 +746,13 @@ class Simulation:
             else:
                 Dd = (Z[0:3, m:] - E[0:3, m:] * invg_g).view(complex)  # desired [p, v, a/g], (3, k, 1)
                 pd = Dd[0, :, 0]
-                vc, wc, sg, xe = ground_tsmc_complex(self.pc, self.h, self.v, pd, Dd[1, :, 0], self._gc * Dd[2, :, 0],
-                                                     gprm)  # complex 0-d g: no real -> complex cast, same values
+                if self._HW is None:
+                    vc, wc, sg, xe = ground_tsmc_complex(self.pc, self.h, self.v, pd, Dd[1, :, 0],
+                                                         self._gc * Dd[2, :, 0], gprm)  # complex 0-d g: no cast
+                else:  # heading-aware reference: θ_d, ω_d of step k
+                    vc, wc, sg, xe = ground_tsmc_complex(self.pc, self.h, self.v, pd, Dd[1, :, 0],
+                                                         self._gc * Dd[2, :, 0], gprm, heading_d=self._HW[0][k],
+                                                         omega_d=self._HW[1][k])
             if self.avoidance is not None:
                 if pd is None:
                     pd = (Z[0, m:] - E[0, m:] * invg_g).view(complex)[:, 0]
@@ -1197,8 +1212,12 @@ class Simulation:
                 Zc = np.ascontiguousarray(Z[:, m:, 0:6]).view(complex)  # formation point, velocity, θ_eq
                 v_prev = (Zc[..., 1] * h.conj()).real
                 Dd = np.ascontiguousarray(Zs[:, m:, 0:6] - E[:, m:, 0:6] * invg[:, m:]).view(complex)
+                hk = {}
+                if self._HW is not None:  # the θ_d, ω_d the loop used at each recorded step
+                    ki = np.minimum(np.rint(times / self.config.dt).astype(int), self.n_steps)
+                    hk = {"heading_d": np.repeat(self._HW[0][ki], kg), "omega_d": np.repeat(self._HW[1][ki], kg)}
                 _, _, sg, xe = ground_tsmc_complex(p.ravel(), h.ravel(), v_prev.ravel(), Dd[..., 0].ravel(),
-                                                   Dd[..., 1].ravel(), model.g * Dd[..., 2].ravel(), ctrl.ground)
+                                                   Dd[..., 1].ravel(), model.g * Dd[..., 2].ravel(), ctrl.ground, **hk)
                 S[:, m:, 0] = sg.reshape(T, kg)
                 S[:, m:, 1] = xe.reshape(T, kg)
         targets = np.broadcast_to(R[..., 0:2] + offsets, (T, n, 2)).copy()

@@ -56,6 +56,19 @@ Quadrotor (per horizontal axis, local errors ``e_p, e_v, e_θ`` of SPEC §2,
   ``allow_reverse``.  The thesis' ``z = y_e - x_e`` surface (3.47–3.51) does
   not define a stable law (SPEC §3.4) and is not used.
 
+  **Heading-aware reference** (``heading_d = e^{iθ_d}`` and ``omega_d`` given,
+  e.g. a refined unicycle trajectory, :class:`controllers.reference.HeadingReference`):
+  SPEC §3.4's ``θ_d, ω_d`` are taken as given instead of from ``v_d, a_d``, and
+  the heading requirement holds at every speed (μ = 1: a turn on the spot,
+  ``v_d = 0, ω_d ≠ 0``, is a reference to follow, and the reference's final pose
+  includes its heading).  ``s_α = θ_e + w λ α_p`` (α_p on the branch within π of
+  θ_e), and with ``ṡ_α = ω_d + w λ ω_b − (1 + w λ) ω`` the exact reaching law is
+  ``ω = (ω_d + w λ ω_b + η sat(s_α) + k_α s_α) / (1 + w λ)``: on the reference
+  point (w → 0) the robot turns at ω_d, away from it the bearing term steers as
+  before.  ``v`` is the same law, with ``|v_d| cos θ_e`` read as the reference
+  velocity along the robot's heading.  Without ``heading_d`` the law above runs
+  unchanged (bit for bit).
+
 Parameter dataclasses carry the thesis defaults (η = 0.1, β = 0.001, c = 1).
 """
 from __future__ import annotations
@@ -367,15 +380,21 @@ def ground_smc(ep, ff_vel, gamma, poses, prm: GroundSMCParams):
     return v, w, ep, u
 
 
-def ground_tsmc_complex(pos, heading, v_now, p_d, v_d, a_d, prm: GroundTSMCParams):
+def ground_tsmc_complex(pos, heading, v_now, p_d, v_d, a_d, prm: GroundTSMCParams, *, heading_d=None, omega_d=None):
     """TSMC for k robots, complex form: ``pos, heading (e^{iθ}), p_d, v_d, a_d`` complex (k,), ``v_now`` (k,).
 
+    ``heading_d`` (complex e^{iθ_d}, (k,) or a scalar) and ``omega_d`` [rad/s] ((k,) or a scalar): the
+    reference's own heading and turn rate (module docstring, "heading-aware reference"); both or neither.
     Returns (v, ω, s_α, x_e).
     """
     (tau, r2, v02, onel, inv1l, eta, beta, ka, k1, k2, rm1, zero, half, two_pi, inv_2pi, tiny) = _cached(
         prm, None, lambda: (np.array(complex(prm.lookahead)),) + _f(prm.goal_radius ** 2, prm.v0 ** 2, 1.0 + prm.lam, 1.0 / (1.0 + prm.lam),
                               prm.eta, prm.beta, prm.k_alpha, prm.k1, prm.k2, prm.q / prm.p - 1.0, 0.0, 0.5,
                               2 * np.pi, 0.5 / np.pi, 1e-300))
+    if heading_d is not None or omega_d is not None:
+        if heading_d is None or omega_d is None:
+            raise ControllerValueError("give both heading_d (e^{iθ_d}) and omega_d [rad/s], or neither")
+        return _ground_tsmc_heading(pos, heading, v_now, p_d, v_d, a_d, heading_d, omega_d, prm)
     hc = heading.conj()
     e_r = (p_d - pos) * hc  # desired point in the robot frame: x_e + i y_e
     vd_r = v_d * hc
@@ -406,17 +425,60 @@ def ground_tsmc_complex(pos, heading, v_now, p_d, v_d, a_d, prm: GroundTSMCParam
     return v, omega, s, xe
 
 
-def ground_tsmc(poses, v_now, p_d, v_d, a_d, prm: GroundTSMCParams):
+def _ground_tsmc_heading(pos, heading, v_now, p_d, v_d, a_d, heading_d, omega_d, prm: GroundTSMCParams):
+    """The heading-aware branch of :func:`ground_tsmc_complex` (θ_d, ω_d given; μ = 1)."""
+    tau, r2, lam, eta, beta, ka, k1, k2, rm1, zero, one, two_pi, inv_2pi, tiny = _cached_heading(prm)
+    hc = heading.conj()
+    e_r = (p_d - pos) * hc
+    vd_r = v_d * hc
+    q_r = e_r + tau * vd_r  # carrot c = p_d + τ v_d in the robot frame
+    rv_r = vd_r + tau * (a_d * hc) - v_now  # carrot velocity relative to the robot
+    hd_r = heading_d * hc
+    th_e = np.arctan2(hd_r.imag, hd_r.real)  # θ_e = wrap(θ_d - θ)
+    alpha = np.arctan2(q_r.imag, q_r.real)
+    alpha = alpha + two_pi * np.rint((th_e - alpha) * inv_2pi)  # bearing on the branch within π of θ_e
+    d2 = np.square(np.abs(q_r))
+    d2r = d2 + r2
+    lw = lam * (d2 / d2r)  # w λ
+    w_wb = (q_r.conj() * rv_r).imag / d2r  # w ω_b
+    s = th_e + lw * alpha
+    reach = s * (eta / (np.abs(s) + beta) + ka)
+    omega = (omega_d + lam * w_wb + reach) / (one + lw)
+    xe = e_r.real
+    v = vd_r.real + k1 * xe + k2 * xe * (np.abs(xe) + tiny) ** rm1
+    if not prm.allow_reverse:
+        v = np.maximum(v, zero)
+    return v, omega, s, xe
+
+
+def _cached_heading(prm: GroundTSMCParams):
+    c = prm.__dict__.get("_consts_heading")
+    if c is None:
+        c = (np.array(complex(prm.lookahead)),) + _f(prm.goal_radius ** 2, prm.lam, prm.eta, prm.beta, prm.k_alpha,
+                                                     prm.k1, prm.k2, prm.q / prm.p - 1.0, 0.0, 1.0, 2 * np.pi,
+                                                     0.5 / np.pi, 1e-300)
+        object.__setattr__(prm, "_consts_heading", c)
+    return c
+
+
+def ground_tsmc(poses, v_now, p_d, v_d, a_d, prm: GroundTSMCParams, *, theta_d=None, omega_d=None):
     """TSMC for k robots tracking desired points.
 
     ``poses`` (k, 3); ``v_now`` (k,) current forward speeds; ``p_d, v_d, a_d``
-    (k, 2) desired position, velocity, acceleration.  Returns
+    (k, 2) desired position, velocity, acceleration; optional ``theta_d`` [rad]
+    and ``omega_d`` [rad/s] ((k,) or scalars): the reference's own heading and
+    turn rate (heading-aware law, module docstring).  Returns
     (v, ω, s_α, x_e, y_e), each (k,).
     """
     poses = np.asarray(poses, dtype=float)
     c = lambda a: np.asarray(a, dtype=float)[:, 0] + 1j * np.asarray(a, dtype=float)[:, 1]  # noqa: E731
     pos = poses[:, 0] + 1j * poses[:, 1]
     h = np.exp(1j * poses[:, 2])
-    v, w, s, xe = ground_tsmc_complex(pos, h, np.asarray(v_now, dtype=float), c(p_d), c(v_d), c(a_d), prm)
+    hk = {}
+    if theta_d is not None or omega_d is not None:
+        if theta_d is None or omega_d is None:
+            raise ControllerValueError("give both theta_d [rad] and omega_d [rad/s], or neither")
+        hk = {"heading_d": np.exp(1j * np.asarray(theta_d, dtype=float)), "omega_d": np.asarray(omega_d, dtype=float)}
+    v, w, s, xe = ground_tsmc_complex(pos, h, np.asarray(v_now, dtype=float), c(p_d), c(v_d), c(a_d), prm, **hk)
     ye = ((c(p_d) - pos) * h.conj()).imag
     return v, w, s, xe, ye

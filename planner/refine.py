@@ -73,6 +73,8 @@ ROBOT_PRESETS = {
 }
 
 SUCCEEDED, NOT_CONVERGED, IN_COLLISION, TIMED_OUT = "SUCCEEDED", "NOT_CONVERGED", "IN_COLLISION", "TIMED_OUT"
+_SNAP_S = 1e-9
+"""[s] sampling: a time this close before a node counts as the node (float tick times landing just short)."""
 
 
 def _pos(name, value, *, allow_zero=False, allow_none=False):
@@ -122,6 +124,13 @@ class RefineParams:
     max_step_s: float | None = 0.3
     """[s] longest refinement interval; longer GP intervals are split evenly, the new nodes taken from the
     GP's own interpolant (cubic Hermite through the support states); None = keep the GP's time grid."""
+    control_period_s: float | None = None
+    """[s] control period of the tracker that will execute the trajectory (e.g. 0.02); when set, the nodes are
+    put on its clock instead: ``t_0 + m·control_period_s`` with intervals of the largest multiple of the period
+    that is ≤ max_step_s (the last node at the GP's end time, the last interval one to two periods), the GP
+    taken from its own interpolant there.  A sampled-data tracker whose ticks fall on this grid then holds
+    each (v, ω) for whole steps and can execute the trajectory exactly (off the grid, a control change inside
+    a step costs ≈ Δv·dt of tracking error).  None = split the GP intervals (max_step_s)."""
     rk4_substeps: int = 2
     """[-] RK4 steps per interval; 1–4; more = smaller discretisation error, slower."""
     dense_checks: int = 8
@@ -139,8 +148,12 @@ class RefineParams:
         for name in ("robot_radius", "clearance_margin", "w_position", "w_velocity", "w_goal", "w_effort",
                      "w_smooth"):
             object.__setattr__(self, name, _pos(name, getattr(self, name), allow_zero=True))
-        for name in ("a_max", "alpha_max", "max_step_s"):
+        for name in ("a_max", "alpha_max", "max_step_s", "control_period_s"):
             object.__setattr__(self, name, _pos(name, getattr(self, name), allow_none=True))
+        if self.control_period_s is not None and (self.max_step_s is None or self.max_step_s < self.control_period_s):
+            raise InvalidParameterError(f"control_period_s = {self.control_period_s} needs max_step_s ≥ it (the "
+                                        f"interval is the largest multiple of the period ≤ max_step_s), got "
+                                        f"max_step_s = {self.max_step_s}")
         for name in ("rk4_substeps", "dense_checks", "max_iter"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1:
@@ -248,13 +261,14 @@ class RefinedTrajectory:
         tq = np.asarray(t, dtype=float)
         ts = np.atleast_1d(tq)
         K = self.t.shape[0]
-        k = np.clip(np.searchsorted(self.t, ts, side="right") - 1, 0, K - 2)
+        # a time within _SNAP_S before a node counts as the node (a tracker's accumulated tick times)
+        k = np.clip(np.searchsorted(self.t, ts + _SNAP_S, side="right") - 1, 0, K - 2)
         tau = np.clip(ts - self.t[k], 0.0, self.t[k + 1] - self.t[k])
-        active = (ts >= self.t[0]) & (ts < self.t[-1])
+        end = ts + _SNAP_S >= self.t[-1]
+        active = (ts >= self.t[0]) & ~end
         v = np.where(active, self.v[k], 0.0)
         w = np.where(active, self.omega[k], 0.0)
         x, y, th = _arc(self.x[k], self.y[k], self.theta[k], v, w, np.where(active, tau, 0.0))
-        end = ts >= self.t[-1]
         x = np.where(end, self.x[-1], x)
         y = np.where(end, self.y[-1], y)
         th = np.where(end, self.theta[-1], th)
@@ -288,6 +302,12 @@ class RefinedTrajectory:
     def heading(self, t):
         """[rad] heading θ(t), wrapped."""
         return self.pose(t)[2]
+
+    def sample_heading(self, ts):
+        """Heading-aware Reference protocol (``controllers.reference.HeadingReference``): ``(θ, ω)`` at the
+        (N,) times ``ts`` — heading [rad] (not wrapped) and turn rate [rad/s] (0 outside [t[0], t[-1]))."""
+        _, _, _, th, _, w = self._state(np.atleast_1d(np.asarray(ts, dtype=float)))
+        return th, w
 
     def controls(self, t):
         """(v, ω) feed-forward commands at time(s) t (0 outside [t[0], t[-1]))."""
@@ -368,6 +388,40 @@ def _resample(t, P, V, max_step):
     return np.append(tn, t[-1]), np.vstack([Pn, P[-1:]]), np.vstack([Vn, V[-1:]])
 
 
+def _gp_at(t, P, V, tn):
+    """GP positions and velocities at times ``tn`` (within [t[0], t[-1]]) from the cubic Hermite through (p, v)."""
+    k = np.clip(np.searchsorted(t, tn, side="right") - 1, 0, len(t) - 2)
+    hk = (t[k + 1] - t[k])[:, None]
+    s2 = ((tn - t[k]) / hk[:, 0])[:, None]
+    h00, h10 = 2 * s2**3 - 3 * s2**2 + 1, s2**3 - 2 * s2**2 + s2
+    h01, h11 = -2 * s2**3 + 3 * s2**2, s2**3 - s2**2
+    Pn = h00 * P[k] + h10 * hk * V[k] + h01 * P[k + 1] + h11 * hk * V[k + 1]
+    d00, d10 = (6 * s2**2 - 6 * s2) / hk, 3 * s2**2 - 4 * s2 + 1
+    d01, d11 = (-6 * s2**2 + 6 * s2) / hk, 3 * s2**2 - 2 * s2
+    Vn = d00 * P[k] + d10 * V[k] + d01 * P[k + 1] + d11 * V[k + 1]
+    return Pn, Vn
+
+
+def _control_grid(t, P, V, max_step, period):
+    """Nodes ``t_0 + m·period`` every ``n = ⌊max_step/period⌋`` periods, then ``t[-1]``; GP states there.
+
+    A node that would leave a last interval shorter than one period is moved one period earlier (so every
+    interval is at least one period, and at most ``n`` periods except possibly the last, < 2 periods when
+    n = 1).  Node times are computed as ``t_0 + (integer)·period``, the way a tracker's ticks are.
+    """
+    n = max(1, int(np.floor(max_step / period + 1e-9)))
+    T = float(t[-1] - t[0])
+    m_end = T / period
+    ms = np.arange(0, int(np.floor(m_end - 1e-9)) + 1, n)  # grid multiples strictly before the end
+    if len(ms) > 1 and m_end - ms[-1] < 1.0 - 1e-9:
+        ms[-1] -= 1  # keep the last interval ≥ one period
+        if ms[-1] <= ms[-2]:
+            ms = ms[:-1]
+    tn = t[0] + ms * period
+    Pn, Vn = _gp_at(t, P, V, tn)
+    return np.append(tn, t[-1]), np.vstack([Pn, P[-1:]]), np.vstack([Vn, V[-1:]])
+
+
 def _initial_heading_guess(P, V, th0):
     speed = np.hypot(V[:, 0], V[:, 1])
     d = np.diff(P, axis=0)
@@ -422,7 +476,9 @@ def refine(gp, positions=None, velocities=None, *, theta0: float, params: Refine
 
     import casadi as ca
 
-    if prm.max_step_s is not None:
+    if prm.control_period_s is not None:
+        t, P, V = _control_grid(t, P, V, prm.max_step_s, prm.control_period_s)
+    elif prm.max_step_s is not None:
         t, P, V = _resample(t, P, V, prm.max_step_s)
 
     t_start = time.perf_counter()

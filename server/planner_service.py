@@ -257,7 +257,8 @@ def straight_line_planner(job: PlanJob) -> dict:
     doc = {"schema": "tvf.trajectory/1", "scenario": sc.name, "planner": "straight_line", "agents": agents}
     return {"status": "SUCCEEDED", "trajectory": doc, "roles": roles, "iterations": 0,
             "solve_time_s": time.perf_counter() - t_start, "min_clearance_m": None,
-            "message": "straight-line stand-in planner"}
+            "message": "straight-line stand-in planner" + ("; refine ignored (no refinement in the stand-in)"
+                                                           if job.request.options.refine else "")}
 
 
 def gpmp2_planner(job: PlanJob) -> dict:
@@ -269,11 +270,23 @@ def gpmp2_planner(job: PlanJob) -> dict:
     over = dict(job.request.options.planner)
     budget = over.get("time_budget_s")
     over["time_budget_s"] = job.timeout_s if not isinstance(budget, (int, float)) else min(float(budget), job.timeout_s)
-    out = plan_scenario(job.scenario, overrides=over, cancel=job.cancel)
+    out = plan_scenario(job.scenario, overrides=over, cancel=job.cancel, refine=job.request.options.refine)
     r, doc = out.result, out.document
     return {"status": getattr(r.status, "name", str(r.status)), "trajectory": doc, "roles": dict(doc.get("roles") or {}),
             "leaders": list(doc.get("leaders") or ()), "iterations": int(r.iterations),
-            "solve_time_s": float(r.solve_time_s), "min_clearance_m": r.min_clearance_m, "message": r.message}
+            "solve_time_s": float(r.solve_time_s), "min_clearance_m": r.min_clearance_m,
+            "message": r.message + _refine_note(doc.get("refined"), job.request.options.refine)}
+
+
+def _refine_note(refined, asked: bool) -> str:
+    """Reply-message suffix naming the refined agents and those whose GP trajectory is published instead."""
+    if not asked:
+        return ""
+    refined = refined or {}
+    ok = [a for a, r in refined.items() if r.get("status") == "SUCCEEDED"]
+    bad = [f"{a} ({r.get('status')})" for a, r in refined.items() if r.get("status") != "SUCCEEDED"]
+    note = f"; refined (published with theta, omega): {', '.join(ok) or 'none'}"
+    return note + (f"; not refined, GP trajectory published: {', '.join(bad)}" if bad else "")
 
 
 def default_planner(name: str = "gpmp2") -> PlannerFn:
@@ -526,7 +539,11 @@ class PlannerService:
         publish = []
         stamp = time.time()
         if ok and req.options.publish and entries:
+            refined = (traj.get("refined") or {}) if req.options.refine else {}
             for agent, e in entries.items():
+                r = refined.get(agent)
+                if isinstance(r, dict) and r.get("status") == "SUCCEEDED":  # the refined unicycle trajectory
+                    e = AgentTrajectory.refined_entry(r, role=e.get("role"))
                 msg = AgentTrajectory.from_entry(e, team=team, agent=agent, plan_id=plan_id, planner_id=self.id,
                                                  stamp=stamp, t0=req.options.t0)
                 publish.append((self.keys.trajectory(team, agent), msg.to_json()))

@@ -723,9 +723,16 @@ def display_problem(setup: PlanSetup, result: PlanResult) -> PlanProblem:
 
 # --------------------------------------------------------------------------- planning and the document
 def _refine_leaders(setup: PlanSetup, result: PlanResult) -> tuple[dict, list]:
+    """CasADi refinement of every ground agent's trajectory from its start heading (SPEC §7.4), for the trackers:
+    nodes on the trackers' control period (the scenario's ``sim.dt``, default 0.02 s: each (v, ω) is held for
+    whole control steps, ``RefineParams.control_period_s``) and no reversing unless the scenario's TSMC allows it
+    (``controller.allow_reverse``; the heading-aware TSMC follows θ_d and clamps v ≥ 0 otherwise)."""
     from planner.refine import RefineParams, refine
 
     spec = {a.id: a for a in setup.scenario.agents}
+    ctrl = setup.scenario.section("controller")
+    reverse = bool(ctrl.get("ground_allow_reverse", ctrl.get("allow_reverse", False)))
+    period = float(setup.scenario.section("sim").get("dt", 0.02))
     out, notes = {}, []
     for aid in result.trajectories:
         a = spec[aid]
@@ -733,7 +740,9 @@ def _refine_leaders(setup: PlanSetup, result: PlanResult) -> tuple[dict, list]:
             notes.append(f"{aid}: not a ground robot, not refined")
             continue
         preset = a.type if a.type in ("burger", "waffle") else "mixed"
-        prm = RefineParams.for_robot(preset, robot_radius=a.radius, v_max=a.v_max, omega_max=a.omega_max)
+        prm = RefineParams.for_robot(preset, robot_radius=a.radius, v_max=a.v_max, omega_max=a.omega_max,
+                                     allow_reverse=reverse, control_period_s=period,
+                                     max_step_s=max(RefineParams.max_step_s, period))
         out[aid] = refine(result.trajectories[aid], theta0=float(a.start[2]), params=prm, sdf=setup.problem.sdf)
     return out, notes
 

@@ -417,6 +417,10 @@ class PlanOptions(Message):
                                 factory=dict, pattern=r"^[A-Za-z_][A-Za-z0-9_]*$")
     t0: float | None = F("[s] time origin of the trajectory on the team clock (copied to AgentTrajectory.t0); "
                          "null = trackers start it on receipt", None)
+    refine: bool = F("refine every ground agent's GP trajectory into a unicycle trajectory (x, y, θ, v, ω)(t) from "
+                     "its start heading (CasADi, SPEC §7.4): the document gets a 'refined' section and each "
+                     "successfully refined agent's AgentTrajectory carries theta and omega (docs/trajectory.md)",
+                     False)
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -480,7 +484,8 @@ class ErrorReply(Message):
 
 @dataclass(frozen=True, kw_only=True)
 class AgentTrajectory(Message):
-    """One agent's planned trajectory: support times and states ``[p; v]`` (GP-interpolate between them)."""
+    """One agent's planned trajectory: support times and states ``[p; v]`` (GP-interpolate between them), or with
+    ``theta, omega`` a refined unicycle trajectory (exact arcs of the held controls between them)."""
 
     SCHEMA: ClassVar[str] = "tvf.agent_trajectory/1"
     team: str = _ids("team id")
@@ -497,25 +502,34 @@ class AgentTrajectory(Message):
     vx: tuple[float, ...] = F("[m/s] x velocities")
     vy: tuple[float, ...] = F("[m/s] y velocities")
     vz: tuple[float, ...] | None = F("[m/s] z velocities (3-D trajectories only)", None)
+    theta: tuple[float, ...] | None = F("[rad] heading at the support times (refined unicycle trajectories only: "
+                                        "then v_k = vx_k cos θ_k + vy_k sin θ_k and omega_k hold on [t_k, t_k+1) "
+                                        "and the pose follows their exact arc, no GP interpolation)", None)
+    omega: tuple[float, ...] | None = F("[rad/s] turn rate held on [t_k, t_k+1) (with theta)", None)
 
     def _check(self):
         n = len(self.t)
         if n < 2:
             raise _bad("t", f"needs at least two support times, got {n}")
-        for k in ("x", "y", "vx", "vy", "z", "vz"):
+        for k in ("x", "y", "vx", "vy", "z", "vz", "theta", "omega"):
             v = getattr(self, k)
             if v is not None and len(v) != n:
                 raise _bad(k, f"has {len(v)} entries, expected {n} (one per support time)")
         if (self.z is None) != (self.vz is None):
             raise _bad("z", "z and vz go together")
+        if (self.theta is None) != (self.omega is None):
+            raise _bad("theta", "theta and omega go together (a refined unicycle trajectory)")
+        if self.theta is not None and self.z is not None:
+            raise _bad("theta", "theta/omega describe a ground (2-D) unicycle trajectory; drop z and vz")
         if any(b <= a for a, b in zip(self.t, self.t[1:])):
             raise _bad("t", "support times must be strictly increasing")
 
     @classmethod
     def from_entry(cls, entry: dict, *, team: str, agent: str, plan_id: str, planner_id: str, stamp: float,
                    t0: float | None = None) -> "AgentTrajectory":
-        """Build from one agent's entry of a tvf.trajectory/1 document (``planner.Trajectory.to_dict`` form)."""
-        kw = {k: entry[k] for k in ("t", "x", "y", "vx", "vy", "z", "vz") if k in entry}
+        """Build from one agent's entry of a tvf.trajectory/1 document (``planner.Trajectory.to_dict`` form), or
+        from :meth:`refined_entry` of its ``refined`` entry (with ``theta, omega``)."""
+        kw = {k: entry[k] for k in ("t", "x", "y", "vx", "vy", "z", "vz", "theta", "omega") if k in entry}
         d = {"schema": cls.SCHEMA, "team": team, "agent": agent, "plan_id": plan_id, "planner_id": planner_id,
              "stamp": stamp, **kw}
         if entry.get("role") is not None:
@@ -532,12 +546,35 @@ class AgentTrajectory(Message):
         d["vx"], d["vy"] = list(self.vx), list(self.vy)
         if self.vz is not None:
             d["vz"] = list(self.vz)
+        if self.theta is not None:
+            d["theta"], d["omega"] = list(self.theta), list(self.omega)
         if self.role is not None:
             d["role"] = self.role
         return d
 
+    @staticmethod
+    def refined_entry(refined: dict, role: str | None = None) -> dict:
+        """A document's ``refined.<id>`` entry (``t, x, y, theta, v, omega``) as an agent entry for
+        :meth:`from_entry`: ``t, x, y``, ``vx, vy = v (cos θ, sin θ)``, ``theta, omega`` [, ``role``]."""
+        th, v = refined["theta"], refined["v"]
+        if not isinstance(th, list) or not isinstance(v, list) or len(th) != len(v):
+            raise _bad("refined", "theta and v must be lists of the same length")
+        d = {"t": refined["t"], "x": refined["x"], "y": refined["y"],
+             "vx": [s * math.cos(a) for s, a in zip(v, th)], "vy": [s * math.sin(a) for s, a in zip(v, th)],
+             "theta": th, "omega": refined["omega"]}
+        if role is not None:
+            d["role"] = role
+        return d
+
     def to_planner_trajectory(self):
-        """A :class:`planner.Trajectory` (``sample(t)`` for the controllers' Reference protocol)."""
+        """A :class:`planner.Trajectory` (``sample(t)`` for the controllers' Reference protocol); a refined
+        trajectory (``theta``) is a :class:`controllers.reference.UnicycleReference` instead (exact arcs, with
+        ``sample_heading``)."""
+        if self.theta is not None:
+            from controllers.reference import UnicycleReference
+
+            v = [a * math.cos(th) + b * math.sin(th) for a, b, th in zip(self.vx, self.vy, self.theta)]
+            return UnicycleReference(t=self.t, x=self.x, y=self.y, theta=self.theta, v=v, omega=self.omega)
         from planner.trajectory import Trajectory
 
         return Trajectory.from_dict(self.agent, self.entry())

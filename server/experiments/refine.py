@@ -23,14 +23,24 @@ collision check, collisions counted, not stopping the run) tracking:
 
 * ``gp`` — the GP trajectory (:class:`planner.Trajectory`) as the reference;
 * ``refined`` — ``refine(gp, theta0=θ0, sdf=<scenario SDF>)`` with
-  ``RefineParams.for_robot("burger", omega_max=1.8, allow_reverse=False)``
-  (tube 0.3 m, clearance margin 0.05 m, the module defaults otherwise).
-  Reversing is off because the TSMC drives forward only (its θ_d is the
-  direction of the reference velocity): a reversing reference would be read as
-  "turn around";
-* ``refined_ff`` — the same refined trajectory through :class:`HeadingFeedForward`
-  (see below).  This third run is not in the brief; it is here because of what
-  the first two show.
+  ``RefineParams.for_robot("burger", omega_max=1.8, allow_reverse=False,
+  control_period_s=0.02)`` (tube 0.3 m, clearance margin 0.05 m, the module
+  defaults otherwise) as a **heading-aware reference**: the refined trajectory
+  has ``sample_heading`` (:class:`controllers.reference.HeadingReference`), the
+  simulator hands its θ and ω to the TSMC as SPEC §3.4's θ_d, ω_d.  Reversing
+  is off because the TSMC drives forward (v ≥ 0).  ``control_period_s`` puts
+  the refinement's nodes on the simulator's 0.02 s control grid, so each (v, ω)
+  is held for whole control steps;
+* ``refined_gpgrid`` — the same refinement on the GP's own time grid
+  (``control_period_s=None``: GP intervals split evenly, nodes every ~0.28 s
+  off the control grid), heading-aware: isolates what the control grid adds;
+* ``refined_vel`` — the ``refined`` trajectory through :class:`VelocityOnly`
+  (its heading hidden): the TSMC derives θ_d from the direction of the
+  reference velocity and ω_d from ``v × a``, as it did for every reference
+  before issue 11 — the "before" of the heading-aware reference;
+* ``refined_ff`` — ``refined_vel`` with the old :class:`HeadingFeedForward`
+  (below), the work-around the heading-aware reference replaces (kept for
+  comparison, not used anywhere else).
 
 **No APF** in any run (documented choice, the same for all variants): the
 avoidance hook would add its own steering near obstacles and blur the
@@ -38,25 +48,25 @@ comparison of the two references; both the GP and the refined paths keep
 their SDF clearance by construction, and the collision check (exact, with the
 body radius) tells whether tracking without avoidance stays safe.
 
-Why ``refined_ff``
-~~~~~~~~~~~~~~~~~~
-The Reference protocol hands the tracker only ``(p, v, a)``; the TSMC derives
-the desired heading from the direction of ``v`` and ω_d from ``v × a``.  When
-the refined trajectory turns on the spot (v = 0, ω ≠ 0 — what IPOPT does for a
-large misalignment) the reference carries no heading at all, the TSMC's
-heading term fades out (μ = |v_d|² / (|v_d|² + v0²) → 0) and the robot only
-starts turning once the reference point moves away: the refinement's heading
-plan is lost.  :class:`HeadingFeedForward` presents the same positions but,
-during the initial phase before the refined speed first reaches
-``ff_speed`` (0.02 m/s), reports a velocity ``ff_speed · e(θ_ref)`` and the
-matching centripetal acceleration ``ff_speed · ω_ref · n(θ_ref)``, so the TSMC
-sees θ_d = θ_ref and ω_d ≈ ω_ref while the position reference still stands
-still.  It changes nothing after that phase.
+Why the heading-aware reference (and what ``refined_ff`` was)
+~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~
+With only ``(p, v, a)`` the TSMC derives the desired heading from the direction
+of ``v``.  When the refined trajectory turns on the spot (v = 0, ω ≠ 0 — what
+IPOPT does for a large misalignment) that reference carries no heading at all,
+the TSMC's heading term fades out (μ = |v_d|² / (|v_d|² + v0²) → 0) and the
+robot only starts turning once the reference point moves away: the
+refinement's heading plan is lost (``refined_vel``: 1.26× the GP's error at
+180°).  The heading-aware law takes θ_d, ω_d from the reference at every speed
+(:func:`controllers.sliding_mode.ground_tsmc_complex`, ``heading_d``/``omega_d``).
+:class:`HeadingFeedForward` was the earlier work-around: the same positions
+but, before the refined speed first reaches ``ff_speed`` (0.02 m/s), a
+velocity ``ff_speed · e(θ_ref)`` and the matching centripetal acceleration, so
+the velocity-only TSMC saw θ_d ≈ θ_ref while the position stood still.
 
 Metrics (one row per run)
 -------------------------
 ``track_*``: ``‖p(t) − p_ref(t)‖`` to the run's own reference positions (for
-``refined_ff``: the refined positions), RMS and max over the samples with
+``refined_vel``, ``refined_ff``: the refined positions), RMS and max over the samples with
 ``t ≤ 5 s`` and ``t ≤ 10 s`` (``track_rms_m``, ``track_max_m``: the whole run); ``gp_dev_*``: geometric distance of the driven
 path to the GP *path* (the polyline of the GP positions sampled every 0.02 s
 and densified to ≤ 2 mm, nearest point), RMS over ``t ≤ 10 s`` and over the
@@ -73,36 +83,52 @@ error over the GP run's of the same case, leader and heading (``None`` on
 status ``goal`` and no collision (and, for the refined runs, the refinement
 succeeded) — the flag ``tvf bench`` counts for its exit code.
 
-What we measured (all three cases, both leaders; means; first-5-s RMS tracking error)
--------------------------------------------------------------------------------------
-* Δθ0 = 0: nothing to fix — GP 0.07 mm, refined 0.06 mm (ratio 0.94; both far below any
-  practical tolerance, because GPMP2's trajectory starts at rest and accelerates over ~10 s
-  along the start heading).  Later in the run, where the GP path bends through the gap and
-  around the block, the TSMC lags the GP reference by up to 6–29 mm (whole-run max) but
-  follows the refined one within 0.2 mm: a benefit, but not a first-seconds one.
-* Δθ0 = ±90°: GP 27 mm, refined 18 mm (ratio 0.66), refined + feed-forward 10 mm (0.38).
-* Δθ0 = 180°: GP 43 mm, refined 55 mm (ratio **1.27 — worse**), refined + feed-forward 20 mm
-  (0.47).  IPOPT turns the robot on the spot for ~1.2 s first; the TSMC cannot see that turn
-  (see above) and starts late.
-* No collision in any run; the refined runs' clearance is 3–6 mm smaller than the GP runs'
-  (the refinement's clearance margin is 0.05 m beyond the body, and holds).
+What we measured (all three cases, both leaders; first-5-s RMS tracking error; ratio to the GP's)
+---------------------------------------------------------------------------------------------
+(``tvf bench refine``; 2026-12-17, 120 runs; ratios per run, mean / max over the 6 runs of a heading.)
+
+=======  ========  ==================  ======================  ============  ==========
+Δθ0      GP        refined (mean/max)  refined_gpgrid (mean)   refined_vel   refined_ff
+=======  ========  ==================  ======================  ============  ==========
+0        0.080 mm  0.0049 / 0.0065     1.02 (max 1.17)         0.030         0.030
+±90°     27.9 mm   0.00007 / 0.00008   0.0047                  0.66          0.38
+180°     44.4 mm   0.00001 / 0.00002   0.0057                  1.26          0.47
+=======  ========  ==================  ======================  ============  ==========
+
+Before issue 11 (velocity-only TSMC, refinement on the GP grid; same plans):
+refined/GP 1.02, 0.67, 1.23 at 0, ±90°, 180°; with the feed-forward 1.02,
+0.37, 0.47.
+
+* Heading-aware + control grid (``refined``): the robot follows the refined
+  trajectory to ≤ 3.5 µm over the first 5 s at every heading: from its start
+  pose it executes the refined controls exactly (whole-run max ≤ 0.1 mm, at
+  the end: the last node, the GP's end time, is off the control grid).
+  refined/GP ≤ 0.0065 in every one of the 24 runs.
+* The two parts: the heading-aware reference removes the turn-on-the-spot lag
+  (``refined_vel`` → ``refined_gpgrid`` at ±90°/180°: 0.66/1.26 → 0.005/0.006);
+  the control grid removes the sampled-data error of controls that change
+  inside a control step (≈ Δv·dt at every node, 0.1 mm: at Δθ0 = 0 the GP
+  grid leaves refined ≈ GP ≈ 0.08 mm, both the TSMC's discretisation floor).
+* No collision in any run; min body clearance 0.185–0.186 m in every ``refined``
+  run (the refinement's 0.05 m margin holds), 0.181–0.193 m in the GP runs.
+  Full tables: ``tvf bench refine --md FILE``.
 """
 from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
 
-__all__ = ["CASES", "HEADINGS", "VARIANTS", "ROW_FIELDS", "HeadingFeedForward", "CaseSetup", "prepare_case",
-           "run_heading", "run_suite", "markdown", "findings", "plot_case", "bench"]
+__all__ = ["CASES", "HEADINGS", "VARIANTS", "ROW_FIELDS", "VelocityOnly", "HeadingFeedForward", "CaseSetup",
+           "prepare_case", "run_heading", "run_suite", "markdown", "findings", "plot_case", "bench"]
 
 CASES = ("ch5_gp_case1", "ch5_gp_case2", "ch5_gp_case3")
 HEADINGS = {"0": 0.0, "+90": math.pi / 2, "-90": -math.pi / 2, "180": math.pi}
 """Initial heading offsets Δθ [rad] from the scenario's start heading, by name."""
-VARIANTS = ("gp", "refined", "refined_ff")
+VARIANTS = ("gp", "refined", "refined_gpgrid", "refined_vel", "refined_ff")
 DT = 0.02
 """[s] control step."""
 V_MAX, OMEGA_MAX = 0.22, 1.8
@@ -124,6 +150,24 @@ ROW_FIELDS = (
     "ratio_rms_5s", "ratio_max_5s", "ratio_rms_10s", "plan_status", "sim_wall_s",
 )
 """Fields of every row (see the module docstring)."""
+
+
+class VelocityOnly:
+    """A refined trajectory as a plain ``(p, v, a)`` Reference, its heading hidden (no ``sample_heading``).
+
+    The TSMC then derives θ_d from the direction of the reference velocity and ω_d from ``v × a``, as it did
+    for every reference before heading-aware references existed: the ``refined_vel`` variant ("before")."""
+
+    def __init__(self, refined):
+        self.refined = refined
+        self.end_time = float(refined.end_time)
+        self.duration = float(refined.duration)
+
+    def sample_many(self, ts):
+        return self.refined.sample(np.atleast_1d(np.asarray(ts, dtype=float)))
+
+    def sample(self, t):
+        return self.refined.sample(t)
 
 
 class HeadingFeedForward:
@@ -208,7 +252,7 @@ def _window(e: np.ndarray, T: np.ndarray, t_hi: float | None):
     return float(np.sqrt(np.mean(x * x))), float(np.max(x))
 
 
-def _r(x, nd=6):
+def _r(x, nd=9):
     return None if x is None or not math.isfinite(x) else round(float(x), nd)
 
 
@@ -267,12 +311,15 @@ def run_heading(case: CaseSetup, aid: str, heading: str, *, overrides: dict | No
     theta0 = float(math.remainder(float(spec.start[2]) + HEADINGS[heading], 2 * math.pi))
     start_xy = np.asarray(spec.start[:2], dtype=float)
     t_max = float(gp.end_time) + EXTRA_TIME
-    need_ref = any(v != "gp" for v in variants)
-    refined = None
+    need_ref = any(v not in ("gp", "refined_gpgrid") for v in variants)
+    refined = refined_gpgrid = None
+    prm = RefineParams.for_robot("burger", **{"omega_max": OMEGA_MAX, "v_max": V_MAX, "allow_reverse": False,
+                                              "control_period_s": DT, **rp})
     if need_ref:
-        prm = RefineParams.for_robot("burger", **{"omega_max": OMEGA_MAX, "v_max": V_MAX, "allow_reverse": False,
-                                                  **rp})
         refined = refine(gp, theta0=theta0, params=prm, sdf=out.setup.problem.sdf)
+    if "refined_gpgrid" in variants:  # the same refinement on the GP's own (split) time grid
+        refined_gpgrid = refine(gp, theta0=theta0, params=replace(prm, control_period_s=None),
+                                sdf=out.setup.problem.sdf)
     path = _dense_path(gp)
     from scipy.spatial import cKDTree
 
@@ -283,14 +330,19 @@ def run_heading(case: CaseSetup, aid: str, heading: str, *, overrides: dict | No
     tg = np.arange(gp.times[0], gp.times[-1] + 0.5 * DT, DT)
     rows, traces = [], {"gp_path": path, "gp_timed": np.asarray(gp.sample(tg)[0])[:, :2], "refined_path": None,
                         "runs": {}}
-    if refined is not None:
-        ts = np.arange(refined.t[0], refined.t[-1] + 0.5 * DT, DT)
-        traces["refined_path"] = np.asarray(refined.sample(ts)[0])
+    if refined is not None or refined_gpgrid is not None:
+        r0 = refined if refined is not None else refined_gpgrid
+        ts = np.arange(r0.t[0], r0.t[-1] + 0.5 * DT, DT)
+        traces["refined_path"] = np.asarray(r0.sample(ts)[0])
     for variant in variants:
         if variant == "gp":
             ref, own = gp, gp
         elif variant == "refined":
             ref, own = refined, refined
+        elif variant == "refined_gpgrid":
+            ref, own = refined_gpgrid, refined_gpgrid
+        elif variant == "refined_vel":
+            ref, own = VelocityOnly(refined), refined
         else:
             ref, own = HeadingFeedForward(refined, ff), refined
         res, wall = _simulate(sc, aid, start_xy, theta0, ref, t_max, cp)
@@ -316,12 +368,13 @@ def run_heading(case: CaseSetup, aid: str, heading: str, *, overrides: dict | No
             row.update(refine_status=None, refine_success=None, refine_solve_time_s=None, refine_iterations=None,
                        refine_min_clearance_m=None, refine_max_tube_m=None)
         else:
-            row.update(refine_status=refined.status, refine_success=bool(refined.success),
-                       refine_solve_time_s=_r(refined.solve_time_s, 4), refine_iterations=int(refined.iterations),
-                       refine_min_clearance_m=_r(refined.min_clearance_m),
-                       refine_max_tube_m=_r(refined.max_tube_deviation_m))
+            rr = refined_gpgrid if variant == "refined_gpgrid" else refined
+            row.update(refine_status=rr.status, refine_success=bool(rr.success),
+                       refine_solve_time_s=_r(rr.solve_time_s, 4), refine_iterations=int(rr.iterations),
+                       refine_min_clearance_m=_r(rr.min_clearance_m),
+                       refine_max_tube_m=_r(rr.max_tube_deviation_m))
         row["converged"] = bool(res.status == "goal" and m.collisions == 0
-                                and (variant == "gp" or bool(refined.success)))
+                                and (variant == "gp" or bool(row["refine_success"])))
         rows.append(row)
         traces["runs"][variant] = {"t": T, "p": P, "e": e}
     gp_row = next((r for r in rows if r["variant"] == "gp"), None)
@@ -331,7 +384,7 @@ def run_heading(case: CaseSetup, aid: str, heading: str, *, overrides: dict | No
             if row["variant"] == "gp" or gp_row is None or not gp_row[src]:
                 row[key] = None
             else:
-                row[key] = _r(row[src] / gp_row[src], 4)
+                row[key] = _r(row[src] / gp_row[src], 6)
     return [{k: r[k] for k in ROW_FIELDS} for r in rows], traces
 
 
@@ -380,86 +433,115 @@ def _f(x, nd=3, scale=1.0):
     return "—" if x is None else f"{x * scale:.{nd}f}"
 
 
+def _mean(sel, variant, key):
+    v = [d[variant][key] for d in sel if variant in d and d[variant][key] is not None]
+    return sum(v) / len(v) if v else None
+
+
+def _max(sel, variant, key):
+    v = [d[variant][key] for d in sel if variant in d and d[variant][key] is not None]
+    return max(v) if v else None
+
+
+def _by_run(rows):
+    by = {}
+    for r in rows:
+        by.setdefault((r["case"], r["leader"], r["heading"]), {})[r["variant"]] = r
+    return by
+
+
 def markdown(rows: list[dict]) -> str:
     """Tables: one line per case × leader × heading (errors in mm), then the mean ratios per heading."""
     from bench.timing import md_table
 
-    by = {}
-    for r in rows:
-        by.setdefault((r["case"], r["leader"], r["heading"]), {})[r["variant"]] = r
+    by = _by_run(rows)
     lines = []
     for (case, aid, h), d in by.items():
-        g, rf, ff = d.get("gp"), d.get("refined"), d.get("refined_ff")
-        any_r = rf or ff
-        runs = [x for x in (g, rf, ff) if x]
+        g, rf, gg, vel, ff = (d.get("gp"), d.get("refined"), d.get("refined_gpgrid"), d.get("refined_vel"),
+                              d.get("refined_ff"))
+        any_r = rf or vel or ff or gg
+        runs = [x for x in (g, rf, gg, vel, ff) if x]
         lines.append([
             case.replace("ch5_gp_", ""), f"{aid} ({runs[0]['role']})", h,
             f"{any_r['refine_status']} {any_r['refine_solve_time_s']:.2f} s" if any_r else "—",
-            _f(g and g["track_rms_5s_m"], 2, 1000), _f(rf and rf["track_rms_5s_m"], 2, 1000),
-            _f(rf and rf["ratio_rms_5s"], 2),
-            _f(g and g["track_max_5s_m"], 2, 1000), _f(rf and rf["track_max_5s_m"], 2, 1000),
-            _f(g and g["track_rms_10s_m"], 2, 1000), _f(rf and rf["track_rms_10s_m"], 2, 1000),
-            _f(rf and rf["ratio_rms_10s"], 2),
-            " / ".join(_f(x["track_max_m"], 2, 1000) for x in runs),
+            _f(g and g["track_rms_5s_m"], 3, 1000), _f(rf and rf["track_rms_5s_m"], 4, 1000),
+            _f(rf and rf["ratio_rms_5s"], 4),
+            _f(g and g["track_max_5s_m"], 3, 1000), _f(rf and rf["track_max_5s_m"], 4, 1000),
+            _f(g and g["track_rms_10s_m"], 3, 1000), _f(rf and rf["track_rms_10s_m"], 4, 1000),
+            _f(rf and rf["ratio_rms_10s"], 4),
+            _f(gg and gg["track_rms_5s_m"], 3, 1000), _f(gg and gg["ratio_rms_5s"], 3),
+            _f(vel and vel["track_rms_5s_m"], 2, 1000), _f(vel and vel["ratio_rms_5s"], 2),
             _f(ff and ff["track_rms_5s_m"], 2, 1000), _f(ff and ff["ratio_rms_5s"], 2),
+            " / ".join(_f(x["track_max_m"], 3, 1000) for x in runs),
             " / ".join(_f(x["gp_dev_rms_10s_m"], 2, 1000) for x in runs),
             " / ".join(_f(x["final_error_m"], 2, 1000) for x in runs),
             " / ".join(_f(x["min_clearance_m"], 3) for x in runs),
             " / ".join(str(x["collisions"]) for x in runs),
         ])
     head = ["case", "leader", "Δθ0 [°]", "refine", "GP RMS 5 s", "ref RMS 5 s", "ratio", "GP max 5 s",
-            "ref max 5 s", "GP RMS 10 s", "ref RMS 10 s", "ratio 10 s", "max whole run (gp/ref/ff)", "ff RMS 5 s", "ff ratio",
-            "GP-path dev. 10 s (gp/ref/ff)", "final (gp/ref/ff)", "min clearance [m] (gp/ref/ff)",
-            "collisions"]
+            "ref max 5 s", "GP RMS 10 s", "ref RMS 10 s", "ratio 10 s", "gpgrid RMS 5 s", "gpgrid ratio",
+            "vel RMS 5 s", "vel ratio", "ff RMS 5 s", "ff ratio", "max whole run (gp/ref/gpgrid/vel/ff)",
+            "GP-path dev. 10 s (gp/ref/gpgrid/vel/ff)", "final (gp/ref/gpgrid/vel/ff)",
+            "min clearance [m] (gp/ref/gpgrid/vel/ff)", "collisions"]
     out = [md_table(head, lines)]
-    # summary: mean ratio per heading over cases and leaders
     summ = []
     for h in HEADINGS:
         sel = [d for (c, a, hh), d in by.items() if hh == h]
         if not sel:
             continue
-
-        def mean(variant, key, sel=sel):
-            v = [d[variant][key] for d in sel if variant in d and d[variant][key] is not None]
-            return sum(v) / len(v) if v else None
-
-        summ.append([h, len(sel), _f(mean("gp", "track_rms_5s_m"), 2, 1000), _f(mean("refined", "track_rms_5s_m"), 2, 1000),
-                     _f(mean("refined", "ratio_rms_5s"), 2), _f(mean("refined", "ratio_rms_10s"), 2),
-                     _f(mean("refined_ff", "track_rms_5s_m"), 2, 1000), _f(mean("refined_ff", "ratio_rms_5s"), 2),
-                     _f(mean("refined_ff", "ratio_rms_10s"), 2),
-                     " / ".join(_f(mean(v, "track_max_m"), 2, 1000) for v in VARIANTS)])
-    out.append(md_table(["Δθ0 [°]", "runs", "GP RMS 5 s", "ref RMS 5 s", "mean ratio 5 s", "mean ratio 10 s",
-                         "ff RMS 5 s", "ff mean ratio 5 s", "ff mean ratio 10 s",
-                         "mean max whole run (gp/ref/ff)"], summ))
+        summ.append([h, len(sel), _f(_mean(sel, "gp", "track_rms_5s_m"), 3, 1000),
+                     _f(_mean(sel, "refined", "track_rms_5s_m"), 4, 1000),
+                     _f(_mean(sel, "refined", "ratio_rms_5s"), 4), _f(_max(sel, "refined", "ratio_rms_5s"), 4),
+                     _f(_mean(sel, "refined", "ratio_rms_10s"), 4), _f(_max(sel, "refined", "ratio_max_5s"), 4),
+                     _f(_mean(sel, "refined_gpgrid", "ratio_rms_5s"), 3),
+                     _f(_max(sel, "refined_gpgrid", "ratio_rms_5s"), 3),
+                     _f(_mean(sel, "refined_vel", "ratio_rms_5s"), 2), _f(_mean(sel, "refined_ff", "ratio_rms_5s"), 2),
+                     " / ".join(_f(_mean(sel, v, "track_max_m"), 3, 1000) for v in VARIANTS)])
+    out.append(md_table(["Δθ0 [°]", "runs", "GP RMS 5 s", "ref RMS 5 s", "mean ratio 5 s", "max ratio 5 s",
+                         "mean ratio 10 s", "max ratio of the 5-s max", "gpgrid mean ratio 5 s",
+                         "gpgrid max ratio 5 s", "vel mean ratio 5 s", "ff mean ratio 5 s",
+                         "mean max whole run (gp/ref/gpgrid/vel/ff)"], summ))
     return ("Errors in mm unless marked. `GP`: the TSMC tracking the GP trajectory; `ref`: tracking the refined "
-            "trajectory; `ff`: the refined trajectory with the heading feed-forward during its initial turn on the "
-            "spot (`HeadingFeedForward`, 0.02 m/s); ratio = refined / GP tracking error to its own reference.\n\n"
-            + out[0] + "\nMean over cases and leaders, per initial heading offset:\n\n" + out[1])
+            "trajectory (heading-aware reference: the TSMC takes θ_d, ω_d from it; nodes on the 0.02 s control "
+            "period); `gpgrid`: the same, refined on the GP's own time grid (intervals split evenly, "
+            "`control_period_s=None`: controls change inside control steps); `vel`: the refined "
+            "trajectory read from its velocity only (`VelocityOnly`: the TSMC derives θ_d from the reference "
+            "velocity, the behaviour before heading-aware references); `ff`: `vel` plus the old heading "
+            "feed-forward during the initial turn on the spot (`HeadingFeedForward`, 0.02 m/s); ratio = variant / "
+            "GP tracking error to its own reference.\n\n"
+            + out[0] + "\nMean (and max) over cases and leaders, per initial heading offset:\n\n" + out[1])
+
+
+GOAL_RATIO = 0.5
+"""Issue 11's goal: refined / GP first-5-s RMS tracking error ≤ this at every initial heading (every run)."""
 
 
 def findings(rows: list[dict]) -> str:
-    """A short reading of the rows with their numbers (mean ratios per heading, collisions)."""
-    def mean(variant, key, h=None):
-        v = [r[key] for r in rows if r["variant"] == variant and (h is None or r["heading"] == h)
-             and r[key] is not None]
-        return sum(v) / len(v) if v else None
-
-    parts = []
+    """A short reading of the rows with their numbers (mean ratios per heading, the goal, collisions)."""
+    by = _by_run(rows)
+    parts, worst = [], None
     for h in HEADINGS:
-        g, rf, ff = mean("gp", "track_rms_5s_m", h), mean("refined", "ratio_rms_5s", h), mean("refined_ff",
-                                                                                             "ratio_rms_5s", h)
+        sel = [d for (c, a, hh), d in by.items() if hh == h]
+        g = _mean(sel, "gp", "track_rms_5s_m")
         if g is None:
             continue
-        txt = f"Δθ0 = {h}°: GP first-5-s RMS {1000 * g:.2f} mm"
+        txt = f"Δθ0 = {h}°: GP first-5-s RMS {1000 * g:.3f} mm"
+        rf, rmax = _mean(sel, "refined", "ratio_rms_5s"), _max(sel, "refined", "ratio_rms_5s")
         if rf is not None:
-            txt += f", refined/GP {rf:.2f}"
-        if ff is not None:
-            txt += f", refined+ff/GP {ff:.2f}"
+            txt += f", refined/GP {rf:.4f} (max {rmax:.4f})"
+            worst = rmax if worst is None else max(worst, rmax)
+        for v, lab in (("refined_gpgrid", "GP-grid"), ("refined_vel", "velocity-only"),
+                       ("refined_ff", "velocity-only+ff")):
+            x = _mean(sel, v, "ratio_rms_5s")
+            if x is not None:
+                txt += f", {lab}/GP {x:.3f}"
         parts.append(txt)
     coll = sum(r["collisions"] for r in rows)
     bad = sum(1 for r in rows if not r["converged"])
-    return ("Reading (means over cases and leaders): " + "; ".join(parts) + f". Collisions over all runs: {coll}; "
-            f"runs not ending at the goal collision-free: {bad}.\n")
+    goal = "" if worst is None else (f" Goal refined/GP ≤ {GOAL_RATIO} in every run: "
+                                     f"{'met' if worst <= GOAL_RATIO else 'NOT met'} (worst {worst:.4f}).")
+    return ("Reading (means over cases and leaders): " + "; ".join(parts) + "." + goal + f" Collisions over all "
+            f"runs: {coll}; runs not ending at the goal collision-free: {bad}.\n")
 
 
 def plot_case(case: CaseSetup, traces: dict, out_path, *, zoom_s: float = 8.0) -> Path:
@@ -476,7 +558,8 @@ def plot_case(case: CaseSetup, traces: dict, out_path, *, zoom_s: float = 8.0) -
     heads = [h for h in HEADINGS if any(k[1] == h for k in traces)]
     aids = list(dict.fromkeys(k[0] for k in traces))
     fig, axes = plt.subplots(3, len(heads), figsize=(4.6 * len(heads), 11.5), squeeze=False)
-    colour = {"gp": "tab:blue", "refined": "tab:red", "refined_ff": "tab:green"}
+    colour = {"gp": "tab:blue", "refined": "tab:red", "refined_gpgrid": "tab:brown", "refined_vel": "tab:purple",
+              "refined_ff": "tab:green"}
 
     def paths(ax, tr, t_hi, lab):
         m = None if t_hi is None else slice(0, int(round(t_hi / DT)) + 1)

@@ -645,7 +645,10 @@ class Tracker:
         pd = np.array([complex(d[0], d[1])])
         vd = np.array([complex(d[2], d[3])])
         ad = np.array([complex(d[4], d[5])])
-        v, w, _s, _xe = ground_tsmc_complex(pos, h, np.array([smp.v]), pd, vd, ad, self.ctrl.ground)
+        hk = {}
+        if len(d) > 6:  # a refined (unicycle) plan: its heading θ_d and turn rate ω_d (PlanTrack.sample)
+            hk = {"heading_d": np.array([complex(math.cos(d[6]), math.sin(d[6]))]), "omega_d": np.array([d[7]])}
+        v, w, _s, _xe = ground_tsmc_complex(pos, h, np.array([smp.v]), pd, vd, ad, self.ctrl.ground, **hk)
         v, w = float(v[0]), float(w[0])
         if self.apf is not None:
             if self._ranges is None or t >= self._next_scan - 1e-9:

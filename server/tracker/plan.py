@@ -7,18 +7,31 @@ with its first and second derivatives.  It gives the same values as
 matters in a 50 Hz–400 Hz control loop.  Before the first support time it holds the start at rest, after
 the last one the end at rest (as :class:`planner.Trajectory` does).
 
+**Refined (unicycle) trajectories.**  A trajectory that carries ``theta`` and ``omega`` per support time
+(a refined leader plan, request option ``refine: true``; docs/trajectory.md) is sampled as what it is: the
+controls ``v_k = vx_k cos θ_k + vy_k sin θ_k`` and ``ω_k`` hold on ``[t_k, t_{k+1})`` and the pose follows
+their exact arc from node k (the values of ``planner.refine.RefinedTrajectory.sample`` / ``sample_heading``,
+tested).  :meth:`PlanTrack.sample` then appends the heading θ and turn rate ω to its tuple, which the
+tracker hands to the heading-aware TSMC (``controllers.sliding_mode.ground_tsmc_complex(heading_d=…,
+omega_d=…)``): a turn on the spot (v = 0, ω ≠ 0) is followed instead of being invisible.  A team time
+within 1 ns before a node counts as the node (tick times accumulate rounding).
+
 Time origin: the trajectory's support times are relative to its ``t0`` on the team clock.  A trajectory
 published without ``t0`` starts at its publication ``stamp`` converted to team time — every tracker gets
 the same origin from the same message (also a tracker that restarts later).
 """
 from __future__ import annotations
 
+import math
 from bisect import bisect_right
 from dataclasses import dataclass
 
 from ..schema import AgentTrajectory
 
 __all__ = ["PlanTrack"]
+
+_SNAP_S = 1e-9
+"""[s] a time this close before a node of a unicycle trajectory counts as the node."""
 
 
 @dataclass(frozen=True)
@@ -55,8 +68,16 @@ class PlanTrack:
         s = self.sample(t)
         return s[0], s[1]
 
-    def sample(self, t: float) -> tuple[float, float, float, float, float, float]:
-        """``(px, py, vx, vy, ax, ay)`` at team time ``t``."""
+    @property
+    def has_heading(self) -> bool:
+        """The trajectory is a unicycle trajectory (``theta``, ``omega`` per support time)."""
+        return self.traj.theta is not None
+
+    def sample(self, t: float) -> tuple[float, ...]:
+        """``(px, py, vx, vy, ax, ay)`` at team time ``t``; ``(px, py, vx, vy, ax, ay, θ, ω)`` for a unicycle
+        trajectory (:attr:`has_heading`)."""
+        if self.traj.theta is not None:
+            return self._sample_unicycle(t)
         tr = self.traj
         ts = tr.t
         tau = t - self.t0
@@ -82,3 +103,27 @@ class PlanTrack:
                         (e00 * p0 + e01 * p1) / (dt * dt) + (e10 * v0 + e11 * v1) / dt))
         (px, vx, ax), (py, vy, ay) = out
         return px, py, vx, vy, ax, ay
+
+    def _sample_unicycle(self, t: float) -> tuple[float, ...]:
+        tr = self.traj
+        ts = tr.t
+        tau = t - self.t0
+        if tau < ts[0]:
+            return tr.x[0], tr.y[0], 0.0, 0.0, 0.0, 0.0, tr.theta[0], 0.0
+        if tau + _SNAP_S >= ts[-1]:
+            return tr.x[-1], tr.y[-1], 0.0, 0.0, 0.0, 0.0, tr.theta[-1], 0.0
+        k = bisect_right(ts, tau + _SNAP_S) - 1
+        if k >= len(ts) - 1:
+            k = len(ts) - 2
+        th0 = tr.theta[k]
+        c0, s0 = math.cos(th0), math.sin(th0)
+        v = tr.vx[k] * c0 + tr.vy[k] * s0
+        w = tr.omega[k]
+        dt = max(0.0, tau - ts[k])
+        half = 0.5 * w * dt
+        chord = v * dt * (math.sin(half) / half if abs(half) > 1e-9 else 1.0 - half * half / 6.0)
+        mid = th0 + half
+        th = th0 + 2.0 * half
+        c, s = math.cos(th), math.sin(th)
+        return (tr.x[k] + chord * math.cos(mid), tr.y[k] + chord * math.sin(mid), v * c, v * s, -v * w * s, v * w * c,
+                th, w)
