@@ -133,11 +133,13 @@ def _wrap(title: str, width: int = 80) -> str:
 
 
 def plot_zeta_height(result, path, *, report=None, title=None):
-    """ζ (total widening), the measured passage width W, and the quadrotors' commanded and flown heights."""
+    """ζ (total widening), the measured passage width W, and — when the team has quadrotors — their commanded
+    and flown heights (a ground-only team gets the two upper panels only)."""
     plt = _plt()
     rep = report if report is not None else (result.formation or {})
     tr = rep.get("trace", {})
-    fig, axes = plt.subplots(3, 1, figsize=(8, 7), sharex=True)
+    quad = [i for i, ty in enumerate(result.types) if ty == "crazyflie"]
+    fig, axes = plt.subplots(3 if quad else 2, 1, figsize=(8, 7 if quad else 5), sharex=True)
     t = np.array(tr.get("t", []), dtype=float)
     if len(t):
         zt = np.array([np.nan if v is None else v for v in tr.get("zeta_total", [None] * len(t))], dtype=float)
@@ -151,14 +153,14 @@ def plot_zeta_height(result, path, *, report=None, title=None):
     axes[0].legend(fontsize=7)
     axes[1].set_ylabel("W [m]")
     axes[1].legend(fontsize=7)
-    quad = [i for i, ty in enumerate(result.types) if ty == "crazyflie"]
     for i in quad:
         axes[2].plot(result.times, result.z[:, i], label=f"{result.ids[i]} height")
         if result.height_commands is not None:
             axes[2].plot(result.times, result.height_commands[:, i], "--", label=f"{result.ids[i]} commanded")
-    axes[2].set_ylabel("z [m]")
-    axes[2].set_xlabel("t [s]")
-    axes[2].legend(fontsize=7)
+    if quad:
+        axes[2].set_ylabel("z [m]")
+        axes[2].legend(fontsize=7)
+    axes[-1].set_xlabel("t [s]")
     for a in axes:
         a.grid(alpha=0.3)
     if title:

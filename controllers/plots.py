@@ -77,14 +77,30 @@ def plot_paths(res, ax=None, *, world=None, show_targets: bool = True):
     return ax
 
 
-def _draw_world(ax, world):
-    from matplotlib.patches import Circle as MCircle, Polygon as MPolygon
+def _draw_world(ax, world, *, label: bool = False):
+    """Occupancy grid (occupied cells dark grey) and primitives of ``world``; with ``label`` one legend entry."""
+    from matplotlib.patches import Circle as MCircle, Patch, Polygon as MPolygon
 
+    grid = getattr(world, "grid", None)
+    if grid is not None:
+        x0, y0, x1, y1 = grid.extent
+        occ = np.asarray(grid.occupied(), dtype=float)
+        ax.imshow(np.ma.masked_where(occ < 0.5, occ), origin="lower", extent=(x0, x1, y0, y1), cmap="Greys",
+                  vmin=0.0, vmax=1.6, interpolation="nearest", zorder=0)
     for prim in getattr(world, "primitives", ()):
         if hasattr(prim, "radius") and hasattr(prim, "center"):
             ax.add_patch(MCircle(prim.center, prim.radius, color="0.5", alpha=0.6))
         elif hasattr(prim, "vertices"):
             ax.add_patch(MPolygon(prim.vertices, closed=True, color="0.5", alpha=0.6))
+    if label and (grid is not None or len(getattr(world, "primitives", ()))):
+        return Patch(color="0.5", alpha=0.6, label="obstacles")
+    return None
+
+
+def _has(res, kind: str) -> bool:
+    """Whether the team has quadrotors (``"quad"``) / ground robots (``"ground"``)."""
+    q = np.asarray(res.quad_mask, bool)
+    return bool(q.any()) if kind == "quad" else bool((~q).any())
 
 
 def plot_errors(res, ax=None, *, log: bool = False):
@@ -108,13 +124,31 @@ def plot_errors(res, ax=None, *, log: bool = False):
 
 
 def plot_commands(res, axes=None):
-    """Quadrotor inputs (u_x, u_y) and 2WMR commands (v, ω); returns the two Axes."""
+    """Quadrotor inputs (u_x, u_y) and 2WMR commands (v, ω); returns the Axes — one panel per kind of agent
+    present (two for a mixed team; given ``axes`` of a kind that is absent are hidden)."""
     plt = _plt()
+    kinds = [k for k in ("quad", "ground") if _has(res, k)]
     if axes is None:
-        _, axes = plt.subplots(2, 1, figsize=(6, 5), sharex=True)
+        _, axes = plt.subplots(len(kinds), 1, figsize=(6, 2.5 + 2.5 * len(kinds)), sharex=True, squeeze=False)
+        axes = list(axes[:, 0])
+        if len(kinds) == 1:
+            axes = [axes[0], None] if kinds[0] == "quad" else [None, axes[0]]
     q = res.quad_mask
     cols = _colors(len(res.ids))
     a0, a1 = axes
+    if a0 is not None and not _has(res, "quad"):
+        a0.set_visible(False)
+        a0 = None
+    if a1 is not None and not _has(res, "ground"):
+        a1.set_visible(False)
+        a1 = None
+
+    class _Null:  # drawing into an absent panel is a no-op
+        def plot(self, *a, **k):
+            return None
+
+    a0 = a0 if a0 is not None else _Null()
+    a1 = a1 if a1 is not None else _Null()
     for i, c in enumerate(cols):
         if q[i]:
             a0.plot(res.times, res.commands[:, i, 0], color=c, lw=0.9, label=f"{res.ids[i]} u_x")
@@ -122,15 +156,18 @@ def plot_commands(res, axes=None):
         else:
             a1.plot(res.times, res.commands[:, i, 0], color=c, lw=0.9, label=f"{res.ids[i]} v [m/s]")
             a1.plot(res.times, res.commands[:, i, 1], color=c, lw=0.9, ls="--", label=f"{res.ids[i]} ω [rad/s]")
-    a0.set_ylabel("quadrotor u")
-    a1.set_ylabel("2WMR v, ω")
-    a1.set_xlabel("t [s]")
-    a0.set_title("control inputs")
-    for a in axes:
+    shown = [a for a in (a0, a1) if not isinstance(a, _Null)]
+    if not isinstance(a0, _Null):
+        a0.set_ylabel("quadrotor u")
+    if not isinstance(a1, _Null):
+        a1.set_ylabel("2WMR v, ω")
+    shown[-1].set_xlabel("t [s]")
+    shown[0].set_title("control inputs")
+    for a in shown:
         a.grid(alpha=0.3)
         if a.lines:
             a.legend(fontsize=6, ncol=2)
-    return axes
+    return tuple(shown)
 
 
 def plot_sliding(res, ax=None):
@@ -171,18 +208,38 @@ def plot_tilt(res, ax=None, *, limit_deg: float = 10.0):
 
 
 def plot_summary(res, path, *, title: str | None = None, world=None):
-    """One figure: paths, errors, commands (2 panels), sliding variables, roll/pitch; saved to ``path``."""
+    """One figure: paths, errors, commands (a panel per kind of agent present), sliding variables and — with
+    quadrotors in the team — roll/pitch; saved to ``path``."""
     plt = _plt()
     fig = plt.figure(figsize=(15, 8.5))
     gs = fig.add_gridspec(2, 3)
     plot_paths(res, fig.add_subplot(gs[:, 0]), world=world)
     plot_errors(res, fig.add_subplot(gs[0, 1]))
-    sub = gs[0, 2].subgridspec(2, 1, hspace=0.05)
-    a0 = fig.add_subplot(sub[0])
-    a1 = fig.add_subplot(sub[1], sharex=a0)
-    plot_commands(res, (a0, a1))
+    both = _has(res, "quad") and _has(res, "ground")
+    quads = _has(res, "quad")
+    cmd_cell = gs[0, 2] if quads else gs[1, 2]
+    if both:
+        sub = cmd_cell.subgridspec(2, 1, hspace=0.05)
+        a0 = fig.add_subplot(sub[0])
+        a1 = fig.add_subplot(sub[1], sharex=a0)
+        plot_commands(res, (a0, a1))
+    else:
+        a = fig.add_subplot(cmd_cell)
+        plot_commands(res, (a, None) if quads else (None, a))
     plot_sliding(res, fig.add_subplot(gs[1, 1]))
-    plot_tilt(res, fig.add_subplot(gs[1, 2]))
+    if quads:
+        plot_tilt(res, fig.add_subplot(gs[1, 2]))
+    else:  # ground-only team: the commands take the tilt panel's place; the paths' neighbour shows the speed
+        ax = fig.add_subplot(gs[0, 2])
+        cols = _colors(len(res.ids))
+        sp = np.sqrt((res.velocities ** 2).sum(-1))
+        for i, c in enumerate(cols):
+            ax.plot(res.times, sp[:, i], color=c, lw=0.9, label=res.ids[i])
+        ax.set_xlabel("t [s]")
+        ax.set_ylabel("speed [m/s]")
+        ax.set_title("speed")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=6, ncol=2)
     fig.suptitle(title or f"{res.controller.get('kind', '').upper()} — {res.status} at {res.t_end:.1f} s")
     fig.tight_layout()
     Path(path).parent.mkdir(parents=True, exist_ok=True)
@@ -192,14 +249,17 @@ def plot_summary(res, path, *, title: str | None = None, world=None):
 
 
 def plot_all(res, out_dir, prefix: str = "run", *, world=None) -> list[Path]:
-    """One PNG per figure kind in ``out_dir``: ``<prefix>_{paths,errors,commands,sliding,tilt}.png``."""
+    """One PNG per figure kind in ``out_dir``: ``<prefix>_{paths,errors,commands,sliding}.png`` and, when the
+    team has quadrotors, ``<prefix>_tilt.png``."""
     plt = _plt()
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     files = []
-    for name, fn in (("paths", lambda: plot_paths(res, world=world)), ("errors", lambda: plot_errors(res)),
-                     ("commands", lambda: plot_commands(res)), ("sliding", lambda: plot_sliding(res)),
-                     ("tilt", lambda: plot_tilt(res))):
+    kinds = [("paths", lambda: plot_paths(res, world=world)), ("errors", lambda: plot_errors(res)),
+             ("commands", lambda: plot_commands(res)), ("sliding", lambda: plot_sliding(res))]
+    if _has(res, "quad"):
+        kinds.append(("tilt", lambda: plot_tilt(res)))
+    for name, fn in kinds:
         r = fn()
         fig = (r[0] if isinstance(r, (tuple, list, np.ndarray)) else r).figure
         fig.tight_layout()
@@ -230,31 +290,58 @@ def plot_error_comparison(results: dict, path, *, title: str = "formation error"
     return Path(path)
 
 
-def animate(res, path, *, fps: int = 15, max_frames: int = 150, world=None, trail: bool = True, dpi: int = 60):
-    """GIF of the team (PillowWriter): agents as markers (quadrotors ▲, 2WMRs ● with heading), trails."""
+def animate(res, path, *, fps: int = 15, max_frames: int = 150, world=None, trail: bool = True, dpi: int = 100,
+            title: str | None = None, min_px: int = 640):
+    """GIF of the team (PillowWriter): agents as markers (quadrotors ▲, 2WMRs ● with heading), trails, targets +.
+
+    The view covers the whole map (``world.bounds``, plus anything that leaves it), with the obstacles, axes
+    in metres, a legend (agents, targets, obstacles) and ``title`` (e.g. the scenario name) with the time
+    stamp of each frame; the shorter side of the image is at least ``min_px`` pixels.
+    """
     plt = _plt()
     from matplotlib.animation import FuncAnimation, PillowWriter
+    from matplotlib.lines import Line2D
 
     T = len(res.times)
     idx = np.unique(np.linspace(0, T - 1, min(max_frames, T)).round().astype(int))
     P = res.positions
     lo = np.minimum(P.reshape(-1, 2).min(0), res.targets.reshape(-1, 2).min(0)) - 0.5
     hi = np.maximum(P.reshape(-1, 2).max(0), res.targets.reshape(-1, 2).max(0)) + 0.5
-    fig, ax = plt.subplots(figsize=(5, 5))
+    if world is not None and getattr(world, "bounds", None) is not None:
+        b = np.asarray(world.bounds, float)
+        lo = np.minimum(lo, b[:2])
+        hi = np.maximum(hi, b[2:])
+    span = np.maximum(hi - lo, 1e-6)
+    aspect = float(span[1] / span[0])
+    # map panel of width w_in, plus room for the legend on the right and the labels
+    w_in = 7.0
+    h_in = max(3.0, min(12.0, w_in * aspect))
+    fig_w, fig_h = w_in + 2.4, h_in + 1.2
+    scale_px = max(1.0, min_px / (dpi * min(fig_w, fig_h)))
+    fig, ax = plt.subplots(figsize=(fig_w * scale_px, fig_h * scale_px))
+    handles = []
     if world is not None:
-        _draw_world(ax, world)
+        h = _draw_world(ax, world, label=True)
+        if h is not None:
+            handles.append(h)
     ax.set_xlim(lo[0], hi[0])
     ax.set_ylim(lo[1], hi[1])
     ax.set_aspect("equal")
+    ax.set_xlabel("x [m]")
+    ax.set_ylabel("y [m]")
     ax.grid(alpha=0.3)
     cols = _colors(len(res.ids))
     q = res.quad_mask
     trails = [ax.plot([], [], color=c, lw=1.0)[0] for c in cols]
-    marks = [ax.plot([], [], "^" if q[i] else "o", color=c, ms=8)[0] for i, c in enumerate(cols)]
+    marks = [ax.plot([], [], "^" if q[i] else "o", color=c, ms=8, label=_label(res, i))[0] for i, c in enumerate(cols)]
     heads = [ax.plot([], [], color=c, lw=2)[0] for c in cols]
     tgt = ax.plot([], [], "k+", ms=9)[0]
-    txt = ax.set_title("")
-    scale = 0.03 * float(np.max(hi - lo))
+    handles = [Line2D([], [], marker="^" if q[i] else "o", color=c, ls="-", lw=1.0, label=_label(res, i))
+               for i, c in enumerate(cols)] + [Line2D([], [], marker="+", color="k", ls="", ms=9, label="targets")] + handles
+    ax.legend(handles=handles, loc="upper left", bbox_to_anchor=(1.02, 1.0), fontsize=8, borderaxespad=0.0)
+    name = title or f"{res.controller.get('kind', '').upper()} run"
+    txt = ax.set_title(f"{name} — t = {res.times[-1]:.1f} s / {res.t_end:.1f} s")  # full width for the layout
+    length = 0.03 * float(np.max(span))
 
     def update(f):
         k = idx[f]
@@ -264,12 +351,13 @@ def animate(res, path, *, fps: int = 15, max_frames: int = 150, world=None, trai
             marks[i].set_data([P[k, i, 0]], [P[k, i, 1]])
             if not q[i]:
                 th = res.headings[k, i]
-                heads[i].set_data([P[k, i, 0], P[k, i, 0] + scale * math.cos(th)],
-                                  [P[k, i, 1], P[k, i, 1] + scale * math.sin(th)])
+                heads[i].set_data([P[k, i, 0], P[k, i, 0] + length * math.cos(th)],
+                                  [P[k, i, 1], P[k, i, 1] + length * math.sin(th)])
         tgt.set_data(res.targets[k, :, 0], res.targets[k, :, 1])
-        txt.set_text(f"t = {res.times[k]:.1f} s")
+        txt.set_text(f"{name} — t = {res.times[k]:.1f} s / {res.t_end:.1f} s")
         return trails + marks + heads + [tgt, txt]
 
+    fig.tight_layout()
     anim = FuncAnimation(fig, update, frames=len(idx), blit=False)
     Path(path).parent.mkdir(parents=True, exist_ok=True)
     anim.save(str(path), writer=PillowWriter(fps=fps), dpi=dpi)

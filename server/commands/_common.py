@@ -142,9 +142,13 @@ def status(msg: str, stream=None) -> None:
 
 
 def report_written(paths, stream=None) -> None:
-    """Print the files a command wrote (one ``wrote PATH`` line each, on stdout)."""
+    """List the files a command wrote (one ``wrote PATH`` line each) on stderr, beside the progress lines:
+    stdout keeps the command's result (its summary stays the last line there)."""
     import sys
 
-    stream = stream or sys.stdout
+    stream = stream or sys.stderr
     for p in paths:
-        print(f"wrote {p}", file=stream)
+        try:
+            print(f"wrote {p}", file=stream)
+        except (OSError, ValueError):
+            pass

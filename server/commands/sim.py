@@ -5,10 +5,18 @@ TSMC formation controllers (controllers.simulate).  Writes the run's
 ``tvf.simresult/1`` JSON (status, metrics, and with ``--arrays`` the
 recordings), figures (paths with × at the starts and ○ at the ends, errors,
 control inputs, sliding surfaces, roll/pitch) and optionally a GIF, and
-prints one summary line.  Exit codes: 0 the run succeeded (goal reached, or a
-never-resting reference tracked to the end with the formation converged);
-1 it did not (collision, stuck, timeout before the goal); 2 bad input.  A
-progress bar goes to stderr only when it is a terminal.
+prints one summary line that starts with the outcome, in one vocabulary
+that matches the exit code: ``reached`` (the goal), ``goals reached`` (a
+sequence of goals), ``tracked`` (a never-resting reference followed to
+``t_max`` with the formation converged) → exit 0; ``stuck``, ``timeout``,
+``collision``, ``impassable`` → exit 1.  A stuck run gets a second line per
+stuck robot: where it stopped, the nearest obstacle, and why (e.g. the SMC's
+ω chattering in front of a head-on obstacle, an APF local minimum).  Exit 2:
+bad input or an output path that cannot be written (``--out``, ``--plot``,
+``--animate`` are checked, and missing folders created, before the run).
+A progress bar goes to stderr on a terminal (one line per phase otherwise:
+simulating, rendering figures, rendering the animation), and the command
+ends by listing the files it wrote.
 
 Time-varying formations (``--formation``, default ``auto``): a scenario with
 a formation set, or with a formation, team goals and ``topology: auto``, runs
@@ -96,22 +104,123 @@ def progress_bar(label: str = "sim", stream=None):
     return show
 
 
+OK_OUTCOMES = ("reached", "goals reached", "tracked")
+"""Outcomes of a successful run (exit 0); the others (stuck, timeout, collision, impassable) exit 1."""
+
+
+def outcome(res, sc) -> str:
+    """The run's outcome in the CLI's vocabulary (module doc), consistent with ``res.ok``."""
+    if res.status == "goal":
+        many = len(sc.goals) > 1 or any(len(a.goals) > 1 for a in sc.agents)
+        return "goals reached" if many else "reached"
+    if res.ok:  # timeout of a never-resting reference with the formation converged
+        return "tracked"
+    return res.status
+
+
+def describe_run(res, sc) -> str:
+    """Outcome, time and the metrics, without contradictions (no "converged never" beside a success)."""
+    m = res.metrics
+    word = outcome(res, sc)
+    parts = [f"{word} at t = {res.t_end:.2f} s ({res.steps} steps, {res.wall_time_s:.2f} s wall)"]
+    if m.convergence_time_s is not None:
+        rms = f", RMS error after {m.rms_error_m:.3g} m" if m.rms_error_m is not None else ""
+        parts.append(f"formation converged at {m.convergence_time_s:.1f} s{rms}")
+    elif word in OK_OUTCOMES:
+        parts.append("formation error not yet within the convergence tolerance")
+    else:
+        parts.append("formation not converged")
+    parts.append(f"final error {m.final_error_m:.3g} m")
+    if m.peak_tilt_deg is not None:
+        parts.append(f"peak tilt {m.peak_tilt_deg:.2f}°")
+    parts.append(f"{m.collisions} collision(s), {m.saturated_commands} saturated command(s)")
+    if word not in OK_OUTCOMES and res.message:
+        parts.append(res.message)
+    return ", ".join(parts)
+
+
+def diagnose_stuck(res, sc, controller: str, window_s: float = 5.0) -> list[str]:
+    """One line per stuck robot: where it stopped, the nearest obstacle and the likely reason."""
+    import numpy as np
+
+    ids = list(res.ids)
+    import re
+
+    who = [i for i in ids if re.search(rf"\b{re.escape(i)}\b", res.message or "")] or ids
+    T = len(res.times)
+    k0 = int(np.searchsorted(res.times, res.times[-1] - window_s)) if T else 0
+    lines = []
+    for aid in who:
+        i = ids.index(aid)
+        p = np.asarray(res.positions[-1, i], float)
+        tgt = np.asarray(res.targets[-1, i], float)
+        to_goal = tgt - p
+        dgoal = float(np.linalg.norm(to_goal))
+        bits = [f"at ({p[0]:.2f}, {p[1]:.2f}), {dgoal:.2f} m from its target"]
+        head_on = False
+        try:
+            d0 = float(sc.world.distance(p[None])[0])
+            h = 1e-3
+            g = np.array([(float(sc.world.distance((p + [h, 0])[None])[0]) - d0) / h,
+                          (float(sc.world.distance((p + [0, h])[None])[0]) - d0) / h])
+            if np.isfinite(d0) and d0 < 1.0 and np.linalg.norm(g) > 1e-6 and dgoal > 1e-6:
+                to_obst = -g / np.linalg.norm(g)
+                ang = float(np.degrees(np.arccos(np.clip(to_obst @ (to_goal / dgoal), -1, 1))))
+                head_on = ang < 35.0
+                bits.append(f"obstacle {d0:.2f} m away{' straight ahead, between it and its target' if head_on else ''}")
+        except Exception:  # noqa: BLE001 - a diagnosis must never break the summary
+            pass
+        reasons = []
+        cmd = np.asarray(res.commands[k0:, i], float)
+        dur = max(res.times[-1] - res.times[k0], 1e-9) if T else 1.0
+        if len(cmd) > 2:
+            col = 0 if res.types[i] == "crazyflie" else 1  # quad: u_x; 2WMR: ω
+            sig = np.sign(np.where(np.abs(cmd[:, col]) < 1e-6, 0.0, cmd[:, col]))
+            flips = int(np.sum(sig[1:] * sig[:-1] < 0))
+            rate = flips / dur
+            spd = float(np.mean(np.linalg.norm(np.asarray(res.velocities[k0:, i], float), axis=-1)))
+            if rate > 2.0:
+                what = "ω" if col == 1 else "u_x"
+                reasons.append(f"{controller.upper()} command {what} chattering ({rate:.0f} sign flips/s) while "
+                               f"moving {spd:.3f} m/s on average")
+        if head_on:
+            reasons.append("the obstacle's repulsion balances the attraction to the target head-on (a local "
+                           "minimum of the potential field)")
+        hint = ""
+        if controller == "smc" and reasons:
+            hint = "; try --controller tsmc"
+        elif head_on:
+            hint = "; try --apf novel or move the goal off the obstacle's axis"
+        why = "; ".join(reasons) if reasons else "no progress towards its target"
+        lines.append(f"stuck: {aid} {', '.join(bits)}: {why}{hint}")
+    return lines
+
+
 def run(args) -> int:
     from controllers.errors import ControllerError
     from controllers.simulate import simulation_from_scenario
-    from maps.scenario import load_scenario
 
+    from ._common import UsageError, check_output_path, load_scenario_arg, report_written, status
+
+    out_path = check_output_path(args.out, "--out") if args.out else None
+    plot_dir = check_output_path(args.plot, "--plot", kind="dir") if args.plot else None
+    gif = check_output_path(args.animate, "--animate", suffixes=(".gif",)) if args.animate else None
+    if args.frames < 2:
+        raise UsageError(f"--frames: expected at least 2 frames, got {args.frames}")
     try:
         ctrl_over = parse_assignments(args.set)
         sim_over = parse_assignments(args.sim_set, "--sim-set")
     except ValueError as exc:
-        print(f"tvf sim: error: {exc}", file=sys.stderr)
-        return 2
+        raise UsageError(str(exc)) from None
     if args.t_max is not None:
+        if not args.t_max > 0:
+            raise UsageError(f"--t-max: expected a positive number of seconds, got {args.t_max}")
         sim_over["t_max"] = args.t_max
     if args.dt is not None:
+        if not args.dt > 0:
+            raise UsageError(f"--dt: expected a positive number of seconds, got {args.dt}")
         sim_over["dt"] = args.dt
-    sc = load_scenario(args.scenario)  # MapError -> exit 2 in cli.main
+    sc = load_scenario_arg(args.scenario)  # MapError -> exit 2 in cli.main
     method = args.avoid
     if method == "auto":
         has_obst = len(sc.world.primitives) > 0 or sc.world.grid is not None
@@ -135,10 +244,11 @@ def run(args) -> int:
         elif fmode == "planned":
             from server.experiments.formation import planned_hook
 
+            status(f"planning the leaders of {sc.name} (GPMP2) …")
             fhook, _info = planned_hook(sc)
     except Exception as exc:  # planner / formation input problems
-        print(f"tvf sim: error: cannot set up the formation logic: {exc}", file=sys.stderr)
-        return 2
+        raise UsageError(f"cannot set up the formation logic: {exc}") from exc
+    label = f"{sc.name} {args.controller}"
     try:
         hook = None
         if method != "none":
@@ -152,38 +262,50 @@ def run(args) -> int:
             hook = apf_from_scenario(sc, method, variant=args.avoid_variant, overrides=over)
         sim = simulation_from_scenario(sc, args.controller, seed=args.seed, sim_overrides=sim_over,
                                        controller_overrides=ctrl_over, avoidance=hook, formation=fhook)
-        res = sim.run(progress=progress_bar(f"{sc.name} {args.controller}"))
-    except ControllerError as exc:
-        print(f"tvf sim: error: {exc}", file=sys.stderr)
-        return 2
-    if args.out:
-        Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-        res.to_json(args.out, arrays=args.arrays)
-    if args.plot or args.animate:
+        bar = progress_bar(label)
+        if bar is None:
+            status(f"simulating {label} …")
+        res = sim.run(progress=bar)
+    except ControllerError:
+        raise  # -> exit 2 with its message (cli.main)
+    written = []
+    if out_path is not None:
+        res.to_json(out_path, arrays=args.arrays)
+        written.append(out_path)
+    if plot_dir is not None or gif is not None:
         from controllers import plots
 
-        if args.plot:
-            files = plots.plot_all(res, args.plot, prefix=f"{sc.name}_{args.controller}", world=sc.world)
-            plots.plot_summary(res, Path(args.plot) / f"{sc.name}_{args.controller}_summary.png",
-                               title=f"{sc.name} — {args.controller.upper()}", world=sc.world)
-            files.append(Path(args.plot) / f"{sc.name}_{args.controller}_summary.png")
+        if plot_dir is not None:
+            status(f"rendering figures into {plot_dir} …")
+            pre = f"{sc.name}_{args.controller}"
+            written += plots.plot_all(res, plot_dir, prefix=pre, world=sc.world)
+            written.append(plots.plot_summary(res, plot_dir / f"{pre}_summary.png",
+                                              title=f"{sc.name} — {args.controller.upper()}: {outcome(res, sc)} "
+                                                    f"at {res.t_end:.1f} s", world=sc.world))
             if fhook is not None:
                 from controllers import formation_plots as fp
 
                 members = getattr(fhook, "members", None)
-                pre = Path(args.plot) / f"{sc.name}_{args.controller}"
-                fp.plot_snapshots(res, f"{pre}_snapshots.png", world=sc.world, members=members, title=sc.name)
-                fp.plot_formation_errors(res, f"{pre}_shape_errors.png", members=members)
+                base = plot_dir / pre
+                written.append(fp.plot_snapshots(res, f"{base}_snapshots.png", world=sc.world, members=members,
+                                                 title=sc.name))
+                written.append(fp.plot_formation_errors(res, f"{base}_shape_errors.png", members=members))
                 if sc.formation_set:
-                    fp.plot_zeta_height(res, f"{pre}_zeta_height.png", title=sc.name)
-        if args.animate:
-            plots.animate(res, args.animate, world=sc.world, max_frames=max(2, args.frames))
+                    written.append(fp.plot_zeta_height(res, f"{base}_zeta_height.png", title=sc.name))
+        if gif is not None:
+            status(f"rendering the animation {gif} ({min(max(2, args.frames), len(res.times))} frames) …")
+            written.append(plots.animate(res, gif, world=sc.world, max_frames=max(2, args.frames),
+                                         title=f"{sc.name} ({args.controller.upper()})"))
     avoid = "" if method == "none" else f" + {method} APF"
     form = "" if fhook is None else f" + {fmode} formation"
-    print(f"{sc.name} {args.controller}{avoid}{form}: {res.summary()}")
+    print(f"{sc.name} {args.controller}{avoid}{form}: {describe_run(res, sc)}")
     if fhook is not None:
         from controllers.formation_loop import formation_metrics
 
         fm = formation_metrics(res, getattr(fhook, "members", None))
-        print("formation: " + ", ".join(f"{k} {v}" for k, v in fm.items() if k not in ("status",)))
+        print("formation: " + ", ".join(f"{k} {v}" for k, v in fm.items() if k not in ("status", "reached")))
+    if res.status == "stuck":
+        for line in diagnose_stuck(res, sc, args.controller):
+            print(line)
+    report_written([w for w in written if w is not None])
     return 0 if res.ok else 1

@@ -26,7 +26,7 @@ def test_sim_writes_json_plots_animation(tmp_path, capsys):
 def test_sim_success_exit_zero_with_apf(capsys):
     rc = main(["sim", "ch4_sim1", "--t-max", "120"])  # auto: novel APF around the cylinder
     assert rc == 0
-    assert "novel APF: goal" in capsys.readouterr().out
+    assert "novel APF: reached at t = " in capsys.readouterr().out  # the CLI vocabulary (tvf sim doc)
 
 
 def test_sim_collision_without_avoidance_and_bad_inputs(capsys):
