@@ -7,7 +7,14 @@ absolute), ``resolution`` [m/pixel], ``origin`` ``[x, y, yaw]`` (the
 lower-left corner of the lower-left pixel), ``negate`` (0/1), ``occupied_thresh``
 and ``free_thresh`` (in [0, 1]) and optionally ``mode`` (``trinary``
 (default), ``scale`` or ``raw``).  All keys but ``mode`` are required (as in
-nav2) and unknown keys are errors.  For each pixel of value ``v`` (maxval
+nav2).  Other keys (e.g. ``map_type``, which some nav2 / ROS 1 maps carry) are
+ignored, as nav2 and ROS 1 do, with a :class:`MapWarning` naming them — map
+YAMLs come from other tools; scenario files stay strict.  A non-zero origin
+yaw is kept but not applied (as in nav2), also with a :class:`MapWarning`.
+
+Limits (checked before parsing, :class:`~maps.errors.MapFormatError`): a map
+YAML of at most :data:`MAX_YAML_BYTES`, an image file of at most
+:data:`MAX_IMAGE_BYTES` and :data:`MAX_PIXELS` pixels (from its header).  For each pixel of value ``v`` (maxval
 ``M``, 255 for 8-bit images), ``shade = v / M`` and
 
 * ``trinary``: ``p = 1 - shade`` (``p = shade`` when ``negate``);
@@ -52,6 +59,7 @@ from __future__ import annotations
 
 import math
 import os
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -61,13 +69,34 @@ import yaml
 from .errors import MapError, MapFileNotFoundError, MapFormatError, MapValueError
 from .grid import OccupancyGrid
 
-__all__ = ["MapServerMap", "MODES", "read_map", "read_grid", "write_map", "read_pgm", "write_pgm",
+__all__ = ["MapServerMap", "MapWarning", "MODES", "MAX_YAML_BYTES", "MAX_IMAGE_BYTES", "MAX_PIXELS", "read_map", "read_grid", "write_map", "read_pgm", "write_pgm",
            "pixels_to_cells", "cells_to_pixels"]
 
 MODES = ("trinary", "scale", "raw")
 _REQUIRED = ("image", "resolution", "origin", "negate", "occupied_thresh", "free_thresh")
 _KEYS = _REQUIRED + ("mode",)
 _WS = b" \t\n\r\v\f"
+
+MAX_YAML_BYTES = 1024 * 1024
+"""[bytes] largest map YAML read (a real one is a few hundred bytes)."""
+MAX_IMAGE_BYTES = 256 * 1024 * 1024
+"""[bytes] largest map image file read."""
+MAX_PIXELS = 50_000_000
+"""[pixels] largest map image (width × height from the header), e.g. 7000 × 7000."""
+
+
+class MapWarning(UserWarning):
+    """A map_server YAML is read, but something in it is ignored (an unknown key, the origin yaw)."""
+
+
+def _check_size(path: Path, limit: int, what: str) -> None:
+    try:
+        size = path.stat().st_size
+    except OSError:
+        return  # the read reports it
+    if size > limit:
+        raise MapFormatError(f"{path}: {what} is {size / 2**20:.1f} MiB, over the {limit / 2**20:.0f} MiB limit; "
+                             "is this the right file?")
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -183,6 +212,8 @@ def read_pgm(path) -> tuple[np.ndarray, int]:
     MapFormatError (naming the file and what is wrong).
     """
     path = Path(path)
+    if path.is_file():
+        _check_size(path, MAX_IMAGE_BYTES, "the image")
     try:
         raw = path.read_bytes()
     except FileNotFoundError:
@@ -219,6 +250,8 @@ def read_pgm(path) -> tuple[np.ndarray, int]:
         raise _fmt(path, f"bad header: image size must be positive, got {width}x{height}")
     if not 1 <= maxval <= 65535:
         raise _fmt(path, f"bad header: maxval must be in 1..65535, got {maxval}")
+    if width * height > MAX_PIXELS:
+        raise _fmt(path, f"image is {width}x{height} pixels, over the limit of {MAX_PIXELS} pixels")
     n = width * height * channels
     if magic in (b"P5", b"P6"):
         if pos >= len(raw) or raw[pos] not in _WS:
@@ -273,6 +306,8 @@ def _number(path: Path, key: str, v, expect: str) -> float:
 
 
 def _parse_yaml(path: Path) -> dict:
+    if path.is_file():
+        _check_size(path, MAX_YAML_BYTES, "the map YAML")
     try:
         text = path.read_text(encoding="utf-8")
     except FileNotFoundError:
@@ -289,12 +324,15 @@ def _parse_yaml(path: Path) -> dict:
         mark = getattr(exc, "problem_mark", None)
         at = f" at line {mark.line + 1}, column {mark.column + 1}" if mark is not None else ""
         raise _fmt(path, f"malformed YAML{at}: {getattr(exc, 'problem', None) or exc}") from None
+    except RecursionError:
+        raise _fmt(path, "malformed YAML: nested too deeply") from None
     if not isinstance(doc, dict):
         raise _fmt(path, f"expected a YAML mapping with keys {', '.join(_REQUIRED)} (and optional mode), "
                          f"got {type(doc).__name__}")
     unknown = [k for k in doc if k not in _KEYS]
-    if unknown:
-        raise _fmt(path, f"unknown key(s) {', '.join(map(repr, unknown))}; allowed: {', '.join(_KEYS)}")
+    if unknown:  # nav2 and ROS 1 ignore them (e.g. map_type): so do we, but say so
+        warnings.warn(f"{path}: ignoring unknown key(s) {', '.join(map(repr, unknown))} (map_server reads only "
+                      f"{', '.join(_KEYS)})", MapWarning, stacklevel=3)
     missing = [k for k in _REQUIRED if k not in doc]
     if missing:
         raise _fmt(path, f"missing key(s) {', '.join(map(repr, missing))} (required: {', '.join(_REQUIRED)})")
@@ -319,6 +357,9 @@ def read_map(yaml_path) -> MapServerMap:
     if not isinstance(origin, (list, tuple)) or len(origin) != 3:
         raise _fmt(path, f"field 'origin': expected a list of 3 numbers [x, y, yaw], got {origin!r}")
     origin = tuple(_number(path, "origin", v, "a list of 3 finite numbers [x, y, yaw]") for v in origin)
+    if origin[2] != 0.0:
+        warnings.warn(f"{path}: origin yaw {origin[2]:g} rad is not applied (nav2 ignores it too): the map is used "
+                      "unrotated", MapWarning, stacklevel=2)
 
     negate = doc["negate"]  # nav2 reads an int, falling back to a bool
     if isinstance(negate, bool):
@@ -339,6 +380,9 @@ def read_map(yaml_path) -> MapServerMap:
     if mode not in MODES:
         raise _fmt(path, f"field 'mode': expected one of {', '.join(MODES)}, got {mode!r}")
 
+    if not image_path.exists():
+        raise MapFileNotFoundError(f"map image not found: {image_path} (the 'image' entry {image!r} of {path}); "
+                                   "fix the entry (relative to the YAML's folder) or put the image there")
     img, maxval = read_pgm(image_path)
     if img.shape[0] < 2 or img.shape[1] < 2:
         raise _fmt(image_path, f"image is {img.shape[1]}x{img.shape[0]} pixels; a map needs at least 2x2")

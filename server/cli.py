@@ -133,6 +133,25 @@ def _quiet_stdout() -> None:
         pass
 
 
+def _one_line_warnings(command: str) -> None:
+    """Show warnings (e.g. :class:`maps.mapserver.MapWarning`) as ``tvf COMMAND: warning: ...``, once each."""
+    import warnings
+
+    seen = set()
+
+    def show(message, category, filename, lineno, file=None, line=None):
+        text = " ".join(str(message).split())
+        if text in seen:
+            return
+        seen.add(text)
+        try:
+            print(f"tvf {command}: warning: {text}", file=file or sys.stderr)
+        except (OSError, ValueError):
+            pass
+
+    warnings.showwarning = show
+
+
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     debug = "--debug" in argv or os.environ.get("TVF_DEBUG", "") not in ("", "0")
@@ -142,6 +161,8 @@ def main(argv: list[str] | None = None) -> int:
     if extra:
         getattr(args, "_parser", parser).error(f"unrecognized arguments: {' '.join(extra)}")
     command = getattr(args, "command", "") or ""
+    if not debug:
+        _one_line_warnings(command)
     try:
         return int(args.func(args) or 0)
     except KeyboardInterrupt:

@@ -219,11 +219,30 @@ def test_missing_key(tmp_path):
         read_map(y)
 
 
-def test_unknown_key(tmp_path):
+def test_unknown_key_is_ignored_with_a_warning(tmp_path):
+    # nav2 and ROS 1 ignore extra keys (nav2's own maps carry e.g. map_type): warn and read the map
+    from maps.mapserver import MapWarning
+
     y = make_map(tmp_path, [[0, 0], [0, 0]])
-    y.write_text(y.read_text() + "colour: red\n")
-    with pytest.raises(MapFormatError, match="unknown key.*colour"):
+    y.write_text(y.read_text() + "colour: red\nmap_type: occupancy\n")
+    with pytest.warns(MapWarning, match="unknown key.*colour.*map_type"):
+        m = read_map(y)
+    assert m.grid.shape == (2, 2)
+
+
+def test_origin_yaw_is_kept_with_a_warning(tmp_path):
+    from maps.mapserver import MapWarning
+
+    y = make_map(tmp_path, [[0, 0], [0, 0]], origin=(0.0, 0.0, 0.5))
+    with pytest.warns(MapWarning, match="yaw 0.5 rad is not applied"):
+        assert read_map(y).origin[2] == 0.5
+
+
+def test_missing_image_message_names_image_and_yaml(tmp_path):
+    y = make_map(tmp_path, None, image="gone.pgm", pgm=False)
+    with pytest.raises(MapFileNotFoundError) as e:
         read_map(y)
+    assert "map image not found" in str(e.value) and "gone.pgm" in str(e.value) and str(y) in str(e.value)
 
 
 @pytest.mark.parametrize("field, value, match", [
