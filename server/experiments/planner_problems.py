@@ -184,7 +184,22 @@ def route_exists(lattice: Lattice, starts, goals, radius: float) -> bool | None:
     return None
 
 
-class PrimitiveGeometry:
+class _LatticeGeometry:
+    """The exact-clearance lattice (step ``self.step`` over ``self.bounds``) both geometries build on demand."""
+
+    @property
+    def lattice(self) -> Lattice:
+        if self._lattice is None:
+            x0, y0, x1, y1 = self.bounds
+            nx = int(round((x1 - x0) / self.step)) + 1
+            ny = int(round((y1 - y0) / self.step)) + 1
+            X, Y = np.meshgrid(x0 + np.arange(nx) * self.step, y0 + np.arange(ny) * self.step)
+            v = self._lattice_values(np.column_stack([X.ravel(), Y.ravel()]))
+            self._lattice = Lattice(np.array([x0, y0]), self.step, v.reshape(ny, nx))
+        return self._lattice
+
+
+class PrimitiveGeometry(_LatticeGeometry):
     """Exact geometry of a primitives-only world: clearance = min(primitive distance, distance to the bounds)."""
 
     kind = "primitives"
@@ -200,21 +215,11 @@ class PrimitiveGeometry:
         p = as_points(points)
         return np.minimum(self.world.primitive_distance(p), _bounds_distance(p, self.bounds))
 
-    @property
-    def lattice(self) -> Lattice:
-        if self._lattice is None:
-            x0, y0, x1, y1 = self.bounds
-            nx = int(round((x1 - x0) / self.step)) + 1
-            ny = int(round((y1 - y0) / self.step)) + 1
-            xs, ys = x0 + np.arange(nx) * self.step, y0 + np.arange(ny) * self.step
-            X, Y = np.meshgrid(xs, ys)
-            p = np.column_stack([X.ravel(), Y.ravel()])
-            v = np.minimum(fast_primitive_distance(self.world, p), _bounds_distance(p, self.bounds))
-            self._lattice = Lattice(np.array([x0, y0]), self.step, v.reshape(ny, nx))
-        return self._lattice
+    def _lattice_values(self, p: np.ndarray) -> np.ndarray:
+        return np.minimum(fast_primitive_distance(self.world, p), _bounds_distance(p, self.bounds))
 
 
-class GridGeometry:
+class GridGeometry(_LatticeGeometry):
     """Exact geometry of an occupancy grid: obstacles are the occupied and unknown cell squares, off the
     grid is obstacle.  Clearance of a point in a free cell = exact distance to the nearest obstacle square
     (only squares bordering free space can be nearest); points in obstacle cells get a negative value."""
@@ -279,16 +284,8 @@ class GridGeometry:
         out[free] = self._free_distance(p[free])
         return np.minimum(out, _bounds_distance(p, self.bounds))
 
-    @property
-    def lattice(self) -> Lattice:
-        if self._lattice is None:
-            x0, y0, x1, y1 = self.bounds
-            nx = int(round((x1 - x0) / self.step)) + 1
-            ny = int(round((y1 - y0) / self.step)) + 1
-            X, Y = np.meshgrid(x0 + np.arange(nx) * self.step, y0 + np.arange(ny) * self.step)
-            v = self.clearance(np.column_stack([X.ravel(), Y.ravel()]))
-            self._lattice = Lattice(np.array([x0, y0]), self.step, v.reshape(ny, nx))
-        return self._lattice
+    def _lattice_values(self, p: np.ndarray) -> np.ndarray:
+        return self.clearance(p)
 
 
 # --------------------------------------------------------------------------- problems
