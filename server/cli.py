@@ -46,6 +46,23 @@ _FILE_FIX = {
 }
 
 
+PREFLIGHT_OUTPUTS = {
+    "bench": (("json", "--json", "file"), ("md", "--md", "file"), ("plot", "--plot", "dir")),
+}
+"""Output flags checked here, before the command runs, for commands that do not check them themselves
+(``dest``, flag, ``"file"``/``"dir"``); a command that calls
+:func:`server.commands._common.check_output_path` itself needs no entry."""
+
+
+def _preflight(args) -> None:
+    from server.commands._common import check_output_path
+
+    for dest, flag, kind in PREFLIGHT_OUTPUTS.get(getattr(args, "command", ""), ()):
+        value = getattr(args, dest, None)
+        if value:
+            check_output_path(value, flag, kind=kind)
+
+
 def command_modules() -> list[str]:
     """COMMANDS first (help order), then any other module in server/commands/."""
     import pkgutil
@@ -120,7 +137,7 @@ def describe_error(exc: BaseException) -> tuple[str, int] | None:
         return "input is nested too deeply to process", EXIT_USAGE
     if isinstance(exc, OSError) and exc.errno in _FILE_FIX:
         what = exc.filename if exc.filename is not None else "a file"
-        return f"cannot write/read {what}: {exc.strerror or exc}; {_FILE_FIX[exc.errno]}", EXIT_USAGE
+        return f"cannot access {what}: {exc.strerror or exc}; {_FILE_FIX[exc.errno]}", EXIT_USAGE
     return None
 
 
@@ -164,6 +181,7 @@ def main(argv: list[str] | None = None) -> int:
     if not debug:
         _one_line_warnings(command)
     try:
+        _preflight(args)
         return int(args.func(args) or 0)
     except KeyboardInterrupt:
         print(f"tvf {command}: interrupted", file=sys.stderr)

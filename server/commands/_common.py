@@ -72,8 +72,7 @@ def check_output_path(path, what: str, *, kind: str = "file", suffixes: tuple = 
         except OSError as exc:
             raise OutputPathError(f"{what} {p}: cannot create the folder: {exc.strerror or exc}; "
                                   "choose a writable location") from None
-        if not os.access(p, os.W_OK | os.X_OK):
-            raise OutputPathError(f"{what} {p}: folder is not writable (permission denied); choose a writable location")
+        _probe(p / f".tvf-write-test-{os.getpid()}", what, p, folder=True)
         return p
     if p.is_dir() or str(path).endswith(os.sep):
         raise OutputPathError(f"{what} {p}: is a folder; give a file name, e.g. {p / ('out' + (suffixes[0] if suffixes else ''))}")
@@ -88,12 +87,29 @@ def check_output_path(path, what: str, *, kind: str = "file", suffixes: tuple = 
         raise OutputPathError(f"{what} {p}: cannot create the folder {parent}: {exc.strerror or exc}; "
                               "choose a writable location") from None
     if p.exists():
-        if not os.access(p, os.W_OK):
-            raise OutputPathError(f"{what} {p}: file is not writable (permission denied); choose another file")
-    elif not os.access(parent, os.W_OK | os.X_OK):
-        raise OutputPathError(f"{what} {p}: folder {parent} is not writable (permission denied); "
-                              "choose a writable location")
+        try:  # append mode: changes nothing, but fails for a file we may not write
+            with open(p, "ab"):
+                pass
+        except OSError as exc:
+            raise OutputPathError(f"{what} {p}: cannot write the file: {exc.strerror or exc}; "
+                                  "choose another file") from None
+    else:
+        _probe(p, what, p, folder=False)
     return p
+
+
+def _probe(probe, what: str, shown, *, folder: bool) -> None:
+    """Create and remove ``probe`` (permission bits are not enough: root, read-only mounts, /sys)."""
+    import os
+
+    try:
+        fd = os.open(probe, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o644)
+        os.close(fd)
+        os.unlink(probe)
+    except OSError as exc:
+        where = "folder" if folder else f"folder {os.path.dirname(os.path.abspath(probe))}"
+        raise OutputPathError(f"{what} {shown}: cannot write in the {where}: {exc.strerror or exc}; "
+                              "choose a writable location") from None
 
 
 def check_scenario_size(name_or_path) -> None:
@@ -126,7 +142,12 @@ def load_scenario_arg(name_or_path, *, say=None):
         big = False
     if big:
         status(f"parsing {name_or_path} …")
-    return load_scenario(name_or_path)
+    try:
+        return load_scenario(name_or_path)
+    except RecursionError:
+        from maps.errors import MapFormatError
+
+        raise MapFormatError(f"scenario {name_or_path}: the YAML is nested too deeply to be a scenario") from None
 
 
 def status(msg: str, stream=None) -> None:
@@ -152,3 +173,24 @@ def report_written(paths, stream=None) -> None:
             print(f"wrote {p}", file=stream)
         except (OSError, ValueError):
             pass
+
+
+class writing:
+    """``with writing(path, "--out"):`` — an OSError while writing becomes an :class:`OutputPathError` naming
+    the flag and the path (e.g. ``/dev/full``: no space left on device)."""
+
+    _FIX = {28: "free some space or write elsewhere", 122: "free some space or write elsewhere",
+            13: "choose a writable location", 1: "choose a writable location",
+            30: "the file system is read-only; choose another location"}
+
+    def __init__(self, path, what: str):
+        self.path, self.what = path, what
+
+    def __enter__(self):
+        return self.path
+
+    def __exit__(self, typ, exc, tb):
+        if exc is not None and isinstance(exc, OSError) and not isinstance(exc, BrokenPipeError):
+            fix = self._FIX.get(exc.errno, "choose another location")
+            raise OutputPathError(f"{self.what} {self.path}: cannot write: {exc.strerror or exc}; {fix}") from None
+        return False

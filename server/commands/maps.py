@@ -33,7 +33,7 @@ def _list(args) -> int:
 
 
 def _show(args) -> int:
-    from ._common import FIGURE_SUFFIXES, check_output_path, load_scenario_arg, report_written
+    from ._common import FIGURE_SUFFIXES, check_output_path, load_scenario_arg, report_written, writing
 
     plot = check_output_path(args.plot, "--plot", suffixes=FIGURE_SUFFIXES) if args.plot else None
     sc = load_scenario_arg(args.scenario)
@@ -50,6 +50,7 @@ def _show(args) -> int:
     if plot is not None:
         from server.plots import plot_scenario
 
-        plot_scenario(sc, plot, show_sdf=args.sdf)
+        with writing(plot, "--plot"):
+            plot_scenario(sc, plot, show_sdf=args.sdf)
         report_written([plot])
     return 0

@@ -56,7 +56,8 @@ def run(args) -> int:
     from planner import PlanStatus
     from server.planning import display_problem, plan_scenario
 
-    from ._common import FIGURE_SUFFIXES, UsageError, check_output_path, load_scenario_arg, report_written, status
+    from ._common import (FIGURE_SUFFIXES, UsageError, check_output_path, load_scenario_arg, report_written, status,
+                          writing)
 
     out_path = check_output_path(args.out, "--out")
     plot_path = check_output_path(args.plot, "--plot", suffixes=FIGURE_SUFFIXES) if args.plot else None
@@ -81,7 +82,8 @@ def run(args) -> int:
         if prog is not None:
             print(file=sys.stderr)
     r = out.result
-    out_path.write_text(json.dumps(out.document, indent=1))
+    with writing(out_path, "--out"):
+        out_path.write_text(json.dumps(out.document, indent=1))
     written = [out_path]
     roles = ", ".join(f"{a}={out.setup.roles[a]}" for a in out.setup.leaders)
     n_legs = len(out.setup.legs)
@@ -104,11 +106,12 @@ def run(args) -> int:
         legs = f", {n_legs} legs" if n_legs > 1 else ""
         refined = f", refined ({len(out.refined)} ground)" if args.refine else ""
         goals = [leg.goal for leg in out.setup.legs if getattr(leg, "goal", None) is not None]
-        plot_plan(plot_path, display_problem(out.setup, r), r, roles=out.setup.roles,
-                  refined=out.refined if args.refine else None, leg_goals=goals if n_legs > 1 else None,
-                  title=f"{sc.name}: {r.status}, {r.iterations} it, {r.solve_time_s * 1e3:.0f} ms, "
-                        f"clearance {r.min_clearance_m:.3f} m{legs}{refined}"
-                        f"{' (no formation factor)' if args.no_formation else ''}")
+        with writing(plot_path, "--plot"):
+            plot_plan(plot_path, display_problem(out.setup, r), r, roles=out.setup.roles,
+                      refined=out.refined if args.refine else None, leg_goals=goals if n_legs > 1 else None,
+                      title=f"{sc.name}: {r.status}, {r.iterations} it, {r.solve_time_s * 1e3:.0f} ms, "
+                            f"clearance {r.min_clearance_m:.3f} m{legs}{refined}"
+                            f"{' (no formation factor)' if args.no_formation else ''}")
         written.append(plot_path)
     report_written(written)
     return 0 if ok else 1

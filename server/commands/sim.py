@@ -200,7 +200,7 @@ def run(args) -> int:
     from controllers.errors import ControllerError
     from controllers.simulate import simulation_from_scenario
 
-    from ._common import UsageError, check_output_path, load_scenario_arg, report_written, status
+    from ._common import UsageError, check_output_path, load_scenario_arg, report_written, status, writing
 
     out_path = check_output_path(args.out, "--out") if args.out else None
     plot_dir = check_output_path(args.plot, "--plot", kind="dir") if args.plot else None
@@ -270,7 +270,8 @@ def run(args) -> int:
         raise  # -> exit 2 with its message (cli.main)
     written = []
     if out_path is not None:
-        res.to_json(out_path, arrays=args.arrays)
+        with writing(out_path, "--out"):
+            res.to_json(out_path, arrays=args.arrays)
         written.append(out_path)
     if plot_dir is not None or gif is not None:
         from controllers import plots
@@ -278,24 +279,26 @@ def run(args) -> int:
         if plot_dir is not None:
             status(f"rendering figures into {plot_dir} …")
             pre = f"{sc.name}_{args.controller}"
-            written += plots.plot_all(res, plot_dir, prefix=pre, world=sc.world)
-            written.append(plots.plot_summary(res, plot_dir / f"{pre}_summary.png",
-                                              title=f"{sc.name} — {args.controller.upper()}: {outcome(res, sc)} "
-                                                    f"at {res.t_end:.1f} s", world=sc.world))
-            if fhook is not None:
-                from controllers import formation_plots as fp
+            with writing(plot_dir, "--plot"):
+                written += plots.plot_all(res, plot_dir, prefix=pre, world=sc.world)
+                written.append(plots.plot_summary(res, plot_dir / f"{pre}_summary.png",
+                                                  title=f"{sc.name} — {args.controller.upper()}: {outcome(res, sc)} "
+                                                        f"at {res.t_end:.1f} s", world=sc.world))
+                if fhook is not None:
+                    from controllers import formation_plots as fp
 
-                members = getattr(fhook, "members", None)
-                base = plot_dir / pre
-                written.append(fp.plot_snapshots(res, f"{base}_snapshots.png", world=sc.world, members=members,
-                                                 title=sc.name))
-                written.append(fp.plot_formation_errors(res, f"{base}_shape_errors.png", members=members))
-                if sc.formation_set:
-                    written.append(fp.plot_zeta_height(res, f"{base}_zeta_height.png", title=sc.name))
+                    members = getattr(fhook, "members", None)
+                    base = plot_dir / pre
+                    written.append(fp.plot_snapshots(res, f"{base}_snapshots.png", world=sc.world, members=members,
+                                                     title=sc.name))
+                    written.append(fp.plot_formation_errors(res, f"{base}_shape_errors.png", members=members))
+                    if sc.formation_set:
+                        written.append(fp.plot_zeta_height(res, f"{base}_zeta_height.png", title=sc.name))
         if gif is not None:
             status(f"rendering the animation {gif} ({min(max(2, args.frames), len(res.times))} frames) …")
-            written.append(plots.animate(res, gif, world=sc.world, max_frames=max(2, args.frames),
-                                         title=f"{sc.name} ({args.controller.upper()})"))
+            with writing(gif, "--animate"):
+                written.append(plots.animate(res, gif, world=sc.world, max_frames=max(2, args.frames),
+                                             title=f"{sc.name} ({args.controller.upper()})"))
     avoid = "" if method == "none" else f" + {method} APF"
     form = "" if fhook is None else f" + {fmode} formation"
     print(f"{sc.name} {args.controller}{avoid}{form}: {describe_run(res, sc)}")
