@@ -59,7 +59,7 @@ def _preflight(args) -> None:
 
     for dest, flag, kind in PREFLIGHT_OUTPUTS.get(getattr(args, "command", ""), ()):
         value = getattr(args, dest, None)
-        if value:
+        if value is not None:
             check_output_path(value, flag, kind=kind)
 
 

@@ -35,7 +35,7 @@ def _list(args) -> int:
 def _show(args) -> int:
     from ._common import FIGURE_SUFFIXES, check_output_path, load_scenario_arg, report_written, writing
 
-    plot = check_output_path(args.plot, "--plot", suffixes=FIGURE_SUFFIXES) if args.plot else None
+    plot = check_output_path(args.plot, "--plot", suffixes=FIGURE_SUFFIXES) if args.plot is not None else None
     sc = load_scenario_arg(args.scenario)
     x0, y0, x1, y1 = sc.world.bounds
     print(f"{sc.name}: {sc.description.strip()}")

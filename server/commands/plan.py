@@ -60,7 +60,7 @@ def run(args) -> int:
                           writing)
 
     out_path = check_output_path(args.out, "--out")
-    plot_path = check_output_path(args.plot, "--plot", suffixes=FIGURE_SUFFIXES) if args.plot else None
+    plot_path = check_output_path(args.plot, "--plot", suffixes=FIGURE_SUFFIXES) if args.plot is not None else None
     try:
         overrides = parse_assignments(args.set)
     except ValueError as exc:

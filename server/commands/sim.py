@@ -202,9 +202,9 @@ def run(args) -> int:
 
     from ._common import UsageError, check_output_path, load_scenario_arg, report_written, status, writing
 
-    out_path = check_output_path(args.out, "--out") if args.out else None
-    plot_dir = check_output_path(args.plot, "--plot", kind="dir") if args.plot else None
-    gif = check_output_path(args.animate, "--animate", suffixes=(".gif",)) if args.animate else None
+    out_path = check_output_path(args.out, "--out") if args.out is not None else None
+    plot_dir = check_output_path(args.plot, "--plot", kind="dir") if args.plot is not None else None
+    gif = check_output_path(args.animate, "--animate", suffixes=(".gif",)) if args.animate is not None else None
     if args.frames < 2:
         raise UsageError(f"--frames: expected at least 2 frames, got {args.frames}")
     try:
