@@ -7,7 +7,7 @@
 * :func:`plot_tilt` — quadrotor roll / pitch with the ±10° validity band;
 * :func:`plot_summary` — all of the above in one figure; :func:`plot_all` — one PNG each;
 * :func:`plot_error_comparison` — team error of several runs (e.g. SMC vs TSMC);
-* :func:`animate` — GIF of the team moving (PillowWriter).
+* :func:`animate` — GIF of the team moving (blitted frames, Pillow).
 
 Every function takes a :class:`controllers.simulate.SimResult`; the ``plot_*``
 panel functions draw into a given Axes (or a new figure) and return it.
@@ -291,15 +291,15 @@ def plot_error_comparison(results: dict, path, *, title: str = "formation error"
 
 
 def animate(res, path, *, fps: int = 15, max_frames: int = 150, world=None, trail: bool = True, dpi: int = 100,
-            title: str | None = None, min_px: int = 640):
-    """GIF of the team (PillowWriter): agents as markers (quadrotors ▲, 2WMRs ● with heading), trails, targets +.
+            title: str | None = None, min_px: int = 640, progress=None):
+    """GIF of the team (Pillow): agents as markers (quadrotors ▲, 2WMRs ● with heading), trails, targets +.
 
     The view covers the whole map (``world.bounds``, plus anything that leaves it), with the obstacles, axes
     in metres, a legend (agents, targets, obstacles) and ``title`` (e.g. the scenario name) with the time
-    stamp of each frame; the shorter side of the image is at least ``min_px`` pixels.
+    stamp of each frame; the shorter side of the image is at least ``min_px`` pixels.  ``progress``: an
+    optional ``progress(fraction)`` callback called after each rendered frame.
     """
     plt = _plt()
-    from matplotlib.animation import FuncAnimation, PillowWriter
     from matplotlib.lines import Line2D
 
     T = len(res.times)
@@ -357,9 +357,33 @@ def animate(res, path, *, fps: int = 15, max_frames: int = 150, world=None, trai
         txt.set_text(f"{name} — t = {res.times[k]:.1f} s / {res.t_end:.1f} s")
         return trails + marks + heads + [tgt, txt]
 
+    # blitting: the map, axes, grid and legend are drawn once; each frame redraws only the moving artists
     fig.tight_layout()
-    anim = FuncAnimation(fig, update, frames=len(idx), blit=False)
-    Path(path).parent.mkdir(parents=True, exist_ok=True)
-    anim.save(str(path), writer=PillowWriter(fps=fps), dpi=dpi)
+    fig.set_dpi(dpi)
+    moving = trails + marks + heads + [tgt, txt]
+    for a in moving:
+        a.set_animated(True)
+    canvas = fig.canvas
+    canvas.draw()
+    background = canvas.copy_from_bbox(fig.bbox)
+    from PIL import Image
+
+    def render(f):
+        update(f)
+        canvas.restore_region(background)
+        for a in moving:
+            fig.draw_artist(a)
+        return Image.fromarray(np.asarray(canvas.buffer_rgba())[..., :3].copy())
+
+    # one palette for every frame, from the last one (all trails drawn): mapping onto it is fast
+    palette = render(len(idx) - 1).quantize(colors=128, method=Image.Quantize.MEDIANCUT)
+    frames = []
+    for f in range(len(idx)):
+        frames.append(render(f).quantize(palette=palette, dither=Image.Dither.NONE))
+        if progress is not None:
+            progress((f + 1) / len(idx))
     plt.close(fig)
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    frames[0].save(str(path), format="GIF", save_all=True, append_images=frames[1:], duration=int(round(1000 / fps)),
+                   loop=0, optimize=False)
     return Path(path)

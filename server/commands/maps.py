@@ -50,6 +50,9 @@ def _show(args) -> int:
     if plot is not None:
         from server.plots import plot_scenario
 
+        from ._common import status
+
+        status(f"drawing {plot}{' with the signed distance field' if args.sdf else ''} …")
         with writing(plot, "--plot"):
             plot_scenario(sc, plot, show_sdf=args.sdf)
         report_written([plot])

@@ -298,7 +298,8 @@ def run(args) -> int:
             status(f"rendering the animation {gif} ({min(max(2, args.frames), len(res.times))} frames) …")
             with writing(gif, "--animate"):
                 written.append(plots.animate(res, gif, world=sc.world, max_frames=max(2, args.frames),
-                                             title=f"{sc.name} ({args.controller.upper()})"))
+                                             title=f"{sc.name} ({args.controller.upper()})",
+                                             progress=progress_bar(f"{gif.name}")))
     avoid = "" if method == "none" else f" + {method} APF"
     form = "" if fhook is None else f" + {fmode} formation"
     print(f"{sc.name} {args.controller}{avoid}{form}: {describe_run(res, sc)}")
