@@ -100,7 +100,8 @@ def plot_plan(out_path, problem, result, *, snapshots: int = 6, title: str | Non
     for k, g in enumerate(leg_goals or ()):
         g = np.asarray(g, float)
         ax.plot(g[0], g[1], "*", color="gold", mec="k", ms=13, label="leg goals" if k == 0 else None)
-        ax.annotate(str(k + 1), (g[0], g[1]), textcoords="offset points", xytext=(6, 6), fontsize=8, color="w")
+        ax.annotate(str(k + 1), (g[0], g[1]), textcoords="offset points", xytext=(7, 5), fontsize=9, color="k",
+                    fontweight="bold")
     ax.set_title(title or f"{result.status}: {result.iterations} it, {result.solve_time_s * 1e3:.0f} ms, "
                           f"min clearance {result.min_clearance_m:.3f} m")
     ax.legend(loc="upper right", fontsize=8)
