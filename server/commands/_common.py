@@ -135,6 +135,10 @@ def load_scenario_arg(name_or_path, *, say=None):
 
     from maps.scenario import load_scenario
 
+    from maps.errors import MapFileNotFoundError, MapFormatError
+
+    if os.path.isdir(str(name_or_path)):
+        raise MapFileNotFoundError(f"scenario {name_or_path}: is a folder; give a scenario YAML file or a bundled name")
     check_scenario_size(name_or_path)
     try:
         big = os.stat(name_or_path).st_size > 256 * 1024
@@ -145,9 +149,10 @@ def load_scenario_arg(name_or_path, *, say=None):
     try:
         return load_scenario(name_or_path)
     except RecursionError:
-        from maps.errors import MapFormatError
-
         raise MapFormatError(f"scenario {name_or_path}: the YAML is nested too deeply to be a scenario") from None
+    except UnicodeDecodeError as exc:
+        raise MapFormatError(f"scenario {name_or_path}: not a UTF-8 text file (byte {exc.start}: "
+                             f"{exc.object[exc.start:exc.start + 1]!r}); is this a scenario YAML?") from None
 
 
 def status(msg: str, stream=None) -> None:

@@ -115,11 +115,13 @@ def test_seeded_mutations_always_give_a_clear_answer(tmp_path, capsys, sources):
     assert grid_scenario != texts["map_arena5"]
     counts = {0: 0, 2: 0}
     for k in range(N_MUTATIONS):
-        kind = rng.choice(("scenario", "scenario", "map_yaml", "pgm"))
+        kind = rng.choice(("scenario", "scenario", "scenario_bytes", "map_yaml", "pgm"))
         (tmp_path / "arena5.pgm").write_bytes(pgm)
         (tmp_path / "m.yaml").write_text(map_yaml)
         if kind == "scenario":
             text = _mutate_text(rng, texts[rng.choice(sorted(texts))])
+        elif kind == "scenario_bytes":  # bytes: invalid UTF-8, NULs, truncations anywhere
+            text = _mutate_bytes(rng, texts[rng.choice(sorted(texts))].encode())
         else:
             text = grid_scenario
             if kind == "map_yaml":
@@ -127,7 +129,10 @@ def test_seeded_mutations_always_give_a_clear_answer(tmp_path, capsys, sources):
             else:
                 (tmp_path / "arena5.pgm").write_bytes(_mutate_bytes(rng, pgm))
         path = tmp_path / "s.yaml"
-        path.write_text(text)
+        if isinstance(text, bytes):
+            path.write_bytes(text)
+        else:
+            path.write_text(text)
         rc, err = _run_case(path, capsys)
         _assert_clear(rc, err, f"mutation {k} ({kind})")
         counts[rc] += 1
@@ -150,10 +155,17 @@ def _alias_bomb() -> str:
     ("empty", ""),
     ("binary", "\x00\x01\x02\xff\xfe garbage"),
     ("a_list", "- 1\n- 2\n"),
+    ("not_utf8", b"schema: tvf.scenario/1\nname: \xff\xfe\n"),
+    ("a_folder", None),
 ])
 def test_hostile_scenario_documents(tmp_path, capsys, name, content):
     path = tmp_path / f"{name}.yaml"
-    path.write_text(content, encoding="utf-8", errors="surrogateescape")
+    if content is None:
+        path.mkdir()
+    elif isinstance(content, bytes):
+        path.write_bytes(content)
+    else:
+        path.write_text(content, encoding="utf-8")
     rc, err = _run_case(path, capsys)
     assert rc == 2, err
     _assert_clear(rc, err, name)
