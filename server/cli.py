@@ -48,6 +48,9 @@ _FILE_FIX = {
 
 PREFLIGHT_OUTPUTS = {
     "bench": (("json", "--json", "file"), ("md", "--md", "file"), ("plot", "--plot", "dir")),
+    "request": (("out", "--out", "file"),),
+    "track": (("log", "--log", "file"),),
+    "demo": (("out", "--out", "dir"),),
 }
 """Output flags checked here, before the command runs, for commands that do not check them themselves
 (``dest``, flag, ``"file"``/``"dir"``); a command that calls

@@ -189,3 +189,14 @@ def test_sim_pictures_ground_only_team(tmp_path, capsys):
     for f in names:
         assert f"wrote {tmp_path / 'figs' / f}" in err
     assert f"wrote {gif}" in err
+
+
+@pytest.mark.parametrize("argv, flag", [
+    (["request", "ch5_gp_case1", "--out", "{tmp}"], "--out"),
+    (["track", "--agent", "r1", "--scenario", "ch5_gp_case1", "--log", "{file}/log.json"], "--log"),
+    (["demo", "--out", "{file}"], "--out"),
+])
+def test_other_commands_outputs_are_checked_by_the_top_level(tmp_path, capsys, argv, flag):
+    # server.cli.PREFLIGHT_OUTPUTS: checked before the command runs (no router, planner or tracker is started)
+    assert main(_fill(argv, tmp_path)) == 2
+    assert flag in _one_error_line(capsys.readouterr().err, argv[0])
