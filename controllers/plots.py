@@ -336,8 +336,9 @@ def animate(res, path, *, fps: int = 15, max_frames: int = 150, world=None, trai
     marks = [ax.plot([], [], "^" if q[i] else "o", color=c, ms=8, label=_label(res, i))[0] for i, c in enumerate(cols)]
     heads = [ax.plot([], [], color=c, lw=2)[0] for c in cols]
     tgt = ax.plot([], [], "k+", ms=9)[0]
-    handles = [Line2D([], [], marker="^" if q[i] else "o", color=c, ls="-", lw=1.0, label=_label(res, i))
-               for i, c in enumerate(cols)] + [Line2D([], [], marker="+", color="k", ls="", ms=9, label="targets")] + handles
+    handles = ([Line2D([], [], marker="^" if q[i] else "o", color=c, ls="-", lw=1.0, label=_label(res, i))
+                for i, c in enumerate(cols)]
+               + [Line2D([], [], marker="+", color="k", ls="", ms=9, label="targets")] + handles)
     ax.legend(handles=handles, loc="upper left", bbox_to_anchor=(1.02, 1.0), fontsize=8, borderaxespad=0.0)
     name = title or f"{res.controller.get('kind', '').upper()} run"
     txt = ax.set_title(f"{name} — t = {res.times[-1]:.1f} s / {res.t_end:.1f} s")  # full width for the layout

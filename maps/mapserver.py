@@ -69,7 +69,8 @@ import yaml
 from .errors import MapError, MapFileNotFoundError, MapFormatError, MapValueError
 from .grid import OccupancyGrid
 
-__all__ = ["MapServerMap", "MapWarning", "MODES", "MAX_YAML_BYTES", "MAX_IMAGE_BYTES", "MAX_PIXELS", "read_map", "read_grid", "write_map", "read_pgm", "write_pgm",
+__all__ = ["MapServerMap", "MapWarning", "MODES", "MAX_YAML_BYTES", "MAX_IMAGE_BYTES", "MAX_PIXELS",
+           "read_map", "read_grid", "write_map", "read_pgm", "write_pgm",
            "pixels_to_cells", "cells_to_pixels"]
 
 MODES = ("trinary", "scale", "raw")

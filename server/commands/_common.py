@@ -75,7 +75,8 @@ def check_output_path(path, what: str, *, kind: str = "file", suffixes: tuple = 
         _probe(p / f".tvf-write-test-{os.getpid()}", what, p, folder=True)
         return p
     if p.is_dir() or str(path).endswith(os.sep):
-        raise OutputPathError(f"{what} {p}: is a folder; give a file name, e.g. {p / ('out' + (suffixes[0] if suffixes else ''))}")
+        example = p / ("out" + (suffixes[0] if suffixes else ""))
+        raise OutputPathError(f"{what} {p}: is a folder; give a file name, e.g. {example}")
     if suffixes and p.suffix.lower() not in suffixes:
         raise OutputPathError(f"{what} {p}: expected a file name ending in {', '.join(suffixes)}")
     parent = p.parent
@@ -128,7 +129,7 @@ def check_scenario_size(name_or_path) -> None:
                             "map (world.map) instead of embedding it")
 
 
-def load_scenario_arg(name_or_path, *, say=None):
+def load_scenario_arg(name_or_path):
     """:func:`maps.scenario.load_scenario` with the size check first and a note on stderr while a large file
     (> 256 KiB, scenario or its map) is parsed."""
     import os

@@ -32,7 +32,6 @@ from __future__ import annotations
 import argparse
 import sys
 import time
-from pathlib import Path
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -167,7 +166,8 @@ def diagnose_stuck(res, sc, controller: str, window_s: float = 5.0) -> list[str]
                 to_obst = -g / np.linalg.norm(g)
                 ang = float(np.degrees(np.arccos(np.clip(to_obst @ (to_goal / dgoal), -1, 1))))
                 head_on = ang < 35.0
-                bits.append(f"obstacle {d0:.2f} m away{' straight ahead, between it and its target' if head_on else ''}")
+                ahead = " straight ahead, between it and its target" if head_on else ""
+                bits.append(f"obstacle {d0:.2f} m away{ahead}")
         except Exception:  # noqa: BLE001 - a diagnosis must never break the summary
             pass
         reasons = []
