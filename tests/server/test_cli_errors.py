@@ -200,3 +200,24 @@ def test_other_commands_outputs_are_checked_by_the_top_level(tmp_path, capsys, a
     # server.cli.PREFLIGHT_OUTPUTS: checked before the command runs (no router, planner or tracker is started)
     assert main(_fill(argv, tmp_path)) == 2
     assert flag in _one_error_line(capsys.readouterr().err, argv[0])
+
+
+def test_plan_refine_plot_draws_the_refined_trajectories(tmp_path, capsys, monkeypatch):
+    import planner.plots as pp
+
+    drawn = {}
+    real = pp.draw_refined
+
+    def spy(ax, refined, **kw):
+        drawn.update(refined)
+        labels_before = len(ax.get_lines())
+        real(ax, refined, **kw)
+        drawn["_lines"] = len(ax.get_lines()) - labels_before
+
+    monkeypatch.setattr(pp, "draw_refined", spy)
+    png = tmp_path / "p.png"
+    rc = main(["plan", "ch5_gp_case1", "--set", "n_support=15", "--refine", "--out", str(tmp_path / "t.json"),
+               "--plot", str(png)])
+    assert rc in (0, 1) and png.stat().st_size > 1000
+    assert {"r1", "r2"} <= set(drawn) and drawn["_lines"] >= 4  # two lines (edge + colour) per refined leader
+    assert f"wrote {png}" in capsys.readouterr().err
