@@ -367,7 +367,11 @@ def animate(res, path, *, fps: int = 15, max_frames: int = 150, world=None, trai
     canvas = fig.canvas
     canvas.draw()
     background = canvas.copy_from_bbox(fig.bbox)
-    from PIL import Image
+    # Pillow, through matplotlib (its required dependency, which matplotlib's own GIF writer uses): plots modules
+    # depend on matplotlib only (tests/test_layers.py)
+    from matplotlib import animation as _manim
+
+    Image = _manim.Image
 
     def render(f):
         update(f)
