@@ -286,7 +286,9 @@ def _parse_world(p: _P, w, base_dir: Path | None):
         try:
             grid = mapserver.read_map(mp).grid
         except MapFileNotFoundError as exc:
-            raise p.err("world.map", f"map file not found: {mp}") from exc
+            # the YAML itself, or the image it names: say which (mapserver's message names the missing file)
+            what = f"map file not found: {mp}" if not Path(mp).is_file() else str(exc)
+            raise p.err("world.map", what) from exc
     obstacles = tuple(_parse_obstacle(p, o, f"world.obstacles[{i}]") for i, o in enumerate(w.get("obstacles") or []))
     if "bounds" in w:
         b = p.vec(w["bounds"], "world.bounds", 4)
