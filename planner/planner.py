@@ -245,6 +245,29 @@ class PlannerParams:
         for name in ("use_formation", "use_separation", "velocity_limit", "lm_diagonal_damping", "time_scaling"):
             if not isinstance(getattr(self, name), bool):
                 raise InvalidParameterError(f"{name} must be true or false, got {getattr(self, name)!r}")
+        self._check_ranges()
+
+    #: [unit-free bounds] every numeric parameter's accepted range (inclusive); beyond it a request is refused
+    #: with InvalidParameterError (a service must never allocate or iterate without bound on client input).
+    RANGES = {
+        "qc": (1e-9, 1e3), "sigma_obs": (1e-6, 10.0), "epsilon": (0.0, 10.0), "check_inter": (0, 50),
+        "n_support": (2, 20_000), "total_time": (1e-2, 1e6), "nominal_speed": (1e-3, 100.0),
+        "min_total_time": (1e-3, 1e6), "sigma_start": (1e-9, 1e3), "sigma_start_velocity": (1e-9, 1e3),
+        "sigma_goal": (1e-9, 1e3), "sigma_goal_velocity": (1e-9, 1e3), "sigma_formation": (1e-6, 1e3),
+        "separation_radius": (1e-4, 100.0), "separation_epsilon": (0.0, 10.0), "sigma_separation": (1e-6, 1e3),
+        "sigma_velocity": (1e-6, 1e3), "max_iterations": (1, 10_000), "relative_tolerance": (0.0, 1.0),
+        "absolute_tolerance": (0.0, 1e6), "lm_lambda_initial": (1e-12, 1e12), "time_budget_s": (1e-9, 1e6),
+        "slice_intervals": (1, 1000), "local_obstacle_size": (0.0, 1e4), "route_candidates": (1, 10),
+        "route_spacing": (1e-2, 1e3), "max_support": (2, 20_000), "route_margin": (0.0, 10.0),
+        "collision_margin": (-1.0, 10.0), "dense_check_step": (1e-4, 10.0),
+    }
+
+    def _check_ranges(self):
+        for name, (lo, hi) in self.RANGES.items():
+            v = getattr(self, name)
+            if v is not None and not (lo <= v <= hi):
+                exc = InvalidHorizonError if name in ("n_support", "total_time") else InvalidParameterError
+                raise exc(f"{name} = {v!r} is out of range: it must lie in [{lo:g}, {hi:g}]")
 
     @classmethod
     def from_dict(cls, d: Mapping) -> "PlannerParams":
