@@ -53,7 +53,9 @@ from .sdf import SAMPLED_OPTIMISM_CELLS, SignedDistanceField
 
 __all__ = ["World"]
 
-_CHUNK = 1 << 15  # points per vectorised block (bounds memory to ~ chunk x edges)
+_CHUNK = 1 << 15  # points per vectorised block at most
+BLOCK_BYTES = 32 << 20
+"""[bytes] temporaries of one vectorised distance block (World.primitive_distance): 32 MiB."""
 _MAX_FIELD_CELLS = 100_000_000  # a grid world's SDF lattice (grid ∪ bounds at the map's resolution): 800 MB of values
 
 
@@ -103,8 +105,9 @@ class World:
         """(N,) exact signed distance to the nearest primitive (+inf when there are none)."""
         p = as_points(points)
         out = np.full(len(p), np.inf)
-        for s in range(0, len(p), _CHUNK):
-            blk = p[s:s + _CHUNK]
+        chunk = self._points_per_block()
+        for s in range(0, len(p), chunk):
+            blk = p[s:s + chunk]
             d = np.full(len(blk), np.inf)
             cen, rad = self._circles
             if len(rad):
@@ -112,8 +115,21 @@ class World:
                 d = np.minimum(d, dc.min(axis=1))
             for poly in self.polygons:
                 d = np.minimum(d, poly.signed_distance(blk))
-            out[s:s + _CHUNK] = d
+            out[s:s + chunk] = d
         return out
+
+    def _points_per_block(self) -> int:
+        """Points per vectorised block so that one block's temporaries stay within :data:`BLOCK_BYTES`.
+
+        A block of n points allocates about n·M·3 doubles for M circles and
+        n·E·6 doubles for a polygon of E edges (segment distances and the
+        point-in-polygon test), whatever the number of primitives or vertices
+        a world (or a hostile request) brings.
+        """
+        m = len(self._circles[1])
+        e = max((len(poly.vertices) for poly in self.polygons), default=0)
+        per_point = 8 * max(3 * m, 6 * e, 1)
+        return int(min(_CHUNK, max(1, BLOCK_BYTES // per_point)))
 
     def distance(self, points, grid_sdf: SignedDistanceField | None = None) -> np.ndarray:
         """(N,) signed distance to the nearest obstacle: exact for primitives; for the grid, its cells' field.
