@@ -12,7 +12,10 @@ key                                         use
 ``<p>/teams/<team>/trajectory/<agent>``     AgentTrajectory, published; latest value via get
 ``<p>/teams/<team>/roles``                  RoleAssignment, published; latest value via get
 ``<p>/robots/<agent>/state``                RobotState (trackers)
-``<p>/robots/<agent>/scan``                 LiDAR ranges (optional)
+``<p>/teams/<team>/legs``                   TeamLegs: the plan's leg schedule; latest value via get
+``<p>/teams/<team>/formation``              FormationState: the coordinator tracker's formation decision
+``<p>/robots/<agent>/scan``                 LidarScan (ground trackers, at the LiDAR rate)
+``<p>/robots/<agent>/centre``               CentreEstimate (decentralised centre estimate, SPEC §5.3)
 ``<p>/alive/planner/<id>``                  liveliness token of a planner service
 ``<p>/alive/tracker/<agent>``               liveliness token of a tracker
 ``<ns><agent>/plan``, ``<ns><agent>/odom``  ROS 2 CDR (bridge-style keys, :mod:`server.ros2`)
@@ -106,6 +109,33 @@ class Keys:
 
     def scan(self, agent: str) -> str:
         return f"{self.prefix}/robots/{validate_id(agent, 'agent id')}/scan"
+
+    @property
+    def all_scans(self) -> str:
+        return f"{self.prefix}/robots/*/scan"
+
+    def centre(self, agent: str) -> str:
+        return f"{self.prefix}/robots/{validate_id(agent, 'agent id')}/centre"
+
+    @property
+    def all_centres(self) -> str:
+        return f"{self.prefix}/robots/*/centre"
+
+    def robot_of(self, key: str, leaf: str) -> str | None:
+        """The agent id of a ``<p>/robots/<agent>/<leaf>`` key (None when the key is something else)."""
+        parts = str(key).split("/")
+        pre = self.prefix.split("/")
+        if (len(parts) == len(pre) + 3 and parts[:len(pre)] == pre and parts[len(pre)] == "robots"
+                and parts[-1] == leaf and is_valid_id(parts[-2])):
+            return parts[-2]
+        return None
+
+    # ---------------------------------------------------------------- team formation
+    def legs(self, team: str) -> str:
+        return f"{self.prefix}/teams/{validate_id(team, 'team id')}/legs"
+
+    def formation(self, team: str) -> str:
+        return f"{self.prefix}/teams/{validate_id(team, 'team id')}/formation"
 
     # ---------------------------------------------------------------- liveliness
     def alive_planner(self, planner_id: str) -> str:

@@ -12,9 +12,12 @@ Who does it
     wins anyway).
 
 What is computed (:func:`reassign_roles`)
-    Roles are those of the current ``tvf.roles/1`` message (``L<k>`` leaders, ``F<k>`` followers).  Each
-    role has a position now: a leader role its planned trajectory's point at the current team time, a
-    follower role the estimated formation centre plus its (time-varying) slot offset.  The qualification
+    Roles are those of the current ``tvf.roles/1`` message (``L<k>`` leaders, ``F<k>`` followers; the names of
+    the plan's first leg, each naming a formation slot).  In a multi-leg plan the roles that must be filled
+    first are those whose slots lead *now* (the leg schedule / formation decision of
+    :mod:`server.tracker.team`), else the ``L<k>``.  Each role has a position now: a role with a planned
+    trajectory its point at the current team time, another role the estimated formation centre plus its
+    (time-varying) slot offset (the formation decision's when there is one).  The qualification
     is :func:`planner.roles.qualification` (health × distance term, ``parameters.roles.distance_scale``,
     default 2 m) from the agents' current positions; the removed agents' rows are forbidden and
     :func:`planner.roles.reassign` re-solves GRA with a keep-bonus on the previous pairs, so unaffected
@@ -47,12 +50,13 @@ MAX_SUBSETS = 64
 def reassign_roles(*, agents: Sequence[str], roles: Mapping[str, str], alive: set | frozenset | Sequence[str],
                    positions: Mapping[str, tuple], role_positions: Mapping[str, tuple],
                    types: Mapping[str, str] | None = None, health: Mapping[str, float] | None = None,
-                   distance_scale: float = 2.0) -> dict[str, str]:
+                   distance_scale: float = 2.0, leader_roles=None) -> dict[str, str]:
     """New ``agent -> role`` after the agents not in ``alive`` left (module docstring).
 
     ``agents``: every agent that may appear (order = row order, ties broken towards earlier agents);
     ``roles``: the current assignment; ``positions``: agent -> (x, y) now (a gone agent may be missing);
-    ``role_positions``: role -> (x, y) now for every role in ``roles``.
+    ``role_positions``: role -> (x, y) now for every role in ``roles``; ``leader_roles``: the roles whose slots
+    lead *now* (a later leg of a multi-leg plan), which must be filled first; None = the ``L<k>`` roles.
     """
     from planner.roles import Assignment, qualification, reassign
 
@@ -82,8 +86,9 @@ def reassign_roles(*, agents: Sequence[str], roles: Mapping[str, str], alive: se
         Tprev[ids.index(a), rj[r]] = 1
     prev = Assignment(T=Tprev, objective=float((Q * Tprev).sum()), solver="none", integral=True, feasible=True,
                       optimal=True, gap=0.0, message="previous assignment")
-    lead = [r for r in role_list if is_leader_role(r)]
-    fol = [r for r in role_list if not is_leader_role(r)]
+    is_lead = (lambda r: r in leader_roles) if leader_roles is not None else is_leader_role
+    lead = [r for r in role_list if is_lead(r)]
+    fol = [r for r in role_list if not is_lead(r)]
     k = len(live)
     if k <= len(lead):
         options = [lead[:k]]
@@ -205,13 +210,16 @@ class RoleManager:
             if p is not None:
                 positions[a] = (p[0], p[1])
         role_pos = self.role_positions(cur, positions, t)
+        lead_roles = self.leader_roles(cur, t)
         new = reassign_roles(agents=list(sc.ids), roles=cur.roles, alive=alive & set(sc.ids), positions=positions,
                              role_positions=role_pos, types={a.id: a.type for a in sc.agents},
                              health={a.id: a.health for a in sc.agents},
-                             distance_scale=float(sc.section("roles").get("distance_scale", 2.0)))
+                             distance_scale=float(sc.section("roles").get("distance_scale", 2.0)),
+                             leader_roles=lead_roles)
         if new == dict(cur.roles):
             return None
-        leaders = tuple(sorted((a for a, r in new.items() if is_leader_role(r)), key=lambda a: role_number(new[a])))
+        is_lead = (lambda r: r in lead_roles) if lead_roles is not None else is_leader_role
+        leaders = tuple(sorted((a for a, r in new.items() if is_lead(r)), key=lambda a: role_number(new[a])))
         msg = RoleAssignment(team=tr.team, plan_id=cur.plan_id, planner_id=f"roles_{tr.agent}"[:64],
                              stamp=max(time.time(), cur.stamp + 1e-6), generation=cur.generation + 1, roles=new,
                              leaders=leaders, formation=cur.formation)
@@ -226,13 +234,32 @@ class RoleManager:
             return msg
         return None
 
+    def leader_roles(self, cur: RoleAssignment, t: float):
+        """The roles whose slots lead now (the leg schedule / formation decision of server.tracker.team), or None
+        (then the ``L<k>`` roles of the plan's start)."""
+        fm = getattr(self.tracker, "formation", None)
+        lead = fm.leaders_now(t) if fm is not None and self.tracker.view.roles else None
+        if not lead:
+            return None
+        out = {cur.roles[a] for a in lead if a in cur.roles}
+        return out or None
+
     def role_positions(self, cur: RoleAssignment, positions: dict, t: float) -> dict[str, tuple]:
+        """Where each role is now: the planned trajectory of its slot when it has one (leaders; in a multi-leg plan
+        also followers that lead in another leg), else the estimated centre plus the slot's current offset (the
+        formation decision's, or the planned leader spacing's, or the static one)."""
         tr = self.tracker
         view = tr.view
         slots, offs = tr.slots, tr.slot_offsets
         shape = tr._shape(view.leader_tracks) if view.leader_tracks else None
+        fm = getattr(tr, "formation", None)
+        holder_of = {r: a for a, r in cur.roles.items()}
 
         def off(role):
+            if fm is not None and fm.decision is not None:
+                o = fm.offset(holder_of.get(role), t)
+                if o is not None:
+                    return o
             o = offs[slots[role]]
             return shape.offset(o, t) if shape is not None else o
 
@@ -241,9 +268,10 @@ class RoleManager:
         centre = (sum(c[0] for c in cs) / len(cs), sum(c[1] for c in cs) / len(cs)) if cs else None
         out = {}
         holder = {r: a for a, r in cur.roles.items()}
+        tracks = view.tracks or view.leader_tracks
         for r in set(cur.roles.values()):
-            if r in view.leader_tracks:
-                out[r] = view.leader_tracks[r].position(t)
+            if r in tracks:
+                out[r] = tracks[r].position(t)
             elif r in slots and centre is not None:
                 o = off(r)
                 out[r] = (centre[0] + o[0], centre[1] + o[1])

@@ -21,6 +21,10 @@ ErrorReply             ``tvf.error/1``             ``reply_err`` payload: ``{cod
 AgentTrajectory        ``tvf.agent_trajectory/1``  ``…/teams/<team>/trajectory/<agent>``
 RoleAssignment         ``tvf.roles/1``             ``…/teams/<team>/roles``
 RobotState             ``tvf.robot_state/1``       ``…/robots/<agent>/state``
+LidarScan              ``tvf.scan/1``              ``…/robots/<agent>/scan`` (ground trackers, LiDAR rate)
+CentreEstimate         ``tvf.centre_estimate/1``   ``…/robots/<agent>/centre`` (decentralised centre, SPEC §5.3)
+TeamLegs               ``tvf.legs/1``              ``…/teams/<team>/legs`` (leg schedule of a plan)
+FormationState         ``tvf.formation_state/1``   ``…/teams/<team>/formation`` (coordinator's decision)
 =====================  ==========================  ==========================================
 
 ``PlanReply.trajectory`` is the ``tvf.trajectory/1`` document (the same
@@ -46,7 +50,7 @@ from .keyexpr import ID_PATTERN, MAX_ID_LEN
 __all__ = [
     "Message", "F", "JsonObject", "loads_json", "dumps_json", "parse", "PLAN_STATUSES", "TRAJECTORY_SCHEMA",
     "PlanOptions", "PlanRequest", "PlanReply", "ErrorReply", "AgentTrajectory", "RoleAssignment", "RobotState",
-    "MESSAGES", "all_json_schemas", "check_trajectory_document",
+    "LidarScan", "LegEntry", "TeamLegs", "FormationState", "CentreEstimate", "MESSAGES", "all_json_schemas", "check_trajectory_document",
 ]
 
 JsonObject = dict[str, Any]
@@ -621,7 +625,226 @@ class RobotState(Message):
     mode: str | None = F("tracker mode, e.g. tracking, holding, stopped", None, max_length=64)
 
 
-MESSAGES: tuple[type[Message], ...] = (PlanRequest, PlanReply, ErrorReply, AgentTrajectory, RoleAssignment, RobotState)
+# --------------------------------------------------------------------------- team formation (trackers, SPEC §5–§6)
+_GAP_STATES = ("clear", "shaping", "expanding", "impassable")
+
+
+@dataclass(frozen=True, kw_only=True)
+class LidarScan(Message):
+    """One LiDAR scan of a ground robot and the pose it was taken at (world frame), published at the LiDAR rate."""
+
+    SCHEMA: ClassVar[str] = "tvf.scan/1"
+    agent: str = _ids("agent id of the scanning robot")
+    team: str | None = _ids("team id", default=None)
+    t: float = F("[s] team-clock time at which the scan was taken")
+    stamp: float = F("[s] wall-clock (Unix) time of publication", minimum=0)
+    x: float = F("[m] sensor position x at the scan (world frame)")
+    y: float = F("[m] sensor position y at the scan")
+    yaw: float = F("[rad] robot heading at the scan")
+    angle_min: float = F("[rad] angle of beam 0 relative to the heading: beam k points at yaw + angle_min + "
+                         "k·angle_increment (world frame, counter-clockwise)", 0.0)
+    angle_increment: float = F("[rad] angle between consecutive beams", exclusive_minimum=0)
+    range_min: float = F("[m] shorter returns are not reported (null)", 0.0, minimum=0)
+    range_max: float = F("[m] farther targets are not reported (null)", exclusive_minimum=0)
+    ranges: tuple[float | None, ...] = F("[m] one range per beam, null = no return within [range_min, range_max] "
+                                         "(returns off the teammates' bodies, where the tracker placed them, are left out)",
+                                         max_items=4096)
+
+    def _check(self):
+        if not self.ranges:
+            raise _bad("ranges", "needs at least one beam")
+        if len(self.ranges) > 4096:
+            raise _bad("ranges", f"must have at most 4096 items, got {len(self.ranges)}")
+        if self.range_max <= self.range_min:
+            raise _bad("range_max", f"must exceed range_min ({self.range_min}), got {self.range_max}")
+        if len(self.ranges) * self.angle_increment > 2 * math.pi + 1e-6:
+            raise _bad("angle_increment", f"{len(self.ranges)} beams × {self.angle_increment} rad exceed a full turn")
+        if any(r is not None and r < 0 for r in self.ranges):
+            raise _bad("ranges", "ranges must be >= 0 (null for no return)")
+
+    @classmethod
+    def from_dict(cls, d, *, path: str = ""):
+        """Strict parse; ``ranges`` (hundreds of numbers or nulls) is checked in one pass instead of per item."""
+        r = d.get("ranges") if isinstance(d, dict) else None
+        if isinstance(r, list) and r and all(x is None or type(x) is float or type(x) is int for x in r):
+            vals = [x for x in r if x is not None]
+            if not vals or _numbers_ok(vals):
+                m = super().from_dict({**d, "ranges": [0.0]}, path=path)
+                return dataclasses.replace(m, ranges=tuple(None if x is None else float(x) for x in r))
+        return super().from_dict(d, path=path)
+
+    @classmethod
+    def of(cls, *, agent: str, t: float, stamp: float, pose, ranges, spec, team: str | None = None,
+           decimals: int = 4) -> "LidarScan":
+        """From a ``maps.raycast`` scan: ``pose`` (x, y, yaw), ``ranges`` (n_beams,) with ``inf`` for no return,
+        ``spec`` a :class:`maps.raycast.LidarSpec`; ranges rounded to ``decimals`` (0.1 mm)."""
+        rr = tuple(None if not math.isfinite(r) else round(float(r), decimals) for r in list(ranges))
+        x, y, yaw = (float(v) for v in pose)
+        return cls(agent=agent, team=team, t=float(t), stamp=float(stamp), x=x, y=y, yaw=yaw,
+                   angle_increment=float(spec.angle_increment), range_min=float(spec.range_min),
+                   range_max=float(spec.range_max), ranges=rr)
+
+    def points(self):
+        """(K, 2) numpy array of the returns in the world frame (beam order kept)."""
+        import numpy as np
+
+        r = np.array([np.inf if v is None else v for v in self.ranges], dtype=float)
+        k = np.flatnonzero(np.isfinite(r))
+        ang = self.yaw + self.angle_min + k * self.angle_increment
+        return np.column_stack([self.x + r[k] * np.cos(ang), self.y + r[k] * np.sin(ang)])
+
+
+@dataclass(frozen=True, kw_only=True)
+class LegEntry(Message):
+    """One leg of a planned sequence (docs/trajectory.md, ``legs[k]``): who leads it and when it runs."""
+
+    index: int = F("[-] k, 0-based, in planning order", minimum=0)
+    kind: str = F("goal | reference | point | agent_goals", "goal", max_length=32)
+    t_start: float | None = F("[s] start of the leg on the trajectories' clock (relative to t0); null = not planned", None)
+    t_end: float | None = F("[s] end of the leg on the trajectories' clock; null = not planned", None)
+    leaders: tuple[str, ...] = F("agents planned in this leg (plan's agent ids), role order", factory=tuple)
+    roles: dict[str, str] = F("agent id -> role in this leg (L1.. planned, F1.. following)", factory=dict, pattern=_ID)
+    goal: tuple[float, ...] | None = F("[m] formation-centre target at the leg's end (x, y); null for agent goals", None)
+
+    def _check(self):
+        if self.goal is not None and len(self.goal) != 2:
+            raise _bad("goal", f"expected [x, y], got {len(self.goal)} numbers")
+        if self.t_start is not None and self.t_end is not None and self.t_end < self.t_start:
+            raise _bad("t_end", f"must not be before t_start ({self.t_start}), got {self.t_end}")
+        for a in self.leaders:
+            if a not in self.roles:
+                raise _bad("leaders", f"leader {a!r} has no role in 'roles'")
+
+
+@dataclass(frozen=True, kw_only=True)
+class TeamLegs(Message):
+    """The leg schedule of a team's plan (which agents lead when), published with the trajectories; newest stamp wins."""
+
+    SCHEMA: ClassVar[str] = "tvf.legs/1"
+    team: str = _ids("team id")
+    plan_id: str = _ids("plan the legs belong to (the AgentTrajectory / RoleAssignment plan_id)")
+    planner_id: str = _ids("planner service that made the plan")
+    stamp: float = F("[s] wall-clock (Unix) time of publication (the same as the plan's trajectories)", minimum=0)
+    t0: float | None = F("[s] time origin on the team clock (as AgentTrajectory.t0); null = the stamp on the team clock",
+                         None)
+    legs: tuple[LegEntry, ...] = F("the legs in order (docs/trajectory.md legs[k])", max_items=10000)
+
+    def _check(self):
+        if not self.legs:
+            raise _bad("legs", "needs at least one leg")
+        last = -math.inf
+        for k, leg in enumerate(self.legs):
+            if leg.index != k:
+                raise _bad(f"legs[{k}].index", f"legs must be in order 0..n-1, got index {leg.index} at position {k}")
+            if leg.t_start is not None:
+                if leg.t_start < last - 1e-9:
+                    raise _bad(f"legs[{k}].t_start", "legs must not start before the previous one")
+                last = leg.t_start
+
+    @classmethod
+    def from_document(cls, doc: dict, *, team: str, plan_id: str, planner_id: str, stamp: float,
+                      t0: float | None = None) -> "TeamLegs | None":
+        """The schedule of a ``tvf.trajectory/1`` document's ``legs`` (None when it has none: a one-leg plan of an
+        older planner; trackers then use the roles message alone)."""
+        legs = doc.get("legs") if isinstance(doc, dict) else None
+        if not legs:
+            return None
+        out = []
+        for k, lg in enumerate(legs):
+            g = lg.get("goal")
+            out.append(LegEntry(index=k, kind=str(lg.get("kind") or "goal")[:32],
+                                t_start=None if lg.get("t_start") is None else float(lg["t_start"]),
+                                t_end=None if lg.get("t_end") is None else float(lg["t_end"]),
+                                leaders=tuple(lg.get("leaders") or ()), roles=dict(lg.get("roles") or {}),
+                                goal=None if g is None else tuple(float(v) for v in g)))
+        return cls(team=team, plan_id=plan_id, planner_id=planner_id, stamp=float(stamp), t0=t0, legs=tuple(out))
+
+    def leg_at(self, tau: float) -> int:
+        """Index of the leg running at ``tau`` [s] on the trajectories' clock: the last planned leg with
+        ``t_start <= tau`` (leg 0 before the start, the last planned leg after the end)."""
+        k = 0
+        for leg in self.legs:
+            if leg.t_start is None:
+                break
+            if leg.t_start <= tau + 1e-9:
+                k = leg.index
+            else:
+                break
+        return k
+
+
+@dataclass(frozen=True, kw_only=True)
+class FormationState(Message):
+    """The formation decision of one tracker's supervisor replica (leaders, offsets, shaping, ζ), at the scan rate."""
+
+    SCHEMA: ClassVar[str] = "tvf.formation_state/1"
+    team: str = _ids("team id")
+    agent: str = _ids("agent whose tracker made the decision (the coordinator: lowest id publishing)")
+    plan_id: str | None = _ids("plan the decision belongs to", default=None)
+    stamp: float = F("[s] wall-clock (Unix) time of publication", minimum=0)
+    t: float = F("[s] team-clock time of the supervisor step")
+    seq: int = F("[-] supervisor step counter of the publisher", 0, minimum=0)
+    leg: int | None = F("[-] active leg of the plan's schedule (tvf.legs/1); null = no schedule", None, minimum=0)
+    leg_start: float | None = F("[s] team time at which the active leg began: its planned pieces play from here "
+                                "(t0 + t_start, later when the team reached the previous goal late)", None)
+    goal_index: int = F("[-] index of the current team goal (= number of goals when all are reached)", 0, minimum=0)
+    goal: tuple[float, ...] | None = F("[m] current goal of the formation centre (x, y); null = none", None)
+    leaders: tuple[str, ...] = F("agents that lead now (track their planned piece)", factory=tuple)
+    offsets: dict[str, tuple[float, ...]] = F("[m] agent -> desired offset (dx, dy) from the formation centre now "
+                                               "(shaped / blended / rotated; 0 for agents tracking the centre)",
+                                               factory=dict, pattern=_ID)
+    neighbours: dict[str, tuple[str, ...]] = F("agent -> agents it receives from (followers; a_ij = 1)", factory=dict,
+                                               pattern=_ID)
+    centre: tuple[float, ...] = F("[m] formation centre used for the decision (x, y)")
+    heading: float = F("[rad] direction of travel used for the decision")
+    state: Literal["clear", "shaping", "expanding", "impassable"] = F("gap shaper state (SPEC §5.2)", "clear")
+    W: float | None = F("[m] width of the passage the path uses; null = nothing constrains the formation", None)
+    scale: float = F("[1] s_f, scale of the leader–leader edge (1 = nominal)", 1.0)
+    zeta: float | None = F("[1] ζ of the current blend segment (formation sets, SPEC §6); null without a set", None)
+    zeta_total: float | None = F("[1] 1 in the widest formation, 0 in the narrowest; null without a set", None)
+    member: int | None = F("[-] blend segment: offsets = ζ·F_member + (1-ζ)·F_member+1; null without a set", None,
+                           minimum=0)
+    member_name: str | None = F("name of the formation F_member", None, max_length=256)
+    height: float | None = F("[m] commanded quadrotor height (function of ζ); null = the agents' own", None)
+    impassable: bool = F("the passage ahead is too narrow for this formation (set): re-plan", False)
+    done: bool = F("all team goals reached", False)
+
+    def _check(self):
+        if len(self.centre) != 2:
+            raise _bad("centre", f"expected [x, y], got {len(self.centre)} numbers")
+        if self.goal is not None and len(self.goal) != 2:
+            raise _bad("goal", f"expected [x, y], got {len(self.goal)} numbers")
+        for a, o in self.offsets.items():
+            if len(o) != 2:
+                raise _bad(f"offsets.{a}", f"expected [dx, dy], got {len(o)} numbers")
+        for a in self.leaders:
+            if a not in self.offsets:
+                raise _bad("leaders", f"leader {a!r} has no entry in 'offsets'")
+
+
+@dataclass(frozen=True, kw_only=True)
+class CentreEstimate(Message):
+    """A tracker's own estimate of the formation centre and the leader choice it holds (SPEC §5.3, decentralised)."""
+
+    SCHEMA: ClassVar[str] = "tvf.centre_estimate/1"
+    agent: str = _ids("agent id")
+    team: str | None = _ids("team id", default=None)
+    t: float = F("[s] team-clock time of the estimate")
+    stamp: float = F("[s] wall-clock (Unix) time of publication", minimum=0)
+    estimate: tuple[float, ...] = F("[m] the agent's estimate x̃_ci of the formation centre (x, y), (5.6)")
+    round: int = F("[-] consensus round: the goal / leg index the leader choice is for", 0, minimum=0)
+    origin: str | None = _ids("agent whose leader choice this agent holds (itself until it adopts a better one)",
+                              default=None)
+    choice: tuple[str, ...] = F("the held leader choice (slot ids of the scenario's formation)", factory=tuple)
+    confidence: float | None = F("[1] C = exp(-D) of the held choice; greater is better", None, minimum=0)
+
+    def _check(self):
+        if len(self.estimate) != 2:
+            raise _bad("estimate", f"expected [x, y], got {len(self.estimate)} numbers")
+
+
+MESSAGES: tuple[type[Message], ...] = (PlanRequest, PlanReply, ErrorReply, AgentTrajectory, RoleAssignment, RobotState,
+                                       LidarScan, TeamLegs, FormationState, CentreEstimate)
 _BY_SCHEMA = {m.SCHEMA: m for m in MESSAGES}
 
 

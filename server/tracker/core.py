@@ -10,6 +10,18 @@ What one :class:`Tracker` does (one robot per process; tests and the benchmark h
   :mod:`server.tracker.formation`) using their published states ``robots/<j>/state``, extrapolated with
   their velocity to the current team time; the slot offsets change with the planned leader spacing
   (:class:`~server.tracker.formation.ShapeTransform`).  No role / no trajectory yet: hold position.
+* **Formation (Chapters 5–6)**: ``formation`` (``tvf track --formation``) decides as ``tvf sim --formation
+  auto`` does.  *supervised* (formation sets; formations with goals and ``topology: auto`` without a planner
+  section): every tracker runs a replica of the formation supervisor (:mod:`server.tracker.team`) on the
+  team's states and the ground robots' LiDAR scans it receives (``robots/<j>/scan``, ``tvf.scan/1``, which
+  ground trackers publish at the LiDAR rate), the best-ranked tracker publishes its decision
+  (``teams/<team>/formation``, ``tvf.formation_state/1``) and the others follow it: leaders now, shaped /
+  blended offsets per agent and the topology; followers track ``δ_i + mean_j (p_j - δ_j)``; quadrotors that are
+  not formation members track the members' centre at the commanded height of ζ.  *planned*: as above (the
+  shape from the planned leader spacing).  Multi-leg plans: with the plan's leg schedule
+  (``teams/<team>/legs``, ``tvf.legs/1``) the leaders of the leg that runs now lead (their slot's planned
+  piece) and the others follow, in both kinds.  The decentralised centre estimate (``robots/<j>/centre``,
+  ``tvf.centre_estimate/1``) runs where the scenario asks for it.
 * **Control**: the 2WMR TSMC of SPEC §3.4 (:func:`controllers.sliding_mode.ground_tsmc_complex`) towards
   the desired point, plus the novel LiDAR APF (:class:`controllers.apf.LidarApf`) on the robot's own
   simulated scan (:func:`maps.raycast.scan` against the scenario world and the other agents' bodies
@@ -27,6 +39,12 @@ What one :class:`Tracker` does (one robot per process; tests and the benchmark h
 * **Time**: simulated time = :class:`~server.tracker.clock.TeamClock` (epoch + scale, the same for every
   process of a run).  The loop integrates fixed ``dt`` steps until it reaches the team clock (bounded
   bursts), publishes :class:`~server.schema.RobotState` at ``rate_hz`` (wall) and sleeps in between.
+* **Run log** (``log_path``): per control step ``samples`` ``t, x, y, yaw, v, w, mode`` (index into ``modes``),
+  ``clearance, sep, z``, ``leg`` (active leg, null without a schedule), ``leaders`` (index into
+  ``formation.leader_sets``), ``zeta`` (ζ_total: 1 widest … 0 narrowest; null without a formation set or
+  decision), ``member`` (blend segment), ``scale`` (s_f), ``shaping`` (index into ``formation.shaping_states``);
+  ``formation`` (kind, tables, coordinator, the leg schedule, the own replica's decisions) and ``events``
+  (``leg``, ``leaders``, ``shaping``, ``member``, ``coordinator``, ``consensus``, ``legs``, … besides the others).
 * **Liveliness**: token ``<p>/alive/tracker/<agent>`` while running.  **ROS 2** (``ros2=True``): states
   also as ``nav_msgs/Odometry`` on ``<agent>/odom``, the followed trajectory as ``nav_msgs/Path`` on
   ``<agent>/plan`` when it changes.
@@ -49,8 +67,10 @@ from ..schema import AgentTrajectory, RoleAssignment, RobotState
 from ..transport import DEFAULT_ENDPOINT, TransportConfig, check_endpoint
 from .clock import TeamClock
 from .formation import ShapeTransform, is_leader_role, role_number, role_slots, topology_for, travel_direction
+from .formation import topology_from
 from .plan import PlanTrack
 from .plant import SimulatedQuadrotor, SimulatedUnicycle, StateSource, ZenohOdometrySource
+from .team import HEIGHT_RATE, TeamFormation, formation_kind
 
 __all__ = ["TrackerError", "TrackerConfig", "Tracker", "View", "MODES"]
 
@@ -61,6 +81,9 @@ MODES = ("waiting", "tracking", "holding", "following", "stopping", "stopped", "
 of its trajectory (holds the end); following: follower on its slot; stopping / stopped: follower without a
 fresh neighbour (brake, then hold); idle: no role in the current assignment (hold)."""
 _MODE_CODE = {m: i for i, m in enumerate(MODES)}
+GAP_STATES = ("clear", "shaping", "expanding", "impassable")
+"""Codes of the run log's ``samples.shaping`` (index; -1 / null without a formation decision)."""
+_GAP_CODE = {g: i for i, g in enumerate(GAP_STATES)}
 
 
 class TrackerError(ServerError, RuntimeError):
@@ -133,6 +156,17 @@ class TrackerConfig:
     """[steps] at most this many control steps in one catch-up burst before I/O is serviced."""
     connect_timeout_s: float = 10.0
     """[s] keep trying to reach the router this long at start."""
+    formation: str = "auto"
+    """Time-varying formation logic (as ``tvf sim --formation``): ``auto`` (supervised for a formation set or a
+    formation with goals and ``topology: auto`` without a planner section, else planned), ``supervised`` (the
+    formation supervisor replica of :mod:`server.tracker.team`: leaders, gap shaping from the team's merged LiDAR
+    scans, ζ, quadrotor height), ``planned`` (followers shaped by the planned leader spacing,
+    :class:`~server.tracker.formation.ShapeTransform`) or ``off`` (static slot offsets)."""
+    publish_scans: bool | None = None
+    """Publish this ground robot's LiDAR scans on ``robots/<agent>/scan``; None = when the formation is supervised."""
+    scan_max_hz: float = 20.0
+    """[Hz, wall] at most this many scan publications per wall second (scans are taken at the LiDAR rate, 5 Hz
+    of team time); 1–50.  Lower: less traffic, older clouds for the formation supervisor."""
 
     def __post_init__(self):
         validate_id(self.agent, "agent id")
@@ -169,6 +203,14 @@ class TrackerConfig:
             raise ConfigError(f"max_publish must be a positive integer or None, got {self.max_publish!r}")
         if int(self.max_burst) != self.max_burst or self.max_burst < 1:
             raise ConfigError(f"max_burst must be a positive integer, got {self.max_burst!r}")
+        if self.formation not in ("auto", "supervised", "planned", "off"):
+            raise ConfigError(f"formation must be auto, supervised, planned or off, got {self.formation!r}")
+        if self.publish_scans is not None and not isinstance(self.publish_scans, bool):
+            raise ConfigError(f"publish_scans must be true, false or None, got {self.publish_scans!r}")
+        q = _pos("scan_max_hz", self.scan_max_hz)
+        if not 0.1 <= q <= 1000:
+            raise ConfigError(f"tracker scan_max_hz must be in [0.1, 1000] Hz, got {q}")
+        object.__setattr__(self, "scan_max_hz", q)
         Keys(self.prefix, self.ros2_namespace)  # validates both
 
 
@@ -191,6 +233,10 @@ class View:
     plan_id: str | None = None
     leader_tracks: dict = field(default_factory=dict)
     """role -> PlanTrack of the current plan's leader roles."""
+    tracks: dict = field(default_factory=dict)
+    """role -> PlanTrack of every role with a trajectory (multi-leg plans: agents that lead in a later leg)."""
+    my_track: PlanTrack | None = None
+    """The trajectory of this agent's slot (its role's), also while it follows (it may lead in another leg)."""
 
 
 class Tracker:
@@ -239,17 +285,28 @@ class Tracker:
         self.closed = False
         self.role_manager = None
         # recording and statistics
-        self._rec: dict[str, list] = {k: [] for k in ("t", "x", "y", "yaw", "v", "w", "mode", "clearance", "sep")}
+        self._rec: dict[str, list] = {k: [] for k in ("t", "x", "y", "yaw", "v", "w", "mode", "clearance", "sep",
+                                                      "z", "leg", "leaders", "zeta", "member", "scale", "shaping")}
         self.events: list[dict] = []
         self.stats = {"steps": 0, "published": 0, "states_received": 0, "collisions_obstacle": 0,
                       "collisions_agent": 0, "min_clearance_m": math.inf, "min_separation_m": math.inf,
-                      "max_lag_s": 0.0, "late_publications": 0, "bursts_capped": 0, "resumed": False, "trajectories": 0, "roles": 0}
+                      "max_lag_s": 0.0, "late_publications": 0, "bursts_capped": 0, "resumed": False, "trajectories": 0, "roles": 0, "cpu_s": 0.0, "max_lag_at": None}
         self._in_obst = False
         self._in_agent = False
         self._ranges = None
         self._next_scan = -math.inf
         self._followed_key = None
+        try:
+            self.formation_kind = formation_kind(self.scenario, config.formation)
+        except ValueError as exc:
+            raise ConfigError(str(exc)) from None
         self._build_controller()
+        self.formation = TeamFormation(self, self.formation_kind)
+        self._leader_sets: list[list[str]] = []
+        self._leader_set_index: dict[tuple, int] = {}
+        self._leg_view = None
+        self._roles_leaders = None
+        self._fs = (None, -1, None, None, None, None)  # leg, leader-set index, zeta_total, member, scale, state code
 
     # ---------------------------------------------------------------- setup
     def _build_controller(self):
@@ -262,13 +319,17 @@ class Tracker:
         self.sdf = sc.world.sdf(sc.resolution)
         self.apf = None
         self.lidar = None
-        if self.is_ground and self.config.avoid and (len(sc.world.primitives) or sc.world.grid is not None
-                                                     or len(sc.agents) > 1):
-            from controllers.apf import make_apf
+        obstacles = bool(len(sc.world.primitives) or sc.world.grid is not None)
+        scans = self.config.publish_scans if self.config.publish_scans is not None else (
+            self.formation_kind == "supervised" and obstacles)
+        if self.is_ground and ((self.config.avoid and (obstacles or len(sc.agents) > 1)) or scans):
             from maps.raycast import LidarSpec
 
             lid = sc.section("lidar")
             self.lidar = LidarSpec(**lid) if lid else LidarSpec()
+        if self.is_ground and self.config.avoid and (obstacles or len(sc.agents) > 1):
+            from controllers.apf import make_apf
+
             self.apf = make_apf("novel", variant="lidar", world=sc.world, overrides=sc.section("apf"),
                                 body_radius=[self.radius], lidar=self.lidar)
             self.apf.reset(1)
@@ -335,6 +396,9 @@ class Tracker:
             self._source = self._make_source(start)
         self._followers.append(LatestFollower(s, k.team_trajectories(self.team), self._on_traj, fetch_timeout_s=1.0))
         self._followers.append(LatestFollower(s, k.roles(self.team), self._on_roles, fetch_timeout_s=1.0))
+        ents, fols, _pubs = self.formation.start(s, k, self.team, serve_cache=cfg.serve_cache)
+        self._entities.extend(ents)
+        self._followers.extend(fols)
         self._token = s.liveliness().declare_token(k.alive_tracker(self.agent))
         if cfg.role_manager:
             from ..role_manager import RoleManager
@@ -507,8 +571,13 @@ class Tracker:
             roles = {self.agent: role} if role else {}
             gen = 0
         tracks = {r: PlanTrack.of(tr, self.clock) for r, tr in by_role.items()}
+        my_track = tracks.get(role) if role is not None else None
+        if my_track is None and mine_by_key is not None and (roles_msg is None or mine_by_key.plan_id == pid):
+            my_track = PlanTrack.of(mine_by_key, self.clock)
         view = View(role=role, roles=roles, generation=gen, plan_id=pid,
-                    leader_tracks={r: t for r, t in tracks.items() if is_leader_role(r)})
+                    leader_tracks={r: t for r, t in tracks.items() if is_leader_role(r)}, tracks=tracks,
+                    my_track=my_track)
+        self._leg_view = None
         if role is not None and role in tracks and (is_leader_role(role) or role not in self.slots):
             view = _replace(view, kind="leader", track=tracks[role])
         elif role is None and mine_by_key is not None and roles_msg is None:
@@ -537,6 +606,8 @@ class Tracker:
                     neighbours=[j for j, _ in view.neighbours])
 
     def _shape(self, tracks) -> ShapeTransform | None:
+        if self.formation_kind == "off":
+            return None
         lead = sorted((r for r in tracks if is_leader_role(r) and r in self.slots), key=role_number)
         if len(lead) < 2:
             return None
@@ -558,32 +629,174 @@ class Tracker:
             self._hold = (x, y)
 
     def desired(self, t: float, smp) -> tuple[str, tuple | None]:
-        """``(mode, (px, py, vx, vy, ax, ay) | None)`` for team time ``t`` (None = brake)."""
+        """``(mode, (px, py, vx, vy, ax, ay) | None)`` for team time ``t`` (None = brake).
+
+        With a formation decision (supervised) or a leg schedule the leaders of *now* lead: a leader tracks its
+        slot's planned trajectory, the others keep their slot (decision offsets and topology; or, planned, the
+        leg's topology and the planned leader spacing).  Otherwise the roles of the plan's start decide."""
         v = self.view
+        fm = self.formation
+        if v.roles:
+            lead = fm.leaders_now(t)
+            if lead is not None:
+                if self.agent in lead and v.my_track is not None:
+                    tr = v.my_track
+                    ts, held = fm.plan_time(t)
+                    d = tr.sample(ts)
+                    if held:  # the next leg waits for the team: hold this leg's end at rest
+                        return "holding", (d[0], d[1], 0.0, 0.0, 0.0, 0.0)
+                    return ("tracking" if ts < tr.t_end else "holding"), d
+                d = fm.decision
+                if d is not None and self.agent in d.neighbours:
+                    return self._follow_decision(t, d)
+                lv = self._leg_follow_view(t)
+                if lv is not None:
+                    return self._follow(t, lv[0], lv[1], lv[2])
         if v.kind == "leader":
             d = v.track.sample(t)
             return ("tracking" if t < v.track.t_end else "holding"), d
         if v.kind == "follower":
-            sx = sy = svx = svy = 0.0
-            n = 0
-            frame = v.shape.frame(t) if v.shape is not None else None
-            for j, off in v.neighbours:
-                pj = self.peer_position(j, t)
-                if pj is None or not pj[4]:
-                    continue
-                oj = v.shape.offset(off, t, frame) if v.shape is not None else off
-                dj = v.shape.offset_rate(off, t) if v.shape is not None else (0.0, 0.0)
-                sx += pj[0] - oj[0]
-                sy += pj[1] - oj[1]
-                svx += pj[2] - dj[0]
-                svy += pj[3] - dj[1]
-                n += 1
-            if n == 0:  # no fresh neighbour: brake (control_step turns "stopping" into "stopped" at rest)
-                return ("stopped" if self.mode == "stopped" else "stopping"), None
-            oi = v.shape.offset(v.offset, t, frame) if v.shape is not None else v.offset
-            di = v.shape.offset_rate(v.offset, t) if v.shape is not None else (0.0, 0.0)
-            return "following", (oi[0] + sx / n, oi[1] + sy / n, di[0] + svx / n, di[1] + svy / n, 0.0, 0.0)
+            return self._follow(t, v.neighbours, v.offset, v.shape)
         return ("idle" if v.roles and v.role is None else "waiting"), None
+
+    def _brake_mode(self):
+        return ("stopped" if self.mode == "stopped" else "stopping"), None
+
+    def _follow(self, t, neighbours, offset, shape):
+        """Slot target from the fresh neighbours ``((agent, static offset), ...)``, offsets shaped by ``shape``."""
+        sx = sy = svx = svy = 0.0
+        n = 0
+        frame = shape.frame(t) if shape is not None else None
+        for j, off in neighbours:
+            pj = self.peer_position(j, t)
+            if pj is None or not pj[4]:
+                continue
+            oj = shape.offset(off, t, frame) if shape is not None else off
+            dj = shape.offset_rate(off, t) if shape is not None else (0.0, 0.0)
+            sx += pj[0] - oj[0]
+            sy += pj[1] - oj[1]
+            svx += pj[2] - dj[0]
+            svy += pj[3] - dj[1]
+            n += 1
+        if n == 0:  # no fresh neighbour: brake (control_step turns "stopping" into "stopped" at rest)
+            return self._brake_mode()
+        oi = shape.offset(offset, t, frame) if shape is not None else offset
+        di = shape.offset_rate(offset, t) if shape is not None else (0.0, 0.0)
+        return "following", (oi[0] + sx / n, oi[1] + sy / n, di[0] + svx / n, di[1] + svy / n, 0.0, 0.0)
+
+    def _follow_decision(self, t, d):
+        """Slot target from the formation decision: ``δ_i(t) + mean_j (p_j(t) - δ_j(t))`` over the fresh agents
+        this one receives from, the ramped offset rates as velocity feed-forward."""
+        fm = self.formation
+        sx = sy = svx = svy = 0.0
+        n = 0
+        for j in d.neighbours.get(self.agent, ()):
+            pj = self.peer_position(j, t)
+            if pj is None or not pj[4]:
+                continue
+            oj = fm.offset(j, t)
+            if oj is None:
+                continue
+            dj = fm.offset_rate(j, t)
+            sx += pj[0] - oj[0]
+            sy += pj[1] - oj[1]
+            svx += pj[2] - dj[0]
+            svy += pj[3] - dj[1]
+            n += 1
+        if n == 0:
+            return self._brake_mode()
+        oi = fm.offset(self.agent, t) or (0.0, 0.0)
+        di = fm.offset_rate(self.agent, t)
+        cx, cy, cvx, cvy = sx / n, sy / n, svx / n, svy / n
+        if d.leaders and self.agent not in d.leaders and d.state in ("shaping", "expanding"):
+            tr = self._trail(t, d, cx, cy, cvx, cvy, oi)
+            if tr is not None:
+                return "following", tr
+        return "following", (oi[0] + cx, oi[1] + cy, di[0] + cvx, di[1] + cvy, 0.0, 0.0)
+
+    def _trail(self, t, d, cx, cy, cvx, cvy, oi):
+        """While the team shapes through a gap, a follower behind a leader keeps its along-track distance *along
+        that leader's planned path* (through the gap where the leader passed it, round the corner it took
+        behind it) instead of straight behind in the travel heading (which cuts the corner through the wall).
+        The leader is the one laterally nearest in the decision's heading frame (the one ahead in its column);
+        r = δ_i - δ_l is split in that frame into a (< 0: behind) and b (lateral); with the leader's estimated
+        position m = c + δ_l located on its path, the target is the path point |a| (arc length) behind m plus b
+        along that point's normal, shifted by m's deviation from the path; the feed-forward is the team's speed
+        along the path there.  None: not a formation member, no leader ahead, or no path (plain slot target).
+        ``tvf sim`` gets the same effect from its virtual leader, which runs along the gap's axis until the
+        whole formation is through."""
+        fm = self.formation
+        if fm.replica is None or self.agent not in fm.replica.index:
+            return None
+        hx, hy = math.cos(d.heading), math.sin(d.heading)
+        best = None
+        for a in d.leaders:
+            ol = fm.offset(a, t)
+            if ol is None:
+                continue
+            rx, ry = oi[0] - ol[0], oi[1] - ol[1]
+            along, lat = rx * hx + ry * hy, -rx * hy + ry * hx
+            if along >= -1e-6:
+                continue
+            key = (round(abs(lat), 6), -along, a)
+            if best is None or key < best[0]:
+                best = (key, a, ol)
+        if best is None:
+            return None
+        _, lead, ol = best
+        path = fm.leader_path(t, (lead,))
+        if path is None:
+            return None
+        mx, my = cx + ol[0], cy + ol[1]
+        s_now = path.locate((mx, my))
+        pm, u = path.at(s_now)
+        rx, ry = oi[0] - ol[0], oi[1] - ol[1]
+        a = rx * hx + ry * hy
+        b = -rx * hy + ry * hx
+        pq, uq = path.at(s_now + a)
+        ex, ey = mx - pm[0], my - pm[1]
+        sp = cvx * u[0] + cvy * u[1]
+        return (pq[0] - b * uq[1] + ex, pq[1] + b * uq[0] + ey, sp * uq[0], sp * uq[1], 0.0, 0.0)
+
+    def _leg_follow_view(self, t):
+        """``(neighbours, offset, shape)`` of this agent as a follower in the leg running at ``t`` (planned
+        formation with a leg schedule), cached per leg; None when there is no schedule or no slot."""
+        sched = self.formation.leg_at(t)
+        if sched is None:
+            return None
+        k, leg, lead = sched
+        key = (k, lead, id(self.view))
+        if self._leg_view is not None and self._leg_view[0] == key:
+            return self._leg_view[1]
+        soa = self.formation.slot_of_agent()
+        out = None
+        if self.agent in soa and self.agent not in lead:
+            topo = topology_from(self.scenario, soa, set(lead))
+            nbs = tuple((j, self.slot_offsets[soa[j]]) for j in topo.get(self.agent, ()))
+            shape = None
+            roles = self.view.roles
+            tracks = self.view.tracks
+            pair = [a for a in lead if roles.get(a) in tracks][:2]
+            if len(pair) == 2 and self.formation_kind != "off":
+                try:
+                    shape = ShapeTransform(tracks[roles[pair[0]]], tracks[roles[pair[1]]],
+                                           self.slot_offsets[soa[pair[0]]], self.slot_offsets[soa[pair[1]]],
+                                           forward=self._leg_forward(leg))
+                except ValueError:
+                    shape = None
+            out = (nbs, self.slot_offsets[soa[self.agent]], shape)
+        self._leg_view = (key, out)
+        return out
+
+    def _leg_forward(self, leg):
+        if leg.kind == "goal" and leg.goal is not None and leg.index > 0:
+            prev = self.formation.schedule().legs[leg.index - 1].goal
+            if prev is not None:
+                dx, dy = leg.goal[0] - prev[0], leg.goal[1] - prev[1]
+                n = math.hypot(dx, dy)
+                if n > 1e-9:
+                    return (dx / n, dy / n)
+        return self.forward
 
     def _bodies(self, t: float):
         cen, rad = [], []
@@ -612,6 +825,17 @@ class Tracker:
         smp = src.state()
         if smp is None:  # external source without odometry yet
             return
+        if self.lidar is not None and (self._ranges is None or t >= self._next_scan - 1e-9):
+            from maps.raycast import scan
+
+            pose = (smp.x, smp.y, smp.yaw)
+            bodies = self._bodies(t)
+            self._ranges = scan(np.array([pose]), self.scenario.world, self.lidar, bodies, self_index=None)
+            self._next_scan = t + self.lidar.period
+            if self.formation.supervised or self.formation.publishes_scans:
+                self.formation.note_scan(t, pose, _without_bodies(pose, self._ranges[0], bodies, self.lidar))
+        fm = self.formation
+        fm.step(t, smp)
         mode, d = self.desired(t, smp)
         if mode == "stopping" and d is None and abs(smp.v) < 1e-3 and math.hypot(smp.vx, smp.vy) < 1e-3:
             mode = "stopped"
@@ -633,9 +857,44 @@ class Tracker:
                     self._hold = (smp.x, smp.y)
                 d = (self._hold[0], self._hold[1], 0.0, 0.0, 0.0, 0.0)
             cmd = self._quad_law(smp, d)
+            self._command_height(fm.height())
         src.apply(cmd, self.dt)
         self._last_cmd = cmd
+        self._note_formation(t, fm)
         self._account(t + self.dt)
+
+    def _command_height(self, h):
+        """Quadrotors: move the commanded height towards ζ's height (formation sets) at HEIGHT_RATE, else the
+        agent's own height (SPEC §6: height is a function of ζ; altitude held by its own PID)."""
+        src = self._source
+        if not hasattr(src, "z"):
+            return
+        target = float(h) if h is not None else (float(self.spec.z) or 1.0)
+        step = HEIGHT_RATE * self.dt
+        src.z += max(-step, min(step, target - src.z))
+
+    def _note_formation(self, t, fm):
+        """What the run log records per sample: active leg, leader set, ζ_total, blend member, s_f, shaper state."""
+        d = fm.decision
+        lead = fm.leaders_now(t) if self.view.roles else None
+        if lead is None:
+            v = self.view
+            c = self._roles_leaders
+            if c is None or c[0] is not v:
+                c = self._roles_leaders = (v, tuple(sorted((a for a, r in v.roles.items() if is_leader_role(r)),
+                                                           key=lambda a: role_number(v.roles[a]))))
+            lead = c[1]
+        key = tuple(lead)
+        li = self._leader_set_index.get(key)
+        if li is None:
+            li = self._leader_set_index[key] = len(self._leader_sets)
+            self._leader_sets.append(list(key))
+        sched = fm.leg_at(t) if d is None else None
+        leg = d.leg if d is not None else (sched[0] if sched is not None else None)
+        if d is None:
+            self._fs = (leg, li, None, None, None, None)
+        else:
+            self._fs = (leg, li, d.zeta_total, d.member, d.scale, _GAP_CODE.get(d.state, -1))
 
     def _ground_law(self, t, smp, d):
         from controllers.sliding_mode import ground_tsmc_complex
@@ -650,13 +909,7 @@ class Tracker:
             hk = {"heading_d": np.array([complex(math.cos(d[6]), math.sin(d[6]))]), "omega_d": np.array([d[7]])}
         v, w, _s, _xe = ground_tsmc_complex(pos, h, np.array([smp.v]), pd, vd, ad, self.ctrl.ground, **hk)
         v, w = float(v[0]), float(w[0])
-        if self.apf is not None:
-            if self._ranges is None or t >= self._next_scan - 1e-9:
-                from maps.raycast import scan
-
-                pose = np.array([[smp.x, smp.y, smp.yaw]])
-                self._ranges = scan(pose, self.scenario.world, self.lidar, self._bodies(t), self_index=None)
-                self._next_scan = t + self.lidar.period
+        if self.apf is not None:  # the scan is taken in control_step (every LiDAR period)
             dv, dw = self.apf(t, np.array([[smp.x, smp.y, smp.yaw]]), np.array([smp.v]),
                               np.array([[d[0], d[1]]]), self._ranges)
             v += float(dv[0])
@@ -717,6 +970,14 @@ class Tracker:
         r["mode"].append(_MODE_CODE.get(self.mode, -1))
         r["clearance"].append(round(clr, 5))
         r["sep"].append(round(sep, 5) if math.isfinite(sep) else None)
+        leg, li, zt, mem, sc_, gs = self._fs
+        r["z"].append(round(smp.z, 4))
+        r["leg"].append(leg)
+        r["leaders"].append(li)
+        r["zeta"].append(None if zt is None else round(zt, 4))
+        r["member"].append(mem)
+        r["scale"].append(None if sc_ is None else round(sc_, 4))
+        r["shaping"].append(gs)
 
     def _event(self, event: str, **kw):
         kw.setdefault("t", self.sim_t)
@@ -739,6 +1000,7 @@ class Tracker:
         self._own_state_bytes = body
         self._pub.put(body)
         self.stats["published"] += 1
+        self.formation.publish_centre(st.t)
         if self._ros is not None and self.config.state_source == "sim":
             self._ros.publish_state(st)
         return st
@@ -748,6 +1010,7 @@ class Tracker:
         """Advance the control loop to team time ``t_team`` (bounded burst); returns the steps taken."""
         n = 0
         cap = self.config.max_burst
+        c0 = time.thread_time()
         while self.sim_t + self.dt <= t_team + 1e-9 and n < cap:
             self.control_step(self.sim_t)
             self.sim_t += self.dt
@@ -755,6 +1018,8 @@ class Tracker:
             n += 1
         if n == cap:
             self.stats["bursts_capped"] += 1
+        if n:
+            self.stats["cpu_s"] += time.thread_time() - c0
         return n
 
     def run(self, stop: threading.Event | None = None, *, lifetime_s: float | None = None,
@@ -776,6 +1041,7 @@ class Tracker:
             lag = now_t - self.sim_t - self.dt  # how late this wake-up is (team time)
             if lag > self.stats["max_lag_s"]:
                 self.stats["max_lag_s"] = lag
+                self.stats["max_lag_at"] = round(now_t, 3)
             self.spin(now_t)
             m = time.monotonic()
             if m >= next_pub:
@@ -803,7 +1069,25 @@ class Tracker:
         return {"schema": "tvf.tracker_log/1", "agent": self.agent, "team": self.team, "type": self.spec.type,
                 "radius": self.radius, "dt": self.dt, "time_scale": self.clock.scale, "epoch": self.clock.epoch,
                 "scenario": self.scenario.name, "modes": list(MODES), "stats": st, "events": self.events,
-                "role": self.view.role, "mode": self.mode, "samples": self._rec}
+                "role": self.view.role, "mode": self.mode, "formation": self.formation_report(), "samples": self._rec}
+
+    def formation_report(self) -> dict:
+        """The log's ``formation`` section: kind, the leader-set table of ``samples.leaders``, shaper state codes,
+        the coordinator, publication counts, the leg schedule seen, and the last decision."""
+        fm = self.formation
+        d = fm.decision
+        legs = fm.schedule()
+        return {"kind": self.formation_kind, "leader_sets": [list(x) for x in self._leader_sets],
+                "shaping_states": list(GAP_STATES), "coordinator": fm.coordinator,
+                "scans_published": fm.scans_published, "states_published": fm.states_published,
+                "legs": None if legs is None else [{"index": lg.index, "kind": lg.kind, "t_start": lg.t_start,
+                                                     "t_end": lg.t_end, "leaders": list(lg.leaders)} for lg in legs.legs],
+                "t0": fm.t0(), "own": fm.trace if fm.supervised else None,
+                "last": None if d is None else {"t": d.t, "source": d.source, "leg": d.leg, "goal_index": d.goal_index,
+                                                "leaders": list(d.leaders), "state": d.state, "W": d.W,
+                                                "scale": d.scale, "zeta": d.zeta, "zeta_total": d.zeta_total,
+                                                "member": d.member, "member_name": d.member_name,
+                                                "height": d.height, "impassable": d.impassable, "done": d.done}}
 
     def close(self) -> None:
         if self.closed:
@@ -817,6 +1101,7 @@ class Tracker:
             _quiet(f.close)
         for e in self._entities:
             _quiet(e.undeclare)
+        _quiet(self.formation.close)
         if self._source is not None:
             _quiet(self._source.close)
         if self._pub is not None:
@@ -835,6 +1120,30 @@ class Tracker:
 
     def __exit__(self, *exc):
         self.close()
+
+
+def _without_bodies(pose, ranges, bodies, lidar, margin: float = 0.02):
+    """``ranges`` with the returns off the teammates' bodies (as placed in the ray cast) set to inf: the
+    environment part of the scan, which is what the team's formation cloud is made of (SPEC §5.2: the team's
+    own bodies are not obstructions; dropping them where the scan was taken avoids mistaking a teammate that
+    has moved since for an obstacle)."""
+    r = np.asarray(ranges, dtype=float)
+    if bodies is None:
+        return r
+    cen, rad = bodies
+    k = np.flatnonzero(np.isfinite(r))
+    if not k.size:
+        return r
+    ang = pose[2] + k * lidar.angle_increment
+    px = pose[0] + r[k] * np.cos(ang)
+    py = pose[1] + r[k] * np.sin(ang)
+    d = np.hypot(px[:, None] - cen[None, :, 0], py[:, None] - cen[None, :, 1]) - rad[None, :]
+    hit = (d <= margin).any(axis=1)
+    if not hit.any():
+        return r
+    out = r.copy()
+    out[k[hit]] = np.inf
+    return out
 
 
 def _replace(view: View, **kw) -> View:

@@ -13,7 +13,8 @@ Topology
     pinned to their planned trajectories, each follower receiving from its two nearest earlier-placed
     agents by desired offset).  An explicit scenario mapping ``id: [ids]`` is read as slot → slots (the
     scenario's agent ids name its slots); vacant slots are dropped, and a follower left without a neighbour
-    falls back to the automatic rule.
+    falls back to the automatic rule.  :func:`topology_from` builds the same for any leader set (the leaders of
+    one leg of a multi-leg plan, :mod:`server.tracker.team`).
 
 Time-varying shape (:class:`ShapeTransform`)
     The planner plans the leader slots with the formation factor, which lets the leaders compress (through
@@ -37,7 +38,8 @@ from typing import Mapping
 
 import numpy as np
 
-__all__ = ["role_slots", "role_number", "is_leader_role", "topology_for", "travel_direction", "ShapeTransform"]
+__all__ = ["role_slots", "role_number", "is_leader_role", "topology_for", "topology_from", "travel_direction",
+           "ShapeTransform"]
 
 
 def role_number(role: str) -> tuple[int, int, str]:
@@ -51,17 +53,45 @@ def is_leader_role(role: str | None) -> bool:
     return bool(role) and role[0] == "L" and role[1:].isdigit()
 
 
+def _reference_selection(scenario, slot_ids):
+    """``(centre, goal)`` the planning layer selects the leader slots of a reference scenario with: the reference
+    point at time 0 and one metre along its initial velocity (the supervisor's reference mode); None for point
+    references and for formations whose slots span vehicle classes (planned in layers)."""
+    ref = scenario.reference
+    if ref is None or ref.get("type") == "point":
+        return None
+    try:
+        kinds = {scenario.agent(s).is_ground for s in slot_ids}
+    except Exception:
+        return None
+    if len(kinds) != 1:
+        return None
+    from controllers.reference import reference_from_dict, sample_reference
+
+    P, V, _A, _J = sample_reference(reference_from_dict(dict(ref)), np.array([0.0]))
+    v = V[0]
+    sp = float(np.hypot(v[0], v[1]))
+    return P[0], P[0] + (v / sp if sp > 1e-9 else np.array([1.0, 0.0]))
+
+
 def role_slots(scenario) -> dict[str, str]:
-    """``role -> slot id`` (slot ids = the keys of the scenario's formation offsets); empty without a formation
-    or a team goal (then every planned agent is a leader of its own trajectory)."""
+    """``role -> slot id`` (slot ids = the keys of the scenario's formation offsets); empty without a formation,
+    or without a team goal and a (non-point, one vehicle class) reference (then every planned agent is a leader
+    of its own trajectory)."""
     f = scenario.formation
-    if f is None or not scenario.goals:
+    if f is None:
         return {}
     slot_ids = list(f.offsets)
     offs = np.array([f.offsets[s] for s in slot_ids], dtype=float).reshape(-1, 2)
-    starts = np.array([a.start[:2] for a in scenario.agents], dtype=float)
-    centre = starts.mean(axis=0)
-    goal = np.asarray(scenario.goals[0], dtype=float)
+    if scenario.goals:
+        starts = np.array([a.start[:2] for a in scenario.agents], dtype=float)
+        centre = starts.mean(axis=0)
+        goal = np.asarray(scenario.goals[0], dtype=float)
+    else:
+        sel = _reference_selection(scenario, slot_ids)
+        if sel is None:
+            return {}
+        centre, goal = sel
     try:
         from controllers.formation import select_leaders
 
@@ -103,12 +133,21 @@ def topology_for(scenario, roles: Mapping[str, str], slots: Mapping[str, str], *
     f = scenario.formation
     members = [(a, r) for a, r in roles.items() if r in slots and f is not None and slots[r] in f.offsets]
     members.sort(key=lambda ar: role_number(ar[1]))
-    if not members:
+    return topology_from(scenario, {a: slots[r] for a, r in members}, {a for a, r in members if is_leader_role(r)},
+                         n_neighbours=n_neighbours)
+
+
+def topology_from(scenario, slot_of: Mapping[str, str], leaders, *, n_neighbours: int = 2) -> dict[str, tuple[str, ...]]:
+    """``agent -> agents it receives from`` for agents on formation slots (``slot_of``: agent -> slot, in the order
+    ties are broken) when the agents in ``leaders`` lead (a leg of a multi-leg plan); leaders get ``()``."""
+    f = scenario.formation
+    agents = [a for a, s in slot_of.items() if f is not None and s in f.offsets]
+    if not agents:
         return {}
-    agents = [a for a, _ in members]
-    slot_of = {a: slots[r] for a, r in members}
+    slot_of = {a: slot_of[a] for a in agents}
     agent_of_slot = {s: a for a, s in slot_of.items()}
-    lead = np.array([is_leader_role(r) for _, r in members], dtype=bool)
+    leaders = set(leaders)
+    lead = np.array([a in leaders for a in agents], dtype=bool)
     out: dict[str, tuple[str, ...]] = {a: () for a in agents}
     auto = None
     if lead.any():
