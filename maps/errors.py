@@ -35,3 +35,7 @@ class ScenarioError(MapError, ValueError):
 
 class CollisionError(ScenarioError):
     """A start or goal lies inside (or too close to) an obstacle."""
+
+
+class MapPathForbiddenError(MapError, PermissionError):
+    """A map file lies outside the folders it is confined to, or is not a regular file (FIFO, device, link out)."""

@@ -59,6 +59,7 @@ from __future__ import annotations
 
 import math
 import os
+import stat
 import warnings
 from dataclasses import dataclass
 from pathlib import Path
@@ -66,7 +67,7 @@ from pathlib import Path
 import numpy as np
 import yaml
 
-from .errors import MapError, MapFileNotFoundError, MapFormatError, MapValueError
+from .errors import MapPathForbiddenError, MapError, MapFileNotFoundError, MapFormatError, MapValueError
 from .grid import OccupancyGrid
 
 __all__ = ["MapServerMap", "MapWarning", "MODES", "MAX_YAML_BYTES", "MAX_IMAGE_BYTES", "MAX_PIXELS",
@@ -88,6 +89,72 @@ MAX_PIXELS = 50_000_000
 
 class MapWarning(UserWarning):
     """A map_server YAML is read, but something in it is ignored (an unknown key, the origin yaw)."""
+
+
+def _inside(path: Path, dirs) -> bool:
+    return any(path == d or d in path.parents for d in dirs)
+
+
+def read_bounded(path: Path, limit: int, what: str, *, confine=None, shown: str | None = None) -> bytes:
+    """The bytes of a *regular* file of at most ``limit`` bytes, without ever blocking.
+
+    Opened non-blocking, then checked with ``fstat``: a FIFO, a device
+    (``/dev/zero``) or a directory is refused instead of read (a FIFO
+    would block a reader forever, ``/dev/zero`` never ends); at most
+    ``limit + 1`` bytes are read.  ``confine``: folders the file must lie
+    in after resolving every link (then the final component is opened with
+    ``O_NOFOLLOW`` so it cannot be swapped for a link after the check) —
+    errors then name ``shown`` (the caller's relative reference), never a
+    resolved path.
+    """
+    label = shown if shown is not None else str(path)
+    flags = os.O_RDONLY | getattr(os, "O_NONBLOCK", 0)
+    target = path
+    if confine is not None:
+        dirs = [Path(d).resolve() for d in confine]
+        try:
+            target = path.resolve(strict=True)
+        except (FileNotFoundError, RuntimeError):
+            raise MapFileNotFoundError(f"{what} not found: {label}") from None
+        except OSError as exc:
+            raise MapFileNotFoundError(f"cannot read {what} {label}: {exc.strerror or exc}") from None
+        if not _inside(target, dirs):
+            raise MapPathForbiddenError(f"{what} {label} lies outside the allowed map folders (links are "
+                                        "followed); keep maps and their images inside them")
+        flags |= getattr(os, "O_NOFOLLOW", 0)
+    try:
+        fd = os.open(target, flags)
+    except FileNotFoundError:
+        raise MapFileNotFoundError(f"{what} not found: {label}") from None
+    except IsADirectoryError:
+        raise MapFileNotFoundError(f"{what} path is a directory, not a file: {label}") from None
+    except OSError as exc:
+        raise MapFileNotFoundError(f"cannot read {what} {label}: {exc.strerror or exc}") from None
+    try:
+        st = os.fstat(fd)
+        if stat.S_ISDIR(st.st_mode):
+            raise MapFileNotFoundError(f"{what} path is a directory, not a file: {label}")
+        if not stat.S_ISREG(st.st_mode):
+            raise MapPathForbiddenError(f"{what} {label} is not a regular file (a FIFO, socket or device); "
+                                        "give a map file")
+        if st.st_size > limit:
+            raise MapFormatError(f"{label}: {what} is {st.st_size / 2**20:.1f} MiB, over the "
+                                 f"{limit / 2**20:.0f} MiB limit; is this the right file?")
+        chunks, n = [], 0
+        while n <= limit:
+            try:
+                b = os.read(fd, min(1 << 20, limit + 1 - n))
+            except BlockingIOError:  # pragma: no cover - regular files do not block
+                continue
+            if not b:
+                break
+            chunks.append(b)
+            n += len(b)
+        if n > limit:
+            raise MapFormatError(f"{label}: {what} grew over the {limit / 2**20:.0f} MiB limit while read")
+        return b"".join(chunks)
+    finally:
+        os.close(fd)
 
 
 def _check_size(path: Path, limit: int, what: str) -> None:
@@ -206,23 +273,17 @@ def _fmt(path: Path, msg: str) -> MapFormatError:
     return MapFormatError(f"{path}: {msg}")
 
 
-def read_pgm(path) -> tuple[np.ndarray, int]:
+def read_pgm(path, *, confine=None, shown: str | None = None) -> tuple[np.ndarray, int]:
     """Read a PGM (P5/P2) or PPM (P6/P3, channels averaged) image: ((rows, cols) float array, maxval).
 
     Row 0 is the top of the image, as stored.  Raises MapFileNotFoundError /
-    MapFormatError (naming the file and what is wrong).
+    MapFormatError (naming the file and what is wrong); ``confine`` / ``shown``
+    as :func:`read_bounded` (MapPathForbiddenError outside the folders).
     """
     path = Path(path)
-    if path.is_file():
-        _check_size(path, MAX_IMAGE_BYTES, "the image")
-    try:
-        raw = path.read_bytes()
-    except FileNotFoundError:
-        raise MapFileNotFoundError(f"map image not found: {path}") from None
-    except IsADirectoryError:
-        raise MapFileNotFoundError(f"map image path is a directory, not a file: {path}") from None
-    except OSError as exc:
-        raise MapFileNotFoundError(f"cannot read map image {path}: {exc.strerror or exc}") from None
+    raw = read_bounded(path, MAX_IMAGE_BYTES, "map image", confine=confine, shown=shown)
+    if shown is not None:
+        path = Path(shown)  # format errors name the caller's reference too
     magic = raw[:2]
     if magic not in (b"P5", b"P2", b"P6", b"P3"):
         hint = " (PNG is not supported; convert it to PGM)" if raw[:4] == b"\x89PNG" else ""
@@ -306,19 +367,14 @@ def _number(path: Path, key: str, v, expect: str) -> float:
     return f
 
 
-def _parse_yaml(path: Path) -> dict:
-    if path.is_file():
-        _check_size(path, MAX_YAML_BYTES, "the map YAML")
+def _parse_yaml(path: Path, confine=None, shown: str | None = None) -> dict:
+    raw = read_bounded(path, MAX_YAML_BYTES, "map YAML", confine=confine, shown=shown)
+    if shown is not None:
+        path = Path(shown)
     try:
-        text = path.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise MapFileNotFoundError(f"map YAML not found: {path}") from None
-    except IsADirectoryError:
-        raise MapFileNotFoundError(f"map YAML path is a directory, not a file: {path}") from None
+        text = raw.decode("utf-8")
     except UnicodeDecodeError:
         raise _fmt(path, "not a text (UTF-8) YAML file") from None
-    except OSError as exc:
-        raise MapFileNotFoundError(f"cannot read map YAML {path}: {exc.strerror or exc}") from None
     try:
         doc = yaml.safe_load(text)
     except yaml.YAMLError as exc:
@@ -340,15 +396,30 @@ def _parse_yaml(path: Path) -> dict:
     return doc
 
 
-def read_map(yaml_path) -> MapServerMap:
-    """Read a map_server YAML and its image into a :class:`MapServerMap` (nav2 semantics, module doc)."""
+def read_map(yaml_path, *, confine=None, shown: str | None = None) -> MapServerMap:
+    """Read a map_server YAML and its image into a :class:`MapServerMap` (nav2 semantics, module doc).
+
+    ``confine``: folders both the YAML and its image must lie in (after
+    resolving links; a service passes its allowed map folders) — an
+    absolute or ``../`` image entry that leaves them is
+    :class:`~maps.errors.MapPathForbiddenError`, and messages then name
+    ``shown`` (the request's reference) and the image entry as written,
+    never a resolved path.  Every file must be a regular file (FIFOs and
+    devices are refused, never read) within the size limits.
+    """
     path = Path(yaml_path)
-    doc = _parse_yaml(path)
+    label = shown if shown is not None else (str(path) if confine is None else path.name)
+    doc = _parse_yaml(path, confine, label if confine is not None or shown is not None else None)
+    if confine is not None or shown is not None:
+        path_for_msgs = Path(label)
+    else:
+        path_for_msgs = path
 
     image = doc["image"]
     if not isinstance(image, str) or not image.strip():
         raise _fmt(path, f"field 'image': expected a non-empty file name, got {image!r}")
     image_path = Path(image) if os.path.isabs(image) else path.parent / image
+    real_path, path = path, path_for_msgs  # messages name the reference; the result keeps the real path
 
     res = _number(path, "resolution", doc["resolution"], "a positive number of metres per pixel")
     if res <= 0:
@@ -381,16 +452,17 @@ def read_map(yaml_path) -> MapServerMap:
     if mode not in MODES:
         raise _fmt(path, f"field 'mode': expected one of {', '.join(MODES)}, got {mode!r}")
 
-    if not image_path.exists():
+    img_label = str(image_path) if confine is None else f"{image!r} (the 'image' entry of {path_for_msgs})"
+    if confine is None and not image_path.exists():
         raise MapFileNotFoundError(f"map image not found: {image_path} (the 'image' entry {image!r} of {path}); "
                                    "fix the entry (relative to the YAML's folder) or put the image there")
-    img, maxval = read_pgm(image_path)
+    img, maxval = read_pgm(image_path, confine=confine, shown=None if confine is None else img_label)
     if img.shape[0] < 2 or img.shape[1] < 2:
         raise _fmt(image_path, f"image is {img.shape[1]}x{img.shape[0]} pixels; a map needs at least 2x2")
     cells = pixels_to_cells(img / maxval, mode, negate, occ, free)[::-1]  # image row 0 = top
     grid = OccupancyGrid(data=cells, resolution=res,
                          origin=(origin[0] + 0.5 * res, origin[1] + 0.5 * res), yaw=origin[2])
-    return MapServerMap(grid=grid, yaml_path=path, image=image, image_path=image_path, resolution=res,
+    return MapServerMap(grid=grid, yaml_path=real_path, image=image, image_path=image_path, resolution=res,
                         origin=origin, negate=negate, occupied_thresh=occ, free_thresh=free, mode=mode)
 
 
