@@ -269,7 +269,7 @@ def _parse_obstacle(p: _P, o, path):
         raise p.err(path, str(exc)) from exc
 
 
-def _parse_world(p: _P, w, base_dir: Path | None):
+def _parse_world(p: _P, w, base_dir: Path | None, map_dirs=None):
     p.mapping(w, "world", (), ("bounds", "resolution", "obstacles", "map"))
     res = p.number(w.get("resolution", 0.05), "world.resolution", lo=0, lo_open=True)
     if res > 1.0:
@@ -284,8 +284,13 @@ def _parse_world(p: _P, w, base_dir: Path | None):
             cands = [(base_dir / mp) if base_dir else mp, bundled_dir() / "maps" / mp, bundled_dir() / "maps" / f"{ref}.yaml"]
             mp = next((c for c in cands if c.is_file()), cands[0])
         try:
-            grid = mapserver.read_map(mp).grid
+            if map_dirs is not None:  # a service: the YAML and its image stay inside these folders
+                grid = mapserver.read_map(mp, confine=map_dirs, shown=ref).grid
+            else:
+                grid = mapserver.read_map(mp).grid
         except MapFileNotFoundError as exc:
+            if map_dirs is not None:
+                raise p.err("world.map", str(exc)) from exc
             # the YAML itself, or the image it names: say which (mapserver's message names the missing file)
             what = f"map file not found: {mp}" if not Path(mp).is_file() else str(exc)
             raise p.err("world.map", what) from exc
@@ -438,15 +443,19 @@ def _parse_parameters(p: _P, prm):
 
 
 def parse_scenario(doc, *, source: str = "<scenario>", base_dir: Path | None = None,
-                   check_collisions: bool = True) -> Scenario:
-    """Validate a scenario document (already parsed YAML/JSON) and build a :class:`Scenario`."""
+                   check_collisions: bool = True, map_dirs=None) -> Scenario:
+    """Validate a scenario document (already parsed YAML/JSON) and build a :class:`Scenario`.
+
+    ``map_dirs``: folders a ``world.map`` YAML and its image must lie in (a
+    service passes its allowed map folders; see :func:`maps.mapserver.read_map`).
+    """
     p = _P(source)
     top = p.mapping(doc, "", ("schema", "name", "world", "team"),
                     ("description", "goals", "formation", "topology", "pinned", "reference", "parameters"))
     if top["schema"] != SCHEMA:
         raise p.err("schema", f"expected {SCHEMA!r}, got {top['schema']!r}")
     name = p.ident(top["name"], "name")
-    world, res = _parse_world(p, top["world"], base_dir)
+    world, res = _parse_world(p, top["world"], base_dir, map_dirs)
     team = top["team"]
     if not isinstance(team, list) or not team:
         raise p.err("team", "expected a non-empty list of agents")
