@@ -42,7 +42,8 @@ What one :class:`Tracker` does (one robot per process; tests and the benchmark h
 * **Run log** (``log_path``): per control step ``samples`` ``t, x, y, yaw, v, w, mode`` (index into ``modes``),
   ``clearance, sep, z``, ``leg`` (active leg, null without a schedule), ``leaders`` (index into
   ``formation.leader_sets``), ``zeta`` (ζ_total: 1 widest … 0 narrowest; null without a formation set or
-  decision), ``member`` (blend segment), ``scale`` (s_f), ``shaping`` (index into ``formation.shaping_states``);
+  decision), ``member`` (blend segment), ``scale`` (s_f), ``shaping`` (index into ``formation.shaping_states``),
+  ``off_x, off_y`` (this agent's offset from the formation centre in the decision in use, ramped; null without);
   ``formation`` (kind, tables, coordinator, the leg schedule, the own replica's decisions) and ``events``
   (``leg``, ``leaders``, ``shaping``, ``member``, ``coordinator``, ``consensus``, ``legs``, … besides the others).
 * **Liveliness**: token ``<p>/alive/tracker/<agent>`` while running.  **ROS 2** (``ros2=True``): states
@@ -286,7 +287,8 @@ class Tracker:
         self.role_manager = None
         # recording and statistics
         self._rec: dict[str, list] = {k: [] for k in ("t", "x", "y", "yaw", "v", "w", "mode", "clearance", "sep",
-                                                      "z", "leg", "leaders", "zeta", "member", "scale", "shaping")}
+                                                      "z", "leg", "leaders", "zeta", "member", "scale", "shaping",
+                                                      "off_x", "off_y")}
         self.events: list[dict] = []
         self.stats = {"steps": 0, "published": 0, "states_received": 0, "collisions_obstacle": 0,
                       "collisions_agent": 0, "min_clearance_m": math.inf, "min_separation_m": math.inf,
@@ -306,7 +308,7 @@ class Tracker:
         self._leader_set_index: dict[tuple, int] = {}
         self._leg_view = None
         self._roles_leaders = None
-        self._fs = (None, -1, None, None, None, None)  # leg, leader-set index, zeta_total, member, scale, state code
+        self._fs = (None, -1, None, None, None, None, None)  # leg, leader set, ζ_total, member, s_f, state, own offset
 
     # ---------------------------------------------------------------- setup
     def _build_controller(self):
@@ -892,9 +894,9 @@ class Tracker:
         sched = fm.leg_at(t) if d is None else None
         leg = d.leg if d is not None else (sched[0] if sched is not None else None)
         if d is None:
-            self._fs = (leg, li, None, None, None, None)
+            self._fs = (leg, li, None, None, None, None, None)
         else:
-            self._fs = (leg, li, d.zeta_total, d.member, d.scale, _GAP_CODE.get(d.state, -1))
+            self._fs = (leg, li, d.zeta_total, d.member, d.scale, _GAP_CODE.get(d.state, -1), fm.offset(self.agent, t))
 
     def _ground_law(self, t, smp, d):
         from controllers.sliding_mode import ground_tsmc_complex
@@ -970,7 +972,7 @@ class Tracker:
         r["mode"].append(_MODE_CODE.get(self.mode, -1))
         r["clearance"].append(round(clr, 5))
         r["sep"].append(round(sep, 5) if math.isfinite(sep) else None)
-        leg, li, zt, mem, sc_, gs = self._fs
+        leg, li, zt, mem, sc_, gs, off = self._fs
         r["z"].append(round(smp.z, 4))
         r["leg"].append(leg)
         r["leaders"].append(li)
@@ -978,6 +980,8 @@ class Tracker:
         r["member"].append(mem)
         r["scale"].append(None if sc_ is None else round(sc_, 4))
         r["shaping"].append(gs)
+        r["off_x"].append(None if off is None else round(off[0], 4))
+        r["off_y"].append(None if off is None else round(off[1], 4))
 
     def _event(self, event: str, **kw):
         kw.setdefault("t", self.sim_t)

@@ -511,6 +511,9 @@ def test_trackers_agree_on_shaping_through_a_gap(fenv):
     at_wall = np.abs(x3 - 3.5) < 0.15
     assert at_wall.any() and np.max(np.abs(y3[at_wall] - y4[at_wall])) < 0.7
     assert abs((y3[-1] - y4[-1]) - 1.0) < 0.15
+    # the log's own offset: the shaped lateral offset in the gap, the nominal one at the end
+    oy = np.array([np.nan if v is None else v for v in s3["off_y"]])
+    assert np.nanmin(np.abs(oy[at_wall])) < 0.3 and oy[-1] == pytest.approx(0.5, abs=1e-3)
     # leaders per sample (the log's table) never changed: the front pair leads towards +x
     fr = trs["r3"].formation_report()
     assert [fr["leader_sets"][i] for i in sorted(set(s3["leaders"])) if fr["leader_sets"][i]] == [["r1", "r2"]]
