@@ -99,6 +99,10 @@ class Keys:
     def all_roles(self) -> str:
         return f"{self.prefix}/teams/*/roles"
 
+    @property
+    def all_legs(self) -> str:
+        return f"{self.prefix}/teams/*/legs"
+
     # ---------------------------------------------------------------- robots
     def state(self, agent: str) -> str:
         return f"{self.prefix}/robots/{validate_id(agent, 'agent id')}/state"

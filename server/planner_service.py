@@ -61,7 +61,7 @@ from . import errors as E
 from .config import ServiceConfig
 from .keyexpr import Keys, is_valid_id
 from .client import _callback
-from .schema import (AgentTrajectory, ErrorReply, PlanReply, PlanRequest, RoleAssignment, check_trajectory_document,
+from .schema import (AgentTrajectory, ErrorReply, PlanReply, PlanRequest, RoleAssignment, TeamLegs, check_trajectory_document,
                      dumps_json, loads_json)
 
 __all__ = ["PlanJob", "PlannerFn", "ScenarioResolver", "PlannerService", "straight_line_planner", "gpmp2_planner",
@@ -354,7 +354,7 @@ class PlannerService:
         s = self.session
         for key in (self.keys.plan, self.keys.planner_plan(self.id)):
             self._entities.append(s.declare_queryable(key, _callback(self._on_query)))
-        for key in (self.keys.all_trajectories, self.keys.all_roles):
+        for key in (self.keys.all_trajectories, self.keys.all_roles, self.keys.all_legs):
             self._entities.append(s.declare_queryable(key, _callback(self._on_cache_query)))
         self._ros2_pub = None
         self._token = s.liveliness().declare_token(self.keys.alive_planner(self.id))
@@ -556,6 +556,10 @@ class PlannerService:
                                 leaders=tuple(a for a in leaders if a in roles),
                                 formation=sc.formation.name if sc.formation is not None else None)
             publish.append((self.keys.roles(team), ra.to_json()))
+            legs = TeamLegs.from_document(traj, team=team, plan_id=plan_id, planner_id=self.id, stamp=stamp,
+                                          t0=req.options.t0)
+            if legs is not None:  # which agents lead in which leg (trackers switch leaders per leg)
+                publish.append((self.keys.legs(team), legs.to_json()))
             with self._lock:
                 for key, body in publish:
                     if key.startswith(self.keys.prefix + "/"):

@@ -395,6 +395,22 @@ def test_real_planner_end_to_end(make_service, sessions):
     assert "bogus" in err.message
 
 
+def test_real_planner_publishes_the_leg_schedule(make_service, sessions):
+    """A three-goal scenario: the service publishes tvf.legs/1 (three legs, leaders per leg) beside the roles."""
+    from server.planner_service import gpmp2_planner
+
+    make_service("plegs", planner=gpmp2_planner)
+    s = sessions()
+    assert wait_planners(s, ["plegs"])
+    kind, d = ask(s, {"schema": REQ, "scenario": "ch5_three_goals", "options": {"timeout_s": 60}}, timeout=90)
+    assert kind == "ok", d
+    rep = PlanReply.from_dict(d)
+    (legs,) = fetch_latest(s, KEYS.legs("ch5_three_goals")).values()
+    assert legs.plan_id == rep.plan_id and len(legs.legs) == 3
+    assert [lg.index for lg in legs.legs] == [0, 1, 2]
+    assert all(lg.t_end > lg.t_start for lg in legs.legs)
+
+
 def test_real_planner_unreachable_goal_is_plan_no_path(make_service, sessions):
     """A wall sealing the goal: the GPMP2 service answers PLAN_NO_PATH (214) naming the agent and the cut."""
     from server.planner_service import gpmp2_planner
