@@ -33,7 +33,7 @@ from .schema import ErrorReply, Message, PlanReply, PlanRequest, dumps_json, loa
 from .transport import DEFAULT_ENDPOINT, TransportConfig, open_session
 
 __all__ = ["PlanClientError", "PlanRejected", "PlanTimeout", "NoPlannerAvailable", "plan", "list_planners",
-           "make_request", "fetch_latest", "LatestFollower", "RETRY_ELSEWHERE"]
+           "make_request", "scenario_source", "failure_hint", "fetch_latest", "LatestFollower", "RETRY_ELSEWHERE"]
 
 RETRY_ELSEWHERE = ("SERVICE_BUSY", "SHUTTING_DOWN")
 JSON = "application/json"
@@ -75,6 +75,58 @@ def make_request(request, **kw) -> PlanRequest:
     if isinstance(request, str):
         return PlanRequest.from_dict({"schema": PlanRequest.SCHEMA, "scenario": request, **kw})
     raise TypeError(f"request must be a PlanRequest, dict or scenario name, got {type(request).__name__}")
+
+
+def scenario_source(scenario, *, inline: bool | None = None) -> dict:
+    """The scenario part of a request for a command-line SCENARIO argument.
+
+    * a bundled scenario name -> ``{"scenario": name}``;
+    * a scenario file on this machine -> ``{"inline": document}`` plus ``{"maps": {ref: tvf.grid/1}}`` when
+      its ``world.map`` names a map file beside it (:func:`server.mapdata.inline_scenario`): the service never
+      opens a path of the client's machine;
+    * anything else (a path inside one of the service's map folders) -> ``{"scenario": ref}``.
+
+    ``inline=True`` insists on a local file (``FileNotFoundError`` otherwise), ``inline=False`` sends the
+    reference as it is.  Bad files raise the :mod:`maps.errors` exception that names them."""
+    from pathlib import Path
+
+    from .keyexpr import is_valid_id
+
+    ref = str(scenario)
+    if inline is False:
+        return {"scenario": ref}
+    if inline is None and is_valid_id(ref):
+        from maps.scenario import list_scenarios
+
+        if ref in list_scenarios() or not Path(ref).is_file():
+            return {"scenario": ref}
+    path = Path(ref).expanduser()
+    if not path.is_file():
+        if inline:
+            from maps.errors import MapFileNotFoundError
+
+            raise MapFileNotFoundError(f"scenario file {path} not found")
+        return {"scenario": ref}
+    from .mapdata import inline_scenario
+
+    doc, maps = inline_scenario(path)
+    out = {"inline": doc}
+    if maps:
+        out["maps"] = maps
+    return out
+
+
+def failure_hint(scenario, error_name: str) -> str:
+    """What to run next after a rejected plan request (``error_name`` the ``tvf.error/1`` name), or ''."""
+    if error_name.startswith("PLAN_"):
+        return (f"`tvf plan {scenario} --plot plan.png` draws the planned trajectories and where they fail "
+                f"(NO_PATH: where the free space is cut; IN_COLLISION: the colliding stretch)")
+    if error_name in ("START_GOAL_IN_COLLISION", "INVALID_SCENARIO", "MAP_NOT_FOUND", "INVALID_MAP"):
+        return f"`tvf maps show {scenario} --plot map.png` draws the scenario's map, starts and goals"
+    if error_name == "MAP_PATH_FORBIDDEN":
+        return ("send a scenario file of this machine inline (`tvf request PATH`, the default for a local file), "
+                "or add its folder to the planner's map_folders")
+    return ""
 
 
 def list_planners(session, *, prefix: str = DEFAULT_PREFIX, timeout_s: float = 1.0) -> list[str]:

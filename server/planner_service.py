@@ -152,6 +152,26 @@ class ScenarioResolver:
         doc["world"] = {**world, "map": str(path)}
         return doc
 
+    def _inline_grid(self, doc: dict, maps):
+        """The occupancy grid an inline scenario's ``world.map`` names in the request's ``maps`` (server.mapdata,
+        ``tvf.grid/1``), with ``world.map`` taken out of ``doc`` (and the bounds set from the grid when the
+        document has none); None when the request carries no map data."""
+        if not maps:
+            return None
+        from .mapdata import decode_grid
+
+        world = doc.get("world") if isinstance(doc, dict) else None
+        ref = world.get("map") if isinstance(world, dict) else None
+        unused = sorted(k for k in maps if k != ref)
+        if unused:
+            raise E.InvalidMessageError(f"map data for {', '.join(map(repr, unused))}, which the inline scenario's "
+                                        f"world.map ({ref!r}) does not name", path="maps")
+        grid = decode_grid(maps[ref], max_cells=self.config.limits.max_grid_cells, path=f"maps.{ref}")
+        w = {k: v for k, v in world.items() if k != "map"}
+        w.setdefault("bounds", [float(v) for v in grid.extent])
+        doc["world"] = w
+        return grid
+
     def _scenario_file(self, ref: str) -> Path:
         bases = [Path(p) for p in self.config.map_folders]
         if is_valid_id(ref):  # a name: bundled first, then <folder>/<name>.yaml
@@ -175,9 +195,21 @@ class ScenarioResolver:
         from maps.scenario import parse_scenario
 
         if req.inline is not None:
-            doc = self._sanitize_map(copy.deepcopy(req.inline), None)
+            doc = copy.deepcopy(req.inline)
+            grid = self._inline_grid(doc, req.maps)
             name = doc.get("name") if isinstance(doc.get("name"), str) else "inline"
-            sc = parse_scenario(doc, source=f"inline:{name}"[:200], base_dir=None)
+            if grid is None:
+                doc = self._sanitize_map(doc, None)
+                sc = parse_scenario(doc, source=f"inline:{name}"[:200], base_dir=None)
+            else:  # the map's cells came with the request: no file is opened
+                from dataclasses import replace
+
+                from maps.scenario import check_scenario_collisions
+                from maps.world import World
+
+                sc = parse_scenario(doc, source=f"inline:{name}"[:200], base_dir=None, check_collisions=False)
+                sc = replace(sc, world=World(bounds=sc.world.bounds, primitives=sc.world.primitives, grid=grid))
+                check_scenario_collisions(sc)
         else:
             path = self._scenario_file(req.scenario)
             st = path.stat()

@@ -436,13 +436,20 @@ class PlanRequest(Message):
     scenario: str | None = F("bundled scenario name (e.g. ch5_gp_case1) or a scenario file path inside an allowed "
                              "map folder", None, max_length=4096)
     inline: JsonObject | None = F("inline scenario document (schema tvf.scenario/1, see docs/scenarios.md); a "
-                                  "world.map reference must name a bundled map or a file in an allowed folder", None)
+                                  "world.map reference must name a bundled map or a file in an allowed folder, or "
+                                  "a key of 'maps'", None)
+    maps: dict[str, JsonObject] | None = F("only with 'inline': map data for its world.map reference, sent by the "
+                                           "client instead of a path of its machine: reference -> tvf.grid/1 "
+                                           "object {schema, resolution, origin, width, height, encoding, data} "
+                                           "(docs/wire.md)", None, max_items=8)
     team: str | None = _ids("team id used for the publish keys; null = the scenario's name", default=None)
     options: PlanOptions = F("plan options", factory=PlanOptions)
 
     def _check(self):
         if (self.scenario is None) == (self.inline is None):
             raise _bad("scenario", "give exactly one of 'scenario' (a name or path) and 'inline' (a document)")
+        if self.maps is not None and self.inline is None:
+            raise _bad("maps", "map data goes with an 'inline' scenario (its world.map reference)")
 
 
 @dataclass(frozen=True, kw_only=True)

@@ -16,17 +16,66 @@ def add_endpoint_args(p, *, listen: bool = True, connect: bool = True) -> None:
 
 
 def stop_event_on_signals() -> threading.Event:
-    """An event set by SIGINT / SIGTERM (installed only in the main thread)."""
+    """An event set by SIGINT / SIGTERM (installed only in the main thread); ``ev.reason`` names the signal
+    and ``ev.signum`` is its number (None until one arrives)."""
     ev = threading.Event()
+    ev.reason = None
+    ev.signum = None
     if threading.current_thread() is threading.main_thread():
+        def handler(signum, _frame):
+            if ev.signum is None:
+                ev.signum = signum
+                ev.reason = signal.Signals(signum).name
+            ev.set()
+
         for sig in (signal.SIGINT, signal.SIGTERM):
-            signal.signal(sig, lambda *_: ev.set())
+            signal.signal(sig, handler)
     return ev
+
+
+def exit_with_parent() -> None:
+    """When started by ``tvf demo`` (env ``TVF_EXIT_WITH_PARENT`` = its pid): ask Linux for SIGTERM when the
+    parent dies (PR_SET_PDEATHSIG), so that a demo killed with SIGKILL leaves no process behind.  If the
+    parent is already gone, end now.  No-op elsewhere."""
+    import os
+
+    want = os.environ.get("TVF_EXIT_WITH_PARENT")
+    if not want or not want.isdigit():
+        return
+    try:
+        import ctypes
+
+        libc = ctypes.CDLL(None, use_errno=True)
+        libc.prctl(1, int(signal.SIGTERM), 0, 0, 0)  # PR_SET_PDEATHSIG = 1
+    except (OSError, AttributeError):  # not Linux: --lifetime is the safety net
+        return
+    if os.getppid() != int(want):
+        os.kill(os.getpid(), signal.SIGTERM)
 
 
 def lifetime_arg(p) -> None:
     p.add_argument("--lifetime", type=float, default=None, metavar="S",
                    help="exit by itself after S seconds (safety net for scripted runs)")
+
+
+def open_until(tc, retry_s: float, stop: threading.Event):
+    """Open a Zenoh session, retrying every 0.1 s for up to ``retry_s`` while the router is not up, and giving
+    up at once (None) when ``stop`` is set; raises :class:`server.errors.TransportError` after ``retry_s``."""
+    import time
+
+    from server.errors import TransportError
+    from server.transport import open_session
+
+    end = time.monotonic() + max(0.0, retry_s)
+    while True:
+        if stop.is_set():
+            return None
+        try:
+            return open_session(tc)
+        except TransportError:
+            if time.monotonic() + 0.1 >= end:
+                raise
+            stop.wait(0.1)
 
 
 # --------------------------------------------------------------------------- output paths, progress, files written

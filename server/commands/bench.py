@@ -33,6 +33,7 @@ SUITES = {
     "formation": "server.experiments.formation:bench",
     "refine": "server.experiments.refine:bench",
     "planner": "server.experiments.planner_suite:bench",
+    "e2e": "server.experiments.e2e:bench",
 }
 """Suite name -> "module:function"; later suites (apf, formation) add one line each."""
 

@@ -1,4 +1,11 @@
-"""`tvf request SCENARIO` — send one plan request over Zenoh and print the reply summary (or write it)."""
+"""`tvf request SCENARIO` — send one plan request over Zenoh and print the reply summary (or write it).
+
+SCENARIO is a bundled name, or a scenario file on this machine: it is sent inline, with the cells of a map file
+it names beside it (``tvf.grid/1`` in the request's ``maps``), so the planner never opens a path of this machine
+(:func:`server.client.scenario_source`).  ``--by-path`` sends the reference for the planner's own map folders.
+Exit codes: 0 planned; 1 the plan did not succeed (status, message and a hint on stderr); 2 bad input or a
+rejected request; 3 no planner / transport error / timeout.
+"""
 from __future__ import annotations
 
 import argparse
@@ -11,9 +18,14 @@ from ._common import add_endpoint_args
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("request", help="send one plan request to the planner services over Zenoh")
-    p.add_argument("scenario", help="bundled scenario name, a scenario path on the planner's allowed map folders, "
-                                    "or --inline: a local scenario file sent inline")
-    p.add_argument("--inline", action="store_true", help="read SCENARIO locally (YAML/JSON) and send it inline")
+    p.add_argument("scenario", help="bundled scenario name, or a scenario file on this machine (sent inline, with "
+                                    "the cells of a map file it names beside it), or with --by-path a scenario "
+                                    "path inside one of the planner's map folders")
+    g = p.add_mutually_exclusive_group()
+    g.add_argument("--inline", action="store_true",
+                   help="SCENARIO must be a local file (YAML/JSON); send it inline (the default for an existing file)")
+    g.add_argument("--by-path", action="store_true",
+                   help="send SCENARIO as a reference the planner resolves in its own map folders")
     add_endpoint_args(p, listen=False)
     p.add_argument("--timeout", type=float, default=60.0, metavar="S", help="overall timeout (default 60 s)")
     p.add_argument("--planner-timeout", type=float, default=None, metavar="S",
@@ -28,18 +40,11 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def _request_dict(args) -> dict:
+    from server.client import scenario_source
     from server.errors import InvalidMessageError
 
     d = {"schema": "tvf.plan_request/1"}
-    if args.inline:
-        import yaml
-
-        path = Path(args.scenario)
-        if not path.is_file():
-            raise InvalidMessageError(f"scenario file {path} not found")
-        d["inline"] = yaml.safe_load(path.read_text())
-    else:
-        d["scenario"] = args.scenario
+    d.update(scenario_source(args.scenario, inline=True if args.inline else (False if args.by_path else None)))
     if args.team:
         d["team"] = args.team
     opts: dict = {}
@@ -64,6 +69,7 @@ def _request_dict(args) -> dict:
 
 
 def run(args) -> int:
+    from maps.errors import MapError
     from server import client
     from server.errors import RequestError, ServerError, TransportError
     from server.keyexpr import DEFAULT_PREFIX
@@ -71,7 +77,7 @@ def run(args) -> int:
 
     try:
         req = client.make_request(_request_dict(args))
-    except (RequestError, ValueError) as exc:
+    except (RequestError, MapError, ValueError) as exc:
         print(f"tvf request: error: {exc}", file=sys.stderr)
         return 2
     try:
@@ -79,6 +85,9 @@ def run(args) -> int:
                             connect=tuple(args.connect or (DEFAULT_ENDPOINT,)))
     except client.PlanRejected as exc:
         print(f"tvf request: {exc}", file=sys.stderr)
+        hint = client.failure_hint(args.scenario, exc.name)
+        if hint:
+            print(f"tvf request: hint: {hint}", file=sys.stderr)
         if args.out:
             Path(args.out).write_text(json.dumps(exc.error.to_dict(), indent=1))
         return 1 if exc.name.startswith("PLAN_") else 2

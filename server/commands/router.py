@@ -4,7 +4,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from ._common import lifetime_arg, stop_event_on_signals
+from ._common import exit_with_parent, lifetime_arg, stop_event_on_signals
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -18,12 +18,15 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args) -> int:
+    stop = stop_event_on_signals()
+    exit_with_parent()
     from server.errors import ConfigError, TransportError
     from server.router import run_router
     from server.transport import DEFAULT_ENDPOINT
 
     listen = tuple(args.listen or (DEFAULT_ENDPOINT,))
-    stop = stop_event_on_signals()
+    if stop.is_set():
+        return 0
     try:
         return run_router(listen, tuple(args.connect or ()), stop=stop, lifetime_s=args.lifetime,
                           on_ready=lambda: print(f"tvf router: listening on {', '.join(listen)}", flush=True))

@@ -5,7 +5,7 @@ import argparse
 import sys
 import time
 
-from ._common import add_endpoint_args, lifetime_arg, stop_event_on_signals
+from ._common import add_endpoint_args, exit_with_parent, lifetime_arg, open_until, stop_event_on_signals
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -56,9 +56,12 @@ def build_config(args):
 
 
 def run(args) -> int:
+    # signals first: a SIGINT / SIGTERM while GTSAM loads or the router is still being reached ends the start
+    # cleanly (exit 0) instead of a traceback or a default-action death
+    stop = stop_event_on_signals()
+    exit_with_parent()
     from server.errors import ConfigError, InvalidIdError, TransportError
     from server.planner_service import PlannerService, default_planner
-    from server.transport import open_session
 
     try:
         cfg = build_config(args)
@@ -73,12 +76,15 @@ def run(args) -> int:
     except (ConfigError, InvalidIdError) as exc:
         print(f"tvf serve: error: {exc}", file=sys.stderr)
         return 2
-    stop = stop_event_on_signals()
+    if stop.is_set():
+        return 0
     try:
-        session = open_session(cfg.transport, retry_s=args.connect_timeout)
+        session = open_until(cfg.transport, args.connect_timeout, stop)
     except TransportError as exc:
         print(f"tvf serve: error: {exc}", file=sys.stderr)
         return 3
+    if session is None:  # stopped while connecting
+        return 0
     try:
         with PlannerService(session, cfg, planner=planner) as svc:
             where = ", ".join([f"connect {e}" for e in cfg.transport.connect] + [f"listen {e}" for e in cfg.transport.listen])

@@ -11,7 +11,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from ._common import add_endpoint_args, lifetime_arg, stop_event_on_signals
+from ._common import add_endpoint_args, exit_with_parent, lifetime_arg, open_until, stop_event_on_signals
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -79,23 +79,43 @@ def build_config(args):
 
 
 def run(args) -> int:
+    # signals first: SIGINT / SIGTERM during the start (imports, reaching the router) end it cleanly (exit 0);
+    # once running, they end the control loop and the run log is written (Tracker.close)
+    stop = stop_event_on_signals()
+    exit_with_parent()
     from controllers.errors import ControllerError
     from maps.errors import MapError
+    from maps.scenario import load_scenario
     from server.errors import ConfigError, InvalidIdError, TransportError
     from server.tracker import Tracker
+    from server.transport import TransportConfig
 
     try:
         cfg = build_config(args)
-        tr = Tracker(cfg)
+        sc = load_scenario(cfg.scenario)
+        sc.agent(cfg.agent)  # unknown agent: exit 2 before any connection attempt
     except (ConfigError, InvalidIdError, MapError) as exc:
         print(f"tvf track: error: {exc}", file=sys.stderr)
         return 2
-    stop = stop_event_on_signals()
+    try:
+        session = open_until(TransportConfig(mode="client", connect=cfg.connect), cfg.connect_timeout_s, stop)
+    except TransportError as exc:
+        print(f"tvf track: error: {exc}", file=sys.stderr)
+        return 3
+    if session is None:  # stopped while connecting
+        return 0
+    try:
+        tr = Tracker(cfg, session=session, scenario=sc)
+    except (ConfigError, InvalidIdError, MapError) as exc:
+        print(f"tvf track: error: {exc}", file=sys.stderr)
+        _close(session)
+        return 2
     try:
         tr.start()
     except TransportError as exc:
         print(f"tvf track: error: {exc}", file=sys.stderr)
         tr.close()
+        _close(session)
         return 3
     try:
         smp = tr.source.state()
@@ -107,7 +127,8 @@ def run(args) -> int:
         print(f"tvf track: error: {exc}", file=sys.stderr)
         return 1
     finally:
-        tr.close()
+        tr.close()  # writes the run log
+        _close(session)
     s = tr.stats
     mc = s["min_clearance_m"]
     clr = f", min clearance {mc:.3f} m" if mc != float("inf") else ""
@@ -115,3 +136,10 @@ def run(args) -> int:
           f"{s['published']} states published, collisions {s['collisions_obstacle']} obstacle / "
           f"{s['collisions_agent']} agent{clr}", flush=True)
     return 0
+
+
+def _close(session) -> None:
+    try:
+        session.close()
+    except Exception:
+        pass

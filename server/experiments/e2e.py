@@ -1,0 +1,206 @@
+"""The demo pipeline on every bundled scenario, next to ``tvf sim`` (``tvf bench e2e``).
+
+For each scenario (``--case NAME`` selects some):
+
+* **pipeline** — :func:`server.demo.run_demo`: ``tvf router``, ``tvf serve`` (GPMP2), one ``tvf track`` per
+  agent as separate processes on loopback, plan first, then drive every leg of the plan (×4 simulated
+  time, :data:`DEFAULT_TIME_SCALE`); the row takes the demo's ``summary.json`` figures;
+* **simulator** — what ``tvf sim SCENARIO`` runs (:mod:`server.commands.sim`: TSMC, the novel LiDAR APF when
+  the map has obstacles, the formation logic chosen by ``--formation auto``), with collisions counted instead
+  of stopping the run (``collision=count``), figures from :func:`controllers.formation_loop.formation_metrics`.
+
+Row keys (``--json``): ``scenario``, ``plan_status``, ``plan_time_s``, ``reached``, ``goals_reached``,
+``goals_total``, ``collisions``, ``min_clearance_m``, ``formation_rms_m``, ``goal_time_s`` (team time to the
+last goal), ``sim_time_s`` / ``wall_time_s`` (the drive's length on the team clock / the wall clock),
+``demo_wall_s`` (the whole demo: process start, plan, drive, stop), ``lost_agents``, and the same figures of
+``tvf sim`` under ``sim_``: ``sim_reached``, ``sim_status``, ``sim_collisions``, ``sim_min_clearance_m``,
+``sim_formation_rms_m``, ``sim_goal_time_s`` (its t_end when the run succeeded: goal reached, or a reference
+tracked to its end), ``sim_sim_time_s`` (its
+simulated length), ``sim_wall_time_s``; then the comparison ``d_goal_time_rel`` (pipeline / sim − 1),
+``d_min_clearance_m``, ``d_formation_rms_m`` (pipeline − sim) and ``close_to_sim`` (within 20 %, 0.05 m,
+0.05 m), and ``converged`` = reached with zero collisions (what ``tvf bench`` counts).
+"""
+from __future__ import annotations
+
+import math
+import shutil
+import tempfile
+import time
+from pathlib import Path
+
+__all__ = ["all_cases", "sim_figures", "pipeline_row", "bench", "markdown_table", "TIME_REL_TOL",
+           "CLEARANCE_TOL_M", "RMS_TOL_M"]
+
+TIME_REL_TOL = 0.20
+"""Pipeline and simulator agree when the time to the last goal differs by at most 20 % ..."""
+CLEARANCE_TOL_M = 0.05
+"""... the minimum clearance by at most 0.05 m ..."""
+RMS_TOL_M = 0.05
+"""... and the formation RMS by at most 0.05 m (the issue's thresholds)."""
+
+
+def all_cases() -> tuple[str, ...]:
+    from maps.scenario import list_scenarios
+
+    return tuple(list_scenarios())
+
+
+def _r(x, nd=4):
+    if x is None or (isinstance(x, float) and not math.isfinite(x)):
+        return None
+    return round(float(x), nd)
+
+
+def sim_figures(name: str, *, dt: float | None = None, seed: int | None = None) -> dict:
+    """``tvf sim NAME``'s run (module docstring) as ``sim_*`` figures."""
+    from controllers.formation_loop import formation_metrics, wants_formation_hook
+    from controllers.simulate import simulation_from_scenario
+    from maps.scenario import load_scenario
+
+    sc = load_scenario(name)
+    has_obst = len(sc.world.primitives) > 0 or sc.world.grid is not None
+    method = "novel" if has_obst and any(a.is_ground for a in sc.agents) else "none"
+    fmode = "off"
+    if wants_formation_hook(sc):
+        fmode = "planned" if ("planner" in sc.parameters and sc.goals and not sc.formation_set) else "supervised"
+    fhook = None
+    if fmode == "supervised":
+        from controllers.formation_loop import formation_hook_from_scenario
+
+        fhook = formation_hook_from_scenario(sc, seed=seed or 0)
+    elif fmode == "planned":
+        from server.experiments.formation import planned_hook
+
+        fhook, _ = planned_hook(sc)
+    avoid = None
+    if method != "none":
+        from controllers.apf import apf_from_scenario
+
+        avoid = apf_from_scenario(sc, method)
+    over = {"collision": "count"}
+    if dt is not None:
+        over["dt"] = dt
+    sim = simulation_from_scenario(sc, "tsmc", seed=seed, sim_overrides=over, avoidance=avoid, formation=fhook)
+    res = sim.run()
+    fm = formation_metrics(res, getattr(fhook, "members", None))
+    reached = bool(res.ok)
+    return {"sim_formation": fmode, "sim_apf": method, "sim_reached": reached, "sim_status": res.status,
+            "sim_collisions": int(fm["collisions"]), "sim_min_clearance_m": fm["min_clearance_m"],
+            "sim_formation_rms_m": fm["formation_rms_m"],
+            "sim_goal_time_s": _r(res.t_end, 2) if reached else None,
+            "sim_sim_time_s": _r(res.t_end, 2), "sim_wall_time_s": _r(res.wall_time_s, 2), "sim_dt_s": res.dt}
+
+
+def pipeline_row(name: str, out_dir: Path, *, time_scale: float = 8.0, plot: bool = False) -> dict:
+    """The demo on ``name`` (module docstring), its figures as a row."""
+    from server.demo import DemoConfig, run_demo
+
+    res = run_demo(DemoConfig(out=out_dir, scenario=name, time_scale=time_scale, plot=plot, verbose=False))
+    s = res.summary
+    return {"scenario": name, "plan_status": s.get("plan_status"), "plan_time_s": _r(s.get("plan_time_s"), 3),
+            "reached": bool(s.get("reached")), "goals_reached": s.get("goals_reached", 0),
+            "goals_total": s.get("goals_total", 0), "collisions": s.get("collisions"),
+            "min_clearance_m": s.get("min_clearance_m"), "formation_rms_m": s.get("formation_rms_m"),
+            "goal_time_s": s.get("time_s"), "sim_time_s": s.get("drive_time_s"), "wall_time_s": s.get("drive_wall_s"),
+            "demo_wall_s": s.get("wall_time_s"), "planned_duration_s": _r(s.get("planned_duration_s"), 2),
+            "lost_agents": s.get("lost_agents", []), "error": s.get("error"), "time_scale": time_scale,
+            "_summary": s}
+
+
+def compare(row: dict) -> dict:
+    """Pipeline − simulator differences and ``close_to_sim`` (module docstring)."""
+    g, sg = row.get("goal_time_s"), row.get("sim_goal_time_s")
+    c, sc = row.get("min_clearance_m"), row.get("sim_min_clearance_m")
+    f, sf = row.get("formation_rms_m"), row.get("sim_formation_rms_m")
+    out = {"d_goal_time_rel": _r(g / sg - 1.0, 3) if g is not None and sg else None,
+           "d_min_clearance_m": _r(c - sc) if c is not None and sc is not None else None,
+           "d_formation_rms_m": _r(f - sf) if f is not None and sf is not None else None}
+    ok = [out["d_goal_time_rel"] is not None and abs(out["d_goal_time_rel"]) <= TIME_REL_TOL,
+          out["d_min_clearance_m"] is not None and abs(out["d_min_clearance_m"]) <= CLEARANCE_TOL_M,
+          out["d_formation_rms_m"] is not None and abs(out["d_formation_rms_m"]) <= RMS_TOL_M]
+    out["close_to_sim"] = all(ok)
+    return out
+
+
+def markdown_table(rows: list[dict]) -> str:
+    head = ["scenario", "plan", "plan [s]", "reached", "goals", "collisions", "to last goal [s]", "drive sim / wall [s]",
+            "min clearance [m]", "formation RMS [m]", "tvf sim: reached", "collisions", "to goal [s]",
+            "min clearance [m]", "formation RMS [m]", "close"]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+
+    def f(x, fmt):
+        return "–" if x is None else format(x, fmt)
+
+    for r in rows:
+        yes = lambda v: "–" if v is None else ("yes" if v else "**no**")  # noqa: E731
+        lines.append("| " + " | ".join([
+            r["scenario"], str(r.get("plan_status")), f(r.get("plan_time_s"), ".2f"), yes(r.get("reached")),
+            f"{r.get('goals_reached', 0)}/{r.get('goals_total', 0)}", f(r.get("collisions"), "d"),
+            f(r.get("goal_time_s"), ".1f"), f"{f(r.get('sim_time_s'), '.0f')} / {f(r.get('wall_time_s'), '.1f')}",
+            f(r.get("min_clearance_m"), ".3f"), f(r.get("formation_rms_m"), ".3f"), yes(r.get("sim_reached")),
+            f(r.get("sim_collisions"), "d"), f(r.get("sim_goal_time_s"), ".1f"), f(r.get("sim_min_clearance_m"), ".3f"),
+            f(r.get("sim_formation_rms_m"), ".3f"), "–" if "close_to_sim" not in r else ("yes" if r["close_to_sim"] else "no")])
+            + " |")
+    return "\n".join(lines) + "\n"
+
+
+DEFAULT_TIME_SCALE = 4.0
+"""[1] simulated seconds per wall second of the suite's demos: half the demo's ×8, so that six trackers and
+their LiDAR keep up with the team clock on a shared two-core machine (at ×8 a starved tracker falls seconds
+behind and its neighbours see it stale, which the simulator never does)."""
+
+
+def bench(*, cases=None, plot_dir=None, progress=None, seed: int = 0, time_scale: float = DEFAULT_TIME_SCALE,
+          sim: bool = True, log=None) -> dict:
+    """Run the suite; returns ``{"rows", "markdown"}``.  ``plot_dir`` keeps every demo's output folder
+    (``<plot_dir>/<scenario>/``: summary.json, trajectory.json, paths.png, logs/); without it the demos run in a
+    temporary folder that is removed.  ``progress(label, fraction)`` on a terminal; ``log(line)`` (default: stderr)
+    gets one line per finished scenario."""
+    import sys
+
+    names = tuple(cases) if cases else all_cases()
+    known = set(all_cases())
+    bad = [c for c in names if c not in known]
+    if bad:
+        raise ValueError(f"unknown scenario(s) {', '.join(bad)}; bundled: {', '.join(sorted(known))}")
+    say = log if log is not None else (lambda line: print(line, file=sys.stderr, flush=True))
+    keep = plot_dir is not None
+    root = Path(plot_dir) if keep else Path(tempfile.mkdtemp(prefix="tvf_e2e_"))
+    rows = []
+    t_start = time.perf_counter()
+    try:
+        for i, name in enumerate(names):
+            if progress:
+                progress(f"{name} pipeline", i / len(names))
+            row = pipeline_row(name, root / name, time_scale=time_scale, plot=keep)
+            if sim:
+                if progress:
+                    progress(f"{name} tvf sim", (i + 0.5) / len(names))
+                try:
+                    row.update(sim_figures(name, seed=seed or None))
+                except Exception as exc:  # a simulator failure is a finding of the row, not the end of the suite
+                    row["sim_error"] = f"{type(exc).__name__}: {exc}"
+                row.update(compare(row))
+            row["converged"] = bool(row["reached"] and row["collisions"] == 0)
+            row.pop("_summary", None)
+            rows.append(row)
+            say(f"e2e {i + 1}/{len(names)} {name}: plan {row['plan_status']}, "
+                f"{'reached' if row['reached'] else 'NOT reached'} (goals {row['goals_reached']}/{row['goals_total']}), "
+                f"collisions {row['collisions']}, goal at {row['goal_time_s']} s"
+                + (f"; tvf sim: {'reached' if row.get('sim_reached') else 'not reached'}, goal at "
+                   f"{row.get('sim_goal_time_s')} s" if sim else "")
+                + f"  [{time.perf_counter() - t_start:.0f} s]")
+        if progress:
+            progress("e2e", 1.0)
+    finally:
+        if not keep:
+            shutil.rmtree(root, ignore_errors=True)
+    ok = sum(1 for r in rows if r["converged"])
+    close = sum(1 for r in rows if r.get("close_to_sim"))
+    md = ("## End to end: the demo pipeline on every bundled scenario, next to `tvf sim`\n\n"
+          f"`tvf bench e2e`: `tvf router`, `tvf serve` (GPMP2) and one `tvf track` per agent as processes on "
+          f"loopback, plan first, then drive every leg (simulated time ×{time_scale:g}); `tvf sim` with the same "
+          "controllers and formation logic `--formation auto` chooses, collisions counted. "
+          f"{ok}/{len(rows)} reached with zero collisions; {close}/{len(rows)} within 20 % time to the last goal, "
+          "0.05 m minimum clearance and 0.05 m formation RMS of `tvf sim`.\n\n" + markdown_table(rows))
+    return {"rows": rows, "markdown": md}
