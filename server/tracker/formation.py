@@ -53,64 +53,77 @@ def is_leader_role(role: str | None) -> bool:
     return bool(role) and role[0] == "L" and role[1:].isdigit()
 
 
-def _reference_selection(scenario, slot_ids):
-    """``(centre, goal)`` the planning layer selects the leader slots of a reference scenario with: the reference
-    point at time 0 and one metre along its initial velocity (the supervisor's reference mode); None for point
-    references and for formations whose slots span vehicle classes (planned in layers)."""
+def _selection(scenario, slot_ids):
+    """``(centre, goal)`` the planning layer (:func:`server.planning.build_problem`) selects the leg-0 leader slots
+    with: team goals without a reference: the start centre ``c_0 = mean(start_i − δ_i)`` over the formation
+    members and the first goal; a point reference: ``c_0`` and the point; another reference: the reference point at
+    time 0 and the first team goal, else one metre along the reference's initial velocity.  None: nothing to
+    select towards."""
+    f = scenario.formation
     ref = scenario.reference
-    if ref is None or ref.get("type") == "point":
-        return None
     try:
-        kinds = {scenario.agent(s).is_ground for s in slot_ids}
+        starts = np.array([scenario.agent(s).start[:2] for s in slot_ids], dtype=float).reshape(-1, 2)
     except Exception:
         return None
-    if len(kinds) != 1:
-        return None
-    from controllers.reference import reference_from_dict, sample_reference
+    offs = np.array([f.offsets[s] for s in slot_ids], dtype=float).reshape(-1, 2)
+    c0 = (starts - offs).mean(axis=0)
+    if ref is None:
+        if not scenario.goals:
+            return None
+        return c0, np.asarray(scenario.goals[0], dtype=float)
+    from controllers.reference import reference_duration, reference_from_dict, sample_reference
 
-    P, V, _A, _J = sample_reference(reference_from_dict(dict(ref)), np.array([0.0]))
+    r = reference_from_dict(dict(ref))
+    P, V, _A, _J = sample_reference(r, np.array([0.0]))
+    t_max = float(scenario.section("sim").get("t_max", 100.0))
+    if ref.get("type") == "point" or not min(t_max, reference_duration(r)) > 0:
+        return c0, P[0]
+    if scenario.goals:
+        return P[0], np.asarray(scenario.goals[0], dtype=float)
     v = V[0]
     sp = float(np.hypot(v[0], v[1]))
     return P[0], P[0] + (v / sp if sp > 1e-9 else np.array([1.0, 0.0]))
 
 
 def role_slots(scenario) -> dict[str, str]:
-    """``role -> slot id`` (slot ids = the keys of the scenario's formation offsets); empty without a formation,
-    or without a team goal and a (non-point, one vehicle class) reference (then every planned agent is a leader
-    of its own trajectory)."""
+    """``role -> slot id`` (slot ids = the keys of the scenario's formation offsets) as the planning layer names
+    the roles of leg 0 (:func:`server.planning.build_problem`): the formation's layers (one per vehicle class when
+    slots coincide across classes, ``ch3_six_agents``), in each the leader slots of :func:`_selection` by
+    :func:`server.planning.select_leader_slots`; ``L1, L2, …`` over the layers' leader slots (layer order, slot
+    order), then ``F1, F2, …`` over the remaining slots.  Empty without a formation or anything to plan towards."""
     f = scenario.formation
     if f is None:
         return {}
     slot_ids = list(f.offsets)
-    offs = np.array([f.offsets[s] for s in slot_ids], dtype=float).reshape(-1, 2)
-    if scenario.goals:
-        starts = np.array([a.start[:2] for a in scenario.agents], dtype=float)
-        centre = starts.mean(axis=0)
-        goal = np.asarray(scenario.goals[0], dtype=float)
-    else:
-        sel = _reference_selection(scenario, slot_ids)
-        if sel is None:
-            return {}
-        centre, goal = sel
-    try:
-        from controllers.formation import select_leaders
+    sel = _selection(scenario, slot_ids)
+    if sel is None:
+        return {}
+    centre, goal = (np.asarray(x, dtype=float) for x in sel)
+    if float(np.hypot(*(goal - centre))) < 1e-9:
+        goal = centre + np.array([1.0, 0.0])
+    from server.planning import _layers_of, select_leader_slots
 
-        idx = np.sort(np.asarray(select_leaders(offs, centre, goal), dtype=int))
-    except Exception:  # the planning layer's fallback: rank by δ·ĝ, front two
-        g = goal - centre
-        n = np.linalg.norm(g)
-        ghat = g / n if n > 0 else np.array([1.0, 0.0])
-        score = offs @ ghat
-        idx = np.sort(np.lexsort((np.arange(len(score)), -np.round(score, 9)))[: min(2, len(score))])
+    try:
+        layers = _layers_of(scenario, slot_ids)
+    except Exception:
+        return {}
+    lead_of = []
+    for ly in layers:
+        offs = np.array([f.offsets[s] for s in ly], dtype=float).reshape(-1, 2)
+        idx, _rule = select_leader_slots(offs, centre, goal)
+        lead_of.append([ly[i] for i in sorted(int(i) for i in idx)])
     out: dict[str, str] = {}
-    lead = [slot_ids[i] for i in idx]
-    for k, s in enumerate(lead):
-        out[f"L{k + 1}"] = s
+    li = 0
+    for lead in lead_of:
+        for s in lead:
+            li += 1
+            out[f"L{li}"] = s
     fi = 0
-    for s in slot_ids:
-        if s not in lead:
-            fi += 1
-            out[f"F{fi}"] = s
+    for ly, lead in zip(layers, lead_of):
+        for s in ly:
+            if s not in lead:
+                fi += 1
+                out[f"F{fi}"] = s
     return out
 
 

@@ -212,10 +212,13 @@ def test_plan_track_time_origin_from_stamp():
     assert tr.position(40.5) == pytest.approx((0.5, 0.0))
 
 
-@pytest.mark.parametrize("name", ["ch5_gp_case1", "ch5_three_goals", "ch5_three_goals_hex", "ch6_hetero"])
+@pytest.mark.parametrize("name", ["ch5_gp_case1", "ch5_three_goals", "ch5_three_goals_hex", "ch6_hetero",
+                                  "ch3_six_agents", "ch6_circle", "ch6_tri_line", "ch5_decentralised"])
 def test_role_slots_match_planning_layer(name):
     """role -> slot recomputed from the scenario agrees with server.planning.build_problem's roles (the roles
-    the planner publishes) when agents sit on their own slots."""
+    the planner publishes) when agents sit on their own slots; also for a point reference planned in layers
+    (ch3_six_agents: roles L1..L4 over the ground and quadrotor layers, F1, F2 — an empty mapping there left
+    the followers without a slot, waiting) and for reference scenarios."""
     from maps.scenario import load_scenario
     from server.planning import build_problem
 
