@@ -44,7 +44,9 @@ def test_demo_end_to_end(tmp_path, capsys):
     out = tmp_path / "demo"
     saved = {sig: signal.getsignal(sig) for sig in (signal.SIGINT, signal.SIGTERM)}
     try:
-        rc = main(["demo", "--out", str(out), "--time-scale", "10"])
+        # ×4 (as tvf bench e2e): at ×10 four tracker processes fall seconds behind the team clock on two
+        # loaded cores and the followers see stale neighbours, which the assertions below are not about
+        rc = main(["demo", "--out", str(out), "--time-scale", "4"])
     finally:
         for sig, h in saved.items():
             signal.signal(sig, h)
