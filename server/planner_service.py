@@ -200,14 +200,14 @@ class ScenarioResolver:
             name = doc.get("name") if isinstance(doc.get("name"), str) else "inline"
             if grid is None:
                 doc = self._sanitize_map(doc, None)
-                sc = parse_scenario(doc, source=f"inline:{name}"[:200], base_dir=None)
+                sc = parse_scenario(doc, source=f"inline:{name}"[:200], base_dir=None, map_dirs=self.roots)
             else:  # the map's cells came with the request: no file is opened
                 from dataclasses import replace
 
                 from maps.scenario import check_scenario_collisions
                 from maps.world import World
 
-                sc = parse_scenario(doc, source=f"inline:{name}"[:200], base_dir=None, check_collisions=False)
+                sc = parse_scenario(doc, source=f"inline:{name}"[:200], base_dir=None, check_collisions=False, map_dirs=self.roots)
                 sc = replace(sc, world=World(bounds=sc.world.bounds, primitives=sc.world.primitives, grid=grid))
                 check_scenario_collisions(sc)
         else:
@@ -232,7 +232,7 @@ class ScenarioResolver:
                 raise ScenarioError(f"not valid YAML: {exc}", source=source) from exc
             if isinstance(doc, dict):
                 doc = self._sanitize_map(doc, path.parent)
-            sc = parse_scenario(doc, source=source, base_dir=path.parent)
+            sc = parse_scenario(doc, source=source, base_dir=path.parent, map_dirs=self.roots)
             with self._lock:  # Scenario is frozen: safe to share between requests
                 self._cache[ck] = sc
                 while len(self._cache) > _SCENARIO_CACHE:

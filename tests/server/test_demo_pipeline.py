@@ -372,7 +372,9 @@ def test_router_restarted_mid_drive_trackers_keep_driving_and_reconnect(tmp_path
     raised to 8 s: a restart cuts every liveliness token for its downtime + the router's start (~1.3 s) + the
     clients' reconnection (~1.5 s), and with the default 3 s the role managers would take the partition for lost
     agents and reassign roles (server.role_manager)."""
-    r, s, out = _demo(tmp_path, "router", "--fault", "restart_router@20+0.5", "--reassign-grace", "8")
+    # ×4 team time (as tvf bench e2e): at the demo's ×8 the trackers lag on loaded cores, which this test is not about
+    r, s, out = _demo(tmp_path, "router", "--fault", "restart_router@20+0.5", "--reassign-grace", "8",
+                      "--time-scale", "4")
     ev = s["faults"][0]
     assert ev["fault"] == "restart_router" and ev["resumed_t_s"] > ev["t_s"]
     assert set(s["pids"]) >= {"router", "router_2"} and s["exit_codes"]["router_2"] == 0
