@@ -77,6 +77,11 @@ __all__ = ["TrackerError", "TrackerConfig", "Tracker", "View", "MODES"]
 
 log = logging.getLogger("tvf.track")
 JSON = "application/json"
+TRAIL_END_M = 0.05
+"""[m] a leader within this arc length of its leg path's end has arrived (trail release, :meth:`Tracker._trail`)."""
+TRAIL_RELEASE_M = 0.25
+"""[m] a trailing follower this close to its trail point while its leader rests at the path's end leaves the trail
+for its slot (for the rest of that leg)."""
 MODES = ("waiting", "tracking", "holding", "following", "stopping", "stopped", "idle")
 """waiting: no plan for my role yet (hold); tracking: leader on its trajectory; holding: leader past the end
 of its trajectory (holds the end); following: follower on its slot; stopping / stopped: follower without a
@@ -298,6 +303,7 @@ class Tracker:
         self._ranges = None
         self._next_scan = -math.inf
         self._followed_key = None
+        self._trail_released = None  # the LeaderPath whose trail this follower left at the path's end
         try:
             self.formation_kind = formation_kind(self.scenario, config.formation)
         except ValueError as exc:
@@ -650,7 +656,7 @@ class Tracker:
                     return ("tracking" if ts < tr.t_end else "holding"), d
                 d = fm.decision
                 if d is not None and self.agent in d.neighbours:
-                    return self._follow_decision(t, d)
+                    return self._follow_decision(t, d, smp)
                 lv = self._leg_follow_view(t)
                 if lv is not None:
                     return self._follow(t, lv[0], lv[1], lv[2])
@@ -686,7 +692,7 @@ class Tracker:
         di = shape.offset_rate(offset, t) if shape is not None else (0.0, 0.0)
         return "following", (oi[0] + sx / n, oi[1] + sy / n, di[0] + svx / n, di[1] + svy / n, 0.0, 0.0)
 
-    def _follow_decision(self, t, d):
+    def _follow_decision(self, t, d, smp=None):
         """Slot target from the formation decision: ``δ_i(t) + mean_j (p_j(t) - δ_j(t))`` over the fresh agents
         this one receives from, the ramped offset rates as velocity feed-forward."""
         fm = self.formation
@@ -711,12 +717,12 @@ class Tracker:
         di = fm.offset_rate(self.agent, t)
         cx, cy, cvx, cvy = sx / n, sy / n, svx / n, svy / n
         if d.leaders and self.agent not in d.leaders and d.state in ("shaping", "expanding"):
-            tr = self._trail(t, d, cx, cy, cvx, cvy, oi)
+            tr = self._trail(t, d, cx, cy, cvx, cvy, oi, smp)
             if tr is not None:
                 return "following", tr
         return "following", (oi[0] + cx, oi[1] + cy, di[0] + cvx, di[1] + cvy, 0.0, 0.0)
 
-    def _trail(self, t, d, cx, cy, cvx, cvy, oi):
+    def _trail(self, t, d, cx, cy, cvx, cvy, oi, smp=None):
         """While the team shapes through a gap, a follower behind a leader keeps its along-track distance *along
         that leader's planned path* (through the gap where the leader passed it, round the corner it took
         behind it) instead of straight behind in the travel heading (which cuts the corner through the wall).
@@ -724,13 +730,16 @@ class Tracker:
         r = δ_i - δ_l is split in that frame into a (< 0: behind) and b (lateral); with the leader's estimated
         position m = c + δ_l located on its path, the target is the path point |a| (arc length) behind m plus b
         along that point's normal, shifted by m's deviation from the path; the feed-forward is the team's speed
-        along the path there.  None: not a formation member, no leader ahead, or no path (plain slot target).
+        along the path there.  The frame is the running leg's direction (:meth:`_trail_frame`).  Once the leader
+        rests at its path's end and the follower came within ``TRAIL_RELEASE_M`` of its trail point, the trail is
+        released for that path: the follower takes its slot at the goal.  None: not a formation member, no leader
+        ahead, no path, or released (plain slot target).
         ``tvf sim`` gets the same effect from its virtual leader, which runs along the gap's axis until the
         whole formation is through."""
         fm = self.formation
         if fm.replica is None or self.agent not in fm.replica.index:
             return None
-        hx, hy = math.cos(d.heading), math.sin(d.heading)
+        hx, hy = self._trail_frame(t, d)
         best = None
         for a in d.leaders:
             ol = fm.offset(a, t)
@@ -758,7 +767,31 @@ class Tracker:
         pq, uq = path.at(s_now + a)
         ex, ey = mx - pm[0], my - pm[1]
         sp = cvx * u[0] + cvy * u[1]
-        return (pq[0] - b * uq[1] + ex, pq[1] + b * uq[0] + ey, sp * uq[0], sp * uq[1], 0.0, 0.0)
+        out = (pq[0] - b * uq[1] + ex, pq[1] + b * uq[0] + ey, sp * uq[0], sp * uq[1], 0.0, 0.0)
+        if self._trail_released is path:
+            return None
+        if s_now >= float(path.s[-1]) - TRAIL_END_M and smp is not None \
+                and math.hypot(smp.x - out[0], smp.y - out[1]) <= TRAIL_RELEASE_M:
+            # the leader rests at its path's end and this follower came along the path to its trail point: from
+            # here it takes its slot at the goal (the trail point |a| of arc behind a bend is not the slot)
+            self._trail_released = path
+            self._event("trail_released", leader=lead, t=t)
+            return None
+        return out
+
+    def _trail_frame(self, t, d) -> tuple[float, float]:
+        """Unit travel direction the trail splits offsets in: the running leg's direction (previous goal, or the
+        start centre, to the leg's goal: the way the leaders' planned path goes), else the decision's heading.
+        The decision's heading is the bearing from the (estimated) centre to the goal: it swings round as the
+        centre closes on the goal and is frozen at an arbitrary angle once the supervisor is done, which turned
+        the along/lateral split by up to 180° at the last goal (``ch5_decentralised``: a follower sent across
+        the obstacle and back through the gap)."""
+        sched = self.formation.leg_at(t)
+        if sched is not None:
+            fwd = self._leg_forward(sched[1])
+            if fwd is not None:
+                return fwd
+        return math.cos(d.heading), math.sin(d.heading)
 
     def _leg_follow_view(self, t):
         """``(neighbours, offset, shape)`` of this agent as a follower in the leg running at ``t`` (planned

@@ -671,3 +671,65 @@ def test_stale_neighbours_while_shaping_make_the_follower_brake(fenv):
     assert wait_until(lambda: r3.mode == "following", 10.0)
     assert not any(e["event"] == "replica_failed" for e in r3.events)
     assert r3.stats["collisions_obstacle"] == 0
+
+
+def _trail_standin(heading_leg_goals=((2.5, -1.0), (2.5, 1.3))):
+    """A stand-in tracker for Tracker._trail at the last goal of ch5_decentralised: leaders r1 (δ = (-0.75, 0.75))
+    and r2 at rest at the end of their +y leg paths, follower r4 (δ = (-0.75, -0.75)) behind r1."""
+    from types import SimpleNamespace as NS
+
+    from server.tracker.core import Tracker
+    from server.tracker.team import LeaderPath
+
+    class Line:  # from (x, -1.45) to (x, 2.05) in 10 s, at rest after
+        def __init__(self, x):
+            self.x = x
+
+        def sample(self, t):
+            t = min(max(t, 0.0), 10.0)
+            return (self.x, -1.45 + 0.35 * t, 0.0, 0.35 if t < 10.0 else 0.0, 0.0, 0.0)
+
+    paths = {"r1": LeaderPath([Line(1.75)], 0.0, 10.0), "r2": LeaderPath([Line(3.25)], 0.0, 10.0)}
+    offs = {"r1": (-0.75, 0.75), "r2": (0.75, 0.75), "r3": (0.75, -0.75), "r4": (-0.75, -0.75)}
+    legs = NS(legs=[NS(kind="goal", goal=g, index=k) for k, g in enumerate(heading_leg_goals)])
+    fm = NS(replica=NS(index={a: i for i, a in enumerate(offs)}), offset=lambda a, t: offs[a],
+            leader_path=lambda t, lead: paths[lead[0]], leg_at=lambda t: (1, legs.legs[1], ("r1", "r2")),
+            schedule=lambda: legs)
+    fake = NS(agent="r4", formation=fm, forward=(0.93, -0.37), _trail_released=None, events=[])
+    fake._event = lambda kind, **kw: fake.events.append(kind)
+    fake._trail_frame = lambda t, d: Tracker._trail_frame(fake, t, d)
+    fake._leg_forward = lambda leg: Tracker._leg_forward(fake, leg)
+    trail = lambda d, smp=None: Tracker._trail(fake, 20.0, d, 2.5, 1.3, 0.0, 0.0, offs["r4"], smp)  # noqa: E731
+    return fake, trail, offs
+
+
+@pytest.mark.parametrize("heading", [0.0, 0.7, math.pi / 2, 2.5, -1.0])
+def test_trail_frame_is_the_legs_direction_not_the_goal_bearing(heading):
+    """The decision's heading (bearing from the estimated centre to the goal) swings and freezes at an arbitrary
+    angle at the last goal; the trail must split offsets along the leg's direction (here +y) whatever it is: r4
+    trails r1, 1.5 m behind it on r1's path (ch5_decentralised sent it across the obstacle and back through the
+    gap with a frame turned by the frozen heading)."""
+    from server.tracker.team import Decision
+
+    _fake, trail, offs = _trail_standin()
+    d = Decision(t=20.0, seq=1, source="r1", leg=1, goal_index=2, goal=None, leaders=("r1", "r2"), offsets=offs,
+                 neighbours={}, centre=(2.5, 1.3), heading=heading, state="shaping")
+    out = trail(d)
+    assert out is not None and out[:2] == pytest.approx((1.75, 0.55), abs=1e-6)
+
+
+def test_trail_released_for_the_slot_once_the_leader_rests_at_its_path_end():
+    """With the leader at rest at its path's end, a follower that came to its trail point leaves the trail (None:
+    the plain slot target) for the rest of that leg, also when it then moves away from the trail point; before it
+    gets there it keeps trailing."""
+    from types import SimpleNamespace as NS
+
+    from server.tracker.team import Decision
+
+    fake, trail, offs = _trail_standin()
+    d = Decision(t=20.0, seq=1, source="r1", leg=1, goal_index=2, goal=None, leaders=("r1", "r2"), offsets=offs,
+                 neighbours={}, centre=(2.5, 1.3), heading=math.pi / 2, state="shaping")
+    assert trail(d, NS(x=1.75, y=-0.8)) is not None          # still on its way along the path: trail
+    assert trail(d, NS(x=1.80, y=0.60)) is None              # at the trail point: released
+    assert fake.events == ["trail_released"]
+    assert trail(d, NS(x=1.75, y=-0.8)) is None              # and stays released for this leg's path
