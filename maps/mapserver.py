@@ -452,7 +452,8 @@ def read_map(yaml_path, *, confine=None, shown: str | None = None) -> MapServerM
     if mode not in MODES:
         raise _fmt(path, f"field 'mode': expected one of {', '.join(MODES)}, got {mode!r}")
 
-    img_label = str(image_path) if confine is None else f"{image!r} (the 'image' entry of {path_for_msgs})"
+    shown_image = image if not os.path.isabs(image) else f"<absolute path>/{Path(image).name}"
+    img_label = str(image_path) if confine is None else f"{shown_image!r} (the 'image' entry of {path_for_msgs})"
     if confine is None and not image_path.exists():
         raise MapFileNotFoundError(f"map image not found: {image_path} (the 'image' entry {image!r} of {path}); "
                                    "fix the entry (relative to the YAML's folder) or put the image there")

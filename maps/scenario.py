@@ -269,6 +269,16 @@ def _parse_obstacle(p: _P, o, path):
         raise p.err(path, str(exc)) from exc
 
 
+def _relative_to_any(path: Path, dirs) -> str:
+    """``path`` relative to the first of ``dirs`` that holds it (messages of a service name no server folder)."""
+    rp = Path(path).resolve()
+    for d in dirs:
+        d = Path(d).resolve()
+        if rp == d or d in rp.parents:
+            return str(rp.relative_to(d))
+    return Path(path).name
+
+
 def _parse_world(p: _P, w, base_dir: Path | None, map_dirs=None):
     p.mapping(w, "world", (), ("bounds", "resolution", "obstacles", "map"))
     res = p.number(w.get("resolution", 0.05), "world.resolution", lo=0, lo_open=True)
@@ -285,7 +295,7 @@ def _parse_world(p: _P, w, base_dir: Path | None, map_dirs=None):
             mp = next((c for c in cands if c.is_file()), cands[0])
         try:
             if map_dirs is not None:  # a service: the YAML and its image stay inside these folders
-                grid = mapserver.read_map(mp, confine=map_dirs, shown=ref).grid
+                grid = mapserver.read_map(mp, confine=map_dirs, shown=_relative_to_any(mp, map_dirs)).grid
             else:
                 grid = mapserver.read_map(mp).grid
         except MapFileNotFoundError as exc:

@@ -196,6 +196,39 @@ def test_scenario_paths_only_in_allowed_folders(make_service, client_session, tm
     assert_good(s)
 
 
+def test_map_image_outside_the_allowed_folders_is_forbidden_and_not_revealed(make_service, client_session, tmp_path):
+    """A map YAML inside an allowed folder whose image is absolute, ../ or a FIFO: refused, no server path leaked."""
+    import numpy as np
+
+    from maps.grid import OccupancyGrid
+    from maps.mapserver import write_map
+
+    allowed, outside = tmp_path / "allowed", tmp_path / "outside"
+    allowed.mkdir()
+    outside.mkdir()
+    grid = OccupancyGrid(data=np.zeros((40, 40), np.int16), resolution=0.1, origin=(0.05, 0.05))
+    write_map(outside / "secret.yaml", grid)
+    write_map(allowed / "room.yaml", grid)
+    text = (allowed / "room.yaml").read_text()
+    (allowed / "abs.yaml").write_text(text.replace("image: room.pgm", f"image: {outside / 'secret.pgm'}"))
+    (allowed / "rel.yaml").write_text(text.replace("image: room.pgm", "image: ../outside/secret.pgm"))
+    os.mkfifo(allowed / "pipe.pgm")
+    (allowed / "fifo.yaml").write_text(text.replace("image: room.pgm", "image: pipe.pgm"))
+    for m in ("room", "abs", "rel", "fifo"):
+        _write_scenario(allowed, f"s_{m}", world={"map": f"{m}.yaml"},
+                        team=[{"id": "a1", "type": "burger", "start": [0.5, 0.5]},
+                              {"id": "a2", "type": "burger", "start": [0.5, 1.5]}])
+    make_service("pimg", map_folders=(str(allowed),))
+    s = client_session
+    assert wait_planners(s, ["pimg"])
+    kind, d = ask(s, {"schema": REQ, "scenario": "s_room"})
+    assert kind == "ok", d
+    for m in ("abs", "rel", "fifo"):
+        err = expect_error(s, {"schema": REQ, "scenario": f"s_{m}"}, "MAP_PATH_FORBIDDEN")
+        assert str(tmp_path) not in err.message, err.message
+    assert_good(s)
+
+
 def test_bundled_map_reference_in_inline_scenario(svc_session):
     _, s = svc_session
     doc = yaml.safe_load(open(os.path.join(os.path.dirname(__file__), "..", "..", "maps", "data", "scenarios",
