@@ -168,7 +168,7 @@ def _constraints(v, path: str, meta: dict):
         if "pattern" in meta:
             import re
 
-            if not re.search(meta["pattern"], v):
+            if not re.fullmatch(meta["pattern"], v):  # full match: "$" alone lets "ab\n" through
                 raise _bad(path, f"must match {meta['pattern']}, got {v!r}")
     if isinstance(v, (tuple, list)) and "maxItems" in meta and len(v) > meta["maxItems"]:
         raise _bad(path, f"must have at most {meta['maxItems']} items, got {len(v)}")

@@ -74,6 +74,8 @@ def test_defaults_and_omitted_none():
     ({"schema": "tvf.plan_request/1", "scenario": "x", "options": None}, E.InvalidMessageError, "null"),
     ({"schema": "tvf.plan_request/1"}, E.InvalidMessageError, "exactly one"),
     ({"schema": "tvf.plan_request/1", "scenario": "x", "team": "has space"}, E.InvalidMessageError, "team"),
+    ({"schema": "tvf.plan_request/1", "scenario": "x", "team": "ab\n"}, E.InvalidMessageError, "team"),
+    ({"schema": "tvf.plan_request/1", "scenario": "x", "request_id": "r1\n"}, E.InvalidMessageError, "request_id"),
     ({"schema": "tvf.plan_request/1", "scenario": "x", "request_id": "x" * 65}, E.InvalidMessageError, "request_id"),
     ({"schema": "tvf.plan_request/1", "scenario": "x", "inline": [1]}, E.InvalidMessageError, "inline"),
 ])
