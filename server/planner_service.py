@@ -101,6 +101,16 @@ def _inside(p: Path, roots) -> bool:
     return any(p == r or p.is_relative_to(r) for r in roots)
 
 
+def _intersects(a: str, b: str) -> bool:
+    """Whether two key expressions intersect (Zenoh's own rule)."""
+    import zenoh
+
+    try:
+        return bool(zenoh.KeyExpr(a).intersects(zenoh.KeyExpr(b)))
+    except Exception:  # pragma: no cover - an invalid key cannot have reached a queryable
+        return False
+
+
 class ScenarioResolver:
     """Turns a :class:`PlanRequest` into a validated scenario, with path-traversal protection and limits."""
 
@@ -384,8 +394,9 @@ class PlannerService:
         import zenoh
 
         s = self.session
-        for key in (self.keys.plan, self.keys.planner_plan(self.id)):
-            self._entities.append(s.declare_queryable(key, _callback(self._on_query)))
+        own = self.keys.planner_plan(self.id)
+        self._entities.append(s.declare_queryable(self.keys.plan, _callback(self._on_shared_query)))
+        self._entities.append(s.declare_queryable(own, _callback(self._on_query)))
         for key in (self.keys.all_trajectories, self.keys.all_roles, self.keys.all_legs):
             self._entities.append(s.declare_queryable(key, _callback(self._on_cache_query)))
         self._ros2_pub = None
@@ -427,6 +438,14 @@ class PlannerService:
         self._entities.clear()
 
     # ---------------------------------------------------------------- zenoh callbacks
+    def _on_shared_query(self, query) -> None:
+        """A query on ``<p>/plan``; one that also matches this planner's own key (``<p>/**``, ``<p>/*/…``) reaches
+        the own queryable too, which answers it: one plan per query.  The shared one then just finishes."""
+        if _intersects(str(query.key_expr), self.keys.planner_plan(self.id)):
+            _quiet(query.drop)
+            return
+        self._on_query(query)
+
     def _on_query(self, query) -> None:
         with self._lock:
             self.stats["received"] += 1
@@ -489,8 +508,12 @@ class PlannerService:
                 self._pending -= 1
 
     def _reply_key(self, query) -> str:
+        """A concrete key of this planner that the query's key expression matches (Zenoh refuses a reply key
+        outside the query's expression): the planner's own key when it matches (wildcards included), else the
+        shared ``<p>/plan``."""
         k = str(query.key_expr)
-        return self.keys.planner_plan(self.id) if "planners" in k[len(self.keys.prefix):] else self.keys.plan
+        own = self.keys.planner_plan(self.id)
+        return own if _intersects(k, own) else self.keys.plan
 
     def _finish_err(self, query, exc: BaseException) -> None:
         try:

@@ -428,6 +428,20 @@ def test_real_planner_end_to_end(make_service, sessions):
     assert "bogus" in err.message
 
 
+@pytest.mark.parametrize("key", ["tvf/v1/*/pw/plan", "**/pw/plan", "tvf/v1/**", "tvf/v1/planners/*/plan", "tvf/v1/plan"])
+def test_wildcard_query_keys_get_exactly_one_reply_and_one_plan(make_service, client_session, key):
+    """Zenoh refuses a reply key outside the query's expression, and a query matching both queryables would
+    otherwise be planned twice: every key form gets one successful reply, from one plan."""
+    svc = make_service("pw")
+    s = client_session
+    assert wait_planners(s, ["pw"])
+    before = dict(svc.stats)
+    kind, d = ask(s, GOOD, key=key)   # asserts exactly one reply
+    assert kind == "ok", d
+    assert wait_until(lambda: svc.stats["replied"] == before["replied"] + 1, timeout_s=5.0)
+    assert svc.stats["received"] == before["received"] + 1   # planned once
+
+
 def test_real_planner_publishes_the_leg_schedule(make_service, sessions):
     """A three-goal scenario: the service publishes tvf.legs/1 (three legs, leaders per leg) beside the roles."""
     from server.planner_service import gpmp2_planner
