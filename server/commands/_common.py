@@ -98,6 +98,14 @@ class OutputPathError(UsageError):
     """An output path cannot be written (exit 2); the message names the flag, the path and the fix."""
 
 
+def _make_folder(folder: Path, what: str, prefix: str) -> None:
+    """``mkdir -p``; a failure is one OutputPathError line starting with ``prefix``."""
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise OutputPathError(f"{prefix}: {exc.strerror or exc}; choose a writable location") from None
+
+
 def check_output_path(path, what: str, *, kind: str = "file", suffixes: tuple = ()):
     """Check (and prepare) an output path before any work: returns it as a :class:`~pathlib.Path`.
 
@@ -116,11 +124,7 @@ def check_output_path(path, what: str, *, kind: str = "file", suffixes: tuple = 
     if kind == "dir":
         if p.exists() and not p.is_dir():
             raise OutputPathError(f"{what} {p}: exists and is not a folder; give a folder name")
-        try:
-            p.mkdir(parents=True, exist_ok=True)
-        except OSError as exc:
-            raise OutputPathError(f"{what} {p}: cannot create the folder: {exc.strerror or exc}; "
-                                  "choose a writable location") from None
+        _make_folder(p, what, f"{what} {p}: cannot create the folder")
         _probe(p / f".tvf-write-test-{os.getpid()}", what, p, folder=True)
         return p
     if p.is_dir() or str(path).endswith(os.sep):
@@ -131,11 +135,7 @@ def check_output_path(path, what: str, *, kind: str = "file", suffixes: tuple = 
     parent = p.parent
     if parent.exists() and not parent.is_dir():
         raise OutputPathError(f"{what} {p}: {parent} is a file, not a folder; choose another location")
-    try:
-        parent.mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        raise OutputPathError(f"{what} {p}: cannot create the folder {parent}: {exc.strerror or exc}; "
-                              "choose a writable location") from None
+    _make_folder(parent, what, f"{what} {p}: cannot create the folder {parent}")
     if p.exists():
         try:  # append mode: changes nothing, but fails for a file we may not write
             with open(p, "ab"):
