@@ -42,3 +42,11 @@ def test_package_imports_only_allowed_layers(pkg):
 
 def test_scan_sees_files():
     assert any((ROOT / "maps").rglob("*.py"))
+
+
+@pytest.mark.parametrize("pkg", sorted(PROJECT))
+def test_installed_packages_never_import_bench_or_tests(pkg):
+    """bench/ and tests/ are not in the wheel: an installed tvf importing them fails (e.g. `tvf bench refine`)."""
+    bad = [f"{f.relative_to(ROOT)}:{node.lineno} imports {top}"
+           for f in sorted((ROOT / pkg).rglob("*.py")) for top, node in _imports(f) if top in ("bench", "tests")]
+    assert not bad, "imports of unpackaged code:\n" + "\n".join(bad)

@@ -452,7 +452,7 @@ def _by_run(rows):
 
 def markdown(rows: list[dict]) -> str:
     """Tables: one line per case × leader × heading (errors in mm), then the mean ratios per heading."""
-    from bench.timing import md_table
+    from .tables import md_table
 
     by = _by_run(rows)
     lines = []
