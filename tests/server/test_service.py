@@ -431,13 +431,16 @@ def test_real_planner_end_to_end(make_service, sessions):
 @pytest.mark.parametrize("key", ["tvf/v1/*/pw/plan", "**/pw/plan", "tvf/v1/**", "tvf/v1/planners/*/plan", "tvf/v1/plan"])
 def test_wildcard_query_keys_get_exactly_one_reply_and_one_plan(make_service, client_session, key):
     """Zenoh refuses a reply key outside the query's expression, and a query matching both queryables would
-    otherwise be planned twice: every key form gets one successful reply, from one plan."""
+    otherwise be planned twice: every key form gets one successful plan reply, from one plan.  (``tvf/v1/**`` also
+    reaches the last-value caches of other services and trackers on the shared router: only plan replies count.)"""
     svc = make_service("pw")
     s = client_session
     assert wait_planners(s, ["pw"])
     before = dict(svc.stats)
-    kind, d = ask(s, GOOD, key=key)   # asserts exactly one reply
-    assert kind == "ok", d
+    replies = list(s.get(key, payload=json.dumps(GOOD).encode(), timeout=10.0))
+    plans = [json.loads(r.ok.payload.to_bytes()) for r in replies if r.ok is not None]
+    plans = [d for d in plans if d.get("schema") == "tvf.plan_reply/1" and d.get("planner_id") == "pw"]
+    assert len(plans) == 1, f"expected one plan reply from pw, got {len(plans)} of {len(replies)} replies"
     assert wait_until(lambda: svc.stats["replied"] == before["replied"] + 1, timeout_s=5.0)
     assert svc.stats["received"] == before["received"] + 1   # planned once
 
