@@ -364,6 +364,15 @@ def _validate(times, positions, velocities, theta0):
     return t, P, V, th0
 
 
+def _hermite(P, V, k, hk, s2):
+    """Cubic Hermite positions and velocities on intervals ``k`` (lengths ``hk``) at fractions ``s2`` ((M, 1) each)."""
+    h00, h10 = 2 * s2**3 - 3 * s2**2 + 1, s2**3 - 2 * s2**2 + s2
+    h01, h11 = -2 * s2**3 + 3 * s2**2, s2**3 - s2**2
+    Pn = h00 * P[k] + h10 * hk * V[k] + h01 * P[k + 1] + h11 * hk * V[k + 1]
+    d00, d10 = (6 * s2**2 - 6 * s2) / hk, 3 * s2**2 - 4 * s2 + 1
+    d01, d11 = (-6 * s2**2 + 6 * s2) / hk, 3 * s2**2 - 2 * s2
+    return Pn, d00 * P[k] + d10 * V[k] + d01 * P[k + 1] + d11 * V[k + 1]
+
 def _resample(t, P, V, max_step):
     """Split intervals longer than max_step; positions/velocities from the cubic Hermite through (p, v).
 
@@ -378,12 +387,7 @@ def _resample(t, P, V, max_step):
     s = np.concatenate([np.arange(n) / n for n in n_sub])  # fraction within the interval
     hk = h[k][:, None]
     s2 = s[:, None]
-    h00, h10 = 2 * s2**3 - 3 * s2**2 + 1, s2**3 - 2 * s2**2 + s2
-    h01, h11 = -2 * s2**3 + 3 * s2**2, s2**3 - s2**2
-    Pn = h00 * P[k] + h10 * hk * V[k] + h01 * P[k + 1] + h11 * hk * V[k + 1]
-    d00, d10 = (6 * s2**2 - 6 * s2) / hk, 3 * s2**2 - 4 * s2 + 1
-    d01, d11 = (-6 * s2**2 + 6 * s2) / hk, 3 * s2**2 - 2 * s2
-    Vn = d00 * P[k] + d10 * V[k] + d01 * P[k + 1] + d11 * V[k + 1]
+    Pn, Vn = _hermite(P, V, k, hk, s2)
     tn = t[k] + s * h[k]
     return np.append(tn, t[-1]), np.vstack([Pn, P[-1:]]), np.vstack([Vn, V[-1:]])
 
@@ -393,12 +397,7 @@ def _gp_at(t, P, V, tn):
     k = np.clip(np.searchsorted(t, tn, side="right") - 1, 0, len(t) - 2)
     hk = (t[k + 1] - t[k])[:, None]
     s2 = ((tn - t[k]) / hk[:, 0])[:, None]
-    h00, h10 = 2 * s2**3 - 3 * s2**2 + 1, s2**3 - 2 * s2**2 + s2
-    h01, h11 = -2 * s2**3 + 3 * s2**2, s2**3 - s2**2
-    Pn = h00 * P[k] + h10 * hk * V[k] + h01 * P[k + 1] + h11 * hk * V[k + 1]
-    d00, d10 = (6 * s2**2 - 6 * s2) / hk, 3 * s2**2 - 4 * s2 + 1
-    d01, d11 = (-6 * s2**2 + 6 * s2) / hk, 3 * s2**2 - 2 * s2
-    Vn = d00 * P[k] + d10 * V[k] + d01 * P[k + 1] + d11 * V[k + 1]
+    Pn, Vn = _hermite(P, V, k, hk, s2)
     return Pn, Vn
 
 
