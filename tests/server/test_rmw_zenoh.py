@@ -1,0 +1,178 @@
+"""rmw_zenoh interoperability: exact key strings, RIHS01 hashes, attachments and liveliness tokens, and a
+loopback exchange with a stand-in "ROS 2 node" that speaks only rmw_zenoh's keys."""
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import pytest
+
+from server import rmw_zenoh as rz
+from server.ros2 import (LASERSCAN, ODOMETRY, PATH, TWIST, laserscan_cdr, laserscan_from_cdr, path_cdr_to_arrays,
+                         state_to_odometry_cdr, typestore)
+from server.ros2_link import Ros2Link, Ros2Settings
+from server.schema import RobotState
+
+# published RIHS01 values of the Jazzy message definitions (ROS 2 REP 2011; /work/shared/NOTES.md)
+PUBLISHED = {
+    "nav_msgs/msg/Path": "RIHS01_1957a5bb3cee5da65c4e52e52b65a93df227efce4c20f8458b36e73066ca334b",
+    "nav_msgs/msg/Odometry": "RIHS01_3cc97dc7fb7502f8714462c526d369e35b603cfc34d946e3f2eda2766dfec6e0",
+    "geometry_msgs/msg/Twist": "RIHS01_9c45bf16fe0983d80e3cfe750d6835843d265a9a6c46bd2e609fcddde6fb8d2a",
+    "sensor_msgs/msg/LaserScan": "RIHS01_64c191398013af96509d518dac71d5164f9382553fce5c1f8cca5be7924bd828",
+}
+
+
+@pytest.mark.parametrize("msgtype", sorted(PUBLISHED))
+def test_rihs01_matches_published(msgtype):
+    assert rz.rihs01(msgtype) == PUBLISHED[msgtype]
+
+
+def test_rihs01_of_std_msgs_string_and_empty():
+    # std_msgs/String is the talker's type in rmw_zenoh's own docs; Empty exercises the dummy member
+    assert rz.rihs01("std_msgs/msg/String") == "RIHS01_df668c740482bbd48fb39d76a70dfd4bd59db1288021743503259e948f6b1a18"
+    fields = rz.type_description("std_msgs/msg/Empty")["type_description"]["fields"]
+    assert [f["name"] for f in fields] == ["structure_needs_at_least_one_member"]
+
+
+def test_type_description_shape():
+    d = rz.type_description("nav_msgs/msg/Path")
+    assert d["type_description"]["type_name"] == "nav_msgs/msg/Path"
+    poses = d["type_description"]["fields"][1]
+    assert poses == {"name": "poses", "type": {"type_id": 1 + 144, "capacity": 0, "string_capacity": 0,
+                                               "nested_type_name": "geometry_msgs/msg/PoseStamped"}}
+    refs = [r["type_name"] for r in d["referenced_type_descriptions"]]
+    assert refs == sorted(refs) and "builtin_interfaces/msg/Time" in refs and "std_msgs/msg/Header" in refs
+    cov = rz.type_description("nav_msgs/msg/Odometry")["referenced_type_descriptions"]
+    pwc = next(r for r in cov if r["type_name"] == "geometry_msgs/msg/PoseWithCovariance")
+    assert pwc["fields"][1]["type"] == {"type_id": 11 + 48, "capacity": 36, "string_capacity": 0, "nested_type_name": ""}
+
+
+@pytest.mark.parametrize("msgtype,name", [("nav_msgs/msg/Path", "nav_msgs::msg::dds_::Path_"),
+                                          ("sensor_msgs/msg/LaserScan", "sensor_msgs::msg::dds_::LaserScan_")])
+def test_dds_type_names(msgtype, name):
+    assert rz.dds_type_name(msgtype) == name
+
+
+def test_data_keys_jazzy_and_humble():
+    assert rz.topic_key(0, "/r1/formation_plan", PATH) == \
+        "0/r1/formation_plan/nav_msgs::msg::dds_::Path_/" + PUBLISHED[PATH]
+    assert rz.topic_key(7, "/team/r2/odom", ODOMETRY) == "7/team/r2/odom/nav_msgs::msg::dds_::Odometry_/" + PUBLISHED[ODOMETRY]
+    assert rz.topic_key(0, "/r1/cmd_vel", TWIST, "humble") == \
+        "0/r1/cmd_vel/geometry_msgs::msg::dds_::Twist_/TypeHashNotSupported"
+    with pytest.raises(ValueError):
+        rz.topic_key(0, "/", PATH)
+
+
+def test_qos_keyexpr():
+    assert rz.qos_keyexpr(rz.QOS_DEFAULT) == "::,:,:,:,,"
+    assert rz.qos_keyexpr(rz.QoS(depth=7)) == "::,7:,:,:,,"  # the demo talker's token in rmw_zenoh's docs
+    assert rz.qos_keyexpr(rz.QOS_LATCHED) == ":1:,1:,:,:,,"
+    assert rz.qos_keyexpr(rz.QOS_SENSOR) == "2::,5:,:,:,,"
+
+
+def test_liveliness_keys():
+    zid = "aac3178e146ba6f1fc6e6a4085e77f21"
+    assert rz.liveliness_key(0, zid, 0, 0, "NN", node="tvf") == f"@ros2_lv/0/{zid}/0/0/NN/%/%/tvf"
+    assert rz.liveliness_key(0, zid, 0, 10, "MP", node="talker", topic="/chatter", msgtype="std_msgs/msg/String",
+                             qos=rz.QoS(depth=7)) == (
+        f"@ros2_lv/0/{zid}/0/10/MP/%/%/talker/%chatter/std_msgs::msg::dds_::String_/"
+        "RIHS01_df668c740482bbd48fb39d76a70dfd4bd59db1288021743503259e948f6b1a18/::,7:,:,:,,")
+    k = rz.liveliness_key(3, zid, 1, 2, "MS", node="tvf", namespace="/team1", topic="team1/r1/odom",
+                          msgtype=ODOMETRY, distro="humble")
+    assert k == f"@ros2_lv/3/{zid}/1/2/MS/%/%team1/tvf/%team1%r1%odom/nav_msgs::msg::dds_::Odometry_/TypeHashNotSupported/::,:,:,:,,"
+
+
+def test_attachment_is_zenoh_ext_serialisation():
+    import zenoh.ext as zx
+
+    gid = bytes(range(16))
+    a = rz.attachment(5, 1_700_000_000_123_456_789, gid)
+    assert len(a) == 33
+    # zenoh-ext (the serialiser rmw_zenoh uses) is the independent reference
+    assert a == zx.z_serialize((zx.Int64(5), zx.Int64(1_700_000_000_123_456_789), gid)).to_bytes()
+    assert rz.parse_attachment(a) == (5, 1_700_000_000_123_456_789, gid)
+    with pytest.raises(ValueError):
+        rz.parse_attachment(a[:-1])
+    with pytest.raises(ValueError):
+        rz.attachment(1, 1, b"short")
+
+
+def test_publisher_tokens_attachment_and_late_joiner(sessions, zu):
+    """tvf's rmw_zenoh publishers: node and publisher tokens on @ros2_lv, the attachment on every sample
+    (sequence numbers from 1, wall-clock ns, the GID), and a transient-local late joiner gets the last plan."""
+    import zenoh
+    import zenoh.ext as zx
+
+    tvf_s, ros_s = sessions(), sessions()
+    link = Ros2Link(tvf_s, Ros2Settings(mode="rmw_zenoh", domain=3))
+    got = []
+    key = rz.topic_key(3, "/r1/odom", ODOMETRY)
+    sub = ros_s.declare_subscriber(key, lambda s: got.append((s.payload.to_bytes(), s.attachment.to_bytes())))
+    try:
+        time.sleep(0.1)
+        for k in range(3):
+            st = RobotState(agent="r1", t=float(k), stamp=1.7e9 + k, x=float(k), y=0.0, yaw=0.0)
+            assert link.publish("/r1/odom", ODOMETRY, state_to_odometry_cdr(st)) == key
+        assert zu.wait_until(lambda: len(got) == 3, 10)
+        t_ns = time.time_ns()
+        seqs = [rz.parse_attachment(a) for _, a in got]
+        assert [s for s, _, _ in seqs] == [1, 2, 3]
+        assert all(abs(ts - t_ns) < 60e9 for _, ts, _ in seqs)  # wall clock ns (generous: a loaded machine)
+        assert len({g for _, _, g in seqs}) == 1
+        m = typestore().deserialize_cdr(got[2][0], ODOMETRY)
+        assert m.pose.pose.position.x == 2.0 and m.header.stamp.sec == 1_700_000_002
+        # liveliness: the node and its publisher
+        toks = [str(r.ok.key_expr) for r in ros_s.liveliness().get("@ros2_lv/3/**", timeout=5) if r.ok is not None]
+        zid = str(tvf_s.info.zid())
+        assert any(t.startswith(f"@ros2_lv/3/{zid}/") and "/NN/%/%/tvf" in t for t in toks), toks
+        assert any(t.endswith("/MP/%/%/tvf/%r1%odom/nav_msgs::msg::dds_::Odometry_/" + PUBLISHED[ODOMETRY]
+                              + "/::,:,:,:,,") for t in toks), toks
+        # a latched plan, then a subscriber that joins late (rmw_zenoh's transient-local: advanced subscriber)
+        plan = bytes(typestore().serialize_cdr(typestore().types[PATH](
+            header=typestore().types["std_msgs/msg/Header"](stamp=typestore().types["builtin_interfaces/msg/Time"](
+                sec=1, nanosec=0), frame_id="map"), poses=[]), PATH))
+        pkey = link.publish("/r1/formation_plan", PATH, plan, latched=True)
+        late = []
+        time.sleep(0.2)
+        adv = zx.declare_advanced_subscriber(ros_s, pkey, lambda s: late.append(s.payload.to_bytes()),
+                                             history=zx.HistoryConfig(detect_late_publishers=True))
+        try:
+            assert zu.wait_until(lambda: len(late) >= 1, 10)
+        finally:
+            adv.undeclare()
+        assert late[0] == plan
+        assert path_cdr_to_arrays(late[0])["frame_id"] == "map"
+    finally:
+        sub.undeclare()
+        link.close()
+    # tokens are gone after close
+    assert zu.wait_until(lambda: not [r for r in ros_s.liveliness().get(f"@ros2_lv/3/{tvf_s.info.zid()}/**", timeout=2)
+                                      if r.ok is not None], 10)
+    del zenoh
+
+
+def test_subscription_receives_ros_node_publication_with_attachment(sessions, zu):
+    """A ROS 2 node's LaserScan (rmw_zenoh key, attachment) reaches a tvf rmw_zenoh subscription."""
+    tvf_s, ros_s = sessions(), sessions()
+    link = Ros2Link(tvf_s, Ros2Settings(mode="rmw_zenoh", distro="humble"))
+    got = []
+    link.subscribe("/r1/scan", LASERSCAN, lambda cdr, meta: got.append((laserscan_from_cdr(cdr), meta)), sensor=True)
+    try:
+        key = rz.topic_key(0, "/r1/scan", LASERSCAN, "humble")
+        assert key.endswith("/TypeHashNotSupported")
+        time.sleep(0.1)
+        ranges = np.array([1.0, np.inf, np.nan, 2.5], dtype=np.float32)
+        data = laserscan_cdr(ranges, angle_min=-0.1, angle_increment=0.05, range_min=0.12, range_max=3.5,
+                             stamp=1.7e9, frame_id="r1/base_scan")
+        ros_s.put(key, data, attachment=rz.attachment(42, 123, b"\x01" * 16))
+        assert zu.wait_until(lambda: len(got) == 1, 10)
+        toks = [str(r.ok.key_expr) for r in ros_s.liveliness().get("@ros2_lv/0/**", timeout=5) if r.ok is not None]
+        assert any("/MS/%/%/tvf/%r1%scan/sensor_msgs::msg::dds_::LaserScan_/TypeHashNotSupported/2::,5:,:,:,," in t
+                   for t in toks), toks
+    finally:
+        link.close()
+    scan, meta = got[0]
+    assert meta == (42, 123, b"\x01" * 16)
+    assert scan["frame_id"] == "r1/base_scan"
+    np.testing.assert_array_equal(scan["ranges"][[0, 3]], [1.0, 2.5])
+    assert np.isinf(scan["ranges"][1]) and np.isnan(scan["ranges"][2])
