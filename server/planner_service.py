@@ -400,6 +400,10 @@ class PlannerService:
         for key in (self.keys.all_trajectories, self.keys.all_roles, self.keys.all_legs):
             self._entities.append(s.declare_queryable(key, _callback(self._on_cache_query)))
         self._ros2_pub = None
+        if self.config.ros2:
+            from .ros2 import service_publisher
+
+            self._ros2_pub = service_publisher(s, self.config)
         self._token = s.liveliness().declare_token(self.keys.alive_planner(self.id))
         log.info("planner %s serving %s and %s", self.id, self.keys.plan, self.keys.planner_plan(self.id))
         return self
@@ -436,6 +440,8 @@ class PlannerService:
         for q in self._entities[2:]:
             _quiet(q.undeclare)
         self._entities.clear()
+        if getattr(self, "_ros2_pub", None) is not None:
+            _quiet(self._ros2_pub.close)
 
     # ---------------------------------------------------------------- zenoh callbacks
     def _on_shared_query(self, query) -> None:
@@ -602,10 +608,8 @@ class PlannerService:
                 msg = AgentTrajectory.from_entry(e, team=team, agent=agent, plan_id=plan_id, planner_id=self.id,
                                                  stamp=stamp, t0=req.options.t0)
                 publish.append((self.keys.trajectory(team, agent), msg.to_json()))
-                if self.config.ros2:
-                    from .ros2 import trajectory_to_path_cdr
-
-                    publish.append((self.keys.ros2_plan(agent), trajectory_to_path_cdr(msg)))
+                if getattr(self, "_ros2_pub", None) is not None:  # nav_msgs/Path (server.ros2, either mode)
+                    self._ros2_pub.publish_trajectory(msg)
             leaders = list(res.get("leaders") or sorted(entries, key=lambda a: (roles.get(a, "~"), a)))
             ra = RoleAssignment(team=team, plan_id=plan_id, planner_id=self.id, stamp=stamp, roles=roles,
                                 leaders=tuple(a for a in leaders if a in roles),

@@ -237,7 +237,9 @@ class RmwPublisher:
         if qos.transient_local:  # rmw_zenoh >= 0.2.2: advanced publisher with a cache of `depth` samples
             import zenoh.ext as zx
 
-            miss = zx.MissDetectionConfig(sporadic_heartbeat=0.5) if qos.reliability == 1 else None
+            # rmw_zenoh asks for miss detection on RELIABLE ones; tvf always does: it also makes the publisher
+            # sequence samples itself (else it needs Zenoh timestamping, which tvf sessions leave off)
+            miss = zx.MissDetectionConfig(sporadic_heartbeat=0.5)
             self._pub = zx.declare_advanced_publisher(s, self.key, encoding="application/cdr", reliability=rel,
                                                       cache=zx.CacheConfig(max_samples=max(1, qos.depth)),
                                                       sample_miss_detection=miss, publisher_detection=True)

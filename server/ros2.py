@@ -1,23 +1,27 @@
 """Optional ROS 2 adapter: trajectories as ``nav_msgs/Path`` and states as ``nav_msgs/Odometry`` in ROS 2 CDR.
 
 Serialisation uses the ``rosbags`` package's typestore (ROS 2 Humble
-definitions), so no ROS installation is needed.  Keys are bridge-style
-(what ``zenoh-plugin-ros2dds`` / ``zenoh-bridge-ros2dds`` map a topic
-``/<agent>/plan`` to): ``[<ns>/]<agent>/plan`` and ``[<ns>/]<agent>/odom``
-(:meth:`server.keyexpr.Keys.ros2_plan`).  Switched on by a flag
-(``tvf serve --ros2`` publishes every trajectory as a Path as well; trackers
-will publish their state as Odometry).
+definitions — byte-identical to Jazzy's for every message used here), so no
+ROS installation is needed.  Where the bytes go is :mod:`server.ros2_link`
+(``--ros2 bridge``: zenoh-bridge-ros2dds keys ``[<ns>/]<agent>/<topic>``;
+``--ros2 rmw_zenoh``: rmw_zenoh's keys, :mod:`server.rmw_zenoh`).  The plan
+topic is ``<agent>/formation_plan`` by default (nav2 owns ``plan``).
 
 Conventions
 -----------
-* ``Path``: ``header.frame_id = "map"``, ``header.stamp`` = ``t0`` (or 0);
-  one ``PoseStamped`` per support state, stamped ``t0 + t_k``, orientation
-  the heading of the planned velocity (the previous heading while the
-  speed is below 1 mm/s).
+* ``Path``: ``header.frame_id = "map"``; stamps are Unix times: with the
+  team clock's ``epoch`` (and ``scale``) the start is ``epoch + t0 / scale``,
+  without it the publication wall time ``traj.stamp`` (a plan without ``t0``
+  starts on receipt) — never 1970; one ``PoseStamped`` per support state,
+  stamped ``start + t_k / scale``, orientation the heading of the planned
+  velocity (the previous heading while the speed is below 1 mm/s).
 * ``Odometry``: ``header.frame_id = "map"``, ``child_frame_id =
-  "<agent>/base_link"``, stamp = the state's team-clock time ``t``
-  (``use_sim_time`` semantics), pose in the world frame, twist in the body
-  frame as ROS requires (world velocities rotated by −yaw), covariances 0.
+  "<agent>/base_link"``, stamp = the state's wall time ``stamp`` [s, Unix],
+  pose in the world frame, twist in the body frame as ROS requires (world
+  velocities rotated by −yaw), covariances 0.
+* ``LaserScan``: REP 117 — +inf no return within ``range_max``, −inf a
+  detection closer than ``range_min``, NaN an erroneous reading;
+  :func:`laserscan_to_beams` resamples any scan onto a tracker's LiDAR beams.
 * CDR is little-endian with the 4-byte encapsulation header (what rclcpp
   sends).
 """
@@ -31,12 +35,18 @@ import numpy as np
 from .keyexpr import Keys
 from .schema import AgentTrajectory, RobotState
 
-__all__ = ["PATH", "ODOMETRY", "typestore", "yaw_to_quaternion", "quaternion_to_yaw", "trajectory_to_path",
-           "trajectory_to_path_cdr", "path_cdr_to_arrays", "state_to_odometry", "state_to_odometry_cdr",
-           "odometry_cdr_to_state", "Ros2Publisher"]
+__all__ = ["PATH", "ODOMETRY", "TWIST", "LASERSCAN", "POSE_COV", "POSE", "typestore", "yaw_to_quaternion",
+           "quaternion_to_yaw", "path_start", "trajectory_to_path", "trajectory_to_path_cdr", "path_cdr_to_arrays",
+           "state_to_odometry", "state_to_odometry_cdr", "odometry_cdr_to_state", "odometry_frames", "OdomFrame",
+           "pose_cdr_to_xyyaw", "pose_cdr", "laserscan_cdr", "laserscan_from_cdr", "laserscan_to_beams",
+           "Ros2Publisher", "service_publisher"]
 
 PATH = "nav_msgs/msg/Path"
 ODOMETRY = "nav_msgs/msg/Odometry"
+TWIST = "geometry_msgs/msg/Twist"
+LASERSCAN = "sensor_msgs/msg/LaserScan"
+POSE_COV = "geometry_msgs/msg/PoseWithCovarianceStamped"
+POSE = "geometry_msgs/msg/PoseStamped"
 FRAME = "map"
 
 
@@ -99,22 +109,36 @@ def _headings(vx: np.ndarray, vy: np.ndarray) -> np.ndarray:
     return out
 
 
-def trajectory_to_path(traj: AgentTrajectory, *, frame_id: str = FRAME):
-    """A ``nav_msgs/Path`` message object of one agent's trajectory."""
+def path_start(traj: AgentTrajectory, *, epoch: float | None = None, scale: float = 1.0) -> float:
+    """[s, Unix] stamp of the trajectory's t = 0 (module docstring: never 1970)."""
+    if epoch is not None and traj.t0 is not None:
+        return float(epoch) + float(traj.t0) / scale
+    if traj.stamp is not None and math.isfinite(traj.stamp) and traj.stamp > 0:
+        return float(traj.stamp)
+    import time
+
+    return time.time()
+
+
+def trajectory_to_path(traj: AgentTrajectory, *, frame_id: str = FRAME, epoch: float | None = None,
+                       scale: float = 1.0):
+    """A ``nav_msgs/Path`` message object of one agent's trajectory (stamps: :func:`path_start`)."""
     ty = typestore().types
     PS, Path = ty["geometry_msgs/msg/PoseStamped"], ty[PATH]
-    t0 = traj.t0 or 0.0
+    t0 = path_start(traj, epoch=epoch, scale=scale)
     t = np.asarray(traj.t)
     z = np.asarray(traj.z) if traj.z is not None else np.zeros_like(t)
     yaw = _headings(np.asarray(traj.vx), np.asarray(traj.vy))
-    poses = [PS(header=_header(t0 + float(t[k]), frame_id), pose=_pose(traj.x[k], traj.y[k], z[k], yaw[k]))
+    poses = [PS(header=_header(t0 + float(t[k]) / scale, frame_id), pose=_pose(traj.x[k], traj.y[k], z[k], yaw[k]))
              for k in range(len(t))]
     return Path(header=_header(t0, frame_id), poses=poses)
 
 
-def trajectory_to_path_cdr(traj: AgentTrajectory, *, frame_id: str = FRAME) -> bytes:
+def trajectory_to_path_cdr(traj: AgentTrajectory, *, frame_id: str = FRAME, epoch: float | None = None,
+                           scale: float = 1.0) -> bytes:
     """``nav_msgs/Path`` in ROS 2 CDR (little-endian)."""
-    return bytes(typestore().serialize_cdr(trajectory_to_path(traj, frame_id=frame_id), PATH))
+    return bytes(typestore().serialize_cdr(trajectory_to_path(traj, frame_id=frame_id, epoch=epoch, scale=scale),
+                                           PATH))
 
 
 def path_cdr_to_arrays(data: bytes) -> dict:
@@ -127,26 +151,28 @@ def path_cdr_to_arrays(data: bytes) -> dict:
     return {"frame_id": m.header.frame_id, "t": t, "xyz": xyz, "yaw": yaw}
 
 
-def state_to_odometry(state: RobotState, *, frame_id: str = FRAME):
-    """A ``nav_msgs/Odometry`` message object (twist in the body frame)."""
+def state_to_odometry(state: RobotState, *, frame_id: str = FRAME, child_frame_id: str | None = None):
+    """A ``nav_msgs/Odometry`` message object (twist in the body frame; stamp = the wall time ``state.stamp``)."""
     ty = typestore().types
     O, PWC, TWC = ty[ODOMETRY], ty["geometry_msgs/msg/PoseWithCovariance"], ty["geometry_msgs/msg/TwistWithCovariance"]
     Tw, V3 = ty["geometry_msgs/msg/Twist"], ty["geometry_msgs/msg/Vector3"]
     c, s = math.cos(state.yaw), math.sin(state.yaw)
     vbx, vby = c * state.vx + s * state.vy, -s * state.vx + c * state.vy
     zero = np.zeros(36, dtype=np.float64)
-    return O(header=_header(state.t, frame_id), child_frame_id=f"{state.agent}/base_link",
+    return O(header=_header(state.stamp, frame_id), child_frame_id=child_frame_id or f"{state.agent}/base_link",
              pose=PWC(pose=_pose(state.x, state.y, state.z, state.yaw), covariance=zero),
              twist=TWC(twist=Tw(linear=V3(x=vbx, y=vby, z=float(state.vz)), angular=V3(x=0.0, y=0.0, z=float(state.yaw_rate))),
                        covariance=zero.copy()))
 
 
-def state_to_odometry_cdr(state: RobotState, *, frame_id: str = FRAME) -> bytes:
-    return bytes(typestore().serialize_cdr(state_to_odometry(state, frame_id=frame_id), ODOMETRY))
+def state_to_odometry_cdr(state: RobotState, *, frame_id: str = FRAME, child_frame_id: str | None = None) -> bytes:
+    return bytes(typestore().serialize_cdr(state_to_odometry(state, frame_id=frame_id, child_frame_id=child_frame_id),
+                                           ODOMETRY))
 
 
 def odometry_cdr_to_state(data: bytes, *, team: str | None = None, stamp: float = 0.0) -> RobotState:
-    """Decode an Odometry back into a :class:`RobotState` (agent from ``child_frame_id``'s namespace)."""
+    """Decode an Odometry back into a :class:`RobotState` (agent from ``child_frame_id``'s namespace; ``t`` = the
+    header stamp; frames are not checked here — :func:`odometry_frames`)."""
     m = typestore().deserialize_cdr(bytes(data), ODOMETRY)
     q = m.pose.pose.orientation
     yaw = quaternion_to_yaw(q.x, q.y, q.z, q.w)
@@ -158,22 +184,164 @@ def odometry_cdr_to_state(data: bytes, *, team: str | None = None, stamp: float 
                       vx=c * lin.x - s * lin.y, vy=s * lin.x + c * lin.y, vz=lin.z, yaw_rate=m.twist.twist.angular.z)
 
 
+def odometry_frames(data: bytes) -> tuple[str, str]:
+    """``(header.frame_id, child_frame_id)`` of an Odometry in CDR."""
+    m = typestore().deserialize_cdr(bytes(data), ODOMETRY)
+    return m.header.frame_id, m.child_frame_id
+
+
+# ---------------------------------------------------------------------------------------------- odometry frames
+class OdomFrame:
+    """The robot's ``odom`` frame placed in the map: ``map ← odom`` is a rotation by ``yaw`` then ``(x, y)``.
+
+    A real robot's odometry starts at (0, 0, 0) in ``odom`` wherever it was switched on; with the robot's
+    start pose in the map (the scenario's start, ``--odom-origin``, or ``initialpose``) as this transform the
+    tracker controls in the map frame.  Velocities rotate with the pose."""
+
+    def __init__(self, x: float = 0.0, y: float = 0.0, yaw: float = 0.0):
+        self.x, self.y, self.yaw = float(x), float(y), float(yaw)
+        self._c, self._s = math.cos(self.yaw), math.sin(self.yaw)
+
+    def to_map(self, x, y, yaw, vx=0.0, vy=0.0) -> tuple[float, float, float, float, float]:
+        c, s = self._c, self._s
+        return (self.x + c * x - s * y, self.y + s * x + c * y, math.remainder(yaw + self.yaw, 2 * math.pi),
+                c * vx - s * vy, s * vx + c * vy)
+
+    def to_odom(self, x, y, yaw) -> tuple[float, float, float]:
+        c, s = self._c, self._s
+        dx, dy = x - self.x, y - self.y
+        return c * dx + s * dy, -s * dx + c * dy, math.remainder(yaw - self.yaw, 2 * math.pi)
+
+    def __repr__(self):
+        return f"OdomFrame({self.x:g}, {self.y:g}, {self.yaw:g})"
+
+
+def pose_cdr_to_xyyaw(data: bytes, msgtype: str = POSE_COV) -> tuple[str, float, float, float]:
+    """``(frame_id, x, y, yaw)`` of a ``PoseWithCovarianceStamped`` (``initialpose``) or ``PoseStamped``."""
+    m = typestore().deserialize_cdr(bytes(data), msgtype)
+    pose = m.pose.pose if msgtype == POSE_COV else m.pose
+    q = pose.orientation
+    return m.header.frame_id, pose.position.x, pose.position.y, quaternion_to_yaw(q.x, q.y, q.z, q.w)
+
+
+def pose_cdr(frame_id: str, x: float, y: float, yaw: float, *, stamp: float = 0.0, msgtype: str = POSE_COV) -> bytes:
+    ty = typestore().types
+    if msgtype == POSE_COV:
+        msg = ty[POSE_COV](header=_header(stamp, frame_id), pose=ty["geometry_msgs/msg/PoseWithCovariance"](
+            pose=_pose(x, y, 0.0, yaw), covariance=np.zeros(36)))
+    else:
+        msg = ty[msgtype](header=_header(stamp, frame_id), pose=_pose(x, y, 0.0, yaw))
+    return bytes(typestore().serialize_cdr(msg, msgtype))
+
+
+# ---------------------------------------------------------------------------------------------- LaserScan
+def laserscan_cdr(ranges, *, angle_min: float, angle_increment: float, range_min: float, range_max: float,
+                  stamp: float, frame_id: str, scan_time: float = 0.0) -> bytes:
+    """``sensor_msgs/LaserScan`` in CDR (``ranges`` as float32; pass inf for no return, REP 117)."""
+    ty = typestore().types
+    r = np.asarray(ranges, dtype=np.float32).reshape(-1)
+    n = len(r)
+    msg = ty[LASERSCAN](header=_header(stamp, frame_id), angle_min=float(angle_min),
+                        angle_max=float(angle_min + (n - 1) * angle_increment), angle_increment=float(angle_increment),
+                        time_increment=0.0, scan_time=float(scan_time), range_min=float(range_min),
+                        range_max=float(range_max), ranges=r, intensities=np.zeros(0, dtype=np.float32))
+    return bytes(typestore().serialize_cdr(msg, LASERSCAN))
+
+
+def laserscan_from_cdr(data: bytes) -> dict:
+    """``{"frame_id", "stamp", "angle_min", "angle_increment", "range_min", "range_max", "ranges" (float64)}``."""
+    m = typestore().deserialize_cdr(bytes(data), LASERSCAN)
+    return {"frame_id": m.header.frame_id, "stamp": _secs(m.header.stamp), "angle_min": float(m.angle_min),
+            "angle_increment": float(m.angle_increment), "range_min": float(m.range_min),
+            "range_max": float(m.range_max), "ranges": np.asarray(m.ranges, dtype=np.float64)}
+
+
+def laserscan_to_beams(scan: dict, n_beams: int, angle_increment: float) -> np.ndarray:
+    """Resample a LaserScan onto ``n_beams`` beams at ``k · angle_increment`` from the robot's heading (the
+    tracker's :class:`~maps.raycast.LidarSpec` layout; inf = no return), the nearest return per beam.
+
+    REP 117: +inf, NaN and readings outside ``[range_min, range_max]`` are no return; −inf (an object
+    closer than ``range_min``) becomes ``range_min`` — a conservative obstacle, not silence.  A source beam
+    counts for the target beam it falls closest to, and a target beam between sparse source beams takes its
+    nearest source beam (within half a source increment), so any angle range, increment and beam count
+    works; target beams outside the scanned sector are no return."""
+    r = np.asarray(scan["ranges"], dtype=np.float64).reshape(-1)
+    rmin, rmax = float(scan["range_min"]), float(scan["range_max"])
+    valid = np.where(np.isneginf(r), max(rmin, 0.0), r)
+    ok = np.isfinite(valid) & (valid >= rmin) & (valid <= rmax) | np.isneginf(r)
+    valid = np.where(ok, valid, np.inf)
+    out = np.full(int(n_beams), np.inf)
+    if len(r) == 0 or not math.isfinite(scan["angle_increment"]) or scan["angle_increment"] == 0:
+        return out
+    a0, da = float(scan["angle_min"]), float(scan["angle_increment"])
+    two_pi = 2.0 * math.pi
+    src_ang = a0 + da * np.arange(len(r))
+    k = np.rint(np.mod(src_ang, two_pi) / angle_increment).astype(np.int64) % int(n_beams)
+    full_circle = n_beams * angle_increment >= two_pi - 1e-9
+    if not full_circle:
+        inside = np.rint(np.mod(src_ang, two_pi) / angle_increment) < n_beams
+        k, vals = k[inside], valid[inside]
+    else:
+        vals = valid
+    np.minimum.at(out, k, vals)
+    # target beams falling between sparse source beams: their nearest source beam
+    tgt = angle_increment * np.arange(int(n_beams))
+    f = np.mod(tgt - a0, two_pi) / da if da > 0 else np.mod(a0 - tgt, two_pi) / -da
+    j = np.rint(f).astype(np.int64)
+    near = (j >= 0) & (j < len(r)) & (np.abs(f - j) <= 0.5 + 1e-9)
+    out[near] = np.minimum(out[near], valid[j[near]])
+    return out
+
+
 class Ros2Publisher:
-    """Publishes Path / Odometry CDR on the bridge-style keys of an open Zenoh session."""
+    """Publishes Path / Odometry CDR for tvf (through :class:`server.ros2_link.Ros2Link`, either mode).
+
+    The plan topic is latched (late joiners get the last plan); ``publish_state`` is odometry in ``map``."""
 
     ENCODING = "application/cdr"
 
-    def __init__(self, session, keys: Keys | None = None, *, frame_id: str = FRAME):
+    def __init__(self, session, keys: Keys | None = None, *, frame_id: str = FRAME, settings=None, link=None):
+        from .ros2_link import Ros2Link, Ros2Settings
+
         self.session = session
         self.keys = keys or Keys()
         self.frame_id = frame_id
+        if settings is None:
+            settings = Ros2Settings(namespace=self.keys.ros2_namespace)
+        self.settings = settings
+        self.link = link or Ros2Link(session, settings)
+        self._own_link = link is None
 
-    def publish_trajectory(self, traj: AgentTrajectory) -> str:
-        key = self.keys.ros2_plan(traj.agent)
-        self.session.put(key, trajectory_to_path_cdr(traj, frame_id=self.frame_id), encoding=self.ENCODING)
-        return key
+    def publish_trajectory(self, traj: AgentTrajectory, *, t0: float | None = None) -> str:
+        """``nav_msgs/Path`` of ``traj`` on ``<agent>/<plan_topic>``; returns the key it went out on."""
+        st = self.settings
+        cdr = trajectory_to_path_cdr(traj if t0 is None else _with_t0(traj, t0), frame_id=self.frame_id,
+                                     epoch=st.epoch, scale=st.scale)
+        return self.link.publish(st.plan(traj.agent), PATH, cdr, latched=True)
 
     def publish_state(self, state: RobotState) -> str:
-        key = self.keys.ros2_odom(state.agent)
-        self.session.put(key, state_to_odometry_cdr(state, frame_id=self.frame_id), encoding=self.ENCODING)
-        return key
+        st = self.settings
+        return self.link.publish(st.topic(state.agent, "odom"), ODOMETRY,
+                                 state_to_odometry_cdr(state, frame_id=self.frame_id))
+
+    def close(self) -> None:
+        if self._own_link:
+            self.link.close()
+
+
+def _with_t0(traj: AgentTrajectory, t0: float) -> AgentTrajectory:
+    import dataclasses
+
+    return dataclasses.replace(traj, t0=float(t0))
+
+
+def service_publisher(session, config):
+    """The planner service's ROS 2 hook: a :class:`Ros2Publisher` for ``config.ros2`` (True = bridge mode, or
+    a :class:`~server.ros2_link.Ros2Settings`); None when ROS 2 is off."""
+    from .ros2_link import Ros2Settings, require_rosbags
+
+    if not config.ros2:
+        return None
+    require_rosbags()
+    st = config.ros2 if isinstance(config.ros2, Ros2Settings) else Ros2Settings(namespace=config.ros2_namespace)
+    return Ros2Publisher(session, Keys(config.prefix, config.ros2_namespace), settings=st)

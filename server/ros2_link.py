@@ -143,8 +143,12 @@ class _BridgePublisher:
         if latched:
             import zenoh.ext as zx
 
+            # sample-miss detection makes the advanced publisher sequence its samples itself (without it, it
+            # needs Zenoh timestamping, which tvf's sessions do not enable)
             self._pub = zx.declare_advanced_publisher(session, key, encoding="application/cdr",
-                                                      cache=zx.CacheConfig(max_samples=1), publisher_detection=True)
+                                                      cache=zx.CacheConfig(max_samples=1), publisher_detection=True,
+                                                      sample_miss_detection=zx.MissDetectionConfig(
+                                                          sporadic_heartbeat=0.5))
             self._queryable = session.declare_queryable(key, self._on_query, complete=False)
         else:
             self._pub = session.declare_publisher(key, encoding="application/cdr")

@@ -30,25 +30,34 @@ def _traj(**kw):
 
 def test_path_round_trip_positions_times_and_headings():
     tr = _traj()
-    data = trajectory_to_path_cdr(tr)
+    data = trajectory_to_path_cdr(tr, epoch=1.7e9, scale=1.0)
     assert data[:4] == b"\x00\x01\x00\x00"  # CDR little-endian encapsulation header
     d = path_cdr_to_arrays(data)
     assert d["frame_id"] == "map"
-    np.testing.assert_allclose(d["t"], np.array(tr.t) + 100.25, atol=STAMP_TOL)
+    # stamps: team-clock epoch + t0 + t (1.7e9 s: the ns rounding of a float64 stamp, ~0.3 µs)
+    np.testing.assert_allclose(d["t"], np.array(tr.t) + 1.7e9 + 100.25, rtol=0, atol=1e-6)
     np.testing.assert_array_equal(d["xyz"], np.column_stack([tr.x, tr.y, np.zeros(4)]))
     # heading of the velocity; the last (standing) state keeps the previous heading
     np.testing.assert_allclose(d["yaw"], [0.0, 0.0, math.pi / 4, math.pi / 4], atol=ANGLE_TOL)
 
 
 def test_path_3d_uses_z():
-    tr = _traj(z=[1.0, 1.1, 1.2, 1.3], vz=[0.1] * 4, t0=None)
+    tr = _traj(z=[1.0, 1.1, 1.2, 1.3], vz=[0.1] * 4, t0=None, stamp=1.7e9)
     d = path_cdr_to_arrays(trajectory_to_path_cdr(tr))
     np.testing.assert_array_equal(d["xyz"][:, 2], [1.0, 1.1, 1.2, 1.3])
-    np.testing.assert_allclose(d["t"], tr.t, atol=STAMP_TOL)
+    # no t0: the plan starts on receipt, stamped from its publication wall time (never 1970)
+    np.testing.assert_allclose(d["t"], np.array(tr.t) + 1.7e9, rtol=0, atol=1e-6)
+
+
+def test_path_stamps_never_1970_and_scaled():
+    tr = _traj(t0=4.0, stamp=1.7e9)
+    assert path_cdr_to_arrays(trajectory_to_path_cdr(tr))["t"][0] == pytest.approx(1.7e9, abs=1e-6)
+    d = path_cdr_to_arrays(trajectory_to_path_cdr(tr, epoch=1.6e9, scale=8.0))
+    np.testing.assert_allclose(d["t"], 1.6e9 + (4.0 + np.array(tr.t)) / 8.0, rtol=0, atol=1e-6)
 
 
 def test_path_is_a_real_nav_msgs_path():
-    m = typestore().deserialize_cdr(trajectory_to_path_cdr(_traj()), "nav_msgs/msg/Path")
+    m = typestore().deserialize_cdr(trajectory_to_path_cdr(_traj(), epoch=0.0), "nav_msgs/msg/Path")
     assert m.__msgtype__ == "nav_msgs/msg/Path" and len(m.poses) == 4
     assert m.poses[1].header.stamp.sec == 100 and m.poses[1].header.stamp.nanosec == 750_000_000
 
@@ -57,8 +66,8 @@ def test_path_is_a_real_nav_msgs_path():
 @given(x=st.floats(-1e3, 1e3), y=st.floats(-1e3, 1e3), z=st.floats(0, 10), yaw=st.floats(-math.pi + 1e-6, math.pi - 1e-6),
        vx=st.floats(-5, 5), vy=st.floats(-5, 5), w=st.floats(-3, 3), t=st.floats(0, 1e5))
 def test_odometry_round_trip(x, y, z, yaw, vx, vy, w, t):
-    s = RobotState(agent="r2", team="t", t=t, stamp=5.0, x=x, y=y, z=z, yaw=yaw, vx=vx, vy=vy, vz=0.25, yaw_rate=w)
-    back = odometry_cdr_to_state(state_to_odometry_cdr(s), team="t", stamp=5.0)
+    s = RobotState(agent="r2", team="t", t=5.0, stamp=t, x=x, y=y, z=z, yaw=yaw, vx=vx, vy=vy, vz=0.25, yaw_rate=w)
+    back = odometry_cdr_to_state(state_to_odometry_cdr(s), team="t", stamp=5.0)  # header stamp = wall time
     assert back.agent == "r2" and back.team == "t"
     assert (back.x, back.y, back.z, back.vz, back.yaw_rate) == (x, y, z, 0.25, w)  # float64 copied exactly
     assert abs(back.t - t) <= 1e-9 * max(1.0, t) + STAMP_TOL
@@ -88,13 +97,13 @@ def test_publish_over_zenoh_on_bridge_keys(sessions, zu):
     try:
         time.sleep(0.1)
         pub = Ros2Publisher(a, keys)
-        assert pub.publish_trajectory(_traj()) == "sim/a1/plan"
+        assert pub.publish_trajectory(_traj()) == "sim/a1/formation_plan"
         st_ = RobotState(agent="a1", t=2.0, stamp=2.0, x=1, y=2, yaw=0.3)
         assert pub.publish_state(st_) == "sim/a1/odom"
         assert zu.wait_until(lambda: len(got) == 2, 10)
     finally:
         sub.undeclare()
-    assert path_cdr_to_arrays(got["sim/a1/plan"][0])["xyz"].shape == (4, 3)
+    assert path_cdr_to_arrays(got["sim/a1/formation_plan"][0])["xyz"].shape == (4, 3)
     assert odometry_cdr_to_state(got["sim/a1/odom"][0]).yaw == pytest.approx(0.3, abs=ANGLE_TOL)
     assert got["sim/a1/odom"][1].startswith("application/cdr")
 
@@ -106,7 +115,7 @@ def test_service_ros2_flag_publishes_paths(make_service, client_session, zu):
     s = client_session
     assert zu.wait_planners(s, ["pa"])
     got = {}
-    sub = s.declare_subscriber("*/plan", lambda smp: got.setdefault(str(smp.key_expr), smp.payload.to_bytes()))
+    sub = s.declare_subscriber("*/formation_plan", lambda smp: got.setdefault(str(smp.key_expr), smp.payload.to_bytes()))
     try:
         time.sleep(0.1)
         rep = [r for r in s.get(Keys().plan, payload=json.dumps({"schema": "tvf.plan_request/1",
@@ -115,7 +124,11 @@ def test_service_ros2_flag_publishes_paths(make_service, client_session, zu):
         assert zu.wait_until(lambda: len(got) == 4, 10)
     finally:
         sub.undeclare()
-    assert sorted(got) == ["r1/plan", "r2/plan", "r3/plan", "r4/plan"]
+    assert sorted(got) == ["r1/formation_plan", "r2/formation_plan", "r3/formation_plan", "r4/formation_plan"]
     traj = json.loads(rep[0].ok.payload.to_bytes())["trajectory"]["agents"]["r1"]
-    d = path_cdr_to_arrays(got["r1/plan"])
+    d = path_cdr_to_arrays(got["r1/formation_plan"])
     np.testing.assert_array_equal(d["xyz"][:, 0], traj["x"])
+    assert d["t"][0] > 1e9  # no t0 in the request: stamped from the publication wall time, not 1970
+    # a late joiner through zenoh-bridge-ros2dds: its history query on the key gets the last plan
+    late = [r.ok.payload.to_bytes() for r in s.get("r1/formation_plan", timeout=5) if r.ok is not None]
+    assert late and late[-1] == got["r1/formation_plan"]
