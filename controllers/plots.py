@@ -248,9 +248,10 @@ def plot_summary(res, path, *, title: str | None = None, world=None):
     return Path(path)
 
 
-def plot_all(res, out_dir, prefix: str = "run", *, world=None) -> list[Path]:
+def plot_all(res, out_dir, prefix: str = "run", *, world=None, progress=None) -> list[Path]:
     """One PNG per figure kind in ``out_dir``: ``<prefix>_{paths,errors,commands,sliding}.png`` and, when the
-    team has quadrotors, ``<prefix>_tilt.png``."""
+    team has quadrotors, ``<prefix>_tilt.png``.  ``progress(path, k, n)``: called after the k-th (1-based) of
+    the n figures is written."""
     plt = _plt()
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -267,6 +268,8 @@ def plot_all(res, out_dir, prefix: str = "run", *, world=None) -> list[Path]:
         fig.savefig(f, dpi=90)
         plt.close(fig)
         files.append(f)
+        if progress is not None:
+            progress(f, len(files), len(kinds))
     return files
 
 

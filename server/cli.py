@@ -30,6 +30,8 @@ import sys
 
 # preferred order in --help; every module in server/commands/ with register() is a sub-command
 COMMANDS = ("plan", "sim", "serve", "track", "request", "router", "demo", "bench", "maps")
+HELPERS = ("progress",)
+"""Modules of server/commands/ that are shared helpers, not sub-commands (besides the ``_``-prefixed ones)."""
 
 EXIT_OK, EXIT_FAILED, EXIT_USAGE, EXIT_TRANSPORT = 0, 1, 2, 3
 
@@ -72,7 +74,8 @@ def command_modules() -> list[str]:
 
     import server.commands as pkg
 
-    found = sorted(m.name for m in pkgutil.iter_modules(pkg.__path__) if not m.name.startswith("_"))
+    found = sorted(m.name for m in pkgutil.iter_modules(pkg.__path__)
+                   if not m.name.startswith("_") and m.name not in HELPERS)
     return [c for c in COMMANDS if c in found] + [c for c in found if c not in COMMANDS]
 
 

@@ -722,11 +722,12 @@ def display_problem(setup: PlanSetup, result: PlanResult) -> PlanProblem:
 
 
 # --------------------------------------------------------------------------- planning and the document
-def _refine_leaders(setup: PlanSetup, result: PlanResult) -> tuple[dict, list]:
+def _refine_leaders(setup: PlanSetup, result: PlanResult, progress=None) -> tuple[dict, list]:
     """CasADi refinement of every ground agent's trajectory from its start heading (SPEC §7.4), for the trackers:
     nodes on the trackers' control period (the scenario's ``sim.dt``, default 0.02 s: each (v, ω) is held for
     whole control steps, ``RefineParams.control_period_s``) and no reversing unless the scenario's TSMC allows it
-    (``controller.allow_reverse``; the heading-aware TSMC follows θ_d and clamps v ≥ 0 otherwise)."""
+    (``controller.allow_reverse``; the heading-aware TSMC follows θ_d and clamps v ≥ 0 otherwise).
+    ``progress(agent, k, n)`` is called before the k-th (0-based) of the n agents is refined."""
     from planner.refine import RefineParams, refine
 
     spec = {a.id: a for a in setup.scenario.agents}
@@ -734,8 +735,10 @@ def _refine_leaders(setup: PlanSetup, result: PlanResult) -> tuple[dict, list]:
     reverse = bool(ctrl.get("ground_allow_reverse", ctrl.get("allow_reverse", False)))
     period = float(setup.scenario.section("sim").get("dt", 0.02))
     out, notes = {}, []
-    for aid in result.trajectories:
+    for k, aid in enumerate(result.trajectories):
         a = spec[aid]
+        if progress is not None:
+            progress(aid, k, len(result.trajectories))
         if not a.is_ground:
             notes.append(f"{aid}: not a ground robot, not refined")
             continue
@@ -897,8 +900,10 @@ def plan_setup(setup: PlanSetup, *, cancel=None, progress=None) -> SequenceResul
 
 
 def plan_scenario(scenario, *, use_formation: bool = True, overrides: dict | None = None, refine: bool = False,
-                  cancel=None, progress=None, reference_step_s: float = REFERENCE_STEP_S) -> PlanOutcome:
-    """Build, plan every leg (and optionally refine) a scenario; input problems raise planner/maps errors."""
+                  cancel=None, progress=None, reference_step_s: float = REFERENCE_STEP_S,
+                  refine_progress=None) -> PlanOutcome:
+    """Build, plan every leg (and optionally refine) a scenario; input problems raise planner/maps errors.
+    ``refine_progress(agent, k, n)``: called before each agent's refinement."""
     t0 = time.perf_counter()
     setup = build_problem(scenario, use_formation=use_formation, overrides=overrides, reference_step_s=reference_step_s)
     seq = plan_setup(setup, cancel=cancel, progress=progress)
@@ -907,7 +912,7 @@ def plan_scenario(scenario, *, use_formation: bool = True, overrides: dict | Non
         result = dataclasses.replace(seq.legs[0].result, trajectories=dict(seq.trajectories)) if seq.legs else result
     refined, notes = ({}, [])
     if refine:
-        refined, notes = _refine_leaders(setup, result)
+        refined, notes = _refine_leaders(setup, result, refine_progress)
         if notes:
             setup = dataclasses.replace(setup, notes=setup.notes + tuple(notes))
     doc = trajectory_document(setup, result, refined, sequence=seq)

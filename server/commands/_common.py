@@ -179,25 +179,27 @@ def check_scenario_size(name_or_path) -> None:
 
 
 def load_scenario_arg(name_or_path):
-    """:func:`maps.scenario.load_scenario` with the size check first and a note on stderr while a large file
-    (> 256 KiB, scenario or its map) is parsed."""
+    """:func:`maps.scenario.load_scenario` with the size check first and progress on stderr while the scenario
+    and its map are parsed, when that takes more than a second (:class:`server.commands.progress.busy`)."""
     import os
 
     from maps.scenario import load_scenario
 
     from maps.errors import MapFileNotFoundError, MapFormatError
 
+    from .progress import busy
+
     if os.path.isdir(str(name_or_path)):
         raise MapFileNotFoundError(f"scenario {name_or_path}: is a folder; give a scenario YAML file or a bundled name")
     check_scenario_size(name_or_path)
     try:
-        big = os.stat(name_or_path).st_size > 256 * 1024
+        size = os.stat(name_or_path).st_size
     except (OSError, ValueError, TypeError):
-        big = False
-    if big:
-        status(f"parsing {name_or_path} …")
+        size = None
+    what = f"{name_or_path} ({size / 2**20:.1f} MiB)" if size is not None and size > 2**20 else f"{name_or_path}"
     try:
-        return load_scenario(name_or_path)
+        with busy(f"parsing {what}", delay_s=0.0 if size is not None and size > 256 * 1024 else 1.0):
+            return load_scenario(name_or_path)
     except RecursionError:
         raise MapFormatError(f"scenario {name_or_path}: the YAML is nested too deeply to be a scenario") from None
     except UnicodeDecodeError as exc:
@@ -206,15 +208,10 @@ def load_scenario_arg(name_or_path):
 
 
 def status(msg: str, stream=None) -> None:
-    """One progress line on stderr (terminal or not: it says what the command is busy with)."""
-    import sys
+    """One progress line on stderr (:func:`server.commands.progress.phase`)."""
+    from .progress import phase
 
-    stream = stream or sys.stderr
-    try:
-        stream.write(f"  {msg}\n")
-        stream.flush()
-    except (OSError, ValueError):
-        pass
+    phase(msg, stream)
 
 
 def report_written(paths, stream=None) -> None:

@@ -12,9 +12,10 @@ the free space is cut; which leg).  Exit codes: 0 the plan (and, with
 written: a failed plan carries its trajectories); 2 bad input (unknown
 scenario, start/goal in collision, bad parameter, an output path that cannot
 be written — ``--out`` and ``--plot`` are checked, and missing folders
-created, before planning).  A per-iteration progress line goes to stderr on a
-terminal, one line per phase otherwise; the command ends by listing the files
-it wrote.  ``--plot`` draws every leg of the sequence and, with
+created, before planning).  Progress goes to stderr (server.commands.progress):
+on a terminal a line with the elapsed time, the leg, the iteration and the
+factor-graph error, otherwise plain lines per phase; the command ends by
+listing the files it wrote.  ``--plot`` draws every leg of the sequence and, with
 ``--refine``, the refined unicycle trajectories over the GP paths.
 """
 from __future__ import annotations
@@ -40,14 +41,11 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=run)
 
 
-def _progress_printer():
-    if not sys.stderr.isatty():
-        return None
-
+def _iteration_note(b):
+    """The planner's per-iteration callback (planner.sequence.SequenceProgress) as a note of ``b``."""
     def show(p):
-        leg = f"leg {p.leg + 1}/{p.n_legs}  " if getattr(p, "n_legs", 1) > 1 else ""
-        print(f"\r  {leg}iteration {p.iteration:3d}  error {p.error:12.4f}  {p.elapsed_s * 1e3:7.1f} ms", end="",
-              file=sys.stderr, flush=True)
+        leg = f"leg {p.leg + 1}/{p.n_legs}, " if getattr(p, "n_legs", 1) > 1 else ""
+        b.note(f"{leg}iteration {p.iteration}, error {p.error:.4g}")
     return show
 
 
@@ -55,8 +53,8 @@ def run(args) -> int:
     from planner import PlanStatus
     from server.planning import display_problem, plan_scenario
 
-    from ._common import (FIGURE_SUFFIXES, UsageError, check_output_path, load_scenario_arg, report_written, status,
-                          writing)
+    from ._common import FIGURE_SUFFIXES, UsageError, check_output_path, load_scenario_arg, report_written, writing
+    from .progress import busy
 
     out_path = check_output_path(args.out, "--out")
     plot_path = check_output_path(args.plot, "--plot", suffixes=FIGURE_SUFFIXES) if args.plot is not None else None
@@ -65,21 +63,19 @@ def run(args) -> int:
     except ValueError as exc:
         raise UsageError(str(exc)) from None
     sc = load_scenario_arg(args.scenario)
-    prog = _progress_printer()
-    if prog is None:
-        status(f"planning {sc.name} ({len(sc.agents)} agents{', then refining' if args.refine else ''}) …")
     from planner.errors import PlannerError
 
     try:
-        out = plan_scenario(sc, use_formation=not args.no_formation, overrides=overrides, refine=args.refine,
-                            progress=prog)
+        with busy(f"planning {sc.name} ({len(sc.agents)} agents{', then refining' if args.refine else ''})",
+                  delay_s=0.0) as b:
+            out = plan_scenario(sc, use_formation=not args.no_formation, overrides=overrides, refine=args.refine,
+                                progress=_iteration_note(b),
+                                refine_progress=lambda aid, k, n: b.note(f"refining {aid} ({k + 1}/{n})"))
+            b.note(f"{out.result.status}, {out.result.iterations} iterations{', refined' if args.refine else ''}")
     except PlannerError:
         raise
     except ValueError as exc:  # a bad override value that the planner's parameter types refuse
         raise UsageError(str(exc)) from exc
-    finally:
-        if prog is not None:
-            print(file=sys.stderr)
     r = out.result
     with writing(out_path, "--out"):
         out_path.write_text(json.dumps(out.document, indent=1))
@@ -101,11 +97,10 @@ def run(args) -> int:
     if plot_path is not None:
         from planner.plots import plot_plan
 
-        status(f"drawing {plot_path} …")
         legs = f", {n_legs} legs" if n_legs > 1 else ""
         refined = f", refined ({len(out.refined)} ground)" if args.refine else ""
         goals = [leg.goal for leg in out.setup.legs if getattr(leg, "goal", None) is not None]
-        with writing(plot_path, "--plot"):
+        with writing(plot_path, "--plot"), busy(f"drawing {plot_path}", delay_s=0.0):
             plot_plan(plot_path, display_problem(out.setup, r), r, roles=out.setup.roles,
                       refined=out.refined if args.refine else None, leg_goals=goals if n_legs > 1 else None,
                       title=f"{sc.name}: {r.status}, {r.iterations} it, {r.solve_time_s * 1e3:.0f} ms, "

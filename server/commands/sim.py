@@ -14,9 +14,10 @@ stuck robot: where it stopped, the nearest obstacle, and why (e.g. the SMC's
 ω chattering in front of a head-on obstacle, an APF local minimum).  Exit 2:
 bad input or an output path that cannot be written (``--out``, ``--plot``,
 ``--animate`` are checked, and missing folders created, before the run).
-A progress bar goes to stderr on a terminal (one line per phase otherwise:
-simulating, rendering figures, rendering the animation), and the command
-ends by listing the files it wrote.
+Progress goes to stderr (server.commands.progress): a bar per phase on a
+terminal (planning the leaders, simulating, rendering the figures, rendering
+the animation), plain lines otherwise; the command ends by listing the files
+it wrote.
 
 Time-varying formations (``--formation``, default ``auto``): a scenario with
 a formation set, or with a formation, team goals and ``topology: auto``, runs
@@ -30,8 +31,7 @@ metrics, and ``--plot`` the snapshot, shape-error and ζ/height figures.
 from __future__ import annotations
 
 import argparse
-import sys
-import time
+from pathlib import Path
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -84,23 +84,6 @@ def parse_assignments(items, flag: str = "--set") -> dict:
                 except ValueError:
                     out[k] = v
     return out
-
-
-def progress_bar(label: str = "sim", stream=None):
-    """A ``progress(fraction)`` callback drawing a bar on a terminal; None when not a TTY."""
-    stream = stream or sys.stderr
-    if not stream.isatty():
-        return None
-    t0 = time.perf_counter()
-
-    def show(f: float) -> None:
-        n = int(30 * f)
-        stream.write(f"\r{label} [{'#' * n}{'.' * (30 - n)}] {100 * f:5.1f}% {time.perf_counter() - t0:6.1f} s")
-        if f >= 1.0:
-            stream.write("\n")
-        stream.flush()
-
-    return show
 
 
 OK_OUTCOMES = ("reached", "goals reached", "tracked")
@@ -200,7 +183,8 @@ def run(args) -> int:
     from controllers.errors import ControllerError
     from controllers.simulate import simulation_from_scenario
 
-    from ._common import UsageError, check_output_path, load_scenario_arg, report_written, status, writing
+    from ._common import UsageError, check_output_path, load_scenario_arg, report_written, writing
+    from .progress import busy, fraction_callback
 
     out_path = check_output_path(args.out, "--out") if args.out is not None else None
     plot_dir = check_output_path(args.plot, "--plot", kind="dir") if args.plot is not None else None
@@ -244,8 +228,8 @@ def run(args) -> int:
         elif fmode == "planned":
             from server.experiments.formation import planned_hook
 
-            status(f"planning the leaders of {sc.name} (GPMP2) …")
-            fhook, _info = planned_hook(sc)
+            with busy(f"planning the leaders of {sc.name} (GPMP2)", delay_s=0.0):
+                fhook, _info = planned_hook(sc)
     except Exception as exc:  # planner / formation input problems
         raise UsageError(f"cannot set up the formation logic: {exc}") from exc
     label = f"{sc.name} {args.controller}"
@@ -262,10 +246,11 @@ def run(args) -> int:
             hook = apf_from_scenario(sc, method, variant=args.avoid_variant, overrides=over)
         sim = simulation_from_scenario(sc, args.controller, seed=args.seed, sim_overrides=sim_over,
                                        controller_overrides=ctrl_over, avoidance=hook, formation=fhook)
-        bar = progress_bar(label)
-        if bar is None:
-            status(f"simulating {label} …")
-        res = sim.run(progress=bar)
+        bar = fraction_callback(f"simulating {label}")
+        try:
+            res = sim.run(progress=bar)
+        finally:
+            bar.close()
     except ControllerError:
         raise  # -> exit 2 with its message (cli.main)
     written = []
@@ -277,10 +262,10 @@ def run(args) -> int:
         from controllers import plots
 
         if plot_dir is not None:
-            status(f"rendering figures into {plot_dir} …")
             pre = f"{sc.name}_{args.controller}"
-            with writing(plot_dir, "--plot"):
-                written += plots.plot_all(res, plot_dir, prefix=pre, world=sc.world)
+            with writing(plot_dir, "--plot"), busy(f"rendering figures into {plot_dir}", delay_s=0.0) as b:
+                written += plots.plot_all(res, plot_dir, prefix=pre, world=sc.world,
+                                          progress=lambda f, k, n: b.note(f"{k} figures, last {f.name}"))
                 written.append(plots.plot_summary(res, plot_dir / f"{pre}_summary.png",
                                                   title=f"{sc.name} — {args.controller.upper()}: {outcome(res, sc)} "
                                                         f"at {res.t_end:.1f} s", world=sc.world))
@@ -294,12 +279,16 @@ def run(args) -> int:
                     written.append(fp.plot_formation_errors(res, f"{base}_shape_errors.png", members=members))
                     if sc.formation_set:
                         written.append(fp.plot_zeta_height(res, f"{base}_zeta_height.png", title=sc.name))
+                b.note(f"{len([w for w in written if w is not None and Path(w).parent == plot_dir])} figures")
         if gif is not None:
-            status(f"rendering the animation {gif} ({min(max(2, args.frames), len(res.times))} frames) …")
-            with writing(gif, "--animate"):
-                written.append(plots.animate(res, gif, world=sc.world, max_frames=max(2, args.frames),
-                                             title=f"{sc.name} ({args.controller.upper()})",
-                                             progress=progress_bar(f"{gif.name}")))
+            frames = fraction_callback(f"rendering the animation {gif} ({min(max(2, args.frames), len(res.times))} "
+                                       "frames)")
+            try:
+                with writing(gif, "--animate"):
+                    written.append(plots.animate(res, gif, world=sc.world, max_frames=max(2, args.frames),
+                                                 title=f"{sc.name} ({args.controller.upper()})", progress=frames))
+            finally:
+                frames.close()
     avoid = "" if method == "none" else f" + {method} APF"
     form = "" if fhook is None else f" + {fmode} formation"
     print(f"{sc.name} {args.controller}{avoid}{form}: {describe_run(res, sc)}")

@@ -62,21 +62,3 @@ def test_bench_bad_inputs(capsys):
     assert main(["bench", "ch3", "--case", "point", "--variant", "wild"]) == 2
     assert main(["bench", "ch3", "--case", "point", "--set", "eta"]) == 2
     assert set(bench_cmd.SUITES) >= {"ch3"}
-
-
-def test_progress_bar_only_on_a_terminal():
-    import io
-
-    from server.commands.sim import progress_bar
-
-    class Tty(io.StringIO):
-        def isatty(self):
-            return True
-
-    assert progress_bar(stream=io.StringIO()) is None
-    s = Tty()
-    bar = progress_bar("x", stream=s)
-    bar(0.5)
-    bar(1.0)
-    text = s.getvalue()
-    assert "\rx [###############...............]  50.0%" in text and text.endswith("\n")
