@@ -39,7 +39,7 @@ __all__ = ["PATH", "ODOMETRY", "TWIST", "LASERSCAN", "POSE_COV", "POSE", "typest
            "quaternion_to_yaw", "path_start", "trajectory_to_path", "trajectory_to_path_cdr", "path_cdr_to_arrays",
            "state_to_odometry", "state_to_odometry_cdr", "odometry_cdr_to_state", "odometry_frames", "OdomFrame",
            "pose_cdr_to_xyyaw", "pose_cdr", "laserscan_cdr", "laserscan_from_cdr", "laserscan_to_beams",
-           "Ros2Publisher", "service_publisher"]
+           "Ros2Publisher", "service_publisher", "tracker_publisher"]
 
 PATH = "nav_msgs/msg/Path"
 ODOMETRY = "nav_msgs/msg/Odometry"
@@ -151,23 +151,26 @@ def path_cdr_to_arrays(data: bytes) -> dict:
     return {"frame_id": m.header.frame_id, "t": t, "xyz": xyz, "yaw": yaw}
 
 
-def state_to_odometry(state: RobotState, *, frame_id: str = FRAME, child_frame_id: str | None = None):
-    """A ``nav_msgs/Odometry`` message object (twist in the body frame; stamp = the wall time ``state.stamp``)."""
+def state_to_odometry(state: RobotState, *, frame_id: str = FRAME, child_frame_id: str | None = None,
+                      stamp: float | None = None):
+    """A ``nav_msgs/Odometry`` message object (twist in the body frame; stamp [s, Unix] = ``stamp``, default the
+    state's wall time ``state.stamp``)."""
     ty = typestore().types
     O, PWC, TWC = ty[ODOMETRY], ty["geometry_msgs/msg/PoseWithCovariance"], ty["geometry_msgs/msg/TwistWithCovariance"]
     Tw, V3 = ty["geometry_msgs/msg/Twist"], ty["geometry_msgs/msg/Vector3"]
     c, s = math.cos(state.yaw), math.sin(state.yaw)
     vbx, vby = c * state.vx + s * state.vy, -s * state.vx + c * state.vy
     zero = np.zeros(36, dtype=np.float64)
-    return O(header=_header(state.stamp, frame_id), child_frame_id=child_frame_id or f"{state.agent}/base_link",
+    return O(header=_header(state.stamp if stamp is None else stamp, frame_id), child_frame_id=child_frame_id or f"{state.agent}/base_link",
              pose=PWC(pose=_pose(state.x, state.y, state.z, state.yaw), covariance=zero),
              twist=TWC(twist=Tw(linear=V3(x=vbx, y=vby, z=float(state.vz)), angular=V3(x=0.0, y=0.0, z=float(state.yaw_rate))),
                        covariance=zero.copy()))
 
 
-def state_to_odometry_cdr(state: RobotState, *, frame_id: str = FRAME, child_frame_id: str | None = None) -> bytes:
-    return bytes(typestore().serialize_cdr(state_to_odometry(state, frame_id=frame_id, child_frame_id=child_frame_id),
-                                           ODOMETRY))
+def state_to_odometry_cdr(state: RobotState, *, frame_id: str = FRAME, child_frame_id: str | None = None,
+                          stamp: float | None = None) -> bytes:
+    return bytes(typestore().serialize_cdr(state_to_odometry(state, frame_id=frame_id, child_frame_id=child_frame_id,
+                                                             stamp=stamp), ODOMETRY))
 
 
 def odometry_cdr_to_state(data: bytes, *, team: str | None = None, stamp: float = 0.0) -> RobotState:
@@ -321,8 +324,9 @@ class Ros2Publisher:
 
     def publish_state(self, state: RobotState) -> str:
         st = self.settings
+        stamp = st.wall(state.t) if st.epoch is not None else None  # the wall time of the state's team time
         return self.link.publish(st.topic(state.agent, "odom"), ODOMETRY,
-                                 state_to_odometry_cdr(state, frame_id=self.frame_id))
+                                 state_to_odometry_cdr(state, frame_id=self.frame_id, stamp=stamp))
 
     def close(self) -> None:
         if self._own_link:
@@ -344,4 +348,15 @@ def service_publisher(session, config):
         return None
     require_rosbags()
     st = config.ros2 if isinstance(config.ros2, Ros2Settings) else Ros2Settings(namespace=config.ros2_namespace)
+    return Ros2Publisher(session, Keys(config.prefix, config.ros2_namespace), settings=st)
+
+
+def tracker_publisher(session, config, clock):
+    """A tracker's ROS 2 hook: a :class:`Ros2Publisher` (and its link) with the team clock for stamps, as the
+    rmw_zenoh node ``tvf_<agent>`` in rmw_zenoh mode.  ``config.ros2`` True / False = bridge mode."""
+    from .ros2_link import Ros2Settings, require_rosbags
+
+    require_rosbags("--ros2 / --state-source ros2 / --scan-source ros2")
+    st = config.ros2 if isinstance(config.ros2, Ros2Settings) else Ros2Settings(namespace=config.ros2_namespace)
+    st = st.with_(epoch=clock.epoch, scale=clock.scale, node=f"tvf_{config.agent}")
     return Ros2Publisher(session, Keys(config.prefix, config.ros2_namespace), settings=st)

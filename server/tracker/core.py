@@ -133,11 +133,17 @@ class TrackerConfig:
     brake: float = 0.5
     """[m/s²] deceleration of a follower stopping for lack of fresh neighbour data."""
     ros2: bool = False
-    """Also publish nav_msgs/Odometry on <agent>/odom and the followed nav_msgs/Path on <agent>/plan."""
+    """Also publish nav_msgs/Odometry on <agent>/odom and the followed nav_msgs/Path on <agent>/formation_plan;
+    True = bridge mode, or a :class:`server.ros2_link.Ros2Settings` (``--ros2 bridge|rmw_zenoh``)."""
     ros2_namespace: str = ""
     """Optional namespace before <agent>/odom, <agent>/plan, <agent>/cmd_vel."""
     state_source: str = "sim"
-    """``sim`` (built-in plant) or ``zenoh`` (odometry from ``odom_key``, commands on ``cmd_key``)."""
+    """``sim`` (built-in plant), ``zenoh`` (odometry from ``odom_key``, commands on ``cmd_key``) or ``ros2`` (a ROS 2
+    robot through ``ros2``'s link: odometry in its odom frame placed by ``odom_origin``, server.tracker.plant)."""
+    scan_source: str = "sim"
+    """``sim`` (the scan simulated from the map) or ``ros2`` (the robot's sensor_msgs/LaserScan on <agent>/scan)."""
+    odom_origin: tuple[float, float, float] | None = None
+    """[m, m, rad] the map pose of the robot's odom frame origin (state_source ros2); None = the start pose."""
     odom_key: str | None = None
     """Odometry key of the zenoh state source; None = ``[ns/]<agent>/odom``."""
     cmd_key: str | None = None
@@ -196,8 +202,10 @@ class TrackerConfig:
         object.__setattr__(self, "brake", _pos("brake", self.brake))
         object.__setattr__(self, "reassign_grace_s", _pos("reassign_grace_s", self.reassign_grace_s, allow_zero=True))
         object.__setattr__(self, "connect_timeout_s", _pos("connect_timeout_s", self.connect_timeout_s, allow_zero=True))
-        if self.state_source not in ("sim", "zenoh"):
-            raise ConfigError(f"state_source must be sim or zenoh, got {self.state_source!r}")
+        if self.state_source not in ("sim", "zenoh", "ros2"):
+            raise ConfigError(f"state_source must be sim, zenoh or ros2, got {self.state_source!r}")
+        if self.scan_source not in ("sim", "ros2"):
+            raise ConfigError(f"scan_source must be sim or ros2, got {self.scan_source!r}")
         if self.start is not None:
             s = tuple(float(x) for x in self.start)
             if len(s) == 2:
@@ -271,6 +279,7 @@ class Tracker:
         self._token = None
         self._pub = None
         self._ros = None
+        self._scan_src = None
         self._raw_states: dict[str, bytes] = {}
         self._states: dict[str, tuple[bytes, RobotState]] = {}
         self._trajs: dict[str, AgentTrajectory] = {}
@@ -354,6 +363,13 @@ class Tracker:
             ns = f"{self.config.ros2_namespace}/" if self.config.ros2_namespace else ""
             return ZenohOdometrySource(self._session, self.config.odom_key or f"{ns}{self.agent}/odom",
                                        self.config.cmd_key or f"{ns}{self.agent}/cmd_vel")
+        if self.config.state_source == "ros2":
+            from ..ros2 import OdomFrame
+            from .plant import Ros2OdometrySource
+
+            if not a.is_ground:
+                raise ConfigError("the ros2 state source supports ground robots only")
+            return Ros2OdometrySource(self._ros.link, self.agent, OdomFrame(*(self.config.odom_origin or start)))
         if a.is_ground:
             return SimulatedUnicycle(start, v_max=a.v_max, omega_max=a.omega_max, agent=self.agent)
         return SimulatedQuadrotor(start, z=float(a.z) or 1.0, model=self.quad_model, dt=self.dt)
@@ -387,10 +403,14 @@ class Tracker:
             self._entities.append(s.declare_queryable(k.all_states, _callback(self._on_state_query)))
         self._pub = s.declare_publisher(k.state(self.agent), encoding=JSON,
                                         congestion_control=zenoh.CongestionControl.BLOCK)
-        if cfg.ros2:
-            from ..ros2 import Ros2Publisher
+        if cfg.ros2 or cfg.state_source == "ros2" or cfg.scan_source == "ros2":
+            from ..ros2 import tracker_publisher
 
-            self._ros = Ros2Publisher(s, k)
+            self._ros = tracker_publisher(s, cfg, self.clock)
+            if cfg.scan_source == "ros2":
+                from .plant import Ros2ScanSource
+
+                self._scan_src = Ros2ScanSource(self._ros.link, self.agent)
         start = cfg.start
         if start is None and cfg.resume and cfg.state_source == "sim":
             st = self._fetch_own_state()
@@ -602,12 +622,9 @@ class Tracker:
                 self._followed_key = key
                 self._event("trajectory", plan_id=view.track.plan_id, role=role, of=view.track.traj.agent,
                             t0=view.track.t0)
-                if self._ros is not None:  # the followed trajectory as nav_msgs/Path on <agent>/plan
-                    from ..ros2 import trajectory_to_path_cdr
-
+                if self._ros is not None:  # the followed trajectory as nav_msgs/Path on <agent>/formation_plan
                     try:
-                        self._session.put(self.keys.ros2_plan(self.agent), trajectory_to_path_cdr(view.track.traj),
-                                          encoding="application/cdr")
+                        self._ros.publish_trajectory(view.track.traj, t0=view.track.t0)
                     except Exception as exc:  # pragma: no cover
                         log.debug("ros2 path publish failed: %s", exc)
         self._event("view", kind=view.kind, role=role, generation=gen, plan_id=pid,
@@ -865,7 +882,10 @@ class Tracker:
 
             pose = (smp.x, smp.y, smp.yaw)
             bodies = self._bodies(t)
-            self._ranges = scan(np.array([pose]), self.scenario.world, self.lidar, bodies, self_index=None)
+            if self._scan_src is not None:  # the robot's own LaserScan (--scan-source ros2)
+                self._ranges = self._scan_src.beams(self.lidar)
+            else:
+                self._ranges = scan(np.array([pose]), self.scenario.world, self.lidar, bodies, self_index=None)
             self._next_scan = t + self.lidar.period
             if self.formation.supervised or self.formation.publishes_scans:
                 self.formation.note_scan(t, pose, _without_bodies(pose, self._ranges[0], bodies, self.lidar))
@@ -1141,6 +1161,10 @@ class Tracker:
         _quiet(self.formation.close)
         if self._source is not None:
             _quiet(self._source.close)
+        if self._scan_src is not None:
+            _quiet(self._scan_src.close)
+        if self._ros is not None:
+            _quiet(self._ros.close)
         if self._pub is not None:
             _quiet(self._pub.undeclare)
         if self._own_session and self._session is not None:

@@ -16,11 +16,21 @@
   on a key — ``nav_msgs/Odometry`` in ROS 2 CDR (bridge style, default ``<agent>/odom``) or a
   ``tvf.robot_state/1`` JSON — and commands go out as ``geometry_msgs/Twist`` CDR on ``<agent>/cmd_vel``.
   A real robot (or a ROS 2 simulator behind zenoh-bridge-ros2dds) plugs in here.
+* :class:`Ros2OdometrySource` (``--state-source ros2``, ground robots): a ROS 2 robot through
+  :class:`server.ros2_link.Ros2Link` (``--ros2 bridge|rmw_zenoh``): ``nav_msgs/Odometry`` on ``<agent>/odom``
+  in the robot's own ``odom`` frame (a real TurtleBot3 starts at (0, 0) wherever it was switched on), placed
+  in the map by an :class:`~server.ros2.OdomFrame` (the agent's scenario start, ``--odom-origin``, or a
+  ``geometry_msgs/PoseWithCovarianceStamped`` on ``<agent>/initialpose``); frame ids are checked (``map``
+  is taken as is, ``odom`` / ``<agent>/odom`` transformed, anything else warned about and dropped);
+  commands as ``geometry_msgs/Twist`` on ``<agent>/cmd_vel``.
+* :class:`Ros2ScanSource` (``--scan-source ros2``): the robot's own ``sensor_msgs/LaserScan`` on
+  ``<agent>/scan`` resampled onto the tracker's LiDAR beams (:func:`server.ros2.laserscan_to_beams`, REP 117)
+  for the APF, instead of the scan simulated from the map.
 """
 from __future__ import annotations
 
 import abc
-
+import logging
 import math
 import threading
 import time
@@ -29,7 +39,9 @@ from dataclasses import dataclass
 import numpy as np
 
 __all__ = ["RobotSample", "StateSource", "SimulatedUnicycle", "SimulatedQuadrotor", "ZenohOdometrySource",
-           "twist_cdr", "twist_from_cdr"]
+           "Ros2OdometrySource", "Ros2ScanSource", "twist_cdr", "twist_from_cdr"]
+
+log = logging.getLogger("tvf.tracker.plant")
 
 
 @dataclass(frozen=True, slots=True)
@@ -227,3 +239,133 @@ class ZenohOdometrySource(StateSource):
                 e.undeclare()
             except Exception:
                 pass
+
+
+class Ros2OdometrySource(StateSource):
+    """A ROS 2 ground robot: odometry in its ``odom`` frame → map frame, ``cmd_vel`` out (module docstring)."""
+
+    kind = "ground"
+
+    def __init__(self, link, agent: str, origin=None, *, map_frame: str = "map", initialpose: bool = True):
+        from server.ros2 import ODOMETRY, POSE_COV, TWIST, OdomFrame
+
+        self.link, self.agent = link, agent
+        st = link.settings
+        self.origin = origin if origin is not None else OdomFrame()
+        self.map_frame = map_frame
+        ns = st.namespace
+        self._odom_frames = {"odom", f"{agent}/odom"} | ({f"{ns}/{agent}/odom", f"{ns}/odom"} if ns else set())
+        self._lock = threading.Lock()
+        self._last: RobotSample | None = None
+        self._last_odom: tuple[float, float, float] | None = None
+        self.received = 0
+        self.rejected: dict[str, int] = {}
+        self.odom_topic, self.cmd_topic = st.topic(agent, "odom"), st.topic(agent, "cmd_vel")
+        self._cmd = link.publisher(self.cmd_topic, TWIST)
+        self._subs = [link.subscribe(self.odom_topic, ODOMETRY, self._on_odom)]
+        if initialpose:
+            self._subs.append(link.subscribe(st.topic(agent, "initialpose"), POSE_COV, self._on_initialpose))
+
+    def _frame_kind(self, frame: str) -> str | None:
+        f = frame.strip("/")
+        if f == self.map_frame:
+            return "map"
+        if f in self._odom_frames:
+            return "odom"
+        return None
+
+    def _reject(self, frame: str, what: str) -> None:
+        n = self.rejected.get(frame, 0)
+        self.rejected[frame] = n + 1
+        if n == 0:
+            log.warning("%s: %s in frame %r ignored: expected %r or one of %s (set the robot's frame ids or "
+                        "--ros-namespace)", self.agent, what, frame, self.map_frame, sorted(self._odom_frames))
+
+    def _on_odom(self, data: bytes, _meta) -> None:
+        from server.ros2 import odometry_cdr_to_state, odometry_frames
+
+        frame, _child = odometry_frames(data)
+        kind = self._frame_kind(frame)
+        if kind is None:
+            self._reject(frame, "odometry")
+            return
+        st = odometry_cdr_to_state(data)
+        if kind == "odom":
+            x, y, yaw, vx, vy = self.origin.to_map(st.x, st.y, st.yaw, st.vx, st.vy)
+        else:
+            x, y, yaw, vx, vy = st.x, st.y, st.yaw, st.vx, st.vy
+        c, s = math.cos(yaw), math.sin(yaw)
+        smp = RobotSample(x=x, y=y, yaw=yaw, v=c * vx + s * vy, w=st.yaw_rate, vx=vx, vy=vy, z=st.z,
+                          stamp=time.time())
+        with self._lock:
+            self._last = smp
+            if kind == "odom":
+                self._last_odom = (st.x, st.y, st.yaw)
+            self.received += 1
+
+    def _on_initialpose(self, data: bytes, _meta) -> None:
+        """RViz' "2D Pose Estimate": the robot is at this map pose now → re-place the odom frame."""
+        from server.ros2 import OdomFrame, pose_cdr_to_xyyaw
+
+        frame, x, y, yaw = pose_cdr_to_xyyaw(data)
+        if frame.strip("/") != self.map_frame:
+            self._reject(frame, "initialpose")
+            return
+        with self._lock:
+            xo, yo, yo_yaw = self._last_odom or (0.0, 0.0, 0.0)
+        th = yaw - yo_yaw
+        c, s = math.cos(th), math.sin(th)
+        self.origin = OdomFrame(x - (c * xo - s * yo), y - (s * xo + c * yo), th)
+        log.info("%s: initialpose (%.3f, %.3f, %.3f) → odom frame %r", self.agent, x, y, yaw, self.origin)
+
+    def state(self) -> RobotSample | None:
+        with self._lock:
+            return self._last
+
+    def apply(self, command, dt: float) -> None:
+        v, w = command
+        if not (math.isfinite(v) and math.isfinite(w)):
+            from controllers.errors import InvalidCommandError
+
+            raise InvalidCommandError(f"non-finite command v={v}, ω={w}")
+        self._cmd.put(twist_cdr(v, w))
+
+    def close(self) -> None:
+        for e in self._subs:
+            e.undeclare()
+        self._subs.clear()
+
+
+class Ros2ScanSource:
+    """The robot's own LaserScan for the APF (module docstring); ``beams(lidar)`` → (1, n_beams), inf = no return."""
+
+    def __init__(self, link, agent: str):
+        from server.ros2 import LASERSCAN
+
+        self.topic = link.settings.topic(agent, "scan")
+        self._lock = threading.Lock()
+        self._scan: dict | None = None
+        self.received = 0
+        self.stamp = None
+        self._sub = link.subscribe(self.topic, LASERSCAN, self._on, sensor=True)
+
+    def _on(self, data: bytes, _meta) -> None:
+        from server.ros2 import laserscan_from_cdr
+
+        sc = laserscan_from_cdr(data)
+        with self._lock:
+            self._scan = sc
+            self.received += 1
+            self.stamp = time.time()
+
+    def beams(self, lidar) -> np.ndarray:
+        from server.ros2 import laserscan_to_beams
+
+        with self._lock:
+            sc = self._scan
+        if sc is None:
+            return np.full((1, lidar.n_beams), np.inf)
+        return laserscan_to_beams(sc, lidar.n_beams, lidar.angle_increment).reshape(1, -1)
+
+    def close(self) -> None:
+        self._sub.undeclare()

@@ -402,7 +402,7 @@ def test_ros2_odometry_and_path(team):
 
     got = {"odom": [], "plan": []}
     subs = [team.session.declare_subscriber(KEYS.ros2_odom("r1"), lambda s: got["odom"].append(s.payload.to_bytes())),
-            team.session.declare_subscriber(KEYS.ros2_plan("r1"), lambda s: got["plan"].append(s.payload.to_bytes()))]
+            team.session.declare_subscriber("r1/formation_plan", lambda s: got["plan"].append(s.payload.to_bytes()))]
     try:
         r1 = team.start("r1", ros2=True)
         assert team.wait_alive(["r1"])
@@ -412,10 +412,11 @@ def test_ros2_odometry_and_path(team):
         for s in subs:
             s.undeclare()
     st = odometry_cdr_to_state(got["odom"][-1])
-    # the odometry is the state at its stamp (team time): the tracker's own record there, to the 1e-4 m rounding
-    # of the record plus one control step of motion (0.22 m/s x 0.04 s)
+    # the odometry is the state at its stamp (wall time, on the team clock): the tracker's own record there, to the
+    # 1e-4 m rounding of the record plus one control step of motion (0.22 m/s x 0.04 s)
     assert st.agent == "r1"
-    assert np.linalg.norm(np.array([st.x, st.y]) - recorded(r1.tracker, [st.t])[0]) < 0.22 * 0.04 + 1e-4
+    t_st = r1.tracker.clock.team_of_wall(st.t)
+    assert np.linalg.norm(np.array([st.x, st.y]) - recorded(r1.tracker, [t_st])[0]) < 0.22 * 0.04 + 1e-4
     path = path_cdr_to_arrays(got["plan"][-1])
     assert path["frame_id"] == "map" and path["xyz"].shape[0] == r1.tracker.view.track.traj.t.__len__()
 
