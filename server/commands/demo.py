@@ -44,7 +44,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--reassign-grace", type=float, default=3.0, metavar="S",
                    help="the trackers' --reassign-grace: wall seconds an agent must be gone before its role is "
                         "reassigned (default 3)")
-    p.add_argument("--ros2", action="store_true", help="also publish nav_msgs/Path and nav_msgs/Odometry (ROS 2 CDR)")
+    from server.ros2_link import add_ros2_args
+
+    add_ros2_args(p)  # the demo's processes get the bare --ros2 (bridge) only: see _demo_ros2
     p.add_argument("--no-plot", action="store_true", help="do not write paths.png")
     p.add_argument("--quiet", action="store_true", help="print only the final summary")
     p.set_defaults(func=run)
@@ -68,6 +70,18 @@ def summary_line(s: dict, out) -> str:
             f"{lost}{'; error: ' + s['error'] if s.get('error') and not s.get('plan_error') else ''} -> {out}/summary.json")
 
 
+def _demo_ros2(args) -> bool:
+    """``--ros2`` of the demo: rosbags checked now (exit 2); server.demo passes a bare ``--ros2`` (bridge mode,
+    default domain / namespace / distro) to tvf serve and tvf track, so other settings are refused."""
+    from server.ros2_link import Ros2Settings, settings_from_args
+
+    st = settings_from_args(args)
+    if st is not None and st != Ros2Settings():
+        raise ValueError("tvf demo runs its planner and trackers with the bare --ros2 (bridge mode, domain 0, no "
+                         "namespace, jazzy, formation_plan); run tvf serve / tvf track for other ROS 2 settings")
+    return st is not None
+
+
 def run(args) -> int:
     stop = stop_event_on_signals()  # before any child exists: a signal ends the run, never orphans a child
     from maps.scenario import load_scenario
@@ -78,7 +92,7 @@ def run(args) -> int:
         faults = tuple(Fault.parse(x) for x in args.fault)
         cfg = DemoConfig(out=args.out, scenario=args.scenario, time_scale=args.time_scale, rate_hz=args.rate,
                          planner=args.planner, budget_s=args.budget, plan_timeout_s=args.plan_timeout,
-                         goal_tolerance_m=args.goal_tolerance, hold_s=args.hold, faults=faults, ros2=args.ros2,
+                         goal_tolerance_m=args.goal_tolerance, hold_s=args.hold, faults=faults, ros2=_demo_ros2(args),
                          reassign_grace_s=args.reassign_grace,
                          plot=not args.no_plot, verbose=not args.quiet)
     except ValueError as exc:

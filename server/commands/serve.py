@@ -18,7 +18,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="folder whose scenario/map files requests may name (repeatable)")
     p.add_argument("--planner", choices=("gpmp2", "fake"), default="gpmp2",
                    help="gpmp2 (default) or fake: a zero-time straight-line stand-in for tests and benchmarks")
-    p.add_argument("--ros2", action="store_true", help="also publish nav_msgs/Path (ROS 2 CDR) on <agent>/plan")
+    from server.ros2_link import add_ros2_args
+
+    add_ros2_args(p)  # --ros2 [bridge|rmw_zenoh], --ros-domain, --ros-namespace, --ros-distro, --ros-plan-topic
     p.add_argument("--connect-timeout", type=float, default=10.0, metavar="S",
                    help="keep trying to reach the router for up to S seconds at start (default 10)")
     lifetime_arg(p)
@@ -40,8 +42,13 @@ def build_config(args):
             kw["max_pending"] = args.workers
     if args.map_folder:
         kw["map_folders"] = tuple(cfg.map_folders) + tuple(args.map_folder)
-    if args.ros2:
-        kw["ros2"] = True
+    if getattr(args, "ros2", None) or cfg.ros2:  # a Path per trajectory (server.ros2); rosbags missing: exit 2
+        from server.ros2_link import require_rosbags, settings_from_args
+
+        require_rosbags()
+        st = settings_from_args(args)
+        if st is not None:
+            kw["ros2"] = st.with_(namespace=st.namespace or cfg.ros2_namespace)
     t = {}
     if args.connect is not None:
         t["connect"] = tuple(args.connect)

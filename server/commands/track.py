@@ -32,11 +32,18 @@ def register(sub: argparse._SubParsersAction) -> None:
                         "neighbours brakes to a stop (default 2 s)")
     p.add_argument("--dt", type=float, default=None, metavar="S", help="control step, team time (default: scenario sim.dt)")
     p.add_argument("--no-avoid", action="store_true", help="switch the LiDAR APF off")
-    p.add_argument("--ros2", action="store_true",
-                   help="also publish nav_msgs/Odometry on <agent>/odom and the followed nav_msgs/Path on <agent>/plan")
+    from server.ros2_link import add_ros2_args
+
+    add_ros2_args(p)  # --ros2 [bridge|rmw_zenoh] (Odometry on <agent>/odom, Path on <agent>/formation_plan), --ros-*
+    p.add_argument("--scan-source", choices=("sim", "ros2"), default="sim",
+                   help="LiDAR scan of the APF: sim (simulated from the map, default) or ros2 (the robot's "
+                        "sensor_msgs/LaserScan on <agent>/scan)")
+    p.add_argument("--odom-origin", default=None, metavar="X,Y,YAW",
+                   help="--state-source ros2: map pose of the robot's odom frame origin (default: the start pose)")
     p.add_argument("--ros2-namespace", default="", metavar="NS", help="namespace before <agent>/odom, /plan, /cmd_vel")
-    p.add_argument("--state-source", choices=("sim", "zenoh"), default="sim",
-                   help="sim: built-in simulated plant (default); zenoh: odometry from --odom-key, commands on --cmd-key")
+    p.add_argument("--state-source", choices=("sim", "zenoh", "ros2"), default="sim",
+                   help="sim: built-in simulated plant (default); zenoh: odometry from --odom-key, commands on --cmd-key; "
+                        "ros2: a ROS 2 robot's nav_msgs/Odometry (odom frame) and geometry_msgs/Twist cmd_vel")
     p.add_argument("--odom-key", default=None, help="odometry key of --state-source zenoh (default <agent>/odom; "
                                                     "nav_msgs/Odometry CDR or tvf.robot_state/1 JSON)")
     p.add_argument("--cmd-key", default=None, help="command key of --state-source zenoh (default <agent>/cmd_vel, Twist CDR)")
@@ -71,11 +78,34 @@ def build_config(args):
     return TrackerConfig(agent=args.agent, scenario=args.scenario, team=args.team,
                          connect=tuple(args.connect or (DEFAULT_ENDPOINT,)), prefix=args.prefix or DEFAULT_PREFIX,
                          time_scale=args.time_scale, epoch=args.epoch, rate_hz=args.rate, stale_s=args.stale,
-                         dt=args.dt, avoid=not args.no_avoid, ros2=args.ros2, ros2_namespace=args.ros2_namespace,
+                         dt=args.dt, avoid=not args.no_avoid, ros2=_ros2(args), ros2_namespace=args.ros2_namespace,
+                         scan_source=args.scan_source, odom_origin=_floats(args.odom_origin, "--odom-origin", 3),
                          state_source=args.state_source, odom_key=args.odom_key, cmd_key=args.cmd_key, start=start,
                          resume=not args.no_resume, role_manager=not args.no_role_manager,
                          reassign_grace_s=args.reassign_grace, log_path=args.log,
                          connect_timeout_s=args.connect_timeout)
+
+
+def _ros2(args):
+    from server.ros2_link import require_rosbags, settings_from_args
+
+    if args.state_source == "ros2" or args.scan_source == "ros2":
+        require_rosbags("--state-source ros2 / --scan-source ros2")
+    return settings_from_args(args) or False
+
+
+def _floats(text, flag, n):
+    if text is None:
+        return None
+    try:
+        v = tuple(float(x) for x in text.split(","))
+    except ValueError:
+        v = ()
+    if len(v) != n:
+        from server.errors import ConfigError
+
+        raise ConfigError(f"{flag} expects {n} comma-separated numbers, got {text!r}")
+    return v
 
 
 def run(args) -> int:

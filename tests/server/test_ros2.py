@@ -132,3 +132,45 @@ def test_service_ros2_flag_publishes_paths(make_service, client_session, zu):
     # a late joiner through zenoh-bridge-ros2dds: its history query on the key gets the last plan
     late = [r.ok.payload.to_bytes() for r in s.get("r1/formation_plan", timeout=5) if r.ok is not None]
     assert late and late[-1] == got["r1/formation_plan"]
+
+
+@pytest.mark.parametrize("argv", [["serve", "--ros2", "rmw_zenoh", "--connect", "tcp/127.0.0.1:9"],
+                                  ["serve", "--ros2"],
+                                  ["track", "--agent", "r1", "--scenario", "ch5_gp_case1", "--ros2"],
+                                  ["track", "--agent", "r1", "--scenario", "ch5_gp_case1", "--scan-source", "ros2"],
+                                  ["demo", "--ros2", "--planner", "fake"]])
+def test_ros2_flag_without_rosbags_exits_2_naming_the_package(argv, monkeypatch, capsys):
+    """No rosbags: refused at start (exit 2, before any connection) with the install command."""
+    import sys
+
+    from server.cli import main
+
+    for m in [m for m in sys.modules if m == "rosbags" or m.startswith("rosbags.")]:
+        monkeypatch.delitem(sys.modules, m)
+    monkeypatch.setitem(sys.modules, "rosbags", None)  # import rosbags -> ImportError
+    assert main(argv) == 2
+    assert "pip install 'tvf[ros2]'" in capsys.readouterr().err
+
+
+def test_ros2_flags_parse_once_for_every_command():
+    import argparse
+
+    from server.commands import demo, serve, track
+    from server.ros2_link import Ros2Settings, settings_from_args
+
+    for mod in (serve, track, demo):
+        ap = argparse.ArgumentParser()
+        sub = ap.add_subparsers()
+        mod.register(sub)
+        name = mod.__name__.rsplit(".", 1)[1]
+        base = [name] + (["--agent", "r1", "--scenario", "x"] if name == "track" else [])
+        a = ap.parse_args(base + ["--ros2"])
+        assert settings_from_args(a) == Ros2Settings()  # bare --ros2 = bridge (the old boolean flag)
+        a = ap.parse_args(base + ["--ros2", "rmw_zenoh", "--ros-domain", "7", "--ros-namespace", "/team1",
+                                  "--ros-distro", "humble"])
+        st = settings_from_args(a)
+        assert (st.mode, st.domain, st.namespace, st.distro) == ("rmw_zenoh", 7, "team1", "humble")
+        assert st.plan("r1") == "/team1/r1/formation_plan" and st.topic("r1", "odom") == "/team1/r1/odom"
+        assert settings_from_args(ap.parse_args(base)) is None
+    with pytest.raises(Exception, match="domain"):
+        Ros2Settings(domain=300)
