@@ -18,7 +18,8 @@ One error path for every command: an expected failure is one line on stderr,
 
 No traceback unless ``--debug`` (anywhere on the command line) or
 ``TVF_DEBUG=1``.  An unknown flag prints the usage of the sub-command it was
-given to.
+given to.  A flag's value that is a list of numbers starting with a minus
+sign (``--start -50,1``) is taken as the value, not as an option.
 """
 from __future__ import annotations
 
@@ -26,6 +27,7 @@ import argparse
 import errno
 import importlib
 import os
+import re
 import sys
 
 # preferred order in --help; every module in server/commands/ with register() is a sub-command
@@ -175,10 +177,27 @@ def _one_line_warnings(command: str) -> None:
     warnings.showwarning = show
 
 
+_NUMBER = r"[-+]?(\d+\.?\d*|\.\d+)([eE][-+]?\d+)?"
+_NEGATIVE_LIST = re.compile(rf"^-(\d+\.?\d*|\.\d+)([eE][-+]?\d+)?(,\s*{_NUMBER})+$")
+"""A comma-separated list of numbers that starts with a minus sign (``-50,1``, ``-1.5,2,-0.3``)."""
+
+
+def join_negative_values(argv: list[str]) -> list[str]:
+    """``--start -50,1`` → ``--start=-50,1``: argparse takes a value that starts with '-' for an option (it
+    only knows plain negative numbers such as ``-1``); a comma-separated list of numbers is never one."""
+    out: list[str] = []
+    for a in argv:
+        if out and _NEGATIVE_LIST.match(a) and out[-1].startswith("--") and "=" not in out[-1] and out[-1] != "--":
+            out[-1] = f"{out[-1]}={a}"
+        else:
+            out.append(a)
+    return out
+
+
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     debug = "--debug" in argv or os.environ.get("TVF_DEBUG", "") not in ("", "0")
-    argv = [a for a in argv if a != "--debug"]
+    argv = join_negative_values([a for a in argv if a != "--debug"])
     parser = build_parser()
     args, extra = parser.parse_known_args(argv)
     if extra:

@@ -214,6 +214,38 @@ def status(msg: str, stream=None) -> None:
     phase(msg, stream)
 
 
+def check_start_pose(sc, agent_id: str, start, flag: str = "--start") -> None:
+    """Refuse a start pose (x, y[, yaw]) outside the scenario's map, or — for a ground robot — where its body
+    overlaps an obstacle (the tracker would count a collision from its first step): ``ConfigError`` (exit 2)
+    naming the pose, what is wrong and a free pose to use.  None: nothing to check."""
+    import math
+
+    import numpy as np
+
+    from server.errors import ConfigError
+
+    if start is None:
+        return
+    pose = tuple(start)
+    shown = f"{flag} {','.join(f'{v:g}' for v in (pose if len(pose) != 3 or pose[2] else pose[:2]))}"
+    if len(pose) not in (2, 3) or not all(math.isfinite(v) for v in pose):
+        raise ConfigError(f"{shown}: expects X,Y[,YAW] finite numbers (metres, radians)")
+    a = sc.agent(agent_id)
+    hint = f"; give a free pose, e.g. the scenario start {a.start[0]:g},{a.start[1]:g}"
+    x, y = float(pose[0]), float(pose[1])
+    x0, y0, x1, y1 = sc.world.bounds
+    if not bool(sc.world.in_bounds(np.array([[x, y]]))[0]):
+        raise ConfigError(f"{shown}: ({x:g}, {y:g}) is outside the map of {sc.name} (x in [{x0:g}, {x1:g}] m, "
+                          f"y in [{y0:g}, {y1:g}] m){hint}")
+    if not a.is_ground:
+        return  # a quadrotor flies over the map's obstacles
+    d = float(sc.world.distance(np.array([[x, y]]))[0])
+    if d < a.radius:
+        where = (f"inside an obstacle ({-d:.2f} m deep)" if d < 0 else
+                 f"{d:.2f} m from an obstacle, closer than its radius {a.radius:g} m")
+        raise ConfigError(f"{shown}: {agent_id} at ({x:g}, {y:g}) would be {where} in the map of {sc.name}{hint}")
+
+
 def report_written(paths, stream=None) -> None:
     """List the files a command wrote (one ``wrote PATH`` line each) on stderr, beside the progress lines:
     stdout keeps the command's result (its summary stays the last line there)."""

@@ -5,7 +5,7 @@ a scenario file of this machine is sent inline with its map's cells), and only w
 starts one ``tvf track`` per agent on ``tcp/127.0.0.1:<free port>``, publishes the plan to them and lets
 the team drive through every goal of the plan with simulated time sped up (×8 by default).  It stops
 every process by pid and writes ``DIR/summary.json``, ``DIR/trajectory.json``, ``DIR/paths.png`` and
-``DIR/logs/``.  Exit codes: 0 the whole team reached the last goal without a collision; 1 it did not, the
+``DIR/logs/``, and ends by listing every file it wrote (on stderr; not with ``--quiet``).  Exit codes: 0 the whole team reached the last goal without a collision; 1 it did not, the
 plan failed (status, the planner's message and a hint are printed) or a process failed; 2 bad input;
 130 / 143 stopped by SIGINT / SIGTERM (every child process is still ended and the summary written).
 """
@@ -70,6 +70,24 @@ def summary_line(s: dict, out) -> str:
             f"{lost}{'; error: ' + s['error'] if s.get('error') and not s.get('plan_error') else ''} -> {out}/summary.json")
 
 
+def files_written(res, out, since: float) -> list:
+    """The files this run wrote: those :func:`server.demo.run_demo` names (summary, trajectory, paths.png), then
+    every file under ``out/logs/`` modified since ``since`` (Unix time; older files are a previous run's)."""
+    from pathlib import Path
+
+    named = [Path(p) for p in dict.fromkeys((res.files or {}).values()) if p and Path(p).is_file()]
+    logs = Path(out) / "logs"
+    extra = []
+    if logs.is_dir():
+        for p in sorted(logs.rglob("*")):
+            try:
+                if p.is_file() and p.stat().st_mtime >= since - 1.0 and p not in named:
+                    extra.append(p)
+            except OSError:
+                pass
+    return named + extra
+
+
 def _demo_ros2(args) -> bool:
     """``--ros2`` of the demo: rosbags checked now (exit 2); server.demo passes a bare ``--ros2`` (bridge mode,
     default domain / namespace / distro) to tvf serve and tvf track, so other settings are refused."""
@@ -84,11 +102,14 @@ def _demo_ros2(args) -> bool:
 
 def run(args) -> int:
     stop = stop_event_on_signals()  # before any child exists: a signal ends the run, never orphans a child
-    from maps.scenario import load_scenario
+    import time
+
     from server.demo import DemoConfig, Fault, run_demo
 
+    from ._common import load_scenario_arg, report_written
+
     try:
-        load_scenario(args.scenario)  # MapError -> exit 2 in cli.main
+        load_scenario_arg(args.scenario)  # MapError -> exit 2 in cli.main (size checked before parsing)
         faults = tuple(Fault.parse(x) for x in args.fault)
         cfg = DemoConfig(out=args.out, scenario=args.scenario, time_scale=args.time_scale, rate_hz=args.rate,
                          planner=args.planner, budget_s=args.budget, plan_timeout_s=args.plan_timeout,
@@ -100,8 +121,11 @@ def run(args) -> int:
         return 2
     if stop.is_set():
         return 128 + int(stop.signum)
+    t_start = time.time()
     res = run_demo(cfg, stop)
     print(summary_line(res.summary, cfg.out), flush=True)
+    if not args.quiet:
+        report_written(files_written(res, cfg.out, t_start))
     if stop.signum is not None:
         return 128 + int(stop.signum)
     return res.exit_code

@@ -1,7 +1,8 @@
 """`tvf maps list` and `tvf maps show NAME --plot out.png`.
 
 ``--plot`` is checked before the scenario is loaded (a folder, a missing folder — created — or an unwritable
-place); the command ends by listing the file it wrote.  Exit codes: 0 ok, 2 bad input or output path.
+place); parsing and drawing show progress on stderr (server.commands.progress); the command ends by listing
+the file it wrote.  Exit codes: 0 ok, 2 bad input or output path.
 """
 from __future__ import annotations
 
@@ -50,10 +51,10 @@ def _show(args) -> int:
     if plot is not None:
         from server.plots import plot_scenario
 
-        from ._common import status
+        from .progress import busy
 
-        status(f"drawing {plot}{' with the signed distance field' if args.sdf else ''} …")
-        with writing(plot, "--plot"):
+        with writing(plot, "--plot"), busy(f"drawing {plot}{' with the signed distance field' if args.sdf else ''}",
+                                           delay_s=0.0):
             plot_scenario(sc, plot, show_sdf=args.sdf)
         report_written([plot])
     return 0

@@ -285,33 +285,46 @@ class fraction_callback:
         self.task.close()
 
 
-class labelled_callback:
-    """``f(label, fraction)`` — the bench suites' hook (server/experiments): one task per label (a case), a new
-    label ends the previous task; in plain mode two lines per label (start, done).  ``close()`` ends the last."""
+class suite_callback:
+    """``f(label, fraction)`` — the bench suites' hook (server/experiments): ``label`` names the case being run,
+    ``fraction`` is the whole suite's.  One bar over the suite on a terminal (the label beside it); otherwise a
+    line ``  SUITE: 35% LABEL (12.3 s)`` when the case changes (at most one per :data:`PLAIN_INTERVAL_S`) and a
+    ``done`` line at a fraction of 1 or :meth:`close`."""
 
-    def __init__(self, prefix: str = "", *, stream=None):
-        self.prefix, self.stream = prefix, stream
+    def __init__(self, suite: str, *, stream=None):
+        self.suite = suite
+        self.task = Task(suite, 1.0, unit="%", stream=stream, plain_step=None)
         self._label = None
-        self._task = None
+        self._last = -math.inf
 
     def __call__(self, label: str, fraction: float) -> None:
+        t = self.task
+        if t._closed:
+            return
+        try:
+            fraction = float(fraction)
+        except (TypeError, ValueError):
+            return
         if label != self._label:
-            self.close()
             self._label = label
-            self._task = Task(f"{self.prefix}{label}", 1.0, unit="%", stream=self.stream, plain_step=None)
-        self._task.update_to(fraction)
+            t.note(str(label))
+            now = time.perf_counter()
+            if t.mode == "plain" and now - self._last >= PLAIN_INTERVAL_S and fraction < 1.0:
+                self._last = now
+                _write(t.stream, f"  {self.suite}: {100 * max(fraction, 0.0):.0f}% {label} ({now - t.t0:.1f} s)\n")
+        t.update_to(fraction)
         if fraction >= 1.0:
             self.close()
 
     def close(self) -> None:
-        if self._task is not None:
-            self._task.close()
-        self._task, self._label = None, None
+        self.task.note("")
+        self.task.close()
 
 
 def suite_progress(progress, suite: str):
-    """The progress hook a bench suite uses: the caller's ``progress(label, fraction)`` when given, else plain
-    lines on stderr (``tvf bench`` passes a hook only on a terminal).  Quiet under ``TVF_PROGRESS=off``."""
+    """The hook a bench suite reports through: the caller's ``progress(label, fraction)`` when given, else a
+    :class:`suite_callback` (``tvf bench`` passes a hook only on a terminal; plain lines otherwise).  A suite
+    calls it with ``fraction`` 1.0 at its end."""
     if progress is not None:
         return progress
-    return labelled_callback()
+    return suite_callback(suite)

@@ -124,6 +124,9 @@ def run(args) -> int:
         cfg = build_config(args)
         sc = load_scenario(cfg.scenario)
         sc.agent(cfg.agent)  # unknown agent: exit 2 before any connection attempt
+        from ._common import check_start_pose
+
+        check_start_pose(sc, cfg.agent, cfg.start)  # outside the map or in an obstacle: exit 2, named
     except (ConfigError, InvalidIdError, MapError) as exc:
         print(f"tvf track: error: {exc}", file=sys.stderr)
         return 2

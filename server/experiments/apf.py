@@ -542,10 +542,16 @@ def bench(*, cases=None, variants=None, plot_dir=None, overrides=None, progress=
     for v in variants:
         if v not in ("lidar", "obstacle"):
             raise ValueError(f"unknown apf variant {v!r}; variants: lidar, obstacle")
+    from server.commands.progress import suite_progress
+
+    progress = suite_progress(progress, "apf")
     rows, md, docs = [], [], {}
-    for v in variants:
+    for i, v in enumerate(variants):
+        def part(label, f, i=i, v=v):  # the suite's fraction over every variant; 1.0 only at the very end
+            progress(f"{v}: {label}" if len(variants) > 1 else label, min((i + f) / len(variants), 0.999))
+
         res = suite(variant=v, quick=quick, studies=studies and v == variants[0], sims=sims, overrides=overrides,
-                    progress=progress)
+                    progress=part)
         ok = dict(res["checks"])
         for r in res["json"]["rows"]:
             expected = "stuck" if (r["method"] == "classic" and r["sim"] == 3) else "reached"
@@ -559,6 +565,7 @@ def bench(*, cases=None, variants=None, plot_dir=None, overrides=None, progress=
         Path(plot_dir).mkdir(parents=True, exist_ok=True)
         (Path(plot_dir) / "apf_bench.json").write_text(
             json.dumps(docs, indent=1, allow_nan=False, default=_json_default) + "\n")
+    progress("apf", 1.0)
     return {"rows": rows, "markdown": "\n".join(md), "document": docs}
 
 

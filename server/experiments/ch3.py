@@ -255,7 +255,8 @@ def bench(*, cases=None, controllers=("smc", "tsmc"), variants=("thesis", "tuned
           overrides: dict | None = None, progress=None) -> dict:
     """Run the suite; returns {"rows": [...], "markdown": str, "results": {(case, ctrl, variant): SimResult}}.
 
-    ``progress(label, fraction)`` is optional; with ``plot_dir`` a summary
+    ``progress(label, fraction)`` (label: the run, fraction: of the suite; default: plain lines on stderr,
+    server.commands.progress); with ``plot_dir`` a summary
     figure per run and an SMC-vs-TSMC error figure per case and variant are written.
     """
     cases = tuple(cases) if cases else CASES
@@ -265,13 +266,18 @@ def bench(*, cases=None, controllers=("smc", "tsmc"), variants=("thesis", "tuned
     bad = [v for v in variants if v not in VARIANTS]
     if bad:
         raise ValueError(f"unknown ch3 variant(s) {', '.join(bad)}; variants: {', '.join(VARIANTS)}")
+    from server.commands.progress import suite_progress
+
+    progress = suite_progress(progress, "ch3")
     rows, results = [], {}
+    n_runs, k = len(variants) * len(cases) * len(controllers), 0
     for variant in variants:
         for case in cases:
             for ctrl in controllers:
-                label = f"{case}/{ctrl}/{variant}"
-                cb = (lambda f, label=label: progress(label, f)) if progress else None
+                label = f"{case}/{ctrl}/{variant} ({k + 1}/{n_runs})"
+                cb = (lambda f, label=label, k=k: progress(label, min((k + f) / n_runs, 0.999)))
                 res, row = run_case(case, ctrl, variant=variant, seed=seed, overrides=overrides, progress=cb)
+                k += 1
                 rows.append(row)
                 results[(case, ctrl, variant)] = res
                 if plot_dir is not None:
@@ -287,6 +293,7 @@ def bench(*, cases=None, controllers=("smc", "tsmc"), variants=("thesis", "tuned
                 plots.plot_error_comparison({c.upper(): results[(case, c, variant)] for c in controllers},
                                             Path(plot_dir) / f"{case}_{variant}_errors.png",
                                             title=f"ch3 {case} ({variant}): formation error")
+    progress("ch3", 1.0)
     md = ("## Chapter 3 reproduction (SMC vs TSMC)\n\n"
           "`thesis`: η = 0.1, β = 0.001, c = 1 (reaching law ṡ = -η sat(s)); `tuned`: the same laws with an added "
           "proportional reaching term 0.05 s (quadrotors, and the SMC hand point). Convergence: team formation "

@@ -154,7 +154,7 @@ def bench(*, cases=None, plot_dir=None, progress=None, seed: int = 0, time_scale
           sim: bool = True, log=None) -> dict:
     """Run the suite; returns ``{"rows", "markdown"}``.  ``plot_dir`` keeps every demo's output folder
     (``<plot_dir>/<scenario>/``: summary.json, trajectory.json, paths.png, logs/); without it the demos run in a
-    temporary folder that is removed.  ``progress(label, fraction)`` on a terminal; ``log(line)`` (default: stderr)
+    temporary folder that is removed.  ``progress(label, fraction)`` (default: plain lines on stderr); ``log(line)`` (default: stderr)
     gets one line per finished scenario."""
     import sys
 
@@ -164,18 +164,19 @@ def bench(*, cases=None, plot_dir=None, progress=None, seed: int = 0, time_scale
     if bad:
         raise ValueError(f"unknown scenario(s) {', '.join(bad)}; bundled: {', '.join(sorted(known))}")
     say = log if log is not None else (lambda line: print(line, file=sys.stderr, flush=True))
+    from server.commands.progress import suite_progress
+
+    progress = suite_progress(progress, "e2e")
     keep = plot_dir is not None
     root = Path(plot_dir) if keep else Path(tempfile.mkdtemp(prefix="tvf_e2e_"))
     rows = []
     t_start = time.perf_counter()
     try:
         for i, name in enumerate(names):
-            if progress:
-                progress(f"{name} pipeline", i / len(names))
+            progress(f"{name} pipeline ({i + 1}/{len(names)})", i / len(names))
             row = pipeline_row(name, root / name, time_scale=time_scale, plot=keep)
             if sim:
-                if progress:
-                    progress(f"{name} tvf sim", (i + 0.5) / len(names))
+                progress(f"{name} tvf sim ({i + 1}/{len(names)})", (i + 0.5) / len(names))
                 try:
                     row.update(sim_figures(name, seed=seed or None))
                 except Exception as exc:  # a simulator failure is a finding of the row, not the end of the suite
@@ -190,8 +191,7 @@ def bench(*, cases=None, plot_dir=None, progress=None, seed: int = 0, time_scale
                 + (f"; tvf sim: {'reached' if row.get('sim_reached') else 'not reached'}, goal at "
                    f"{row.get('sim_goal_time_s')} s" if sim else "")
                 + f"  [{time.perf_counter() - t_start:.0f} s]")
-        if progress:
-            progress("e2e", 1.0)
+        progress("e2e", 1.0)
     finally:
         if not keep:
             shutil.rmtree(root, ignore_errors=True)

@@ -208,7 +208,8 @@ def bench(*, cases=None, seed: int = 0, plot_dir=None, overrides: dict | None = 
           fast: bool = False) -> dict:
     """Run the suite; returns ``{"rows": [...], "markdown": str, "results": {name: SimResult}}``.
 
-    ``overrides`` are controller parameters for every run; ``progress(label, fraction)`` is optional;
+    ``overrides`` are controller parameters for every run; ``progress(label, fraction)`` (label: the scenario,
+    fraction: of the suite; default: plain lines on stderr, server.commands.progress);
     ``plot_dir`` gets per scenario ``<name>_snapshots.png``, ``<name>_errors.png`` and, for the
     continuously variable formation, ``<name>_zeta_height.png``.
     """
@@ -216,14 +217,20 @@ def bench(*, cases=None, seed: int = 0, plot_dir=None, overrides: dict | None = 
     bad = [c for c in cases if c not in CASES]
     if bad:
         raise ValueError(f"unknown formation case(s) {', '.join(bad)}; cases: {', '.join(CASES)}")
+    from server.commands.progress import suite_progress
+
+    progress = suite_progress(progress, "formation")
     rows, results = [], {}
-    for name in cases:
-        cb = (lambda fr, name=name: progress(name, fr)) if progress else None
+    for k, name in enumerate(cases):
+        label = f"{name} ({k + 1}/{len(cases)})"
+        progress(label, k / len(cases))  # before the set-up (a planned case plans its leaders first)
+        cb = (lambda fr, label=label, k=k: progress(label, min((k + fr) / len(cases), 0.999)))
         res, row = run_scenario(name, fast=fast, seed=seed, progress=cb, controller_overrides=overrides)
         results[name] = res
         if plot_dir is not None:
             write_figures(res, row, plot_dir)
         rows.append(row)
+    progress("formation", 1.0)
     ok = sum(1 for r in rows if r["reached"] and r["collisions"] == 0)
     md = ("## Chapters 5–6: time-varying formation in closed loop\n\n"
           "TSMC + novel LiDAR APF (5 Hz) on every 2WMR; formation hook: leader selection, gap shaping / "

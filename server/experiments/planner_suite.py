@@ -537,10 +537,12 @@ def bench(*, cases=None, variants=None, seed: int = 0, plot_dir=None, progress=N
     if bad:
         raise ValueError(f"unknown planner variant(s) {bad}; variants: {', '.join(VARIANTS)}")
     seed = int(seed)
+    from server.commands.progress import suite_progress
+
+    progress = suite_progress(progress, "planner")
 
     def prog(label, f):
-        if progress is not None:
-            progress(label, min(max(f, 0.0), 1.0))
+        progress(label, min(max(f, 0.0), 1.0))
 
     problems = generate(seed, size, kinds=kinds, progress=lambda f: prog("planner: problems", 0.1 * f))
     avail, why = ompl_available() if "ompl_rrtconnect" in variants else (True, "")
@@ -551,7 +553,8 @@ def bench(*, cases=None, variants=None, seed: int = 0, plot_dir=None, progress=N
     total = max(len(problems) * max(len(runs), 1), 1)
     done = 0
     results = []
-    for p in problems:
+    for i, p in enumerate(problems):
+        prog(f"planner: problem {i + 1}/{len(problems)} {p.name}", min(0.1 + 0.9 * done / total, 0.999))
         sdf = planner_sdf(p) if any(v != "ompl_rrtconnect" for v in runs) else None
         for v in runs:
             rec = run_ompl(p, seed=seed) if v == "ompl_rrtconnect" else run_gpmp2(p, sdf, params[v])
@@ -565,7 +568,7 @@ def bench(*, cases=None, variants=None, seed: int = 0, plot_dir=None, progress=N
             if p.name in examples:
                 examples[p.name][v] = _trace(p, rec)
             done += 1
-            prog(f"planner: {v}", 0.1 + 0.9 * done / total)
+            prog(f"planner: problem {i + 1}/{len(problems)} {p.name}", min(0.1 + 0.9 * done / total, 0.999))
     rows = []
     for v in variants:
         note = ""

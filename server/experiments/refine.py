@@ -410,17 +410,21 @@ def run_suite(*, cases=None, headings=None, leaders=None, variants=VARIANTS, ove
     n_total = len(cases) * len(headings)
     done = 0
     for name in cases:
+        if progress is not None:
+            progress(f"refine {name}: planning", done / n_total)
         case = prepare_case(name)
         ids = [a for a in case.outcome.setup.leaders if leaders is None or a in leaders]
         case_traces = {}
         for h in headings:
+            if progress is not None:
+                progress(f"refine {name} {h} ({done + 1}/{n_total})", done / n_total)
             for aid in ids:
                 r, tr = run_heading(case, aid, h, overrides=overrides, variants=variants)
                 rows.extend(r)
                 case_traces[(aid, h)] = tr
             done += 1
             if progress is not None:
-                progress(f"refine {name} {h}", done / n_total)
+                progress(f"refine {name} {h} ({done}/{n_total})", min(done / n_total, 0.999))
         traces_all[name] = (case, case_traces)
         if plot_dir is not None:
             figures.append(plot_case(case, case_traces, Path(plot_dir) / f"refine_{name}.png"))
@@ -615,6 +619,10 @@ def bench(*, cases=None, plot_dir=None, overrides=None, progress=None) -> dict:
     TSMC parameters, ``ff_speed``; ``plot_dir``: one figure per case.  Returns ``{"rows", "markdown"}`` (rows:
     :data:`ROW_FIELDS`, ``converged`` as in the module docstring).
     """
+    from server.commands.progress import suite_progress
+
+    progress = suite_progress(progress, "refine")
     res = run_suite(cases=cases, overrides=overrides, plot_dir=plot_dir, progress=progress)
+    progress("refine", 1.0)
     md = "## GP vs refined leader trajectories: tracking error\n\n" + res["markdown"]
     return {"rows": res["rows"], "markdown": md, "figures": [str(p) for p in res["figures"]]}
