@@ -289,7 +289,8 @@ def laserscan_to_beams(scan: dict, n_beams: int, angle_increment: float) -> np.n
     np.minimum.at(out, k, vals)
     # target beams falling between sparse source beams: their nearest source beam
     tgt = angle_increment * np.arange(int(n_beams))
-    f = np.mod(tgt - a0, two_pi) / da if da > 0 else np.mod(a0 - tgt, two_pi) / -da
+    g = np.mod(math.copysign(1.0, da) * (tgt - a0), two_pi) / abs(da)  # fractional source index, [0, 2π/|da|)
+    f = np.where(g > len(r) - 0.5, g - two_pi / abs(da), g)  # just before the first beam: negative
     j = np.rint(f).astype(np.int64)
     near = (j >= 0) & (j < len(r)) & (np.abs(f - j) <= 0.5 + 1e-9)
     out[near] = np.minimum(out[near], valid[j[near]])

@@ -176,3 +176,95 @@ def test_subscription_receives_ros_node_publication_with_attachment(sessions, zu
     assert scan["frame_id"] == "r1/base_scan"
     np.testing.assert_array_equal(scan["ranges"][[0, 3]], [1.0, 2.5])
     assert np.isinf(scan["ranges"][1]) and np.isnan(scan["ranges"][2])
+
+
+# ------------------------------------------------------------------------------------------- loopback robot
+def _spawn(args, root):
+    import os
+    import subprocess
+    import sys
+
+    env = dict(os.environ, PYTHONPATH=str(root) + os.pathsep + os.environ.get("PYTHONPATH", ""))
+    return subprocess.Popen([sys.executable, "-m", *args], cwd=str(root), env=env, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+
+
+def _end(p, timeout=10):
+    import subprocess
+
+    if p.poll() is None:
+        p.terminate()  # SIGTERM: both print their summary and exit
+        try:
+            p.wait(timeout=timeout)
+        except subprocess.TimeoutExpired:
+            p.kill()
+            p.wait(timeout=5)
+    out, err = p.communicate(timeout=5)
+    return out, err
+
+
+def test_tvf_track_drives_a_ros2_robot_over_rmw_zenoh(router, make_service, client_session, zu, tmp_path):
+    """The whole loop through ROS 2 messages only: a separate "ROS 2 robot" process (server.ros2_robot:
+    Odometry in its odom frame and LaserScan out, Twist in, on rmw_zenoh keys with attachments) is driven by
+    `tvf track --ros2 rmw_zenoh --state-source ros2 --scan-source ros2` along a straight-line plan through
+    ch4_sim1's 1 m cylinder: only the APF on the robot's published scans keeps it off the cylinder.  The goal
+    is reached (within 0.25 m: the scenario's 0.07 m tolerance plus the straight reference's end being
+    approached after the detour, at x5 time over loopback) with 0 collisions."""
+    import json
+    import threading
+
+    from server import client
+    from server.ros2 import OdomFrame, odometry_cdr_to_state
+    from tests.server.conftest import ROOT
+
+    make_service("pa")
+    assert zu.wait_planners(client_session, ["pa"])
+    ep = router.endpoints[0]
+    scale, epoch = 5.0, time.time()
+    ros = ["--ros2", "rmw_zenoh", "--ros-domain", "9"]
+    robot = _spawn(["server.ros2_robot", "--agent", "r1", "--scenario", "ch4_sim1", "--connect", ep, *ros,
+                    "--time-scale", str(scale), "--epoch", repr(epoch), "--lifetime", "60"], ROOT)
+    log = tmp_path / "r1.json"
+    track = None
+    poses = []
+    start = OdomFrame(0.0, 0.0, 0.7853981634)
+    sub = client_session.declare_subscriber(rz.topic_key(9, "/r1/odom", ODOMETRY), lambda s: poses.append(
+        odometry_cdr_to_state(s.payload.to_bytes())))
+    try:
+        ready = threading.Event()
+        threading.Thread(target=lambda: (robot.stdout.readline(), ready.set()), daemon=True).start()
+        assert ready.wait(20), robot.stderr.read() if robot.poll() is not None else "robot not ready"
+        track = _spawn(["server.cli", "track", "--agent", "r1", "--scenario", "ch4_sim1", "--connect", ep, *ros,
+                        "--state-source", "ros2", "--scan-source", "ros2", "--time-scale", str(scale),
+                        "--epoch", repr(epoch), "--rate", "50", "--no-role-manager", "--no-resume",
+                        "--lifetime", "60", "--log", str(log)], ROOT)
+        # the ROS 2 graph sees both nodes' entities (what `ros2 topic list` reads)
+        assert zu.wait_until(lambda: any("/MS/%/%/tvf_r1/%r1%scan/" in str(r.ok.key_expr) for r in
+                                         client_session.liveliness().get("@ros2_lv/9/**", timeout=1) if r.ok), 20)
+        rep = client.plan({"scenario": "ch4_sim1", "options": {"planner": {"total_time": 36.0}}}, 10,
+                          session=client_session)
+        assert rep.status == "SUCCEEDED"
+
+        def at_goal():
+            if not poses:
+                return False
+            x, y, *_ = start.to_map(poses[-1].x, poses[-1].y, poses[-1].yaw)
+            return math.hypot(x - 5.0, y - 5.0) < 0.25
+
+        assert zu.wait_until(at_goal, 40, 0.1), poses[-1:]
+    finally:
+        sub.undeclare()
+        t_out = _end(track) if track is not None else ("", "")
+        r_out = _end(robot)
+    res = json.loads(r_out[0].strip().splitlines()[-1])
+    # 0 collisions although the reference runs 0.07 m from the cylinder's centre: the APF, fed only by the
+    # robot's LaserScans (the tracker's map raycast is off with --scan-source ros2), took it round
+    assert res["collisions"] == 0 and res["min_clearance_m"] > 0, res
+    assert res["scans_sent"] > 20 and res["commands"] > 50, res
+    assert math.hypot(res["x"] - 5.0, res["y"] - 5.0) < 0.25, res
+    assert track.returncode == 0 and "tvf track: r1 stopping" in t_out[0], t_out
+    doc = json.loads(log.read_text())
+    assert doc["stats"]["collisions_obstacle"] == 0, doc["stats"]
+
+
+import math  # noqa: E402  (used by the loopback test)

@@ -174,3 +174,123 @@ def test_ros2_flags_parse_once_for_every_command():
         assert settings_from_args(ap.parse_args(base)) is None
     with pytest.raises(Exception, match="domain"):
         Ros2Settings(domain=300)
+
+
+# ---------------------------------------------------------------------------------------- odometry frames
+@settings(max_examples=40, deadline=None)
+@given(ox=st.floats(-10, 10), oy=st.floats(-10, 10), oyaw=st.floats(-3.1, 3.1), x=st.floats(-5, 5),
+       y=st.floats(-5, 5), yaw=st.floats(-3.1, 3.1))
+def test_odom_frame_round_trip(ox, oy, oyaw, x, y, yaw):
+    from server.ros2 import OdomFrame
+
+    f = OdomFrame(ox, oy, oyaw)
+    mx, my, myaw, _, _ = f.to_map(x, y, yaw)
+    bx, by, byaw = f.to_odom(mx, my, myaw)
+    # float64 rotations: a few ulps of the 15 m magnitudes
+    assert math.isclose(bx, x, abs_tol=1e-9) and math.isclose(by, y, abs_tol=1e-9)
+    assert abs(math.remainder(byaw - yaw, 2 * math.pi)) < 1e-12
+
+
+def test_odom_origin_is_the_start_pose():
+    from server.ros2 import OdomFrame
+
+    f = OdomFrame(2.0, 1.0, math.pi / 2)
+    x, y, yaw, vx, vy = f.to_map(0.0, 0.0, 0.0, 0.2, 0.0)  # odom (0, 0, 0) = the start; forward = map +y
+    assert (x, y) == (2.0, 1.0) and yaw == pytest.approx(math.pi / 2, abs=1e-15)
+    assert vx == pytest.approx(0.0, abs=1e-15) and vy == pytest.approx(0.2, abs=1e-15)
+    assert f.to_map(1.0, 0.0, 0.0)[:2] == pytest.approx((2.0, 2.0), abs=1e-15)
+
+
+class _FakeLink:
+    """Ros2Link stand-in: records subscriptions / publications (no Zenoh)."""
+
+    def __init__(self, namespace=""):
+        from server.ros2_link import Ros2Settings
+
+        self.settings = Ros2Settings(namespace=namespace)
+        self.subs, self.pubs = {}, {}
+
+    def subscribe(self, topic, msgtype, cb, **kw):
+        self.subs[topic] = cb
+        return type("S", (), {"undeclare": lambda self: None})()
+
+    def publisher(self, topic, msgtype, **kw):
+        out = self.pubs.setdefault(topic, [])
+        return type("P", (), {"put": lambda self, b: out.append(b), "key": topic})()
+
+
+def test_ros2_odometry_source_transforms_checks_frames_and_takes_initialpose(caplog):
+    from server.ros2 import OdomFrame, pose_cdr
+    from server.tracker.plant import Ros2OdometrySource, twist_from_cdr
+
+    link = _FakeLink("team")
+    src = Ros2OdometrySource(link, "r1", OdomFrame(1.0, -1.0, math.pi))
+    odom = link.subs["/team/r1/odom"]
+
+    def send(frame, x, y, yaw, vx=0.0):
+        s = RobotState(agent="r1", t=0.0, stamp=1.7e9, x=x, y=y, yaw=yaw, vx=vx, vy=0.0)
+        odom(state_to_odometry_cdr(s, frame_id=frame, child_frame_id="base_footprint"), None)
+
+    send("odom", 0.5, 0.0, 0.0, vx=0.1)
+    smp = src.state()  # odom +x = map −x (origin yaw π)
+    assert (smp.x, smp.y) == pytest.approx((0.5, -1.0), abs=1e-12) and smp.v == pytest.approx(0.1, abs=1e-12)
+    send("team/r1/odom", 1.0, 0.0, 0.0)
+    assert src.state().x == pytest.approx(0.0, abs=1e-12)
+    send("map", 3.0, 4.0, 0.5)  # already in the map: taken as is
+    assert (src.state().x, src.state().y) == (3.0, 4.0)
+    with caplog.at_level("WARNING"):
+        send("r2/odom", 9.0, 9.0, 0.0)  # another robot's frame: warned about and dropped
+    assert src.state().x == 3.0 and src.rejected == {"r2/odom": 1}
+    assert "r2/odom" in caplog.text
+    # initialpose: "the robot is at (5, 5, 0) now" with odom at (1, 0, 0) -> the odom frame is re-placed
+    send("odom", 1.0, 0.0, 0.0)
+    link.subs["/team/r1/initialpose"](pose_cdr("map", 5.0, 5.0, 0.0), None)
+    send("odom", 1.0, 0.0, 0.0)
+    assert (src.state().x, src.state().y) == pytest.approx((5.0, 5.0), abs=1e-12)
+    send("odom", 2.0, 0.0, 0.0)
+    assert (src.state().x, src.state().y) == pytest.approx((6.0, 5.0), abs=1e-12)
+    src.apply((0.1, -0.2), 0.02)
+    assert twist_from_cdr(link.pubs["/team/r1/cmd_vel"][-1]) == (0.1, -0.2)
+
+
+# ---------------------------------------------------------------------------------------- LaserScan
+def test_laserscan_cdr_round_trip_through_rosbags():
+    from server.ros2 import laserscan_cdr, laserscan_from_cdr
+
+    r = np.array([0.5, np.inf, np.nan, 3.0], dtype=np.float32)
+    data = laserscan_cdr(r, angle_min=-1.0, angle_increment=0.5, range_min=0.12, range_max=3.5, stamp=1.7e9,
+                         frame_id="base_scan")
+    m = typestore().deserialize_cdr(data, "sensor_msgs/msg/LaserScan")
+    assert m.angle_max == pytest.approx(0.5, abs=1e-7)  # float32 fields
+    assert bytes(typestore().serialize_cdr(m, "sensor_msgs/msg/LaserScan")) == data  # byte-identical re-encoding
+    d = laserscan_from_cdr(data)
+    assert d["frame_id"] == "base_scan" and d["ranges"][0] == 0.5 and np.isnan(d["ranges"][2])
+
+
+def test_laserscan_to_beams_rep117_and_any_layout():
+    from server.ros2 import laserscan_to_beams
+
+    inc = math.pi / 180
+    # a -pi..pi scan of 360 beams (the LDS-01 driver's layout) onto the tracker's 0..2pi layout
+    r = np.full(360, np.inf)
+    r[180] = 1.0  # angle 0: straight ahead
+    r[270] = 2.0  # +pi/2: left
+    r[90] = -np.inf  # -pi/2: closer than range_min
+    r[0] = np.nan  # -pi: erroneous
+    r[10] = 0.05  # below range_min: invalid
+    r[20] = 9.0  # beyond range_max: no return
+    b = laserscan_to_beams({"ranges": r, "angle_min": -math.pi, "angle_increment": inc, "range_min": 0.12,
+                            "range_max": 3.5}, 360, inc)
+    assert b[0] == 1.0 and b[90] == 2.0 and b[270] == 0.12  # -inf -> range_min (a conservative obstacle)
+    assert np.isinf(b[180]) and np.isinf(b[190]) and np.isinf(b[200])
+    assert np.isfinite(b).sum() == 3
+    # a sparse 90° front sector of 10 beams onto 360: beams between sparse returns take the nearest one,
+    # beams outside the sector are no return
+    # (9.5° increments: ±42.75°, each edge beam covering half an increment more, to ±47.5°: no ties at whole degrees)
+    da = math.radians(9.5)
+    s = {"ranges": np.full(10, 2.0), "angle_min": -4.5 * da, "angle_increment": da, "range_min": 0.1, "range_max": 4.0}
+    b = laserscan_to_beams(s, 360, inc)
+    assert np.all(b[:48] == 2.0) and np.all(b[-47:] == 2.0) and np.all(np.isinf(b[48:313]))
+    # a reversed scan (negative increment) is read the same way
+    s2 = dict(s, angle_min=4.5 * da, angle_increment=-da)
+    np.testing.assert_array_equal(laserscan_to_beams(s2, 360, inc), b)
