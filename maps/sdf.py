@@ -207,7 +207,7 @@ def _block_lower_bound(S: np.ndarray) -> np.ndarray:
     return np.maximum(lb, 0.0)
 
 
-def _centre_distances(S: np.ndarray) -> np.ndarray:
+def _centre_distances(S: np.ndarray, check=None) -> np.ndarray:
     """(R, C) distance, in half cells, from every cell centre to the nearest site of ``S`` (at least one).
 
     Exact when the lattice fits one window, and in bands wherever certified
@@ -222,6 +222,8 @@ def _centre_distances(S: np.ndarray) -> np.ndarray:
     qx = np.arange(1, Nc, 2)
     lower = None
     for r0, r1 in bands:
+        if check is not None:  # a caller's deadline / cancel flag, between bands
+            check()
         wr0, wr1 = max(0, r0 - halo), min(R, r1 + halo)
         w0, w1 = 2 * wr0, 2 * wr1  # refined rows of the window, inclusive
         qy = np.arange(2 * r0 + 1, 2 * r1, 2)  # refined rows of the band's centres
@@ -260,7 +262,7 @@ def _centre_distances(S: np.ndarray) -> np.ndarray:
     return out
 
 
-def squares_signed_distance(occupied) -> np.ndarray:
+def squares_signed_distance(occupied, *, check=None) -> np.ndarray:
     """(R, C) exact signed distance [cells] from every cell centre to the occupied cells' closed squares.
 
     Positive at free centres (distance to the union of occupied squares),
@@ -271,7 +273,7 @@ def squares_signed_distance(occupied) -> np.ndarray:
     occ = _as_bool_grid(occupied)
     if not occ.any():
         return np.full(occ.shape, np.inf)
-    d = _centre_distances(_interface_sites(occ))
+    d = _centre_distances(_interface_sites(occ), check)
     d *= 0.5
     np.negative(d, out=d, where=occ)
     return d
@@ -334,7 +336,7 @@ class SignedDistanceField:
 
     # ------------------------------------------------------------------ build
     @classmethod
-    def from_cells(cls, occupied, resolution: float, origin) -> "SignedDistanceField":
+    def from_cells(cls, occupied, resolution: float, origin, *, check=None) -> "SignedDistanceField":
         """Conservative field of a boolean occupancy array whose True cells are closed squares (rows = y).
 
         Samples at the cell centres (``origin`` = centre of cell (0, 0)): the
@@ -343,7 +345,8 @@ class SignedDistanceField:
         interpolated field never reads more than ``resolution/4`` above the
         true signed distance (``optimism_m``) nor more than ``resolution/√2``
         below it on the grid.  With nothing occupied every value is the grid's
-        diagonal length (a finite "far away") and ``optimism_m = 0``.
+        diagonal length (a finite "far away") and ``optimism_m = 0``.  ``check``: optional callable run
+        between the distance transform's bands; it may raise to abort the build (a deadline, a cancel flag).
         """
         occ = _as_bool_grid(occupied)
         res = _check_resolution(resolution)
@@ -354,7 +357,7 @@ class SignedDistanceField:
             raise MapValueError(f"SDF origin must be two finite numbers (x, y), got {origin!r}")
         if occ.shape[0] < 2 or occ.shape[1] < 2:
             raise MapValueError(f"SDF values must be a 2-D array of at least 2x2 cells, got shape {occ.shape}")
-        v = squares_signed_distance(occ)
+        v = squares_signed_distance(occ, check=check)
         np.subtract(v, GRID_MARGIN_CELLS, out=v, where=occ)
         v *= res
         return cls._owned(v, res, o, GRID_OPTIMISM_CELLS * res)

@@ -42,6 +42,7 @@ banding that bounds it.
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -101,22 +102,35 @@ class World:
         x0, y0, x1, y1 = self.bounds
         return (p[:, 0] >= x0) & (p[:, 0] <= x1) & (p[:, 1] >= y0) & (p[:, 1] <= y1)
 
-    def primitive_distance(self, points) -> np.ndarray:
-        """(N,) exact signed distance to the nearest primitive (+inf when there are none)."""
+    def primitive_distance(self, points, *, check=None) -> np.ndarray:
+        """(N,) exact signed distance to the nearest primitive (+inf when there are none).
+
+        ``check``: optional callable run before every vectorised block; it may raise to abort the
+        computation (a service's deadline or cancel flag, see :meth:`sdf`).
+        """
         p = as_points(points)
         out = np.full(len(p), np.inf)
         chunk = self._points_per_block()
+        cen, rad = self._circles
+        polys = self.polygons
         for s in range(0, len(p), chunk):
+            if check is not None:
+                check()
             blk = p[s:s + chunk]
-            d = np.full(len(blk), np.inf)
-            cen, rad = self._circles
+            d = out[s:s + chunk]
             if len(rad):
-                dc = np.sqrt(((blk[:, None, :] - cen[None]) ** 2).sum(-1)) - rad[None]
-                d = np.minimum(d, dc.min(axis=1))
-            for poly in self.polygons:
-                d = np.minimum(d, poly.signed_distance(blk))
-            out[s:s + chunk] = d
+                dc = np.hypot(blk[:, 0:1] - cen[None, :, 0], blk[:, 1:2] - cen[None, :, 1])
+                dc -= rad[None]
+                np.minimum(d, dc.min(axis=1), out=d)
+                del dc
+            for poly in polys:
+                np.minimum(d, poly.signed_distance(blk), out=d)
         return out
+
+    @property
+    def primitive_cost(self) -> int:
+        """[-] distance terms per sample point: circles plus polygon edges (the work of one exact sample)."""
+        return int(len(self._circles[1]) + sum(len(poly.vertices) for poly in self.polygons))
 
     def _points_per_block(self) -> int:
         """Points per vectorised block so that one block's temporaries stay within :data:`BLOCK_BYTES`.
@@ -128,7 +142,7 @@ class World:
         """
         m = len(self._circles[1])
         e = max((len(poly.vertices) for poly in self.polygons), default=0)
-        per_point = 8 * max(3 * m, 6 * e, 1)
+        per_point = 8 * max(4 * m, 6 * e, 1)
         return int(min(_CHUNK, max(1, BLOCK_BYTES // per_point)))
 
     def distance(self, points, grid_sdf: SignedDistanceField | None = None) -> np.ndarray:
@@ -163,7 +177,7 @@ class World:
         br1 = max(int(np.ceil((y1 - oy) / res)), br0 + 1)
         return (min(-1, bc0), min(-1, br0), max(cols, bc1), max(rows, br1), bc0, br0, bc1, br1)
 
-    def _grid_sdf(self) -> SignedDistanceField:
+    def _grid_sdf(self, check=None) -> SignedDistanceField:
         """The grid's cells' field on its own lattice over the grid (+ a free ring) and the bounds (cached)."""
         cache = self.__dict__.get("_grid_sdf_cache")
         if cache is None:
@@ -177,16 +191,16 @@ class World:
             occ = np.zeros(shape, bool)
             occ[-r0:-r0 + g.shape[0], -c0:-c0 + g.shape[1]] = g.occupied()
             origin = g.origin + np.array([c0, r0], dtype=float) * g.resolution
-            cache = SignedDistanceField.from_cells(occ, g.resolution, origin)
+            cache = SignedDistanceField.from_cells(occ, g.resolution, origin, check=check)
             object.__setattr__(self, "_grid_sdf_cache", cache)
         return cache
 
-    def _cells_sdf(self) -> SignedDistanceField:
+    def _cells_sdf(self, check=None) -> SignedDistanceField:
         """World.sdf for a grid world: the grid field cropped to the bounds' cover, min the primitives (cached)."""
         cache = self.__dict__.get("_cells_sdf_cache")
         if cache is not None:
             return cache
-        f = self._grid_sdf()
+        f = self._grid_sdf(check)
         c0, r0, c1, r1, bc0, br0, bc1, br1 = self._grid_lattice()
         res = f.resolution
         full = (bc0, br0, bc1, br1) == (c0, r0, c1, r1)
@@ -197,17 +211,47 @@ class World:
             origin = self.grid.origin + np.array([bc0, br0], dtype=float) * res
             opt = f.optimism_m
             if self.primitives:
-                xs = origin[0] + np.arange(v.shape[1]) * res
-                step = max(1, _CHUNK // v.shape[1])
-                for a in range(0, v.shape[0], step):  # row blocks bound the point array's memory
-                    ys = origin[1] + np.arange(a, min(v.shape[0], a + step)) * res
-                    X, Y = np.meshgrid(xs, ys)
-                    d = self.primitive_distance(np.column_stack([X.ravel(), Y.ravel()])).reshape(X.shape)
-                    np.minimum(v[a:a + len(ys)], d, out=v[a:a + len(ys)])
+                for a, d in self._row_blocks(origin, res, v.shape, check):
+                    np.minimum(v[a:a + len(d)], d, out=v[a:a + len(d)])
                 opt = max(opt, SAMPLED_OPTIMISM_CELLS * res)
             cache = SignedDistanceField._owned(v, res, origin, opt)
         object.__setattr__(self, "_cells_sdf_cache", cache)
         return cache
+
+    def _row_blocks(self, origin, res: float, shape: tuple[int, int], check=None):
+        """Yield ``(first_row, (k, cols) exact primitive distances)`` of a lattice in row blocks of at most
+        :data:`_CHUNK` points, so the sample points never exist all at once (``check`` runs per block)."""
+        rows, cols = shape
+        xs = origin[0] + np.arange(cols) * res
+        step = max(1, _CHUNK // cols)
+        for a in range(0, rows, step):
+            ys = origin[1] + np.arange(a, min(rows, a + step)) * res
+            X, Y = np.meshgrid(xs, ys)
+            pts = np.column_stack([X.ravel(), Y.ravel()])
+            del X, Y
+            yield a, self.primitive_distance(pts, check=check).reshape(len(ys), cols)
+
+    def sdf_cells(self, resolution: float, method: str = "auto") -> int:
+        """[cells] samples of :meth:`sdf` (``method`` auto/cells/exact) without building anything: the bounds'
+        lattice at ``resolution`` (primitives only), or the grid's own lattice over grid, ring and bounds.
+        Float arithmetic, so absurd inputs give a huge number instead of an overflow."""
+        if method == "auto":
+            method = "cells" if self.grid is not None else "exact"
+        if method == "cells" and self.grid is not None:
+            g = self.grid
+            res = float(g.resolution)
+            x0, y0, x1, y1 = self.bounds
+            ex0, ey0, ex1, ey1 = g.extent
+            w = (max(x1, ex1) - min(x0, ex0)) / res + 4.0
+            h = (max(y1, ey1) - min(y0, ey0)) / res + 4.0
+            return int(min(w * h, 1e30))
+        res = float(resolution)
+        if not (res > 0 and math.isfinite(res)):
+            return 10 ** 30
+        x0, y0, x1, y1 = self.bounds
+        w = math.floor(min((x1 - x0) / res, 1e15) + 1e-9) + 1
+        h = math.floor(min((y1 - y0) / res, 1e15) + 1e-9) + 1
+        return int(w * h)
 
     # ------------------------------------------------------------ rasterise
     def grid_geometry(self, resolution: float) -> tuple[np.ndarray, tuple[int, int]]:
@@ -216,8 +260,12 @@ class World:
         if not np.isfinite(res) or res <= 0:
             raise MapValueError(f"resolution must be a positive number of metres per cell, got {resolution!r}")
         x0, y0, x1, y1 = self.bounds
-        cols = int(np.floor((x1 - x0) / res + 1e-9)) + 1
-        rows = int(np.floor((y1 - y0) / res + 1e-9)) + 1
+        fc, fr = (x1 - x0) / res, (y1 - y0) / res
+        if not (fc * fr < 1e15):  # also catches inf: a resolution far too fine for the bounds
+            raise MapValueError(f"resolution {res!r} m is too fine for bounds {self.bounds}: "
+                                f"{fc:.3g} x {fr:.3g} cells")
+        cols = int(np.floor(fc + 1e-9)) + 1
+        rows = int(np.floor(fr + 1e-9)) + 1
         if rows < 2 or cols < 2:
             raise MapValueError(f"resolution {res} m is too coarse for bounds {self.bounds}")
         return np.array([x0, y0]), (rows, cols)
@@ -230,8 +278,13 @@ class World:
         occ = (self.distance(centres) <= inflate).reshape(rows, cols)
         return OccupancyGrid(data=np.where(occ, OCCUPIED, FREE), resolution=resolution, origin=origin)
 
-    def sdf(self, resolution: float, method: str = "auto") -> SignedDistanceField:
+    def sdf(self, resolution: float, method: str = "auto", *, check=None) -> SignedDistanceField:
         """Signed distance field over the bounds (``sdf.optimism_m`` says how far it can read high).
+
+        ``check``: optional callable run between the construction's blocks (row blocks of exact samples,
+        distance-transform bands); it may raise to abort the build (a service passes its deadline and cancel
+        flag; nothing is cached then).  Peak memory besides the result: one block's temporaries
+        (:data:`BLOCK_BYTES`) for the exact field, the banded distance transform for a grid (:mod:`maps.sdf`).
 
         ``method``:
 
@@ -259,18 +312,22 @@ class World:
         if method == "cells":
             if self.grid is None:
                 raise MapValueError("the 'cells' SDF needs an occupancy grid; this world has none (use 'exact')")
-            return self._cells_sdf()
+            return self._cells_sdf(check)
         origin, (rows, cols) = self.grid_geometry(resolution)
         if method == "exact":
             if self.grid is not None:
                 raise MapValueError("exact SDF needs a primitives-only world; this world has an occupancy grid "
                                     "(use 'cells')")
-            tmp = OccupancyGrid(data=np.zeros((rows, cols), np.int16), resolution=resolution, origin=origin)
-            d = self.primitive_distance(tmp.cell_centers()).reshape(rows, cols)
+            if not self.primitives:  # no obstacles at all
+                return SignedDistanceField._owned(np.full((rows, cols), float(np.hypot(rows, cols)) * res),
+                                                  res, origin, 0.0)
+            d = np.empty((rows, cols))
+            for a, blk in self._row_blocks(origin, res, (rows, cols), check):
+                d[a:a + len(blk)] = blk
             if not np.all(np.isfinite(d)):  # no obstacles at all
                 return SignedDistanceField(np.full((rows, cols), float(np.hypot(rows, cols)) * resolution),
                                            resolution, origin, optimism_m=0.0)
-            return SignedDistanceField(d, resolution, origin, optimism_m=SAMPLED_OPTIMISM_CELLS * res)
+            return SignedDistanceField._owned(d, res, origin, SAMPLED_OPTIMISM_CELLS * res)
         occ = self.rasterise(resolution).occupied()
         f = SignedDistanceField.from_occupancy(occ, resolution, origin)
         empty = not self.primitives and (self.grid is None or not self.grid.occupied().any())

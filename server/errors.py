@@ -23,7 +23,7 @@ __all__ = [
     "ErrorCode", "CODES", "BY_NAME", "BY_CODE", "EXCEPTION_CODES", "STATUS_CODES", "error_code_for", "code",
     "ServerError", "RequestError", "MalformedJSONError", "SchemaVersionError", "InvalidMessageError",
     "NonFiniteError", "RequestTooLargeError", "UnknownScenarioError", "MapPathForbiddenError",
-    "LimitExceededError", "InvalidIdError", "ServiceBusyError", "ShuttingDownError", "PlanOutcomeError",
+    "LimitExceededError", "RequestTooCostlyError", "InvalidIdError", "ServiceBusyError", "ShuttingDownError", "PlanOutcomeError",
     "ConfigError", "TransportError", "MessageError",
 ]
 
@@ -53,6 +53,9 @@ CODES: tuple[ErrorCode, ...] = (
     ErrorCode(11, "LIMIT_EXCEEDED", "too many grid cells, support states or agents (see limits in the service config)"),
     ErrorCode(12, "INVALID_ID", "an id (team, agent, planner, request) does not match [A-Za-z0-9_]+"),
     ErrorCode(13, "INVALID_MAP", "a map file exists but cannot be read as a map"),
+    ErrorCode(14, "REQUEST_TOO_COSTLY", "the request's estimated work or peak memory (grid cells × obstacle terms, "
+                                        "support states × checks, agent pairs × states, memory model) is above the "
+                                        "service's cost limits; make the problem smaller"),
     # ---- 1xx tracker (reserved for the tracker clients)
     ErrorCode(100, "TRACKER_ERROR", "a tracker (controller) failed"),
     ErrorCode(101, "STALE_STATE", "a neighbour's state is older than the stale limit"),
@@ -69,8 +72,10 @@ CODES: tuple[ErrorCode, ...] = (
     ErrorCode(208, "GOAL_IN_COLLISION", "the planner found a goal in collision"),
     ErrorCode(210, "PLAN_NOT_CONVERGED", "the optimiser did not converge; the error carries the result"),
     ErrorCode(211, "PLAN_IN_COLLISION", "the optimised trajectory collides; the error carries the result"),
-    ErrorCode(212, "PLAN_TIMED_OUT", "the time budget ran out; the error carries the result"),
-    ErrorCode(213, "PLAN_CANCELLED", "the plan was cancelled (service shutting down)"),
+    ErrorCode(212, "PLAN_TIMED_OUT", "the time budget (options.timeout_s, from reception: parsing, world building and "
+                                     "planning) ran out; the error carries the result when planning had begun"),
+    ErrorCode(213, "PLAN_CANCELLED", "the plan was cancelled (the client's cancel message, or the service shutting "
+                                     "down)"),
     ErrorCode(214, "PLAN_NO_PATH", "no collision-free route exists at an agent's body radius (unreachable goal); "
                                    "the message names the agent and where the free space is cut"),
     ErrorCode(220, "ROLE_ASSIGNMENT_FAILED", "role assignment is infeasible (more roles than qualified agents)"),
@@ -94,6 +99,7 @@ EXCEPTION_CODES: dict[str, str] = {
     "UnknownScenarioError": "UNKNOWN_SCENARIO",
     "MapPathForbiddenError": "MAP_PATH_FORBIDDEN",
     "LimitExceededError": "LIMIT_EXCEEDED",
+    "RequestTooCostlyError": "REQUEST_TOO_COSTLY",
     "InvalidIdError": "INVALID_ID",
     "ServiceBusyError": "SERVICE_BUSY",
     "ShuttingDownError": "SHUTTING_DOWN",
@@ -206,6 +212,10 @@ class MapPathForbiddenError(RequestError):
 
 class LimitExceededError(RequestError):
     """Grid cells, support states or agents above the configured limits."""
+
+
+class RequestTooCostlyError(RequestError):
+    """The cost model (grid cells × obstacle terms, states × checks, pairs × states, peak memory) refuses it."""
 
 
 class InvalidIdError(RequestError):

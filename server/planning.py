@@ -116,8 +116,8 @@ from planner import (FormationEdge, FormationMember, PlanAgent, PlannerParams, P
 from planner.errors import InvalidProblemError
 from planner.sequence import LegResult, SequenceResult, plan_sequence
 
-__all__ = ["PlanSetup", "LegSetup", "PlanOutcome", "world_sdf", "build_problem", "plan_scenario", "trajectory_document",
-           "assign_roles_hook", "select_leader_slots", "formation_comparison", "derive_follower", "display_problem",
+__all__ = ["PlanSetup", "LegSetup", "PlanOutcome", "world_sdf", "set_sdf_cache_bytes", "sdf_cache_bytes", "build_problem", "plan_scenario", "trajectory_document",
+           "assign_roles_hook", "select_leader_slots", "BuildInterrupted", "deadline_check", "formation_comparison", "derive_follower", "display_problem",
            "REFERENCE_STEP_S"]
 
 REFERENCE_STEP_S = 10.0
@@ -292,8 +292,36 @@ def assign_roles_hook(agent_ids, positions, types, health, slot_ids, slot_positi
 
 
 _SDF_CACHE: "OrderedDict[tuple, object]" = OrderedDict()
-_SDF_CACHE_SIZE = 16
+_SDF_CACHE_BYTES = 128 << 20
+"""[B] total size of the SDF values the memo keeps (oldest used evicted first); :func:`set_sdf_cache_bytes`."""
 _SDF_LOCK = threading.Lock()
+
+
+def set_sdf_cache_bytes(n: int) -> None:
+    """Bound the SDF memo of :func:`world_sdf` to ``n`` bytes of field values (0 disables it); evicts at once."""
+    global _SDF_CACHE_BYTES
+    if isinstance(n, bool) or not isinstance(n, int) or n < 0:
+        raise ValueError(f"SDF cache size must be a non-negative number of bytes, got {n!r}")
+    with _SDF_LOCK:
+        _SDF_CACHE_BYTES = n
+        _evict_locked()
+
+
+def sdf_cache_bytes() -> int:
+    """[B] field values the SDF memo holds now."""
+    with _SDF_LOCK:
+        return sum(_nbytes(v) for v in _SDF_CACHE.values())
+
+
+def _nbytes(sdf) -> int:
+    return int(getattr(getattr(sdf, "values", None), "nbytes", 0))
+
+
+def _evict_locked() -> None:
+    total = sum(_nbytes(v) for v in _SDF_CACHE.values())
+    while _SDF_CACHE and total > _SDF_CACHE_BYTES:
+        _, old = _SDF_CACHE.popitem(last=False)
+        total -= _nbytes(old)
 
 
 def _world_key(world, resolution: float) -> tuple:
@@ -306,11 +334,14 @@ def _world_key(world, resolution: float) -> tuple:
     return (tuple(world.bounds), prims, grid, float(resolution))
 
 
-def world_sdf(world, resolution: float):
-    """The world's SDF at ``resolution``, memoised (LRU, 16 worlds) across requests for equal worlds.
+def world_sdf(world, resolution: float, *, check=None):
+    """The world's SDF at ``resolution``, memoised across requests for equal worlds (least recently used
+    evicted first once the fields' values exceed :func:`set_sdf_cache_bytes`, 128 MiB by default; a field
+    larger than that is not kept).
 
     A service that parses the same bundled scenario on every request would otherwise rebuild the
     same field each time (~40 ms for ch5_gp_case1).  SDFs are immutable, so sharing them is safe.
+    ``check``: passed to :meth:`maps.world.World.sdf` (run between build blocks; may raise to abort).
     """
     key = _world_key(world, resolution)
     with _SDF_LOCK:
@@ -318,11 +349,12 @@ def world_sdf(world, resolution: float):
         if hit is not None:
             _SDF_CACHE.move_to_end(key)
             return hit
-    sdf = world.sdf(resolution)
+    sdf = world.sdf(resolution, check=check)
     with _SDF_LOCK:
-        _SDF_CACHE[key] = sdf
-        while len(_SDF_CACHE) > _SDF_CACHE_SIZE:
-            _SDF_CACHE.popitem(last=False)
+        if _nbytes(sdf) <= _SDF_CACHE_BYTES:
+            _SDF_CACHE[key] = sdf
+            _SDF_CACHE.move_to_end(key)
+            _evict_locked()
     return sdf
 
 
@@ -456,15 +488,16 @@ def _split_total_time(prm, lengths) -> list | None:
 
 
 def build_problem(scenario, *, use_formation: bool = True, overrides: dict | None = None,
-                  reference_step_s: float = REFERENCE_STEP_S) -> PlanSetup:
-    """The :class:`PlanSetup` for a scenario: every leg's problem(s) (see the module doc)."""
+                  reference_step_s: float = REFERENCE_STEP_S, check=None) -> PlanSetup:
+    """The :class:`PlanSetup` for a scenario: every leg's problem(s) (see the module doc).  ``check``: run
+    between the SDF build's blocks (:func:`world_sdf`); it may raise to abort (deadline, cancel flag)."""
     sc = scenario
     prm = PlannerParams.from_dict({**sc.section("planner"), **(overrides or {})})
     if not use_formation:
         prm = dataclasses.replace(prm, use_formation=False)
     if not (isinstance(reference_step_s, (int, float)) and math.isfinite(reference_step_s) and reference_step_s > 0):
         raise InvalidProblemError(f"reference_step_s must be a positive number of seconds, got {reference_step_s!r}")
-    sdf = world_sdf(sc.world, sc.resolution)
+    sdf = world_sdf(sc.world, sc.resolution, check=check)
     notes: list = []
     if sc.formation is None:
         if sc.reference is not None:
@@ -750,6 +783,21 @@ def _refine_leaders(setup: PlanSetup, result: PlanResult, progress=None) -> tupl
     return out, notes
 
 
+def _refine_nodes(setup: PlanSetup, result: PlanResult) -> int:
+    """Refinement nodes ``_refine_leaders`` would make: per ground agent, its horizon over the control period."""
+    spec = {a.id: a for a in setup.scenario.agents}
+    period = float(setup.scenario.section("sim").get("dt", 0.02))
+    if not (period > 0 and math.isfinite(period)):
+        return 1 << 62
+    n = 0
+    for aid, tr in result.trajectories.items():
+        if aid in spec and spec[aid].is_ground:
+            t = np.asarray(tr.times, dtype=float)
+            span = float(t[-1] - t[0]) if len(t) else 0.0
+            n += int(min(span / period, 1e18)) + len(t)
+    return n
+
+
 def _vec(v) -> list | None:
     return None if v is None else [float(x) for x in v]
 
@@ -890,28 +938,91 @@ def trajectory_document(setup: PlanSetup, result: PlanResult, refined: dict | No
     return doc
 
 
-def plan_setup(setup: PlanSetup, *, cancel=None, progress=None) -> SequenceResult:
+def plan_setup(setup: PlanSetup, *, cancel=None, progress=None, time_budget_s: float | None = None) -> SequenceResult:
     """Plan every leg of ``setup`` (chained, followers derived) with :func:`planner.sequence.plan_sequence`; the
-    whole sequence shares ``params.time_budget_s`` (when set)."""
+    whole sequence shares ``params.time_budget_s`` (when set), or ``time_budget_s`` when that is smaller."""
     legs = [leg.problems for leg in setup.legs]
     budget = setup.problem.params.time_budget_s
+    if time_budget_s is not None:
+        budget = time_budget_s if budget is None else min(budget, time_budget_s)
     return plan_sequence(legs, cancel=cancel, progress=progress, time_budget_s=budget,
                          derive=lambda a, leg: derive_follower(setup, a, leg))
 
 
+class BuildInterrupted(RuntimeError):
+    """World building stopped by ``plan_scenario``'s deadline or cancel flag; ``status`` is "TIMED_OUT" or
+    "CANCELLED" (the service maps it to PLAN_TIMED_OUT / PLAN_CANCELLED, with no result)."""
+
+    def __init__(self, status: str, message: str):
+        self.status = status
+        self.error_name = "PLAN_TIMED_OUT" if status == "TIMED_OUT" else "PLAN_CANCELLED"
+        super().__init__(message)
+
+
+def deadline_check(deadline: float | None = None, cancel=None):
+    """A ``check`` callable for :func:`build_problem` / :meth:`maps.world.World.sdf`: raises
+    :class:`BuildInterrupted` once ``time.monotonic()`` passes ``deadline`` or ``cancel`` (an Event, anything
+    with ``is_set``, or a callable) is set.  None when there is nothing to check."""
+    if deadline is None and cancel is None:
+        return None
+    from planner.solve import is_cancelled
+
+    def check():
+        if cancel is not None and is_cancelled(cancel):
+            raise BuildInterrupted("CANCELLED", "cancelled while building the world (signed distance field)")
+        if deadline is not None and time.monotonic() > deadline:
+            raise BuildInterrupted("TIMED_OUT", "the time budget ran out while building the world (signed distance "
+                                                "field); ask a larger options.timeout_s, a coarser resolution or "
+                                                "fewer obstacles")
+    return check
+
+
+MAX_REFINE_NODES = 40_000
+"""[-] default bound of the refinement nodes of one plan (ground agents × horizon / control period); ≈ 2.5 kB of
+CasADi memory each."""
+
+
 def plan_scenario(scenario, *, use_formation: bool = True, overrides: dict | None = None, refine: bool = False,
                   cancel=None, progress=None, reference_step_s: float = REFERENCE_STEP_S,
-                  refine_progress=None) -> PlanOutcome:
+                  refine_progress=None, deadline: float | None = None,
+                  max_refine_nodes: int | None = MAX_REFINE_NODES) -> PlanOutcome:
     """Build, plan every leg (and optionally refine) a scenario; input problems raise planner/maps errors.
-    ``refine_progress(agent, k, n)``: called before each agent's refinement."""
+    ``refine_progress(agent, k, n)``: called before each agent's refinement.
+
+    ``deadline`` [``time.monotonic()`` s]: building the world checks it (and ``cancel``) between blocks and raises
+    :class:`BuildInterrupted`; planning gets the time left as its budget (TIMED_OUT when it runs out); refinement
+    is skipped (with a note) when no time is left for it.  ``max_refine_nodes``: refinement of a plan needing
+    more nodes is skipped with a note (its memory grows with the nodes)."""
     t0 = time.perf_counter()
-    setup = build_problem(scenario, use_formation=use_formation, overrides=overrides, reference_step_s=reference_step_s)
-    seq = plan_setup(setup, cancel=cancel, progress=progress)
+    check = deadline_check(deadline, cancel)
+    setup = build_problem(scenario, use_formation=use_formation, overrides=overrides, reference_step_s=reference_step_s,
+                          check=check)
+    left = None
+    if deadline is not None:
+        left = deadline - time.monotonic()
+        if left <= 0:
+            raise BuildInterrupted("TIMED_OUT", "the time budget ran out while building the problem, before planning")
+    seq = plan_setup(setup, cancel=cancel, progress=progress, time_budget_s=left)
     result = seq.to_plan_result()
     if len(setup.legs) == 1:  # one leg: the planner's own result (with the trajectories' roles), unchanged
         result = dataclasses.replace(seq.legs[0].result, trajectories=dict(seq.trajectories)) if seq.legs else result
     refined, notes = ({}, [])
+    skip = None
     if refine:
+        nodes = _refine_nodes(setup, result)
+        if max_refine_nodes is not None and nodes > max_refine_nodes:
+            skip = f"refinement skipped: it needs {nodes} nodes, above the limit of {max_refine_nodes}"
+        elif deadline is not None and time.monotonic() >= deadline:
+            skip = "refinement skipped: the time budget was used up by planning"
+        elif cancel is not None:
+            from planner.solve import is_cancelled
+
+            if is_cancelled(cancel):
+                skip = "refinement skipped: cancelled"
+    if skip:
+        setup = dataclasses.replace(setup, notes=setup.notes + (skip,))
+        result = dataclasses.replace(result, message=f"{result.message}; {skip}" if result.message else skip)
+    elif refine:
         refined, notes = _refine_leaders(setup, result, refine_progress)
         if notes:
             setup = dataclasses.replace(setup, notes=setup.notes + tuple(notes))

@@ -18,6 +18,8 @@ class                  ``schema``                  where
 PlanRequest            ``tvf.plan_request/1``      query payload on ``…/plan``
 PlanReply              ``tvf.plan_reply/1``        reply to a plan query
 ErrorReply             ``tvf.error/1``             ``reply_err`` payload: ``{code, name, message}``
+CancelRequest          ``tvf.cancel/1``            query payload on ``…/planners/<id>/cancel``
+CancelReply            ``tvf.cancel_reply/1``      reply to a cancel query
 AgentTrajectory        ``tvf.agent_trajectory/1``  ``…/teams/<team>/trajectory/<agent>``
 RoleAssignment         ``tvf.roles/1``             ``…/teams/<team>/roles``
 RobotState             ``tvf.robot_state/1``       ``…/robots/<agent>/state``
@@ -38,6 +40,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+import sys
 import types
 import typing
 from dataclasses import MISSING, dataclass, field
@@ -49,7 +52,7 @@ from .keyexpr import ID_PATTERN, MAX_ID_LEN
 
 __all__ = [
     "Message", "F", "JsonObject", "loads_json", "dumps_json", "parse", "PLAN_STATUSES", "TRAJECTORY_SCHEMA",
-    "PlanOptions", "PlanRequest", "PlanReply", "ErrorReply", "AgentTrajectory", "RoleAssignment", "RobotState",
+    "PlanOptions", "PlanRequest", "PlanReply", "ErrorReply", "CancelRequest", "CancelReply", "AgentTrajectory", "RoleAssignment", "RobotState",
     "LidarScan", "LegEntry", "TeamLegs", "FormationState", "CentreEstimate", "MESSAGES", "all_json_schemas", "check_trajectory_document",
 ]
 
@@ -84,8 +87,27 @@ def _finite_float(s: str) -> float:
     return x
 
 
+_INT_FLOAT_MAX = int(sys.float_info.max)
+_FLOAT_MAX_DIGITS = len(str(int(sys.float_info.max)))  # 309: longer integer literals cannot be a finite float
+
+
+def _finite_int(s: str) -> int:
+    """An integer literal that also fits a float (every number of a request may be used as one): beyond
+    ±1.8e308 it is NON_FINITE, like ``1e999`` (and Python's 4,300-digit conversion limit is never reached)."""
+    if len(s.lstrip("-")) > _FLOAT_MAX_DIGITS:
+        raise NonFiniteError(f"integer of {len(s.lstrip('-'))} digits is beyond the float range (±1.8e308); "
+                             "send finite numbers")
+    v = int(s)
+    try:
+        float(v)
+    except OverflowError:
+        raise NonFiniteError(f"integer {s[:24]}... is beyond the float range (±1.8e308); send finite numbers") from None
+    return v
+
+
 def loads_json(data: bytes | bytearray | memoryview | str, *, max_bytes: int | None = None) -> Any:
-    """Decode UTF-8 JSON strictly: size limit, no NaN/Infinity literals, no overflowing numbers."""
+    """Decode UTF-8 JSON strictly: size limit, no NaN/Infinity literals, no overflowing numbers (floats or
+    integers beyond the float range: ``NonFiniteError``)."""
     if isinstance(data, str):
         raw = data.encode("utf-8")
     else:
@@ -97,11 +119,15 @@ def loads_json(data: bytes | bytearray | memoryview | str, *, max_bytes: int | N
     except UnicodeDecodeError as exc:
         raise MalformedJSONError(f"payload is not UTF-8: {exc}") from None
     try:
-        return json.loads(text, parse_constant=_reject_constant, parse_float=_finite_float)
+        return json.loads(text, parse_constant=_reject_constant, parse_float=_finite_float, parse_int=_finite_int)
     except json.JSONDecodeError as exc:
         raise MalformedJSONError(f"payload is not valid JSON: {exc}") from None
     except RecursionError:
         raise MalformedJSONError("payload nests too deeply") from None
+    except NonFiniteError:
+        raise
+    except (ValueError, OverflowError) as exc:  # e.g. a number literal the decoder cannot convert
+        raise MalformedJSONError(f"payload is not valid JSON: {exc}") from None
 
 
 def dumps_json(obj: Any) -> bytes:
@@ -135,6 +161,8 @@ def _check_json(v, path: str, depth: int = 0):
     if v is None or isinstance(v, (bool, str)):
         return v
     if isinstance(v, int):
+        if not -_INT_FLOAT_MAX <= v <= _INT_FLOAT_MAX:
+            raise NonFiniteError(f"integer of {v.bit_length()} bits is beyond the float range (±1.8e308)", path=path)
         return v
     if isinstance(v, float):
         if not math.isfinite(v):
@@ -209,9 +237,13 @@ def _convert(tp, v, path: str, meta: dict):
     if tp is float:
         if isinstance(v, bool) or not isinstance(v, (int, float)):
             raise _bad(path, f"expected a number, got {v!r}")
-        x = float(v)
+        try:
+            x = float(v)
+        except OverflowError:  # an int beyond the float range (a dict built in code; loads_json refuses them)
+            x = math.inf
         if not math.isfinite(x):
-            raise NonFiniteError(f"expected a finite number, got {v!r}", path=path)
+            raise NonFiniteError("expected a finite number, got " + (f"an integer of {v.bit_length()} bits"
+                                                                     if isinstance(v, int) else repr(v)), path=path)
         _constraints(x, path, meta)
         return x
     if tp is str:
@@ -491,6 +523,26 @@ class ErrorReply(Message):
     request_id: str | None = _ids("the request's id when it could be read", default=None)
     planner_id: str | None = _ids("id of the planner service that answered", default=None)
     result: PlanReply | None = F("for unsuccessful plans (2xx PLAN_*): the full result, trajectories included", None)
+
+
+@dataclass(frozen=True, kw_only=True)
+class CancelRequest(Message):
+    """Cancel a plan request (query payload on ``…/planners/<id>/cancel``): the queued or running request with
+    this ``request_id`` stops within one block of world building or one optimiser iteration (PLAN_CANCELLED)."""
+
+    SCHEMA: ClassVar[str] = "tvf.cancel/1"
+    request_id: str = _ids("the plan request's request_id (clients make it unique: server.client uses req_<uuid>)")
+
+
+@dataclass(frozen=True, kw_only=True)
+class CancelReply(Message):
+    """Answer to a :class:`CancelRequest`."""
+
+    SCHEMA: ClassVar[str] = "tvf.cancel_reply/1"
+    request_id: str = _ids("the request_id the cancel named")
+    planner_id: str = _ids("planner service that answered")
+    cancelled: int = F("[-] queued or running requests with that id now cancelled (0: none; a request arriving "
+                       "within a minute with that id is cancelled on arrival)", 0, minimum=0)
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -804,6 +856,8 @@ class FormationState(Message):
                                                pattern=_ID)
     centre: tuple[float, ...] = F("[m] formation centre used for the decision (x, y)")
     heading: float = F("[rad] direction of travel used for the decision")
+    shape_heading: float | None = F("[rad] travel heading the shaped offsets refer to (frozen at the gap's detection "
+                                    "while shaping); null = heading", None)
     state: Literal["clear", "shaping", "expanding", "impassable"] = F("gap shaper state (SPEC §5.2)", "clear")
     W: float | None = F("[m] width of the passage the path uses; null = nothing constrains the formation", None)
     scale: float = F("[1] s_f, scale of the leader–leader edge (1 = nominal)", 1.0)
@@ -850,7 +904,7 @@ class CentreEstimate(Message):
             raise _bad("estimate", f"expected [x, y], got {len(self.estimate)} numbers")
 
 
-MESSAGES: tuple[type[Message], ...] = (PlanRequest, PlanReply, ErrorReply, AgentTrajectory, RoleAssignment, RobotState,
+MESSAGES: tuple[type[Message], ...] = (PlanRequest, PlanReply, ErrorReply, CancelRequest, CancelReply, AgentTrajectory, RoleAssignment, RobotState,
                                        LidarScan, TeamLegs, FormationState, CentreEstimate)
 _BY_SCHEMA = {m.SCHEMA: m for m in MESSAGES}
 
