@@ -52,7 +52,6 @@ _FILE_FIX = {
 
 PREFLIGHT_OUTPUTS = {
     "bench": (("json", "--json", "file"), ("md", "--md", "file"), ("plot", "--plot", "dir")),
-    "request": (("out", "--out", "file"),),
     "track": (("log", "--log", "file"),),
     "demo": (("out", "--out", "dir"),),
 }

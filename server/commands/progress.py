@@ -321,10 +321,10 @@ class suite_callback:
         self.task.close()
 
 
-def suite_progress(progress, suite: str):
+def suite_progress(progress, suite: str, *, stream=None):
     """The hook a bench suite reports through: the caller's ``progress(label, fraction)`` when given, else a
     :class:`suite_callback` (``tvf bench`` passes a hook only on a terminal; plain lines otherwise).  A suite
     calls it with ``fraction`` 1.0 at its end."""
     if progress is not None:
         return progress
-    return suite_callback(suite)
+    return suite_callback(suite, stream=stream)

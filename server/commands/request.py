@@ -4,7 +4,11 @@ SCENARIO is a bundled name, or a scenario file on this machine: it is sent inlin
 it names beside it (``tvf.grid/1`` in the request's ``maps``), so the planner never opens a path of this machine
 (:func:`server.client.scenario_source`).  ``--by-path`` sends the reference for the planner's own map folders.
 Exit codes: 0 planned; 1 the plan did not succeed (status, message and a hint on stderr); 2 bad input or a
-rejected request; 3 no planner / transport error / timeout.
+rejected request; 3 no planner / transport error / timeout.  Checked before anything is parsed or sent (exit 2):
+``--timeout`` and ``--planner-timeout`` (positive, finite seconds), ``--out`` (a writable file), and the size of
+a scenario file sent inline (over :data:`server.commands._common.MAX_SCENARIO_BYTES` it is refused without
+being parsed, as a planner would refuse the request: ``REQUEST_TOO_LARGE``).  Parsing the file and waiting for
+the reply show progress on stderr when they take more than a second; ``--out`` is listed at the end.
 """
 from __future__ import annotations
 
@@ -68,6 +72,33 @@ def _request_dict(args) -> dict:
     return d
 
 
+def _check_seconds(value, flag: str) -> None:
+    import math
+
+    from ._common import UsageError
+
+    if value is not None and not (math.isfinite(value) and value > 0):
+        raise UsageError(f"{flag}: expected a positive number of seconds, got {value:g}")
+
+
+def check_inline_size(args) -> None:
+    """A scenario file that would be sent inline and is over MAX_SCENARIO_BYTES: refused before parsing."""
+    from ._common import MAX_SCENARIO_BYTES, UsageError
+
+    if args.by_path:
+        return
+    path = Path(str(args.scenario)).expanduser()
+    try:
+        size = path.stat().st_size if path.is_file() else None
+    except OSError:
+        size = None
+    if size is not None and size > MAX_SCENARIO_BYTES:
+        raise UsageError(f"scenario {path}: file is {size / 2**20:.1f} MiB, over the {MAX_SCENARIO_BYTES // 2**20} MiB "
+                         "limit for a scenario sent inline (a planner refuses such a request: REQUEST_TOO_LARGE); "
+                         "refer to the map (world.map) instead of embedding it, or send a path of the planner's map "
+                         "folders with --by-path")
+
+
 def run(args) -> int:
     from maps.errors import MapError
     from server import client
@@ -75,21 +106,32 @@ def run(args) -> int:
     from server.keyexpr import DEFAULT_PREFIX
     from server.transport import DEFAULT_ENDPOINT
 
+    from ._common import check_output_path, report_written, writing
+    from .progress import busy
+
+    _check_seconds(args.timeout, "--timeout")
+    _check_seconds(args.planner_timeout, "--planner-timeout")
+    out = check_output_path(args.out, "--out") if args.out is not None else None
+    check_inline_size(args)
     try:
-        req = client.make_request(_request_dict(args))
+        with busy(f"parsing {args.scenario}"):
+            req = client.make_request(_request_dict(args))
     except (RequestError, MapError, ValueError) as exc:
         print(f"tvf request: error: {exc}", file=sys.stderr)
         return 2
     try:
-        reply = client.plan(req, args.timeout, planner_id=args.planner_id, prefix=args.prefix or DEFAULT_PREFIX,
-                            connect=tuple(args.connect or (DEFAULT_ENDPOINT,)))
+        with busy(f"waiting for the plan of {args.scenario} (timeout {args.timeout:g} s)"):
+            reply = client.plan(req, args.timeout, planner_id=args.planner_id, prefix=args.prefix or DEFAULT_PREFIX,
+                                connect=tuple(args.connect or (DEFAULT_ENDPOINT,)))
     except client.PlanRejected as exc:
         print(f"tvf request: {exc}", file=sys.stderr)
         hint = client.failure_hint(args.scenario, exc.name)
         if hint:
             print(f"tvf request: hint: {hint}", file=sys.stderr)
-        if args.out:
-            Path(args.out).write_text(json.dumps(exc.error.to_dict(), indent=1))
+        if out is not None:
+            with writing(out, "--out"):
+                out.write_text(json.dumps(exc.error.to_dict(), indent=1))
+            report_written([out])
         return 1 if exc.name.startswith("PLAN_") else 2
     except (client.PlanTimeout, client.NoPlannerAvailable, TransportError) as exc:
         print(f"tvf request: error: {exc}", file=sys.stderr)
@@ -101,6 +143,8 @@ def run(args) -> int:
     print(f"{reply.status}: {reply.scenario} planned by {reply.planner_id} in {reply.solve_time_s:.3f} s "
           f"({reply.iterations} iterations, min clearance {mc}); plan {reply.plan_id}, team {reply.team}"
           f"{', published' if reply.published else ''}")
-    if args.out:
-        Path(args.out).write_text(json.dumps(reply.to_dict(), indent=1))
+    if out is not None:
+        with writing(out, "--out"):
+            out.write_text(json.dumps(reply.to_dict(), indent=1))
+        report_written([out])
     return 0

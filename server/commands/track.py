@@ -67,6 +67,8 @@ def build_config(args):
     from server.tracker import TrackerConfig
     from server.transport import DEFAULT_ENDPOINT
 
+    import math
+
     start = None
     if args.start:
         try:
@@ -75,6 +77,10 @@ def build_config(args):
             from server.errors import ConfigError
 
             raise ConfigError(f"--start expects X,Y[,YAW] numbers, got {args.start!r}") from None
+        if len(start) not in (2, 3) or not all(math.isfinite(v) for v in start):
+            from server.errors import ConfigError
+
+            raise ConfigError(f"--start expects X,Y[,YAW]: 2 or 3 finite numbers, got {args.start!r}")
     return TrackerConfig(agent=args.agent, scenario=args.scenario, team=args.team,
                          connect=tuple(args.connect or (DEFAULT_ENDPOINT,)), prefix=args.prefix or DEFAULT_PREFIX,
                          time_scale=args.time_scale, epoch=args.epoch, rate_hz=args.rate, stale_s=args.stale,

@@ -275,6 +275,7 @@ def bench(*, cases=None, controllers=("smc", "tsmc"), variants=("thesis", "tuned
         for case in cases:
             for ctrl in controllers:
                 label = f"{case}/{ctrl}/{variant} ({k + 1}/{n_runs})"
+                progress(label, k / n_runs)
                 cb = (lambda f, label=label, k=k: progress(label, min((k + f) / n_runs, 0.999)))
                 res, row = run_case(case, ctrl, variant=variant, seed=seed, overrides=overrides, progress=cb)
                 k += 1

@@ -221,3 +221,63 @@ def test_plan_refine_plot_draws_the_refined_trajectories(tmp_path, capsys, monke
     assert rc in (0, 1) and png.stat().st_size > 1000
     assert {"r1", "r2"} <= set(drawn) and drawn["_lines"] >= 4  # two lines (edge + colour) per refined leader
     assert f"wrote {png}" in capsys.readouterr().err
+
+
+# --------------------------------------------------------------------------- tvf track --start, tvf request checks
+@pytest.mark.parametrize("argv, expect", [
+    (["--start", "-50,1"], "(-50, 1) is outside the map of ch5_gp_case1"),
+    (["--start=-50,1"], "(-50, 1) is outside the map of ch5_gp_case1"),
+    (["--start", "-0.5,-1.5,0.3"], "(-0.5, -1.5) is outside the map"),
+    (["--start", "3.5,1"], "r1 at (3.5, 1) would be inside an obstacle (0.20 m deep)"),  # wall x 3.3..3.7, y 0..2.4
+    (["--start", "3.25,1"], "closer than its radius 0.105 m"),  # 0.05 m from the wall: the body overlaps it
+    (["--start", "1,nan"], "--start expects X,Y[,YAW]: 2 or 3 finite numbers, got '1,nan'"),
+    (["--start", "1,2,3,4"], "--start expects X,Y[,YAW]: 2 or 3 finite numbers"),
+    (["--start", "1;2"], "--start expects X,Y[,YAW] numbers"),
+])
+def test_track_start_is_checked_against_the_map_before_connecting(capsys, argv, expect):
+    # no router on port 9: a pose that passed the check would exit 3 (transport), not 2
+    assert main(["track", "--agent", "r1", "--scenario", "ch5_gp_case1", *argv, "--connect", "tcp/127.0.0.1:9",
+                 "--connect-timeout", "0.2"]) == 2
+    line = _one_error_line(capsys.readouterr().err, "track")
+    assert expect in line
+    if "outside" in expect or "obstacle" in expect:
+        assert "give a free pose, e.g. the scenario start 1.5,3.5" in line
+
+
+def test_negative_flag_values_are_values():
+    from server.cli import join_negative_values
+
+    assert join_negative_values(["track", "--start", "-50,1", "--rate", "-1", "--x", "-a,b", "-1,2"]) == \
+        ["track", "--start=-50,1", "--rate", "-1", "--x", "-a,b", "-1,2"]
+    assert join_negative_values(["--odom-origin", "-1.5e-1,2,-0.3"]) == ["--odom-origin=-1.5e-1,2,-0.3"]
+
+
+def test_track_start_in_free_space_passes_the_check(capsys):
+    # the scenario's own start passes: the run then fails only on the missing router (exit 3)
+    assert main(["track", "--agent", "r1", "--scenario", "ch5_gp_case1", "--start", "1.5,3.5",
+                 "--connect", "tcp/127.0.0.1:9", "--connect-timeout", "0.2"]) == 3
+
+
+@pytest.mark.parametrize("value", ["-1", "0", "nan", "inf"])
+def test_request_timeout_must_be_positive_seconds(capsys, value):
+    assert main(["request", "ch5_gp_case1", f"--timeout={value}", "--connect", "tcp/127.0.0.1:9"]) == 2
+    line = _one_error_line(capsys.readouterr().err, "request")
+    assert "--timeout: expected a positive number of seconds" in line
+    assert main(["request", "ch5_gp_case1", "--planner-timeout", value, "--connect", "tcp/127.0.0.1:9"]) == 2
+    assert "--planner-timeout" in _one_error_line(capsys.readouterr().err, "request")
+
+
+def test_request_big_inline_file_is_refused_before_parsing(tmp_path, capsys, monkeypatch):
+    big = tmp_path / "big.yaml"
+    with open(big, "wb") as f:  # sparse: 50 MiB on disk in no time, and not YAML at all past the first line
+        f.write(b"name: big\n")
+        f.truncate(50 * 2**20)
+    import maps.scenario
+
+    def no_parse(*a, **k):
+        raise AssertionError("parsed")
+
+    monkeypatch.setattr(maps.scenario, "load_scenario", no_parse)
+    assert main(["request", str(big), "--connect", "tcp/127.0.0.1:9"]) == 2
+    line = _one_error_line(capsys.readouterr().err, "request")
+    assert "50.0 MiB" in line and "REQUEST_TOO_LARGE" in line and "--by-path" in line
