@@ -9,6 +9,7 @@ scenario, bad flag); 3 the router cannot be reached.
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 
 from ._common import add_endpoint_args, exit_with_parent, lifetime_arg, open_until, stop_event_on_signals
@@ -156,6 +157,7 @@ def run(args) -> int:
         tr.close()
         _close(session)
         return 3
+    failed = False
     try:
         smp = tr.source.state()
         where = f"({smp.x:.2f}, {smp.y:.2f})" if smp is not None else "(waiting for odometry)"
@@ -164,10 +166,15 @@ def run(args) -> int:
         tr.run(stop, lifetime_s=args.lifetime)
     except ControllerError as exc:  # e.g. a non-finite command: the robot is stopped, the run failed
         print(f"tvf track: error: {exc}", file=sys.stderr)
+        failed = True
         return 1
     finally:
-        tr.close()  # writes the run log
-        _close(session)
+        # the run log is written first; Zenoh gets a bounded time to let go (a session stuck in a router exchange
+        # must not keep the process past its supervisor's grace): if it does not, exit without waiting for it
+        if not (tr.close() and _close(session)):
+            print(f"tvf track: {tr.agent}: Zenoh did not close in time; exiting without it", file=sys.stderr, flush=True)
+            sys.stdout.flush()
+            os._exit(1 if failed else 0)
     s = tr.stats
     mc = s["min_clearance_m"]
     clr = f", min clearance {mc:.3f} m" if mc != float("inf") else ""
@@ -177,8 +184,8 @@ def run(args) -> int:
     return 0
 
 
-def _close(session) -> None:
-    try:
-        session.close()
-    except Exception:
-        pass
+def _close(session) -> bool:
+    """Close the session within the tracker's close timeout: False when it did not return in time."""
+    from server.tracker.core import CLOSE_TIMEOUT_S, bounded
+
+    return bounded(session.close, CLOSE_TIMEOUT_S)

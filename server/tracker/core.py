@@ -76,6 +76,9 @@ from .team import HEIGHT_RATE, TeamFormation, formation_kind
 __all__ = ["TrackerError", "TrackerConfig", "Tracker", "View", "MODES"]
 
 log = logging.getLogger("tvf.track")
+
+CLOSE_TIMEOUT_S = 4.0
+"""[s, wall] how long closing a tracker may wait for Zenoh (the demo's SIGTERM grace is 10 s)."""
 JSON = "application/json"
 TRAIL_END_M = 0.05
 """[m] a leader within this arc length of its leg path's end has arrived (trail release, :meth:`Tracker._trail`)."""
@@ -803,6 +806,11 @@ class Tracker:
         centre closes on the goal and is frozen at an arbitrary angle once the supervisor is done, which turned
         the along/lateral split by up to 180° at the last goal (``ch5_decentralised``: a follower sent across
         the obstacle and back through the gap)."""
+        if d.state in ("shaping", "expanding") and d.shape_heading is not None:
+            # the shaped offsets are lateral × s_f, along × s_f^p in the shaper's frame: split them in that frame,
+            # so a follower's lateral distance from its leader's path is the shrunk one (another frame mixes the
+            # along-track part into it and can put the trail point in the gap's wall)
+            return math.cos(d.shape_heading), math.sin(d.shape_heading)
         sched = self.formation.leg_at(t)
         if sched is not None:
             fwd = self._leg_forward(sched[1])
@@ -1146,10 +1154,25 @@ class Tracker:
                                                 "member": d.member, "member_name": d.member_name,
                                                 "height": d.height, "impassable": d.impassable, "done": d.done}}
 
-    def close(self) -> None:
+    def close(self, timeout_s: float = CLOSE_TIMEOUT_S) -> bool:
+        """Write the run log, then undeclare everything on Zenoh within ``timeout_s`` wall seconds.  False when
+        the undeclarations did not finish in time (a session stuck in a router exchange, e.g. right after a
+        neighbour was killed): the caller should then exit without waiting for the session either."""
         if self.closed:
-            return
+            return True
         self.closed = True
+        if self.config.log_path:  # first: whatever Zenoh does next, the run's record is on disk
+            p = Path(self.config.log_path)
+            p.parent.mkdir(parents=True, exist_ok=True)
+            tmp = p.with_suffix(p.suffix + ".tmp")
+            tmp.write_text(json.dumps(self.log_document(), separators=(",", ":")))
+            tmp.replace(p)
+        ok = bounded(self._undeclare_all, timeout_s)
+        if not ok:
+            log.warning("tracker %s: Zenoh undeclarations did not finish within %.1f s", self.agent, timeout_s)
+        return ok
+
+    def _undeclare_all(self) -> None:
         if self.role_manager is not None:
             self.role_manager.close()
         if self._token is not None:
@@ -1169,12 +1192,6 @@ class Tracker:
             _quiet(self._pub.undeclare)
         if self._own_session and self._session is not None:
             _quiet(self._session.close)
-        if self.config.log_path:
-            p = Path(self.config.log_path)
-            p.parent.mkdir(parents=True, exist_ok=True)
-            tmp = p.with_suffix(p.suffix + ".tmp")
-            tmp.write_text(json.dumps(self.log_document(), separators=(",", ":")))
-            tmp.replace(p)
 
     def __enter__(self):
         return self.start()
@@ -1211,6 +1228,16 @@ def _replace(view: View, **kw) -> View:
     from dataclasses import replace
 
     return replace(view, **kw)
+
+
+def bounded(fn, timeout_s: float) -> bool:
+    """Run ``fn()`` in a daemon thread and wait at most ``timeout_s``: True when it returned (or raised) in time."""
+    import threading
+
+    th = threading.Thread(target=lambda: _quiet(fn), name="tvf-close", daemon=True)
+    th.start()
+    th.join(max(float(timeout_s), 0.0))
+    return not th.is_alive()
 
 
 def _quiet(fn):

@@ -98,6 +98,9 @@ from .formation import role_number, role_slots
 __all__ = ["Decision", "FormationReplica", "DecentralisedCentre", "TeamFormation", "formation_kind"]
 
 log = logging.getLogger("tvf.track.team")
+HEADING_HOLD_M = 0.5
+"""[m] within this distance of its goal the centre keeps the travel heading it arrived with (the bearing to the
+goal is ill-defined there)."""
 LEG_WAIT_S = 30.0
 """[s, team time] a goal leg waits at most this long past its due time for the team to reach its goal."""
 COORDINATOR_HOLD_S = 1.0
@@ -154,6 +157,8 @@ class Decision:
     centre: tuple
     heading: float
     state: str = "clear"
+    shape_heading: float | None = None
+    """[rad] heading the shaped offsets' along/lateral split refers to (the shaper's, frozen while shaping)."""
     W: float | None = None
     scale: float = 1.0
     zeta: float | None = None
@@ -173,6 +178,7 @@ class Decision:
                               offsets={a: (float(o[0]), float(o[1])) for a, o in self.offsets.items()},
                               neighbours={a: tuple(n) for a, n in self.neighbours.items()},
                               centre=tuple(float(c) for c in self.centre), heading=float(self.heading),
+                              shape_heading=None if self.shape_heading is None else float(self.shape_heading),
                               state=self.state, W=self.W, scale=float(self.scale), zeta=self.zeta,
                               zeta_total=self.zeta_total, member=self.member, member_name=self.member_name,
                               height=self.height, impassable=bool(self.impassable), done=bool(self.done))
@@ -182,7 +188,7 @@ class Decision:
         return cls(t=m.t, seq=m.seq, source=m.agent, leg=m.leg, goal_index=m.goal_index, goal=m.goal,
                    leaders=tuple(m.leaders), offsets={a: (o[0], o[1]) for a, o in m.offsets.items()},
                    neighbours={a: tuple(n) for a, n in m.neighbours.items()}, centre=tuple(m.centre),
-                   heading=m.heading, state=m.state, W=m.W, scale=m.scale, zeta=m.zeta, zeta_total=m.zeta_total,
+                   heading=m.heading, shape_heading=m.shape_heading, state=m.state, W=m.W, scale=m.scale, zeta=m.zeta, zeta_total=m.zeta_total,
                    member=m.member, member_name=m.member_name, height=m.height, impassable=m.impassable, done=m.done,
                    plan_id=m.plan_id, leg_start=m.leg_start)
 
@@ -268,16 +274,17 @@ class FormationReplica:
         self._key = key
         self._build(key[0], goals, int(goal_base))
 
-    def step(self, t: float, X, points, *, tau: float | None = None, centre=None):
+    def step(self, t: float, X, points, *, tau: float | None = None, centre=None, heading: float | None = None):
         """One supervisor step at team time ``t``: ``X`` (n, 2) members' positions (slot order), ``points``
         (K, 2) merged cloud (or None), ``tau`` the plan's clock (reference mode), ``centre`` an override
-        (decentralised).  Returns a dict in slot space, or None when the step is not possible yet."""
+        (decentralised), ``heading`` the travel direction (a planned leg's; default: towards the goal).
+        Returns a dict in slot space, or None when the step is not possible yet."""
         if self.sup is None:
             self.schedule(None)
         X = np.asarray(X, dtype=float).reshape(self.n, 2)
-        heading = None
         c = centre
         if self.mode == "reference":
+            heading = None
             if tau is None:
                 return None
             from controllers.reference import sample_reference
@@ -291,6 +298,13 @@ class FormationReplica:
                 heading = self.last["heading"] if self.last is not None else 0.0
         elif c is None:
             c = (X - self.offsets).mean(axis=0)
+        if heading is None and self.mode != "reference" and self.last is not None:
+            g = self.sup.goals[self.sup.goal_index] if self.sup.goal_index < len(self.sup.goals) else None
+            if g is not None and float(np.hypot(*(np.asarray(c, dtype=float) - g))) < HEADING_HOLD_M:
+                # near the goal the bearing centre → goal is ill-defined: it swings round (and with the leaders
+                # resting at their planned ends it can point back at the passage the team just left, and shaping
+                # for it keeps the centre off the goal); keep the heading the team arrived with
+                heading = self.last["heading"]
         dt = self.loop.update_period if self._t_last is None else max(t - self._t_last, 0.0)
         self._t_last = t
         pts = np.zeros((0, 2)) if points is None or len(points) == 0 else np.asarray(points, dtype=float)
@@ -307,15 +321,24 @@ class FormationReplica:
         if vc is not None and vc.impassable:
             imp = imp or vc.W < float(self.set.min_widths[-1]) - self.loop.width_tolerance
         self.offsets = np.array(st.offsets, dtype=float)
+        state, scale = st.shape.state, float(st.shape.scale_leader)
+        if st.done and self.set is None and state != "clear":
+            # the last goal is reached: the formation takes its planned (nominal) shape there.  The planned
+            # leaders rest at their ends, so a gap still being shaped for would never be passed by the followers
+            # (expanding waits for every member to cross the gap's line: a deadlock when the goal is just past
+            # a passage); the plan placed the nominal formation collision-free at the goal
+            self.offsets = np.array(self.sup.shaper.offsets, dtype=float)
+            state, scale = "clear", 1.0
         self.seq += 1
         A = np.asarray(st.adjacency)
         out = {
             "t": float(t), "seq": self.seq, "leaders": tuple(int(i) for i in st.leaders),
             "offsets": self.offsets.copy(), "neighbours": [tuple(int(j) for j in np.flatnonzero(A[i] > 0)) for i in range(self.n)],
             "centre": (float(st.centre[0]), float(st.centre[1])), "heading": float(st.heading),
+            "shape_heading": _fin(st.shape.heading),
             "goal_index": int(self._goal_base + st.goal_index),
             "goal": None if st.goal is None else (float(st.goal[0]), float(st.goal[1])),
-            "state": st.shape.state, "W": _fin(st.shape.W), "scale": float(st.shape.scale_leader),
+            "state": state, "W": _fin(st.shape.W) if state != "clear" else None, "scale": scale,
             "zeta": None if vc is None else float(vc.zeta), "zeta_total": None if vc is None else float(vc.zeta_total),
             "member": None if vc is None else int(vc.index),
             "member_name": None if vc is None else self.set.shapes[int(vc.index)].name,
@@ -944,7 +967,7 @@ class TeamFormation:
             leaders = tuple(sorted(leaders, key=lambda a: role_number((tr.view.roles or {}).get(a, "~"))))
         d = Decision(t=out["t"], seq=out["seq"], source=tr.agent, leg=leg_index, goal_index=out["goal_index"],
                      goal=out["goal"], leaders=leaders, offsets=offsets, neighbours=neighbours, centre=out["centre"],
-                     heading=out["heading"], state=out["state"], W=out["W"], scale=out["scale"], zeta=out["zeta"],
+                     heading=out["heading"], shape_heading=out["shape_heading"], state=out["state"], W=out["W"], scale=out["scale"], zeta=out["zeta"],
                      zeta_total=out["zeta_total"], member=out["member"], member_name=out["member_name"],
                      height=out["height"], impassable=out["impassable"], done=out["done"],
                      plan_id=tr.view.plan_id, leg_start=leg_start)

@@ -733,3 +733,65 @@ def test_trail_released_for_the_slot_once_the_leader_rests_at_its_path_end():
     assert trail(d, NS(x=1.80, y=0.60)) is None              # at the trail point: released
     assert fake.events == ["trail_released"]
     assert trail(d, NS(x=1.75, y=-0.8)) is None              # and stays released for this leg's path
+
+
+def _hold_run(rep, sc, c_path, t0=0.0, period=0.2):
+    """Step the replica with a rigid team (its own offsets) at the centres ``c_path``, one supervisor period apart,
+    each step with the team's merged scan of the world."""
+    from maps.raycast import LidarSpec, scan, scan_to_points
+
+    spec = LidarSpec()
+    outs = []
+    for k, c in enumerate(c_path):
+        X = np.asarray(c, float) + rep.offsets
+        poses = np.column_stack([X, np.zeros(len(X))])
+        P = scan_to_points(poses, scan(poses, sc.world, spec, None, self_index=None), spec)
+        outs.append(rep.step(t0 + k * period, X, P))
+    return outs
+
+
+def test_replica_keeps_its_heading_near_the_goal():
+    """Within HEADING_HOLD_M of the goal the bearing centre → goal swings round (it pointed back at the passage the
+    team had just left in map_arena5, and shaping for that kept the centre off the goal): the replica keeps the
+    heading it arrived with.  Far from the goal the heading is the bearing, as in tvf sim."""
+    from server.tracker.team import HEADING_HOLD_M
+
+    sc = _scenario(gap_doc())
+    rep = FormationReplica(sc)
+    far = _hold_run(rep, sc, [(0.3 + 0.1 * k, 0.0) for k in range(3)])
+    assert far[-1]["heading"] == pytest.approx(0.0, abs=1e-9)  # towards the goal (5.8, 0)
+    # 0.36 m past the goal and to the side (not within the 0.1 m tolerance): the bearing would be about -146°
+    near = _hold_run(rep, sc, [(6.1, 0.2)], t0=1.0)[0]
+    assert 0.36 < HEADING_HOLD_M and near["goal_index"] == 0
+    assert near["heading"] == pytest.approx(0.0, abs=1e-9)
+
+
+def test_replica_takes_the_nominal_shape_once_the_last_goal_is_reached():
+    """A goal just past a gap: the centre reaches it while the rear slots are still before the gap's line, so
+    expand_after_all would keep the formation shrunk for ever once the (planned) leaders rest at the goal.  At the
+    last goal the replica commands the nominal formation ("clear", scale 1), which the plan placed there."""
+    sc = _scenario(gap_doc(goals=[[3.8, 0.0]]))
+    rep = FormationReplica(sc)
+    path = [(0.3 + 0.04 * k, 0.0) for k in range(int((3.8 - 0.3) / 0.04) + 1)] + [(3.8, 0.0)] * 10
+    outs = _hold_run(rep, sc, path)
+    states = [o["state"] for o in outs]
+    assert "shaping" in states
+    i_done = next(i for i, o in enumerate(outs) if o["done"])
+    assert all(o["state"] == "clear" and o["scale"] == 1.0 for o in outs[i_done:])
+    np.testing.assert_allclose(outs[-1]["offsets"], rep.nominal, atol=1e-12)
+
+
+def test_trail_frame_is_the_shapers_frame_while_shaping():
+    """Shaped offsets are lateral × s_f, along × s_f^p in the shaper's (frozen) frame; the trail splits them in
+    that frame when the decision carries it, so the lateral distance from the leader's path is the shrunk one.
+    Here the shaper's frame is +y (the legs' path) while the leg's goal-to-goal direction would be diagonal."""
+    from server.tracker.team import Decision
+
+    fake, trail, offs = _trail_standin(heading_leg_goals=((1.0, -2.0), (3.0, 1.3)))
+    d = Decision(t=20.0, seq=1, source="r1", leg=1, goal_index=2, goal=None, leaders=("r1", "r2"), offsets=offs,
+                 neighbours={}, centre=(2.5, 1.3), heading=0.3, state="shaping", shape_heading=math.pi / 2)
+    assert fake._trail_frame(20.0, d) == pytest.approx((0.0, 1.0), abs=1e-12)
+    d_none = Decision(**{**d.__dict__, "shape_heading": None})
+    fx, fy = fake._trail_frame(20.0, d_none)
+    assert abs(fx) > 0.4  # the leg's diagonal direction (2, 3.3)/|.| without the shaper's frame
+    assert trail(d)[:2] == pytest.approx((1.75, 0.55), abs=1e-6)  # 1.5 m behind r1 on its +y path, no lateral
