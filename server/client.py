@@ -129,6 +129,11 @@ def failure_hint(scenario, error_name: str) -> str:
     return ""
 
 
+def cancel_key(prefix: str, planner_id: str) -> str:
+    """``<prefix>/planners/<id>/cancel``: the planner's cancel queryable (``tvf.cancel/1`` → ``tvf.cancel_reply/1``)."""
+    return f"{prefix}/planners/{planner_id}/cancel"
+
+
 def list_planners(session, *, prefix: str = DEFAULT_PREFIX, timeout_s: float = 1.0) -> list[str]:
     """Ids of the planners whose liveliness token is currently visible."""
     keys = Keys(prefix)

@@ -23,8 +23,8 @@ __all__ = [
     "ErrorCode", "CODES", "BY_NAME", "BY_CODE", "EXCEPTION_CODES", "STATUS_CODES", "error_code_for", "code",
     "ServerError", "RequestError", "MalformedJSONError", "SchemaVersionError", "InvalidMessageError",
     "NonFiniteError", "RequestTooLargeError", "UnknownScenarioError", "MapPathForbiddenError",
-    "LimitExceededError", "RequestTooCostlyError", "InvalidIdError", "ServiceBusyError", "ShuttingDownError", "PlanOutcomeError",
-    "ConfigError", "TransportError", "MessageError",
+    "LimitExceededError", "RequestTooCostlyError", "InvalidIdError", "ServiceBusyError", "ShuttingDownError",
+    "PlanOutcomeError", "PlannerInputError", "PlanInterruptedError", "ConfigError", "TransportError", "MessageError",
 ]
 
 
@@ -126,6 +126,8 @@ EXCEPTION_CODES: dict[str, str] = {
     "PlannerError": "PLANNER_ERROR",
     # controllers.errors
     "ControllerError": "TRACKER_ERROR",
+    # resource exhaustion the cost model did not foresee: the request was too big, not the service broken
+    "MemoryError": "REQUEST_TOO_COSTLY",
 }
 
 # Unsuccessful PlanResult status -> error name (the error reply carries the result).
@@ -220,6 +222,25 @@ class RequestTooCostlyError(RequestError):
 
 class InvalidIdError(RequestError):
     """An id does not match ``[A-Za-z0-9_]+``."""
+
+
+class PlannerInputError(ServerError, ValueError):
+    """A planner parameter the planning function cannot use; ``error_name`` INVALID_PLANNER_PARAMETER (default) or
+    INVALID_HORIZON, as the real planner's errors are mapped."""
+
+    def __init__(self, message: str, error_name: str = "INVALID_PLANNER_PARAMETER"):
+        self.error_name = error_name
+        super().__init__(message)
+
+
+class PlanInterruptedError(ServerError, RuntimeError):
+    """A request stopped before planning produced a result: ``status`` "TIMED_OUT" (PLAN_TIMED_OUT) or
+    "CANCELLED" (PLAN_CANCELLED)."""
+
+    def __init__(self, status: str, message: str):
+        self.status = status
+        self.error_name = "PLAN_TIMED_OUT" if status == "TIMED_OUT" else "PLAN_CANCELLED"
+        super().__init__(message)
 
 
 class ServiceBusyError(ServerError, RuntimeError):
