@@ -349,6 +349,7 @@ def service_publisher(session, config):
         return None
     require_rosbags()
     st = config.ros2 if isinstance(config.ros2, Ros2Settings) else Ros2Settings(namespace=config.ros2_namespace)
+    st = st.with_(node=f"tvf_{config.id}")  # the rmw_zenoh node of this planner (ROS names start with a letter)
     return Ros2Publisher(session, Keys(config.prefix, config.ros2_namespace), settings=st)
 
 

@@ -42,9 +42,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--odom-origin", default=None, metavar="X,Y,YAW",
                    help="--state-source ros2: map pose of the robot's odom frame origin (default: the start pose)")
     p.add_argument("--ros2-namespace", default="", metavar="NS", help="namespace before <agent>/odom, /plan, /cmd_vel")
-    p.add_argument("--state-source", choices=("sim", "zenoh", "ros2"), default="sim",
+    p.add_argument("--state-source", choices=("sim", "zenoh", "ros2", "mocap"), default="sim",
                    help="sim: built-in simulated plant (default); zenoh: odometry from --odom-key, commands on --cmd-key; "
-                        "ros2: a ROS 2 robot's nav_msgs/Odometry (odom frame) and geometry_msgs/Twist cmd_vel")
+                        "ros2: a ROS 2 robot's nav_msgs/Odometry (odom frame) and geometry_msgs/Twist cmd_vel; "
+                        "mocap: geometry_msgs/PoseStamped on <agent>/pose (motion capture), Twist cmd_vel")
     p.add_argument("--odom-key", default=None, help="odometry key of --state-source zenoh (default <agent>/odom; "
                                                     "nav_msgs/Odometry CDR or tvf.robot_state/1 JSON)")
     p.add_argument("--cmd-key", default=None, help="command key of --state-source zenoh (default <agent>/cmd_vel, Twist CDR)")
@@ -96,8 +97,8 @@ def build_config(args):
 def _ros2(args):
     from server.ros2_link import require_rosbags, settings_from_args
 
-    if args.state_source == "ros2" or args.scan_source == "ros2":
-        require_rosbags("--state-source ros2 / --scan-source ros2")
+    if args.state_source in ("ros2", "mocap") or args.scan_source == "ros2":
+        require_rosbags(f"--state-source {args.state_source} / --scan-source {args.scan_source}")
     return settings_from_args(args) or False
 
 

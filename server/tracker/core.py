@@ -205,8 +205,8 @@ class TrackerConfig:
         object.__setattr__(self, "brake", _pos("brake", self.brake))
         object.__setattr__(self, "reassign_grace_s", _pos("reassign_grace_s", self.reassign_grace_s, allow_zero=True))
         object.__setattr__(self, "connect_timeout_s", _pos("connect_timeout_s", self.connect_timeout_s, allow_zero=True))
-        if self.state_source not in ("sim", "zenoh", "ros2"):
-            raise ConfigError(f"state_source must be sim, zenoh or ros2, got {self.state_source!r}")
+        if self.state_source not in ("sim", "zenoh", "ros2", "mocap"):
+            raise ConfigError(f"state_source must be sim, zenoh, ros2 or mocap, got {self.state_source!r}")
         if self.scan_source not in ("sim", "ros2"):
             raise ConfigError(f"scan_source must be sim or ros2, got {self.scan_source!r}")
         if self.start is not None:
@@ -366,12 +366,14 @@ class Tracker:
             ns = f"{self.config.ros2_namespace}/" if self.config.ros2_namespace else ""
             return ZenohOdometrySource(self._session, self.config.odom_key or f"{ns}{self.agent}/odom",
                                        self.config.cmd_key or f"{ns}{self.agent}/cmd_vel")
-        if self.config.state_source == "ros2":
+        if self.config.state_source in ("ros2", "mocap"):
             from ..ros2 import OdomFrame
-            from .plant import Ros2OdometrySource
+            from .plant import Ros2OdometrySource, Ros2PoseSource
 
             if not a.is_ground:
-                raise ConfigError("the ros2 state source supports ground robots only")
+                raise ConfigError(f"the {self.config.state_source} state source supports ground robots only")
+            if self.config.state_source == "mocap":
+                return Ros2PoseSource(self._ros.link, self.agent)
             return Ros2OdometrySource(self._ros.link, self.agent, OdomFrame(*(self.config.odom_origin or start)))
         if a.is_ground:
             return SimulatedUnicycle(start, v_max=a.v_max, omega_max=a.omega_max, agent=self.agent)
@@ -406,7 +408,7 @@ class Tracker:
             self._entities.append(s.declare_queryable(k.all_states, _callback(self._on_state_query)))
         self._pub = s.declare_publisher(k.state(self.agent), encoding=JSON,
                                         congestion_control=zenoh.CongestionControl.BLOCK)
-        if cfg.ros2 or cfg.state_source == "ros2" or cfg.scan_source == "ros2":
+        if cfg.ros2 or cfg.state_source in ("ros2", "mocap") or cfg.scan_source == "ros2":
             from ..ros2 import tracker_publisher
 
             self._ros = tracker_publisher(s, cfg, self.clock)

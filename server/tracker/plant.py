@@ -23,6 +23,9 @@
   ``geometry_msgs/PoseWithCovarianceStamped`` on ``<agent>/initialpose``); frame ids are checked (``map``
   is taken as is, ``odom`` / ``<agent>/odom`` transformed, anything else warned about and dropped);
   commands as ``geometry_msgs/Twist`` on ``<agent>/cmd_vel``.
+* :class:`Ros2PoseSource` (``--state-source mocap``, ground robots): motion capture — a
+  ``geometry_msgs/PoseStamped`` on ``<agent>/pose`` in the map (``map`` / ``world``) frame, as OptiTrack / VRPN
+  bridges publish it; velocities estimated by a filtered finite difference; ``Twist`` commands as above.
 * :class:`Ros2ScanSource` (``--scan-source ros2``): the robot's own ``sensor_msgs/LaserScan`` on
   ``<agent>/scan`` resampled onto the tracker's LiDAR beams (:func:`server.ros2.laserscan_to_beams`, REP 117)
   for the APF, instead of the scan simulated from the map.
@@ -39,7 +42,7 @@ from dataclasses import dataclass
 import numpy as np
 
 __all__ = ["RobotSample", "StateSource", "SimulatedUnicycle", "SimulatedQuadrotor", "ZenohOdometrySource",
-           "Ros2OdometrySource", "Ros2ScanSource", "twist_cdr", "twist_from_cdr"]
+           "Ros2OdometrySource", "Ros2PoseSource", "Ros2ScanSource", "twist_cdr", "twist_from_cdr"]
 
 log = logging.getLogger("tvf.tracker.plant")
 
@@ -369,3 +372,60 @@ class Ros2ScanSource:
 
     def close(self) -> None:
         self._sub.undeclare()
+
+
+class Ros2PoseSource(Ros2OdometrySource):
+    """Motion capture: a robot without odometry tracked by OptiTrack / Vicon / VRPN bridges, which publish a
+    ``geometry_msgs/PoseStamped`` per rigid body (``--state-source mocap``, topic ``<agent>/pose``, frame
+    ``map`` or ``world`` — the mocap frame is the map).  Velocities and the turn rate are estimated by
+    filtering: finite differences over the header stamps (arrival wall time when a stamp is 0), smoothed by
+    a first-order low-pass of time constant ``tau`` [s] (0.1: the lag of a 100 Hz mocap stays ~1 control
+    step, the noise of mm-level poses is divided by ~10).  Commands as :class:`Ros2OdometrySource`
+    (``Twist`` on ``<agent>/cmd_vel``)."""
+
+    def __init__(self, link, agent: str, *, tau: float = 0.1, map_frames=("map", "world")):
+        from server.ros2 import POSE, TWIST
+
+        self.link, self.agent = link, agent
+        st = link.settings
+        self.tau = float(tau)
+        self.map_frames = tuple(map_frames)
+        self.map_frame = self.map_frames[0]
+        self._odom_frames = set()
+        self._lock = threading.Lock()
+        self._last: RobotSample | None = None
+        self._prev = None  # (t, x, y, yaw, vx, vy, w)
+        self.received = 0
+        self.rejected: dict[str, int] = {}
+        self.pose_topic, self.cmd_topic = st.topic(agent, "pose"), st.topic(agent, "cmd_vel")
+        self._cmd = link.publisher(self.cmd_topic, TWIST)
+        self._subs = [link.subscribe(self.pose_topic, POSE, self._on_pose, sensor=True)]
+
+    def _on_pose(self, data: bytes, _meta) -> None:
+        from server.ros2 import POSE, pose_cdr_to_xyyaw, typestore
+
+        frame, x, y, yaw = pose_cdr_to_xyyaw(data, POSE)
+        if frame.strip("/") not in self.map_frames:
+            self._reject(frame, "pose")
+            return
+        m = typestore().deserialize_cdr(bytes(data), POSE)
+        t = m.header.stamp.sec + m.header.stamp.nanosec * 1e-9
+        now = time.time()
+        if t <= 0:
+            t = now
+        with self._lock:
+            p = self._prev
+            vx = vy = w = 0.0
+            if p is not None:
+                dt = t - p[0]
+                if dt <= 0:  # a repeated or out-of-order stamp: keep the last estimate
+                    return
+                k = 1.0 - math.exp(-dt / self.tau)
+                vx = p[4] + k * ((x - p[1]) / dt - p[4])
+                vy = p[5] + k * ((y - p[2]) / dt - p[5])
+                w = p[6] + k * (math.remainder(yaw - p[3], 2 * math.pi) / dt - p[6])
+            self._prev = (t, x, y, yaw, vx, vy, w)
+            c, s = math.cos(yaw), math.sin(yaw)
+            self._last = RobotSample(x=x, y=y, yaw=yaw, v=c * vx + s * vy, w=w, vx=vx, vy=vy,
+                                     z=float(m.pose.position.z), stamp=now)
+            self.received += 1

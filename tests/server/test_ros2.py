@@ -294,3 +294,26 @@ def test_laserscan_to_beams_rep117_and_any_layout():
     # a reversed scan (negative increment) is read the same way
     s2 = dict(s, angle_min=4.5 * da, angle_increment=-da)
     np.testing.assert_array_equal(laserscan_to_beams(s2, 360, inc), b)
+
+
+def test_mocap_pose_source_estimates_velocity_and_checks_frames(caplog):
+    """--state-source mocap: PoseStamped at 100 Hz of a robot moving at 0.2 m/s along +x while turning at
+    0.5 rad/s; after 0.6 s (6 filter time constants) the estimate is within 1 % (e^-6 = 0.25 % lag error
+    plus the discretisation of the finite difference)."""
+    from server.ros2 import POSE, pose_cdr
+    from server.tracker.plant import Ros2PoseSource
+
+    link = _FakeLink()
+    src = Ros2PoseSource(link, "cf1")
+    on = link.subs["/cf1/pose"]
+    for k in range(61):
+        t = 1.7e9 + 0.01 * k
+        on(pose_cdr("world", 1.0 + 0.2 * 0.01 * k, 2.0, 0.5 * 0.01 * k, stamp=t, msgtype=POSE), None)
+    smp = src.state()
+    assert smp.x == pytest.approx(1.0 + 0.2 * 0.6, abs=1e-9) and smp.yaw == pytest.approx(0.3, abs=1e-9)
+    assert smp.vx == pytest.approx(0.2, rel=0.01) and abs(smp.vy) < 1e-6
+    assert smp.w == pytest.approx(0.5, rel=0.01)
+    assert smp.v == pytest.approx(0.2 * math.cos(0.3), rel=0.01)  # forward speed = projection on the heading
+    with caplog.at_level("WARNING"):
+        on(pose_cdr("odom", 9.0, 9.0, 0.0, stamp=1.7e9 + 1, msgtype=POSE), None)
+    assert src.state().x == smp.x and src.rejected == {"odom": 1} and "odom" in caplog.text
