@@ -121,11 +121,11 @@ def path_start(traj: AgentTrajectory, *, epoch: float | None = None, scale: floa
 
 
 def trajectory_to_path(traj: AgentTrajectory, *, frame_id: str = FRAME, epoch: float | None = None,
-                       scale: float = 1.0):
-    """A ``nav_msgs/Path`` message object of one agent's trajectory (stamps: :func:`path_start`)."""
+                       scale: float = 1.0, start: float | None = None):
+    """A ``nav_msgs/Path`` message object of one agent's trajectory (stamps: ``start``, else :func:`path_start`)."""
     ty = typestore().types
     PS, Path = ty["geometry_msgs/msg/PoseStamped"], ty[PATH]
-    t0 = path_start(traj, epoch=epoch, scale=scale)
+    t0 = path_start(traj, epoch=epoch, scale=scale) if start is None else float(start)
     t = np.asarray(traj.t)
     z = np.asarray(traj.z) if traj.z is not None else np.zeros_like(t)
     yaw = _headings(np.asarray(traj.vx), np.asarray(traj.vy))
@@ -135,10 +135,10 @@ def trajectory_to_path(traj: AgentTrajectory, *, frame_id: str = FRAME, epoch: f
 
 
 def trajectory_to_path_cdr(traj: AgentTrajectory, *, frame_id: str = FRAME, epoch: float | None = None,
-                           scale: float = 1.0) -> bytes:
+                           scale: float = 1.0, start: float | None = None) -> bytes:
     """``nav_msgs/Path`` in ROS 2 CDR (little-endian)."""
-    return bytes(typestore().serialize_cdr(trajectory_to_path(traj, frame_id=frame_id, epoch=epoch, scale=scale),
-                                           PATH))
+    return bytes(typestore().serialize_cdr(trajectory_to_path(traj, frame_id=frame_id, epoch=epoch, scale=scale,
+                                                              start=start), PATH))
 
 
 def path_cdr_to_arrays(data: bytes) -> dict:
@@ -319,13 +319,15 @@ class Ros2Publisher:
     def publish_trajectory(self, traj: AgentTrajectory, *, t0: float | None = None) -> str:
         """``nav_msgs/Path`` of ``traj`` on ``<agent>/<plan_topic>``; returns the key it went out on."""
         st = self.settings
-        cdr = trajectory_to_path_cdr(traj if t0 is None else _with_t0(traj, t0), frame_id=self.frame_id,
-                                     epoch=st.epoch, scale=st.scale)
+        tr = traj if t0 is None else _with_t0(traj, t0)
+        start = self.link.stamp(path_start(tr, epoch=st.epoch, scale=st.scale))
+        cdr = trajectory_to_path_cdr(tr, frame_id=self.frame_id, scale=st.scale, start=start)
         return self.link.publish(st.plan(traj.agent), PATH, cdr, latched=True)
 
     def publish_state(self, state: RobotState) -> str:
         st = self.settings
-        stamp = st.wall(state.t) if st.epoch is not None else None  # the wall time of the state's team time
+        # the wall time of the state's team time (or its /clock time with --ros-stamps clock)
+        stamp = self.link.stamp(st.wall(state.t) if st.epoch is not None else state.stamp)
         return self.link.publish(st.topic(state.agent, "odom"), ODOMETRY,
                                  state_to_odometry_cdr(state, frame_id=self.frame_id, stamp=stamp))
 

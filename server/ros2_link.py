@@ -61,10 +61,15 @@ class Ros2Settings:
     """[s, Unix] team-clock epoch for message stamps (trackers know it; None = the publication wall time)."""
     scale: float = 1.0
     """Team-clock seconds per wall second (stamps = epoch + t / scale)."""
+    stamps: str = "wall"
+    """``wall`` (Unix time) or ``clock``: the ROS time of ``/clock`` (``use_sim_time`` peers, e.g. Gazebo),
+    extrapolated at wall rate since the last ``/clock`` message; wall time until the first one arrives."""
 
     def __post_init__(self):
         if self.mode not in MODES:
             raise ConfigError(f"--ros2 must be one of {', '.join(MODES)}, got {self.mode!r}")
+        if self.stamps not in ("wall", "clock"):
+            raise ConfigError(f"--ros-stamps must be wall or clock, got {self.stamps!r}")
         if self.distro not in ("humble", "jazzy"):
             raise ConfigError(f"--ros-distro must be humble or jazzy, got {self.distro!r}")
         if isinstance(self.domain, bool) or not isinstance(self.domain, int) or not 0 <= self.domain <= 232:
@@ -109,6 +114,8 @@ def add_ros2_args(p) -> None:
                         "TypeHashNotSupported (humble)")
     p.add_argument("--ros-plan-topic", default="formation_plan", metavar="NAME",
                    help="topic of the planned nav_msgs/Path under each agent (default formation_plan)")
+    p.add_argument("--ros-stamps", choices=("wall", "clock"), default="wall",
+                   help="message stamps: wall clock (default) or the ROS time of /clock (use_sim_time peers)")
 
 
 def settings_from_args(args, **kw) -> Ros2Settings | None:
@@ -119,14 +126,16 @@ def settings_from_args(args, **kw) -> Ros2Settings | None:
     require_rosbags()
     ns = getattr(args, "ros_namespace", "") or getattr(args, "ros2_namespace", "") or ""
     return Ros2Settings(mode=mode, domain=args.ros_domain, namespace=ns, distro=args.ros_distro,
-                        plan_topic=getattr(args, "ros_plan_topic", "formation_plan"), **kw)
+                        plan_topic=getattr(args, "ros_plan_topic", "formation_plan"),
+                        stamps=getattr(args, "ros_stamps", "wall"), **kw)
 
 
 def ros2_cli_args(s: Ros2Settings | None) -> list[str]:
     """The flags that give a child process the same settings (``tvf demo`` → serve / track)."""
     if s is None:
         return []
-    out = ["--ros2", s.mode, "--ros-domain", str(s.domain), "--ros-distro", s.distro, "--ros-plan-topic", s.plan_topic]
+    out = ["--ros2", s.mode, "--ros-domain", str(s.domain), "--ros-distro", s.distro, "--ros-plan-topic", s.plan_topic,
+           "--ros-stamps", s.stamps]
     if s.namespace:
         out += ["--ros-namespace", s.namespace]
     return out
@@ -211,11 +220,30 @@ class Ros2Link:
         self._subs: list = []
         self._lock = threading.Lock()
         self.node = None
+        self._clock: tuple[float, float] | None = None  # (ROS time of the last /clock, wall time of its arrival)
         if settings.mode == "rmw_zenoh":
             from .rmw_zenoh import RmwNode
 
             self.node = RmwNode(session, settings.node, namespace=settings.namespace or "/", domain=settings.domain,
                                 distro=settings.distro)
+        if settings.stamps == "clock":
+            self.subscribe("/clock", "rosgraph_msgs/msg/Clock", self._on_clock, sensor=True)
+
+    def _on_clock(self, data: bytes, _meta) -> None:
+        import time
+
+        from .ros2 import typestore
+
+        m = typestore().deserialize_cdr(bytes(data), "rosgraph_msgs/msg/Clock")
+        self._clock = (m.clock.sec + m.clock.nanosec * 1e-9, time.time())
+
+    def stamp(self, wall: float) -> float:
+        """[s] the message stamp of Unix time ``wall``: itself, or (``stamps: clock``) the ROS time of /clock
+        then, extrapolated at wall rate from the last /clock (wall time while none has arrived)."""
+        c = self._clock
+        if c is None:
+            return float(wall)
+        return c[0] + (float(wall) - c[1])
 
     def _qos(self, latched: bool, sensor: bool):
         from .rmw_zenoh import QOS_DEFAULT, QOS_LATCHED, QOS_SENSOR

@@ -317,3 +317,29 @@ def test_mocap_pose_source_estimates_velocity_and_checks_frames(caplog):
     with caplog.at_level("WARNING"):
         on(pose_cdr("odom", 9.0, 9.0, 0.0, stamp=1.7e9 + 1, msgtype=POSE), None)
     assert src.state().x == smp.x and src.rejected == {"odom": 1} and "odom" in caplog.text
+
+
+def test_ros_stamps_clock_uses_the_clock_topic(sessions, zu):
+    """--ros-stamps clock: Odometry / Path stamps are the ROS time of /clock (use_sim_time), extrapolated at
+    wall rate from the last /clock message (the bound 30 s: however slow this machine is between the /clock
+    put and the stamp, never the 1.7e9 of the wall clock)."""
+    from server.ros2_link import Ros2Settings
+
+    a, b = sessions(), sessions()
+    pub = Ros2Publisher(a, settings=Ros2Settings(stamps="clock"))
+    got = []
+    sub = b.declare_subscriber("a1/odom", lambda s: got.append(s.payload.to_bytes()))
+    try:
+        ty = typestore().types
+        clock = bytes(typestore().serialize_cdr(ty["rosgraph_msgs/msg/Clock"](clock=ty["builtin_interfaces/msg/Time"](
+            sec=100, nanosec=0)), "rosgraph_msgs/msg/Clock"))
+        time.sleep(0.1)
+        b.put("clock", clock)
+        assert zu.wait_until(lambda: pub.link._clock is not None, 10)
+        pub.publish_state(RobotState(agent="a1", t=0.0, stamp=time.time(), x=0, y=0, yaw=0))
+        assert zu.wait_until(lambda: got, 10)
+        assert 100.0 <= odometry_cdr_to_state(got[0]).t < 130.0
+        assert 100.0 <= path_cdr_to_arrays(trajectory_to_path_cdr(_traj(), start=pub.link.stamp(time.time())))["t"][0] < 130
+    finally:
+        sub.undeclare()
+        pub.close()
