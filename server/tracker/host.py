@@ -5,6 +5,8 @@ controller and LiDAR) running in its own thread.  With ``--count N`` every track
 states and stops, so a subscriber can check that nothing was lost.  Prints one ``ready`` line when every
 tracker has started and, at the end, one JSON line ``{"sent": {agent: n}, "max_lag_s": {...}, ...}``.
 Every session is loopback-only with scouting off (server.transport); ``--lifetime`` bounds the run.
+With ``--ros2 bridge|rmw_zenoh`` (and the other ``--ros-*`` flags of ``tvf track``) every hosted tracker also
+publishes its Odometry and followed Path (server.ros2): the ROS 2 output under load.
 """
 from __future__ import annotations
 
@@ -28,7 +30,15 @@ def main(argv=None) -> int:
                    help="after the ready line, wait for one line on stdin before starting (EOF also starts)")
     p.add_argument("--peer-states", action="store_true", help="every tracker subscribes to every robot's state")
     p.add_argument("--lifetime", type=float, default=120.0)
+    from server.ros2_link import add_ros2_args, settings_from_args
+
+    add_ros2_args(p)
     args = p.parse_args(argv)
+    try:
+        ros2 = settings_from_args(args) or False
+    except ValueError as exc:  # ConfigError: e.g. rosbags missing
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
 
     from server.tracker import TeamClock, Tracker, TrackerConfig
 
@@ -38,7 +48,7 @@ def main(argv=None) -> int:
         cfg = TrackerConfig(agent=a, scenario=args.scenario, connect=(args.connect,), rate_hz=args.rate,
                             time_scale=args.time_scale, epoch=clock.epoch, max_publish=args.count,
                             peer_states=args.peer_states, role_manager=False, serve_cache=args.peer_states,
-                            resume=False)
+                            resume=False, ros2=ros2)
         trackers.append(Tracker(cfg, clock=clock).start())
     print(f"ready {len(trackers)}", flush=True)
     if args.wait_go:

@@ -268,3 +268,26 @@ def test_tvf_track_drives_a_ros2_robot_over_rmw_zenoh(router, make_service, clie
 
 
 import math  # noqa: E402  (used by the loopback test)
+
+
+def test_tracker_host_publishes_every_hosted_robot_on_rmw_zenoh(router, client_session, zu, capsys):
+    """python -m server.tracker.host --ros2 rmw_zenoh: each hosted tracker is its own rmw_zenoh node
+    (tvf_<agent>) publishing its Odometry with attachments; --count 5 = exactly 5 states each."""
+    from server.tracker.host import main as host_main
+
+    got = {}
+    sub = client_session.declare_subscriber("4/*/odom/**", lambda s: got.setdefault(str(s.key_expr), []).append(
+        rz.parse_attachment(s.attachment.to_bytes())))
+    try:
+        time.sleep(0.1)
+        assert host_main(["--agents", "r1,r2", "--scenario", "ch5_gp_case1", "--connect", router.endpoints[0],
+                          "--count", "5", "--rate", "50", "--lifetime", "20", "--ros2", "rmw_zenoh",
+                          "--ros-domain", "4"]) == 0
+        assert zu.wait_until(lambda: sum(len(v) for v in got.values()) >= 10, 10)
+    finally:
+        sub.undeclare()
+    assert sorted(got) == [rz.topic_key(4, f"/{a}/odom", ODOMETRY) for a in ("r1", "r2")]
+    for key, atts in got.items():
+        assert [s for s, _, _ in atts] == [1, 2, 3, 4, 5], key
+    assert len({atts[0][2] for atts in got.values()}) == 2  # one GID per publisher
+    assert '"sent": {"r1": 5, "r2": 5}' in capsys.readouterr().out
