@@ -39,6 +39,7 @@ __all__ = ["PATH", "ODOMETRY", "TWIST", "LASERSCAN", "POSE_COV", "POSE", "typest
            "quaternion_to_yaw", "path_start", "trajectory_to_path", "trajectory_to_path_cdr", "path_cdr_to_arrays",
            "state_to_odometry", "state_to_odometry_cdr", "odometry_cdr_to_state", "odometry_frames", "OdomFrame",
            "pose_cdr_to_xyyaw", "pose_cdr", "laserscan_cdr", "laserscan_from_cdr", "laserscan_to_beams",
+           "HOVER", "register_crazyflie_types", "hover_cdr", "hover_from_cdr", "tilt_of_quaternion",
            "Ros2Publisher", "service_publisher", "tracker_publisher"]
 
 PATH = "nav_msgs/msg/Path"
@@ -295,6 +296,57 @@ def laserscan_to_beams(scan: dict, n_beams: int, angle_increment: float) -> np.n
     near = (j >= 0) & (j < len(r)) & (np.abs(f - j) <= 0.5 + 1e-9)
     out[near] = np.minimum(out[near], valid[j[near]])
     return out
+
+
+# ---------------------------------------------------------------------------------------------- Crazyswarm2
+HOVER = "crazyflie_interfaces/msg/Hover"
+HOVER_MSG = "std_msgs/Header header\nfloat32 vx\nfloat32 vy\nfloat32 yaw_rate\nfloat32 z_distance\n"
+"""Crazyswarm2's ``crazyflie_interfaces/msg/Hover`` (not in rosbags' stores: registered from this text)."""
+
+
+def register_crazyflie_types(store=None) -> None:
+    """Add ``crazyflie_interfaces/msg/Hover`` to ``store`` (default: :func:`typestore`; the Jazzy store of
+    :mod:`server.rmw_zenoh` too, for its type hash) unless it is there."""
+    from rosbags.typesys import get_types_from_msg
+
+    stores = [store] if store is not None else [typestore()]
+    if store is None:
+        from .rmw_zenoh import _store
+
+        stores += [_store("jazzy"), _store("humble")]
+    for st in stores:
+        if HOVER not in st.fielddefs:
+            st.register(get_types_from_msg(HOVER_MSG, HOVER))
+
+
+def hover_cdr(vx_body: float, vy_body: float, yaw_rate: float, z: float, *, stamp: float = 0.0,
+              frame_id: str = "") -> bytes:
+    """Crazyswarm2's hover setpoint in CDR: ``vx``, ``vy`` [m/s] in the Crazyflie's body frame (x forward,
+    y left), ``yaw_rate`` [rad/s] (ROS sign: counter-clockwise positive), ``z_distance`` [m] height.
+    ``crazyflie_server`` (cflib backend) forwards it as ``commander.send_hover_setpoint(vx, vy,
+    -degrees(yaw_rate), z_distance)`` (docs/ros2.md)."""
+    register_crazyflie_types()
+    ty = typestore().types
+    msg = ty[HOVER](header=_header(stamp, frame_id), vx=float(vx_body), vy=float(vy_body), yaw_rate=float(yaw_rate),
+                    z_distance=float(z))
+    return bytes(typestore().serialize_cdr(msg, HOVER))
+
+
+def hover_from_cdr(data: bytes) -> tuple[float, float, float, float]:
+    register_crazyflie_types()
+    m = typestore().deserialize_cdr(bytes(data), HOVER)
+    return float(m.vx), float(m.vy), float(m.yaw_rate), float(m.z_distance)
+
+
+def tilt_of_quaternion(x: float, y: float, z: float, w: float) -> tuple[float, float]:
+    """World-axis tilts ``(θ_x, θ_y)`` of the linear quadrotor model (v̇ = g θ) from a body orientation: the
+    body pitch (nose down = +, accelerates +x_body) and −roll (accelerates +y_body), rotated by the yaw."""
+    roll = math.atan2(2.0 * (w * x + y * z), 1.0 - 2.0 * (x * x + y * y))
+    pitch = math.asin(max(-1.0, min(1.0, 2.0 * (w * y - z * x))))
+    yaw = quaternion_to_yaw(x, y, z, w)
+    c, s = math.cos(yaw), math.sin(yaw)
+    tb_x, tb_y = pitch, -roll
+    return c * tb_x - s * tb_y, s * tb_x + c * tb_y
 
 
 class Ros2Publisher:

@@ -370,10 +370,14 @@ class Tracker:
             from ..ros2 import OdomFrame
             from .plant import Ros2OdometrySource, Ros2PoseSource
 
-            if not a.is_ground:
-                raise ConfigError(f"the {self.config.state_source} state source supports ground robots only")
-            if self.config.state_source == "mocap":
+            if self.config.state_source == "mocap":  # a quadrotor: Crazyswarm2 hover setpoints
+                if not a.is_ground:
+                    from .plant import Ros2QuadSource
+
+                    return Ros2QuadSource(self._ros.link, self.agent, z=float(a.z) or 1.0, model=self.quad_model)
                 return Ros2PoseSource(self._ros.link, self.agent)
+            if not a.is_ground:
+                raise ConfigError("the ros2 state source supports ground robots only (quadrotors: mocap)")
             return Ros2OdometrySource(self._ros.link, self.agent, OdomFrame(*(self.config.odom_origin or start)))
         if a.is_ground:
             return SimulatedUnicycle(start, v_max=a.v_max, omega_max=a.omega_max, agent=self.agent)

@@ -26,6 +26,10 @@
 * :class:`Ros2PoseSource` (``--state-source mocap``, ground robots): motion capture — a
   ``geometry_msgs/PoseStamped`` on ``<agent>/pose`` in the map (``map`` / ``world``) frame, as OptiTrack / VRPN
   bridges publish it; velocities estimated by a filtered finite difference; ``Twist`` commands as above.
+* :class:`Ros2QuadSource` (``--state-source mocap``, quadrotors): a Crazyflie under Crazyswarm2 — its pose
+  (motion capture or the Crazyflie's own estimate, ``<agent>/pose``) in, hover setpoints out on
+  ``<agent>/cmd_hover`` (``crazyflie_interfaces/msg/Hover``): the attitude command of the linear model
+  becomes the velocity it would reach within the onboard velocity loop's time constant.
 * :class:`Ros2ScanSource` (``--scan-source ros2``): the robot's own ``sensor_msgs/LaserScan`` on
   ``<agent>/scan`` resampled onto the tracker's LiDAR beams (:func:`server.ros2.laserscan_to_beams`, REP 117)
   for the APF, instead of the scan simulated from the map.
@@ -42,7 +46,7 @@ from dataclasses import dataclass
 import numpy as np
 
 __all__ = ["RobotSample", "StateSource", "SimulatedUnicycle", "SimulatedQuadrotor", "ZenohOdometrySource",
-           "Ros2OdometrySource", "Ros2PoseSource", "Ros2ScanSource", "twist_cdr", "twist_from_cdr"]
+           "Ros2OdometrySource", "Ros2PoseSource", "Ros2QuadSource", "Ros2ScanSource", "twist_cdr", "twist_from_cdr"]
 
 log = logging.getLogger("tvf.tracker.plant")
 
@@ -425,7 +429,60 @@ class Ros2PoseSource(Ros2OdometrySource):
                 vy = p[5] + k * ((y - p[2]) / dt - p[5])
                 w = p[6] + k * (math.remainder(yaw - p[3], 2 * math.pi) / dt - p[6])
             self._prev = (t, x, y, yaw, vx, vy, w)
+            self._quat = (m.pose.orientation.x, m.pose.orientation.y, m.pose.orientation.z, m.pose.orientation.w)
             c, s = math.cos(yaw), math.sin(yaw)
             self._last = RobotSample(x=x, y=y, yaw=yaw, v=c * vx + s * vy, w=w, vx=vx, vy=vy,
                                      z=float(m.pose.position.z), stamp=now)
             self.received += 1
+
+
+class Ros2QuadSource(Ros2PoseSource):
+    """A Crazyflie under Crazyswarm2 (module docstring).
+
+    The tracker's quadrotor law gives the attitude command ``u`` of the linear model (θ̇ = c_A θ + c_B u,
+    v̇ = g θ); the Crazyflie's firmware takes velocity setpoints.  ``apply`` sends the velocity the model
+    reaches from the current one within ``tau_v`` under the steady attitude of ``u``:
+    ``v_cmd = v + g · (−c_B / c_A) · u · tau_v`` (world frame, rotated into the body frame for ``Hover``),
+    the yaw held at 0 by ``yaw_rate = −k_yaw · yaw`` (the linear model's x / y axes are the world's), and
+    the height ``z`` the tracker commands.  ``attitude`` is the measured tilt of the pose, as the law
+    expects (:func:`server.ros2.tilt_of_quaternion`).  ``tau_v`` 0.4 s and ``k_yaw`` 1/s are starting
+    values for a real Crazyflie, not measured here."""
+
+    kind = "quad"
+
+    def __init__(self, link, agent: str, *, z: float = 1.0, model=None, tau_v: float = 0.4, k_yaw: float = 1.0,
+                 tau: float = 0.1):
+        from controllers.models import QuadrotorModel
+
+        self._quat = None  # before the subscription: its first pose may arrive at once
+        self.model = model or QuadrotorModel()
+        self.z = float(z)
+        self.tau_v, self.k_yaw = float(tau_v), float(k_yaw)
+        super().__init__(link, agent, tau=tau)
+        self.hover_topic = link.settings.topic(agent, "cmd_hover")
+        self._hover = link.publisher(self.hover_topic, "crazyflie_interfaces/msg/Hover")
+
+    @property
+    def attitude(self) -> np.ndarray:
+        from server.ros2 import tilt_of_quaternion
+
+        q = self._quat
+        return np.zeros(2) if q is None else np.array(tilt_of_quaternion(*q))
+
+    def apply(self, command, dt: float) -> None:
+        from server.ros2 import hover_cdr
+
+        u = np.asarray(command, dtype=float).reshape(2)
+        if not np.all(np.isfinite(u)):
+            from controllers.errors import InvalidCommandError
+
+            raise InvalidCommandError(f"non-finite quadrotor command {u.tolist()}; check the state and parameters")
+        if self.model.u_max < math.inf:
+            u = np.clip(u, -self.model.u_max, self.model.u_max)
+        smp = self.state()
+        if smp is None:
+            return
+        gain = self.model.g * (-self.model.c_B / self.model.c_A) * self.tau_v
+        vx, vy = smp.vx + gain * u[0], smp.vy + gain * u[1]
+        c, s = math.cos(smp.yaw), math.sin(smp.yaw)
+        self._hover.put(hover_cdr(c * vx + s * vy, -s * vx + c * vy, -self.k_yaw * smp.yaw, self.z, stamp=time.time()))

@@ -343,3 +343,35 @@ def test_ros_stamps_clock_uses_the_clock_topic(sessions, zu):
     finally:
         sub.undeclare()
         pub.close()
+
+
+def test_crazyswarm2_hover_setpoint_from_the_attitude_command():
+    """A quadrotor under Crazyswarm2 (--state-source mocap): pose in, crazyflie_interfaces/Hover out — the
+    world-frame velocity the linear model reaches within tau_v under the command's steady attitude, in the
+    body frame, yaw driven to 0, the commanded height.  Float32 message fields: 1e-6 relative."""
+    from server.ros2 import POSE, hover_from_cdr, tilt_of_quaternion, typestore
+    from server.tracker.plant import Ros2QuadSource
+
+    link = _FakeLink()
+    src = Ros2QuadSource(link, "cf1", z=0.8, tau_v=0.5, k_yaw=2.0)
+    ty = typestore().types
+    yaw, pitch = 0.5, 0.05  # body pitch 0.05 rad nose down, heading 0.5 rad
+    q = (-math.sin(pitch / 2) * math.sin(yaw / 2), math.sin(pitch / 2) * math.cos(yaw / 2),
+         math.cos(pitch / 2) * math.sin(yaw / 2), math.cos(pitch / 2) * math.cos(yaw / 2))  # Rz(yaw) · Ry(pitch)
+    msg = ty[POSE](header=ty["std_msgs/msg/Header"](stamp=ty["builtin_interfaces/msg/Time"](sec=1, nanosec=0),
+                                                     frame_id="world"),
+                   pose=ty["geometry_msgs/msg/Pose"](position=ty["geometry_msgs/msg/Point"](x=1.0, y=2.0, z=0.8),
+                                                     orientation=ty["geometry_msgs/msg/Quaternion"](
+                                                         x=q[0], y=q[1], z=q[2], w=q[3])))
+    link.subs["/cf1/pose"](bytes(typestore().serialize_cdr(msg, POSE)), None)
+    # the measured tilt, in world axes: pitch along the heading
+    np.testing.assert_allclose(src.attitude, [pitch * math.cos(yaw), pitch * math.sin(yaw)], atol=1e-6)
+    np.testing.assert_allclose(tilt_of_quaternion(*q), src.attitude, atol=0)
+    src.apply((0.02, -0.01), 0.02)
+    vx_b, vy_b, w, z = hover_from_cdr(link.pubs["/cf1/cmd_hover"][-1])
+    m = src.model
+    gain = m.g * (-m.c_B / m.c_A) * 0.5
+    vx, vy = gain * 0.02, gain * -0.01  # from rest
+    c, s = math.cos(yaw), math.sin(yaw)
+    assert vx_b == pytest.approx(c * vx + s * vy, rel=1e-6) and vy_b == pytest.approx(-s * vx + c * vy, rel=1e-6)
+    assert w == pytest.approx(-2.0 * yaw, rel=1e-6) and z == pytest.approx(0.8, rel=1e-6)
