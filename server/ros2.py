@@ -383,6 +383,18 @@ class Ros2Publisher:
         return self.link.publish(st.topic(state.agent, "odom"), ODOMETRY,
                                  state_to_odometry_cdr(state, frame_id=self.frame_id, stamp=stamp))
 
+    def publish_scan(self, agent: str, ranges, lidar, t_team: float | None = None) -> str:
+        """A simulated plant's scan as ``sensor_msgs/LaserScan`` on ``<agent>/scan`` (frame ``<agent>/base_scan``,
+        beam k at ``k · angle_increment`` from the heading, no return = +inf): what a real robot's LiDAR shows."""
+        import time
+
+        st = self.settings
+        wall = st.wall(t_team) if (st.epoch is not None and t_team is not None) else time.time()
+        cdr = laserscan_cdr(ranges, angle_min=0.0, angle_increment=lidar.angle_increment, range_min=lidar.range_min,
+                            range_max=lidar.range_max, stamp=self.link.stamp(wall), frame_id=f"{agent}/base_scan",
+                            scan_time=lidar.period / st.scale)
+        return self.link.publish(st.topic(agent, "scan"), LASERSCAN, cdr, sensor=True)
+
     def close(self) -> None:
         if self._own_link:
             self.link.close()

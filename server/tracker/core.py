@@ -900,6 +900,8 @@ class Tracker:
                 self._ranges = self._scan_src.beams(self.lidar)
             else:
                 self._ranges = scan(np.array([pose]), self.scenario.world, self.lidar, bodies, self_index=None)
+                if self._ros is not None and self.config.state_source == "sim":  # as a real robot's LaserScan
+                    _quiet(lambda: self._ros.publish_scan(self.agent, self._ranges[0], self.lidar, t))
             self._next_scan = t + self.lidar.period
             if self.formation.supervised or self.formation.publishes_scans:
                 self.formation.note_scan(t, pose, _without_bodies(pose, self._ranges[0], bodies, self.lidar))

@@ -375,3 +375,30 @@ def test_crazyswarm2_hover_setpoint_from_the_attitude_command():
     c, s = math.cos(yaw), math.sin(yaw)
     assert vx_b == pytest.approx(c * vx + s * vy, rel=1e-6) and vy_b == pytest.approx(-s * vx + c * vy, rel=1e-6)
     assert w == pytest.approx(-2.0 * yaw, rel=1e-6) and z == pytest.approx(0.8, rel=1e-6)
+
+
+def test_simulated_tracker_publishes_its_scan_as_laserscan(router, sessions, zu):
+    """tvf track --ros2 on the simulated plant: its simulated LiDAR scan goes out as sensor_msgs/LaserScan
+    on <agent>/scan — the same message a real robot publishes (and --scan-source ros2 reads)."""
+    from server.ros2 import laserscan_from_cdr, laserscan_to_beams
+    from server.tracker import Tracker, TrackerConfig
+
+    s = sessions()
+    got = []
+    sub = s.declare_subscriber("r1/scan", lambda smp: got.append(smp.payload.to_bytes()))
+    tr = Tracker(TrackerConfig(agent="r1", scenario="ch4_sim1", connect=router.endpoints, ros2=True,
+                               role_manager=False, resume=False))
+    try:
+        tr.start()
+        time.sleep(0.1)
+        tr.control_step(tr.sim_t)
+        assert zu.wait_until(lambda: got, 10)
+    finally:
+        sub.undeclare()
+        tr.close()
+    sc = laserscan_from_cdr(got[0])
+    assert sc["frame_id"] == "r1/base_scan" and len(sc["ranges"]) == tr.lidar.n_beams
+    # float32 ranges: the tracker's own scan to 1e-6 relative; resampling the message gives it back
+    np.testing.assert_allclose(laserscan_to_beams(sc, tr.lidar.n_beams, tr.lidar.angle_increment), tr._ranges[0],
+                               rtol=1e-6)
+    assert np.isfinite(sc["ranges"]).any()  # the cylinder ahead of r1 at (2.45, 2.55) is within 3.5 m
