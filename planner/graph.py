@@ -92,6 +92,7 @@ from .factors.separation import separation_error, separation_hinge
 from .factors.velocity_limit import velocity_limit_error
 
 __all__ = ["FACTOR_MODES", "INITIALISATIONS", "CULL_MARGIN", "Layout", "BuiltGraph", "BatchEvaluator", "build_graph",
+           "interval_obstacle_factor",
            "straight_line", "gp_mean_line", "initial_states", "values_to_states", "auto_group", "auto_pair_group",
            "windows", "pair_window_distances"]
 
@@ -600,6 +601,16 @@ class BuiltGraph:
     _pair_factors: dict = field(default_factory=dict, repr=False)
     _last_pos: np.ndarray | None = field(default=None, repr=False)
     _check_coef: np.ndarray | None = field(default=None, repr=False)
+    _base_tags: list = field(default_factory=list, repr=False)
+    _pair_tags: list = field(default_factory=list, repr=False)
+
+    @property
+    def tags(self) -> list:
+        """One tag per factor of :attr:`graph`, in graph order: ``(kind, i, k)`` with kind ``prior`` (agent,
+        support index), ``gp`` / ``obstacle`` / ``velocity_limit`` (agent, interval or support index),
+        ``agent_group`` (agent, group), ``formation`` (edge, support index) and ``separation`` (pair, window) —
+        what an incremental solver needs to remove and replace factors (:mod:`planner.replan`)."""
+        return self._base_tags + self._pair_tags
 
     @property
     def active_pairs(self) -> list[tuple[int, int]]:
@@ -682,6 +693,7 @@ class BuiltGraph:
         g = gtsam.NonlinearFactorGraph()
         g.push_back(self._base)
         n = 0
+        self._pair_tags = []
         for p, w in np.argwhere(self.active):
             key = (int(p), int(w))
             fs = self._pair_factors.get(key)
@@ -689,6 +701,7 @@ class BuiltGraph:
                 fs = self._pair_factors[key] = self._make_pair(*key)
             for f in fs:
                 g.add(f)
+                self._pair_tags.append(("separation", key[0], key[1]))
             n += len(fs)
         self.graph = g
         self.counts["pair_window"] = int(self.active.sum())
@@ -755,6 +768,14 @@ def _local_obstacle_fn(coef, sdf, off, rad, eps):
         D = x0.shape[-1]
         return e.reshape(-1), [J0.reshape(-1, D), J1.reshape(-1, D)]
     return fn
+
+
+def interval_obstacle_factor(layout: Layout, a: int, k: int, sdf, off, rad, eps: float, noise) -> gtsam.CustomFactor:
+    """The obstacle hinges of agent ``a``'s interval ``k`` (its check points, spheres ``off`` / ``rad``) against
+    ``sdf``: one self-evaluating factor on the interval's two states (``"interval"`` mode)."""
+    s, t = layout.check_start[k], layout.check_start[k + 1]
+    kk = layout.keys[a]
+    return base.custom(noise, [int(kk[k]), int(kk[k + 1])], _local_obstacle_fn(layout.coef[s:t], sdf, off, rad, eps))
 
 
 def _local_separation_fn(coef, rsum, eps):
@@ -844,6 +865,12 @@ def build_graph(problem, params, *, total_time: float, init_states: np.ndarray |
             obs_noise[key] = gtsam.noiseModel.Unit.Create(rows)
         return obs_noise[key]
 
+    tags = []  # one tag per factor of the fixed graph, in graph order (BuiltGraph.tags)
+
+    def add(tag, f):
+        tags.append(tag)
+        g.add(f)
+
     batch = None
     if mode == "batched":
         vmax = [ag.v_max if (params.velocity_limit and ag.v_max is not None) else np.inf for ag in agents]
@@ -855,22 +882,25 @@ def build_graph(problem, params, *, total_time: float, init_states: np.ndarray |
         for a in range(A):
             for gi in range(len(batch.groups)):
                 ks = batch.agent_group_keys(a, gi)
-                g.add(gtsam.CustomFactor(unit(int(batch.group_rows[gi])), ks, _agent_group_cb(batch, a, gi)))
+                add(("agent_group", a, gi),
+                    gtsam.CustomFactor(unit(int(batch.group_rows[gi])), ks, _agent_group_cb(batch, a, gi)))
                 counts["agent_group"] = counts.get("agent_group", 0) + 1
 
     for a, ag in enumerate(agents):
         kk = L.keys[a]
         # priors
         prior = state_prior_linear_factor if native else state_prior_factor
-        g.add(prior(int(kk[0]), ag.start, ag.start_velocity, params.sigma_start, params.sigma_start_velocity, dim))
-        g.add(prior(int(kk[-1]), ag.goal, ag.goal_velocity, params.sigma_goal, params.sigma_goal_velocity, dim))
+        add(("prior", a, 0), prior(int(kk[0]), ag.start, ag.start_velocity, params.sigma_start,
+                                   params.sigma_start_velocity, dim))
+        add(("prior", a, N), prior(int(kk[-1]), ag.goal, ag.goal_velocity, params.sigma_goal,
+                                   params.sigma_goal_velocity, dim))
         counts["prior"] += 2
         # GP priors
         for k in range(N):
             if native:
-                g.add(gp_prior_linear_factor(int(kk[k]), int(kk[k + 1]), dt, qc, dim, blocks=gp_blocks))
+                add(("gp", a, k), gp_prior_linear_factor(int(kk[k]), int(kk[k + 1]), dt, qc, dim, blocks=gp_blocks))
             else:
-                g.add(gp_prior_factor(int(kk[k]), int(kk[k + 1]), dt, qc, dim))
+                add(("gp", a, k), gp_prior_factor(int(kk[k]), int(kk[k + 1]), dt, qc, dim))
         counts["gp_prior"] += N
         if mode == "batched":
             continue  # obstacles and speed limits are in the agent group factors above
@@ -881,34 +911,35 @@ def build_graph(problem, params, *, total_time: float, init_states: np.ndarray |
             s, t = L.check_start[k], L.check_start[k + 1]
             k0, k1 = int(kk[k]), int(kk[k + 1])
             if mode == "interval":
-                fn = _local_obstacle_fn(L.coef[s:t], sdf, off, rad, params.epsilon)
-                g.add(base.custom(noise((t - s) * nS, params.sigma_obs), [k0, k1], fn))
+                add(("obstacle", a, k), interval_obstacle_factor(L, a, k, sdf, off, rad, params.epsilon,
+                                                                 noise((t - s) * nS, params.sigma_obs)))
                 counts["obstacle"] += 1
             else:
                 for c in range(s, t):
                     fn = _local_obstacle_fn(L.coef[c:c + 1], sdf, off, rad, params.epsilon)
                     if L.tau[c] == 0.0:  # the support state itself: unary, as GPMP2's ObstacleSDFFactor
-                        g.add(base.custom(noise(nS, params.sigma_obs), [k0],
+                        add(("obstacle", a, k), base.custom(noise(nS, params.sigma_obs), [k0],
                                           lambda x, jac, fn=fn: (lambda r: (r[0], r[1][:1]))(fn(x, x, jac))))
                     elif L.tau[c] == dt:
-                        g.add(base.custom(noise(nS, params.sigma_obs), [k1],
+                        add(("obstacle", a, k), base.custom(noise(nS, params.sigma_obs), [k1],
                                           lambda x, jac, fn=fn: (lambda r: (r[0], r[1][1:]))(fn(x, x, jac))))
                     else:
-                        g.add(base.custom(noise(nS, params.sigma_obs), [k0, k1], fn))
+                        add(("obstacle", a, k), base.custom(noise(nS, params.sigma_obs), [k0, k1], fn))
                     counts["obstacle"] += 1
         # speed limit
         if params.velocity_limit and ag.v_max is not None:
             vm = float(ag.v_max)
             vn = gtsam.noiseModel.Isotropic.Sigma(1, params.sigma_velocity)
             for k in range(N1):
-                g.add(base.custom(vn, [int(kk[k])], lambda x, jac, vm=vm: velocity_limit_error(x, vm, jac=jac)))
+                add(("velocity_limit", a, k),
+                    base.custom(vn, [int(kk[k])], lambda x, jac, vm=vm: velocity_limit_error(x, vm, jac=jac)))
                 counts["velocity_limit"] += 1
 
     # ---- formation factors (interior support states; the ends are fixed by the priors)
     if use_formation:
         ids = {ag.id: i for i, ag in enumerate(agents)}
         Sel = np.eye(dim, D) / params.sigma_formation
-        for edge in problem.formation:
+        for ei, edge in enumerate(problem.formation):
             a, b = ids[edge.a], ids[edge.b]
             delta = _edge_deltas(edge, N1, dim)
             wb = delta / params.sigma_formation  # whitened, one row per support state
@@ -918,10 +949,10 @@ def build_graph(problem, params, *, total_time: float, init_states: np.ndarray |
                 if wt[k] < 1e-3:
                     continue  # the formation is released here (a passage narrower than the formation)
                 if native:
-                    g.add(base.linear([int(L.keys[a, k]), int(L.keys[b, k])], [Sel * wt[k], -Sel * wt[k]],
+                    add(("formation", ei, k), base.linear([int(L.keys[a, k]), int(L.keys[b, k])], [Sel * wt[k], -Sel * wt[k]],
                                       wb[k] * wt[k], whitened=True))
                 else:
-                    g.add(formation_factor(int(L.keys[a, k]), int(L.keys[b, k]), delta[k],
+                    add(("formation", ei, k), formation_factor(int(L.keys[a, k]), int(L.keys[b, k]), delta[k],
                                            params.sigma_formation / wt[k]))
                 counts["formation"] += 1
 
@@ -949,7 +980,7 @@ def build_graph(problem, params, *, total_time: float, init_states: np.ndarray |
     built = BuiltGraph(graph=g, initial=gtsam.Values(), layout=L, batch=batch, counts=counts, pairs=pairs,
                        pair_windows=pwins, active=np.zeros((len(pairs), len(pwins)), dtype=bool), radius_sum=rsum,
                        separation_epsilon=eps_sep, cull_margin=float(cull_margin), _base=g, _make_pair=make_pair,
-                       _check_coef=coef1)
+                       _check_coef=coef1, _base_tags=tags)
     counts["pair_window_total"] = int(len(pairs) * len(pwins))
     if len(pairs):
         if cull_pairs:

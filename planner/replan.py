@@ -1,0 +1,330 @@
+"""Incremental replanning of a team's GPMP2 plan with iSAM2 (iGPMP2, Mukadam et al., for a formation).
+
+:class:`IncrementalPlanner` keeps the factor graph of the current plan — every planned agent, the GP priors,
+the obstacle hinges per interval, the formation factors and the separation hinges — in GTSAM's ``ISAM2``.  When
+the map changes (obstacles the static map did not have, seen by the team) :meth:`IncrementalPlanner.replan`
+
+1. picks the **switch** support state ``k_s``: the first support time at or after the requested switch time
+   (the trackers change trajectory there; everything before it is the past or being driven now);
+2. **moves the start priors** to ``k_s``: the old priors (the plan's start, or the previous switch) are removed,
+   tight priors put each agent's state at ``k_s`` — the current plan's state there, or the state a tracker
+   reported when it left its tube — so the new trajectory leaves the old one at ``t_s`` with the same position
+   and velocity (both trajectories share the support state ``x_{k_s}``: the Hermite pieces meet exactly);
+3. **replaces the affected obstacle factors**: those of intervals at or after ``k_s`` whose check points (at
+   the current estimate) come within reach of a changed region of the map (``regions``: world boxes from the
+   live map; reach = ε + the largest body sphere + :data:`REACH_MARGIN_M`) are removed and added again against
+   the new SDF; the rest stay as they are (their hinge is zero before and after: beyond ε of every change);
+4. runs iSAM2 updates — each one relinearises only the variables whose linear delta exceeds the threshold and
+   re-eliminates only the cliques above the changed factors — until the estimate moves less than ``tol``;
+5. checks the new trajectories densely against the new SDF (the planner's own criterion); when the incremental
+   solution stays in collision (the old route's homotopy class is blocked: a closed gap, a wall) it **falls
+   back to a batch replan** with :func:`planner.plan` from the switch states (global route search: a new
+   homotopy class) and restarts the incremental graph on that plan.
+
+The plan must have uniform support times (a single-leg plan; :mod:`planner.sequence` documents chain legs
+separately).  Numbers are SI: metres, seconds.
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+from dataclasses import dataclass, field
+
+import gtsam
+import numpy as np
+
+from .errors import InvalidProblemError
+from .graph import build_graph, check_positions, interval_obstacle_factor, values_to_states, _spheres
+from .factors.priors import state_prior_linear_factor
+from .planner import PlanProblem, PlanResult, PlanStatus, _adaptive_check_inter, dense_check, plan
+from .trajectory import Trajectory
+
+__all__ = ["IncrementalPlanner", "ReplanResult", "REACH_MARGIN_M"]
+
+REACH_MARGIN_M = 0.3
+"""[m] slack added to ε + body radius when selecting the intervals a changed region affects: covers the
+estimate moving during the update (the intervals are chosen at the estimate before it)."""
+SIGMA_SWITCH = 1e-4
+"""[m, m/s] σ of the switch priors: the new trajectory starts at the switch state to ~0.1 mm, 0.1 mm/s."""
+
+
+@dataclass(frozen=True, kw_only=True)
+class ReplanResult:
+    """Outcome of :meth:`IncrementalPlanner.replan`."""
+
+    status: PlanStatus
+    trajectories: dict
+    """{agent id: Trajectory} over the whole horizon: the old plan up to ``t_switch``, the new one after."""
+    mode: str
+    """``incremental`` (iSAM2), ``batch`` (fallback: global route search from the switch states) or ``none``
+    (nothing left to replan)."""
+    t_switch: float
+    """[s] plan time at which the trackers change to the new trajectories (a support time)."""
+    k_switch: int
+    updates: int = 0
+    """iSAM2 updates run."""
+    relinearized: int = 0
+    """Variables relinearised over all updates (a full batch step would relinearise every variable each step)."""
+    reeliminated: int = 0
+    """Variables re-eliminated over all updates."""
+    factors_replaced: int = 0
+    """Obstacle factors removed and added again against the new SDF."""
+    variables: int = 0
+    """Variables in the graph."""
+    time_s: float = 0.0
+    min_clearance_m: float = math.inf
+    clearance_by_agent: dict = field(default_factory=dict)
+    min_separation_m: float = math.inf
+    switch_error_m: float = 0.0
+    """Largest position difference between old and new trajectories at ``t_switch`` over the agents."""
+    switch_error_m_s: float = 0.0
+    """Largest velocity difference at ``t_switch``."""
+    message: str = ""
+
+    @property
+    def succeeded(self) -> bool:
+        return self.status == PlanStatus.SUCCEEDED
+
+
+def _uniform_times(trajs) -> np.ndarray:
+    times = np.asarray(trajs[0].times, dtype=float)
+    for tr in trajs[1:]:
+        if tr.times.shape != times.shape or not np.allclose(tr.times, times, rtol=0, atol=1e-9):
+            raise InvalidProblemError("incremental replanning needs every agent on the same support times")
+    d = np.diff(times)
+    if not np.allclose(d, d[0], rtol=1e-9, atol=1e-9):
+        raise InvalidProblemError("incremental replanning needs uniform support times (one leg, not a chain of legs)")
+    return times
+
+
+def _box_distance(P: np.ndarray, boxes: np.ndarray) -> np.ndarray:
+    """(n,) distance from each point of ``P`` (n, 2) to the nearest axis-aligned box (B, 4: x0, y0, x1, y1)."""
+    if not len(boxes):
+        return np.full(len(P), np.inf)
+    dx = np.maximum(np.maximum(boxes[None, :, 0] - P[:, None, 0], P[:, None, 0] - boxes[None, :, 2]), 0.0)
+    dy = np.maximum(np.maximum(boxes[None, :, 1] - P[:, None, 1], P[:, None, 1] - boxes[None, :, 3]), 0.0)
+    return np.sqrt(dx * dx + dy * dy).min(axis=1)
+
+
+class IncrementalPlanner:
+    """The current plan of a team in iSAM2 (module docstring).
+
+    ``problem`` is the problem the plan was made for (its SDF: the map then), ``result`` the plan
+    (:func:`planner.plan`'s result, uniform support times).  ``relinearize_threshold``: iSAM2's per-variable
+    relinearisation threshold on the linear delta [m, m/s].  The updates are Powell's dogleg steps
+    (``ISAM2DoglegParams``): Gauss–Newton steps on the obstacle hinge oscillate (out of the obstacle beyond ε,
+    where the hinge has no gradient, and back in: measured on a box dropped on a 2-leader route), a trust region
+    does not.
+    """
+
+    def __init__(self, problem: PlanProblem, result: PlanResult, *, relinearize_threshold: float = 0.01):
+        self._threshold = float(relinearize_threshold)
+        self._start(problem, result)
+
+    # ------------------------------------------------------------------ graph
+    def _start(self, problem: PlanProblem, result: PlanResult) -> None:
+        trajs = [result.trajectories[a.id] for a in problem.agents]
+        times = _uniform_times(trajs)
+        X = np.stack([np.asarray(tr.states, dtype=float) for tr in trajs])
+        N1 = len(times)
+        edges = []
+        for e in problem.formation:  # per-support displacements of another support count: their mean
+            d = np.asarray(e.delta, dtype=float)
+            if d.ndim == 2 and d.shape[0] != N1:
+                d = d.mean(axis=0)
+            w = getattr(e, "weight", None)
+            if w is not None and np.asarray(w).shape[0] != N1:
+                w = None
+            edges.append(dataclasses.replace(e, delta=d, weight=w))
+        p = dataclasses.replace(problem.params, factor_mode="interval", n_support=N1)
+        prob = dataclasses.replace(problem, formation=tuple(edges), params=p)
+        p = dataclasses.replace(p, check_inter=_adaptive_check_inter(prob, X, p.check_inter))
+        prob = dataclasses.replace(prob, params=p)
+        built = build_graph(prob, p, total_time=float(times[-1] - times[0]), init_states=X, use_formation=p.use_formation,
+                            cull_pairs=True)  # pair windows beyond reach carry no factor (the dense check decides)
+        ip = gtsam.ISAM2Params()
+        ip.setRelinearizeThreshold(self._threshold)
+        ip.relinearizeSkip = 1
+        ip.enableDetailedResults = False
+        dl = gtsam.ISAM2DoglegParams()
+        ip.setOptimizationParams(dl)
+        self.isam = gtsam.ISAM2(ip)
+        res = self.isam.update(built.graph, built.initial)
+        self.problem = prob
+        self.params = p
+        self.layout = built.layout
+        self.times = times
+        self.states = X  # the current plan's support states (A, N1, D)
+        self.index: dict = {}
+        for tag, i in zip(built.tags, res.getNewFactorsIndices()):
+            self.index.setdefault(tag, []).append(int(i))
+        self.sdf = problem.sdf
+        self.priors = {a: ("prior", a, 0) for a in range(len(prob.agents))}
+        self._offsets, self._radii, self._nsph = _spheres(prob.agents, prob.dim)
+        self.variables = int(X.shape[0] * X.shape[1])
+        self.t_offset = float(getattr(self, "_next_offset", 0.0))
+        """[s] plan time of the graph's first support state (after a batch fallback: the switch time)."""
+
+    def estimate(self) -> np.ndarray:
+        """(A, N1, 2·dim) the current iSAM2 estimate of every support state."""
+        return values_to_states(self.isam.calculateEstimate(), self.layout)
+
+    def _affected_intervals(self, X: np.ndarray, k_s: int, regions) -> list[tuple[int, int]]:
+        """(agent, interval) pairs from ``k_s`` on whose check points come within reach of a changed region."""
+        from .factors.obstacle import check_coefficients
+
+        L = self.layout
+        A, N = L.n_agents, L.n_support - 1
+        if regions is None:
+            return [(a, k) for a in range(A) for k in range(k_s, N)]
+        boxes = np.asarray(regions, dtype=float).reshape(-1, 4)
+        reach = (self.params.epsilon + float(np.max(self._radii)) + float(np.max(np.abs(self._offsets)))
+                 + REACH_MARGIN_M)
+        Pc, Pe = check_positions(X, check_coefficients(L.dt, self.params.check_inter)[1])  # (A, N, T, dim), (A, dim)
+        T = Pc.shape[2]
+        d = _box_distance(Pc[..., :2].reshape(-1, 2), boxes).reshape(A, N, T).min(axis=2)
+        d[:, -1] = np.minimum(d[:, -1], _box_distance(Pe[:, :2], boxes))
+        return [(int(a), int(k)) for a, k in np.argwhere(d[:, k_s:] <= reach) + [0, k_s]]
+
+    # ------------------------------------------------------------------ replan
+    def replan(self, sdf, *, t_switch: float, states: dict | None = None, regions=None, max_updates: int = 30,
+               tol: float = 1e-4, fallback: bool = True, cancel=None) -> ReplanResult:
+        """Replan on ``sdf`` (the live map's field, same extent conventions as the plan's) from ``t_switch``.
+
+        ``states``: {agent id: (2·dim,) state [p; v]} to start from at the switch (an agent off its tube);
+        default the current plan's state there.  ``regions``: (B, 4) world boxes (x0, y0, x1, y1) where the map
+        changed; None = everything may have changed (every obstacle factor from the switch on is replaced).
+        """
+        t0 = time.perf_counter()
+        L, prob, p = self.layout, self.problem, self.params
+        times = self.times + self.t_offset
+        A, N1, dim = L.n_agents, L.n_support, prob.dim
+        k_s = int(np.searchsorted(times, float(t_switch) - 1e-9))
+        old = {ag.id: Trajectory(agent_id=ag.id, times=times, states=self.states[i]) for i, ag in enumerate(prob.agents)}
+        if k_s >= N1 - 1:
+            return ReplanResult(status=PlanStatus.SUCCEEDED, trajectories=old, mode="none",
+                                t_switch=float(times[-1]), k_switch=N1 - 1, variables=self.variables,
+                                time_s=time.perf_counter() - t0, message="the plan ends before the switch time")
+        X_old = self.states
+        xs = X_old[:, k_s].copy()
+        for i, ag in enumerate(prob.agents):
+            if states and ag.id in states:
+                v = np.asarray(states[ag.id], dtype=float).reshape(-1)
+                if v.shape != (2 * dim,) or not np.all(np.isfinite(v)):
+                    raise InvalidProblemError(f"switch state of {ag.id!r} must be {2 * dim} finite numbers [p; v]")
+                xs[i] = v
+        # -- the factor changes: switch priors, obstacle factors of the affected intervals
+        remove, new, tags = [], gtsam.NonlinearFactorGraph(), []
+        for a in range(A):
+            remove += self.index.pop(self.priors[a], [])
+            tag = ("switch", a, k_s)
+            new.add(state_prior_linear_factor(int(L.keys[a, k_s]), xs[a, :dim], xs[a, dim:], SIGMA_SWITCH,
+                                              SIGMA_SWITCH, dim))
+            tags.append(tag)
+            self.priors[a] = tag
+        affected = self._affected_intervals(X_old, k_s, regions)
+        for a, k in affected:
+            remove += self.index.pop(("obstacle", a, k), [])
+            nS = int(self._nsph[a])
+            s, t = L.check_start[k], L.check_start[k + 1]
+            noise = gtsam.noiseModel.Isotropic.Sigma(int((t - s) * nS), p.sigma_obs)
+            new.add(interval_obstacle_factor(L, a, k, sdf, self._offsets[a, :nS], self._radii[a, :nS], p.epsilon, noise))
+            tags.append(("obstacle", a, k))
+        res = self.isam.update(new, gtsam.Values(), remove)
+        for tag, i in zip(tags, res.getNewFactorsIndices()):
+            self.index.setdefault(tag, []).append(int(i))
+        relin = int(res.getVariablesRelinearized())
+        reelim = int(res.getVariablesReeliminated())
+        updates = 1
+        X = self.estimate()
+        while updates < max_updates:
+            if cancel is not None and (cancel() if callable(cancel) else cancel.is_set()):
+                break
+            res = self.isam.update()
+            updates += 1
+            relin += int(res.getVariablesRelinearized())
+            reelim += int(res.getVariablesReeliminated())
+            Xn = self.estimate()
+            moved = float(np.max(np.abs(Xn - X)))
+            X = Xn
+            if moved < tol:
+                break
+        self.sdf = sdf
+        Xs = np.concatenate([X_old[:, :k_s + 1], X[:, k_s + 1:]], axis=1)
+        Xs[:, k_s] = xs  # the switch state itself: both trajectories share it
+        trajs = {ag.id: Trajectory(agent_id=ag.id, times=times, states=Xs[i], role=old[ag.id].role)
+                 for i, ag in enumerate(prob.agents)}
+        status, clear, sep, msg = self._check(sdf, trajs, k_s)
+        if status == PlanStatus.SUCCEEDED:
+            self.states = Xs
+            out = ReplanResult(status=status, trajectories=trajs, mode="incremental", t_switch=float(times[k_s]),
+                               k_switch=k_s, updates=updates, relinearized=relin, reeliminated=reelim,
+                               factors_replaced=len(affected), variables=self.variables,
+                               time_s=time.perf_counter() - t0, min_clearance_m=min(clear.values()),
+                               clearance_by_agent=clear, min_separation_m=sep,
+                               message=f"iSAM2: {updates} updates, {len(affected)} obstacle factors replaced")
+            return self._with_switch_error(out, old)
+        if not fallback:
+            return ReplanResult(status=status, trajectories=trajs, mode="incremental", t_switch=float(times[k_s]),
+                                k_switch=k_s, updates=updates, relinearized=relin, reeliminated=reelim,
+                                factors_replaced=len(affected), variables=self.variables,
+                                time_s=time.perf_counter() - t0, min_clearance_m=min(clear.values()),
+                                clearance_by_agent=clear, min_separation_m=sep, message=f"iSAM2: {msg}")
+        return self._batch(sdf, old, xs, k_s, t0, updates, relin, reelim, len(affected), cancel, msg)
+
+    def _check(self, sdf, trajs: dict, k_s: int):
+        """The planner's dense check of the trajectories from the switch on, against ``sdf``."""
+        prob = dataclasses.replace(self.problem, sdf=sdf)
+        tail = {a: Trajectory(agent_id=a, times=tr.times[k_s:], states=tr.states[k_s:]) for a, tr in trajs.items()}
+        clear, sep, _ = dense_check(prob, tail, self.params.dense_check_step)
+        margin = self.params.collision_margin + float(getattr(sdf, "optimism_m", 0.0))
+        worst = min(clear, key=clear.get)
+        if clear[worst] < margin:
+            return PlanStatus.IN_COLLISION, clear, sep, (f"dense check: agent {worst!r} clearance {clear[worst]:.3f} m "
+                                                         f"(needs ≥ {margin:.3f} m)")
+        if sep < 0:
+            return PlanStatus.IN_COLLISION, clear, sep, f"dense check: agents come {-sep:.3f} m too close"
+        return PlanStatus.SUCCEEDED, clear, sep, "clear"
+
+    def _batch(self, sdf, old: dict, xs: np.ndarray, k_s: int, t0: float, updates, relin, reelim, nrep, cancel,
+               why: str) -> ReplanResult:
+        """The fallback: :func:`planner.plan` from the switch states on ``sdf`` (route search), stitched on."""
+        prob, times, dim = self.problem, self.times + self.t_offset, self.problem.dim
+        agents = tuple(dataclasses.replace(ag, start=xs[i, :dim], start_velocity=xs[i, dim:])
+                       for i, ag in enumerate(prob.agents))
+        p = dataclasses.replace(prob.params, factor_mode="batched", time_scaling=False, total_time=None)
+        sub = dataclasses.replace(prob, sdf=sdf, agents=agents, params=p, initial=None)
+        r = plan(sub, cancel=cancel)
+        ts = float(times[k_s])
+        trajs = {}
+        for ag in prob.agents:
+            o, n = old[ag.id], r.trajectories[ag.id]
+            st = np.concatenate([o.states[:k_s + 1], n.states[1:]])
+            st[k_s] = xs[[a.id for a in prob.agents].index(ag.id)]
+            trajs[ag.id] = Trajectory(agent_id=ag.id, times=np.concatenate([o.times[:k_s + 1], ts + n.times[1:] - n.times[0]]),
+                                      states=st, role=o.role)
+        status = r.status
+        clear, sep = r.clearance_by_agent, r.min_separation_m
+        if status == PlanStatus.SUCCEEDED:
+            status, clear, sep, _ = self._check(sdf, trajs, k_s)
+        out = ReplanResult(status=status, trajectories=trajs, mode="batch", t_switch=ts, k_switch=k_s, updates=updates,
+                           relinearized=relin, reeliminated=reelim, factors_replaced=nrep, variables=self.variables,
+                           time_s=time.perf_counter() - t0, min_clearance_m=min(clear.values()) if clear else math.inf,
+                           clearance_by_agent=clear, min_separation_m=sep,
+                           message=f"iSAM2 stayed in collision ({why}); batch replan: {r.message}")
+        out = self._with_switch_error(out, old)
+        if r.status == PlanStatus.SUCCEEDED:  # the new plan becomes the incremental graph's (new homotopy class)
+            self._next_offset = ts
+            self._start(dataclasses.replace(prob, sdf=sdf), r)
+        return out
+
+    @staticmethod
+    def _with_switch_error(out: ReplanResult, old: dict) -> ReplanResult:
+        ep = ev = 0.0
+        for a, tr in out.trajectories.items():
+            p0, v0, _ = old[a].sample(out.t_switch)
+            p1, v1, _ = tr.sample(out.t_switch)
+            ep = max(ep, float(np.linalg.norm(np.asarray(p1) - np.asarray(p0))))
+            ev = max(ev, float(np.linalg.norm(np.asarray(v1) - np.asarray(v0))))
+        return dataclasses.replace(out, switch_error_m=ep, switch_error_m_s=ev)

@@ -1,0 +1,118 @@
+"""Incremental replanning with iSAM2 (planner.replan): a box dropped on the route, a closed gap, bad input."""
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from maps import Rectangle, World
+from planner import PlannerParams, PlanStatus, plan
+from planner.errors import InvalidProblemError
+from planner.graph import build_graph
+from planner.replan import IncrementalPlanner
+from planner.trajectory import Trajectory
+
+from gpmp2_worlds import gap_world, two_leaders
+
+BOX = Rectangle(center=[6.0, 3.7], size=[0.6, 0.6])
+BOX_REGION = [[5.7, 3.4, 6.3, 4.0]]
+
+
+@pytest.fixture(scope="module")
+def open_plan():
+    sdf0 = World(bounds=(0, 0, 10, 6)).sdf(0.05)
+    prob = two_leaders(sdf0, PlannerParams())
+    r = plan(prob)
+    assert r.succeeded
+    return prob, r
+
+
+def _margin(ip, sdf):
+    return ip.params.collision_margin + sdf.optimism_m
+
+
+def test_graph_tags_name_every_factor():
+    """BuiltGraph.tags has one (kind, i, k) per factor, in graph order, in every factor mode."""
+    sdf = World(bounds=(0, 0, 10, 6)).sdf(0.1)
+    for mode in ("interval", "batched"):
+        prob = two_leaders(sdf, PlannerParams(factor_mode=mode, n_support=12))
+        b = build_graph(prob, prob.params, total_time=20.0)
+        assert len(b.tags) == b.graph.size()
+        kinds = {t[0] for t in b.tags}
+        assert {"prior", "gp", "formation", "separation"} <= kinds
+        assert ("obstacle" in kinds) == (mode == "interval") and ("agent_group" in kinds) == (mode == "batched")
+        assert b.tags.count(("prior", 0, 0)) == 1 and ("gp", 1, 10) in b.tags
+
+
+def test_box_on_the_route_is_planned_around_incrementally(open_plan):
+    """A 0.6 m box appears on L1's straight route: iSAM2 replaces only the obstacle factors near it, moves the start
+    priors to the switch state, and the new trajectories clear the box by the planner's margin.  Before the
+    switch nothing changes (exactly: the old support states are kept); at the switch both trajectories share
+    the support state, so position and velocity match (the issue asks ≤ 1 cm, ≤ 1 cm/s; here ≤ 1e-9)."""
+    prob, r = open_plan
+    sdf1 = World(bounds=(0, 0, 10, 6), primitives=(BOX,)).sdf(0.05)
+    ip = IncrementalPlanner(prob, r)
+    T = r.total_time_s
+    out = ip.replan(sdf1, t_switch=0.25 * T, regions=BOX_REGION)
+    assert out.mode == "incremental" and out.status == PlanStatus.SUCCEEDED, out.message
+    assert out.min_clearance_m >= _margin(ip, sdf1)
+    assert out.switch_error_m <= 1e-9 and out.switch_error_m_s <= 1e-9
+    k = out.k_switch
+    assert out.t_switch >= 0.25 * T and out.t_switch == pytest.approx(r.trajectories["L1"].times[k])
+    for a in ("L1", "L2"):
+        np.testing.assert_array_equal(out.trajectories[a].states[:k + 1], r.trajectories[a].states[:k + 1])
+    # only the intervals near the box: far fewer than the agents' intervals after the switch
+    n_after = 2 * (len(r.trajectories["L1"].times) - 1 - k)
+    assert 0 < out.factors_replaced < n_after / 3
+    # L1 leaves the straight line near the box and rejoins it: its goal is unchanged
+    P = out.trajectories["L1"].positions
+    assert np.max(np.abs(P[:, 1] - 3.5)) > 0.1
+    np.testing.assert_allclose(P[-1], r.trajectories["L1"].positions[-1], atol=0.02)  # σ_goal-level
+    # the old plan collides with the box: the replan was needed
+    old_clear = sdf1.distance(r.trajectories["L1"].positions).min()
+    assert old_clear < 0
+
+
+def test_closed_gap_falls_back_to_a_batch_replan_through_the_other_gap():
+    """The team planned through the gap at y = 3 of a wall at x = 4; the gap closes and another opens at y = 1:
+    the incremental solution (the old homotopy class) stays in collision, so the replanner falls back to the
+    route search from the switch states and the trajectories pass the new gap; the switch stays continuous."""
+    w0 = gap_world(1.6)
+    prob = two_leaders(w0.sdf(0.05), PlannerParams(), spacing=0.6)
+    r = plan(prob)
+    assert r.succeeded
+    closed = World(bounds=(0, 0, 10, 6), primitives=(
+        Rectangle(center=[4.0, 3.6], size=[0.4, 4.8]),      # y 1.2 .. 6 closed (was the gap at 2.2 .. 3.8)
+        Rectangle(center=[4.0, 0.1], size=[0.4, 0.2])))     # a 1.0 m gap at y 0.2 .. 1.2
+    sdf1 = closed.sdf(0.05)
+    ip = IncrementalPlanner(prob, r)
+    out = ip.replan(sdf1, t_switch=0.15 * r.total_time_s, max_updates=15)
+    assert out.mode == "batch" and out.status == PlanStatus.SUCCEEDED, out.message
+    assert out.min_clearance_m >= _margin(ip, sdf1)
+    for a in ("L1", "L2"):
+        P = out.trajectories[a].positions
+        i = int(np.argmin(np.abs(P[:, 0] - 4.0)))
+        assert P[i, 1] < 1.3, (a, P[i])                      # through the new gap
+    assert out.switch_error_m <= 1e-9 and out.switch_error_m_s <= 1e-9
+    assert ip.t_offset == pytest.approx(out.t_switch)        # the graph now holds the new plan from the switch
+
+
+def test_bad_switch_states_and_non_uniform_plans_are_refused(open_plan):
+    prob, r = open_plan
+    ip = IncrementalPlanner(prob, r)
+    with pytest.raises(InvalidProblemError, match="switch state of 'L1'"):
+        ip.replan(prob.sdf, t_switch=5.0, states={"L1": [1.0, np.nan, 0.0, 0.0]})
+    with pytest.raises(InvalidProblemError, match="switch state of 'L2'"):
+        ip.replan(prob.sdf, t_switch=5.0, states={"L2": [1.0, 2.0]})
+    tr = r.trajectories["L1"]
+    bent = Trajectory(agent_id="L1", times=np.concatenate([tr.times[:-1], [tr.times[-1] + 3.0]]), states=tr.states)
+    with pytest.raises(InvalidProblemError, match="uniform support times|same support times"):
+        IncrementalPlanner(prob, dataclasses.replace(r, trajectories={**r.trajectories, "L1": bent}))
+
+
+def test_nothing_to_replan_after_the_plan_ends(open_plan):
+    prob, r = open_plan
+    out = IncrementalPlanner(prob, r).replan(prob.sdf, t_switch=r.total_time_s + 1.0)
+    assert out.mode == "none" and out.succeeded
+    np.testing.assert_array_equal(out.trajectories["L2"].states, r.trajectories["L2"].states)
