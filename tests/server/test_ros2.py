@@ -104,6 +104,19 @@ def test_publish_over_zenoh_on_bridge_keys(sessions, zu):
     finally:
         sub.undeclare()
     assert path_cdr_to_arrays(got["sim/a1/formation_plan"][0])["xyz"].shape == (4, 3)
+    # zenoh-bridge-ros2dds (route_subscriber.rs) serves a late TRANSIENT_LOCAL reader with an advanced
+    # subscriber (history, late-publisher detection): it gets the last plan from tvf's publisher cache
+    import zenoh.ext as zx
+
+    late = []
+    adv = zx.declare_advanced_subscriber(b, "sim/a1/formation_plan", lambda s: late.append(s.payload.to_bytes()),
+                                         history=zx.HistoryConfig(detect_late_publishers=True, max_samples=1))
+    try:
+        assert zu.wait_until(lambda: late, 10)
+    finally:
+        adv.undeclare()
+        pub.close()
+    assert late[0] == got["sim/a1/formation_plan"][0]
     assert odometry_cdr_to_state(got["sim/a1/odom"][0]).yaw == pytest.approx(0.3, abs=ANGLE_TOL)
     assert got["sim/a1/odom"][1].startswith("application/cdr")
 
