@@ -10,9 +10,11 @@ planning, simulating, rendering figures and animations, bench suites), so the ou
 ``TVF_PROGRESS=bar|plain|off`` overrides the terminal detection (``off``: no progress output at all).  stdout is
 never touched: it keeps the command's result.
 
-API: :func:`task` (a context manager with ``update_to`` / ``advance`` / ``note``), :func:`fraction_callback`
-(``f(fraction)``, e.g. for :meth:`controllers.simulate.Simulation.run` and :func:`controllers.plots.animate`),
-:func:`labelled_callback` (``f(label, fraction)``, the bench suites' hook) and :func:`phase` (one line).
+API: :func:`task` (a context manager with ``update_to`` / ``advance`` / ``note``); :class:`busy` (work with no
+fraction to show: shown only when it lasts more than ``delay_s``, with the elapsed time and the latest note);
+:class:`fraction_callback` (``f(fraction)``, e.g. for :meth:`controllers.simulate.Simulation.run`,
+:func:`controllers.plots.animate`); :func:`suite_progress` (``f(label, fraction)``, the bench suites' hook) and
+:func:`phase` (one line).
 """
 from __future__ import annotations
 
@@ -49,7 +51,7 @@ def _write(stream, text: str) -> None:
     try:
         stream.write(text)
         stream.flush()
-    except (OSError, ValueError):  # a closed or broken stderr never breaks the work
+    except (OSError, ValueError, AttributeError):  # a closed, broken or missing stderr never breaks the work
         pass
 
 
