@@ -1,6 +1,7 @@
 """Plan-request client and late-joiner helpers.
 
 ``plan(request, timeout_s)`` sends a ``tvf.plan_request/1`` to one planner
+(with a ``request_id`` of its own, ``req_<uuid>``, when the request has none)
 and returns its :class:`~server.schema.PlanReply`, or raises:
 
 * :class:`PlanRejected` — the planner answered with ``reply_err``
@@ -16,6 +17,12 @@ chosen one disappears (its token goes away or the query ends without a
 reply), times out (per-attempt budget ``attempt_timeout_s``), or answers
 ``SERVICE_BUSY`` / ``SHUTTING_DOWN``; other errors are final (another
 planner would say the same).  Planners that appear meanwhile are picked up.
+
+Giving up cancels: when an attempt ends without an answer (its budget ran out,
+or the whole timeout) and when the wait is interrupted (Ctrl-C in ``tvf
+request``: ``KeyboardInterrupt``), the client sends :func:`cancel` for the
+request to that planner, so the planner's worker is free again within one SDF
+block or optimiser iteration instead of planning for nobody.
 
 :func:`fetch_latest` and :class:`LatestFollower` give a late joiner the
 newest value of the team keys (the planner serves them from its cache).
@@ -33,7 +40,8 @@ from .schema import ErrorReply, Message, PlanReply, PlanRequest, dumps_json, loa
 from .transport import DEFAULT_ENDPOINT, TransportConfig, open_session
 
 __all__ = ["PlanClientError", "PlanRejected", "PlanTimeout", "NoPlannerAvailable", "plan", "list_planners",
-           "make_request", "scenario_source", "failure_hint", "fetch_latest", "LatestFollower", "RETRY_ELSEWHERE"]
+           "make_request", "scenario_source", "failure_hint", "fetch_latest", "LatestFollower", "RETRY_ELSEWHERE",
+           "cancel", "cancel_key"]
 
 RETRY_ELSEWHERE = ("SERVICE_BUSY", "SHUTTING_DOWN")
 JSON = "application/json"
@@ -190,6 +198,11 @@ def plan(request, timeout_s: float = 60.0, *, session=None, planner_id: str | No
     if not (timeout_s > 0):
         raise ValueError(f"timeout_s must be > 0, got {timeout_s!r}")
     req = make_request(request)
+    if req.request_id is None:  # an id of its own, so that a cancel names this request only
+        import dataclasses
+        import uuid
+
+        req = dataclasses.replace(req, request_id=f"req_{uuid.uuid4().hex}")
     body = dumps_json(req.to_dict())
     own = session is None
     if own:
@@ -227,7 +240,14 @@ def plan(request, timeout_s: float = 60.0, *, session=None, planner_id: str | No
             att = _Attempt()
             session.get(keys.planner_plan(pid), _callback(att.on_reply, att.on_end),
                         payload=body, encoding=JSON, timeout=max(budget, 0.001), target=zenoh.QueryTarget.ALL)
-            _wait_attempt(session, keys, pid, att, budget + 0.5)
+            try:
+                _wait_attempt(session, keys, pid, att, budget + 0.5)
+            except BaseException:  # Ctrl-C (KeyboardInterrupt) or any other way out: stop the plan on the service
+                if att.reply is None:
+                    cancel(session, pid, req.request_id, prefix=prefix)
+                raise
+            if att.reply is None and not att.gone:  # given up on this planner: free its worker
+                cancel(session, pid, req.request_id, prefix=prefix)
             if att.reply is not None:
                 kind, data = att.reply
                 if kind == "ok":
@@ -250,6 +270,24 @@ def plan(request, timeout_s: float = 60.0, *, session=None, planner_id: str | No
     finally:
         if own:
             _quiet(session.close)
+
+
+def cancel(session, planner_id: str, request_id: str, *, prefix: str = DEFAULT_PREFIX,
+           timeout_s: float = 0.5) -> int | None:
+    """Ask a planner to cancel the request with ``request_id`` (``tvf.cancel/1`` on its cancel key): its world
+    building or optimisation stops within one block / iteration and the request is answered PLAN_CANCELLED.
+    Returns how many running requests the planner cancelled (0: none running; a request with that id still
+    queued is cancelled when it starts), None when no answer came within ``timeout_s``.  Never raises."""
+    from .schema import CancelReply, CancelRequest
+
+    try:
+        body = CancelRequest(request_id=request_id).to_json()
+        for rep in session.get(cancel_key(prefix, planner_id), payload=body, encoding=JSON, timeout=timeout_s):
+            if rep.ok is not None:
+                return CancelReply.from_json(rep.ok.payload.to_bytes()).cancelled
+    except Exception:  # the session closing, a planner that went away: nothing more to do
+        return None
+    return None
 
 
 LIVENESS_POLL_S = 0.25

@@ -1,4 +1,5 @@
-"""`tvf serve [--id ID] [--config FILE]` — run a planner service (server.planner_service) until SIGINT/SIGTERM."""
+"""`tvf serve [--id ID] [--config FILE] [--log-format json|text|none]` — run a planner service
+(server.planner_service) until SIGINT/SIGTERM; ``--log-format`` prints one line per request on stdout."""
 from __future__ import annotations
 
 import argparse
@@ -21,6 +22,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     from server.ros2_link import add_ros2_args
 
     add_ros2_args(p)  # --ros2 [bridge|rmw_zenoh], --ros-domain, --ros-namespace, --ros-distro, --ros-plan-topic
+    p.add_argument("--log-format", choices=("json", "text", "none"), default="none",
+                   help="one line per request on stdout: json (a tvf.request_log/1 object: request_id, plan_id, "
+                        "source, status, code, name, solve_ms, service_ms, reply_bytes) or text; default none")
     p.add_argument("--connect-timeout", type=float, default=10.0, metavar="S",
                    help="keep trying to reach the router for up to S seconds at start (default 10)")
     lifetime_arg(p)
@@ -62,6 +66,43 @@ def build_config(args):
     return cfg.with_(**kw) if kw else cfg
 
 
+def format_request_record(rec: dict, fmt: str) -> str:
+    """One log line for a request record of :class:`server.planner_service.PlannerService` (``on_request``):
+    ``json`` a ``tvf.request_log/1`` object, ``text`` ``key=value`` pairs (strings quoted when needed)."""
+    import json
+
+    if fmt == "json":
+        return json.dumps({"schema": "tvf.request_log/1", **rec}, separators=(",", ":"), allow_nan=False,
+                          ensure_ascii=True)
+    parts = []
+    for k in ("planner_id", "request_id", "plan_id", "source", "status", "code", "name", "solve_ms", "service_ms",
+              "reply_bytes"):
+        v = rec.get(k)
+        if v is None:
+            v = "-"
+        elif isinstance(v, str) and (not v or any(c.isspace() or c in '"=\\' or not c.isprintable() for c in v)):
+            v = json.dumps(v, ensure_ascii=True)
+        parts.append(f"{k}={v}")
+    return "tvf serve: request " + " ".join(parts)
+
+
+def request_logger(fmt: str):
+    """The ``on_request`` sink for ``--log-format`` (None for ``none``): one flushed line per request on stdout."""
+    if fmt in (None, "none"):
+        return None
+    import threading
+
+    lock = threading.Lock()
+
+    def sink(rec: dict) -> None:
+        line = format_request_record(rec, fmt)
+        with lock:
+            sys.stdout.write(line + "\n")
+            sys.stdout.flush()
+
+    return sink
+
+
 def run(args) -> int:
     # signals first: a SIGINT / SIGTERM while GTSAM loads or the router is still being reached ends the start
     # cleanly (exit 0) instead of a traceback or a default-action death
@@ -93,7 +134,7 @@ def run(args) -> int:
     if session is None:  # stopped while connecting
         return 0
     try:
-        with PlannerService(session, cfg, planner=planner) as svc:
+        with PlannerService(session, cfg, planner=planner, on_request=request_logger(args.log_format)) as svc:
             where = ", ".join([f"connect {e}" for e in cfg.transport.connect] + [f"listen {e}" for e in cfg.transport.listen])
             print(f"tvf serve: planner {svc.id} ready on {svc.keys.plan} and {svc.keys.planner_plan(svc.id)} "
                   f"({args.planner}; {where})", flush=True)
