@@ -94,6 +94,7 @@ __all__ = ["LiveMap", "LiveMapUpdate"]
 _MAX_SAMPLES = 1 << 20  # beam samples per vectorised block (about 40 MB of temporaries)
 _MAX_BEAMS = 1 << 16
 _MAX_CELLS = 100_000_000  # same cap as a World's SDF lattice
+_FULL_FRACTION = 0.7  # windows (with their context) covering this fraction of the map: one transform instead
 
 
 @dataclass(frozen=True)
@@ -111,7 +112,7 @@ class LiveMapUpdate:
     seconds: float
     """[s] wall time of the call (including the copy into the new field)."""
     full: bool
-    """True for a full rebuild (the first call)."""
+    """True for a full rebuild: the first call, or changes whose windows would cover most of the map."""
     boxes: tuple = ()
     """World boxes (xmin, ymin, xmax, ymax) [m, cell edges] of the windows W: the field changed nowhere else."""
 
@@ -405,7 +406,7 @@ class LiveMap:
         hr, hc = cells(p[0] + r[hit] * cs[hit], p[1] + r[hit] * sn[hit])
         step = 0.5 * res
         beams = np.flatnonzero(s_end > s_in)
-        fr, fc = [], []
+        blocks = []
         if len(beams):
             J = int(math.ceil((s_end[beams] - s_in[beams]).max() / step)) + 1  # <= map diagonal / step
             jj = np.arange(J) * step
@@ -413,22 +414,31 @@ class LiveMap:
             for b0 in range(0, len(beams), per):  # blocks of beams (one block for ordinary scans)
                 b = beams[b0:b0 + per]
                 s = s_in[b, None] + jj[None, :]
-                bi, j = np.nonzero(s < s_end[b, None])
-                bb = b[bi]
-                sj = s[bi, j]
-                rr, cc = cells(p[0] + sj * cs[bb], p[1] + sj * sn[bb])
-                fr.append(rr)
-                fc.append(cc)
-        fr = np.concatenate(fr) if fr else np.zeros(0, np.int64)
-        fc = np.concatenate(fc) if fc else np.zeros(0, np.int64)
-        if len(fr) + len(hr) == 0:
+                # samples past the beam's end repeat its first one (inside the map, cleared anyway): no masks
+                np.copyto(s, s_in[b, None], where=s >= s_end[b, None])
+                # every sample lies in the map's cell-edge box, so truncation is the floor (clamped at the
+                # far edge); no bounds mask needed
+                cc = ((p[0] - ox) * inv + 0.5 + s * (cs[b, None] * inv)).astype(np.intp)
+                rr = ((p[1] - oy) * inv + 0.5 + s * (sn[b, None] * inv)).astype(np.intp)
+                np.clip(cc, 0, W - 1, out=cc)
+                np.clip(rr, 0, H - 1, out=rr)
+                blocks.append((rr, cc))
+        if not blocks and len(hr) == 0:
             return np.zeros(0, np.int64)
-        allr = np.concatenate([fr, hr])
-        allc = np.concatenate([fc, hc])
-        r0, r1, c0, c1 = allr.min(), allr.max() + 1, allc.min(), allc.max() + 1
+        lo_r = [x.min() for x, _ in blocks] + ([hr.min()] if len(hr) else [])
+        hi_r = [x.max() for x, _ in blocks] + ([hr.max()] if len(hr) else [])
+        lo_c = [x.min() for _, x in blocks] + ([hc.min()] if len(hc) else [])
+        hi_c = [x.max() for _, x in blocks] + ([hc.max()] if len(hc) else [])
+        r0, r1, c0, c1 = int(min(lo_r)), int(max(hi_r)) + 1, int(min(lo_c)), int(max(hi_c)) + 1
         box = (r1 - r0, c1 - c0)
         delta = np.zeros(box, np.float32)  # one value per cell per scan; hit assigned last wins
-        delta[fr - r0, fc - c0] = self.l_free
+        flat = delta.reshape(-1)
+        for rr, cc in blocks:
+            rr -= r0
+            rr *= box[1]
+            rr += cc
+            rr -= c0
+            flat[rr] = self.l_free
         delta[hr - r0, hc - c0] = self.l_occ
         Sb = self._static[r0:r1, c0:c1]
         if self.static_is_fixed:
@@ -476,7 +486,7 @@ class LiveMap:
             near = ndimage.binary_dilation(self._pending, np.ones((3, 3), bool), iterations=grow)
             lab, _ = ndimage.label(near, np.ones((3, 3), int))
             lab[~self._pending] = 0
-            boxes, rec, tra = [], 0, 0
+            wins = []
             for sl in ndimage.find_objects(lab):
                 if sl is None:
                     continue
@@ -484,13 +494,20 @@ class LiveMap:
                 bc0, bc1 = sl[1].start * T, min(sl[1].stop * T, W)
                 wr0, wr1, wc0, wc1 = max(0, br0 - k), min(H, br1 + k), max(0, bc0 - k), min(W, bc1 + k)
                 ar0, ar1, ac0, ac1 = max(0, wr0 - k), min(H, wr1 + k), max(0, wc0 - k), min(W, wc1 + k)
+                wins.append(((wr0, wr1, wc0, wc1), (ar0, ar1, ac0, ac1)))
+            tra = sum((a[1] - a[0]) * (a[3] - a[2]) for _, a in wins)
+            full = tra >= _FULL_FRACTION * H * W  # windows as large as the map: one transform is cheaper
+            if full:
+                wins = [((0, H, 0, W), (0, H, 0, W))]
+            boxes, rec, tra = [], 0, 0
+            for (wr0, wr1, wc0, wc1), (ar0, ar1, ac0, ac1) in wins:
                 v = self._field_of(occ[ar0:ar1, ac0:ac1])
                 self._values[wr0:wr1, wc0:wc1] = v[wr0 - ar0:wr1 - ar0, wc0 - ac0:wc1 - ac0]
                 boxes.append(self._cells_box(wr0, wr1, wc0, wc1))
                 rec += (wr1 - wr0) * (wc1 - wc0)
                 tra += (ar1 - ar0) * (ac1 - ac0)
             stats = dict(tiles_changed=n_changed, windows=len(boxes), cells_recomputed=rec, cells_transformed=tra,
-                         full=False, boxes=tuple(boxes))
+                         full=full, boxes=tuple(boxes))
         self._pending[:] = False
         self._field = SignedDistanceField(self._values, self.resolution, self.origin,
                                           optimism_m=GRID_OPTIMISM_CELLS * self.resolution)  # copies
