@@ -8,7 +8,7 @@ control inputs, sliding surfaces, roll/pitch) and optionally a GIF, and
 prints one summary line that starts with the outcome, in one vocabulary
 that matches the exit code: ``reached`` (the goal), ``goals reached`` (a
 sequence of goals), ``tracked`` (a never-resting reference followed to
-``t_max`` with the formation converged) → exit 0; ``stuck``, ``timeout``,
+``t_max`` with the formation converged, in a scenario without goals) → exit 0; ``stuck``, ``timeout``,
 ``collision``, ``impassable`` → exit 1.  A stuck run gets a second line per
 stuck robot: where it stopped, the nearest obstacle, and why (e.g. the SMC's
 ω chattering in front of a head-on obstacle, an APF local minimum).  Exit 2:
@@ -91,12 +91,17 @@ OK_OUTCOMES = ("reached", "goals reached", "tracked")
 
 
 def outcome(res, sc) -> str:
-    """The run's outcome in the CLI's vocabulary (module doc), consistent with ``res.ok``."""
+    """The run's outcome in the CLI's vocabulary (module doc); the exit code follows it (0 for OK_OUTCOMES).
+
+    ``tracked`` only for a scenario without goals (a never-resting reference followed to ``t_max`` with the
+    formation converged): a scenario with goals that ran out of time is a ``timeout`` however well the team
+    kept its (still moving) reference, e.g. ``--t-max 5`` on a planned GP case."""
     if res.status == "goal":
         many = len(sc.goals) > 1 or any(len(a.goals) > 1 for a in sc.agents)
         return "goals reached" if many else "reached"
     if res.ok:  # timeout of a never-resting reference with the formation converged
-        return "tracked"
+        has_goals = bool(len(sc.goals)) or any(len(a.goals) for a in sc.agents)
+        return "timeout" if has_goals else "tracked"
     return res.status
 
 
@@ -301,4 +306,4 @@ def run(args) -> int:
         for line in diagnose_stuck(res, sc, args.controller):
             print(line)
     report_written([w for w in written if w is not None])
-    return 0 if res.ok else 1
+    return 0 if outcome(res, sc) in OK_OUTCOMES else 1

@@ -62,3 +62,20 @@ def test_bench_bad_inputs(capsys):
     assert main(["bench", "ch3", "--case", "point", "--variant", "wild"]) == 2
     assert main(["bench", "ch3", "--case", "point", "--set", "eta"]) == 2
     assert set(bench_cmd.SUITES) >= {"ch3"}
+
+
+def test_outcome_tracked_only_without_goals():
+    """A converged run out of time on a still-moving reference: ``tracked`` (exit 0) when the scenario has no goal
+    to reach (ch6_circle), ``timeout`` (exit 1) when it has one (e.g. ``--t-max 5`` on a planned GP case)."""
+    from types import SimpleNamespace
+
+    from server.commands.sim import OK_OUTCOMES, outcome
+
+    res = SimpleNamespace(status="timeout", ok=True)
+    agent = SimpleNamespace(goals=())
+    assert outcome(res, SimpleNamespace(goals=[], agents=[agent])) == "tracked" in OK_OUTCOMES
+    assert outcome(res, SimpleNamespace(goals=[(6.0, 0.0)], agents=[agent])) == "timeout" not in OK_OUTCOMES
+    assert outcome(res, SimpleNamespace(goals=[], agents=[SimpleNamespace(goals=((1.0, 2.0),))])) == "timeout"
+    assert outcome(SimpleNamespace(status="goal", ok=True), SimpleNamespace(goals=[(1, 1), (2, 2)], agents=[])) \
+        == "goals reached"
+    assert outcome(SimpleNamespace(status="stuck", ok=False), SimpleNamespace(goals=[], agents=[])) == "stuck"
