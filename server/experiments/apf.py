@@ -378,11 +378,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-studies", action="store_true", help="only Table 4.1 (no c/D/a/K_S sweeps, traces)")
 
 
-def _progress(msg: str) -> None:
-    if sys.stderr.isatty():
-        print(f"[apf] {msg}", file=sys.stderr, flush=True)
-
-
 def suite(*, variant: str = "lidar", quick: bool = False, studies: bool = True, sims=(1, 2, 3, 4),
           overrides=None, progress=None) -> dict:
     """Table 4.1 (+ the classic sweep) and, with ``studies``, the parameter studies.
@@ -504,9 +499,11 @@ def write_figures(result: dict, plot_dir) -> list[Path]:
 def run_suite(args) -> int:
     """``tvf bench apf`` (argparse front end, see :func:`add_arguments`): prints the Markdown, writes
     ``--json`` (the whole document) and ``--plot`` figures.  Exit 0 when the thesis' ordering holds, else 1."""
+    from server.commands.progress import suite_progress
+
     res = suite(variant=getattr(args, "variant", "lidar"), quick=bool(getattr(args, "quick", False)),
                 studies=not getattr(args, "no_studies", False),
-                progress=(lambda label, f: _progress(f"{label} {100 * f:.0f}%")))
+                progress=suite_progress(None, "apf"))  # server.commands.progress: a bar or plain lines
     print(res["markdown"])
     if getattr(args, "json", None):
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)
