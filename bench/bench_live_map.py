@@ -34,13 +34,13 @@ def _scenes():
         yield f"{yaml.name} ({g.shape[1]} x {g.shape[0]}, {g.resolution} m)", World(bounds=g.extent, grid=g), None
 
 
-def _measure(world: World, res, n: int = 30, seed: int = 0) -> dict:
+def _measure(world: World, res, influence_m: float = 1.0, n: int = 30, seed: int = 0) -> dict:
     rng = np.random.default_rng(seed)
-    lm = LiveMap.from_world(world, res)
+    lm = LiveMap.from_world(world, res, influence_m=influence_m)
     t0 = time.perf_counter()
     lm.sdf()
     first = time.perf_counter() - t0
-    free = np.argwhere(lm.sdf().values > 0.6)
+    free = np.argwhere(lm.sdf().values > min(0.6, 0.9 * influence_m))  # poses clear of the static map
     t_scan, t_inc, tiles, cells, full = [], [], [], [], []
     t = 0.0
     while len(t_inc) < n:
@@ -75,15 +75,16 @@ def _measure(world: World, res, n: int = 30, seed: int = 0) -> dict:
 def run() -> str:
     rows = []
     for name, world, res in _scenes():
-        m = _measure(world, res)
-        rows.append([name, fmt_time(m["scan"]), f"{m['tiles']:.0f}", f"{m['cells']:.0f} / {m['shape'][0] * m['shape'][1]}",
-                     fmt_time(m["inc"]), fmt_time(m["inc_max"]), fmt_time(m["full"]),
-                     f"{m['inc'] / m['full']:.2f}"])
-    head = ["map", "integrate_scan (360 beams)", "tiles changed", "cells transformed / map", "incremental sdf()",
+        for infl in (1.0, 0.5):
+            m = _measure(world, res, infl)
+            rows.append([name, f"{infl:g}", fmt_time(m["scan"]), f"{m['tiles']:.0f}", f"{m['cells']:.0f} / {m['shape'][0] * m['shape'][1]}",
+                         fmt_time(m["inc"]), fmt_time(m["inc_max"]), fmt_time(m["full"]),
+                         f"{m['inc'] / m['full']:.2f}"])
+    head = ["map", "influence_m", "integrate_scan (360 beams)", "tiles changed", "cells transformed / map", "incremental sdf()",
             "max", "full from_cells", "incremental / full"]
     return ("## Live map (issue 16): scan integration, incremental SDF\n\n"
             "Median per scan over 30 scans that changed the map (a 0.5 m box 1-2.5 m ahead of a random free pose; "
-            "LDS-01 360 beams, 3.5 m; 32-cell tiles, influence_m 1 m).  `incremental sdf()` includes the copy "
+            "LDS-01 360 beams, 3.5 m; 32-cell tiles; influence_m = the exactness radius and clip D [m]).  `incremental sdf()` includes the copy "
             "into the new immutable field; `full from_cells` is the rebuild of the same occupancy (unclipped).\n\n"
             + md_table(head, rows))
 

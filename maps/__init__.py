@@ -19,3 +19,8 @@ from .mapserver import MapServerMap, read_grid, read_map, write_map  # noqa: E40
 
 __all__ += ["LidarSpec", "RayCaster", "cast_rays", "scan", "scan_to_points",
             "MapServerMap", "read_grid", "read_map", "write_map"]
+
+# live occupancy of a team (static map + observed obstacles) with an incremental SDF (issue 16)
+from .live_map import LiveMap, LiveMapUpdate  # noqa: E402
+
+__all__ += ["LiveMap", "LiveMapUpdate"]

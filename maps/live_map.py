@@ -20,7 +20,9 @@ hit wins over free in the same scan.  Values are clamped to
 ``[range_min, range_max]`` is a hit; ``+inf`` means nothing within
 ``range_max`` (clear to ``range_max``); NaN, ``-inf``, values below
 ``range_min`` and finite values above ``range_max`` are invalid and ignored.
-Beams are clipped to the map.
+Beams are clipped to the map.  Returns on the team's own robots are not
+obstacles: pass their bodies as ``exclude`` circles (the beam clears up to
+them, no hit).
 
 Decay: every cell moves towards its prior at ``decay_per_s`` log-odds per
 second (applied lazily at the time of each call; time never runs backwards:
@@ -342,11 +344,14 @@ class LiveMap:
         """Decay every cell towards its prior up to time ``t`` [s]; the tiles whose occupied state changed."""
         return self._tiles_of(self._decay_cells(_finite("t", t)))
 
-    def integrate_scan(self, pose, ranges, angle_min, angle_increment, range_min, range_max, t) -> frozenset:
+    def integrate_scan(self, pose, ranges, angle_min, angle_increment, range_min, range_max, t, *,
+                       exclude=None) -> frozenset:
         """Integrate one planar scan taken at ``pose`` = (x [m], y [m], yaw [rad]) at time ``t`` [s].
 
         ``ranges`` (K,) [m]; beam k points at ``yaw + angle_min + k·angle_increment`` [rad] in the world
         frame; ``range_min``/``range_max`` [m] as in sensor_msgs/LaserScan (REP 117 handling: module doc).
+        ``exclude``: optional (centres (M, 2) [m], radii (M,) [m]) circles — the team's own robots: a return
+        inside one (grown by one cell) is no hit; the beam still clears up to it.
         Decays first (to ``t``).  Returns the tiles (tile_row, tile_col) whose occupied state differs from
         before the call (decay and scan together).
         """
@@ -367,11 +372,22 @@ class LiveMap:
         t = _finite("t", t)
         if rmin < 0 or rmax <= rmin:
             raise MapValueError(f"need 0 <= range_min < range_max, got range_min={rmin}, range_max={rmax}")
+        ex = None
+        if exclude is not None:
+            try:
+                cen = np.asarray(exclude[0], dtype=float).reshape(-1, 2)
+                rad = np.asarray(exclude[1], dtype=float).reshape(-1)
+            except (TypeError, ValueError, IndexError):
+                raise MapValueError("exclude must be (centres (M, 2), radii (M,)) in metres") from None
+            if len(cen) != len(rad) or not (np.all(np.isfinite(cen)) and np.all(np.isfinite(rad))) or np.any(rad < 0):
+                raise MapValueError(f"exclude must be (centres (M, 2), radii (M,)) of finite numbers, radii >= 0; "
+                                    f"got {cen.shape} centres and {rad.shape} radii")
+            ex = (cen, rad + self.resolution)
         dec = self._decay_cells(t)
-        scn = self._scan_cells(p, r, a0, inc, rmin, rmax)
+        scn = self._scan_cells(p, r, a0, inc, rmin, rmax, ex)
         return self._tiles_of(np.setxor1d(dec, scn))  # a cell flipped by both is back where it was
 
-    def _scan_cells(self, p, r, a0, inc, rmin, rmax) -> np.ndarray:
+    def _scan_cells(self, p, r, a0, inc, rmin, rmax, ex=None) -> np.ndarray:
         res = self.resolution
         H, W = self.shape
         ang = p[2] + a0 + np.arange(len(r)) * inc
@@ -379,6 +395,11 @@ class LiveMap:
         with np.errstate(invalid="ignore"):
             hit = np.isfinite(r) & (r >= rmin) & (r <= rmax)
             clear = np.where(hit, r, np.where(r == np.inf, rmax, 0.0))
+        if ex is not None and len(ex[1]) and hit.any():  # returns on a team mate: clear up to them, no hit
+            k = np.flatnonzero(hit)
+            hx, hy = p[0] + r[k] * cs[k], p[1] + r[k] * sn[k]
+            on = np.any(np.hypot(hx[:, None] - ex[0][None, :, 0], hy[:, None] - ex[0][None, :, 1]) <= ex[1][None], axis=1)
+            hit[k[on]] = False
         inv = 1.0 / res
         ox, oy = self.origin
         # the part of every beam inside the map (slab test against the cell-edge box): beams are clipped to it

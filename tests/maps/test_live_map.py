@@ -97,6 +97,21 @@ def test_static_cells_fixed_or_clearable():
     assert np.allclose(free.sdf().values, _clipped_rebuild(free), atol=EXACT, rtol=0)
 
 
+def test_team_mates_are_excluded_but_box_is_not():
+    mates = (np.array([[2.0, 3.0], [3.0, 4.2]]), np.array([0.105, 0.105]))  # the scanner itself and a mate
+    ranges = scan(POSE, WITH_BOX, SPEC, other_agents=mates)
+    plain = LiveMap.from_world(EMPTY, 0.05, decay_per_s=0.0)
+    plain.integrate_scan(POSE, ranges, *ARGS, t=0.0)
+    lm = LiveMap.from_world(EMPTY, 0.05, decay_per_s=0.0)
+    lm.integrate_scan(POSE, ranges, *ARGS, t=0.0, exclude=mates)
+    seen = np.argwhere(plain.observed())
+    assert (~_near_box(plain, seen, 0.05)).sum() >= 3  # without exclusion the mate shows up as an obstacle
+    obs = np.argwhere(lm.observed())
+    assert len(obs) >= 10 and _near_box(lm, obs, 0.05 * np.sqrt(0.5)).all()  # with it: only the box
+    with pytest.raises(MapValueError):
+        lm.integrate_scan(POSE, ranges, *ARGS, t=0.0, exclude=(np.zeros((2, 2)), np.array([0.1, np.nan])))
+
+
 # --------------------------------------------------------------------------- REP 117 ranges
 def _one_beam(r, *, rmin=0.12, rmax=2.0, pose=(1.0, 1.0, 0.0), shape=(40, 80)):
     lm = LiveMap(np.zeros(shape, bool), 0.05, (0.0, 0.0), decay_per_s=0.0)
