@@ -95,6 +95,8 @@ __all__ = ["LiveMap", "LiveMapUpdate"]
 
 _MAX_SAMPLES = 1 << 20  # beam samples per vectorised block (about 40 MB of temporaries)
 _MAX_BEAMS = 1 << 16
+_MAX_EXCLUDE = 4096  # team-mate circles per scan
+_MAX_POSE_OFF_MAP_M = 1e7  # beyond it float steps along a beam lose the cell resolution
 _MAX_CELLS = 100_000_000  # same cap as a World's SDF lattice
 _FULL_FRACTION = 0.7  # windows (with their context) covering this fraction of the map: one transform instead
 
@@ -361,6 +363,10 @@ class LiveMap:
             p = None
         if p is None or p.shape != (3,) or not np.all(np.isfinite(p)):
             raise MapValueError(f"pose must be three finite numbers (x, y, yaw), got {pose!r}")
+        x0, y0, x1, y1 = self._cells_box(0, self.shape[0], 0, self.shape[1])
+        if max(x0 - p[0], p[0] - x1, y0 - p[1], p[1] - y1) > _MAX_POSE_OFF_MAP_M:
+            raise MapValueError(f"pose ({p[0]:g}, {p[1]:g}) is more than {_MAX_POSE_OFF_MAP_M:g} m off the map "
+                                f"({x0:g}, {y0:g}, {x1:g}, {y1:g})")
         try:
             r = np.asarray(ranges, dtype=float)
         except (TypeError, ValueError):
@@ -379,6 +385,8 @@ class LiveMap:
                 rad = np.asarray(exclude[1], dtype=float).reshape(-1)
             except (TypeError, ValueError, IndexError):
                 raise MapValueError("exclude must be (centres (M, 2), radii (M,)) in metres") from None
+            if len(rad) > _MAX_EXCLUDE:
+                raise MapValueError(f"exclude has {len(rad)} circles, more than {_MAX_EXCLUDE}")
             if len(cen) != len(rad) or not (np.all(np.isfinite(cen)) and np.all(np.isfinite(rad))) or np.any(rad < 0):
                 raise MapValueError(f"exclude must be (centres (M, 2), radii (M,)) of finite numbers, radii >= 0; "
                                     f"got {cen.shape} centres and {rad.shape} radii")

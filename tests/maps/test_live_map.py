@@ -286,6 +286,10 @@ def test_bad_construction_raises(kwargs):
     ((0.0, 0.0, 0.0), [1.0], dict(range_min=2.0, range_max=1.0)),
     ((0.0, 0.0, 0.0), [1.0], dict(angle_increment=np.inf)),
     ((0.0, 0.0, 0.0), [1.0], dict(t=np.nan)),
+    ((1e12, 0.0, 0.0), [1.0], {}),
+    ((0.0, 0.0, 0.0), [1.0], dict(exclude=(np.zeros((5000, 2)), np.ones(5000)))),
+    ((0.0, 0.0, 0.0), [1.0], dict(exclude=(np.zeros((2, 2)), np.ones(3)))),
+    ((0.0, 0.0, 0.0), [1.0], dict(exclude="mates")),
 ])
 def test_bad_scan_raises(pose, ranges, extra):
     lm = LiveMap(np.zeros((10, 10), bool), 0.05, (0.0, 0.0))
