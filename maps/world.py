@@ -159,6 +159,12 @@ class World:
             d = np.minimum(d, g.distance(points))
         return d
 
+    def prepare(self, check=None) -> None:
+        """Build (and cache) the grid's cells field now, with ``check`` run between its bands (see :meth:`sdf`),
+        so that later distance queries (collision checks, :meth:`sdf`) reuse it; nothing to do without a grid."""
+        if self.grid is not None:
+            self._grid_sdf(check)
+
     def _grid_lattice(self) -> tuple[int, int, int, int, int, int, int, int]:
         """Grid-lattice indices (c0, r0, c1, r1) of the field's domain, then (bc0, br0, bc1, br1) of the bounds' cover.
 

@@ -103,6 +103,13 @@ JSON = "application/json"
 MAX_SCENARIO_FILE_BYTES = 16 << 20
 _CACHE_MAX_KEYS = 4096
 _SCENARIO_CACHE = 64
+_SCENARIO_CACHE_BYTES = 64 << 20  # parsed scenario files kept (a map's grid and its field dominate)
+
+
+def _scenario_bytes(sc) -> int:
+    g = sc.world.grid
+    f = sc.world.__dict__.get("_grid_sdf_cache")
+    return 4096 + (0 if g is None else int(g.data.nbytes)) + (0 if f is None else int(f.values.nbytes))
 DEFAULT_N_SUPPORT = 50
 
 
@@ -348,9 +355,13 @@ class ScenarioResolver:
         """The validated scenario of a request (limits checked)."""
         return self.resolve_with_cost(req)[0]
 
-    def resolve_with_cost(self, req: PlanRequest):
-        """``(scenario, RequestCost)``: the validated scenario and what the cost model computed for it."""
+    def resolve_with_cost(self, req: PlanRequest, *, check=None):
+        """``(scenario, RequestCost)``: the validated scenario and what the cost model computed for it.
+        ``check``: run between the blocks of a map's field, built here for the collision check (it may raise to
+        abort: the request's deadline, its cancel flag)."""
         import yaml
+
+        from maps.scenario import check_scenario_collisions
 
         if req.inline is not None:
             doc = copy.deepcopy(req.inline)
@@ -358,17 +369,18 @@ class ScenarioResolver:
             name = doc.get("name") if isinstance(doc.get("name"), str) else "inline"
             if grid is None:
                 doc = self._sanitize_map(doc, None)
-                sc = self._parse(doc, source=f"inline:{name}"[:200], base_dir=None)
+                sc = self._parse(doc, source=f"inline:{name}"[:200], base_dir=None, check_collisions=False)
             else:  # the map's cells came with the request: no file is opened
                 from dataclasses import replace
 
-                from maps.scenario import check_scenario_collisions
                 from maps.world import World
 
                 sc = self._parse(doc, source=f"inline:{name}"[:200], base_dir=None, check_collisions=False)
                 sc = replace(sc, world=World(bounds=sc.world.bounds, primitives=sc.world.primitives, grid=grid))
-                self.check_limits(sc, req)  # before the collision check touches the grid's field
-                check_scenario_collisions(sc)
+            cost = self.check_limits(sc, req)  # before the collision check touches a grid's field
+            sc.world.prepare(check)
+            check_scenario_collisions(sc)
+            return sc, cost
         else:
             from maps.mapserver import read_bounded
 
@@ -395,10 +407,14 @@ class ScenarioResolver:
                 raise ScenarioError(f"not valid YAML: {str(exc)[:300]}", source=source) from None
             if isinstance(doc, dict):
                 doc = self._sanitize_map(doc, path.parent)
-            sc = self._parse(doc, source=source, base_dir=path.parent)
+            sc = self._parse(doc, source=source, base_dir=path.parent, check_collisions=False)
+            self.check_limits(sc, req)
+            sc.world.prepare(check)
+            check_scenario_collisions(sc)
             with self._lock:  # Scenario is frozen: safe to share between requests
                 self._cache[ck] = sc
-                while len(self._cache) > _SCENARIO_CACHE:
+                while len(self._cache) > _SCENARIO_CACHE or sum(map(_scenario_bytes, self._cache.values())) > \
+                        _SCENARIO_CACHE_BYTES:
                     self._cache.pop(next(iter(self._cache)))
         return sc, self.check_limits(sc, req)
 
@@ -963,22 +979,29 @@ class PlannerService:
         if time.monotonic() > deadline:
             raise E.PlanInterruptedError("TIMED_OUT", f"the time budget of {timeout:g} s ran out while the request was "
                                                       "queued; retry, or use another planner")
-        sc, cost = self.resolver.resolve_with_cost(req)
-        if time.monotonic() > deadline:
-            raise E.PlanInterruptedError("TIMED_OUT", f"the time budget of {timeout:g} s ran out while reading the "
-                                                      "scenario")
-        team = req.team or (sc.name if is_valid_id(sc.name) else "team")
-        params = {**sc.section("planner"), **req.options.planner}
-        plan_id = self._next_plan_id()
-        if ctx is not None:
-            ctx["plan_id"] = plan_id
         ev = threading.Event()
         key = id(ev)
         with self._lock:
             self._jobs[key] = (req.request_id, ev)
             if self._closing:
                 ev.set()
+
+        def check():  # between the blocks of a map's field built while resolving
+            if ev.is_set():
+                raise E.PlanInterruptedError("CANCELLED", "cancelled while reading the map")
+            if time.monotonic() > deadline:
+                raise E.PlanInterruptedError("TIMED_OUT", f"the time budget of {timeout:g} s ran out while building "
+                                                          "the map's field")
         try:
+            sc, cost = self.resolver.resolve_with_cost(req, check=check)
+            if time.monotonic() > deadline:
+                raise E.PlanInterruptedError("TIMED_OUT", f"the time budget of {timeout:g} s ran out while reading the "
+                                                          "scenario")
+            team = req.team or (sc.name if is_valid_id(sc.name) else "team")
+            params = {**sc.section("planner"), **req.options.planner}
+            plan_id = self._next_plan_id()
+            if ctx is not None:
+                ctx["plan_id"] = plan_id
             if self._was_cancelled(req.request_id):  # a cancel that came in while it was resolved
                 ev.set()
             job = PlanJob(request=req, scenario=sc, team=team, planner_params=params, timeout_s=float(timeout),

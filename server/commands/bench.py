@@ -34,6 +34,7 @@ SUITES = {
     "refine": "server.experiments.refine:bench",
     "planner": "server.experiments.planner_suite:bench",
     "e2e": "server.experiments.e2e:bench",
+    "fuzz": "server.experiments.fuzz:bench",
 }
 """Suite name -> "module:function"; later suites (apf, formation) add one line each."""
 
