@@ -30,7 +30,9 @@ ROOT = Path(__file__).resolve().parents[2]
 SCENARIO = "ch6_tri_line"  # three trackers: a leader on a reference line, two followers in formation
 AGENTS = ("r1", "r2", "r3")
 TIME_SCALE = 4.0
-WAIT_S = 30.0  # bound of any single wait (process start on loaded cores, reconnection)
+WAIT_S = 30.0  # bound of any single wait (reconnection, a state, a reply)
+START_WAIT_S = 90.0  # six Python processes importing numpy/scipy/zenoh at once on two shared cores: ~10 s idle,
+# 30 s seen at load 7
 
 
 def _tvf_cmd() -> list[str]:
@@ -89,7 +91,7 @@ class Proc:
 
 def _router(ep: str, logdir: Path, name: str = "router") -> Proc:
     r = Proc(name, ["router", "--listen", ep, "--lifetime", "150"], logdir)
-    assert r.wait_for("listening on"), r.text()
+    assert r.wait_for("listening on", START_WAIT_S), r.text()
     return r
 
 
@@ -143,7 +145,7 @@ def team(tmp_path_factory):
                                 f"{TIME_SCALE:g}", "--epoch", epoch, "--rate", "20", "--lifetime", "150",
                                 "--log", str(logdir / f"{a}.json")], logdir)
         for name in ("pa", "pb", *AGENTS):
-            assert procs[name].wait_for("ready"), f"{name} did not start: {procs[name].text()}"
+            assert procs[name].wait_for("ready", START_WAIT_S), f"{name} did not start: {procs[name].text()}"
         session = open_session(TransportConfig(mode="client", connect=(ep,)))
         keys = Keys("tvf/v1")
         states = StateLog(session, keys)
@@ -232,7 +234,11 @@ def test_router_restarted_every_session_reconnects(team):
     t_up = time.time()
     # the trackers' sessions and this test's (its subscriber) reconnect: states flow through the new router
     assert states.wait_all_since(t_up), "the trackers (or this session) did not reconnect"
-    # the planners' sessions too: each answers on its own key again (queryable and liveliness re-declared)
+    # the planners' sessions too: their liveliness tokens are back and each answers on its own key again
+    end = time.monotonic() + WAIT_S
+    while time.monotonic() < end and not {"pa", "pb"} <= set(client.list_planners(team["session"], timeout_s=0.5)):
+        time.sleep(0.1)
+    assert {"pa", "pb"} <= set(client.list_planners(team["session"], timeout_s=1.0))
     for pid in ("pa", "pb"):
         assert client.plan(SCENARIO, 15, session=team["session"], planner_id=pid).planner_id == pid
     for name in ("pa", "pb", *AGENTS):
