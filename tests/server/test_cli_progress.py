@@ -98,12 +98,15 @@ def test_busy_is_silent_for_quick_work_and_reports_slow_work(monkeypatch):
     monkeypatch.setattr(P, "PLAIN_INTERVAL_S", 0.0)
     s = io.StringIO()
     with P.busy("slow", delay_s=0.0, stream=s) as b:
-        for i in range(12):  # the watcher wakes every 0.5 s and prints the note when it changed
+        end, i = time.monotonic() + 10.0, 0
+        while time.monotonic() < end and "s, iteration" not in s.getvalue():  # the watcher wakes every 0.5 s
             b.note(f"iteration {i}")
-            time.sleep(0.1)
+            i += 1
+            time.sleep(0.05)
+        b.note("iteration last")
     lines = s.getvalue().splitlines()
     assert lines[0] == "  slow …" and lines[-1].startswith("  slow: done in ")
-    assert "iteration 11" in lines[-1]
+    assert "iteration last" in lines[-1]
     assert any("s, iteration" in ln for ln in lines[1:-1])
 
 
