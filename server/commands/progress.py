@@ -286,6 +286,20 @@ class fraction_callback:
     def close(self) -> None:
         self.task.close()
 
+    def fail(self) -> None:
+        """End without a ``done`` line (the work raised)."""
+        self.task.__exit__(RuntimeError, RuntimeError(), None)
+
+    def __enter__(self) -> fraction_callback:
+        return self
+
+    def __exit__(self, typ, exc, tb) -> bool:
+        if exc is None:
+            self.close()
+        else:
+            self.fail()
+        return False
+
 
 class suite_callback:
     """``f(label, fraction)`` — the bench suites' hook (server/experiments): ``label`` names the case being run,

@@ -251,11 +251,8 @@ def run(args) -> int:
             hook = apf_from_scenario(sc, method, variant=args.avoid_variant, overrides=over)
         sim = simulation_from_scenario(sc, args.controller, seed=args.seed, sim_overrides=sim_over,
                                        controller_overrides=ctrl_over, avoidance=hook, formation=fhook)
-        bar = fraction_callback(f"simulating {label}")
-        try:
+        with fraction_callback(f"simulating {label}") as bar:
             res = sim.run(progress=bar)
-        finally:
-            bar.close()
     except ControllerError:
         raise  # -> exit 2 with its message (cli.main)
     written = []
@@ -286,14 +283,10 @@ def run(args) -> int:
                         written.append(fp.plot_zeta_height(res, f"{base}_zeta_height.png", title=sc.name))
                 b.note(f"{len([w for w in written if w is not None and Path(w).parent == plot_dir])} figures")
         if gif is not None:
-            frames = fraction_callback(f"rendering the animation {gif} ({min(max(2, args.frames), len(res.times))} "
-                                       "frames)")
-            try:
-                with writing(gif, "--animate"):
-                    written.append(plots.animate(res, gif, world=sc.world, max_frames=max(2, args.frames),
-                                                 title=f"{sc.name} ({args.controller.upper()})", progress=frames))
-            finally:
-                frames.close()
+            n_frames = min(max(2, args.frames), len(res.times))
+            with writing(gif, "--animate"), fraction_callback(f"rendering the animation {gif} ({n_frames} frames)") as f:
+                written.append(plots.animate(res, gif, world=sc.world, max_frames=max(2, args.frames),
+                                             title=f"{sc.name} ({args.controller.upper()})", progress=f))
     avoid = "" if method == "none" else f" + {method} APF"
     form = "" if fhook is None else f" + {fmode} formation"
     print(f"{sc.name} {args.controller}{avoid}{form}: {describe_run(res, sc)}")

@@ -88,6 +88,12 @@ def test_counter_without_total_and_failed_task():
         with P.task("failing", 1.0, unit="%", stream=s) as t:
             raise RuntimeError("x")
     assert "done" not in s.getvalue()  # a failure is not "done"
+    s = io.StringIO()
+    with pytest.raises(RuntimeError):
+        with P.fraction_callback("simulating", stream=s) as cb:
+            cb(0.5)
+            raise RuntimeError("x")
+    assert s.getvalue() == "  simulating …\n"
 
 
 def test_busy_is_silent_for_quick_work_and_reports_slow_work(monkeypatch):
