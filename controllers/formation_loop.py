@@ -545,10 +545,28 @@ class PlannedLeadersFormation:
         if len(self.offsets) != n or self.leaders.max() >= n:
             raise ControllerValueError(f"offsets and leader indices must match the team of {n}")
         self.ids = sim.team.ids
-        dt = sim.config.dt
-        T = sim.n_steps + 1
+        self.dt = sim.config.dt
+        self._n_steps = sim.n_steps
+        self._arrays()
+        A, b = build_topology(self.offsets, self.leaders, n_neighbours=self.n_neighbours, leader_links=False)
+        self.graph = CommGraph(ids=self.ids, adjacency=A, pinning=b)
+        self._first = True
+
+    def set_trajectories(self, trajectories: Mapping) -> None:
+        """Replace the leaders' trajectories (same leaders) from now on: a replanned leg.  The references are
+        recomputed over the whole horizon; rows before a switch do not change when the new trajectories equal
+        the old ones up to it (planner.replan's are)."""
+        tr = dict(trajectories)
+        if sorted(tr) != self.leaders.tolist():
+            raise ControllerValueError(f"set_trajectories needs the same leaders {self.leaders.tolist()}, got {sorted(tr)}")
+        self.trajectories = tr
+        self._arrays()
+
+    def _arrays(self) -> None:
+        n = len(self.offsets)
+        dt = self.dt
+        T = self._n_steps + 1
         ts = np.arange(T) * dt
-        self.dt = dt
         P = np.zeros((T, n, 2))
         V = np.zeros((T, n, 2))
         Acc = np.zeros((T, n, 2))
@@ -578,9 +596,6 @@ class PlannedLeadersFormation:
         R[:], Rv[:], Ra[:] = common[:, None], common_v[:, None], common_a[:, None]
         R[:, L], Rv[:, L], Ra[:, L] = P[:, L] - D[:, L], V[:, L] - Dr[:, L], Acc[:, L]
         self.R, self.Rv, self.Ra = R, Rv, Ra
-        A, b = build_topology(self.offsets, L, n_neighbours=self.n_neighbours, leader_links=False)
-        self.graph = CommGraph(ids=self.ids, adjacency=A, pinning=b)
-        self._first = True
 
     def __call__(self, t, positions, headings, points):
         k = min(int(round(t / self.dt)), len(self.D) - 1)

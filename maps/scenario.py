@@ -129,6 +129,17 @@ class Scenario:
     """Virtual-leader reference: ``{"type": point|line|circle|spiral|waypoints, ...}``."""
     parameters: Mapping = field(default_factory=lambda: MappingProxyType({}))
     """Section -> {name: value} overrides for controller / apf / planner / sim / formation / lidar / roles."""
+    unmapped: tuple = ()
+    """Obstacles of :attr:`world` (the world the robots and their LiDARs are in) that the map given to the
+    planner does not have (``world.unmapped``): what a team discovers while driving (incremental replanning)."""
+
+    @property
+    def map_world(self) -> World:
+        """The world as the planner's map shows it: :attr:`world` without the :attr:`unmapped` obstacles."""
+        if not self.unmapped:
+            return self.world
+        keep = tuple(o for o in self.world.primitives if not any(o is u for u in self.unmapped))
+        return World(bounds=self.world.bounds, primitives=keep, grid=self.world.grid)
 
     @property
     def ids(self) -> tuple[str, ...]:
@@ -280,7 +291,7 @@ def _relative_to_any(path: Path, dirs) -> str:
 
 
 def _parse_world(p: _P, w, base_dir: Path | None, map_dirs=None):
-    p.mapping(w, "world", (), ("bounds", "resolution", "obstacles", "map"))
+    p.mapping(w, "world", (), ("bounds", "resolution", "obstacles", "map", "unmapped"))
     res = p.number(w.get("resolution", 0.05), "world.resolution", lo=0, lo_open=True)
     if res > 1.0:
         raise p.err("world.resolution", f"expected at most 1 m per cell, got {res}")
@@ -305,6 +316,9 @@ def _parse_world(p: _P, w, base_dir: Path | None, map_dirs=None):
             what = f"map file not found: {mp}" if not Path(mp).is_file() else str(exc)
             raise p.err("world.map", what) from exc
     obstacles = tuple(_parse_obstacle(p, o, f"world.obstacles[{i}]") for i, o in enumerate(w.get("obstacles") or []))
+    if "unmapped" in w and not isinstance(w["unmapped"], list):
+        raise p.err("world.unmapped", "expected a list of obstacles (as world.obstacles)")
+    unmapped = tuple(_parse_obstacle(p, o, f"world.unmapped[{i}]") for i, o in enumerate(w.get("unmapped") or []))
     if "bounds" in w:
         b = p.vec(w["bounds"], "world.bounds", 4)
         if b[2] <= b[0] or b[3] <= b[1]:
@@ -314,7 +328,7 @@ def _parse_world(p: _P, w, base_dir: Path | None, map_dirs=None):
         bounds = grid.extent
     else:
         raise p.err("world", "needs 'bounds' (or a 'map' file that gives them)")
-    return World(bounds=bounds, primitives=obstacles, grid=grid), res
+    return World(bounds=bounds, primitives=obstacles + unmapped, grid=grid), res, unmapped
 
 
 def _parse_agent(p: _P, a, path) -> AgentSpec:
@@ -465,7 +479,7 @@ def parse_scenario(doc, *, source: str = "<scenario>", base_dir: Path | None = N
     if top["schema"] != SCHEMA:
         raise p.err("schema", f"expected {SCHEMA!r}, got {top['schema']!r}")
     name = p.ident(top["name"], "name")
-    world, res = _parse_world(p, top["world"], base_dir, map_dirs)
+    world, res, unmapped = _parse_world(p, top["world"], base_dir, map_dirs)
     team = top["team"]
     if not isinstance(team, list) or not team:
         raise p.err("team", "expected a non-empty list of agents")
@@ -489,7 +503,7 @@ def parse_scenario(doc, *, source: str = "<scenario>", base_dir: Path | None = N
     params = _parse_parameters(p, top.get("parameters") or {})
     sc = Scenario(name=name, description=str(top.get("description", "")), source=source, world=world, resolution=res,
                   agents=agents, goals=goals, formation=formation, formation_set=fset, topology=topology,
-                  pinned=pinned, reference=reference, parameters=params)
+                  pinned=pinned, reference=reference, parameters=params, unmapped=unmapped)
     if check_collisions:
         check_scenario_collisions(sc)
     return sc

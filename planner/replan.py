@@ -35,7 +35,7 @@ import gtsam
 import numpy as np
 
 from .errors import InvalidProblemError
-from .graph import build_graph, check_positions, interval_obstacle_factor, values_to_states, _spheres
+from .graph import _local_obstacle_fn, _spheres, build_graph, check_positions, values_to_states
 from .factors.priors import state_prior_linear_factor
 from .planner import PlanProblem, PlanResult, PlanStatus, _adaptive_check_inter, dense_check, plan
 from .trajectory import Trajectory
@@ -107,6 +107,27 @@ def _box_distance(P: np.ndarray, boxes: np.ndarray) -> np.ndarray:
     return np.sqrt(dx * dx + dy * dy).min(axis=1)
 
 
+def _memoised_obstacle(noise, k0, k1, fn) -> gtsam.CustomFactor:
+    """The interval obstacle factor ``fn(x0, x1, jac)`` on (k0, k1), answering repeated calls at the same two states
+    from a one-entry memo (error and Jacobians are computed together)."""
+    memo = {}
+    k0, k1 = int(k0), int(k1)
+
+    def cb(this, values, H):
+        x0, x1 = values.atVector(k0), values.atVector(k1)
+        key = x0.tobytes() + x1.tobytes()
+        got = memo.get(key)
+        if got is None:
+            got = fn(x0, x1, True)
+            memo.clear()
+            memo[key] = got
+        if H is not None:
+            H[0], H[1] = got[1]
+        return got[0]
+
+    return gtsam.CustomFactor(noise, [k0, k1], cb)
+
+
 class IncrementalPlanner:
     """The current plan of a team in iSAM2 (module docstring).
 
@@ -150,18 +171,31 @@ class IncrementalPlanner:
         dl = gtsam.ISAM2DoglegParams()
         ip.setOptimizationParams(dl)
         self.isam = gtsam.ISAM2(ip)
-        res = self.isam.update(built.graph, built.initial)
         self.problem = prob
         self.params = p
         self.layout = built.layout
         self.times = times
         self.states = X  # the current plan's support states (A, N1, D)
+        self._offsets, self._radii, self._nsph = _spheres(prob.agents, prob.dim)
+        self._reach = p.epsilon + float(np.max(self._radii)) + float(np.max(np.abs(self._offsets))) + REACH_MARGIN_M
+        from .factors.obstacle import check_coefficients
+
+        self._coef = check_coefficients(built.layout.dt, p.check_inter)[1]
+        # obstacle factors only where the map is within reach of the interval (elsewhere the hinge is zero and
+        # stays zero for any step shorter than REACH_MARGIN_M; replan() adds them where the estimate comes near)
+        self.active = self._interval_clearance(X, problem.sdf) <= self._reach      # (A, N)
+        g, tags = gtsam.NonlinearFactorGraph(), []
+        for i, tag in enumerate(built.tags):
+            if tag[0] == "obstacle" and not self.active[tag[1], tag[2]]:
+                continue
+            g.add(built.graph.at(i))
+            tags.append(tag)
+        res = self.isam.update(g, built.initial)
         self.index: dict = {}
-        for tag, i in zip(built.tags, res.getNewFactorsIndices()):
+        for tag, i in zip(tags, res.getNewFactorsIndices()):
             self.index.setdefault(tag, []).append(int(i))
         self.sdf = problem.sdf
         self.priors = {a: ("prior", a, 0) for a in range(len(prob.agents))}
-        self._offsets, self._radii, self._nsph = _spheres(prob.agents, prob.dim)
         self.variables = int(X.shape[0] * X.shape[1])
         self.t_offset = float(getattr(self, "_next_offset", 0.0))
         """[s] plan time of the graph's first support state (after a batch fallback: the switch time)."""
@@ -170,22 +204,42 @@ class IncrementalPlanner:
         """(A, N1, 2·dim) the current iSAM2 estimate of every support state."""
         return values_to_states(self.isam.calculateEstimate(), self.layout)
 
-    def _affected_intervals(self, X: np.ndarray, k_s: int, regions) -> list[tuple[int, int]]:
-        """(agent, interval) pairs from ``k_s`` on whose check points come within reach of a changed region."""
-        from .factors.obstacle import check_coefficients
-
+    def _interval_clearance(self, X: np.ndarray, sdf) -> np.ndarray:
+        """(A, N) smallest SDF value over each interval's check points (agent centres; the last interval also t_N)."""
         L = self.layout
         A, N = L.n_agents, L.n_support - 1
+        Pc, Pe = check_positions(X, self._coef)  # (A, N, T, dim), (A, dim)
+        T = Pc.shape[2]
+        d = np.asarray(sdf.distance(Pc[..., :2].reshape(-1, 2)), dtype=float).reshape(A, N, T).min(axis=2)
+        d[:, -1] = np.minimum(d[:, -1], np.asarray(sdf.distance(Pe[:, :2]), dtype=float))
+        return d
+
+    def _affected_intervals(self, X: np.ndarray, k_s: int, regions) -> np.ndarray:
+        """(A, N) bool: intervals from ``k_s`` on whose check points come within reach of a changed region."""
+        L = self.layout
+        A, N = L.n_agents, L.n_support - 1
+        out = np.zeros((A, N), dtype=bool)
         if regions is None:
-            return [(a, k) for a in range(A) for k in range(k_s, N)]
+            out[:, k_s:] = True
+            return out
         boxes = np.asarray(regions, dtype=float).reshape(-1, 4)
-        reach = (self.params.epsilon + float(np.max(self._radii)) + float(np.max(np.abs(self._offsets)))
-                 + REACH_MARGIN_M)
-        Pc, Pe = check_positions(X, check_coefficients(L.dt, self.params.check_inter)[1])  # (A, N, T, dim), (A, dim)
+        Pc, Pe = check_positions(X, self._coef)
         T = Pc.shape[2]
         d = _box_distance(Pc[..., :2].reshape(-1, 2), boxes).reshape(A, N, T).min(axis=2)
         d[:, -1] = np.minimum(d[:, -1], _box_distance(Pe[:, :2], boxes))
-        return [(int(a), int(k)) for a, k in np.argwhere(d[:, k_s:] <= reach) + [0, k_s]]
+        out[:, k_s:] = d[:, k_s:] <= self._reach
+        return out
+
+    def _obstacle_factor(self, a: int, k: int, sdf):
+        """The interval's obstacle factor against ``sdf``, its callback memoised on the two states it reads: iSAM2's
+        dogleg evaluates a factor at the same linearisation point several times per update (measured: ~6 calls
+        per factor per update without the memo)."""
+        L, p = self.layout, self.params
+        nS = int(self._nsph[a])
+        s, t = L.check_start[k], L.check_start[k + 1]
+        noise = gtsam.noiseModel.Isotropic.Sigma(int((t - s) * nS), p.sigma_obs)
+        fn = _local_obstacle_fn(L.coef[s:t], sdf, self._offsets[a, :nS], self._radii[a, :nS], p.epsilon)
+        return _memoised_obstacle(noise, L.keys[a, k], L.keys[a, k + 1], fn)
 
     # ------------------------------------------------------------------ replan
     def replan(self, sdf, *, t_switch: float, states: dict | None = None, regions=None, max_updates: int = 30,
@@ -224,31 +278,43 @@ class IncrementalPlanner:
             tags.append(tag)
             self.priors[a] = tag
         affected = self._affected_intervals(X_old, k_s, regions)
-        for a, k in affected:
+        want = np.zeros_like(affected)
+        want[:, k_s:] = self._interval_clearance(X_old, sdf)[:, k_s:] <= self._reach
+        replaced = 0
+        for a, k in np.argwhere((affected & self.active) | (want & ~self.active)):
+            a, k = int(a), int(k)
             remove += self.index.pop(("obstacle", a, k), [])
-            nS = int(self._nsph[a])
-            s, t = L.check_start[k], L.check_start[k + 1]
-            noise = gtsam.noiseModel.Isotropic.Sigma(int((t - s) * nS), p.sigma_obs)
-            new.add(interval_obstacle_factor(L, a, k, sdf, self._offsets[a, :nS], self._radii[a, :nS], p.epsilon, noise))
-            tags.append(("obstacle", a, k))
-        res = self.isam.update(new, gtsam.Values(), remove)
-        for tag, i in zip(tags, res.getNewFactorsIndices()):
-            self.index.setdefault(tag, []).append(int(i))
-        relin = int(res.getVariablesRelinearized())
-        reelim = int(res.getVariablesReeliminated())
-        updates = 1
-        X = self.estimate()
-        while updates < max_updates:
-            if cancel is not None and (cancel() if callable(cancel) else cancel.is_set()):
-                break
-            res = self.isam.update()
+            self.active[a, k] = False
+            if want[a, k]:
+                new.add(self._obstacle_factor(a, k, sdf))
+                tags.append(("obstacle", a, k))
+                self.active[a, k] = True
+                replaced += 1
+        relin = reelim = updates = 0
+        X = X_old
+        while True:
+            res = self.isam.update(new, gtsam.Values(), remove)
+            for tag, i in zip(tags, res.getNewFactorsIndices()):
+                self.index.setdefault(tag, []).append(int(i))
             updates += 1
             relin += int(res.getVariablesRelinearized())
             reelim += int(res.getVariablesReeliminated())
             Xn = self.estimate()
             moved = float(np.max(np.abs(Xn - X)))
             X = Xn
-            if moved < tol:
+            # intervals the estimate brought within reach of the map get their obstacle factor at the next update
+            near = np.zeros_like(self.active)
+            near[:, k_s:] = self._interval_clearance(X, sdf)[:, k_s:] <= self._reach
+            new, tags, remove = gtsam.NonlinearFactorGraph(), [], []
+            for a, k in np.argwhere(near & ~self.active):
+                a, k = int(a), int(k)
+                new.add(self._obstacle_factor(a, k, sdf))
+                tags.append(("obstacle", a, k))
+                self.active[a, k] = True
+                replaced += 1
+            if updates >= max_updates or (moved < tol and not tags):
+                break
+            if cancel is not None and (cancel() if callable(cancel) else cancel.is_set()):
                 break
         self.sdf = sdf
         Xs = np.concatenate([X_old[:, :k_s + 1], X[:, k_s + 1:]], axis=1)
@@ -260,18 +326,18 @@ class IncrementalPlanner:
             self.states = Xs
             out = ReplanResult(status=status, trajectories=trajs, mode="incremental", t_switch=float(times[k_s]),
                                k_switch=k_s, updates=updates, relinearized=relin, reeliminated=reelim,
-                               factors_replaced=len(affected), variables=self.variables,
+                               factors_replaced=replaced, variables=self.variables,
                                time_s=time.perf_counter() - t0, min_clearance_m=min(clear.values()),
                                clearance_by_agent=clear, min_separation_m=sep,
-                               message=f"iSAM2: {updates} updates, {len(affected)} obstacle factors replaced")
+                               message=f"iSAM2: {updates} updates, {replaced} obstacle factors replaced")
             return self._with_switch_error(out, old)
         if not fallback:
             return ReplanResult(status=status, trajectories=trajs, mode="incremental", t_switch=float(times[k_s]),
                                 k_switch=k_s, updates=updates, relinearized=relin, reeliminated=reelim,
-                                factors_replaced=len(affected), variables=self.variables,
+                                factors_replaced=replaced, variables=self.variables,
                                 time_s=time.perf_counter() - t0, min_clearance_m=min(clear.values()),
                                 clearance_by_agent=clear, min_separation_m=sep, message=f"iSAM2: {msg}")
-        return self._batch(sdf, old, xs, k_s, t0, updates, relin, reelim, len(affected), cancel, msg)
+        return self._batch(sdf, old, xs, k_s, t0, updates, relin, reelim, replaced, cancel, msg)
 
     def _check(self, sdf, trajs: dict, k_s: int):
         """The planner's dense check of the trajectories from the switch on, against ``sdf``."""
@@ -293,7 +359,12 @@ class IncrementalPlanner:
         prob, times, dim = self.problem, self.times + self.t_offset, self.problem.dim
         agents = tuple(dataclasses.replace(ag, start=xs[i, :dim], start_velocity=xs[i, dim:])
                        for i, ag in enumerate(prob.agents))
-        p = dataclasses.replace(prob.params, factor_mode="batched", time_scaling=False, total_time=None)
+        # the route's horizon at the old plan's pace (its fastest agent's mean speed), not slower: the team keeps
+        # its schedule as well as the detour allows; no time scaling (it would change the switch velocity)
+        pace = max(float(np.sum(np.linalg.norm(np.diff(tr.positions, axis=0), axis=1))) / max(float(tr.times[-1] - tr.times[0]), 1e-9)
+                   for tr in old.values())
+        p = dataclasses.replace(prob.params, factor_mode="batched", time_scaling=False, total_time=None,
+                                nominal_speed=max(prob.params.nominal_speed, min(pace, 100.0)))
         sub = dataclasses.replace(prob, sdf=sdf, agents=agents, params=p, initial=None)
         r = plan(sub, cancel=cancel)
         ts = float(times[k_s])

@@ -497,7 +497,7 @@ def build_problem(scenario, *, use_formation: bool = True, overrides: dict | Non
         prm = dataclasses.replace(prm, use_formation=False)
     if not (isinstance(reference_step_s, (int, float)) and math.isfinite(reference_step_s) and reference_step_s > 0):
         raise InvalidProblemError(f"reference_step_s must be a positive number of seconds, got {reference_step_s!r}")
-    sdf = world_sdf(sc.world, sc.resolution, check=check)
+    sdf = world_sdf(sc.map_world, sc.resolution, check=check)  # the planner's map: no unmapped obstacles
     notes: list = []
     if sc.formation is None:
         if sc.reference is not None:

@@ -35,6 +35,7 @@ SUITES = {
     "planner": "server.experiments.planner_suite:bench",
     "e2e": "server.experiments.e2e:bench",
     "fuzz": "server.experiments.fuzz:bench",
+    "replan": "server.experiments.replan:bench",
 }
 """Suite name -> "module:function"; later suites (apf, formation) add one line each."""
 

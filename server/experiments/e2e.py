@@ -40,9 +40,11 @@ RMS_TOL_M = 0.05
 
 
 def all_cases() -> tuple[str, ...]:
-    from maps.scenario import list_scenarios
+    """Every bundled scenario the pipeline serves: not the replan_* ones, whose worlds have obstacles the
+    planner's map lacks (the service does not replan yet: ``tvf bench replan`` runs them in tvf sim)."""
+    from maps.scenario import list_scenarios, load_scenario
 
-    return tuple(list_scenarios())
+    return tuple(n for n in list_scenarios() if not load_scenario(n).unmapped)
 
 
 def _r(x, nd=4):

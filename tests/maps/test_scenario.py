@@ -121,3 +121,26 @@ def test_map_server_scenario_matches_primitive_twin():
     near = np.abs(d_prim) < 1.0
     # rasterisation (cell centre test) + EDT between centres: at most ~1.5 cells apart
     assert np.max(np.abs(d_grid[near] - d_prim[near])) <= 1.5 * 0.05 + 1e-9
+
+
+def test_unmapped_obstacles_are_in_the_world_but_not_in_the_map():
+    """world.unmapped: obstacles the robots (and their LiDARs, collision tests) meet but the planner's map lacks."""
+    d = _base()
+    d["world"]["unmapped"] = [{"type": "rectangle", "center": [4.0, 1.0], "size": [0.4, 0.4]}]
+    sc = parse_scenario(d, source="u.yaml")
+    assert len(sc.unmapped) == 1 and len(sc.world.primitives) == 2 and len(sc.map_world.primitives) == 1
+    p = np.array([[4.0, 1.0]])
+    assert sc.world.distance(p)[0] < 0 < sc.map_world.distance(p)[0]
+    assert sc.map_world.bounds == sc.world.bounds
+    with pytest.raises(ScenarioError, match="list of obstacles") as ei:
+        parse_scenario(_mut(lambda d: d["world"].update(unmapped={"type": "circle"})), source="u.yaml")
+    assert ei.value.path == "world.unmapped"
+    with pytest.raises(ScenarioError, match="radius") as ei:
+        parse_scenario(_mut(lambda d: d["world"].update(unmapped=[{"type": "circle", "center": [1, 1]}])), source="u.yaml")
+    assert ei.value.path == "world.unmapped[0]"
+    # a start inside an unmapped obstacle is still a collision (the robot is in the real world)
+    with pytest.raises(CollisionError):
+        parse_scenario(_mut(lambda d: (d["world"].update(unmapped=[{"type": "circle", "center": [0.5, 0.5], "radius": 0.3}]))),
+                       source="u.yaml")
+    plain = load_scenario("ch5_gap")
+    assert plain.unmapped == () and plain.map_world is plain.world

@@ -1,0 +1,87 @@
+"""Incremental (iSAM2) vs batch replanning of a 2-leader plan when the map changes (planner.replan, issue 16).
+
+Cases: a 0.6 m box dropped on one leader's straight route (incremental), and the planned gap of a wall closed
+with another one opened (the incremental solution stays in collision: batch fallback with the route search).
+Batch = ``planner.plan`` from the same switch states on the new map (what the fallback runs), in the same run.
+"""
+from __future__ import annotations
+
+import dataclasses
+import statistics
+import time
+
+from maps import Rectangle, World
+from planner import PlanAgent, PlannerParams, PlanProblem, plan
+from planner.replan import IncrementalPlanner
+
+REPS = 5
+
+
+def _two_leaders(sdf, spacing: float = 1.0) -> PlanProblem:
+    ag = (PlanAgent(id="L1", start=[1.0, 3.0 + spacing / 2], goal=[9.0, 3.0 + spacing / 2]),
+          PlanAgent(id="L2", start=[1.0, 3.0 - spacing / 2], goal=[9.0, 3.0 - spacing / 2]))
+    return PlanProblem(sdf=sdf, agents=ag, formation={("L1", "L2"): [0.0, spacing]}, params=PlannerParams())
+
+
+def _cases():
+    open_sdf = World(bounds=(0, 0, 10, 6)).sdf(0.05)
+    box = World(bounds=(0, 0, 10, 6), primitives=(Rectangle(center=[6.0, 3.7], size=[0.6, 0.6]),)).sdf(0.05)
+    gap = World(bounds=(0, 0, 10, 6), primitives=(Rectangle(center=[4.0, 1.1], size=[0.4, 2.2]),
+                                                  Rectangle(center=[4.0, 4.9], size=[0.4, 2.2]))).sdf(0.05)
+    closed = World(bounds=(0, 0, 10, 6), primitives=(Rectangle(center=[4.0, 3.6], size=[0.4, 4.8]),
+                                                     Rectangle(center=[4.0, 0.1], size=[0.4, 0.2]))).sdf(0.05)
+    yield "box on the route", _two_leaders(open_sdf), box, [[5.7, 3.4, 6.3, 4.0]], 0.25
+    yield "gap closed, another open", _two_leaders(gap, 0.6), closed, None, 0.15
+
+
+def closed_loop() -> str:
+    """`tvf bench replan`'s table: the bundled replan_* scenarios in tvf sim's closed loop (TSMC + novel APF)."""
+    from server.experiments.replan import bench
+
+    out = bench(progress=lambda label, frac: None)
+    return out["markdown"]
+
+
+def run() -> str:
+    loop = closed_loop()
+    rows = []
+    for name, prob, sdf1, regions, frac in _cases():
+        r = plan(prob)
+        inc, bat, last = [], [], None
+        for _ in range(REPS):
+            ip = IncrementalPlanner(prob, r)
+            out = ip.replan(sdf1, t_switch=frac * r.total_time_s, regions=regions, max_updates=15)
+            inc.append(out.time_s)
+            last = out
+            k = out.k_switch
+            agents = tuple(dataclasses.replace(ag, start=r.trajectories[ag.id].states[k, :2],
+                                               start_velocity=r.trajectories[ag.id].states[k, 2:]) for ag in prob.agents)
+            sub = dataclasses.replace(prob, sdf=sdf1, agents=agents,
+                                      params=dataclasses.replace(prob.params, time_scaling=False))
+            t0 = time.perf_counter()
+            plan(sub)
+            bat.append(time.perf_counter() - t0)
+        mi, mb = statistics.median(inc), statistics.median(bat)
+        rows.append((name, last.mode, str(last.status.value if hasattr(last.status, "value") else last.status),
+                     f"{mi * 1e3:.1f}", f"{mb * 1e3:.1f}", f"{mi / mb:.2f}", str(last.updates),
+                     f"{last.relinearized}/{last.updates * last.variables}", str(last.factors_replaced),
+                     f"{last.min_clearance_m:.3f}", f"{last.switch_error_m:.1e} / {last.switch_error_m_s:.1e}"))
+    head = ("| case | mode | status | replan median [ms] | batch plan() median [ms] | ratio | iSAM2 updates | "
+            "variables relinearised / (updates × variables) | obstacle factors replaced | min clearance [m] | "
+            "switch error [m / m/s] |")
+    sep = "|" + "---|" * 11
+    body = "\n".join("| " + " | ".join(r) + " |" for r in rows)
+    return ("## Incremental replanning (iSAM2) vs batch\n\n"
+            "Closed loop (`tvf bench replan`): each replan_* scenario has obstacles the planner's map lacks; the "
+            "team's LiDAR scans feed a live map (maps.live_map), triggers ask for a replan, iSAM2 replans the "
+            "leaders (batch fallback with the route search when it stays in collision). Latency: wall time from "
+            "the scan step that revealed the obstacle to the new trajectories in the loop. incremental / batch: "
+            "the replan's time over a planner.plan from the same switch states on the same field, same run.\n\n"
+            + loop + "\n"
+            f"Replanner alone (planner.replan on fixed fields): `bench/bench_replan.py`, {REPS} repetitions each, 2 leaders, 50 support states, 5 cm SDF. The replan "
+            "time includes the dense check; for the fallback case it includes the failed incremental attempt and "
+            "the batch plan.\n\n" + head + "\n" + sep + "\n" + body + "\n")
+
+
+if __name__ == "__main__":
+    print(run())
