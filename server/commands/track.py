@@ -2,9 +2,10 @@
 
 The robot follows its role from ``<p>/teams/<team>/roles``: a leader its planned trajectory, a follower its
 formation slot from its neighbours' published states (TSMC + novel LiDAR APF on the built-in simulated
-plant by default).  Prints one ready line and, at the end, one summary line.  Exit codes: 0 stopped by a
-signal or ``--lifetime``; 1 the controller failed (e.g. a non-finite command); 2 bad input (unknown agent or
-scenario, bad flag); 3 the router cannot be reached.
+plant by default).  Prints one ready line and, at the end, one summary line (and ``wrote LOG`` on stderr
+for ``--log``).  Exit codes: 0 stopped by a signal or ``--lifetime``; 1 the controller failed (e.g. a
+non-finite command); 2 bad input (unknown agent or scenario, bad flag, a ``--start`` outside the map or in
+an obstacle); 3 the router cannot be reached.
 """
 from __future__ import annotations
 
@@ -182,6 +183,10 @@ def run(args) -> int:
     print(f"tvf track: {tr.agent} stopping in mode {tr.mode} (role {tr.view.role or '-'}): {s['steps']} steps, "
           f"{s['published']} states published, collisions {s['collisions_obstacle']} obstacle / "
           f"{s['collisions_agent']} agent{clr}", flush=True)
+    if cfg.log_path and os.path.isfile(cfg.log_path):  # written by tr.close()
+        from ._common import report_written
+
+        report_written([cfg.log_path])
     return 0
 
 

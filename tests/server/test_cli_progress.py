@@ -248,3 +248,11 @@ def test_a_real_terminal_gets_a_bar():
     err = b"".join(chunks).decode("utf-8", "replace")
     assert p.returncode == 1, err  # a 1 s run times out
     assert "\rsimulating ch3_six_agents tsmc: 100%|" in err and "simulating ch3_six_agents tsmc …" not in err
+
+
+def test_track_lists_its_run_log(router, tmp_path, capsys):
+    log = tmp_path / "r1.json"
+    assert main(["track", "--agent", "r1", "--scenario", "ch5_gp_case1", "--connect", router.endpoints[0],
+                 "--lifetime", "0.5", "--log", str(log)]) == 0
+    err = capsys.readouterr().err
+    assert log.is_file() and err.splitlines()[-1] == f"wrote {log}"
