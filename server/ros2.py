@@ -37,7 +37,8 @@ from .schema import AgentTrajectory, RobotState
 
 __all__ = ["PATH", "ODOMETRY", "TWIST", "LASERSCAN", "POSE_COV", "POSE", "typestore", "yaw_to_quaternion",
            "quaternion_to_yaw", "path_start", "trajectory_to_path", "trajectory_to_path_cdr", "path_cdr_to_arrays",
-           "state_to_odometry", "state_to_odometry_cdr", "odometry_cdr_to_state", "odometry_frames", "OdomFrame",
+           "state_to_odometry", "state_to_odometry_cdr", "odometry_cdr_to_state", "odometry_decode", "odometry_frames",
+           "OdomFrame",
            "pose_cdr_to_xyyaw", "pose_cdr", "laserscan_cdr", "laserscan_from_cdr", "laserscan_to_beams",
            "HOVER", "register_crazyflie_types", "hover_cdr", "hover_from_cdr", "tilt_of_quaternion",
            "Ros2Publisher", "service_publisher", "tracker_publisher"]
@@ -174,10 +175,19 @@ def state_to_odometry_cdr(state: RobotState, *, frame_id: str = FRAME, child_fra
                                                              stamp=stamp), ODOMETRY))
 
 
+def odometry_decode(data: bytes, *, team: str | None = None, stamp: float = 0.0) -> tuple[str, str, RobotState]:
+    """``(header.frame_id, child_frame_id, state)`` of an Odometry in CDR (one decode)."""
+    m = typestore().deserialize_cdr(bytes(data), ODOMETRY)
+    return m.header.frame_id, m.child_frame_id, _odometry_state(m, team, stamp)
+
+
 def odometry_cdr_to_state(data: bytes, *, team: str | None = None, stamp: float = 0.0) -> RobotState:
     """Decode an Odometry back into a :class:`RobotState` (agent from ``child_frame_id``'s namespace; ``t`` = the
     header stamp; frames are not checked here — :func:`odometry_frames`)."""
-    m = typestore().deserialize_cdr(bytes(data), ODOMETRY)
+    return _odometry_state(typestore().deserialize_cdr(bytes(data), ODOMETRY), team, stamp)
+
+
+def _odometry_state(m, team, stamp) -> RobotState:
     q = m.pose.pose.orientation
     yaw = quaternion_to_yaw(q.x, q.y, q.z, q.w)
     c, s = math.cos(yaw), math.sin(yaw)
@@ -349,6 +359,24 @@ def tilt_of_quaternion(x: float, y: float, z: float, w: float) -> tuple[float, f
     return c * tb_x - s * tb_y, s * tb_x + c * tb_y
 
 
+@lru_cache(maxsize=1)
+def _warm_up() -> None:
+    """Load the typestore and run every message type tvf sends or reads through rosbags once (~0.1–0.3 s the
+    first time in a process; a tracker's first control step would otherwise stall that long)."""
+    ts = typestore()
+    st = RobotState(agent="a", t=0.0, stamp=0.0, x=0.0, y=0.0, yaw=0.0)
+    for cdr, msgtype in ((state_to_odometry_cdr(st), ODOMETRY), (laserscan_cdr(
+            [1.0], angle_min=0.0, angle_increment=0.1, range_min=0.1, range_max=1.0, stamp=0.0, frame_id=""), LASERSCAN),
+            (pose_cdr("map", 0.0, 0.0, 0.0), POSE_COV), (pose_cdr("map", 0.0, 0.0, 0.0, msgtype=POSE), POSE)):
+        ts.deserialize_cdr(cdr, msgtype)
+    ty = ts.types
+    path = ty[PATH](header=_header(0.0, ""), poses=[])
+    ts.deserialize_cdr(bytes(ts.serialize_cdr(path, PATH)), PATH)
+    twist = ty[TWIST](linear=ty["geometry_msgs/msg/Vector3"](x=0.0, y=0.0, z=0.0),
+                      angular=ty["geometry_msgs/msg/Vector3"](x=0.0, y=0.0, z=0.0))
+    ts.deserialize_cdr(bytes(ts.serialize_cdr(twist, TWIST)), TWIST)
+
+
 class Ros2Publisher:
     """Publishes Path / Odometry CDR for tvf (through :class:`server.ros2_link.Ros2Link`, either mode).
 
@@ -367,6 +395,7 @@ class Ros2Publisher:
         self.settings = settings
         self.link = link or Ros2Link(session, settings)
         self._own_link = link is None
+        _warm_up()  # rosbags builds its typestore and (de)serialisers on first use: not in a control step
 
     def publish_trajectory(self, traj: AgentTrajectory, *, t0: float | None = None) -> str:
         """``nav_msgs/Path`` of ``traj`` on ``<agent>/<plan_topic>``; returns the key it went out on."""

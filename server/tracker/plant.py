@@ -205,6 +205,7 @@ class ZenohOdometrySource(StateSource):
         self._lock = threading.Lock()
         self._last: RobotSample | None = None
         self.received = 0
+        self._frames_warned: set[str] = set()
         self._sub = session.declare_subscriber(odom_key, _callback(self._on))
         self._pub = session.declare_publisher(cmd_key, encoding="application/cdr")
 
@@ -216,9 +217,14 @@ class ZenohOdometrySource(StateSource):
 
                 st = RobotState.from_json(data)
             else:
-                from server.ros2 import odometry_cdr_to_state
+                from server.ros2 import odometry_decode
 
-                st = odometry_cdr_to_state(data)
+                frame, _child, st = odometry_decode(data)
+                if frame.strip("/") != "map" and frame not in self._frames_warned:  # taken as map, not silently
+                    self._frames_warned.add(frame)
+                    log.warning("odometry on %s is in frame %r but --state-source zenoh takes it as the map frame; "
+                                "for a robot's own odom frame use --state-source ros2 (placed by --odom-origin / "
+                                "the start pose)", self.odom_key, frame)
         except Exception:
             return
         c, s = math.cos(st.yaw), math.sin(st.yaw)
@@ -289,14 +295,13 @@ class Ros2OdometrySource(StateSource):
                         "--ros-namespace)", self.agent, what, frame, self.map_frame, sorted(self._odom_frames))
 
     def _on_odom(self, data: bytes, _meta) -> None:
-        from server.ros2 import odometry_cdr_to_state, odometry_frames
+        from server.ros2 import odometry_decode
 
-        frame, _child = odometry_frames(data)
+        frame, _child, st = odometry_decode(data)
         kind = self._frame_kind(frame)
         if kind is None:
             self._reject(frame, "odometry")
             return
-        st = odometry_cdr_to_state(data)
         if kind == "odom":
             x, y, yaw, vx, vy = self.origin.to_map(st.x, st.y, st.yaw, st.vx, st.vy)
         else:

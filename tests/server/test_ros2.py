@@ -415,3 +415,28 @@ def test_simulated_tracker_publishes_its_scan_as_laserscan(router, sessions, zu)
     np.testing.assert_allclose(laserscan_to_beams(sc, tr.lidar.n_beams, tr.lidar.angle_increment), tr._ranges[0],
                                rtol=1e-6)
     assert np.isfinite(sc["ranges"]).any()  # the cylinder ahead of r1 at (2.45, 2.55) is within 3.5 m
+
+
+def test_bridge_link_subscription_and_zenoh_source_frame_warning(sessions, zu, caplog):
+    """Bridge mode: a ROS 2 publication on the bare key reaches a Ros2Link subscription (no attachment); the
+    plain --state-source zenoh source warns (once) about an Odometry that is not in the map frame."""
+    from server.ros2_link import Ros2Link, Ros2Settings
+    from server.tracker.plant import ZenohOdometrySource
+
+    a, b = sessions(), sessions()
+    link = Ros2Link(a, Ros2Settings(namespace="bot1"))
+    got = []
+    link.subscribe("/bot1/r1/odom", "nav_msgs/msg/Odometry", lambda cdr, meta: got.append((cdr, meta)))
+    src = ZenohOdometrySource(a, "bot1/r1/odom", "bot1/r1/cmd_vel")
+    try:
+        time.sleep(0.1)
+        st_ = RobotState(agent="r1", t=0.0, stamp=1.7e9, x=1.0, y=2.0, yaw=0.0)
+        with caplog.at_level("WARNING"):
+            for _ in range(2):
+                b.put("bot1/r1/odom", state_to_odometry_cdr(st_, frame_id="odom"))
+            assert zu.wait_until(lambda: len(got) == 2 and src.received == 2, 10)
+    finally:
+        src.close()
+        link.close()
+    assert got[0][1] is None and odometry_cdr_to_state(got[0][0]).x == 1.0
+    assert caplog.text.count("takes it as the map frame") == 1
