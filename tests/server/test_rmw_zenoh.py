@@ -291,3 +291,34 @@ def test_tracker_host_publishes_every_hosted_robot_on_rmw_zenoh(router, client_s
         assert [s for s, _, _ in atts] == [1, 2, 3, 4, 5], key
     assert len({atts[0][2] for atts in got.values()}) == 2  # one GID per publisher
     assert '"sent": {"r1": 5, "r2": 5}' in capsys.readouterr().out
+
+
+def test_humble_and_jazzy_definitions_agree_for_tvf_messages():
+    """server.ros2 serialises with rosbags' Humble store; the Jazzy definitions of every message tvf uses
+    are the same (same type description, hence the same CDR layout)."""
+    for t in (PATH, ODOMETRY, TWIST, LASERSCAN, "geometry_msgs/msg/PoseStamped",
+              "geometry_msgs/msg/PoseWithCovarianceStamped", "rosgraph_msgs/msg/Clock"):
+        assert rz.type_description(t, "humble") == rz.type_description(t, "jazzy"), t
+
+
+def test_tvf_serve_ros2_rmw_zenoh_cli(spawn_planner, client_session, zu):
+    """`tvf serve --ros2 rmw_zenoh --ros-domain 5`: the planner is the rmw_zenoh node tvf_<id> and every
+    published trajectory is a Path on rmw_zenoh's key with an attachment."""
+    from server import client
+    from server.ros2 import path_cdr_to_arrays
+
+    got = {}
+    sub = client_session.declare_subscriber("5/*/formation_plan/**", lambda s: got.setdefault(
+        str(s.key_expr), (s.payload.to_bytes(), rz.parse_attachment(s.attachment.to_bytes()))))
+    try:
+        spawn_planner("pr", "--ros2", "rmw_zenoh", "--ros-domain", "5")
+        assert zu.wait_until(lambda: any("/NN/%/%/tvf_pr" in str(r.ok.key_expr) for r in
+                                         client_session.liveliness().get("@ros2_lv/5/**", timeout=1) if r.ok), 20)
+        rep = client.plan({"scenario": "ch5_gp_case1"}, 10, session=client_session)
+        assert rep.status == "SUCCEEDED"
+        assert zu.wait_until(lambda: len(got) == 4, 10)
+    finally:
+        sub.undeclare()
+    key = rz.topic_key(5, "/r1/formation_plan", PATH)
+    assert key in got and got[key][1][0] == 1  # the first sample of that publisher
+    assert path_cdr_to_arrays(got[key][0])["t"][0] > 1e9  # wall-clock stamps
