@@ -481,7 +481,7 @@ class ScenarioResolver:
         if route and not ms_explicit:  # lower the route's support-state ceiling to what the limits allow
             fit = min(lim.max_support_states // planned, lim.max_check_points // (planned * (ci + 1)),
                       lim.max_pair_states // pairs if pairs else ms, lim.max_total_states // (planned * legs))
-            fit = max(2, fit)
+            fit = max(2, fit, ns)  # never below n_support (the route only ever adds states)
             if fit < ms:
                 ms = ms_pass = fit
         S = max(ns, ms) if route else ns

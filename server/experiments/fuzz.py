@@ -625,8 +625,11 @@ def bench(*, cases=None, seed: int = 0, progress=None, n: int | None = None) -> 
                 ok, why = _alive(session, "tvf/v1", pid_name, 30.0, 5.0)  # warm (imports, first plan)
                 rss0 = _rss_mb(proc.pid)
                 t_last = [0.0]
+                rss10 = [None]
 
                 def prog(done, total, rep, name=name):
+                    if rss10[0] is None and done >= total / 10:
+                        rss10[0] = _rss_mb(proc.pid)
                     if time.monotonic() - t_last[0] > 1.0 or done == total:
                         t_last[0] = time.monotonic()
                         hook(f"fuzz {name}: {done}/{total} requests, {rep.bad} bad, "
@@ -640,6 +643,7 @@ def bench(*, cases=None, seed: int = 0, progress=None, n: int | None = None) -> 
                 rows.append({"case": name, "planner": planner, "requests": rep.n, "seconds": round(rep.seconds, 1),
                              "requests_per_s": round(rep.rps, 1), "bad": rep.bad, "alive_checks": rep.alive_checks,
                              "planner_alive": proc.alive() and ok, "rss_before_mb": round(rss0, 1),
+                             "rss_10pct_mb": round(rss10[0] if rss10[0] is not None else rss1, 1),
                              "rss_after_mb": round(rss1, 1), "rss_peak_mb": round(_hwm_mb(proc.pid), 1),
                              "answers": dict(rep.by_label.most_common()), "kinds": dict(rep.by_kind),
                              "failures": [(k, key, repr(p), lab, why) for k, key, p, lab, why in rep.failures[:10]],
@@ -662,10 +666,14 @@ def md_section(rows: list) -> str:
             "in a subprocess behind an in-process router (loopback).  A request counts as *bad* unless it gets "
             "exactly one answer: a strict `tvf.error/1` with a known code other than INTERNAL_ERROR (no server "
             "path in its message) or a valid plan reply; after every 1,000 requests a valid request must be "
-            "planned.  RSS is the planner process's resident memory after warm-up and at the end.\n\n")
-    table = md_table(["case", "requests", "time", "req/s", "bad", "RSS before", "RSS after", "RSS peak"],
-                     [[r["case"], f"{r['requests']:,}", f"{r['seconds']:.0f} s", f"{r['requests_per_s']:.0f}",
-                       r["bad"], f"{r['rss_before_mb']:.0f} MB", f"{r['rss_after_mb']:.0f} MB",
+            "planned.  RSS is the planner process's resident memory after warm-up (one valid plan), after the first "
+            "tenth of the requests (imports, caches filling) and at the end; a leak would show as growth after the "
+            "first tenth.\n\n")
+    table = md_table(["case", "planner", "requests", "time", "req/s", "bad", "RSS before", "RSS at 10 %", "RSS after",
+                      "RSS peak"],
+                     [[r["case"], r["planner"], f"{r['requests']:,}", f"{r['seconds']:.0f} s",
+                       f"{r['requests_per_s']:.0f}", r["bad"], f"{r['rss_before_mb']:.0f} MB",
+                       f"{r.get('rss_10pct_mb', float('nan')):.0f} MB", f"{r['rss_after_mb']:.0f} MB",
                        f"{r['rss_peak_mb']:.0f} MB"] for r in rows])
     answers = "\n".join(f"* {r['case']}: " + ", ".join(f"{k} {v:,}" for k, v in r["answers"].items()) for r in rows)
     return head + table + "\n\nAnswers by code:\n\n" + answers + "\n"

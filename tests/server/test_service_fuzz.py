@@ -71,3 +71,16 @@ def test_fuzz_real_planner(make_service, client_session):
     assert rep.bad == 0, _report(rep)
     assert rep.alive_checks == 3 and "INTERNAL_ERROR" not in rep.by_label
     assert rep.by_label["OK"] > 5
+
+
+def test_bench_fuzz_small_run():
+    """``tvf bench fuzz`` machinery on a short run: a tvf serve subprocess, RSS before/after, the Markdown section."""
+    from server.experiments.fuzz import bench
+
+    lines = []
+    out = bench(cases=["fake"], n=300, progress=lambda label, f: lines.append((label, f)))
+    (row,) = out["rows"]
+    assert row["requests"] == 300 and row["bad"] == 0 and row["planner_alive"], row
+    assert row["rss_before_mb"] > 0 and row["rss_after_mb"] > 0 and row["requests_per_s"] > 0
+    assert out["ok"] and out["markdown"].startswith("## tvf bench fuzz")
+    assert lines and lines[-1] == ("fuzz", 1.0)
