@@ -146,6 +146,9 @@ class ServiceConfig:
     published_cache_bytes: int = 64 << 20
     """[B] last published messages kept for late joiners (``get`` on the team keys); when full, the team whose
     newest plan is oldest is evicted first (all its keys); a plan larger than this is published, not kept."""
+    replan: bool = False
+    """Keep a live map per team from its trackers' scans and replan its current (one-leg, planar) plan with iSAM2
+    when they reveal obstacles the map lacks (server.replan_service; issue 16)."""
     ros2: bool = False
     """Also publish each trajectory as ``nav_msgs/Path`` (ROS 2 CDR) on ``<agent>/plan``."""
     ros2_namespace: str = ""

@@ -163,6 +163,9 @@ class DemoConfig:
     """[s] planning time budget (options.timeout_s); the request waits this + 30 s."""
     ros2: bool = False
     """Planner publishes nav_msgs/Path, trackers nav_msgs/Odometry (ROS 2 CDR on <agent>/plan, <agent>/odom)."""
+    replan: bool | None = None
+    """Planner replans from the trackers' scans (tvf serve --replan, trackers --publish-scans); None = when the
+    scenario has obstacles its map lacks (world.unmapped)."""
     start_timeout_s: float = 60.0
     """[s, wall] bound on starting the processes (ready lines, liveliness tokens)."""
     reassign_grace_s: float = 3.0
@@ -545,6 +548,10 @@ def run_demo(cfg: DemoConfig, stop: threading.Event | None = None) -> DemoResult
         serve = ["serve", "--id", "demo_planner", "--connect", ep, "--planner", cfg.planner, *life]
         if cfg.ros2:
             serve.append("--ros2")
+        replan = cfg.replan if cfg.replan is not None else bool(sc.unmapped)
+        summary["replan"] = replan
+        if replan:
+            serve.append("--replan")
         planner = start("planner", serve, "ready")
         for p in (router, planner):
             if not p.wait_ready(cfg.start_timeout_s, stop):
@@ -576,6 +583,8 @@ def run_demo(cfg: DemoConfig, stop: threading.Event | None = None) -> DemoResult
                     "--log", str((logs / f"{a}.json").resolve()), *life]
             if cfg.ros2:
                 args.append("--ros2")
+            if replan:
+                args.append("--publish-scans")
             start(f"track_{a}", args, "ready")
 
         def on_state(sample):

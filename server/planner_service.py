@@ -607,7 +607,8 @@ def gpmp2_planner(job: PlanJob) -> dict:
     out = plan_scenario(job.scenario, overrides=over, cancel=job.cancel, refine=job.request.options.refine,
                         deadline=job.deadline, max_refine_nodes=job.max_refine_nodes)
     r, doc = out.result, out.document
-    return {"status": getattr(r.status, "name", str(r.status)), "trajectory": doc, "roles": dict(doc.get("roles") or {}),
+    return {"_outcome": out,  # in process only (the replanner's problem and result); never serialised
+            "status": getattr(r.status, "name", str(r.status)), "trajectory": doc, "roles": dict(doc.get("roles") or {}),
             "leaders": list(doc.get("leaders") or ()), "iterations": int(r.iterations),
             "solve_time_s": float(r.solve_time_s), "min_clearance_m": r.min_clearance_m,
             "message": r.message + _refine_note(doc.get("refined"), job.request.options.refine)}
@@ -685,6 +686,7 @@ class PlannerService:
         self._cache: dict[str, tuple[float, bytes]] = {}  # key -> (stamp, body), per team in _teams
         self._teams: "OrderedDict[str, set]" = OrderedDict()  # team -> its cached keys, least recently published first
         self._cache_bytes = 0
+        self._replanners: dict = {}  # team -> server.replan_service.TeamReplanner (config.replan)
         self._jobs: dict[int, tuple[str | None, threading.Event]] = {}  # running requests: (request_id, cancel)
         self._cancelled: "OrderedDict[str, float]" = OrderedDict()  # request_id -> time of its cancel message
         self._entities = []
@@ -729,6 +731,10 @@ class PlannerService:
             _quiet(self._token.undeclare)
         for q in self._entities[:2]:
             _quiet(q.undeclare)
+        with self._lock:
+            reps, self._replanners = list(self._replanners.values()), {}
+        for rp in reps:
+            _quiet(rp.close)
         self._cancel.set()
         with self._lock:
             for _, ev in self._jobs.values():
@@ -1032,6 +1038,7 @@ class PlannerService:
         ok = status == "SUCCEEDED"
         publish = []
         stamp = time.time()
+        sent = {}
         if ok and req.options.publish and entries:
             refined = (traj.get("refined") or {}) if req.options.refine else {}
             for agent, e in entries.items():
@@ -1040,6 +1047,7 @@ class PlannerService:
                     e = AgentTrajectory.refined_entry(r, role=e.get("role"))
                 msg = AgentTrajectory.from_entry(e, team=team, agent=agent, plan_id=plan_id, planner_id=self.id,
                                                  stamp=stamp, t0=req.options.t0)
+                sent[agent] = msg
                 publish.append((self.keys.trajectory(team, agent), msg.to_json()))
                 if getattr(self, "_ros2_pub", None) is not None:  # nav_msgs/Path (server.ros2, either mode)
                     self._ros2_pub.publish_trajectory(msg)
@@ -1055,6 +1063,8 @@ class PlannerService:
             self._remember(team, stamp, [(k, b) for k, b in publish if k.startswith(self.keys.prefix + "/")])
             with self._lock:
                 self.stats["published"] += len(publish)
+            if self.config.replan:
+                self._track_replanning(team, plan_id, sc, res.get("_outcome"), sent)
         mc = res.get("min_clearance_m")
         reply = PlanReply(request_id=request_id, planner_id=self.id, plan_id=plan_id, team=team, scenario=sc.name[:256],
                           status=status, agents=tuple(sc.ids), iterations=int(res.get("iterations", 0)),
@@ -1066,6 +1076,57 @@ class PlannerService:
         if not ok:
             raise E.PlanOutcomeError(status, f"plan {status}: {reply.message}".rstrip(": "), result=reply)
         return _Outcome(True, reply.to_json(), publish=publish, reply=reply)
+
+    def _track_replanning(self, team: str, plan_id: str, sc, outcome, sent: dict) -> None:
+        """Replace the team's replanner by one for this plan (server.replan_service), when the plan is one a
+        :class:`planner.replan.IncrementalPlanner` takes (one leg, planar, GP trajectories): else the team has
+        none and the reason is logged."""
+        from planner.errors import PlannerError
+
+        with self._lock:
+            old = self._replanners.pop(team, None)
+        if old is not None:
+            old.close()
+        why = None
+        if outcome is None or self.session is None:
+            why = "no planner outcome in process"
+        elif len(outcome.setup.legs) != 1 or outcome.setup.problem.dim != 2:
+            why = "only one-leg planar plans are replanned"
+        elif any(m.theta is not None for m in sent.values()):
+            why = "refined (unicycle) trajectories are not replanned"
+        if why is None:
+            from .replan_service import TeamReplanner
+
+            leaders = {a.id for a in outcome.setup.problem.agents}
+            try:
+                rp = TeamReplanner(self.session, self.keys, team=team, plan_id=plan_id, planner_id=self.id,
+                                   scenario=outcome.setup.scenario, outcome=outcome,
+                                   messages={a: m for a, m in sent.items() if a in leaders},
+                                   publish=lambda items, team=team: self._publish_replan(team, items))
+            except PlannerError as exc:
+                why = str(exc)
+            else:
+                with self._lock:
+                    self._replanners[team] = rp
+                log.info("team %s: replanning plan %s from the trackers' scans", team, plan_id)
+                return
+        log.info("team %s: plan %s is not replanned (%s)", team, plan_id, why)
+
+    def _publish_replan(self, team: str, items: list) -> None:
+        for key, body in items:
+            try:
+                self.session.put(key, body, encoding=JSON)
+            except Exception as exc:  # pragma: no cover
+                log.warning("replan publish failed: %s", exc)
+        self._remember(team, time.time(), items)
+        with self._lock:
+            self.stats["published"] += len(items)
+            self.stats["replans"] = self.stats.get("replans", 0) + 1
+
+    def replanner(self, team: str):
+        """The team's :class:`server.replan_service.TeamReplanner` (None: not replanned)."""
+        with self._lock:
+            return self._replanners.get(team)
 
     def _remember(self, team: str, stamp: float, items: list) -> None:
         """Keep the newest body of each published key for late joiners, bounded by

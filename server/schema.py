@@ -555,9 +555,15 @@ class AgentTrajectory(Message):
     agent: str = _ids("agent id")
     plan_id: str = _ids("plan this trajectory belongs to")
     planner_id: str = _ids("planner service that made it")
-    stamp: float = F("[s] wall-clock (Unix) time of publication; the newest stamp wins", minimum=0)
+    stamp: float = F("[s] wall-clock (Unix) time of publication; the newest stamp wins (within a plan the higher "
+                     "generation wins: a replanned generation keeps its plan's stamp, and so its time origin)",
+                     minimum=0)
     role: str | None = _ids("role the agent plays (e.g. L1)", default=None)
     t0: float | None = F("[s] time origin on the team clock; null = start on receipt", None)
+    generation: int = F("[-] replan generation of the plan (0: as planned); a higher one replaces a lower one of "
+                        "the same plan (ties: the higher planner_id)", 0, minimum=0)
+    switch_t: float | None = F("[s] trajectory time from which this generation differs from the previous one (it "
+                               "equals it before); null for generation 0", None)
     t: tuple[float, ...] = F("[s] support times, strictly increasing, at least 2")
     x: tuple[float, ...] = F("[m] x positions at the support times")
     y: tuple[float, ...] = F("[m] y positions")

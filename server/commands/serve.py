@@ -22,6 +22,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     from server.ros2_link import add_ros2_args
 
     add_ros2_args(p)  # --ros2 [bridge|rmw_zenoh], --ros-domain, --ros-namespace, --ros-distro, --ros-plan-topic
+    p.add_argument("--replan", action="store_true",
+                   help="keep a live map per team from its trackers' scans and replan its plan with iSAM2 when they "
+                        "reveal obstacles the map lacks (trackers: tvf track --publish-scans)")
     p.add_argument("--log-format", choices=("json", "text", "none"), default="none",
                    help="one line per request on stdout: json (a tvf.request_log/1 object: request_id, plan_id, "
                         "source, status, code, name, solve_ms, service_ms, reply_bytes) or text; default none")
@@ -46,6 +49,8 @@ def build_config(args):
             kw["max_pending"] = args.workers
     if args.map_folder:
         kw["map_folders"] = tuple(cfg.map_folders) + tuple(args.map_folder)
+    if getattr(args, "replan", False):
+        kw["replan"] = True
     if getattr(args, "ros2", None) or cfg.ros2:  # a Path per trajectory (server.ros2); rosbags missing: exit 2
         from server.ros2_link import require_rosbags, settings_from_args
 

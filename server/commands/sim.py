@@ -230,6 +230,11 @@ def run(args) -> int:
             from controllers.formation_loop import formation_hook_from_scenario
 
             fhook = formation_hook_from_scenario(sc, seed=args.seed or 0)
+        elif fmode == "planned" and sc.unmapped:  # obstacles the map lacks: replanned from the LiDAR (iSAM2)
+            from server.experiments.replan import replanning_hook
+
+            with busy(f"planning the leaders of {sc.name} (GPMP2; replanned as the LiDAR sees more)", delay_s=0.0):
+                fhook, _info = replanning_hook(sc)
         elif fmode == "planned":
             from server.experiments.formation import planned_hook
 

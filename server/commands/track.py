@@ -34,6 +34,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                         "neighbours brakes to a stop (default 2 s)")
     p.add_argument("--dt", type=float, default=None, metavar="S", help="control step, team time (default: scenario sim.dt)")
     p.add_argument("--no-avoid", action="store_true", help="switch the LiDAR APF off")
+    p.add_argument("--publish-scans", action="store_true",
+                   help="publish every LiDAR scan on <p>/robots/<agent>/scan (tvf.scan/1) also for a planned "
+                        "formation (a replanning planner, tvf serve --replan, builds its live map from them)")
     from server.ros2_link import add_ros2_args
 
     add_ros2_args(p)  # --ros2 [bridge|rmw_zenoh] (Odometry on <agent>/odom, Path on <agent>/formation_plan), --ros-*
@@ -92,6 +95,7 @@ def build_config(args):
                          state_source=args.state_source, odom_key=args.odom_key, cmd_key=args.cmd_key, start=start,
                          resume=not args.no_resume, role_manager=not args.no_role_manager,
                          reassign_grace_s=args.reassign_grace, log_path=args.log,
+                         publish_scans=True if args.publish_scans else None,
                          connect_timeout_s=args.connect_timeout)
 
 

@@ -40,11 +40,11 @@ RMS_TOL_M = 0.05
 
 
 def all_cases() -> tuple[str, ...]:
-    """Every bundled scenario the pipeline serves: not the replan_* ones, whose worlds have obstacles the
-    planner's map lacks (the service does not replan yet: ``tvf bench replan`` runs them in tvf sim)."""
-    from maps.scenario import list_scenarios, load_scenario
+    """Every bundled scenario (those with obstacles their map lacks are replanned: ``tvf demo`` starts the planner
+    with ``--replan`` and the trackers with ``--publish-scans``; tvf sim runs its replanning hook)."""
+    from maps.scenario import list_scenarios
 
-    return tuple(n for n in list_scenarios() if not load_scenario(n).unmapped)
+    return tuple(list_scenarios())
 
 
 def _r(x, nd=4):
@@ -70,6 +70,10 @@ def sim_figures(name: str, *, dt: float | None = None, seed: int | None = None) 
         from controllers.formation_loop import formation_hook_from_scenario
 
         fhook = formation_hook_from_scenario(sc, seed=seed or 0)
+    elif fmode == "planned" and sc.unmapped:
+        from server.experiments.replan import replanning_hook
+
+        fhook, _ = replanning_hook(sc)
     elif fmode == "planned":
         from server.experiments.formation import planned_hook
 

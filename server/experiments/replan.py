@@ -31,7 +31,7 @@ import numpy as np
 
 from controllers.formation_loop import PlannedLeadersFormation
 
-__all__ = ["ReplanParams", "ReplanningLeaders", "CASES", "run_case", "bench", "markdown_table"]
+__all__ = ["ReplanParams", "ReplanningLeaders", "CASES", "replanning_hook", "run_case", "bench", "markdown_table"]
 
 CASES = ("replan_box", "replan_gap_closed", "replan_wall")
 
@@ -192,6 +192,12 @@ class ReplanningLeaders(PlannedLeadersFormation):
 
 
 # ---------------------------------------------------------------------- runs
+def replanning_hook(sc, params: ReplanParams = ReplanParams()):
+    """``(ReplanningLeaders, plan outcome)`` for a planned scenario: what ``tvf sim`` and ``tvf bench e2e`` run
+    for a scenario with obstacles its map lacks (``world.unmapped``)."""
+    return _hook(sc, "replan", params)
+
+
 def _hook(sc, mode: str, params: ReplanParams):
     from server.planning import plan_scenario
 

@@ -478,6 +478,9 @@ class Tracker:
         if not isinstance(msg, AgentTrajectory) or msg.team != self.team:
             return
         with self._lock:
+            old = self._trajs.get(key)
+            if old is not None and _traj_rank(old) >= _traj_rank(msg):
+                return  # an older plan or generation arriving late (e.g. a late-joiner reply)
             self._trajs[key] = msg
             self._traj_raw[key] = msg.to_json()
             self._dirty = True
@@ -591,13 +594,12 @@ class Tracker:
         by_role: dict[str, AgentTrajectory] = {}
         pid = roles_msg.plan_id if roles_msg is not None else None
         for key, tr in trajs:
-            if tr.agent == self.agent and (mine_by_key is None or tr.stamp > mine_by_key.stamp):
+            if tr.agent == self.agent and (mine_by_key is None or _traj_rank(tr) > _traj_rank(mine_by_key)):
                 mine_by_key = tr
             if tr.role is None:
                 continue
             cur = by_role.get(tr.role)
-            rank = (tr.plan_id == pid, tr.stamp)
-            if cur is None or rank > (cur.plan_id == pid, cur.stamp):
+            if cur is None or (tr.plan_id == pid, *_traj_rank(tr)) > (cur.plan_id == pid, *_traj_rank(cur)):
                 by_role[tr.role] = tr
         if roles_msg is not None:
             roles = dict(roles_msg.roles)
@@ -626,11 +628,15 @@ class Tracker:
                             shape=self._shape(tracks))
         self.view = view
         if view.kind == "leader":
-            key = (view.track.traj.agent, view.track.plan_id, view.track.traj.stamp)
+            tj = view.track.traj
+            key = (tj.agent, view.track.plan_id, tj.stamp, tj.generation)
             if key != self._followed_key:
                 self._followed_key = key
-                self._event("trajectory", plan_id=view.track.plan_id, role=role, of=view.track.traj.agent,
-                            t0=view.track.t0)
+                ev = dict(plan_id=view.track.plan_id, role=role, of=tj.agent, t0=view.track.t0, generation=tj.generation)
+                if tj.switch_t is not None:  # a replanned generation: it differs from the last from switch_t on
+                    ev["switch_t"] = view.track.t0 + tj.switch_t
+                    ev["late_s"] = round(max(0.0, self.clock.now() - ev["switch_t"]), 4)
+                self._event("trajectory", **ev)
                 if self._ros is not None:  # the followed trajectory as nav_msgs/Path on <agent>/formation_plan
                     try:
                         self._ros.publish_trajectory(view.track.traj, t0=view.track.t0)
@@ -1236,6 +1242,13 @@ def _replace(view: View, **kw) -> View:
     from dataclasses import replace
 
     return replace(view, **kw)
+
+
+def _traj_rank(tr: AgentTrajectory) -> tuple:
+    """Order of trajectory messages for one key / role: the newer plan (stamp), then the higher replan generation
+    of that plan (which keeps its stamp), then the planner id (two planners' competing generations: the same
+    winner on every tracker)."""
+    return (tr.stamp, tr.generation, tr.planner_id)
 
 
 def bounded(fn, timeout_s: float) -> bool:

@@ -1,0 +1,280 @@
+"""Replanning in the planner service (issue 16): a live map per team from its trackers' scans, triggers, iSAM2.
+
+A :class:`PlannerService` started with ``replan=True`` keeps one :class:`TeamReplanner` per team whose last plan
+it made (one leg, uniform support times — what :class:`planner.replan.IncrementalPlanner` takes).  The
+replanner
+
+* subscribes to ``<p>/robots/*/scan`` (``tvf.scan/1``) and takes the scans of the team's agents (team id
+  matched), at most ``scan_hz`` per agent; a worker thread (not the Zenoh callback) integrates them into a
+  :class:`maps.live_map.LiveMap` of the scenario's map (the map the plan was made on);
+* maps the team clock to the plan's clock: scans carry team time ``t`` and wall time ``stamp``; the trackers
+  put the plan's time 0 at ``t0`` (the request's ``options.t0``) or, without one, at the team time of the
+  trajectories' publication stamp — a least-squares fit ``t = k·(stamp − epoch)`` over the recent scans gives
+  it (error ≈ publication delay × time scale: milliseconds; it only shifts when a trigger fires);
+* triggers a replan when the map changed and a leader's remaining trajectory comes within ``trigger_m`` of an
+  obstacle of the live field, or a leader's scan pose is farther than ``tube_m`` from its plan (then the
+  leader's switch state starts where it is); at most one replan per ``min_interval_s`` of team time;
+* replans with iSAM2 from the first support time ``switch_lead_s`` ahead (batch fallback with the global
+  route search when the incremental solution stays in collision) and publishes every leader's new
+  :class:`~server.schema.AgentTrajectory`: same ``plan_id``, ``stamp`` and ``t0`` as the plan (so a tracker
+  puts it on the same clock), ``generation`` + 1 and ``switch_t``; before ``switch_t`` it equals the previous
+  generation, so a tracker that takes it on receipt changes its reference only from ``switch_t`` on.  The
+  late-joiner cache keeps the newest generation.
+
+Two planners replanning the same team publish competing generations; trackers take the highest
+``(generation, planner_id)`` (the same everywhere).  A restarted planner has no replanner for the old plan:
+trackers keep the last generation they have.
+"""
+from __future__ import annotations
+
+import logging
+import math
+import threading
+import time
+from collections import deque
+from dataclasses import dataclass
+
+import numpy as np
+
+from .schema import AgentTrajectory, LidarScan
+
+log = logging.getLogger("tvf.replan")
+
+__all__ = ["ReplanSettings", "TeamReplanner", "ClockFit"]
+
+
+@dataclass(frozen=True, kw_only=True)
+class ReplanSettings:
+    switch_lead_s: float = 1.0
+    """[s, team time] the new generation takes over this long after the scan that asked for it."""
+    trigger_m: float | None = None
+    """[m] remaining trajectory within this of an obstacle (beyond the body radius) triggers; None: ε/2."""
+    tube_m: float = 0.35
+    """[m] a leader's scan pose this far from its plan triggers a replan from where it is."""
+    min_interval_s: float = 2.0
+    """[s, team time] at most one replan per interval (noisy scans must not start a storm)."""
+    scan_hz: float = 5.0
+    """[Hz, wall] scans taken per agent (the rest are dropped)."""
+    max_updates: int = 10
+    """iSAM2 updates before the incremental solution counts as stuck."""
+    horizon_check_s: float = 0.1
+
+
+class ClockFit:
+    """Team time as a linear function of wall time, fitted to (stamp, t) pairs of recent scans."""
+
+    def __init__(self, n: int = 200):
+        self.pairs: deque = deque(maxlen=n)
+
+    def add(self, stamp: float, t: float) -> None:
+        if math.isfinite(stamp) and math.isfinite(t):
+            self.pairs.append((float(stamp), float(t)))
+
+    def team_of_wall(self, wall: float) -> float | None:
+        """Team time at Unix time ``wall``; None until two scans at least 0.2 s (wall) apart were seen."""
+        if len(self.pairs) < 2:
+            return None
+        P = np.asarray(self.pairs)
+        s0 = P[:, 0].mean()
+        ds = P[:, 0] - s0
+        if float(np.ptp(P[:, 0])) < 0.2:
+            return None
+        k = float((ds * (P[:, 1] - P[:, 1].mean())).sum() / (ds * ds).sum())
+        return float(P[:, 1].mean() + k * (wall - s0))
+
+
+class TeamReplanner:
+    """The live map and incremental planner of one team's current plan (module docstring).
+
+    ``publish(items)`` puts ``[(key, body), ...]`` on Zenoh and into the service's late-joiner cache.
+    """
+
+    def __init__(self, session, keys, *, team: str, plan_id: str, planner_id: str, scenario, outcome,
+                 messages: dict, publish, settings: ReplanSettings = ReplanSettings()):
+        from maps.live_map import LiveMap
+        from planner.replan import IncrementalPlanner
+
+        self.session, self.keys, self.team, self.plan_id, self.planner_id = session, keys, team, plan_id, planner_id
+        self.settings = settings
+        self.publish = publish
+        self.messages = dict(messages)  # leader agent -> AgentTrajectory of the current generation
+        any_msg = next(iter(self.messages.values()))
+        self.stamp = any_msg.stamp
+        self.t0_given = any_msg.t0
+        self.generation = max(m.generation for m in self.messages.values())
+        self.agents = set(scenario.ids)
+        self.live = LiveMap.from_world(scenario.map_world, scenario.resolution)
+        self.live.sdf()
+        problem = outcome.setup.problem
+        self.planner = IncrementalPlanner(problem, outcome.result)
+        self.leaders = [a.id for a in problem.agents]
+        self.radius = {a.id: float(a.radius) for a in problem.agents}
+        eps = float(problem.params.epsilon)
+        self.trigger_m = settings.trigger_m if settings.trigger_m is not None else 0.5 * eps
+        self.clock = ClockFit()
+        self.pending_boxes: list = []
+        self.events: list[dict] = []
+        self.stats = {"scans": 0, "scans_dropped": 0, "replans": 0, "failed": 0}
+        self._inbox: dict[str, LidarScan] = {}
+        self._last_take: dict[str, float] = {}
+        self._last_replan = -math.inf
+        self._wake = threading.Event()
+        self._stop = threading.Event()
+        self._lock = threading.Lock()
+        self._sub = session.declare_subscriber(keys.all_scans, self._on_scan)
+        self._thread = threading.Thread(target=self._loop, name=f"tvf-replan-{team}", daemon=True)
+        self._thread.start()
+
+    # ------------------------------------------------------------------ input (zenoh thread)
+    def _on_scan(self, sample) -> None:
+        try:
+            msg = LidarScan.from_json(sample.payload.to_bytes())
+        except Exception:
+            return
+        if msg.team != self.team or msg.agent not in self.agents:
+            return
+        now = time.monotonic()
+        with self._lock:
+            if now - self._last_take.get(msg.agent, -math.inf) < 1.0 / self.settings.scan_hz:
+                self.stats["scans_dropped"] += 1
+                return
+            self._last_take[msg.agent] = now
+            self._inbox[msg.agent] = msg  # latest only per agent: the queue is bounded by the team size
+        self._wake.set()
+
+    def offer(self, msg: LidarScan) -> None:
+        """Take a scan in process (tests): as if it arrived on Zenoh."""
+        with self._lock:
+            self._inbox[msg.agent] = msg
+        self._wake.set()
+
+    # ------------------------------------------------------------------ worker
+    def _loop(self) -> None:
+        while not self._stop.is_set():
+            self._wake.wait(0.5)
+            self._wake.clear()
+            with self._lock:
+                batch, self._inbox = list(self._inbox.values()), {}
+            if batch:
+                try:
+                    self.step(batch)
+                except Exception as exc:  # never let a bad scan end the team's replanning
+                    self.stats["failed"] += 1
+                    log.warning("replanning of team %s: %s: %s", self.team, type(exc).__name__, exc)
+
+    def plan_time(self, t_team: float) -> float | None:
+        """Plan time (the trajectories' clock) of team time ``t_team``; None while the clock is unknown."""
+        if self.t0_given is not None:
+            return t_team - self.t0_given
+        t0 = self.clock.team_of_wall(self.stamp)
+        return None if t0 is None else t_team - t0
+
+    def step(self, scans: list) -> dict | None:
+        """Integrate scans; replan when a trigger fires.  Returns the replan event, if any."""
+        w0 = time.perf_counter()
+        changed = False
+        for s in scans:
+            self.clock.add(s.stamp, s.t)
+            r = np.array([np.inf if v is None else v for v in s.ranges], dtype=float)
+            changed |= bool(self.live.integrate_scan((s.x, s.y, s.yaw), r, s.angle_min, s.angle_increment,
+                                                     s.range_min, s.range_max, s.t))
+            self.stats["scans"] += 1
+        if changed:
+            self.live.sdf()
+            self.pending_boxes.extend(self.live.last_update.boxes)
+        t_team = max(s.t for s in scans)
+        tp = self.plan_time(t_team)
+        if tp is None:
+            return None
+        why, states = None, None
+        if self.pending_boxes and self._near_obstacle(tp):
+            why = "obstacle"
+        off = self._off_tube(scans, tp)
+        if off:
+            why = why or "tube"
+            states = off
+        if why is None or t_team - self._last_replan < self.settings.min_interval_s:
+            return None
+        self._last_replan = t_team
+        return self._replan(tp, w0, why, states)
+
+    def _traj(self, agent: str):
+        return self.planner_trajectories[agent]
+
+    @property
+    def planner_trajectories(self) -> dict:
+        from planner.trajectory import Trajectory
+
+        ip = self.planner
+        times = ip.times + ip.t_offset
+        return {a.id: Trajectory(agent_id=a.id, times=times, states=ip.states[i]) for i, a in enumerate(ip.problem.agents)}
+
+    def _near_obstacle(self, tp: float) -> bool:
+        sdf = self.live.sdf()
+        for a, tr in self.planner_trajectories.items():
+            t_end = float(tr.times[-1])
+            if tp >= t_end:
+                continue
+            ts = np.arange(max(tp, float(tr.times[0])), t_end, self.settings.horizon_check_s)
+            if not len(ts):
+                continue
+            P = np.asarray(tr.sample(ts)[0], dtype=float).reshape(len(ts), -1)[:, :2]
+            if float(np.min(sdf.distance(P))) - self.radius[a] < self.trigger_m + float(sdf.optimism_m):
+                return True
+        return False
+
+    def _off_tube(self, scans, tp: float) -> dict | None:
+        trajs = self.planner_trajectories
+        out = {}
+        for s in scans:
+            tr = trajs.get(s.agent)
+            if tr is None:
+                continue
+            ps = self.plan_time(s.t)
+            p, v, _ = tr.sample(ps)
+            if float(np.hypot(s.x - p[0], s.y - p[1])) > self.settings.tube_m:
+                out[s.agent] = np.array([s.x, s.y, v[0], v[1]], dtype=float)
+        return out or None
+
+    def _replan(self, tp: float, w0: float, why: str, states) -> dict:
+        sdf = self.live.sdf()
+        regions = np.asarray(self.pending_boxes, dtype=float).reshape(-1, 4) if self.pending_boxes else None
+        res = self.planner.replan(sdf, t_switch=tp + self.settings.switch_lead_s, regions=regions, states=states,
+                                  max_updates=self.settings.max_updates)
+        ev = {"t_plan": round(tp, 3), "why": why, "mode": res.mode, "status": str(res.status.value),
+              "t_switch": round(res.t_switch, 4), "replan_ms": round(1e3 * res.time_s, 2),
+              "latency_ms": round(1e3 * (time.perf_counter() - w0), 2), "updates": res.updates,
+              "switch_error_m": res.switch_error_m, "switch_error_m_s": res.switch_error_m_s}
+        if res.succeeded and res.mode != "none":
+            self.pending_boxes = []
+            self.generation += 1
+            items = []
+            for a, tr in res.trajectories.items():
+                old = self.messages[a]
+                msg = AgentTrajectory(team=self.team, agent=a, plan_id=self.plan_id, planner_id=self.planner_id,
+                                      stamp=self.stamp, role=old.role, t0=old.t0, generation=self.generation,
+                                      switch_t=float(res.t_switch),
+                                      t=tuple(float(x) for x in tr.times), x=tuple(float(v) for v in tr.states[:, 0]),
+                                      y=tuple(float(v) for v in tr.states[:, 1]),
+                                      vx=tuple(float(v) for v in tr.states[:, 2]),
+                                      vy=tuple(float(v) for v in tr.states[:, 3]))
+                self.messages[a] = msg
+                items.append((self.keys.trajectory(self.team, a), msg.to_json()))
+            self.publish(items)
+            ev["generation"] = self.generation
+            ev["latency_ms"] = round(1e3 * (time.perf_counter() - w0), 2)
+            self.stats["replans"] += 1
+        self.events.append(ev)
+        log.info("team %s replan (%s): %s %s in %.0f ms, switch at plan t = %.2f s%s", self.team, why, res.mode,
+                 ev["status"], ev["replan_ms"], res.t_switch,
+                 f", generation {self.generation}" if "generation" in ev else "")
+        return ev
+
+    def close(self) -> None:
+        self._stop.set()
+        self._wake.set()
+        self._thread.join(timeout=2.0)
+        try:
+            self._sub.undeclare()
+        except Exception:
+            pass

@@ -1,0 +1,102 @@
+"""Replanning in the planner service (server.replan_service, issue 16): scans on Zenoh → a new plan generation."""
+from __future__ import annotations
+
+import json
+import time
+
+import numpy as np
+import pytest
+
+from maps.raycast import LidarSpec, scan
+from maps.scenario import load_scenario
+from server.keyexpr import Keys
+from server.planner_service import gpmp2_planner
+from server.schema import AgentTrajectory, LidarScan
+from server.replan_service import ClockFit
+
+from conftest import wait_planners, wait_until  # noqa: E402  (tests/server/conftest.py)
+
+KEYS = Keys()
+
+
+def _traj_sample(msg: AgentTrajectory, t: float):
+    from planner.trajectory import Trajectory
+
+    tr = Trajectory(agent_id=msg.agent, times=msg.t, states=np.column_stack([msg.x, msg.y, msg.vx, msg.vy]))
+    p, v, _ = tr.sample(t)
+    return np.asarray(p, float), np.asarray(v, float), tr
+
+
+def test_scans_of_an_unmapped_box_make_the_service_publish_a_new_generation(make_service, client_session):
+    """replan_box through a replanning service: the plan (t0 = 0 on the team clock) drives r1 through a box the
+    map lacks; scans taken where the leaders are planned to be at t = 2…6 s, cast against the true world, are
+    put on <p>/robots/<agent>/scan; the service publishes generation 1 of the same plan (same stamp and t0) with
+    switch_t after the scan that revealed the box, equal to generation 0 before switch_t (1e-6 m, m/s), and
+    clear of the box."""
+    svc = make_service("pr", planner=gpmp2_planner, replan=True)
+    assert wait_planners(client_session, ["pr"])
+    team = "rb"
+    got: dict = {}
+
+    def on_traj(sample):
+        m = AgentTrajectory.from_json(sample.payload.to_bytes())
+        got.setdefault((m.agent, m.generation), m)
+
+    sub = client_session.declare_subscriber(KEYS.team_trajectories(team), on_traj)
+    try:
+        req = {"schema": "tvf.plan_request/1", "scenario": "replan_box", "team": team, "options": {"t0": 0.0}}
+        replies = list(client_session.get(KEYS.plan, payload=json.dumps(req).encode(), timeout=60.0))
+        assert len(replies) == 1 and replies[0].ok is not None
+        assert wait_until(lambda: ("r1", 0) in got and ("r2", 0) in got)
+        rp = svc.replanner(team)
+        assert rp is not None and rp.leaders == ["r1", "r2"]
+        sc = load_scenario("replan_box")
+        spec = LidarSpec()
+        g0 = {a: got[(a, 0)] for a in ("r1", "r2")}
+        put_t = None
+        for k in range(21):  # 2 … 6 s of team time, 5 Hz
+            t = 2.0 + 0.2 * k
+            for a in ("r1", "r2"):
+                p, v, _ = _traj_sample(g0[a], t)
+                pose = (float(p[0]), float(p[1]), float(np.arctan2(v[1], v[0])))
+                msg = LidarScan.of(agent=a, team=team, t=t, stamp=time.time(), pose=pose,
+                                   ranges=scan(np.array(pose), sc.world, spec), spec=spec)
+                client_session.put(KEYS.scan(a), msg.to_json())
+            time.sleep(0.25)  # the service takes ≤ 5 scans per second per agent
+            if ("r1", 1) in got:
+                put_t = t
+                break
+        assert wait_until(lambda: ("r1", 1) in got and ("r2", 1) in got, 20.0), rp.events
+        g1 = {a: got[(a, 1)] for a in ("r1", "r2")}
+        for a in ("r1", "r2"):
+            old, new = g0[a], g1[a]
+            assert new.plan_id == old.plan_id and new.stamp == old.stamp and new.t0 == old.t0 == 0.0
+            assert new.switch_t is not None and (put_t is None or new.switch_t > 2.0)
+            for t in np.linspace(0.0, new.switch_t, 25):
+                p0, v0, _ = _traj_sample(old, t)
+                p1, v1, _ = _traj_sample(new, t)
+                assert np.allclose(p0, p1, atol=1e-6) and np.allclose(v0, v1, atol=1e-6), (a, t)
+        _, _, tr1 = _traj_sample(g1["r1"], 0.0)
+        _, _, tr0 = _traj_sample(g0["r1"], 0.0)
+        assert float(np.min(sc.world.distance(tr0.positions))) < 0        # generation 0 hits the box
+        assert float(np.min(sc.world.distance(tr1.positions))) > 0.105    # generation 1 clears it (r1's radius)
+        ev = rp.events[-1]
+        assert ev["generation"] == 1 and ev["status"] == "SUCCEEDED"
+        # the late-joiner cache answers with the newest generation
+        late = [AgentTrajectory.from_json(r.ok.payload.to_bytes())
+                for r in client_session.get(KEYS.trajectory(team, "r1"), timeout=5.0) if r.ok is not None]
+        assert late and max(m.generation for m in late) == 1
+    finally:
+        sub.undeclare()
+
+
+def test_clock_fit_recovers_the_team_clock():
+    """Team time = k·(wall − epoch): fitted from (stamp, t) pairs with millisecond publication jitter, to
+    better than 10 ms of team time at time scale 8 (jitter 1 ms × 8 = 8 ms per sample, averaged)."""
+    rng = np.random.default_rng(0)
+    epoch, k = 1.7e9, 8.0
+    fit = ClockFit()
+    assert fit.team_of_wall(epoch + 1.0) is None
+    for w in np.linspace(epoch + 1.0, epoch + 6.0, 60):
+        fit.add(w + rng.uniform(0.0, 2e-3), k * (w - epoch))  # published up to 2 ms after the scan
+    assert fit.team_of_wall(epoch + 10.0) == pytest.approx(k * 10.0, abs=0.01)
