@@ -100,3 +100,38 @@ def test_clock_fit_recovers_the_team_clock():
     for w in np.linspace(epoch + 1.0, epoch + 6.0, 60):
         fit.add(w + rng.uniform(0.0, 2e-3), k * (w - epoch))  # published up to 2 ms after the scan
     assert fit.team_of_wall(epoch + 10.0) == pytest.approx(k * 10.0, abs=0.01)
+
+
+def _msg(gen: int, stamp: float = 100.0, planner: str = "pa", plan: str = "p1", x0: float = 0.0) -> AgentTrajectory:
+    return AgentTrajectory(team="rb", agent="r1", plan_id=plan, planner_id=planner, stamp=stamp, role="L1", t0=0.0,
+                           generation=gen, switch_t=None if gen == 0 else 1.0, t=(0.0, 1.0, 2.0),
+                           x=(x0, 1.0, 2.0), y=(0.0, 0.0, 0.0), vx=(1.0, 1.0, 1.0), vy=(0.0, 0.0, 0.0))
+
+
+def test_trackers_keep_the_highest_generation_whatever_the_arrival_order():
+    """Competing and late messages on one trajectory key: the tracker keeps (stamp, generation, planner_id) max —
+    a late older generation (a late-joiner reply, or a restarted planner's cache) does not replace a newer one,
+    two planners' competing generations resolve to the same one on every tracker, and a new plan (newer stamp)
+    replaces every generation of the old one."""
+    import threading
+    from types import SimpleNamespace as NS
+
+    from server.tracker.core import Tracker
+
+    def tracker():
+        return NS(team="rb", _lock=threading.Lock(), _trajs={}, _traj_raw={}, _dirty=False, stats={"trajectories": 0})
+
+    orders = [[_msg(0), _msg(2), _msg(1)], [_msg(2), _msg(0), _msg(1)], [_msg(1, planner="pb"), _msg(1, planner="pa")],
+              [_msg(1, planner="pa"), _msg(1, planner="pb")]]
+    kept = []
+    for order in orders:
+        tr = tracker()
+        for m in order:
+            Tracker._on_traj(tr, "k", m)
+        kept.append((tr._trajs["k"].generation, tr._trajs["k"].planner_id))
+    assert kept[0] == kept[1] == (2, "pa")
+    assert kept[2] == kept[3] == (1, "pb")  # the same winner on every tracker
+    tr = tracker()
+    for m in (_msg(3), _msg(0, stamp=200.0, plan="p2", x0=0.5)):
+        Tracker._on_traj(tr, "k", m)
+    assert tr._trajs["k"].plan_id == "p2"
