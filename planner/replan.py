@@ -45,6 +45,10 @@ __all__ = ["IncrementalPlanner", "ReplanResult", "REACH_MARGIN_M"]
 REACH_MARGIN_M = 0.3
 """[m] slack added to ε + body radius when selecting the intervals a changed region affects: covers the
 estimate moving during the update (the intervals are chosen at the estimate before it)."""
+STUCK_UPDATES = 2
+STUCK_PROGRESS_M = 0.01
+"""An incremental solution whose deepest check point is still inside an obstacle and has not come out by
+``STUCK_PROGRESS_M`` over ``STUCK_UPDATES`` updates is given up (the batch fallback takes over)."""
 SIGMA_SWITCH = 1e-4
 """[m, m/s] σ of the switch priors: the new trajectory starts at the switch state to ~0.1 mm, 0.1 mm/s."""
 
@@ -177,7 +181,8 @@ class IncrementalPlanner:
         self.times = times
         self.states = X  # the current plan's support states (A, N1, D)
         self._offsets, self._radii, self._nsph = _spheres(prob.agents, prob.dim)
-        self._reach = p.epsilon + float(np.max(self._radii)) + float(np.max(np.abs(self._offsets))) + REACH_MARGIN_M
+        self._rmax = float(np.max(self._radii)) + float(np.max(np.abs(self._offsets)))
+        self._reach = p.epsilon + self._rmax + REACH_MARGIN_M
         from .factors.obstacle import check_coefficients
 
         self._coef = check_coefficients(built.layout.dt, p.check_inter)[1]
@@ -292,6 +297,7 @@ class IncrementalPlanner:
                 replaced += 1
         relin = reelim = updates = 0
         X = X_old
+        depth: list[float] = []
         while True:
             res = self.isam.update(new, gtsam.Values(), remove)
             for tag, i in zip(tags, res.getNewFactorsIndices()):
@@ -304,7 +310,9 @@ class IncrementalPlanner:
             X = Xn
             # intervals the estimate brought within reach of the map get their obstacle factor at the next update
             near = np.zeros_like(self.active)
-            near[:, k_s:] = self._interval_clearance(X, sdf)[:, k_s:] <= self._reach
+            cl = self._interval_clearance(X, sdf)[:, k_s:]
+            near[:, k_s:] = cl <= self._reach
+            depth.append(float(cl.min()) - self._rmax)  # < 0: some check point inside an obstacle
             new, tags, remove = gtsam.NonlinearFactorGraph(), [], []
             for a, k in np.argwhere(near & ~self.active):
                 a, k = int(a), int(k)
@@ -314,6 +322,8 @@ class IncrementalPlanner:
                 replaced += 1
             if updates >= max_updates or (moved < tol and not tags):
                 break
+            if len(depth) > STUCK_UPDATES and depth[-1] < 0 and depth[-1] <= depth[-1 - STUCK_UPDATES] + STUCK_PROGRESS_M:
+                break  # still inside and not getting out: the old homotopy class is blocked (batch fallback)
             if cancel is not None and (cancel() if callable(cancel) else cancel.is_set()):
                 break
         self.sdf = sdf

@@ -246,6 +246,11 @@ def run_case(name: str, mode: str = "replan", *, params: ReplanParams = ReplanPa
     row["replan_latency_ms_median"] = round(statistics.median(lat), 2) if lat else None
     ratios = [e["replan_ms"] / e["batch_ms"] for e in ev if e.get("batch_ms")]
     row["incremental_over_batch"] = round(statistics.median(ratios), 3) if ratios else None
+    inc = [e for e in ev if e["mode"] == "incremental"]
+    r_inc = [e["replan_ms"] / e["batch_ms"] for e in inc if e.get("batch_ms")]
+    row["incremental_only_over_batch"] = round(statistics.median(r_inc), 3) if r_inc else None
+    row["incremental_latency_ms_median"] = round(statistics.median([e["latency_ms"] for e in inc]), 2) if inc else None
+    row["fallbacks"] = sum(1 for e in ev if e["mode"] == "batch")
     row["modes"] = sorted({e["mode"] for e in ev})
     return row
 
@@ -281,9 +286,9 @@ def bench(*, cases=None, progress=None, dt: float | None = None) -> dict:
 
 def markdown_table(rows: list[dict]) -> str:
     f = lambda x, fmt: "–" if x is None else format(x, fmt)  # noqa: E731
-    head = ["scenario", "reached", "collisions", "time [s]", "replans (mode)", "latency median [ms]",
-            "incremental / batch", "time / known map", "min clearance [m]", "known map: time [s]",
-            "APF only (original plan)"]
+    head = ["scenario", "reached", "collisions", "time [s]", "replans (batch fallbacks)", "latency median [ms]",
+            "incremental / batch (all replans)", "incremental-only: latency [ms], / batch", "time / known map",
+            "min clearance [m]", "known map: time [s]", "APF only (original plan)"]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for r in rows:
         a = r["apf_only"]
@@ -291,8 +296,10 @@ def markdown_table(rows: list[dict]) -> str:
                f"{f(a['time_s'], '.1f')} s")
         lines.append("| " + " | ".join([
             r["scenario"], "yes" if r["reached"] else f"**no** ({r['status']})", str(r["collisions"]),
-            f(r["time_s"], ".1f"), f"{r['replans']} ({', '.join(r['modes']) or '–'})",
+            f(r["time_s"], ".1f"), f"{r['replans']} ({r['fallbacks']})",
             f(r["replan_latency_ms_median"], ".1f"), f(r["incremental_over_batch"], ".2f"),
+            (f"{f(r['incremental_latency_ms_median'], '.1f')}, {f(r['incremental_only_over_batch'], '.2f')}"
+             if r["incremental_latency_ms_median"] is not None else "–"),
             f(r["time_ratio_vs_known_map"], ".2f"), f(r["min_clearance_m"], ".3f"), f(r["known"]["time_s"], ".1f"),
             apf]) + " |")
     return "\n".join(lines) + "\n"
