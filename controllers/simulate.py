@@ -446,7 +446,7 @@ class Simulation:
     def __init__(self, team: Team, controller: ControllerConfig | str = "tsmc", reference=None, *, world=None,
                  config: SimConfig | None = None, model: QuadrotorModel | None = None,
                  altitude: AltitudePID | None = None, disturbance: Disturbance | None = None,
-                 noise: SensorNoise | None = None, avoidance=None, lidar=None, formation=None):
+                 noise: SensorNoise | None = None, avoidance=None, lidar=None, formation=None, moving=()):
         if not isinstance(team, Team):
             raise ControllerValueError(f"team must be a Team, got {type(team).__name__}")
         self.team = team
@@ -482,6 +482,11 @@ class Simulation:
         self._has_obstacles = world is not None and (len(getattr(world, "primitives", ())) > 0
                                                      or getattr(world, "grid", None) is not None)
         self._clearance = _Clearance(world) if self._has_obstacles else None
+        self.moving = tuple(moving or ())
+        """Moving discs (``position(t)``, ``radius``: maps.moving.MovingDisc): seen by the LiDAR, collided with."""
+        for d in self.moving:
+            if not (hasattr(d, "position") and hasattr(d, "radius")):
+                raise ControllerValueError("moving obstacles need position(t) and radius (maps.moving.MovingDisc)")
         self.reset()
 
     # ---------------------------------------------------------------- setup
@@ -564,6 +569,7 @@ class Simulation:
         self._any_pair_hit = False
         self._in_pair = np.zeros(len(self._pair_i), dtype=bool)
         self._in_obst = np.zeros(n, dtype=bool)
+        self._in_moving = np.zeros(n, dtype=bool)
         self._clear_last = np.full(n, -np.inf)  # exact clearances at the last evaluation (-inf: evaluate)
         self._clear_at = np.zeros(n, dtype=complex)
         self.collisions = 0
@@ -952,6 +958,10 @@ class Simulation:
 
         poses = self.poses
         others = (poses[:, :2].copy(), self.radius[self.m:])  # other 2WMRs' bodies (quadrotors fly above)
+        if self.moving:  # and the moving discs where they are now (after the robots: self_index stays valid)
+            c = np.array([d.position(self.t) for d in self.moving])
+            r = np.array([d.radius for d in self.moving])
+            others = (np.vstack([others[0], c]), np.concatenate([others[1], r]))
         spec = self.lidar if self.lidar is not None else raycast.LidarSpec()
         ranges = raycast.scan(poses, self.world, spec, others, self_index=np.arange(self.kg))
         if self.config.lidar_ignores_team and self.kg > 1:
@@ -1051,6 +1061,8 @@ class Simulation:
 
     def _collisions(self, t):
         B = None
+        if self.moving:
+            self._moving_collisions(t)
         if self._has_obstacles:
             B = self._body_positions()
             # a body moves at most |B - B_last| closer to any obstacle: while every such lower bound stays above
@@ -1070,6 +1082,21 @@ class Simulation:
                 self.collisions += int(new.sum())
                 self.events.append((round(t, 6), "obstacle", who))
         self._pair_collisions(t, B)
+
+    def _moving_collisions(self, t):
+        """Bodies against the moving discs at ``t`` (their clearance counts in ``min_clearance``)."""
+        B = self._body_positions()
+        c = np.array([complex(*d.position(t)) for d in self.moving])
+        r = np.array([d.radius for d in self.moving])
+        clear = (np.abs(B[:, None] - c[None, :]) - r[None, :]).min(axis=1) - self.radius
+        self.min_clearance = min(self.min_clearance, float(clear.min()))
+        inside = clear <= 0.0
+        new = inside & ~self._in_moving
+        self._in_moving = inside
+        if new.any():
+            who = tuple(self.ids_int[i] for i in np.flatnonzero(new))
+            self.collisions += int(new.sum())
+            self.events.append((round(t, 6), "moving", who))
 
     def _pair_collisions(self, t, B):
         if len(self._pair_i):
@@ -1351,5 +1378,5 @@ def simulation_from_scenario(scenario, controller: str = "tsmc", *, seed: int | 
     config = SimConfig.from_overrides(sim_over, **base)
     team = Team(agents=agents, graph=graph, offsets=offsets, goals=goals)
     return Simulation(team, ctrl, reference, world=scenario.world, config=config, disturbance=disturbance,
-                      avoidance=avoidance, lidar=lidar, formation=formation)
+                      avoidance=avoidance, lidar=lidar, formation=formation, moving=getattr(scenario, "moving", ()))
 

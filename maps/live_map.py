@@ -210,6 +210,7 @@ class LiveMap:
             self._L[:] = self._prior
         self._active = np.zeros(self._tshape, bool)  # tiles whose log-odds differ from the prior
         self._pending = np.zeros(self._tshape, bool)  # tiles changed since the last sdf()
+        self._since = np.full((Hp, Wp), np.nan)  # [s] time each cell last became occupied (NaN: not occupied)
         self._t = None
         self._k = max(1, math.ceil(D / res - 0.5))  # window dilation and context frame [cells]
         self._values = None  # working (clipped) field values, float64 (H, W)
@@ -344,7 +345,39 @@ class LiveMap:
 
     def decay(self, t) -> frozenset:
         """Decay every cell towards its prior up to time ``t`` [s]; the tiles whose occupied state changed."""
-        return self._tiles_of(self._decay_cells(_finite("t", t)))
+        t = _finite("t", t)
+        flips = self._decay_cells(t)
+        self._mark(flips, t)
+        return self._tiles_of(flips)
+
+    def _mark(self, flat: np.ndarray, t: float) -> None:
+        """Record when the flipped cells (flat padded indices) became occupied (NaN when they became free)."""
+        if len(flat) == 0:
+            return
+        occ = self._state(self._L.reshape(-1)[flat], self._static.reshape(-1)[flat])
+        self._since.reshape(-1)[flat] = np.where(occ, t, np.nan)
+
+    def distance_to_persistent(self, points, min_age_s: float) -> np.ndarray:
+        """(n,) [m] distance from each point (n, 2) to the nearest cell centre of :meth:`persistent` (inf: none)."""
+        P = np.asarray(points, dtype=float).reshape(-1, 2)
+        rr, cc = np.nonzero(self.persistent(min_age_s))
+        if not len(rr):
+            return np.full(len(P), np.inf)
+        from scipy.spatial import cKDTree
+
+        C = np.column_stack([self.origin[0] + cc * self.resolution, self.origin[1] + rr * self.resolution])
+        return cKDTree(C).query(P)[0]
+
+    def persistent(self, min_age_s: float) -> np.ndarray:
+        """(H, W) bool: observed cells (not static) occupied without a break for at least ``min_age_s`` [s] up to
+        the last update — what stays (a box, a wall), as opposed to cells a walking person passes over and frees
+        again within seconds."""
+        H, W = self.shape
+        since = self._since[:H, :W]
+        now = -np.inf if self._t is None else self._t
+        with np.errstate(invalid="ignore"):
+            old = since <= now - float(min_age_s)
+        return old & self.observed()
 
     def integrate_scan(self, pose, ranges, angle_min, angle_increment, range_min, range_max, t, *,
                        exclude=None) -> frozenset:
@@ -393,7 +426,9 @@ class LiveMap:
             ex = (cen, rad + self.resolution)
         dec = self._decay_cells(t)
         scn = self._scan_cells(p, r, a0, inc, rmin, rmax, ex)
-        return self._tiles_of(np.setxor1d(dec, scn))  # a cell flipped by both is back where it was
+        flips = np.setxor1d(dec, scn)  # a cell flipped by both is back where it was
+        self._mark(flips, t)
+        return self._tiles_of(flips)
 
     def _scan_cells(self, p, r, a0, inc, rmin, rmax, ex=None) -> np.ndarray:
         res = self.resolution

@@ -133,6 +133,9 @@ class Scenario:
     """Obstacles of :attr:`world` (the world the robots and their LiDARs are in) that the map given to the
     planner does not have (``world.unmapped``): what a team discovers while driving (incremental replanning)."""
 
+    moving: tuple = ()
+    """:class:`maps.moving.MovingDisc` obstacles of the world (``world.moving``): never in the planner's map."""
+
     @property
     def map_world(self) -> World:
         """The world as the planner's map shows it: :attr:`world` without the :attr:`unmapped` obstacles."""
@@ -256,6 +259,17 @@ class _P:
         return s
 
 
+def _parse_moving(p: _P, o, path):
+    from .moving import MovingDisc
+
+    p.mapping(o, path, ("radius", "path", "speed"), ("start",))
+    r = p.number(o["radius"], f"{path}.radius", lo=0, lo_open=True, hi=5.0)
+    pts = p.points(o["path"], f"{path}.path", min_len=2)
+    v = p.number(o["speed"], f"{path}.speed", lo=0, lo_open=True, hi=10.0)
+    t0 = p.number(o.get("start", 0.0), f"{path}.start", lo=0)
+    return MovingDisc(radius=r, path=np.array(pts), speed=v, t_start=t0)
+
+
 def _parse_obstacle(p: _P, o, path):
     if not isinstance(o, dict) or "type" not in o:
         raise p.err(path, "expected a mapping with a 'type' (circle, rectangle, polygon, wall)")
@@ -291,7 +305,7 @@ def _relative_to_any(path: Path, dirs) -> str:
 
 
 def _parse_world(p: _P, w, base_dir: Path | None, map_dirs=None):
-    p.mapping(w, "world", (), ("bounds", "resolution", "obstacles", "map", "unmapped"))
+    p.mapping(w, "world", (), ("bounds", "resolution", "obstacles", "map", "unmapped", "moving"))
     res = p.number(w.get("resolution", 0.05), "world.resolution", lo=0, lo_open=True)
     if res > 1.0:
         raise p.err("world.resolution", f"expected at most 1 m per cell, got {res}")
@@ -319,6 +333,9 @@ def _parse_world(p: _P, w, base_dir: Path | None, map_dirs=None):
     if "unmapped" in w and not isinstance(w["unmapped"], list):
         raise p.err("world.unmapped", "expected a list of obstacles (as world.obstacles)")
     unmapped = tuple(_parse_obstacle(p, o, f"world.unmapped[{i}]") for i, o in enumerate(w.get("unmapped") or []))
+    if "moving" in w and not isinstance(w["moving"], list):
+        raise p.err("world.moving", "expected a list of moving discs {radius, path, speed, start}")
+    moving = tuple(_parse_moving(p, o, f"world.moving[{i}]") for i, o in enumerate(w.get("moving") or []))
     if "bounds" in w:
         b = p.vec(w["bounds"], "world.bounds", 4)
         if b[2] <= b[0] or b[3] <= b[1]:
@@ -328,7 +345,7 @@ def _parse_world(p: _P, w, base_dir: Path | None, map_dirs=None):
         bounds = grid.extent
     else:
         raise p.err("world", "needs 'bounds' (or a 'map' file that gives them)")
-    return World(bounds=bounds, primitives=obstacles + unmapped, grid=grid), res, unmapped
+    return World(bounds=bounds, primitives=obstacles + unmapped, grid=grid), res, unmapped, moving
 
 
 def _parse_agent(p: _P, a, path) -> AgentSpec:
@@ -479,7 +496,7 @@ def parse_scenario(doc, *, source: str = "<scenario>", base_dir: Path | None = N
     if top["schema"] != SCHEMA:
         raise p.err("schema", f"expected {SCHEMA!r}, got {top['schema']!r}")
     name = p.ident(top["name"], "name")
-    world, res, unmapped = _parse_world(p, top["world"], base_dir, map_dirs)
+    world, res, unmapped, moving = _parse_world(p, top["world"], base_dir, map_dirs)
     team = top["team"]
     if not isinstance(team, list) or not team:
         raise p.err("team", "expected a non-empty list of agents")
@@ -503,7 +520,7 @@ def parse_scenario(doc, *, source: str = "<scenario>", base_dir: Path | None = N
     params = _parse_parameters(p, top.get("parameters") or {})
     sc = Scenario(name=name, description=str(top.get("description", "")), source=source, world=world, resolution=res,
                   agents=agents, goals=goals, formation=formation, formation_set=fset, topology=topology,
-                  pinned=pinned, reference=reference, parameters=params, unmapped=unmapped)
+                  pinned=pinned, reference=reference, parameters=params, unmapped=unmapped, moving=moving)
     if check_collisions:
         check_scenario_collisions(sc)
     return sc

@@ -34,7 +34,7 @@ from dataclasses import dataclass, field
 import gtsam
 import numpy as np
 
-from .errors import InvalidProblemError
+from .errors import InvalidProblemError, PlannerError
 from .graph import _local_obstacle_fn, _spheres, build_graph, check_positions, values_to_states
 from .factors.priors import state_prior_linear_factor
 from .planner import PlanProblem, PlanResult, PlanStatus, _adaptive_check_inter, dense_check, plan
@@ -375,9 +375,15 @@ class IncrementalPlanner:
                    for tr in old.values())
         p = dataclasses.replace(prob.params, factor_mode="batched", time_scaling=False, total_time=None,
                                 nominal_speed=max(prob.params.nominal_speed, min(pace, 100.0)))
-        sub = dataclasses.replace(prob, sdf=sdf, agents=agents, params=p, initial=None)
-        r = plan(sub, cancel=cancel)
         ts = float(times[k_s])
+        try:
+            sub = dataclasses.replace(prob, sdf=sdf, agents=agents, params=p, initial=None)
+            r = plan(sub, cancel=cancel)
+        except PlannerError as exc:  # e.g. the switch state or a goal inside what the live map now shows
+            return ReplanResult(status=PlanStatus.IN_COLLISION, trajectories=old, mode="batch", t_switch=ts,
+                                k_switch=k_s, updates=updates, relinearized=relin, reeliminated=reelim,
+                                factors_replaced=nrep, variables=self.variables, time_s=time.perf_counter() - t0,
+                                message=f"iSAM2 stayed in collision ({why}); batch replan refused: {exc}")
         trajs = {}
         for ag in prob.agents:
             o, n = old[ag.id], r.trajectories[ag.id]

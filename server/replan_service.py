@@ -12,7 +12,7 @@ replanner
   trajectories' publication stamp — a least-squares fit ``t = k·(stamp − epoch)`` over the recent scans gives
   it (error ≈ publication delay × time scale: milliseconds; it only shifts when a trigger fires);
 * triggers a replan when the map changed and a leader's remaining trajectory comes within ``trigger_m`` of an
-  obstacle of the live field, or a leader's scan pose is farther than ``tube_m`` from its plan (then the
+  observed cell occupied for at least ``persist_s`` (what stays; a walking person is left to the APF), or a leader's scan pose is farther than ``tube_m`` from its plan (then the
   leader's switch state starts where it is); at most one replan per ``min_interval_s`` of team time;
 * replans with iSAM2 from the first support time ``switch_lead_s`` ahead (batch fallback with the global
   route search when the incremental solution stays in collision) and publishes every leader's new
@@ -53,6 +53,9 @@ class ReplanSettings:
     """[m] a leader's scan pose this far from its plan triggers a replan from where it is."""
     min_interval_s: float = 2.0
     """[s, team time] at most one replan per interval (noisy scans must not start a storm)."""
+    persist_s: float = 3.0
+    """[s, team time] only observed cells occupied without a break this long trigger (a walking person is the
+    APF's; see server.experiments.replan.ReplanParams.persist_s)."""
     scan_hz: float = 5.0
     """[Hz, wall] scans taken per agent (the rest are dropped)."""
     max_updates: int = 10
@@ -210,7 +213,7 @@ class TeamReplanner:
         return {a.id: Trajectory(agent_id=a.id, times=times, states=ip.states[i]) for i, a in enumerate(ip.problem.agents)}
 
     def _near_obstacle(self, tp: float) -> bool:
-        sdf = self.live.sdf()
+        """A leader's remaining trajectory passes within trigger_m (beyond its radius) of a persistent cell."""
         for a, tr in self.planner_trajectories.items():
             t_end = float(tr.times[-1])
             if tp >= t_end:
@@ -219,7 +222,8 @@ class TeamReplanner:
             if not len(ts):
                 continue
             P = np.asarray(tr.sample(ts)[0], dtype=float).reshape(len(ts), -1)[:, :2]
-            if float(np.min(sdf.distance(P))) - self.radius[a] < self.trigger_m + float(sdf.optimism_m):
+            d = self.live.distance_to_persistent(P, self.settings.persist_s) - 0.5 * self.live.resolution
+            if float(np.min(d)) - self.radius[a] < self.trigger_m:
                 return True
         return False
 

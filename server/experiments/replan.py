@@ -7,7 +7,8 @@ formation) with a replanning formation hook, :class:`ReplanningLeaders`:
 * every ``scan_period`` the ground robots' LiDAR scans (LDS-01, cast against the *true* world) go into a
   :class:`maps.live_map.LiveMap` of the team (static map + log-odds observations, incremental SDF);
 * **triggers** — when the map changed and the leaders' remaining planned trajectories come within
-  ``trigger_m`` (half the planner's ε) of an obstacle of the live field, or a leader left a ``tube_m`` tube
+  ``trigger_m`` (half the planner's ε) of an observed cell occupied for ``persist_s`` (what stays: a walking
+  person's cells are freed again within seconds and left to the APF), or a leader left a ``tube_m`` tube
   around its plan — a replan is asked for, at most one per ``min_interval_s`` (no storm from noisy scans);
 * the :class:`planner.replan.IncrementalPlanner` (iSAM2) replans from a switch time ``switch_lead_s`` ahead
   (the trajectories match there in position and velocity), falling back to a batch replan with the global
@@ -33,7 +34,7 @@ from controllers.formation_loop import PlannedLeadersFormation
 
 __all__ = ["ReplanParams", "ReplanningLeaders", "CASES", "replanning_hook", "run_case", "bench", "markdown_table"]
 
-CASES = ("replan_box", "replan_gap_closed", "replan_wall")
+CASES = ("replan_box", "replan_gap_closed", "replan_wall", "replan_person")
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -50,6 +51,11 @@ class ReplanParams:
     """[m] a leader farther than this from its planned position triggers a replan from its own state."""
     min_interval_s: float = 1.0
     """[s, sim time] at most one replan per interval."""
+    persist_s: float = 3.0
+    """[s] only observed cells occupied without a break this long trigger: what stays (a box, a wall) is planned
+    around, what walks (a person, whose cells are taken and freed again within seconds) is left to the APF —
+    replanning round a moving obstacle's current cells chases it (measured on replan_person: 26 replans and a
+    collision at 0 s, none with the filter)."""
     horizon_check_s: float = 0.1
     """[s] sampling step of the remaining trajectory in the trigger test."""
     max_updates: int = 10
@@ -108,7 +114,10 @@ class ReplanningLeaders(PlannedLeadersFormation):
         w0 = time.perf_counter()
         g = np.flatnonzero(self.ground)
         poses = np.column_stack([X[g], H[g]])
-        R = scan(poses, self.caster, self.spec, None)
+        from maps.moving import discs_at
+
+        movers = discs_at(self.scenario.moving, t) if self.scenario.moving else None  # people the LiDAR sees
+        R = scan(poses, self.caster, self.spec, movers, self_index=np.full(len(poses), -1))
         sp = self.spec
         changed = False
         for pose, r in zip(poses, np.atleast_2d(R)):
@@ -127,7 +136,7 @@ class ReplanningLeaders(PlannedLeadersFormation):
         self._replan(t, w0, why, X if off else None)
 
     def _near_obstacle(self, t: float) -> bool:
-        sdf = self.live.sdf()
+        """A leader's remaining trajectory passes within trigger_m (beyond its radius) of a persistent observed cell."""
         for i in self.leaders:
             tr = self.trajectories[int(i)]
             t_end = float(tr.times[-1])
@@ -136,12 +145,15 @@ class ReplanningLeaders(PlannedLeadersFormation):
             ts = np.arange(t, t_end, self.params.horizon_check_s)
             P = np.asarray(tr.sample(ts)[0], dtype=float).reshape(len(ts), -1)[:, :2]
             r = self.radius[self.ids[int(i)]]
-            if float(np.min(sdf.distance(P))) - r < self.trigger_m + float(sdf.optimism_m):
+            d = self.live.distance_to_persistent(P, self.params.persist_s) - 0.5 * self.live.resolution
+            if float(np.min(d)) - r < self.trigger_m:
                 return True
         return False
 
     def _off_tube(self, t: float, X: np.ndarray) -> dict:
         out = {}
+        if t >= self.end_time:  # the plan has ended: nothing left to replan
+            return out
         for i in self.leaders:
             p, v, _ = self.trajectories[int(i)].sample(t)
             if float(np.hypot(*(X[int(i)] - np.asarray(p)[:2]))) > self.params.tube_m:
@@ -151,6 +163,7 @@ class ReplanningLeaders(PlannedLeadersFormation):
     # ------------------------------------------------------------------ replanning
     def _replan(self, t: float, w0: float, why: str, X) -> None:
         from planner import plan
+        from planner.errors import PlannerError
 
         sdf = self.live.sdf()
         t_sw = t + self.params.switch_lead_s
@@ -176,8 +189,11 @@ class ReplanningLeaders(PlannedLeadersFormation):
             sub = dataclasses.replace(self.problem, sdf=sdf, agents=agents,
                                       params=dataclasses.replace(self.problem.params, time_scaling=False))
             b0 = time.perf_counter()
-            plan(sub)
-            ev["batch_ms"] = round(1e3 * (time.perf_counter() - b0), 2)
+            try:
+                plan(sub)
+                ev["batch_ms"] = round(1e3 * (time.perf_counter() - b0), 2)
+            except PlannerError as exc:  # the batch planner refuses this start / goal on this map: no figure
+                ev["batch_error"] = str(exc)
         self.events.append(ev)
         self._last_replan = t
         if res.succeeded:

@@ -299,3 +299,25 @@ def test_bad_scan_raises(pose, ranges, extra):
         lm.integrate_scan(pose, ranges, **a)
     assert isinstance(exc.value, (MapError, ValueError))
     assert not np.any(lm.log_odds)  # nothing half-applied
+
+
+def test_persistent_cells_are_those_occupied_without_a_break():
+    """persistent(min_age): a cell hit at every scan for 4 s is persistent at min_age 3 s; one hit for 1 s and then
+    seen free again (a person walking on) is not, and its 'since' time restarts when it is hit again."""
+    from maps.live_map import LiveMap
+
+    lm = LiveMap(np.zeros((40, 40), bool), 0.05, (0.0, 0.0), decay_per_s=0.0)
+    ranges_hit = np.full(360, np.inf)
+    ranges_hit[0] = 1.0  # beam 0 (+x) hits at x = 1.0 from (0.05, 1.0)
+    free = np.full(360, np.inf)
+    for k in range(6):  # 0 … 1 s: hit
+        lm.integrate_scan((0.05, 1.0, 0.0), ranges_hit, 0.0, np.pi / 180, 0.12, 3.5, 0.2 * k)
+    assert lm.persistent(0.5).any() and not lm.persistent(3.0).any()
+    for k in range(6, 16):  # seen free for 2 s: cleared
+        lm.integrate_scan((0.05, 1.0, 0.0), free, 0.0, np.pi / 180, 0.12, 3.5, 0.2 * k)
+    assert not lm.observed().any() and not lm.persistent(0.0).any()
+    for k in range(16, 37):  # hit again from 3.2 s to 7.2 s
+        lm.integrate_scan((0.05, 1.0, 0.0), ranges_hit, 0.0, np.pi / 180, 0.12, 3.5, 0.2 * k)
+    assert lm.persistent(3.0).any() and not lm.persistent(4.5).any()  # since restarted at 3.2 s
+    d = lm.distance_to_persistent([[1.05, 1.0], [3.0, 1.0]], 3.0)
+    assert d[0] <= 0.05 + 1e-9 and d[1] == pytest.approx(2.0, abs=0.06)  # one cell of tolerance (0.05 m lattice)

@@ -26,49 +26,78 @@ def test_box_the_map_did_not_have_is_seen_and_planned_around():
     assert row["min_clearance_m"] > 0.05
 
 
-def test_spurious_returns_do_not_start_a_replanning_storm(monkeypatch):
-    """Noisy scans with spurious returns near the route: the live map flickers, but replans are rate-limited
-    (min_interval_s) and every one succeeds; the count stays within the bound."""
+def _hook_for(name, **prm):
     from server.planning import plan_scenario
 
-    sc = load_scenario("replan_box")
+    sc = load_scenario(name)
     out = plan_scenario(sc)
     setup = out.setup
     ids = sc.ids
     lead = [ids.index(a) for a in setup.leaders]
-    prm = ReplanParams(min_interval_s=2.0)
-    hook = ReplanningLeaders(sc, setup, out.result, prm, shape_leaders=(lead[0], lead[1]))
+    hook = ReplanningLeaders(sc, setup, out.result, ReplanParams(**prm), shape_leaders=(lead[0], lead[1]))
 
     class _Sim:  # what PlannedLeadersFormation.reset reads
         class team:
             n = len(ids)
         class config:
             dt = 0.05
-        n_steps = 400
+        n_steps = 600
 
     _Sim.team.ids = ids
     hook.reset(_Sim)
-    rng = np.random.default_rng(3)
-    import server.experiments.replan as RP  # noqa: F401
+    return sc, hook
+
+
+def _noisy_scans(monkeypatch, seed=3, n=6):
+    """maps.raycast.scan with ``n`` spurious returns 0.5–1.5 m away on random beams of every scan."""
     import maps.raycast as rc
 
+    rng = np.random.default_rng(seed)
     real = rc.scan
 
-    def noisy(poses, caster, spec, other):
-        R = np.atleast_2d(real(poses, caster, spec, other)).copy()
-        k = rng.integers(0, R.shape[1], size=(R.shape[0], 6))
+    def noisy(poses, caster, spec, other, **kw):
+        R = np.atleast_2d(real(poses, caster, spec, other, **kw)).copy()
+        k = rng.integers(0, R.shape[1], size=(R.shape[0], n))
         for i in range(R.shape[0]):
-            R[i, k[i]] = rng.uniform(0.5, 1.5, size=6)  # spurious returns 0.5–1.5 m away
+            R[i, k[i]] = rng.uniform(0.5, 1.5, size=n)
         return R
 
     monkeypatch.setattr(rc, "scan", noisy)
-    T = 20.0
-    X0 = np.array([a.start[:2] for a in sc.agents])
+
+
+def _drive(hook, sc, T, *, off=(0.0, 0.0)) -> int:
+    """Step the hook every 0.2 s with the team where the plan puts it (+ ``off`` for the leaders); returns the
+    most observed cells the live map had after a step."""
+    ids = sc.ids
+    most = 0
     for step in range(int(T / 0.2)):
         t = step * 0.2
-        X = X0 + np.array([0.12 * t, 0.0])  # the team moving along +x
+        X = np.array([a.start[:2] for a in sc.agents], dtype=float)
+        for i, tr in hook.trajectories.items():
+            X[i] = np.asarray(tr.sample(t)[0])[:2] + np.asarray(off)
         hook(t, X, np.zeros(len(ids)), None)
+        most = max(most, int(hook.live.observed().sum()))
+    return most
+
+
+def test_spurious_returns_do_not_trigger_replans(monkeypatch):
+    """Noisy scans, 40 spurious returns 0.5–1.5 m away per scan and robot (replan_person's empty field before the
+    person starts): the live map flickers (the other robots' beams clear most such cells at once), nothing stays
+    occupied near the route, and no replan is asked for."""
+    sc, hook = _hook_for("replan_person")
+    _noisy_scans(monkeypatch, n=40)
+    most = _drive(hook, sc, 9.0)  # the person starts walking at t = 10 s
+    assert most >= 6  # the spurious returns did reach the live map
+    assert hook.events == []
+
+
+def test_replans_are_rate_limited(monkeypatch):
+    """Leaders held 0.5 m off their plan (beyond the 0.35 m tube) ask for a replan at every scan; at most one
+    per min_interval_s happens, and each succeeds."""
+    sc, hook = _hook_for("replan_person", min_interval_s=2.0)
+    _noisy_scans(monkeypatch)
+    T = 10.0
+    _drive(hook, sc, T, off=(0.0, 0.5))
     n = len(hook.events)
-    assert n >= 2, "the spurious returns should have asked for replans (else the test shows nothing)"
-    assert n <= T / prm.min_interval_s + 1, hook.events
-    assert all(e["status"] == "SUCCEEDED" for e in hook.events), hook.events
+    assert 2 <= n <= T / 2.0 + 1, hook.events
+    assert all(e["status"] == "SUCCEEDED" and e["why"] == "tube" for e in hook.events), hook.events

@@ -29,7 +29,7 @@ def _traj_sample(msg: AgentTrajectory, t: float):
 
 def test_scans_of_an_unmapped_box_make_the_service_publish_a_new_generation(make_service, client_session):
     """replan_box through a replanning service: the plan (t0 = 0 on the team clock) drives r1 through a box the
-    map lacks; scans taken where the leaders are planned to be at t = 2…6 s, cast against the true world, are
+    map lacks; scans taken where the leaders are planned to be at t = 2…10 s, cast against the true world, are
     put on <p>/robots/<agent>/scan; the service publishes generation 1 of the same plan (same stamp and t0) with
     switch_t after the scan that revealed the box, equal to generation 0 before switch_t (1e-6 m, m/s), and
     clear of the box."""
@@ -54,7 +54,7 @@ def test_scans_of_an_unmapped_box_make_the_service_publish_a_new_generation(make
         spec = LidarSpec()
         g0 = {a: got[(a, 0)] for a in ("r1", "r2")}
         put_t = None
-        for k in range(21):  # 2 … 6 s of team time, 5 Hz
+        for k in range(41):  # 2 … 10 s of team time, 5 Hz (a cell must stay occupied 3 s to trigger)
             t = 2.0 + 0.2 * k
             for a in ("r1", "r2"):
                 p, v, _ = _traj_sample(g0[a], t)
