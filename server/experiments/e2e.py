@@ -40,11 +40,13 @@ RMS_TOL_M = 0.05
 
 
 def all_cases() -> tuple[str, ...]:
-    """Every bundled scenario (those with obstacles their map lacks are replanned: ``tvf demo`` starts the planner
-    with ``--replan`` and the trackers with ``--publish-scans``; tvf sim runs its replanning hook)."""
-    from maps.scenario import list_scenarios
+    """Every bundled scenario the pipeline can run (those with obstacles their map lacks are replanned: ``tvf demo``
+    starts the planner with ``--replan`` and the trackers with ``--publish-scans``; tvf sim runs its replanning
+    hook) — not those with moving obstacles (``world.moving``): the tracker processes' simulated LiDAR and the
+    demo's collision count do not have them yet, so a row would hide the person (``tvf bench replan`` runs them)."""
+    from maps.scenario import list_scenarios, load_scenario
 
-    return tuple(list_scenarios())
+    return tuple(n for n in list_scenarios() if not load_scenario(n).moving)
 
 
 def _r(x, nd=4):
