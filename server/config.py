@@ -12,7 +12,7 @@ Example (every key optional; unknown keys are errors)::
       zenoh_config_file: null      # optional Zenoh JSON5 file loaded first (scouting is still forced off)
     limits:                        # the cost model (docs/wire.md "Limits"): checked before any work
       max_request_bytes: 1048576
-      max_grid_cells: 2000000
+      max_grid_cells: 1800000
       max_primitives: 1000
       max_polygon_vertices: 10000
       max_sdf_work: 1000000000
@@ -70,8 +70,9 @@ class Limits:
 
     max_request_bytes: int = 1 << 20
     """[B] largest request payload accepted; 64 KiB–16 MiB. Inline scenarios with big polygon lists need more."""
-    max_grid_cells: int = 2_000_000
-    """[cells] largest signed distance field (cells, above); the route search needs ≈ 117 B per cell."""
+    max_grid_cells: int = 1_800_000
+    """[cells] largest signed distance field (cells, above); the route search needs ≈ 125 B per cell, so the memory
+    bound admits about this many."""
     max_primitives: int = 1000
     """[-] most obstacle primitives (circles, rectangles, polygons, walls) in a world."""
     max_polygon_vertices: int = 10_000
@@ -97,7 +98,7 @@ class Limits:
     plan is returned unrefined, with a note."""
     max_request_memory_bytes: int = 256 << 20
     """[B] bound of a request's peak memory by the service's estimate (docs/wire.md): 16 MiB + 8 B/cell +
-    max(117 B/cell, 30 kB/state + 600 B/check + 6 kB/pair state, 2.5 kB/refinement node)."""
+    max(125 B/cell, 30 kB/state + 600 B/check + 6 kB/pair state, 2.5 kB/refinement node)."""
     max_timeout_s: float = 120.0
     """[s] largest planning time budget a request may ask for."""
     default_timeout_s: float = 30.0

@@ -60,8 +60,8 @@ to the optimiser as its budget).
 **Cancellation.**  ``<p>/planners/<id>/cancel`` is a queryable: a
 ``tvf.cancel/1`` ``{request_id}`` sets the cancel flag of the running requests
 with that id (checked between SDF blocks and optimiser iterations: they answer
-``PLAN_CANCELLED``) and is remembered for a minute, so one still queued is
-cancelled when it starts; the reply is a ``tvf.cancel_reply/1``
+``PLAN_CANCELLED``) and is remembered for a minute, so one that arrived before
+it and is still queued is cancelled when it starts; the reply is a ``tvf.cancel_reply/1``
 ``{request_id, planner_id, cancelled}``.  :func:`server.client.plan` sends it
 when it gives up (timeout, Ctrl-C).
 
@@ -100,7 +100,7 @@ __all__ = ["PlanJob", "PlannerFn", "ScenarioResolver", "RequestCost", "estimate_
 
 log = logging.getLogger("tvf.serve")
 JSON = "application/json"
-MAX_SCENARIO_FILE_BYTES = 16 << 20
+MAX_SCENARIO_FILE_BYTES = 4 << 20  # [B] a scenario file the service reads (inline requests: max_request_bytes)
 _CACHE_MAX_KEYS = 4096
 _SCENARIO_CACHE = 64
 _SCENARIO_CACHE_BYTES = 64 << 20  # parsed scenario files kept (a map's grid and its field dominate)
@@ -227,10 +227,10 @@ def _int_param(params: dict, name: str, default: int, path: str) -> int:
 
 def estimate_memory(cells: int, states: int, checks: int, pair_states: int, refine_nodes: int = 0) -> int:
     """[B] the service's estimate of a request's peak memory (measured on hostile requests, BENCHMARKS.md):
-    16 MiB + 8 B per field cell (the field) + the largest of the route search / distance transform (117 B per
-    cell), the optimisation (30 kB per support state, 600 B per obstacle check, 6 kB per pair state) and the
-    refinement (2.5 kB per node); they run one after the other."""
-    return int((16 << 20) + 8 * cells + max(117 * cells, 30_000 * states + 600 * checks + 6_000 * pair_states,
+    16 MiB + 8 B per field cell (the field) + the largest of the route search / distance transform (125 B per
+    cell; 117-123 B measured), the optimisation (30 kB per support state, 600 B per obstacle check, 6 kB per
+    pair state) and the refinement (2.5 kB per node); they run one after the other."""
+    return int((16 << 20) + 8 * cells + max(125 * cells, 30_000 * states + 600 * checks + 6_000 * pair_states,
                                               2_500 * refine_nodes))
 
 
@@ -865,8 +865,9 @@ class PlannerService:
 
     def cancel(self, request_id: str) -> int:
         """Cancel the running requests with this id (their plans stop within one block of world building or
-        one optimiser iteration: PLAN_CANCELLED) and remember it for :data:`CANCEL_TTL_S`, so a request still in
-        the queue is cancelled when it starts.  Returns how many running requests were cancelled."""
+        one optimiser iteration: PLAN_CANCELLED) and remember it for :data:`CANCEL_TTL_S`, so a request with that
+        id that arrived before the cancel and is still in the queue is cancelled when it starts (one sent again
+        later is not).  Returns how many running requests were cancelled."""
         now = time.monotonic()
         with self._lock:
             self._cancelled.pop(request_id, None)
@@ -880,12 +881,14 @@ class PlannerService:
             self.stats["cancelled"] += len(hit)
         return len(hit)
 
-    def _was_cancelled(self, request_id: str | None) -> bool:
+    def _was_cancelled(self, request_id: str | None, arrived: float) -> bool:
+        """Whether a cancel for ``request_id`` came after the request arrived (``arrived``: ``monotonic``) — a
+        request sent again later with the same id is not affected."""
         if request_id is None:
             return False
         with self._lock:
             t = self._cancelled.get(request_id)
-        return t is not None and t >= time.monotonic() - self.CANCEL_TTL_S
+        return t is not None and t >= arrived and t >= time.monotonic() - self.CANCEL_TTL_S
 
     def _on_cancel_query(self, query) -> None:
         """``<p>/planners/<id>/cancel`` with a ``tvf.cancel/1``: answered with a ``tvf.cancel_reply/1``.  A query
@@ -980,7 +983,7 @@ class PlannerService:
         if timeout > lim.max_timeout_s:
             raise E.LimitExceededError(f"options.timeout_s = {timeout} exceeds limits.max_timeout_s = {lim.max_timeout_s}")
         deadline = t_mono + float(timeout)
-        if self._was_cancelled(req.request_id):
+        if self._was_cancelled(req.request_id, t_mono):
             raise E.PlanInterruptedError("CANCELLED", f"request {req.request_id} was cancelled before it started")
         if time.monotonic() > deadline:
             raise E.PlanInterruptedError("TIMED_OUT", f"the time budget of {timeout:g} s ran out while the request was "
@@ -1008,7 +1011,7 @@ class PlannerService:
             plan_id = self._next_plan_id()
             if ctx is not None:
                 ctx["plan_id"] = plan_id
-            if self._was_cancelled(req.request_id):  # a cancel that came in while it was resolved
+            if self._was_cancelled(req.request_id, t_mono):  # a cancel that came in while it was resolved
                 ev.set()
             job = PlanJob(request=req, scenario=sc, team=team, planner_params=params, timeout_s=float(timeout),
                           cancel=ev, planner_id=self.id, plan_id=plan_id, deadline=deadline, cost=cost,

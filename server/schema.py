@@ -541,8 +541,8 @@ class CancelReply(Message):
     SCHEMA: ClassVar[str] = "tvf.cancel_reply/1"
     request_id: str = _ids("the request_id the cancel named")
     planner_id: str = _ids("planner service that answered")
-    cancelled: int = F("[-] queued or running requests with that id now cancelled (0: none; a request arriving "
-                       "within a minute with that id is cancelled on arrival)", 0, minimum=0)
+    cancelled: int = F("[-] running requests with that id now cancelled (0: none; one with that id that arrived "
+                       "before the cancel and still waits in the queue is cancelled when it starts)", 0, minimum=0)
 
 
 @dataclass(frozen=True, kw_only=True)

@@ -588,14 +588,130 @@ def _fuzz_config(path: Path, planner: str) -> Path:
     return path
 
 
-CASES = {"fake": ("fake", 100_000), "gpmp2": ("gpmp2", 3_000)}
-"""bench case -> (planner, requests)."""
+CASES = {"fake": ("fake", 100_000), "gpmp2": ("gpmp2", 3_000), "memory": ("gpmp2", 0)}
+"""bench case -> (planner, requests); ``memory``: :data:`MEMORY_CASES` instead of hostile requests."""
+
+
+# --------------------------------------------------------------------------- measured peak memory
+def _memory_doc(bounds, res, obstacles, team, **extra) -> dict:
+    return {"schema": "tvf.scenario/1", "name": "memory", "world": {"bounds": bounds, "resolution": res,
+                                                                   "obstacles": obstacles}, "team": team, **extra}
+
+
+def _line(n, x0, x1, y0, dy, cross=False):
+    return [{"id": f"a{i}", "type": "burger", "start": [x0, y0 + dy * i],
+             "goals": [[x1, y0 + dy * ((n - 1 - i) if cross else i)]]} for i in range(n)]
+
+
+def memory_cases() -> dict:
+    """Admitted hostile requests, each at a limit of the cost model: name -> request document."""
+    import numpy as np
+
+    rng = np.random.default_rng(0)
+    wall = lambda x, h: [{"type": "wall", "start": [x, 0], "end": [x, h], "thickness": 0.2}]  # noqa: E731
+    circles = [{"type": "circle", "center": [float(x), float(y)], "radius": 0.3} for x, y in rng.uniform(10, 60, (30, 2))]
+    mk = lambda doc, **o: {"schema": REQ, "inline": doc, "options": {"publish": False, "timeout_s": 120, **o}}  # noqa
+    return {
+        "field at the cell limit (1.8 M cells, 30 circles)": mk(_memory_doc([0, 0, 67, 67], 0.05, circles,
+                                                                           _line(1, 2, 65, 3, 0))),
+        "NO_PATH proof on 1.8 M cells (exact field)": mk(_memory_doc([0, 0, 100, 44.9], 0.05, wall(50, 44.9),
+                                                                     _line(1, 1, 99, 3, 0))),
+        "NO_PATH proof on a 1.8 M-cell map (occupancy grid)": _grid_no_path(1330),
+        "10 agents x 400 states, check_inter 9": mk(
+            _memory_doc([0, 0, 40, 40], 0.1, [{"type": "circle", "center": [20, 20], "radius": 1}],
+                        _line(10, 5, 35, 5, 3.3)),
+            planner={"n_support": 400, "check_inter": 9, "use_separation": False, "max_iterations": 3}),
+        "32 agents crossing, 50 states (24,800 pair states)": mk(
+            _memory_doc([0, 0, 20, 20], 0.1, [], _line(32, 2, 18, 2, 0.4, cross=True)),
+            planner={"n_support": 50, "max_iterations": 3}),
+        "refinement of a 700 s plan (35,000 nodes)": mk(
+            _memory_doc([0, 0, 20, 20], 0.1, [], _line(1, 1, 19, 10, 0)), refine=True,
+            planner={"total_time": 700}),
+    }
+
+
+def _grid_no_path(n: int) -> dict:
+    """An inline map of n × n cells at 0.05 m (a wall down the middle: NO_PATH proven on the whole map's lattice)."""
+    import numpy as np
+
+    from maps.grid import OccupancyGrid
+    from server.mapdata import encode_grid
+
+    data = np.zeros((n, n), np.int16)
+    data[:, n // 2 - 2:n // 2 + 2] = 100
+    grid = OccupancyGrid(data=data, resolution=0.05, origin=(0.0, 0.0))
+    L = n * 0.05
+    doc = {"schema": "tvf.scenario/1", "name": "memory_map", "world": {"map": "m", "resolution": 0.05},
+           "team": _line(1, 1.0, L - 1.0, 3.0, 0)}
+    return {"schema": REQ, "inline": doc, "maps": {"m": encode_grid(grid)},
+            "options": {"publish": False, "timeout_s": 120}}
+
+
+MEMORY_PROBE = r"""
+import json, sys
+from server.planner_service import PlannerService, gpmp2_planner
+from server.config import ServiceConfig
+from server.schema import PlanRequest
+import server.planning, planner.planner, planner.roles
+def st(k):
+    for l in open("/proc/self/status"):
+        if l.startswith(k): return int(l.split()[1]) * 1024
+svc = PlannerService(None, ServiceConfig(id="pmemory"), planner=gpmp2_planner)
+svc.process(json.dumps({"schema": "tvf.plan_request/1", "scenario": "ch5_gp_case1",
+                        "options": {"publish": False}}).encode())
+body = sys.stdin.buffer.read()
+cost = svc.resolver.resolve_with_cost(PlanRequest.from_json(body))[1]
+import gc, time; gc.collect()
+base = st("VmRSS"); open("/proc/self/clear_refs", "w").write("5")
+t = time.perf_counter()
+out = svc.process(body)
+took = time.perf_counter() - t
+nodes = 0
+d = json.loads(out.payload)
+doc = (d.get("trajectory") or (d.get("result") or {}).get("trajectory") or {})
+for r in (doc.get("refined") or {}).values():  # as server.planning counts them: horizon / control period (0.02 s)
+    t = r.get("t") or [0.0]
+    nodes += int((t[-1] - t[0]) / 0.02) + len(t)
+from server.planner_service import estimate_memory
+print(json.dumps({"name": d.get("name", "OK"), "delta": st("VmHWM") - base, "seconds": took,
+                  "estimate": max(cost.memory_bytes, estimate_memory(cost.cells, cost.states, cost.checks,
+                                                                     cost.pair_states, nodes)),
+                  "cells": cost.cells, "states": cost.states, "checks": cost.checks,
+                  "pair_states": cost.pair_states, "refine_nodes": nodes}))
+"""
+"""Run in a fresh interpreter (request body on stdin): the service's peak RSS increase (VmHWM after a reset) for
+one request, next to the cost model's estimate."""
+
+
+def measure_memory(request: dict, *, timeout_s: float = 600.0) -> dict:
+    """Peak RSS increase of one request through a fresh GPMP2 service process (Linux /proc), with the estimate."""
+    env = dict(os.environ, PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
+    r = subprocess.run([sys.executable, "-c", MEMORY_PROBE], input=json.dumps(request).encode(), capture_output=True,
+                       timeout=timeout_s, cwd=str(ROOT), env=env)
+    if r.returncode != 0:
+        raise RuntimeError(f"memory probe failed: {r.stderr.decode()[-1500:]}")
+    return json.loads(r.stdout.decode().strip().splitlines()[-1])
+
+
+def _memory_rows(hook) -> list:
+    rows = []
+    cases = memory_cases()
+    for k, (name, req) in enumerate(cases.items()):
+        hook(f"fuzz memory: {name}", k / len(cases))
+        m = measure_memory(req)
+        rows.append({"case": "memory", "request": name, "answer": m["name"], "seconds": round(m["seconds"], 1),
+                     "peak_mb": round(m["delta"] / 2**20, 1), "estimate_mb": round(m["estimate"] / 2**20, 1),
+                     "cells": m["cells"], "states": m["states"], "checks": m["checks"], "pair_states": m["pair_states"],
+                     "refine_nodes": m["refine_nodes"], "converged": m["delta"] <= m["estimate"]})
+    return rows
 
 
 def bench(*, cases=None, seed: int = 0, progress=None, n: int | None = None) -> dict:
     """``tvf bench fuzz``: each case (``fake``: the stand-in planner, 100,000 requests; ``gpmp2``: the real one,
     3,000) against a fresh ``tvf serve`` subprocess behind an in-process router on loopback, 8 client threads;
-    rows with requests/s, answers by code, bad answers (must be 0) and the planner's RSS before/after."""
+    rows with requests/s, answers by code, bad answers (must be 0) and the planner's RSS before/after;
+    ``memory``: the peak memory of admitted hostile requests (:func:`memory_cases`) next to the cost model's
+    estimate."""
     import tempfile
 
     from server.commands.progress import suite_progress
@@ -607,8 +723,11 @@ def bench(*, cases=None, seed: int = 0, progress=None, n: int | None = None) -> 
     if bad:
         raise ValueError(f"unknown fuzz case(s) {bad}; cases: {', '.join(CASES)}")
     hook = suite_progress(progress, "fuzz")
-    rows = []
+    rows, mem = [], []
     for name in names:
+        if name == "memory":
+            mem = _memory_rows(hook)
+            continue
         planner, count = CASES[name]
         count = n if n is not None else count
         pid_name = f"pfuzz_{name}"
@@ -652,11 +771,12 @@ def bench(*, cases=None, seed: int = 0, progress=None, n: int | None = None) -> 
                 session.close()
                 proc.stop()
     hook("fuzz", 1.0)
-    return {"rows": rows, "markdown": md_section(rows), "ok": all(r["bad"] == 0 and r["planner_alive"] for r in rows)}
+    ok = all(r["bad"] == 0 and r["planner_alive"] for r in rows) and all(r["converged"] for r in mem)
+    return {"rows": rows + mem, "markdown": md_section(rows, mem), "ok": ok}
 
 
-def md_section(rows: list) -> str:
-    """The BENCHMARKS.md section of :func:`bench` rows."""
+def md_section(rows: list, memory: list = ()) -> str:
+    """The BENCHMARKS.md section of :func:`bench` rows (hostile-request runs, then the memory measurements)."""
     from server.experiments.tables import md_table
 
     head = ("## tvf bench fuzz: hostile requests against the planner service\n\n"
@@ -676,4 +796,15 @@ def md_section(rows: list) -> str:
                        f"{r.get('rss_10pct_mb', float('nan')):.0f} MB", f"{r['rss_after_mb']:.0f} MB",
                        f"{r['rss_peak_mb']:.0f} MB"] for r in rows])
     answers = "\n".join(f"* {r['case']}: " + ", ".join(f"{k} {v:,}" for k, v in r["answers"].items()) for r in rows)
-    return head + table + "\n\nAnswers by code:\n\n" + answers + "\n"
+    out = head + (table + "\n\nAnswers by code:\n\n" + answers + "\n" if rows else "")
+    if memory:
+        out += ("\n**Peak memory of admitted hostile requests** (`--case memory`): each request at a limit of the "
+                "cost model through a fresh GPMP2 service process; *peak* = VmHWM (reset before the request) minus "
+                "the RSS before it; *estimate* = `server.planner_service.estimate_memory` (the cost model's bound, "
+                "at most `limits.max_request_memory_bytes` = 256 MiB); the estimate must not be below the peak.\n\n")
+        out += md_table(["request", "answer", "time", "peak", "estimate", "cells", "states", "checks", "pair states",
+                         "refine nodes"],
+                        [[r["request"], r["answer"], f"{r['seconds']:.1f} s", f"{r['peak_mb']:.0f} MiB",
+                          f"{r['estimate_mb']:.0f} MiB", f"{r['cells']:,}", f"{r['states']:,}", f"{r['checks']:,}",
+                          f"{r['pair_states']:,}", f"{r['refine_nodes']:,}"] for r in memory])
+    return out

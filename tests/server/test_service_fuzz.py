@@ -62,14 +62,14 @@ def test_fuzz_stand_in_planner(make_service, client_session):
 
 
 def test_fuzz_real_planner(make_service, client_session):
-    """600 hostile requests, 4 threads, against router + the GPMP2 planner (a 3 s budget per request)."""
+    """1,000 hostile requests, 4 threads, against router + the GPMP2 planner (a 3 s budget per request)."""
     make_service("pfr", planner=gpmp2_planner, limits=Limits(max_timeout_s=3.0, default_timeout_s=3.0),
                  max_pending=32)
     assert wait_planners(client_session, ["pfr"])
-    rep = run_fuzz(client_session, planner_id="pfr", n=600, seed=14, threads=4, batch=200, timeout_s=30.0,
+    rep = run_fuzz(client_session, planner_id="pfr", n=1000, seed=14, threads=4, batch=250, timeout_s=30.0,
                    plan_timeout_s=3.0, forbidden=FORBIDDEN, burst=10, oversize_every=40)
     assert rep.bad == 0, _report(rep)
-    assert rep.alive_checks == 3 and "INTERNAL_ERROR" not in rep.by_label
+    assert rep.alive_checks == 4 and "INTERNAL_ERROR" not in rep.by_label
     assert rep.by_label["OK"] > 5
 
 

@@ -276,7 +276,7 @@ def test_cost_model_bounds_what_the_planner_builds_for_every_bundled_scenario():
 def test_memory_estimate_terms():
     base = estimate_memory(0, 0, 0, 0)
     assert base == 16 << 20
-    assert estimate_memory(1_000_000, 0, 0, 0) == base + 125 * 1_000_000
+    assert estimate_memory(1_000_000, 0, 0, 0) == base + 133 * 1_000_000
     assert estimate_memory(0, 100, 600, 10) == base + 30_000 * 100 + 600 * 600 + 6_000 * 10
     assert estimate_memory(0, 0, 0, 0, refine_nodes=1000) == base + 2_500_000
 
@@ -304,34 +304,13 @@ def test_exact_field_peak_memory_is_the_result_plus_one_block():
                                                            - w.circles[1], axis=1))
 
 
-_RSS_PROBE = r"""
-import json, sys
-sys.path.insert(0, sys.argv[1])
-from server.planner_service import PlannerService, gpmp2_planner
-from server.config import ServiceConfig
-from server.schema import PlanRequest
-import server.planning, planner.planner, planner.roles
-def st(k):
-    for l in open("/proc/self/status"):
-        if l.startswith(k): return int(l.split()[1]) * 1024
-svc = PlannerService(None, ServiceConfig(id="prss"), planner=gpmp2_planner)
-svc.process(json.dumps({"schema": "tvf.plan_request/1", "scenario": "ch5_gp_case1",
-                        "options": {"publish": False}}).encode())
-body = sys.stdin.buffer.read()
-estimate = svc.resolver.resolve_with_cost(PlanRequest.from_json(body))[1].memory_bytes
-import gc; gc.collect()
-base = st("VmRSS"); open("/proc/self/clear_refs", "w").write("5")
-out = svc.process(body)
-print(json.dumps({"name": json.loads(out.payload).get("name", "OK"), "delta": st("VmHWM") - base,
-                  "estimate": estimate}))
-"""
-
-
 def test_hostile_admitted_request_peak_rss_stays_within_the_bound():
     """A request near the cell limit (1.6 M cells) that makes the planner prove NO_PATH on the whole field (the
     costliest path: the route search on every cell): the GPMP2 service's measured peak RSS increase (VmHWM after
-    a reset, in a fresh process) stays within the cost model's estimate, which is within
-    limits.max_request_memory_bytes (256 MiB)."""
+    a reset, in a fresh process: server.experiments.fuzz.measure_memory) stays within the cost model's estimate,
+    which is within limits.max_request_memory_bytes (256 MiB)."""
+    from server.experiments.fuzz import measure_memory
+
     if not Path("/proc/self/clear_refs").exists():
         pytest.skip("needs Linux /proc to reset the peak RSS")
     doc = tiny(world={"bounds": [0, 0, 100, 40], "resolution": 0.05,
@@ -339,11 +318,7 @@ def test_hostile_admitted_request_peak_rss_stays_within_the_bound():
                team=[{"id": "a1", "type": "burger", "start": [1.0, 3.0], "goals": [[99.0, 3.0]]}])
     doc.pop("formation")
     doc.pop("goals")
-    body = json.dumps({"schema": REQ, "inline": doc, "options": {"publish": False}}).encode()
-    r = subprocess.run([sys.executable, "-c", _RSS_PROBE, str(ROOT)], input=body, capture_output=True, timeout=300,
-                       cwd=str(ROOT))
-    assert r.returncode == 0, r.stderr.decode()[-2000:]
-    out = json.loads(r.stdout.decode().strip().splitlines()[-1])
+    out = measure_memory({"schema": REQ, "inline": doc, "options": {"publish": False}}, timeout_s=300)
     assert out["name"] == "PLAN_NO_PATH"
     assert out["estimate"] <= Limits().max_request_memory_bytes
     assert out["delta"] <= out["estimate"], out
@@ -388,7 +363,14 @@ def test_cancel_stops_world_building_and_planning():
     ok, d = out["r"]
     assert not ok and d["name"] == "PLAN_CANCELLED", d
     assert s.cancel("nobody") == 0
-    expect(s, {"schema": REQ, "scenario": "ch5_gp_case1", "request_id": "nobody"}, "PLAN_CANCELLED")  # remembered
+    ok, _ = answer(s, {"schema": REQ, "scenario": "ch5_gp_case1", "request_id": "nobody",
+                       "options": {"publish": False}})
+    assert ok  # sent after the cancel: not affected
+    arrived = time.monotonic()
+    s.cancel("queued_1")  # a cancel for a request that arrived before it and still waits in the queue
+    out = s.process(json.dumps({"schema": REQ, "scenario": "ch5_gp_case1", "request_id": "queued_1"}).encode(),
+                    t_mono=arrived - 0.1)
+    assert not out.ok and json.loads(out.payload)["name"] == "PLAN_CANCELLED"
 
 
 def test_sdf_cache_is_bounded_in_bytes_oldest_first():
