@@ -550,6 +550,12 @@ def run_demo(cfg: DemoConfig, stop: threading.Event | None = None) -> DemoResult
             serve.append("--ros2")
         replan = cfg.replan if cfg.replan is not None else bool(sc.unmapped)
         summary["replan"] = replan
+        if sc.moving:  # honest: the trackers' simulated plants and this run's collision count do not have them
+            note = (f"{len(sc.moving)} moving obstacle(s) (world.moving) are not simulated by the tracker processes: "
+                    "their LiDARs do not see them and collisions with them are not counted (tvf sim and "
+                    "tvf bench replan simulate them)")
+            summary.setdefault("notes", []).append(note)
+            print(f"tvf demo: warning: {note}", file=sys.stderr, flush=True)
         if replan:
             serve.append("--replan")
         planner = start("planner", serve, "ready")
