@@ -292,7 +292,7 @@ def bench(*, cases=None, progress=None, dt: float | None = None) -> dict:
         a = run_case(name, "apf_only", dt=dt)
         r["time_ratio_vs_known_map"] = (round(r["time_s"] / k["time_s"], 3)
                                         if r["reached"] and k["reached"] and k["time_s"] else None)
-        r["known"] = {x: k[x] for x in ("reached", "collisions", "time_s", "status", "min_clearance_m")}
+        r["known"] = {x: k[x] for x in ("reached", "collisions", "time_s", "status", "min_clearance_m", "formation_rms_m")}
         r["apf_only"] = {x: a[x] for x in ("reached", "collisions", "time_s", "status", "min_clearance_m")}
         r["converged"] = bool(r["reached"] and r["collisions"] == 0)
         rows.append(r)
@@ -304,7 +304,7 @@ def markdown_table(rows: list[dict]) -> str:
     f = lambda x, fmt: "–" if x is None else format(x, fmt)  # noqa: E731
     head = ["scenario", "reached", "collisions", "time [s]", "replans (batch fallbacks)", "latency median [ms]",
             "incremental / batch (all replans)", "incremental-only: latency [ms], / batch", "time / known map",
-            "min clearance [m]", "known map: time [s]", "APF only (original plan)"]
+            "min clearance [m]", "formation RMS [m] (known map)", "known map: time [s]", "APF only (original plan)"]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for r in rows:
         a = r["apf_only"]
@@ -316,6 +316,7 @@ def markdown_table(rows: list[dict]) -> str:
             f(r["replan_latency_ms_median"], ".1f"), f(r["incremental_over_batch"], ".2f"),
             (f"{f(r['incremental_latency_ms_median'], '.1f')}, {f(r['incremental_only_over_batch'], '.2f')}"
              if r["incremental_latency_ms_median"] is not None else "–"),
-            f(r["time_ratio_vs_known_map"], ".2f"), f(r["min_clearance_m"], ".3f"), f(r["known"]["time_s"], ".1f"),
+            f(r["time_ratio_vs_known_map"], ".2f"), f(r["min_clearance_m"], ".3f"),
+            f"{f(r['formation_rms_m'], '.3f')} ({f(r['known']['formation_rms_m'], '.3f')})", f(r["known"]["time_s"], ".1f"),
             apf]) + " |")
     return "\n".join(lines) + "\n"
