@@ -1073,15 +1073,20 @@ class Simulation:
                 return self._pair_collisions(t, B)
             clear = self._clearance(B) - self.radius
             self._clear_last, self._clear_at = clear, B.copy()
-            self.min_clearance = min(self.min_clearance, float(clear.min()))
-            inside = clear <= 0.0
-            new = inside & ~self._in_obst
-            self._in_obst = inside
-            if new.any():
-                who = tuple(self.ids_int[i] for i in np.flatnonzero(new))
-                self.collisions += int(new.sum())
-                self.events.append((round(t, 6), "obstacle", who))
+            self._in_obst = self._count_contacts(t, clear, self._in_obst, "obstacle")
         self._pair_collisions(t, B)
+
+    def _count_contacts(self, t, clear, was_inside, kind: str):
+        """Fold body clearances into ``min_clearance``; count and record the bodies that just came into contact
+        (collision events of ``kind``); returns who is in contact now."""
+        self.min_clearance = min(self.min_clearance, float(clear.min()))
+        inside = clear <= 0.0
+        new = inside & ~was_inside
+        if new.any():
+            who = tuple(self.ids_int[i] for i in np.flatnonzero(new))
+            self.collisions += int(new.sum())
+            self.events.append((round(t, 6), kind, who))
+        return inside
 
     def _moving_collisions(self, t):
         """Bodies against the moving discs at ``t`` (their clearance counts in ``min_clearance``)."""
@@ -1089,14 +1094,7 @@ class Simulation:
         c = np.array([complex(*d.position(t)) for d in self.moving])
         r = np.array([d.radius for d in self.moving])
         clear = (np.abs(B[:, None] - c[None, :]) - r[None, :]).min(axis=1) - self.radius
-        self.min_clearance = min(self.min_clearance, float(clear.min()))
-        inside = clear <= 0.0
-        new = inside & ~self._in_moving
-        self._in_moving = inside
-        if new.any():
-            who = tuple(self.ids_int[i] for i in np.flatnonzero(new))
-            self.collisions += int(new.sum())
-            self.events.append((round(t, 6), "moving", who))
+        self._in_moving = self._count_contacts(t, clear, self._in_moving, "moving")
 
     def _pair_collisions(self, t, B):
         if len(self._pair_i):

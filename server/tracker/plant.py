@@ -192,7 +192,24 @@ def twist_from_cdr(data: bytes) -> tuple[float, float]:
     return float(m.linear.x), float(m.angular.z)
 
 
-class ZenohOdometrySource(StateSource):
+class _TwistCommanded(StateSource):
+    """An external robot: the latest received sample is its state; commands go out as geometry_msgs/Twist CDR
+    on ``self._cmd``."""
+
+    def state(self) -> RobotSample | None:
+        with self._lock:
+            return self._last
+
+    def apply(self, command, dt: float) -> None:
+        v, w = command
+        if not (math.isfinite(v) and math.isfinite(w)):
+            from controllers.errors import InvalidCommandError
+
+            raise InvalidCommandError(f"non-finite command v={v}, ω={w}")
+        self._cmd.put(twist_cdr(v, w))
+
+
+class ZenohOdometrySource(_TwistCommanded):
     """External ground robot on Zenoh: odometry in, ``cmd_vel`` out (module docstring)."""
 
     kind = "ground"
@@ -207,7 +224,7 @@ class ZenohOdometrySource(StateSource):
         self.received = 0
         self._frames_warned: set[str] = set()
         self._sub = session.declare_subscriber(odom_key, _callback(self._on))
-        self._pub = session.declare_publisher(cmd_key, encoding="application/cdr")
+        self._cmd = session.declare_publisher(cmd_key, encoding="application/cdr")
 
     def _on(self, sample):
         data = sample.payload.to_bytes()
@@ -234,27 +251,15 @@ class ZenohOdometrySource(StateSource):
             self._last = smp
             self.received += 1
 
-    def state(self) -> RobotSample | None:
-        with self._lock:
-            return self._last
-
-    def apply(self, command, dt: float) -> None:
-        v, w = command
-        if not (math.isfinite(v) and math.isfinite(w)):
-            from controllers.errors import InvalidCommandError
-
-            raise InvalidCommandError(f"non-finite command v={v}, ω={w}")
-        self._pub.put(twist_cdr(v, w))
-
     def close(self) -> None:
-        for e in (self._sub, self._pub):
+        for e in (self._sub, self._cmd):
             try:
                 e.undeclare()
             except Exception:
                 pass
 
 
-class Ros2OdometrySource(StateSource):
+class Ros2OdometrySource(_TwistCommanded):
     """A ROS 2 ground robot: odometry in its ``odom`` frame → map frame, ``cmd_vel`` out (module docstring)."""
 
     kind = "ground"
@@ -329,18 +334,6 @@ class Ros2OdometrySource(StateSource):
         c, s = math.cos(th), math.sin(th)
         self.origin = OdomFrame(x - (c * xo - s * yo), y - (s * xo + c * yo), th)
         log.info("%s: initialpose (%.3f, %.3f, %.3f) → odom frame %r", self.agent, x, y, yaw, self.origin)
-
-    def state(self) -> RobotSample | None:
-        with self._lock:
-            return self._last
-
-    def apply(self, command, dt: float) -> None:
-        v, w = command
-        if not (math.isfinite(v) and math.isfinite(w)):
-            from controllers.errors import InvalidCommandError
-
-            raise InvalidCommandError(f"non-finite command v={v}, ω={w}")
-        self._cmd.put(twist_cdr(v, w))
 
     def close(self) -> None:
         for e in self._subs:
