@@ -66,8 +66,43 @@ def closed_loop() -> str:
     return out["markdown"]
 
 
+def scaling() -> str:
+    """Incremental vs batch as the team and horizon grow: A leaders in a column (formation chain), N supports,
+    a box dropped on the middle leader's route, switch at 30 s of 120 s."""
+    sdf0 = World(bounds=(0, 0, 20, 8)).sdf(0.05)
+    rows = []
+    for A, N in ((2, 50), (6, 100), (8, 200)):
+        ys = np.linspace(1.0, 7.0, A)
+        ag = tuple(PlanAgent(id=f"L{i}", start=[1.0, y], goal=[19.0, y]) for i, y in enumerate(ys))
+        form = {(f"L{i}", f"L{i + 1}"): [0.0, ys[i] - ys[i + 1]] for i in range(A - 1)}
+        prob = PlanProblem(sdf=sdf0, agents=ag, formation=form, params=PlannerParams(n_support=N, total_time=120.0))
+        r = plan(prob)
+        yb = float(ys[A // 2])
+        sdf1 = World(bounds=(0, 0, 20, 8), primitives=(Rectangle(center=[12.0, yb + 0.2], size=[0.6, 0.6]),)).sdf(0.05)
+        ti, tb, out = [], [], None
+        for _ in range(3):
+            ip = IncrementalPlanner(prob, r)
+            t0 = time.perf_counter()
+            out = ip.replan(sdf1, t_switch=30.0, regions=[[11.7, yb - 0.1, 12.3, yb + 0.5]], fallback=False)
+            ti.append(time.perf_counter() - t0)
+            k = out.k_switch
+            agents = tuple(dataclasses.replace(a, start=r.trajectories[a.id].states[k, :2],
+                                               start_velocity=r.trajectories[a.id].states[k, 2:]) for a in prob.agents)
+            sub = dataclasses.replace(prob, sdf=sdf1, agents=agents, params=dataclasses.replace(
+                prob.params, time_scaling=False, total_time=120.0 - out.t_switch))
+            t0 = time.perf_counter()
+            plan(sub)
+            tb.append(time.perf_counter() - t0)
+        mi, mb = statistics.median(ti), statistics.median(tb)
+        rows.append(f"| {A} | {N} | {out.status.value} | {out.updates} | {out.relinearized} / {out.updates * out.variables} "
+                    f"| {mi * 1e3:.1f} | {mb * 1e3:.1f} | {mi / mb:.2f} |")
+    return ("| leaders | supports | status | iSAM2 updates | variables relinearised / (updates × variables) | "
+            "replan [ms] | batch plan() [ms] | ratio |\n|---|---|---|---|---|---|---|---|\n" + "\n".join(rows) + "\n")
+
+
 def run() -> str:
     loop = closed_loop()
+    scale = scaling()
     rows = []
     for name, prob, sdf1, regions, frac in _cases():
         r = plan(prob)
@@ -98,7 +133,11 @@ def run() -> str:
             "[ms] | ratio | iSAM2 updates | variables relinearised / (updates × variables) | obstacle factors replaced | "
             "min clearance [m] | switch error [m / m/s] |")
     sep = "|" + "---|" * 13
-    body = "\n".join("| " + " | ".join(r) + " |" for r in rows)
+    body = "\n".join("| " + " | ".join(r) + " |" for r in rows) + (
+        "\n\nScaling (median of 3): the formation factor couples every leader, so a detour of one moves all of "
+        "them and the GP chain moves every later state — iSAM2 relinearises most of the graph, and its per-factor "
+        "Python callbacks and dogleg steps cost more than the batch planner's vectorised factors as the graph "
+        "grows.\n\n" + scale)
     return ("## Incremental replanning (iSAM2) vs batch\n\n"
             "Closed loop (`tvf bench replan`): each replan_* scenario has obstacles the planner's map lacks; the "
             "team's LiDAR scans feed a live map (maps.live_map), triggers ask for a replan, iSAM2 replans the "
