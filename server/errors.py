@@ -24,7 +24,7 @@ __all__ = [
     "ServerError", "RequestError", "MalformedJSONError", "SchemaVersionError", "InvalidMessageError",
     "NonFiniteError", "RequestTooLargeError", "UnknownScenarioError", "MapPathForbiddenError",
     "LimitExceededError", "RequestTooCostlyError", "InvalidIdError", "ServiceBusyError", "ShuttingDownError",
-    "PlanOutcomeError", "PlannerInputError", "PlanInterruptedError", "ConfigError", "TransportError", "MessageError",
+    "PlanOutcomeError", "PlannerInputError", "PlanInterruptedError", "interruption_check", "ConfigError", "TransportError", "MessageError",
 ]
 
 
@@ -241,6 +241,26 @@ class PlanInterruptedError(ServerError, RuntimeError):
         self.status = status
         self.error_name = "PLAN_TIMED_OUT" if status == "TIMED_OUT" else "PLAN_CANCELLED"
         super().__init__(message)
+
+
+def interruption_check(deadline: float | None, cancel, during: str):
+    """A ``check`` callable (for :meth:`maps.world.World.sdf` and the like, run between blocks of work) that raises
+    :class:`PlanInterruptedError` once ``cancel`` (an Event or anything with ``is_set``, or a callable) is set or
+    ``time.monotonic()`` passes ``deadline``; ``during`` says what was being done.  None when there is nothing to
+    check."""
+    if deadline is None and cancel is None:
+        return None
+    import time
+
+    is_set = getattr(cancel, "is_set", cancel)
+
+    def check():
+        if cancel is not None and is_set():
+            raise PlanInterruptedError("CANCELLED", f"cancelled while {during}")
+        if deadline is not None and time.monotonic() > deadline:
+            raise PlanInterruptedError("TIMED_OUT", f"the time budget ran out while {during}; ask a larger "
+                                                    "options.timeout_s, or make the problem smaller")
+    return check
 
 
 class ServiceBusyError(ServerError, RuntimeError):

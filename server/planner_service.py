@@ -540,17 +540,24 @@ class ScenarioResolver:
 
 
 # --------------------------------------------------------------------------- planners
+STAND_IN_RANGES = {"n_support": (2, 20_000), "total_time": (1e-2, 1e6)}
+"""The real planner's ranges (``PlannerParams.RANGES``, compared by a test) of the two parameters the stand-in uses."""
+
+
 def _stand_in_params(params: dict) -> tuple[int, float]:
-    """(n_support, total_time) for the stand-in, checked as the real planner checks them (PlannerParams.RANGES)."""
+    """(n_support, total_time) for the stand-in, checked as the real planner checks them (INVALID_HORIZON)."""
+    (n_lo, n_hi), (t_lo, t_hi) = STAND_IN_RANGES["n_support"], STAND_IN_RANGES["total_time"]
     n = params.get("n_support", DEFAULT_N_SUPPORT)
-    if isinstance(n, bool) or not isinstance(n, (int, float)) or not math.isfinite(n) or n != int(n) or not 2 <= n <= 20_000:
-        raise E.PlannerInputError(f"n_support must be an integer in [2, 20000], got {n!r}"[:200], "INVALID_HORIZON")
+    if isinstance(n, bool) or not isinstance(n, (int, float)) or not math.isfinite(n) or n != int(n) or \
+            not n_lo <= n <= n_hi:
+        raise E.PlannerInputError(f"n_support must be an integer in [{n_lo}, {n_hi}], got {n!r}"[:200],
+                                  "INVALID_HORIZON")
     T = params.get("total_time")
     if T is None:
         T = 10.0
-    if isinstance(T, bool) or not isinstance(T, (int, float)) or not math.isfinite(T) or not 1e-2 <= T <= 1e6:
-        raise E.PlannerInputError(f"total_time must be a number of seconds in [0.01, 1e6] or null, got {T!r}"[:200],
-                                  "INVALID_HORIZON")
+    if isinstance(T, bool) or not isinstance(T, (int, float)) or not math.isfinite(T) or not t_lo <= T <= t_hi:
+        raise E.PlannerInputError(f"total_time must be a number of seconds in [{t_lo:g}, {t_hi:g}] or null, got "
+                                  f"{T!r}"[:200], "INVALID_HORIZON")
     return int(n), float(T)
 
 
@@ -995,12 +1002,7 @@ class PlannerService:
             if self._closing:
                 ev.set()
 
-        def check():  # between the blocks of a map's field built while resolving
-            if ev.is_set():
-                raise E.PlanInterruptedError("CANCELLED", "cancelled while reading the map")
-            if time.monotonic() > deadline:
-                raise E.PlanInterruptedError("TIMED_OUT", f"the time budget of {timeout:g} s ran out while building "
-                                                          "the map's field")
+        check = E.interruption_check(deadline, ev, "building the map's field")  # between its blocks
         try:
             sc, cost = self.resolver.resolve_with_cost(req, check=check)
             if time.monotonic() > deadline:
@@ -1016,13 +1018,7 @@ class PlannerService:
             job = PlanJob(request=req, scenario=sc, team=team, planner_params=params, timeout_s=float(timeout),
                           cancel=ev, planner_id=self.id, plan_id=plan_id, deadline=deadline, cost=cost,
                           max_refine_nodes=lim.max_refine_nodes, sdf_cache_bytes=self.config.sdf_cache_bytes)
-            try:
-                res = self.planner(job)
-            except Exception as exc:
-                status = getattr(exc, "status", None)  # server.planning.BuildInterrupted: stopped while building
-                if type(exc).__name__ == "BuildInterrupted" and status in ("TIMED_OUT", "CANCELLED"):
-                    raise E.PlanInterruptedError(status, str(exc)) from None
-                raise
+            res = self.planner(job)  # PlanInterruptedError when stopped while building the world
         finally:
             with self._lock:
                 self._jobs.pop(key, None)

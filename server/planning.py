@@ -116,8 +116,10 @@ from planner import (FormationEdge, FormationMember, PlanAgent, PlannerParams, P
 from planner.errors import InvalidProblemError
 from planner.sequence import LegResult, SequenceResult, plan_sequence
 
+from . import errors as E
+
 __all__ = ["PlanSetup", "LegSetup", "PlanOutcome", "world_sdf", "set_sdf_cache_bytes", "sdf_cache_bytes", "build_problem", "plan_scenario", "trajectory_document",
-           "assign_roles_hook", "select_leader_slots", "BuildInterrupted", "deadline_check", "formation_comparison", "derive_follower", "display_problem",
+           "assign_roles_hook", "select_leader_slots", "formation_comparison", "derive_follower", "display_problem",
            "REFERENCE_STEP_S"]
 
 REFERENCE_STEP_S = 10.0
@@ -949,34 +951,6 @@ def plan_setup(setup: PlanSetup, *, cancel=None, progress=None, time_budget_s: f
                          derive=lambda a, leg: derive_follower(setup, a, leg))
 
 
-class BuildInterrupted(RuntimeError):
-    """World building stopped by ``plan_scenario``'s deadline or cancel flag; ``status`` is "TIMED_OUT" or
-    "CANCELLED" (the service maps it to PLAN_TIMED_OUT / PLAN_CANCELLED, with no result)."""
-
-    def __init__(self, status: str, message: str):
-        self.status = status
-        self.error_name = "PLAN_TIMED_OUT" if status == "TIMED_OUT" else "PLAN_CANCELLED"
-        super().__init__(message)
-
-
-def deadline_check(deadline: float | None = None, cancel=None):
-    """A ``check`` callable for :func:`build_problem` / :meth:`maps.world.World.sdf`: raises
-    :class:`BuildInterrupted` once ``time.monotonic()`` passes ``deadline`` or ``cancel`` (an Event, anything
-    with ``is_set``, or a callable) is set.  None when there is nothing to check."""
-    if deadline is None and cancel is None:
-        return None
-    from planner.solve import is_cancelled
-
-    def check():
-        if cancel is not None and is_cancelled(cancel):
-            raise BuildInterrupted("CANCELLED", "cancelled while building the world (signed distance field)")
-        if deadline is not None and time.monotonic() > deadline:
-            raise BuildInterrupted("TIMED_OUT", "the time budget ran out while building the world (signed distance "
-                                                "field); ask a larger options.timeout_s, a coarser resolution or "
-                                                "fewer obstacles")
-    return check
-
-
 MAX_REFINE_NODES = 40_000
 """[-] default bound of the refinement nodes of one plan (ground agents × horizon / control period); ≈ 2.5 kB of
 CasADi memory each."""
@@ -990,18 +964,19 @@ def plan_scenario(scenario, *, use_formation: bool = True, overrides: dict | Non
     ``refine_progress(agent, k, n)``: called before each agent's refinement.
 
     ``deadline`` [``time.monotonic()`` s]: building the world checks it (and ``cancel``) between blocks and raises
-    :class:`BuildInterrupted`; planning gets the time left as its budget (TIMED_OUT when it runs out); refinement
+    :class:`server.errors.PlanInterruptedError` (PLAN_TIMED_OUT / PLAN_CANCELLED); planning gets the time left as its budget (TIMED_OUT when it runs out); refinement
     is skipped (with a note) when no time is left for it.  ``max_refine_nodes``: refinement of a plan needing
     more nodes is skipped with a note (its memory grows with the nodes)."""
     t0 = time.perf_counter()
-    check = deadline_check(deadline, cancel)
+    check = E.interruption_check(deadline, cancel, "building the world (signed distance field)")
     setup = build_problem(scenario, use_formation=use_formation, overrides=overrides, reference_step_s=reference_step_s,
                           check=check)
     left = None
     if deadline is not None:
         left = deadline - time.monotonic()
         if left <= 0:
-            raise BuildInterrupted("TIMED_OUT", "the time budget ran out while building the problem, before planning")
+            raise E.PlanInterruptedError("TIMED_OUT", "the time budget ran out while building the problem, before "
+                                                      "planning")
     seq = plan_setup(setup, cancel=cancel, progress=progress, time_budget_s=left)
     result = seq.to_plan_result()
     if len(setup.legs) == 1:  # one leg: the planner's own result (with the trajectories' roles), unchanged

@@ -176,9 +176,11 @@ def test_path_errors_name_the_reference_never_a_server_folder(svc, ref):
 # ---------------------------------------------------------------- the cost model
 def test_planner_defaults_of_the_cost_model_match_the_planner():
     from planner import PlannerParams
+    from server.planner_service import STAND_IN_RANGES
 
     p = PlannerParams()
     assert {k: getattr(p, k) for k in PLANNER_DEFAULTS} == PLANNER_DEFAULTS
+    assert {k: PlannerParams.RANGES[k] for k in STAND_IN_RANGES} == STAND_IN_RANGES
 
 
 def test_memory_bomb_of_many_circles_is_refused_before_any_work(svc):
