@@ -67,20 +67,6 @@ def load_suite(name: str):
     return getattr(importlib.import_module(mod), fn)
 
 
-def _progress():
-    if not sys.stderr.isatty():
-        return None
-    t0 = time.perf_counter()
-
-    def show(label, f):
-        n = int(30 * f)
-        sys.stderr.write(f"\r{label:32s} [{'#' * n}{'.' * (30 - n)}] {100 * f:5.1f}% {time.perf_counter() - t0:6.1f} s")
-        if f >= 1.0:
-            sys.stderr.write("\n")
-        sys.stderr.flush()
-
-    return show
-
 
 def _clean(row: dict) -> dict:
     return {k: v for k, v in row.items() if not str(k).startswith("_")}
@@ -98,7 +84,7 @@ def run(args) -> int:
         print(f"tvf bench: error: {exc.args[0] if exc.args else exc}", file=sys.stderr)
         return 2
     kw = {"cases": args.case, "seed": args.seed, "plot_dir": args.plot, "overrides": overrides or None,
-          "progress": _progress()}
+          "progress": None}  # every suite reports through server.commands.progress.suite_progress
     if args.controller:
         kw["controllers"] = tuple(dict.fromkeys(args.controller))
     if args.variant:
@@ -111,19 +97,29 @@ def run(args) -> int:
                 return 2
             del kw[k]
     t0 = time.perf_counter()
+    t_wall0 = time.time() - 1.0  # files under --plot changed from here on were written by this run
     try:
         out = fn(**kw)
     except (ControllerError, ValueError) as exc:
         print(f"tvf bench: error: {exc}", file=sys.stderr)
         return 2
     rows = [_clean(r) for r in out["rows"]]
+    wrote = []
     if args.json:
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)
         Path(args.json).write_text(json.dumps(rows, indent=1, allow_nan=False) + "\n")
+        wrote.append(args.json)
     md = out.get("markdown", "")
     if args.md:
         Path(args.md).parent.mkdir(parents=True, exist_ok=True)
         Path(args.md).write_text(md)
+        wrote.append(args.md)
+    if args.plot and Path(args.plot).is_dir():
+        wrote += sorted(str(p) for p in Path(args.plot).rglob("*") if p.is_file() and p.stat().st_mtime >= t_wall0)
+    if wrote:
+        from ._common import report_written
+
+        report_written(wrote)
     print(md, end="" if md.endswith("\n") else "\n")
     if "ok" in out:  # measurement suites: the numbers are the result
         print(f"{args.suite}: {len(rows)} rows, {time.perf_counter() - t0:.1f} s")
