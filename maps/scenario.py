@@ -329,6 +329,8 @@ def _parse_world(p: _P, w, base_dir: Path | None, map_dirs=None):
             # the YAML itself, or the image it names: say which (mapserver's message names the missing file)
             what = f"map file not found: {mp}" if not Path(mp).is_file() else str(exc)
             raise p.err("world.map", what) from exc
+    if "obstacles" in w and w["obstacles"] is not None and not isinstance(w["obstacles"], list):
+        raise p.err("world.obstacles", f"expected a list of obstacles, got {type(w['obstacles']).__name__}")
     obstacles = tuple(_parse_obstacle(p, o, f"world.obstacles[{i}]") for i, o in enumerate(w.get("obstacles") or []))
     if "unmapped" in w and not isinstance(w["unmapped"], list):
         raise p.err("world.unmapped", "expected a list of obstacles (as world.obstacles)")

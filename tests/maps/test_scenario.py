@@ -60,6 +60,8 @@ def _mut(fn):
     (_mut(lambda d: d["team"][1].update(id="a")), "team", "duplicate"),
     (_mut(lambda d: d["world"]["obstacles"].append({"type": "circle", "center": [1, 1]})), "world.obstacles[1]", "radius"),
     (_mut(lambda d: d["world"].update(bounds=[0, 0, -5, 5])), "world.bounds", "xmax > xmin"),
+    (_mut(lambda d: d["world"].update(obstacles=True)), "world.obstacles", "list of obstacles"),
+    (_mut(lambda d: d["world"].update(obstacles={"type": "circle"})), "world.obstacles", "list of obstacles"),
     (_mut(lambda d: d.update(topology={"a": ["zz"]})), "topology.a", "unknown neighbour"),
     (_mut(lambda d: d.update(formation={"offsets": {"a": [0, 0]}})), "formation.offsets", "missing offsets"),
     (_mut(lambda d: d.update(formation={"set": [{"name": "w", "min_width": 0.5, "offsets": {"a": [0, 0], "b": [1, 0]}},
