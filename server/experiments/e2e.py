@@ -4,7 +4,8 @@ For each scenario (``--case NAME`` selects some):
 
 * **pipeline** — :func:`server.demo.run_demo`: ``tvf router``, ``tvf serve`` (GPMP2), one ``tvf track`` per
   agent as separate processes on loopback, plan first, then drive every leg of the plan (×4 simulated
-  time, :data:`DEFAULT_TIME_SCALE`); the row takes the demo's ``summary.json`` figures;
+  time, :data:`DEFAULT_TIME_SCALE`; ×2 for the centre-estimating scenarios, :data:`HEAVY_TIME_SCALE`); the row
+  takes the demo's ``summary.json`` figures (``time_scale``, ``tracker_lag_p95_s`` included);
 * **simulator** — what ``tvf sim SCENARIO`` runs (:mod:`server.commands.sim`: TSMC, the novel LiDAR APF when
   the map has obstacles, the formation logic chosen by ``--formation auto``), with collisions counted instead
   of stopping the run (``collision=count``), figures from :func:`controllers.formation_loop.formation_metrics`.
@@ -112,6 +113,7 @@ def pipeline_row(name: str, out_dir: Path, *, time_scale: float = 8.0, plot: boo
             "goal_time_s": s.get("time_s"), "sim_time_s": s.get("drive_time_s"), "wall_time_s": s.get("drive_wall_s"),
             "demo_wall_s": s.get("wall_time_s"), "planned_duration_s": _r(s.get("planned_duration_s"), 2),
             "lost_agents": s.get("lost_agents", []), "error": s.get("error"), "time_scale": time_scale,
+            "tracker_lag_p95_s": (s.get("tracker_lag_s") or {}).get("p95"),
             "_summary": s}
 
 
@@ -156,6 +158,19 @@ DEFAULT_TIME_SCALE = 4.0
 """[1] simulated seconds per wall second of the suite's demos: half the demo's ×8, so that six trackers and
 their LiDAR keep up with the team clock on a shared two-core machine (at ×8 a starved tracker falls seconds
 behind and its neighbours see it stale, which the simulator never does)."""
+HEAVY_TIME_SCALE = 2.0
+"""[1] the time scale of scenarios whose trackers also estimate the formation centre (``delay_max`` in the
+formation section: ch5_decentralised, map_arena5): four supervised replicas with centre estimation and LiDAR need
+about 60 % of the two cores at ×4, and with any other load they lag the team clock and the followers stall at the
+gap (2 of 2 full-suite runs at ×4 missed map_arena5's second goal; 8 of 8 single runs reached it)."""
+
+
+def time_scale_for(name: str, default: float = DEFAULT_TIME_SCALE) -> float:
+    """The suite's time scale for one scenario (:data:`HEAVY_TIME_SCALE` for the centre-estimating ones)."""
+    from maps.scenario import load_scenario
+
+    heavy = "delay_max" in load_scenario(name).section("formation")
+    return min(default, HEAVY_TIME_SCALE) if heavy else default
 
 
 def bench(*, cases=None, plot_dir=None, progress=None, seed: int = 0, time_scale: float = DEFAULT_TIME_SCALE,
@@ -182,7 +197,7 @@ def bench(*, cases=None, plot_dir=None, progress=None, seed: int = 0, time_scale
     try:
         for i, name in enumerate(names):
             progress(f"{name} pipeline ({i + 1}/{len(names)})", i / len(names))
-            row = pipeline_row(name, root / name, time_scale=time_scale, plot=keep)
+            row = pipeline_row(name, root / name, time_scale=time_scale_for(name, time_scale), plot=keep)
             if sim:
                 progress(f"{name} tvf sim ({i + 1}/{len(names)})", (i + 0.5) / len(names))
                 try:
@@ -207,7 +222,9 @@ def bench(*, cases=None, plot_dir=None, progress=None, seed: int = 0, time_scale
     close = sum(1 for r in rows if r.get("close_to_sim"))
     md = ("## End to end: the demo pipeline on every bundled scenario, next to `tvf sim`\n\n"
           f"`tvf bench e2e`: `tvf router`, `tvf serve` (GPMP2) and one `tvf track` per agent as processes on "
-          f"loopback, plan first, then drive every leg (simulated time ×{time_scale:g}); `tvf sim` with the same "
+          f"loopback, plan first, then drive every leg (simulated time ×{time_scale:g}, "
+          f"×{min(time_scale, HEAVY_TIME_SCALE):g} for the scenarios whose trackers also estimate the formation centre: "
+          "ch5_decentralised, map_arena5); `tvf sim` with the same "
           "controllers and formation logic `--formation auto` chooses, collisions counted. "
           f"{ok}/{len(rows)} reached with zero collisions; {close}/{len(rows)} within 20 % time to the last goal, "
           "0.05 m minimum clearance and 0.05 m formation RMS of `tvf sim`.\n\n" + markdown_table(rows))
