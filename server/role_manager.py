@@ -120,6 +120,7 @@ class RoleManager:
         self._wake = threading.Event()
         self._thread = None
         self._sub = None
+        self._link_down = False  # every other agent vanished at once (check())
 
     def start(self) -> "RoleManager":
         from .client import _callback
@@ -184,7 +185,18 @@ class RoleManager:
             self.last_seen[a] = now
         gone = [a for a in cur.roles if a not in alive and a in self.last_seen]
         if not gone:
+            self._link_down = False
             return None
+        others = [a for a in cur.roles if a != tr.agent]
+        if len(others) >= 2 and not any(a in alive for a in others):
+            # every other agent vanished at once: this tracker's own link (or the router) is down, not the team —
+            # a router restart cuts every liveliness token for its downtime; reassigning then would hand out
+            # roles that nobody can receive and that conflict with the others' once the link is back
+            if not self._link_down:
+                self._link_down = True
+                tr._event("link_down", agents=sorted(others))
+            return None
+        self._link_down = False
         absent = min(now - self.last_seen[a] for a in gone)
         cands = sorted(a for a in alive if a in tr.scenario.ids)
         if tr.agent not in cands:
