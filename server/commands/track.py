@@ -122,6 +122,22 @@ def _floats(text, flag, n):
 
 
 def run(args) -> int:
+    """The command (:func:`_run`).  A tracker started by a supervisor (``TVF_EXIT_WITH_PARENT``, e.g. by ``tvf demo``)
+    then ends its process at once with its code: the run log and the summary line are written by then, and
+    waiting for the interpreter's shutdown could hang on a thread still blocked in Zenoh (a router that died with
+    the demo that started both), past the supervisor's grace."""
+    rc = _run(args)
+    if os.environ.get("TVF_EXIT_WITH_PARENT"):
+        for f in (sys.stdout, sys.stderr):
+            try:
+                f.flush()
+            except Exception:
+                pass
+        os._exit(rc)
+    return rc
+
+
+def _run(args) -> int:
     # signals first: SIGINT / SIGTERM during the start (imports, reaching the router) end it cleanly (exit 0);
     # once running, they end the control loop and the run log is written (Tracker.close)
     stop = stop_event_on_signals()

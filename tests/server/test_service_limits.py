@@ -115,10 +115,10 @@ def test_lone_surrogate_in_a_path_is_invalid_message(svc, ref):
 
 @pytest.mark.parametrize("value", [True, 3, 2.5])
 def test_obstacles_not_a_list_is_invalid_scenario(svc, value):
-    """TypeError escaping the scenario parser."""
+    """Was a TypeError escaping the scenario parser; now the parser names the field."""
     err = expect(svc, {"schema": REQ, "inline": tiny(world={"bounds": [0, 0, 4, 4], "obstacles": value})},
                  "INVALID_SCENARIO")
-    assert "malformed scenario document" in err.message
+    assert "world.obstacles" in err.message and "expected a list of obstacles" in err.message
 
 
 @pytest.mark.parametrize("res", [5e-324, 1e-300, 1e-9])
