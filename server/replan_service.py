@@ -46,7 +46,11 @@ __all__ = ["ReplanSettings", "TeamReplanner", "ClockFit"]
 @dataclass(frozen=True, kw_only=True)
 class ReplanSettings:
     switch_lead_s: float = 1.0
-    """[s, team time] the new generation takes over this long after the scan that asked for it."""
+    """[s, team time] the new generation takes over this long after the scan that asked for it.  With the team clock
+    running fast (``tvf demo``'s ×8) a replan can take longer than that: trackers then take the generation after
+    its switch time (their log's ``late_s``).  A lead scaled with the clock was tried and made things worse: the
+    committed stretch before a late switch kept approaching the obstacle and asked for replan after replan
+    (7 generations on replan_box at ×8 against 1)."""
     trigger_m: float | None = None
     """[m] remaining trajectory within this of an obstacle (beyond the body radius) triggers; None: ε/2."""
     tube_m: float = 0.35
@@ -72,6 +76,16 @@ class ClockFit:
     def add(self, stamp: float, t: float) -> None:
         if math.isfinite(stamp) and math.isfinite(t):
             self.pairs.append((float(stamp), float(t)))
+
+    def scale(self) -> float | None:
+        """Team seconds per wall second (the run's time scale); None until the fit exists."""
+        if len(self.pairs) < 2:
+            return None
+        P = np.asarray(self.pairs)
+        ds = P[:, 0] - P[:, 0].mean()
+        if float(np.ptp(P[:, 0])) < 0.2:
+            return None
+        return float((ds * (P[:, 1] - P[:, 1].mean())).sum() / (ds * ds).sum())
 
     def team_of_wall(self, wall: float) -> float | None:
         """Team time at Unix time ``wall``; None until two scans at least 0.2 s (wall) apart were seen."""
@@ -121,6 +135,8 @@ class TeamReplanner:
         self._inbox: dict[str, LidarScan] = {}
         self._last_take: dict[str, float] = {}
         self._last_replan = -math.inf
+        self._replan_wall_s = 0.3  # [s, wall] recent replan duration (sets the switch lead)
+        self._last_switch = -math.inf  # [s, plan time] switch time of the last published generation
         self._wake = threading.Event()
         self._stop = threading.Event()
         self._lock = threading.Lock()
@@ -189,9 +205,11 @@ class TeamReplanner:
         tp = self.plan_time(t_team)
         if tp is None:
             return None
-        why, states = None, None
-        if self.pending_boxes and self._near_obstacle(tp):
-            why = "obstacle"
+        why, states, t_hit = None, None, None
+        if self.pending_boxes:
+            t_hit = self._near_obstacle(tp)
+            if t_hit is not None:
+                why = "obstacle"
         off = self._off_tube(scans, tp)
         if off:
             why = why or "tube"
@@ -199,7 +217,7 @@ class TeamReplanner:
         if why is None or t_team - self._last_replan < self.settings.min_interval_s:
             return None
         self._last_replan = t_team
-        return self._replan(tp, w0, why, states)
+        return self._replan(tp, w0, why, states, t_hit)
 
     def _traj(self, agent: str):
         return self.planner_trajectories[agent]
@@ -212,20 +230,25 @@ class TeamReplanner:
         times = ip.times + ip.t_offset
         return {a.id: Trajectory(agent_id=a.id, times=times, states=ip.states[i]) for i, a in enumerate(ip.problem.agents)}
 
-    def _near_obstacle(self, tp: float) -> bool:
-        """A leader's remaining trajectory passes within trigger_m (beyond its radius) of a persistent cell."""
+    def _near_obstacle(self, tp: float) -> float | None:
+        """Plan time at which a leader's remaining trajectory first passes within trigger_m (beyond its radius) of a
+        persistent cell (None: it does not).  "Remaining" starts at the last generation's switch time when that is
+        still ahead: before it the trajectory is already committed to the trackers."""
+        t_hit = None
+        t_from = max(tp, self._last_switch)
         for a, tr in self.planner_trajectories.items():
             t_end = float(tr.times[-1])
-            if tp >= t_end:
+            if t_from >= t_end:
                 continue
-            ts = np.arange(max(tp, float(tr.times[0])), t_end, self.settings.horizon_check_s)
+            ts = np.arange(max(t_from, float(tr.times[0])), t_end, self.settings.horizon_check_s)
             if not len(ts):
                 continue
             P = np.asarray(tr.sample(ts)[0], dtype=float).reshape(len(ts), -1)[:, :2]
             d = self.live.distance_to_persistent(P, self.settings.persist_s) - 0.5 * self.live.resolution
-            if float(np.min(d)) - self.radius[a] < self.trigger_m:
-                return True
-        return False
+            near = np.flatnonzero(d - self.radius[a] < self.trigger_m)
+            if len(near):
+                t_hit = float(ts[near[0]]) if t_hit is None else min(t_hit, float(ts[near[0]]))
+        return t_hit
 
     def _off_tube(self, scans, tp: float) -> dict | None:
         trajs = self.planner_trajectories
@@ -240,17 +263,22 @@ class TeamReplanner:
                 out[s.agent] = np.array([s.x, s.y, v[0], v[1]], dtype=float)
         return out or None
 
-    def _replan(self, tp: float, w0: float, why: str, states) -> dict:
+    def _replan(self, tp: float, w0: float, why: str, states, t_hit: float | None = None) -> dict:
         sdf = self.live.sdf()
         regions = np.asarray(self.pending_boxes, dtype=float).reshape(-1, 4) if self.pending_boxes else None
-        res = self.planner.replan(sdf, t_switch=tp + self.settings.switch_lead_s, regions=regions, states=states,
+        lead = self.settings.switch_lead_s
+        r0 = time.perf_counter()
+        res = self.planner.replan(sdf, t_switch=tp + lead, regions=regions, states=states,
                                   max_updates=self.settings.max_updates)
-        ev = {"t_plan": round(tp, 3), "why": why, "mode": res.mode, "status": str(res.status.value),
+        took = time.perf_counter() - r0
+        self._replan_wall_s = max(took, 0.5 * (self._replan_wall_s + took))
+        ev = {"t_plan": round(tp, 3), "why": why, "mode": res.mode, "lead_s": round(lead, 3), "status": str(res.status.value),
               "t_switch": round(res.t_switch, 4), "replan_ms": round(1e3 * res.time_s, 2),
               "latency_ms": round(1e3 * (time.perf_counter() - w0), 2), "updates": res.updates,
               "switch_error_m": res.switch_error_m, "switch_error_m_s": res.switch_error_m_s}
         if res.succeeded and res.mode != "none":
             self.pending_boxes = []
+            self._last_switch = float(res.t_switch)
             self.generation += 1
             items = []
             for a, tr in res.trajectories.items():

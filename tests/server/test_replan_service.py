@@ -100,6 +100,7 @@ def test_clock_fit_recovers_the_team_clock():
     for w in np.linspace(epoch + 1.0, epoch + 6.0, 60):
         fit.add(w + rng.uniform(0.0, 2e-3), k * (w - epoch))  # published up to 2 ms after the scan
     assert fit.team_of_wall(epoch + 10.0) == pytest.approx(k * 10.0, abs=0.01)
+    assert fit.scale() == pytest.approx(k, rel=1e-3)  # the run's time scale
 
 
 def _msg(gen: int, stamp: float = 100.0, planner: str = "pa", plan: str = "p1", x0: float = 0.0) -> AgentTrajectory:
