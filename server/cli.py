@@ -194,6 +194,7 @@ def join_negative_values(argv: list[str]) -> list[str]:
 
 
 def main(argv: list[str] | None = None) -> int:
+    console = argv is None  # the process's own command line (not a call from Python code, e.g. a test)
     argv = list(sys.argv[1:] if argv is None else argv)
     debug = "--debug" in argv or os.environ.get("TVF_DEBUG", "") not in ("", "0")
     argv = join_negative_values([a for a in argv if a != "--debug"])
@@ -202,6 +203,7 @@ def main(argv: list[str] | None = None) -> int:
     if extra:
         getattr(args, "_parser", parser).error(f"unrecognized arguments: {' '.join(extra)}")
     command = getattr(args, "command", "") or ""
+    args._console = console
     if not debug:
         _one_line_warnings(command)
     try:

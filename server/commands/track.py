@@ -122,12 +122,13 @@ def _floats(text, flag, n):
 
 
 def run(args) -> int:
-    """The command (:func:`_run`).  A tracker started by a supervisor (``TVF_EXIT_WITH_PARENT``, e.g. by ``tvf demo``)
-    then ends its process at once with its code: the run log and the summary line are written by then, and
-    waiting for the interpreter's shutdown could hang on a thread still blocked in Zenoh (a router that died with
-    the demo that started both), past the supervisor's grace."""
+    """The command (:func:`_run`).  Run as a process (``tvf track``, or started by a supervisor such as ``tvf demo``)
+    it then ends the process at once with its code: the run log and the summary line are written by then, and the
+    interpreter's shutdown was seen to hang for good (main thread in a futex wait, SIGTERM and --lifetime without
+    effect; Zenoh objects finalised after their router died with the demo that started both).  Called from Python
+    code (``server.cli.main([...])``) it returns the code."""
     rc = _run(args)
-    if os.environ.get("TVF_EXIT_WITH_PARENT"):
+    if os.environ.get("TVF_EXIT_WITH_PARENT") or getattr(args, "_console", False):
         for f in (sys.stdout, sys.stderr):
             try:
                 f.flush()
