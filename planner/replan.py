@@ -205,6 +205,12 @@ class IncrementalPlanner:
         self.t_offset = float(getattr(self, "_next_offset", 0.0))
         """[s] plan time of the graph's first support state (after a batch fallback: the switch time)."""
 
+    def trajectories(self) -> dict:
+        """{agent id: Trajectory} of the current plan (the last successful replan's), on the plan's clock."""
+        times = self.times + self.t_offset
+        return {ag.id: Trajectory(agent_id=ag.id, times=times, states=self.states[i])
+                for i, ag in enumerate(self.problem.agents)}
+
     def estimate(self) -> np.ndarray:
         """(A, N1, 2·dim) the current iSAM2 estimate of every support state."""
         return values_to_states(self.isam.calculateEstimate(), self.layout)
@@ -260,7 +266,7 @@ class IncrementalPlanner:
         times = self.times + self.t_offset
         A, N1, dim = L.n_agents, L.n_support, prob.dim
         k_s = int(np.searchsorted(times, float(t_switch) - 1e-9))
-        old = {ag.id: Trajectory(agent_id=ag.id, times=times, states=self.states[i]) for i, ag in enumerate(prob.agents)}
+        old = self.trajectories()
         if k_s >= N1 - 1:
             return ReplanResult(status=PlanStatus.SUCCEEDED, trajectories=old, mode="none",
                                 t_switch=float(times[-1]), k_switch=N1 - 1, variables=self.variables,
@@ -332,21 +338,18 @@ class IncrementalPlanner:
         trajs = {ag.id: Trajectory(agent_id=ag.id, times=times, states=Xs[i], role=old[ag.id].role)
                  for i, ag in enumerate(prob.agents)}
         status, clear, sep, msg = self._check(sdf, trajs, k_s)
-        if status == PlanStatus.SUCCEEDED:
-            self.states = Xs
+        ok = status == PlanStatus.SUCCEEDED
+        if ok or not fallback:
+            if ok:
+                self.states = Xs
             out = ReplanResult(status=status, trajectories=trajs, mode="incremental", t_switch=float(times[k_s]),
                                k_switch=k_s, updates=updates, relinearized=relin, reeliminated=reelim,
                                factors_replaced=replaced, variables=self.variables,
                                time_s=time.perf_counter() - t0, min_clearance_m=min(clear.values()),
                                clearance_by_agent=clear, min_separation_m=sep,
-                               message=f"iSAM2: {updates} updates, {replaced} obstacle factors replaced")
+                               message=(f"iSAM2: {updates} updates, {replaced} obstacle factors replaced" if ok
+                                        else f"iSAM2: {msg}"))
             return self._with_switch_error(out, old)
-        if not fallback:
-            return ReplanResult(status=status, trajectories=trajs, mode="incremental", t_switch=float(times[k_s]),
-                                k_switch=k_s, updates=updates, relinearized=relin, reeliminated=reelim,
-                                factors_replaced=replaced, variables=self.variables,
-                                time_s=time.perf_counter() - t0, min_clearance_m=min(clear.values()),
-                                clearance_by_agent=clear, min_separation_m=sep, message=f"iSAM2: {msg}")
         return self._batch(sdf, old, xs, k_s, t0, updates, relin, reelim, replaced, cancel, msg)
 
     def _check(self, sdf, trajs: dict, k_s: int):

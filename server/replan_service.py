@@ -40,7 +40,7 @@ from .schema import AgentTrajectory, LidarScan
 
 log = logging.getLogger("tvf.replan")
 
-__all__ = ["ReplanSettings", "TeamReplanner", "ClockFit"]
+__all__ = ["ReplanSettings", "TeamReplanner", "ClockFit", "first_approach"]
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -98,6 +98,25 @@ class ClockFit:
             return None
         k = float((ds * (P[:, 1] - P[:, 1].mean())).sum() / (ds * ds).sum())
         return float(P[:, 1].mean() + k * (wall - s0))
+
+
+def first_approach(live, tracks, t_from: float, *, step: float, persist_s: float, trigger_m: float) -> float | None:
+    """[s] first time from ``t_from`` at which one of ``tracks`` — ``(trajectory, body radius)`` pairs, sampled every
+    ``step`` s — comes within ``trigger_m`` (beyond its radius) of a cell of ``live`` occupied for ``persist_s``
+    (:meth:`maps.live_map.LiveMap.persistent`); None when none does.  The replan trigger of the service and of
+    tvf sim's replanning hook (server.experiments.replan)."""
+    t_hit = None
+    for tr, radius in tracks:
+        t_end = float(tr.times[-1])
+        ts = np.arange(max(t_from, float(tr.times[0])), t_end, step)
+        if not len(ts):
+            continue
+        P = np.asarray(tr.sample(ts)[0], dtype=float).reshape(len(ts), -1)[:, :2]
+        d = live.distance_to_persistent(P, persist_s) - 0.5 * live.resolution
+        near = np.flatnonzero(d - radius < trigger_m)
+        if len(near):
+            t_hit = float(ts[near[0]]) if t_hit is None else min(t_hit, float(ts[near[0]]))
+    return t_hit
 
 
 class TeamReplanner:
@@ -219,39 +238,17 @@ class TeamReplanner:
         self._last_replan = t_team
         return self._replan(tp, w0, why, states, t_hit)
 
-    def _traj(self, agent: str):
-        return self.planner_trajectories[agent]
-
-    @property
-    def planner_trajectories(self) -> dict:
-        from planner.trajectory import Trajectory
-
-        ip = self.planner
-        times = ip.times + ip.t_offset
-        return {a.id: Trajectory(agent_id=a.id, times=times, states=ip.states[i]) for i, a in enumerate(ip.problem.agents)}
-
     def _near_obstacle(self, tp: float) -> float | None:
-        """Plan time at which a leader's remaining trajectory first passes within trigger_m (beyond its radius) of a
-        persistent cell (None: it does not).  "Remaining" starts at the last generation's switch time when that is
-        still ahead: before it the trajectory is already committed to the trackers."""
-        t_hit = None
-        t_from = max(tp, self._last_switch)
-        for a, tr in self.planner_trajectories.items():
-            t_end = float(tr.times[-1])
-            if t_from >= t_end:
-                continue
-            ts = np.arange(max(t_from, float(tr.times[0])), t_end, self.settings.horizon_check_s)
-            if not len(ts):
-                continue
-            P = np.asarray(tr.sample(ts)[0], dtype=float).reshape(len(ts), -1)[:, :2]
-            d = self.live.distance_to_persistent(P, self.settings.persist_s) - 0.5 * self.live.resolution
-            near = np.flatnonzero(d - self.radius[a] < self.trigger_m)
-            if len(near):
-                t_hit = float(ts[near[0]]) if t_hit is None else min(t_hit, float(ts[near[0]]))
-        return t_hit
+        """Plan time at which a leader's remaining trajectory first comes near a persistent cell (None: it does not).
+        "Remaining" starts at the last generation's switch time when that is still ahead: before it the trajectory
+        is already committed to the trackers."""
+        st = self.settings
+        return first_approach(self.live, ((tr, self.radius[a]) for a, tr in self.planner.trajectories().items()),
+                              max(tp, self._last_switch), step=st.horizon_check_s, persist_s=st.persist_s,
+                              trigger_m=self.trigger_m)
 
     def _off_tube(self, scans, tp: float) -> dict | None:
-        trajs = self.planner_trajectories
+        trajs = self.planner.trajectories()
         out = {}
         for s in scans:
             tr = trajs.get(s.agent)

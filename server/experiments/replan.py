@@ -137,18 +137,12 @@ class ReplanningLeaders(PlannedLeadersFormation):
 
     def _near_obstacle(self, t: float) -> bool:
         """A leader's remaining trajectory passes within trigger_m (beyond its radius) of a persistent observed cell."""
-        for i in self.leaders:
-            tr = self.trajectories[int(i)]
-            t_end = float(tr.times[-1])
-            if t >= t_end:
-                continue
-            ts = np.arange(t, t_end, self.params.horizon_check_s)
-            P = np.asarray(tr.sample(ts)[0], dtype=float).reshape(len(ts), -1)[:, :2]
-            r = self.radius[self.ids[int(i)]]
-            d = self.live.distance_to_persistent(P, self.params.persist_s) - 0.5 * self.live.resolution
-            if float(np.min(d)) - r < self.trigger_m:
-                return True
-        return False
+        from server.replan_service import first_approach
+
+        p = self.params
+        tracks = ((self.trajectories[int(i)], self.radius[self.ids[int(i)]]) for i in self.leaders)
+        return first_approach(self.live, tracks, t, step=p.horizon_check_s, persist_s=p.persist_s,
+                              trigger_m=self.trigger_m) is not None
 
     def _off_tube(self, t: float, X: np.ndarray) -> dict:
         out = {}
