@@ -131,6 +131,18 @@ class SimulatedUnicycle(StateSource):
         self.v, self.w = v, w
 
 
+def _quad_command(command, model) -> np.ndarray:
+    """The quadrotor's (2,) command, checked finite (InvalidCommandError) and saturated at ``model.u_max``."""
+    u = np.asarray(command, dtype=float).reshape(2)
+    if not np.all(np.isfinite(u)):
+        from controllers.errors import InvalidCommandError
+
+        raise InvalidCommandError(f"non-finite quadrotor command {u.tolist()}; check the state and parameters")
+    if model.u_max < math.inf:
+        u = np.clip(u, -model.u_max, model.u_max)
+    return u
+
+
 class SimulatedQuadrotor(StateSource):
     """Built-in Crazyflie horizontal plant (both axes), height held at its command."""
 
@@ -163,13 +175,7 @@ class SimulatedQuadrotor(StateSource):
         return self.X[2].copy()
 
     def apply(self, command, dt: float) -> None:
-        u = np.asarray(command, dtype=float).reshape(2)
-        if not np.all(np.isfinite(u)):
-            from controllers.errors import InvalidCommandError
-
-            raise InvalidCommandError(f"non-finite quadrotor command {u.tolist()}; check the state and parameters")
-        if self.model.u_max < math.inf:
-            u = np.clip(u, -self.model.u_max, self.model.u_max)
+        u = _quad_command(command, self.model)
         self._disc(float(dt))
         self.X = self._Phi @ self.X + self._Gu * u[None, :]
         self.u = u
@@ -470,13 +476,7 @@ class Ros2QuadSource(Ros2PoseSource):
     def apply(self, command, dt: float) -> None:
         from server.ros2 import hover_cdr
 
-        u = np.asarray(command, dtype=float).reshape(2)
-        if not np.all(np.isfinite(u)):
-            from controllers.errors import InvalidCommandError
-
-            raise InvalidCommandError(f"non-finite quadrotor command {u.tolist()}; check the state and parameters")
-        if self.model.u_max < math.inf:
-            u = np.clip(u, -self.model.u_max, self.model.u_max)
+        u = _quad_command(command, self.model)
         smp = self.state()
         if smp is None:
             return
