@@ -1,0 +1,45 @@
+"""maps.outcome: one status vocabulary, str-valued so every printed / serialised status keeps its text."""
+import csv
+import io
+import json
+from dataclasses import dataclass
+
+import pytest
+
+from maps.outcome import AssignmentStatus, Outcome, PlanStatus, Result, SimStatus, StatusEnum
+
+
+@pytest.mark.parametrize("enum_cls, values", [
+    (PlanStatus, ["SUCCEEDED", "NOT_CONVERGED", "IN_COLLISION", "TIMED_OUT", "CANCELLED", "NO_PATH"]),
+    (SimStatus, ["goal", "timeout", "collision", "stuck"]),
+    (AssignmentStatus, ["FEASIBLE", "INFEASIBLE"]),
+])
+def test_members_are_their_strings_everywhere(enum_cls, values):
+    assert [s.value for s in enum_cls] == values
+    for s in enum_cls:
+        assert issubclass(enum_cls, StatusEnum) and isinstance(s, str)
+        assert s == s.value and str(s) == s.value and f"{s}" == s.value and f"{s:>3}" == format(s.value, ">3")
+        assert json.dumps({"status": s}) == json.dumps({"status": s.value})
+        buf = io.StringIO()
+        csv.writer(buf).writerow([s])
+        assert buf.getvalue().strip() == s.value
+        assert enum_cls(s.value) is s
+
+
+def test_outcome_mixin_success_status_and_override():
+    @dataclass(frozen=True, kw_only=True)
+    class R(Outcome):
+        status: PlanStatus
+        success_status = PlanStatus.SUCCEEDED
+
+    assert R(status=PlanStatus.SUCCEEDED).succeeded is True
+    assert R(status=PlanStatus.TIMED_OUT).succeeded is False
+    assert isinstance(R(status=PlanStatus.NO_PATH), Result)
+
+    @dataclass(frozen=True, kw_only=True)
+    class Bare(Outcome):
+        status: str
+
+    with pytest.raises(NotImplementedError, match="success_status"):
+        Bare(status="x").succeeded
+
