@@ -50,7 +50,9 @@ class SimStatus(StatusEnum):
     COLLISION = "collision"
     """A collision ended the run."""
     STUCK = "stuck"
-    """No progress (or the way ahead reported impassable)."""
+    """No progress towards the targets within the stuck window."""
+    IMPASSABLE = "impassable"
+    """A formation hook reported the way ahead impassable (narrower than the formation can become)."""
 
 
 class AssignmentStatus(StatusEnum):

@@ -11,7 +11,7 @@ from maps.outcome import AssignmentStatus, Outcome, PlanStatus, Result, SimStatu
 
 @pytest.mark.parametrize("enum_cls, values", [
     (PlanStatus, ["SUCCEEDED", "NOT_CONVERGED", "IN_COLLISION", "TIMED_OUT", "CANCELLED", "NO_PATH"]),
-    (SimStatus, ["goal", "timeout", "collision", "stuck"]),
+    (SimStatus, ["goal", "timeout", "collision", "stuck", "impassable"]),
     (AssignmentStatus, ["FEASIBLE", "INFEASIBLE"]),
 ])
 def test_members_are_their_strings_everywhere(enum_cls, values):
