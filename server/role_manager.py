@@ -34,14 +34,15 @@ import logging
 import math
 import threading
 import time
-from typing import Mapping, Sequence
+from typing import Any, Mapping, Protocol, Sequence
 
 import numpy as np
 
+from .keyexpr import Keys
 from .schema import RoleAssignment
 from .tracker.formation import is_leader_role, role_number
 
-__all__ = ["reassign_roles", "RoleManager", "MAX_SUBSETS"]
+__all__ = ["reassign_roles", "RoleManager", "RoleHost", "MAX_SUBSETS"]
 
 log = logging.getLogger("tvf.roles")
 MAX_SUBSETS = 64
@@ -107,10 +108,49 @@ def reassign_roles(*, agents: Sequence[str], roles: Mapping[str, str], alive: se
     return {ids[i]: role_list[j] for i, j in best.mapping.items()}
 
 
-class RoleManager:
-    """Watches the tracker liveliness set for one tracker and republishes roles when an agent disappears."""
+class RoleHost(Protocol):
+    """What a :class:`RoleManager` uses of its tracker (:class:`server.tracker.Tracker` implements it)."""
 
-    def __init__(self, tracker, *, grace_s: float = 3.0, poll_s: float = 0.25):
+    agent: str
+    """This tracker's agent id."""
+    team: str
+    """Team id of the keys."""
+    keys: Keys
+    """Key expressions (liveliness set, roles key)."""
+    scenario: Any
+    """The scenario: ``ids``, ``agents`` (type, health) and ``section("roles")`` (``distance_scale``)."""
+    clock: Any
+    """The team clock (``now()``)."""
+
+    @property
+    def session(self) -> Any:
+        """The Zenoh session (liveliness get / subscriber, put of the new roles)."""
+
+    def current_roles(self) -> RoleAssignment | None:
+        """The roles message in use (None before any)."""
+
+    def offer_roles(self, msg: RoleAssignment, raw: bytes | None = None) -> bool:
+        """Take ``msg`` if it is newer than the current roles; True when taken."""
+
+    def note_event(self, event: str, **kw) -> None:
+        """Add an event to the tracker's run log."""
+
+    def positions_now(self, t: float) -> dict[str, tuple[float, float]]:
+        """agent -> (x, y) at team time ``t`` of every agent with a known state (this one included)."""
+
+    def role_positions(self, cur: RoleAssignment, positions: dict, t: float) -> dict[str, tuple]:
+        """role -> (x, y) of every role of ``cur`` at team time ``t`` (:func:`server.tracker.view.role_positions`)."""
+
+    def leaders_now(self, t: float) -> Sequence[str] | None:
+        """The agents leading now (leg schedule / formation decision), or None (the ``L<k>`` roles lead)."""
+
+
+class RoleManager:
+    """Watches the tracker liveliness set for one tracker and republishes roles when an agent disappears.
+
+    ``tracker``: a :class:`RoleHost` (nothing else of the tracker is used)."""
+
+    def __init__(self, tracker: RoleHost, *, grace_s: float = 3.0, poll_s: float = 0.25):
         self.tracker = tracker
         self.grace_s = float(grace_s)
         self.poll_s = float(poll_s)
@@ -171,12 +211,12 @@ class RoleManager:
                 self.check()
             except Exception as exc:  # keep watching; report once per failure
                 log.warning("role check failed: %s", exc)
-                self.tracker._event("role_check_failed", error=str(exc))
+                self.tracker.note_event("role_check_failed", error=str(exc))
 
     def check(self) -> RoleAssignment | None:
         """One poll: update the liveliness view; reassign and publish if this manager should."""
         tr = self.tracker
-        cur = tr._roles
+        cur = tr.current_roles()
         if cur is None:  # nothing to reassign yet (agents count as seen only once roles exist)
             return None
         alive = self.alive()
@@ -194,7 +234,7 @@ class RoleManager:
             # roles that nobody can receive and that conflict with the others' once the link is back
             if not self._link_down:
                 self._link_down = True
-                tr._event("link_down", agents=sorted(others))
+                tr.note_event("link_down", agents=sorted(others))
             return None
         self._link_down = False
         absent = min(now - self.last_seen[a] for a in gone)
@@ -211,16 +251,7 @@ class RoleManager:
         tr = self.tracker
         t = tr.clock.now()
         sc = tr.scenario
-        positions = {}
-        for a in sc.ids:
-            if a == tr.agent:
-                smp = tr.source.state()
-                if smp is not None:
-                    positions[a] = (smp.x, smp.y)
-                continue
-            p = tr.peer_position(a, t)
-            if p is not None:
-                positions[a] = (p[0], p[1])
+        positions = tr.positions_now(t)
         role_pos = self.role_positions(cur, positions, t)
         lead_roles = self.leader_roles(cur, t)
         new = reassign_roles(agents=list(sc.ids), roles=cur.roles, alive=alive & set(sc.ids), positions=positions,
@@ -240,7 +271,7 @@ class RoleManager:
             tr.session.put(tr.keys.roles(tr.team), body, encoding="application/json")
             self.published.append(msg)
             gone = sorted(set(cur.roles) - alive)
-            tr._event("reassigned", gone=gone, generation=msg.generation, roles=new)
+            tr.note_event("reassigned", gone=gone, generation=msg.generation, roles=new)
             log.info("%s: agents %s disappeared; roles reassigned (generation %d): %s", tr.agent, gone,
                      msg.generation, new)
             return msg
@@ -249,8 +280,7 @@ class RoleManager:
     def leader_roles(self, cur: RoleAssignment, t: float):
         """The roles whose slots lead now (the leg schedule / formation decision of server.tracker.team), or None
         (then the ``L<k>`` roles of the plan's start)."""
-        fm = getattr(self.tracker, "formation", None)
-        lead = fm.leaders_now(t) if fm is not None and self.tracker.view.roles else None
+        lead = self.tracker.leaders_now(t)
         if not lead:
             return None
         out = {cur.roles[a] for a in lead if a in cur.roles}
@@ -259,36 +289,6 @@ class RoleManager:
     def role_positions(self, cur: RoleAssignment, positions: dict, t: float) -> dict[str, tuple]:
         """Where each role is now: the planned trajectory of its slot when it has one (leaders; in a multi-leg plan
         also followers that lead in another leg), else the estimated centre plus the slot's current offset (the
-        formation decision's, or the planned leader spacing's, or the static one)."""
-        tr = self.tracker
-        view = tr.view
-        slots, offs = tr.slots, tr.slot_offsets
-        shape = tr._shape(view.leader_tracks) if view.leader_tracks else None
-        fm = getattr(tr, "formation", None)
-        holder_of = {r: a for a, r in cur.roles.items()}
-
-        def off(role):
-            if fm is not None and fm.decision is not None:
-                o = fm.offset(holder_of.get(role), t)
-                if o is not None:
-                    return o
-            o = offs[slots[role]]
-            return shape.offset(o, t) if shape is not None else o
-
-        cs = [(positions[a][0] - off(r)[0], positions[a][1] - off(r)[1]) for a, r in cur.roles.items()
-              if a in positions and r in slots]
-        centre = (sum(c[0] for c in cs) / len(cs), sum(c[1] for c in cs) / len(cs)) if cs else None
-        out = {}
-        holder = {r: a for a, r in cur.roles.items()}
-        tracks = view.tracks or view.leader_tracks
-        for r in set(cur.roles.values()):
-            if r in tracks:
-                out[r] = tracks[r].position(t)
-            elif r in slots and centre is not None:
-                o = off(r)
-                out[r] = (centre[0] + o[0], centre[1] + o[1])
-            elif holder.get(r) in positions:
-                out[r] = positions[holder[r]]
-            else:
-                out[r] = (0.0, 0.0)
-        return out
+        formation decision's, or the planned leader spacing's, or the static one); computed by the tracker's view
+        (:func:`server.tracker.view.role_positions`)."""
+        return self.tracker.role_positions(cur, positions, t)

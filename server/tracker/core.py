@@ -52,47 +52,37 @@ What one :class:`Tracker` does (one robot per process; tests and the benchmark h
 """
 from __future__ import annotations
 
-import json
 import logging
 import math
 import threading
 import time
-from dataclasses import dataclass, field
-from pathlib import Path
+from dataclasses import dataclass
 
 import numpy as np
+
+from maps.validate import positive
 
 from ..errors import ConfigError, ServerError
 from ..keyexpr import DEFAULT_PREFIX, Keys, validate_id
 from ..schema import AgentTrajectory, RoleAssignment, RobotState
-from ..transport import DEFAULT_ENDPOINT, TransportConfig, check_endpoint
+from ..transport import DEFAULT_ENDPOINT, check_endpoint
+from . import link as link_mod
+from . import view as view_mod
+from .accounting import (_GAP_CODE, _MODE_CODE, GAP_STATES, MODES, NO_FORMATION, RunLog,  # noqa: F401 (re-exported)
+                         clearance_and_separation, formation_report, formation_sample, write_log)
 from .clock import TeamClock
-from .formation import ShapeTransform, is_leader_role, role_number, role_slots, topology_for, travel_direction
-from .formation import topology_from
-from .plan import PlanTrack
+from .control import brake_command, build_control, ground_command, height_step, quad_command
+from .formation import ShapeTransform, is_leader_role, role_number, role_slots, travel_direction
+from .link import CLOSE_TIMEOUT_S, JSON, TrackerLink, _quiet, bounded  # noqa: F401 (re-exported)
 from .plant import SimulatedQuadrotor, SimulatedUnicycle, StateSource, ZenohOdometrySource
 from .team import HEIGHT_RATE, TeamFormation, formation_kind
+from .view import (DEFAULT_RADIUS, TRAIL_END_M, TRAIL_RELEASE_M, View, _replace, _traj_rank,  # noqa: F401
+                   bodies, build_view, decision_target, extrapolate, leg_follow_view, leg_forward, shape_of,
+                   slot_target, trail_frame, trail_target, without_bodies as _without_bodies)
 
 __all__ = ["TrackerError", "TrackerConfig", "Tracker", "View", "MODES"]
 
 log = logging.getLogger("tvf.track")
-
-CLOSE_TIMEOUT_S = 4.0
-"""[s, wall] how long closing a tracker may wait for Zenoh (the demo's SIGTERM grace is 10 s)."""
-JSON = "application/json"
-TRAIL_END_M = 0.05
-"""[m] a leader within this arc length of its leg path's end has arrived (trail release, :meth:`Tracker._trail`)."""
-TRAIL_RELEASE_M = 0.25
-"""[m] a trailing follower this close to its trail point while its leader rests at the path's end leaves the trail
-for its slot (for the rest of that leg)."""
-MODES = ("waiting", "tracking", "holding", "following", "stopping", "stopped", "idle")
-"""waiting: no plan for my role yet (hold); tracking: leader on its trajectory; holding: leader past the end
-of its trajectory (holds the end); following: follower on its slot; stopping / stopped: follower without a
-fresh neighbour (brake, then hold); idle: no role in the current assignment (hold)."""
-_MODE_CODE = {m: i for i, m in enumerate(MODES)}
-GAP_STATES = ("clear", "shaping", "expanding", "impassable")
-"""Codes of the run log's ``samples.shaping`` (index; -1 / null without a formation decision)."""
-_GAP_CODE = {g: i for i, g in enumerate(GAP_STATES)}
 
 
 class TrackerError(ServerError, RuntimeError):
@@ -102,9 +92,12 @@ class TrackerError(ServerError, RuntimeError):
 
 
 def _pos(name, v, *, allow_zero=False):
-    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v < 0 or (v == 0 and not allow_zero):
-        raise ConfigError(f"tracker {name} must be a {'non-negative' if allow_zero else 'positive'} finite number, got {v!r}")
-    return float(v)
+    """A positive (non-negative with ``allow_zero``) finite int or float (:func:`maps.validate.positive`)."""
+    return positive(f"tracker {name}", v, allow_zero=allow_zero, accept="builtin", error=ConfigError, wording=_POS_WORDING)
+
+
+_POS_WORDING = "{name} must be a {kind}{finite}number{unit}, got {value!r}"
+"""One message for every failure of :func:`_pos` (a non-number too), as the tracker always said."""
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -231,33 +224,14 @@ class TrackerConfig:
         Keys(self.prefix, self.ros2_namespace)  # validates both
 
 
-@dataclass(frozen=True)
-class View:
-    """What the current roles and trajectories mean for this agent (rebuilt when either changes)."""
-
-    kind: str = "none"
-    """leader | follower | none."""
-    role: str | None = None
-    track: PlanTrack | None = None
-    """The followed trajectory (leaders)."""
-    offset: tuple[float, float] = (0.0, 0.0)
-    """[m] this agent's static slot offset (followers)."""
-    neighbours: tuple = ()
-    """((agent, static offset), ...) a follower receives from."""
-    shape: ShapeTransform | None = None
-    roles: dict = field(default_factory=dict)
-    generation: int = 0
-    plan_id: str | None = None
-    leader_tracks: dict = field(default_factory=dict)
-    """role -> PlanTrack of the current plan's leader roles."""
-    tracks: dict = field(default_factory=dict)
-    """role -> PlanTrack of every role with a trajectory (multi-leg plans: agents that lead in a later leg)."""
-    my_track: PlanTrack | None = None
-    """The trajectory of this agent's slot (its role's), also while it follows (it may lead in another leg)."""
-
-
 class Tracker:
-    """One tracker client (see the module docstring).  ``start()``, then ``run(stop)`` or ``spin(t)``; ``close()``."""
+    """One tracker client (see the module docstring).  ``start()``, then ``run(stop)`` or ``spin(t)``; ``close()``.
+
+    The composition of :class:`~server.tracker.link.TrackerLink` (Zenoh), :mod:`server.tracker.view` (what the
+    received roles / trajectories / states mean for this agent), :mod:`server.tracker.control` (laws, APF),
+    the state source (:mod:`server.tracker.plant`), :class:`~server.tracker.team.TeamFormation` and
+    :class:`~server.tracker.accounting.RunLog`.  What :class:`server.role_manager.RoleManager` uses of it is
+    :class:`server.role_manager.RoleHost`."""
 
     def __init__(self, config: TrackerConfig, *, session=None, scenario=None, clock: TeamClock | None = None,
                  source: StateSource | None = None):
@@ -273,16 +247,10 @@ class Tracker:
         self.clock = clock or TeamClock(epoch=config.epoch if config.epoch is not None else time.time(),
                                         scale=config.time_scale)
         self.dt = float(config.dt or self.scenario.section("sim").get("dt", 0.02))
-        self._session = session
-        self._own_session = session is None
+        self.link = TrackerLink(self, session)
         self._source = source
         self._lock = threading.RLock()
-        self._entities: list = []
-        self._followers: list = []
-        self._token = None
-        self._pub = None
-        self._ros = None
-        self._scan_src = None
+        # what arrives (filled by the link's callbacks)
         self._raw_states: dict[str, bytes] = {}
         self._states: dict[str, tuple[bytes, RobotState]] = {}
         self._trajs: dict[str, AgentTrajectory] = {}
@@ -302,16 +270,11 @@ class Tracker:
         self.started = False
         self.closed = False
         self.role_manager = None
-        # recording and statistics
-        self._rec: dict[str, list] = {k: [] for k in ("t", "x", "y", "yaw", "v", "w", "mode", "clearance", "sep",
-                                                      "z", "leg", "leaders", "zeta", "member", "scale", "shaping",
-                                                      "off_x", "off_y")}
-        self.events: list[dict] = []
-        self.stats = {"steps": 0, "published": 0, "states_received": 0, "collisions_obstacle": 0,
-                      "collisions_agent": 0, "min_clearance_m": math.inf, "min_separation_m": math.inf,
-                      "max_lag_s": 0.0, "late_publications": 0, "bursts_capped": 0, "resumed": False, "trajectories": 0, "roles": 0, "cpu_s": 0.0, "max_lag_at": None}
-        self._in_obst = False
-        self._in_agent = False
+        # recording and statistics (the run log's containers, also as _rec / events / stats)
+        self.runlog = RunLog()
+        self._rec = self.runlog.rec
+        self.events = self.runlog.events
+        self.stats = self.runlog.stats
         self._ranges = None
         self._next_scan = -math.inf
         self._followed_key = None
@@ -322,41 +285,24 @@ class Tracker:
             raise ConfigError(str(exc)) from None
         self._build_controller()
         self.formation = TeamFormation(self, self.formation_kind)
-        self._leader_sets: list[list[str]] = []
-        self._leader_set_index: dict[tuple, int] = {}
+        self._leader_sets = self.runlog.leader_sets
         self._leg_view = None
         self._roles_leaders = None
-        self._fs = (None, -1, None, None, None, None, None)  # leg, leader set, ζ_total, member, s_f, state, own offset
+        self._fs = NO_FORMATION  # leg, leader set, ζ_total, member, s_f, state, own offset
 
     # ---------------------------------------------------------------- setup
     def _build_controller(self):
-        sc, a = self.scenario, self.spec
-        from controllers.sliding_mode import make_controller
-
-        self.ctrl = make_controller("tsmc", sc.section("controller"))
-        self.is_ground = a.is_ground
-        self.radius = float(a.radius)
-        self.sdf = sc.world.sdf(sc.resolution)
-        self.apf = None
-        self.lidar = None
-        obstacles = bool(len(sc.world.primitives) or sc.world.grid is not None)
-        scans = self.config.publish_scans if self.config.publish_scans is not None else (
-            self.formation_kind == "supervised" and obstacles)
-        if self.is_ground and ((self.config.avoid and (obstacles or len(sc.agents) > 1)) or scans):
-            from maps.raycast import LidarSpec
-
-            lid = sc.section("lidar")
-            self.lidar = LidarSpec(**lid) if lid else LidarSpec()
-        if self.is_ground and self.config.avoid and (obstacles or len(sc.agents) > 1):
-            from controllers.apf import make_apf
-
-            self.apf = make_apf("novel", variant="lidar", world=sc.world, overrides=sc.section("apf"),
-                                body_radius=[self.radius], lidar=self.lidar)
-            self.apf.reset(1)
-        if not self.is_ground:
-            from controllers.models import QuadrotorModel
-
-            self.quad_model = QuadrotorModel()
+        c = build_control(self.scenario, self.spec, avoid=self.config.avoid, publish_scans=self.config.publish_scans,
+                          formation_kind=self.formation_kind)
+        self.control = c
+        self.ctrl = c.ctrl
+        self.is_ground = c.is_ground
+        self.radius = c.radius
+        self.sdf = c.sdf
+        self.apf = c.apf
+        self.lidar = c.lidar
+        if c.quad_model is not None:
+            self.quad_model = c.quad_model
 
     def _make_source(self, start) -> StateSource:
         a = self.spec
@@ -385,7 +331,19 @@ class Tracker:
 
     @property
     def session(self):
-        return self._session
+        return self.link.session
+
+    @property
+    def _session(self):
+        return self.link.session
+
+    @property
+    def _ros(self):
+        return self.link.ros
+
+    @property
+    def _scan_src(self):
+        return self.link.scan_src
 
     @property
     def source(self) -> StateSource:
@@ -393,33 +351,10 @@ class Tracker:
 
     def start(self) -> "Tracker":
         """Open the session (unless given), declare everything, fetch the latest roles / trajectories."""
-        from ..client import LatestFollower, _callback
-        from ..transport import open_session
-        import zenoh
-
         if self.started:
             return self
         cfg = self.config
-        if self._session is None:
-            self._session = open_session(TransportConfig(mode="client", connect=cfg.connect),
-                                         retry_s=cfg.connect_timeout_s)
-        s, k = self._session, self.keys
-        if cfg.peer_states:
-            self._entities.append(s.declare_subscriber(k.all_states, _callback(self._on_state)))
-        if cfg.serve_cache:
-            self._entities.append(s.declare_queryable(k.roles(self.team), _callback(self._on_roles_query)))
-            self._entities.append(s.declare_queryable(k.team_trajectories(self.team), _callback(self._on_traj_query)))
-            self._entities.append(s.declare_queryable(k.all_states, _callback(self._on_state_query)))
-        self._pub = s.declare_publisher(k.state(self.agent), encoding=JSON,
-                                        congestion_control=zenoh.CongestionControl.BLOCK)
-        if cfg.ros2 or cfg.state_source in ("ros2", "mocap") or cfg.scan_source == "ros2":
-            from ..ros2 import tracker_publisher
-
-            self._ros = tracker_publisher(s, cfg, self.clock)
-            if cfg.scan_source == "ros2":
-                from .plant import Ros2ScanSource
-
-                self._scan_src = Ros2ScanSource(self._ros.link, self.agent)
+        self.link.open_io()
         start = cfg.start
         if start is None and cfg.resume and cfg.state_source == "sim":
             st = self._fetch_own_state()
@@ -431,12 +366,7 @@ class Tracker:
             start = tuple(float(x) for x in self.spec.start)
         if self._source is None:
             self._source = self._make_source(start)
-        self._followers.append(LatestFollower(s, k.team_trajectories(self.team), self._on_traj, fetch_timeout_s=1.0))
-        self._followers.append(LatestFollower(s, k.roles(self.team), self._on_roles, fetch_timeout_s=1.0))
-        ents, fols, _pubs = self.formation.start(s, k, self.team, serve_cache=cfg.serve_cache)
-        self._entities.extend(ents)
-        self._followers.extend(fols)
-        self._token = s.liveliness().declare_token(k.alive_tracker(self.agent))
+        self.link.follow()
         if cfg.role_manager:
             from ..role_manager import RoleManager
 
@@ -447,109 +377,56 @@ class Tracker:
         return self
 
     def _fetch_own_state(self) -> RobotState | None:
-        best = None
-        try:
-            for rep in self._session.get(self.keys.state(self.agent), timeout=0.5):
-                if rep.ok is None:
-                    continue
-                try:
-                    st = RobotState.from_json(rep.ok.payload.to_bytes())
-                except Exception:
-                    continue
-                if st.agent == self.agent and (best is None or st.stamp > best.stamp):
-                    best = st
-        except Exception:  # pragma: no cover - transport trouble: start from the scenario
-            return None
-        return best
+        return self.link.fetch_own_state()
 
-    # ---------------------------------------------------------------- zenoh callbacks (zenoh threads)
-    def _on_state(self, sample):
-        key = str(sample.key_expr)
-        parts = key.rsplit("/", 2)
-        if len(parts) != 3 or parts[2] != "state":
-            return
-        agent = parts[1]
-        if agent == self.agent:
-            return
-        self._raw_states[agent] = sample.payload.to_bytes()
-        self.stats["states_received"] += 1
-
-    def _on_traj(self, key, msg):
-        if not isinstance(msg, AgentTrajectory) or msg.team != self.team:
-            return
-        with self._lock:
-            old = self._trajs.get(key)
-            if old is not None and _traj_rank(old) >= _traj_rank(msg):
-                return  # an older plan or generation arriving late (e.g. a late-joiner reply)
-            self._trajs[key] = msg
-            self._traj_raw[key] = msg.to_json()
-            self._dirty = True
-            self.stats["trajectories"] += 1
-
-    def _on_roles(self, key, msg):
-        if not isinstance(msg, RoleAssignment) or msg.team != self.team:
-            return
-        self.offer_roles(msg)
-
-    def offer_roles(self, msg: RoleAssignment, raw: bytes | None = None) -> bool:
-        """Take a roles message if it is newer (stamp, generation) than the current one."""
-        with self._lock:
-            old = self._roles
-            if old is not None and (msg.stamp, msg.generation) <= (old.stamp, old.generation):
-                return False
-            self._roles = msg
-            self._roles_raw = raw or msg.to_json()
-            self._dirty = True
-            self.stats["roles"] += 1
-        return True
+    # ---------------------------------------------------------------- zenoh callbacks (zenoh threads; server.tracker.link)
+    _on_state = link_mod.on_state
+    _on_traj = link_mod.on_traj
+    _on_roles = link_mod.on_roles
+    offer_roles = link_mod.offer_roles
+    _on_roles_query = link_mod.on_roles_query
+    _on_traj_query = link_mod.on_traj_query
+    _on_state_query = link_mod.on_state_query
 
     def _reply_all(self, query, items):
-        try:
-            for key, body in items:
-                query.reply(key, body, encoding=JSON)
-        except Exception as exc:  # pragma: no cover
-            log.debug("cache reply failed: %s", exc)
-        finally:
-            try:
-                query.drop()
-            except Exception:
-                pass
-
-    def _on_roles_query(self, query):
-        with self._lock:
-            items = [(self.keys.roles(self.team), self._roles_raw)] if self._roles_raw else []
-        self._reply_all(query, items)
-
-    def _on_traj_query(self, query):
-        import zenoh
-
-        try:
-            want = zenoh.KeyExpr(str(query.key_expr))
-            with self._lock:
-                items = [(k, b) for k, b in self._traj_raw.items() if want.intersects(zenoh.KeyExpr(k))]
-        except Exception:  # pragma: no cover
-            items = []
-        self._reply_all(query, items)
-
-    def _on_state_query(self, query):
-        import zenoh
-
-        try:
-            want = zenoh.KeyExpr(str(query.key_expr))
-            items = []
-            own = self._own_state_bytes
-            if own is not None:
-                items.append((self.keys.state(self.agent), own))
-            for a, b in list(self._raw_states.items()):
-                k = self.keys.state(a)
-                if want.intersects(zenoh.KeyExpr(k)):
-                    items.append((k, b))
-            items = [(k, b) for k, b in items if want.intersects(zenoh.KeyExpr(k))]
-        except Exception:  # pragma: no cover
-            items = []
-        self._reply_all(query, items)
+        link_mod.reply_all(query, items)
 
     _own_state_bytes: bytes | None = None
+
+    # ---------------------------------------------------------------- the role manager's view (server.role_manager.RoleHost)
+    def current_roles(self) -> RoleAssignment | None:
+        """The roles message in use (None before any)."""
+        return self._roles
+
+    def note_event(self, event: str, **kw) -> None:
+        """Add an event to the run log."""
+        self._event(event, **kw)
+
+    def positions_now(self, t: float) -> dict[str, tuple[float, float]]:
+        """agent -> (x, y) at team time ``t`` of this agent (its state source) and every peer it has a state of."""
+        out = {}
+        for a in self.scenario.ids:
+            if a == self.agent:
+                smp = self.source.state()
+                if smp is not None:
+                    out[a] = (smp.x, smp.y)
+                continue
+            p = self.peer_position(a, t)
+            if p is not None:
+                out[a] = (p[0], p[1])
+        return out
+
+    def role_positions(self, cur: RoleAssignment, positions: dict, t: float) -> dict[str, tuple]:
+        """role -> (x, y) now (:func:`server.tracker.view.role_positions` on this tracker's view and formation)."""
+        view = self.view
+        shape = self._shape(view.leader_tracks) if view.leader_tracks else None
+        return view_mod.role_positions(cur, positions, t, view, self.slots, self.slot_offsets, shape,
+                                       getattr(self, "formation", None))
+
+    def leaders_now(self, t: float):
+        """The agents that lead now (leg schedule / formation decision), or None (the roles of the plan's start)."""
+        fm = getattr(self, "formation", None)
+        return fm.leaders_now(t) if fm is not None and self.view.roles else None
 
     # ---------------------------------------------------------------- peers
     def peer_state(self, agent: str) -> RobotState | None:
@@ -578,11 +455,22 @@ class Tracker:
         st = self.peer_state(agent)
         if st is None:
             return None
-        age = t - st.t
-        if age <= self.config.stale_s:
-            a = max(age, -self.config.stale_s)
-            return st.x + st.vx * a, st.y + st.vy * a, st.vx, st.vy, True
-        return st.x, st.y, 0.0, 0.0, False
+        return extrapolate(st, t, self.config.stale_s)
+
+    def _peer_bodies(self, t: float) -> list[tuple]:
+        """``(x, y, z | None, radius)`` of every peer with a state, at team time ``t``."""
+        out = []
+        for a in self.peer_agents():
+            p = self.peer_position(a, t)
+            if p is None:
+                continue
+            st = self.peer_state(a)
+            try:
+                r = self.scenario.agent(a).radius
+            except Exception:
+                r = DEFAULT_RADIUS
+            out.append((p[0], p[1], None if st is None else st.z, r))
+        return out
 
     # ---------------------------------------------------------------- view
     def _rebuild_view(self):
@@ -590,43 +478,11 @@ class Tracker:
             self._dirty = False
             roles_msg = self._roles
             trajs = list(self._trajs.items())
-        mine_by_key = None
-        by_role: dict[str, AgentTrajectory] = {}
-        pid = roles_msg.plan_id if roles_msg is not None else None
-        for key, tr in trajs:
-            if tr.agent == self.agent and (mine_by_key is None or _traj_rank(tr) > _traj_rank(mine_by_key)):
-                mine_by_key = tr
-            if tr.role is None:
-                continue
-            cur = by_role.get(tr.role)
-            if cur is None or (tr.plan_id == pid, *_traj_rank(tr)) > (cur.plan_id == pid, *_traj_rank(cur)):
-                by_role[tr.role] = tr
-        if roles_msg is not None:
-            roles = dict(roles_msg.roles)
-            role = roles.get(self.agent)
-            gen = roles_msg.generation
-        else:
-            role = mine_by_key.role if mine_by_key is not None else None
-            roles = {self.agent: role} if role else {}
-            gen = 0
-        tracks = {r: PlanTrack.of(tr, self.clock) for r, tr in by_role.items()}
-        my_track = tracks.get(role) if role is not None else None
-        if my_track is None and mine_by_key is not None and (roles_msg is None or mine_by_key.plan_id == pid):
-            my_track = PlanTrack.of(mine_by_key, self.clock)
-        view = View(role=role, roles=roles, generation=gen, plan_id=pid,
-                    leader_tracks={r: t for r, t in tracks.items() if is_leader_role(r)}, tracks=tracks,
-                    my_track=my_track)
+        view = build_view(self.agent, roles_msg, trajs, self.clock, self.scenario, self.slots, self.slot_offsets,
+                          self._shape)
         self._leg_view = None
-        if role is not None and role in tracks and (is_leader_role(role) or role not in self.slots):
-            view = _replace(view, kind="leader", track=tracks[role])
-        elif role is None and mine_by_key is not None and roles_msg is None:
-            view = _replace(view, kind="leader", track=PlanTrack.of(mine_by_key, self.clock))
-        elif role is not None and role in self.slots and not is_leader_role(role):
-            topo = topology_for(self.scenario, roles, self.slots)
-            nbs = tuple((j, self.slot_offsets[self.slots[roles[j]]]) for j in topo.get(self.agent, ()))
-            view = _replace(view, kind="follower", offset=self.slot_offsets[self.slots[role]], neighbours=nbs,
-                            shape=self._shape(tracks))
         self.view = view
+        role, gen, pid = view.role, view.generation, view.plan_id
         if view.kind == "leader":
             tj = view.track.traj
             key = (tj.agent, view.track.plan_id, tj.stamp, tj.generation)
@@ -646,19 +502,9 @@ class Tracker:
                     neighbours=[j for j, _ in view.neighbours])
 
     def _shape(self, tracks) -> ShapeTransform | None:
-        if self.formation_kind == "off":
-            return None
-        lead = sorted((r for r in tracks if is_leader_role(r) and r in self.slots), key=role_number)
-        if len(lead) < 2:
-            return None
-        a, b = lead[0], lead[1]
-        try:
-            return ShapeTransform(tracks[a], tracks[b], self.slot_offsets[self.slots[a]], self.slot_offsets[self.slots[b]],
-                                  forward=self.forward)
-        except ValueError:
-            return None
+        return shape_of(tracks, self.slots, self.slot_offsets, self.forward, self.formation_kind)
 
-    # ---------------------------------------------------------------- control
+    # ---------------------------------------------------------------- desired point
     def _set_mode(self, mode: str, x: float, y: float, t: float):
         if mode != self.mode:
             self._event("mode", mode=mode, previous=self.mode, t=t)
@@ -704,50 +550,18 @@ class Tracker:
 
     def _follow(self, t, neighbours, offset, shape):
         """Slot target from the fresh neighbours ``((agent, static offset), ...)``, offsets shaped by ``shape``."""
-        sx = sy = svx = svy = 0.0
-        n = 0
-        frame = shape.frame(t) if shape is not None else None
-        for j, off in neighbours:
-            pj = self.peer_position(j, t)
-            if pj is None or not pj[4]:
-                continue
-            oj = shape.offset(off, t, frame) if shape is not None else off
-            dj = shape.offset_rate(off, t) if shape is not None else (0.0, 0.0)
-            sx += pj[0] - oj[0]
-            sy += pj[1] - oj[1]
-            svx += pj[2] - dj[0]
-            svy += pj[3] - dj[1]
-            n += 1
-        if n == 0:  # no fresh neighbour: brake (control_step turns "stopping" into "stopped" at rest)
+        d = slot_target(t, neighbours, offset, shape, self.peer_position)
+        if d is None:  # no fresh neighbour: brake (control_step turns "stopping" into "stopped" at rest)
             return self._brake_mode()
-        oi = shape.offset(offset, t, frame) if shape is not None else offset
-        di = shape.offset_rate(offset, t) if shape is not None else (0.0, 0.0)
-        return "following", (oi[0] + sx / n, oi[1] + sy / n, di[0] + svx / n, di[1] + svy / n, 0.0, 0.0)
+        return "following", d
 
     def _follow_decision(self, t, d, smp=None):
         """Slot target from the formation decision: ``δ_i(t) + mean_j (p_j(t) - δ_j(t))`` over the fresh agents
         this one receives from, the ramped offset rates as velocity feed-forward."""
-        fm = self.formation
-        sx = sy = svx = svy = 0.0
-        n = 0
-        for j in d.neighbours.get(self.agent, ()):
-            pj = self.peer_position(j, t)
-            if pj is None or not pj[4]:
-                continue
-            oj = fm.offset(j, t)
-            if oj is None:
-                continue
-            dj = fm.offset_rate(j, t)
-            sx += pj[0] - oj[0]
-            sy += pj[1] - oj[1]
-            svx += pj[2] - dj[0]
-            svy += pj[3] - dj[1]
-            n += 1
-        if n == 0:
+        got = decision_target(self.agent, t, d, self.formation, self.peer_position)
+        if got is None:
             return self._brake_mode()
-        oi = fm.offset(self.agent, t) or (0.0, 0.0)
-        di = fm.offset_rate(self.agent, t)
-        cx, cy, cvx, cvy = sx / n, sy / n, svx / n, svy / n
+        (cx, cy, cvx, cvy), oi, di = got
         if d.leaders and self.agent not in d.leaders and d.state in ("shaping", "expanding"):
             tr = self._trail(t, d, cx, cy, cvx, cvy, oi, smp)
             if tr is not None:
@@ -771,44 +585,11 @@ class Tracker:
         fm = self.formation
         if fm.replica is None or self.agent not in fm.replica.index:
             return None
-        hx, hy = self._trail_frame(t, d)
-        best = None
-        for a in d.leaders:
-            ol = fm.offset(a, t)
-            if ol is None:
-                continue
-            rx, ry = oi[0] - ol[0], oi[1] - ol[1]
-            along, lat = rx * hx + ry * hy, -rx * hy + ry * hx
-            if along >= -1e-6:
-                continue
-            key = (round(abs(lat), 6), -along, a)
-            if best is None or key < best[0]:
-                best = (key, a, ol)
-        if best is None:
-            return None
-        _, lead, ol = best
-        path = fm.leader_path(t, (lead,))
-        if path is None:
-            return None
-        mx, my = cx + ol[0], cy + ol[1]
-        s_now = path.locate((mx, my))
-        pm, u = path.at(s_now)
-        rx, ry = oi[0] - ol[0], oi[1] - ol[1]
-        a = rx * hx + ry * hy
-        b = -rx * hy + ry * hx
-        pq, uq = path.at(s_now + a)
-        ex, ey = mx - pm[0], my - pm[1]
-        sp = cvx * u[0] + cvy * u[1]
-        out = (pq[0] - b * uq[1] + ex, pq[1] + b * uq[0] + ey, sp * uq[0], sp * uq[1], 0.0, 0.0)
-        if self._trail_released is path:
-            return None
-        if s_now >= float(path.s[-1]) - TRAIL_END_M and smp is not None \
-                and math.hypot(smp.x - out[0], smp.y - out[1]) <= TRAIL_RELEASE_M:
-            # the leader rests at its path's end and this follower came along the path to its trail point: from
-            # here it takes its slot at the goal (the trail point |a| of arc behind a bend is not the slot)
-            self._trail_released = path
-            self._event("trail_released", leader=lead, t=t)
-            return None
+        out, release = trail_target(fm, self.agent, t, d, cx, cy, cvx, cvy, oi, smp, self._trail_frame(t, d),
+                                    self._trail_released)
+        if release is not None:
+            self._trail_released = release[0]
+            self._event("trail_released", leader=release[1], t=t)
         return out
 
     def _trail_frame(self, t, d) -> tuple[float, float]:
@@ -817,18 +598,13 @@ class Tracker:
         The decision's heading is the bearing from the (estimated) centre to the goal: it swings round as the
         centre closes on the goal and is frozen at an arbitrary angle once the supervisor is done, which turned
         the along/lateral split by up to 180° at the last goal (``ch5_decentralised``: a follower sent across
-        the obstacle and back through the gap)."""
-        if d.state in ("shaping", "expanding") and d.shape_heading is not None:
-            # the shaped offsets are lateral × s_f, along × s_f^p in the shaper's frame: split them in that frame,
-            # so a follower's lateral distance from its leader's path is the shrunk one (another frame mixes the
-            # along-track part into it and can put the trail point in the gap's wall)
-            return math.cos(d.shape_heading), math.sin(d.shape_heading)
-        sched = self.formation.leg_at(t)
-        if sched is not None:
-            fwd = self._leg_forward(sched[1])
-            if fwd is not None:
-                return fwd
-        return math.cos(d.heading), math.sin(d.heading)
+        the obstacle and back through the gap).  While shaping, the shaper's frame (the shaped offsets are
+        lateral × s_f, along × s_f^p in it: another frame mixes the along-track part into the lateral distance
+        from the leader's path and can put the trail point in the gap's wall)."""
+        sched = None
+        if not (d.state in ("shaping", "expanding") and d.shape_heading is not None):
+            sched = self.formation.leg_at(t)
+        return trail_frame(d, sched, self._leg_forward)
 
     def _leg_follow_view(self, t):
         """``(neighbours, offset, shape)`` of this agent as a follower in the leg running at ``t`` (planned
@@ -840,55 +616,18 @@ class Tracker:
         key = (k, lead, id(self.view))
         if self._leg_view is not None and self._leg_view[0] == key:
             return self._leg_view[1]
-        soa = self.formation.slot_of_agent()
-        out = None
-        if self.agent in soa and self.agent not in lead:
-            topo = topology_from(self.scenario, soa, set(lead))
-            nbs = tuple((j, self.slot_offsets[soa[j]]) for j in topo.get(self.agent, ()))
-            shape = None
-            roles = self.view.roles
-            tracks = self.view.tracks
-            pair = [a for a in lead if roles.get(a) in tracks][:2]
-            if len(pair) == 2 and self.formation_kind != "off":
-                try:
-                    shape = ShapeTransform(tracks[roles[pair[0]]], tracks[roles[pair[1]]],
-                                           self.slot_offsets[soa[pair[0]]], self.slot_offsets[soa[pair[1]]],
-                                           forward=self._leg_forward(leg))
-                except ValueError:
-                    shape = None
-            out = (nbs, self.slot_offsets[soa[self.agent]], shape)
+        out = leg_follow_view(self.agent, self.scenario, self.formation.slot_of_agent(), lead, self.view,
+                              self.slot_offsets, self.formation_kind, lambda: self._leg_forward(leg))
         self._leg_view = (key, out)
         return out
 
     def _leg_forward(self, leg):
-        if leg.kind == "goal" and leg.goal is not None and leg.index > 0:
-            prev = self.formation.schedule().legs[leg.index - 1].goal
-            if prev is not None:
-                dx, dy = leg.goal[0] - prev[0], leg.goal[1] - prev[1]
-                n = math.hypot(dx, dy)
-                if n > 1e-9:
-                    return (dx / n, dy / n)
-        return self.forward
+        return leg_forward(leg, self.formation.schedule, self.forward)
 
     def _bodies(self, t: float):
-        cen, rad = [], []
-        for a in self.peer_agents():
-            p = self.peer_position(a, t)
-            if p is None:
-                continue
-            st = self.peer_state(a)
-            if st is not None and st.z > 0.3:  # flying: above the ground robots' LiDAR plane
-                continue
-            try:
-                r = self.scenario.agent(a).radius
-            except Exception:
-                r = 0.105
-            cen.append((p[0], p[1]))
-            rad.append(r)
-        if not cen:
-            return None
-        return np.array(cen, dtype=float), np.array(rad, dtype=float)
+        return bodies(self._peer_bodies(t))
 
+    # ---------------------------------------------------------------- control step
     def control_step(self, t: float) -> None:
         """One control step at team time ``t`` over ``dt`` (desired point, law, APF, plant, bookkeeping)."""
         if self._dirty:
@@ -898,19 +637,7 @@ class Tracker:
         if smp is None:  # external source without odometry yet
             return
         if self.lidar is not None and (self._ranges is None or t >= self._next_scan - 1e-9):
-            from maps.raycast import scan
-
-            pose = (smp.x, smp.y, smp.yaw)
-            bodies = self._bodies(t)
-            if self._scan_src is not None:  # the robot's own LaserScan (--scan-source ros2)
-                self._ranges = self._scan_src.beams(self.lidar)
-            else:
-                self._ranges = scan(np.array([pose]), self.scenario.world, self.lidar, bodies, self_index=None)
-                if self._ros is not None and self.config.state_source == "sim":  # as a real robot's LaserScan
-                    _quiet(lambda: self._ros.publish_scan(self.agent, self._ranges[0], self.lidar, t))
-            self._next_scan = t + self.lidar.period
-            if self.formation.supervised or self.formation.publishes_scans:
-                self.formation.note_scan(t, pose, _without_bodies(pose, self._ranges[0], bodies, self.lidar))
+            self._take_scan(t, smp)
         fm = self.formation
         fm.step(t, smp)
         mode, d = self.desired(t, smp)
@@ -924,8 +651,7 @@ class Tracker:
             if mode == "stopped":  # no fresh data: stay stopped (no law, no APF: nothing to act on)
                 cmd = (0.0, 0.0)
             elif d is None:  # stopping: brake along the current heading, no turning
-                v = max(0.0, smp.v - self.config.brake * self.dt) if smp.v >= 0 else min(0.0, smp.v + self.config.brake * self.dt)
-                cmd = (v, 0.0)
+                cmd = brake_command(smp.v, self.config.brake, self.dt)
             else:
                 cmd = self._ground_law(t, smp, d)
         else:
@@ -940,6 +666,23 @@ class Tracker:
         self._note_formation(t, fm)
         self._account(t + self.dt)
 
+    def _take_scan(self, t, smp):
+        """The LiDAR scan at ``t`` (simulated against the world and the teammates' bodies, or the robot's own),
+        published as a LaserScan (ROS 2, simulated robot) and noted for the formation side."""
+        from maps.raycast import scan
+
+        pose = (smp.x, smp.y, smp.yaw)
+        bds = self._bodies(t)
+        if self._scan_src is not None:  # the robot's own LaserScan (--scan-source ros2)
+            self._ranges = self._scan_src.beams(self.lidar)
+        else:
+            self._ranges = scan(np.array([pose]), self.scenario.world, self.lidar, bds, self_index=None)
+            if self._ros is not None and self.config.state_source == "sim":  # as a real robot's LaserScan
+                _quiet(lambda: self._ros.publish_scan(self.agent, self._ranges[0], self.lidar, t))
+        self._next_scan = t + self.lidar.period
+        if self.formation.supervised or self.formation.publishes_scans:
+            self.formation.note_scan(t, pose, _without_bodies(pose, self._ranges[0], bds, self.lidar))
+
     def _command_height(self, h):
         """Quadrotors: move the commanded height towards ζ's height (formation sets) at HEIGHT_RATE, else the
         agent's own height (SPEC §6: height is a function of ζ; altitude held by its own PID)."""
@@ -947,8 +690,7 @@ class Tracker:
         if not hasattr(src, "z"):
             return
         target = float(h) if h is not None else (float(self.spec.z) or 1.0)
-        step = HEIGHT_RATE * self.dt
-        src.z += max(-step, min(step, target - src.z))
+        src.z = height_step(src.z, target, HEIGHT_RATE, self.dt)
 
     def _note_formation(self, t, fm):
         """What the run log records per sample: active leg, leader set, ζ_total, blend member, s_f, shaper state."""
@@ -961,106 +703,27 @@ class Tracker:
                 c = self._roles_leaders = (v, tuple(sorted((a for a, r in v.roles.items() if is_leader_role(r)),
                                                            key=lambda a: role_number(v.roles[a]))))
             lead = c[1]
-        key = tuple(lead)
-        li = self._leader_set_index.get(key)
-        if li is None:
-            li = self._leader_set_index[key] = len(self._leader_sets)
-            self._leader_sets.append(list(key))
+        li = self.runlog.leader_set(tuple(lead))
         sched = fm.leg_at(t) if d is None else None
-        leg = d.leg if d is not None else (sched[0] if sched is not None else None)
-        if d is None:
-            self._fs = (leg, li, None, None, None, None, None)
-        else:
-            self._fs = (leg, li, d.zeta_total, d.member, d.scale, _GAP_CODE.get(d.state, -1), fm.offset(self.agent, t))
+        self._fs = formation_sample(d, li, sched, None if d is None else fm.offset(self.agent, t))
 
     def _ground_law(self, t, smp, d):
-        from controllers.sliding_mode import ground_tsmc_complex
-
-        pos = np.array([complex(smp.x, smp.y)])
-        h = np.array([complex(math.cos(smp.yaw), math.sin(smp.yaw))])
-        pd = np.array([complex(d[0], d[1])])
-        vd = np.array([complex(d[2], d[3])])
-        ad = np.array([complex(d[4], d[5])])
-        hk = {}
-        if len(d) > 6:  # a refined (unicycle) plan: its heading θ_d and turn rate ω_d (PlanTrack.sample)
-            hk = {"heading_d": np.array([complex(math.cos(d[6]), math.sin(d[6]))]), "omega_d": np.array([d[7]])}
-        v, w, _s, _xe = ground_tsmc_complex(pos, h, np.array([smp.v]), pd, vd, ad, self.ctrl.ground, **hk)
-        v, w = float(v[0]), float(w[0])
-        if self.apf is not None:  # the scan is taken in control_step (every LiDAR period)
-            dv, dw = self.apf(t, np.array([[smp.x, smp.y, smp.yaw]]), np.array([smp.v]),
-                              np.array([[d[0], d[1]]]), self._ranges)
-            v += float(dv[0])
-            w += float(dw[0])
-        return v, w
+        return ground_command(t, smp, d, self.ctrl.ground, self.apf, self._ranges)
 
     def _quad_law(self, smp, d):
-        from controllers.sliding_mode import quad_tsmc
-
         src = self._source
-        g = self.quad_model.g
-        theta = src.attitude.reshape(1, 2) if hasattr(src, "attitude") else np.zeros((1, 2))
-        ep = np.array([[smp.x - d[0], smp.y - d[1]]])
-        ev = np.array([[smp.vx - d[2], smp.vy - d[3]]])
-        eth = theta - np.array([[d[4], d[5]]]) / g
-        u, _s = quad_tsmc(ep, ev, eth, theta, np.array([1.0]), np.zeros((1, 2)), self.ctrl.quad, self.quad_model)
-        return u[0]
+        att = src.attitude if hasattr(src, "attitude") else None
+        return quad_command(smp, d, att, self.ctrl.quad, self.quad_model)
 
     def _account(self, t):
         smp = self._source.state()
         if smp is None:
             return
-        clr = float(self.sdf.distance(np.array([[smp.x, smp.y]]))[0]) - self.radius
-        sep = math.inf
-        for a in self.peer_agents():
-            p = self.peer_position(a, t)
-            if p is None:
-                continue
-            st = self.peer_state(a)
-            if st is not None and abs(st.z - smp.z) > 0.3:
-                continue
-            try:
-                r = self.scenario.agent(a).radius
-            except Exception:
-                r = 0.105
-            sep = min(sep, math.hypot(p[0] - smp.x, p[1] - smp.y) - self.radius - r)
-        st = self.stats
-        if self.is_ground:
-            st["min_clearance_m"] = min(st["min_clearance_m"], clr)
-            hit = clr < 0
-            if hit and not self._in_obst:
-                st["collisions_obstacle"] += 1
-                self._event("collision", with_="obstacle", t=t, clearance=clr)
-            self._in_obst = hit
-        st["min_separation_m"] = min(st["min_separation_m"], sep)
-        hit = sep < 0
-        if hit and not self._in_agent:
-            st["collisions_agent"] += 1
-            self._event("collision", with_="agent", t=t, separation=sep)
-        self._in_agent = hit
-        r = self._rec
-        r["t"].append(round(t, 4))
-        r["x"].append(round(smp.x, 5))
-        r["y"].append(round(smp.y, 5))
-        r["yaw"].append(round(smp.yaw, 5))
-        r["v"].append(round(smp.v, 5))
-        r["w"].append(round(smp.w, 5))
-        r["mode"].append(_MODE_CODE.get(self.mode, -1))
-        r["clearance"].append(round(clr, 5))
-        r["sep"].append(round(sep, 5) if math.isfinite(sep) else None)
-        leg, li, zt, mem, sc_, gs, off = self._fs
-        r["z"].append(round(smp.z, 4))
-        r["leg"].append(leg)
-        r["leaders"].append(li)
-        r["zeta"].append(None if zt is None else round(zt, 4))
-        r["member"].append(mem)
-        r["scale"].append(None if sc_ is None else round(sc_, 4))
-        r["shaping"].append(gs)
-        r["off_x"].append(None if off is None else round(off[0], 4))
-        r["off_y"].append(None if off is None else round(off[1], 4))
+        clr, sep = clearance_and_separation(smp, self.radius, self.sdf, self._peer_bodies(t))
+        self.runlog.record(t, smp, self.mode, clr, sep, ground=self.is_ground, fs=self._fs)
 
     def _event(self, event: str, **kw):
-        kw.setdefault("t", self.sim_t)
-        self.events.append({"event": event, "wall": round(time.time(), 4), **kw})
+        self.runlog.event(event, self.sim_t, **kw)
 
     # ---------------------------------------------------------------- publishing
     def current_state(self) -> RobotState | None:
@@ -1077,7 +740,7 @@ class Tracker:
             return None
         body = st.to_json()
         self._own_state_bytes = body
-        self._pub.put(body)
+        self.link.publish(body)
         self.stats["published"] += 1
         self.formation.publish_centre(st.t)
         if self._ros is not None and self.config.state_source == "sim":
@@ -1141,32 +804,15 @@ class Tracker:
 
     # ---------------------------------------------------------------- teardown
     def log_document(self) -> dict:
-        st = dict(self.stats)
-        for k in ("min_clearance_m", "min_separation_m"):
-            if not math.isfinite(st[k]):
-                st[k] = None
         return {"schema": "tvf.tracker_log/1", "agent": self.agent, "team": self.team, "type": self.spec.type,
                 "radius": self.radius, "dt": self.dt, "time_scale": self.clock.scale, "epoch": self.clock.epoch,
-                "scenario": self.scenario.name, "modes": list(MODES), "stats": st, "events": self.events,
-                "role": self.view.role, "mode": self.mode, "formation": self.formation_report(), "samples": self._rec}
+                "scenario": self.scenario.name, "modes": list(MODES), "stats": self.runlog.final_stats(),
+                "events": self.events, "role": self.view.role, "mode": self.mode, "formation": self.formation_report(),
+                "samples": self._rec}
 
     def formation_report(self) -> dict:
-        """The log's ``formation`` section: kind, the leader-set table of ``samples.leaders``, shaper state codes,
-        the coordinator, publication counts, the leg schedule seen, and the last decision."""
-        fm = self.formation
-        d = fm.decision
-        legs = fm.schedule()
-        return {"kind": self.formation_kind, "leader_sets": [list(x) for x in self._leader_sets],
-                "shaping_states": list(GAP_STATES), "coordinator": fm.coordinator,
-                "scans_published": fm.scans_published, "states_published": fm.states_published,
-                "legs": None if legs is None else [{"index": lg.index, "kind": lg.kind, "t_start": lg.t_start,
-                                                     "t_end": lg.t_end, "leaders": list(lg.leaders)} for lg in legs.legs],
-                "t0": fm.t0(), "own": fm.trace if fm.supervised else None,
-                "last": None if d is None else {"t": d.t, "source": d.source, "leg": d.leg, "goal_index": d.goal_index,
-                                                "leaders": list(d.leaders), "state": d.state, "W": d.W,
-                                                "scale": d.scale, "zeta": d.zeta, "zeta_total": d.zeta_total,
-                                                "member": d.member, "member_name": d.member_name,
-                                                "height": d.height, "impassable": d.impassable, "done": d.done}}
+        """The log's ``formation`` section (:func:`server.tracker.accounting.formation_report`)."""
+        return formation_report(self.formation, self.formation_kind, self._leader_sets)
 
     def close(self, timeout_s: float = CLOSE_TIMEOUT_S) -> bool:
         """Write the run log, then undeclare everything on Zenoh within ``timeout_s`` wall seconds.  False when
@@ -1176,93 +822,17 @@ class Tracker:
             return True
         self.closed = True
         if self.config.log_path:  # first: whatever Zenoh does next, the run's record is on disk
-            p = Path(self.config.log_path)
-            p.parent.mkdir(parents=True, exist_ok=True)
-            tmp = p.with_suffix(p.suffix + ".tmp")
-            tmp.write_text(json.dumps(self.log_document(), separators=(",", ":")))
-            tmp.replace(p)
+            write_log(self.config.log_path, self.log_document())
         ok = bounded(self._undeclare_all, timeout_s)
         if not ok:
             log.warning("tracker %s: Zenoh undeclarations did not finish within %.1f s", self.agent, timeout_s)
         return ok
 
     def _undeclare_all(self) -> None:
-        if self.role_manager is not None:
-            self.role_manager.close()
-        if self._token is not None:
-            _quiet(self._token.undeclare)
-        for f in self._followers:
-            _quiet(f.close)
-        for e in self._entities:
-            _quiet(e.undeclare)
-        _quiet(self.formation.close)
-        if self._source is not None:
-            _quiet(self._source.close)
-        if self._scan_src is not None:
-            _quiet(self._scan_src.close)
-        if self._ros is not None:
-            _quiet(self._ros.close)
-        if self._pub is not None:
-            _quiet(self._pub.undeclare)
-        if self._own_session and self._session is not None:
-            _quiet(self._session.close)
+        self.link.close_all(self.role_manager, self.formation, self._source)
 
     def __enter__(self):
         return self.start()
 
     def __exit__(self, *exc):
         self.close()
-
-
-def _without_bodies(pose, ranges, bodies, lidar, margin: float = 0.02):
-    """``ranges`` with the returns off the teammates' bodies (as placed in the ray cast) set to inf: the
-    environment part of the scan, which is what the team's formation cloud is made of (SPEC §5.2: the team's
-    own bodies are not obstructions; dropping them where the scan was taken avoids mistaking a teammate that
-    has moved since for an obstacle)."""
-    r = np.asarray(ranges, dtype=float)
-    if bodies is None:
-        return r
-    cen, rad = bodies
-    k = np.flatnonzero(np.isfinite(r))
-    if not k.size:
-        return r
-    ang = pose[2] + k * lidar.angle_increment
-    px = pose[0] + r[k] * np.cos(ang)
-    py = pose[1] + r[k] * np.sin(ang)
-    d = np.hypot(px[:, None] - cen[None, :, 0], py[:, None] - cen[None, :, 1]) - rad[None, :]
-    hit = (d <= margin).any(axis=1)
-    if not hit.any():
-        return r
-    out = r.copy()
-    out[k[hit]] = np.inf
-    return out
-
-
-def _replace(view: View, **kw) -> View:
-    from dataclasses import replace
-
-    return replace(view, **kw)
-
-
-def _traj_rank(tr: AgentTrajectory) -> tuple:
-    """Order of trajectory messages for one key / role: the newer plan (stamp), then the higher replan generation
-    of that plan (which keeps its stamp), then the planner id (two planners' competing generations: the same
-    winner on every tracker)."""
-    return (tr.stamp, tr.generation, tr.planner_id)
-
-
-def bounded(fn, timeout_s: float) -> bool:
-    """Run ``fn()`` in a daemon thread and wait at most ``timeout_s``: True when it returned (or raised) in time."""
-    import threading
-
-    th = threading.Thread(target=lambda: _quiet(fn), name="tvf-close", daemon=True)
-    th.start()
-    th.join(max(float(timeout_s), 0.0))
-    return not th.is_alive()
-
-
-def _quiet(fn):
-    try:
-        fn()
-    except Exception:
-        pass

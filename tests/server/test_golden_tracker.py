@@ -181,6 +181,41 @@ def test_golden_runs_exercise_what_they_pin():
     assert np.hypot(*(f["r3_state"][-1, :2] - f["r3_state"][0, :2])) > 0.5
 
 
+def test_tracker_provides_what_the_role_manager_uses():
+    """server.role_manager.RoleManager talks to a RoleHost only: a tracker (here without Zenoh, half-way through the
+    ch5_gp_case1 run) has every member of that protocol, and the role-position inputs are those of its view."""
+    import typing
+
+    from server.role_manager import RoleHost
+
+    trs, events, _n = _scenario_ch5_gp_case1()
+    _exchange(trs)
+    for k in range(50):
+        for tr in trs.values():
+            tr.spin(tr.sim_t + tr.dt)
+        _exchange(trs)
+    tr = trs["r3"]
+    members = set(typing.get_type_hints(RoleHost)) | {n for n in vars(RoleHost) if not n.startswith("_")}
+    assert members == {"agent", "team", "keys", "scenario", "clock", "session", "current_roles", "offer_roles",
+                       "note_event", "positions_now", "role_positions", "leaders_now"}
+    missing = [m for m in members if not hasattr(tr, m)]
+    assert missing == []
+    cur = tr.current_roles()
+    t = tr.sim_t
+    pos = tr.positions_now(t)
+    assert set(pos) == {"r1", "r2", "r3", "r4"}
+    assert pos["r3"] == (tr.source.state().x, tr.source.state().y)
+    rp = tr.role_positions(cur, pos, t)
+    assert set(rp) == set(cur.roles.values())
+    # leader roles sit on their planned tracks (to rounding: the same sample), followers at centre + slot offset
+    for r, track in tr.view.leader_tracks.items():
+        assert rp[r] == pytest.approx(track.position(t), abs=1e-12)
+    assert tr.leaders_now(t) is None  # no leg schedule / formation decision: the L<k> roles lead
+    n0 = len(tr.events)
+    tr.note_event("probe", x=1)
+    assert tr.events[n0]["event"] == "probe" and tr.events[n0]["t"] == tr.sim_t
+
+
 def _write() -> None:
     DATA.mkdir(parents=True, exist_ok=True)
     for name in sorted(SCENARIOS):

@@ -13,8 +13,8 @@ def _manager(alive_sets):
     events = []
     roles = RoleAssignment(team="t", plan_id="p", planner_id="pa", stamp=1.0, roles={"r1": "L1", "r2": "L2", "r3": "F1",
                                                                                       "r4": "F2"}, leaders=("r1", "r2"))
-    tr = NS(agent="r1", _roles=roles, scenario=NS(ids=("r1", "r2", "r3", "r4")),
-            _event=lambda kind, **kw: events.append(kind))
+    tr = NS(agent="r1", current_roles=lambda: roles, scenario=NS(ids=("r1", "r2", "r3", "r4")),
+            note_event=lambda kind, **kw: events.append(kind))  # the part of RoleHost that check() uses
     rm = RoleManager(tr, grace_s=0.05)
     seq = iter(alive_sets)
     rm.alive = lambda timeout_s=0.5: next(seq)
