@@ -8,7 +8,7 @@
 
 * :class:`SimulatedUnicycle` (default for burger / waffle): the 2WMR plant of :mod:`controllers.models` —
   commands ``(v, ω)`` saturated by the plant (:func:`~controllers.models.saturate_unicycle`; NaN raises),
-  exact arc integration (:func:`~controllers.models.unicycle_step`).
+  exact arc integration (:func:`maps.kinematics.arc_scalar`, the scalar form of :func:`~controllers.models.unicycle_step`).
 * :class:`SimulatedQuadrotor` (crazyflie): both horizontal axes of the linear Crazyflie model integrated
   exactly (ZOH, :meth:`~controllers.models.QuadrotorModel.discretise`); command = attitude command
   ``(u_x, u_y)``; the height is held at the commanded z (altitude is decoupled, Assumption 3.4).
@@ -44,6 +44,8 @@ import time
 from dataclasses import dataclass
 
 import numpy as np
+
+from maps.kinematics import arc_scalar
 
 __all__ = ["RobotSample", "StateSource", "SimulatedUnicycle", "SimulatedQuadrotor", "ZenohOdometrySource",
            "Ros2OdometrySource", "Ros2PoseSource", "Ros2QuadSource", "Ros2ScanSource", "twist_cdr", "twist_from_cdr"]
@@ -121,13 +123,7 @@ class SimulatedUnicycle(StateSource):
             saturate_unicycle(np.array([v]), np.array([w]), np.array([self.v_max]), np.array([self.w_max]), self._ids)
         v = min(max(v, -self.v_max), self.v_max)
         w = min(max(w, -self.w_max), self.w_max)
-        half = 0.5 * w * dt
-        sinc = math.sin(half) / half if abs(half) > 1e-9 else 1.0 - half * half / 6.0
-        dist = v * dt * sinc
-        mid = self.th + half
-        self.x += dist * math.cos(mid)
-        self.y += dist * math.sin(mid)
-        self.th = math.remainder(self.th + 2.0 * half, 2.0 * math.pi)
+        self.x, self.y, self.th = arc_scalar(self.x, self.y, self.th, v, w, dt)
         self.v, self.w = v, w
 
 
