@@ -78,6 +78,24 @@ def open_until(tc, retry_s: float, stop: threading.Event):
             stop.wait(0.1)
 
 
+def open_session_or_exit(command: str, tc, retry_s: float, stop: threading.Event):
+    """The "open the session, else exit 3" start of a Zenoh command: ``(session, None)`` when it is open;
+    ``(None, 3)`` after printing ``tvf <command>: error: ...`` on stderr when the router cannot be reached within
+    ``retry_s`` (:func:`open_until`); ``(None, 0)`` when ``stop`` was set while connecting."""
+    import sys
+
+    from server.errors import TransportError
+
+    try:
+        session = open_until(tc, retry_s, stop)
+    except TransportError as exc:
+        print(f"tvf {command}: error: {exc}", file=sys.stderr)
+        return None, 3
+    if session is None:  # stopped while connecting
+        return None, 0
+    return session, None
+
+
 # --------------------------------------------------------------------------- output paths, progress, files written
 # The one CLI error path (issue 14): a command checks every output path with check_output_path() *before* it starts
 # working; anything that still goes wrong (disk full, a folder removed meanwhile, a broken pipe) reaches the handler

@@ -6,7 +6,7 @@ import argparse
 import sys
 import time
 
-from ._common import add_endpoint_args, exit_with_parent, lifetime_arg, open_until, stop_event_on_signals
+from ._common import add_endpoint_args, exit_with_parent, lifetime_arg, open_session_or_exit, stop_event_on_signals
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -113,7 +113,7 @@ def run(args) -> int:
     # cleanly (exit 0) instead of a traceback or a default-action death
     stop = stop_event_on_signals()
     exit_with_parent()
-    from server.errors import ConfigError, InvalidIdError, TransportError
+    from server.errors import ConfigError, InvalidIdError
     from server.planner_service import PlannerService, default_planner
 
     try:
@@ -131,13 +131,9 @@ def run(args) -> int:
         return 2
     if stop.is_set():
         return 0
-    try:
-        session = open_until(cfg.transport, args.connect_timeout, stop)
-    except TransportError as exc:
-        print(f"tvf serve: error: {exc}", file=sys.stderr)
-        return 3
-    if session is None:  # stopped while connecting
-        return 0
+    session, rc = open_session_or_exit("serve", cfg.transport, args.connect_timeout, stop)
+    if session is None:  # the router cannot be reached (3), or stopped while connecting (0)
+        return rc
     try:
         with PlannerService(session, cfg, planner=planner, on_request=request_logger(args.log_format)) as svc:
             where = ", ".join([f"connect {e}" for e in cfg.transport.connect] + [f"listen {e}" for e in cfg.transport.listen])

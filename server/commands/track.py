@@ -13,7 +13,7 @@ import argparse
 import os
 import sys
 
-from ._common import add_endpoint_args, exit_with_parent, lifetime_arg, open_until, stop_event_on_signals
+from ._common import add_endpoint_args, exit_with_parent, lifetime_arg, open_session_or_exit, stop_event_on_signals
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -160,13 +160,10 @@ def _run(args) -> int:
     except (ConfigError, InvalidIdError, MapError) as exc:
         print(f"tvf track: error: {exc}", file=sys.stderr)
         return 2
-    try:
-        session = open_until(TransportConfig(mode="client", connect=cfg.connect), cfg.connect_timeout_s, stop)
-    except TransportError as exc:
-        print(f"tvf track: error: {exc}", file=sys.stderr)
-        return 3
-    if session is None:  # stopped while connecting
-        return 0
+    session, rc = open_session_or_exit("track", TransportConfig(mode="client", connect=cfg.connect),
+                                       cfg.connect_timeout_s, stop)
+    if session is None:  # the router cannot be reached (3), or stopped while connecting (0)
+        return rc
     try:
         tr = Tracker(cfg, session=session, scenario=sc)
     except (ConfigError, InvalidIdError, MapError) as exc:
