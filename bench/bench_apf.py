@@ -42,7 +42,7 @@ def run() -> str:
     from controllers.models import saturate_unicycle
     from controllers.sliding_mode import GroundTSMCParams, ground_tsmc
     from maps.raycast import scan
-    from server.experiments.apf import ch4_scenario, run_case
+    from reproductions.apf import ch4_scenario, run_case
 
     rows = []
     world = ch4_scenario(3).world

@@ -35,4 +35,4 @@ def fmt_time(s: float) -> str:
     return f"{s:.2f} s"
 
 
-from server.experiments.tables import md_table  # noqa: E402,F401  (one implementation, in the package)
+from reproductions.tables import md_table  # noqa: E402,F401  (one implementation, in the installed package)

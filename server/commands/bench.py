@@ -10,7 +10,11 @@ imported).  A suite function has the signature::
     bench(*, cases=None, controllers=None | tuple, variants=None | tuple, seed=0, plot_dir=None,
           overrides=None, progress=None) -> {"rows": [dict, ...], "markdown": str, ...}
 
-and lives in ``server/experiments/<suite>.py``; options it does not take are
+and lives in the installed package ``reproductions/<suite>.py`` when it needs
+only maps, planner and controllers (its ``progress`` hook passed in by this
+command), or in ``server/experiments/<suite>.py`` when it needs the service
+(``e2e``, ``fuzz``, ``replan``) or binds the service's planner to a reproduction
+(``formation``, ``refine``); options it does not take are
 not passed when left at their defaults.  Exit codes: 0 ok, 1 some row did not
 converge / succeed, 2 bad input.  A suite whose rows are measurements rather
 than pass/fail runs (``planner``: one row per planner variant) returns
@@ -28,16 +32,16 @@ import time
 from pathlib import Path
 
 SUITES = {
-    "ch3": "server.experiments.ch3:bench",
-    "apf": "server.experiments.apf:bench",
+    "ch3": "reproductions.ch3:bench",
+    "apf": "reproductions.apf:bench",
     "formation": "server.experiments.formation:bench",
     "refine": "server.experiments.refine:bench",
-    "planner": "server.experiments.planner_suite:bench",
+    "planner": "reproductions.planner_suite:bench",
     "e2e": "server.experiments.e2e:bench",
     "fuzz": "server.experiments.fuzz:bench",
     "replan": "server.experiments.replan:bench",
 }
-"""Suite name -> "module:function"; later suites (apf, formation) add one line each."""
+"""Suite name -> "module:function" (the one registry of ``tvf bench`` suites); a new suite adds one line."""
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -68,6 +72,22 @@ def load_suite(name: str):
 
 
 
+class _LazySuiteProgress:
+    """``progress(label, fraction)`` for a suite: a :class:`server.commands.progress.suite_callback` made at the
+    suite's first report (so a suite that rejects its input prints no progress line, as before)."""
+
+    def __init__(self, suite: str):
+        self.suite = suite
+        self._cb = None
+
+    def __call__(self, label: str, fraction: float) -> None:
+        if self._cb is None:
+            from .progress import suite_progress
+
+            self._cb = suite_progress(None, self.suite)
+        self._cb(label, fraction)
+
+
 def _clean(row: dict) -> dict:
     return {k: v for k, v in row.items() if not str(k).startswith("_")}
 
@@ -83,8 +103,7 @@ def run(args) -> int:
     except (KeyError, ValueError) as exc:
         print(f"tvf bench: error: {exc.args[0] if exc.args else exc}", file=sys.stderr)
         return 2
-    kw = {"cases": args.case, "seed": args.seed, "plot_dir": args.plot, "overrides": overrides or None,
-          "progress": None}  # every suite reports through server.commands.progress.suite_progress
+    kw = {"cases": args.case, "seed": args.seed, "plot_dir": args.plot, "overrides": overrides or None}
     if args.controller:
         kw["controllers"] = tuple(dict.fromkeys(args.controller))
     if args.variant:
@@ -96,6 +115,8 @@ def run(args) -> int:
                 print(f"tvf bench: error: suite {args.suite!r} does not take option {k}", file=sys.stderr)
                 return 2
             del kw[k]
+    if "progress" in accepted:  # every suite reports through server.commands.progress (a bar or plain lines)
+        kw["progress"] = _LazySuiteProgress(args.suite)
     t0 = time.perf_counter()
     t_wall0 = time.time() - 1.0  # files under --plot changed from here on were written by this run
     try:

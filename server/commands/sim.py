@@ -236,7 +236,7 @@ def run(args) -> int:
             with busy(f"planning the leaders of {sc.name} (GPMP2; replanned as the LiDAR sees more)", delay_s=0.0):
                 fhook, _info = replanning_hook(sc)
         elif fmode == "planned":
-            from server.experiments.formation import planned_hook
+            from server.sim_hooks import planned_hook
 
             with busy(f"planning the leaders of {sc.name} (GPMP2)", delay_s=0.0):
                 fhook, _info = planned_hook(sc)
@@ -250,7 +250,7 @@ def run(args) -> int:
 
             over = {}
             if method == "classic" and "omega_r" not in sc.section("apf"):
-                from server.experiments.apf import TUNED_CLASSIC_OMEGA_R
+                from reproductions.apf import TUNED_CLASSIC_OMEGA_R
 
                 over["omega_r"] = TUNED_CLASSIC_OMEGA_R
             hook = apf_from_scenario(sc, method, variant=args.avoid_variant, overrides=over)

@@ -78,7 +78,7 @@ def sim_figures(name: str, *, dt: float | None = None, seed: int | None = None) 
 
         fhook, _ = replanning_hook(sc)
     elif fmode == "planned":
-        from server.experiments.formation import planned_hook
+        from server.sim_hooks import planned_hook
 
         fhook, _ = planned_hook(sc)
     avoid = None

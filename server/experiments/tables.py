@@ -1,15 +1,12 @@
-"""Markdown tables for the reproduction suites (``tvf bench``) and the timing scripts under ``bench/``.
-
-Lives in the installed package so that an installed ``tvf`` can run its own
-suites; ``bench/timing.py`` re-exports it for the timing scripts.
-"""
+"""Moved to :mod:`reproductions.tables` (issue 12: the reproductions behind ``tvf bench`` are an installed package
+that does not depend on the service layer).  This old import path re-exports every name of it."""
 from __future__ import annotations
 
-__all__ = ["md_table"]
+from reproductions import tables as _impl
+from reproductions.tables import *  # noqa: F401,F403
+
+__all__ = list(getattr(_impl, "__all__", ()))
 
 
-def md_table(headers: list[str], rows: list[list]) -> str:
-    """A GitHub-flavoured Markdown table (cells converted with ``str``)."""
-    lines = ["| " + " | ".join(headers) + " |", "|" + "---|" * len(headers)]
-    lines += ["| " + " | ".join(str(c) for c in r) + " |" for r in rows]
-    return "\n".join(lines) + "\n"
+def __getattr__(name: str):
+    return getattr(_impl, name)

@@ -4,7 +4,7 @@ from __future__ import annotations
 import argparse
 import json
 
-from server.experiments import apf as exp
+from reproductions import apf as exp
 from maps.scenario import load_scenario
 
 

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from controllers.apf import ApfParams, ApfValueError, LidarApf, ObstacleApf, apf_from_scenario, make_apf
-from server.experiments.apf import (ch4_obstacles, ch4_scenario, check_ordering, run_case, select_classic)
+from reproductions.apf import (ch4_obstacles, ch4_scenario, check_ordering, run_case, select_classic)
 
 DT = 0.05
 

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from maps.scenario import load_scenario
-from server.experiments import ch3
+from reproductions import ch3
 from tests.tolerances import GOAL_STOP_M, LINE_LATERAL_M, TILT_LIMIT_DEG
 
 

@@ -12,8 +12,8 @@ from maps.grid import OccupancyGrid
 from maps.world import World
 from planner import Trajectory
 from server.cli import main
-from server.experiments import planner_suite as ps
-from server.experiments.planner_problems import (BLOCKERS, KINDS, PRIMITIVE_KINDS, RADIUS, SHAPES, START_MARGIN,
+from reproductions import planner_suite as ps
+from reproductions.planner_problems import (BLOCKERS, KINDS, PRIMITIVE_KINDS, RADIUS, SHAPES, START_MARGIN,
                                                  GridGeometry, PrimitiveGeometry, Problem, fast_primitive_distance,
                                                  generate, line_of_sight, make_problem, route_exists)
 from tests.tolerances import EXACT
@@ -66,7 +66,7 @@ def test_generator_is_deterministic_per_seed_and_covers_every_kind_shape_and_no_
 
 
 def test_full_size_schedule_is_at_least_200_problems_with_a_tenth_without_route():
-    from server.experiments.planner_problems import REAL_MAPS, SIZES
+    from reproductions.planner_problems import REAL_MAPS, SIZES
 
     cfg = SIZES["full"]
     total = cfg["per_kind"] * len(PRIMITIVE_KINDS) + cfg["real_per_map"] * len(REAL_MAPS)
@@ -254,7 +254,7 @@ def test_cli_bench_planner_bad_options_exit_2(argv, capsys):
 
 
 def test_packaged_suite_does_not_import_bench():
-    for f in (ROOT / "server" / "experiments" / "planner_suite.py", ROOT / "server" / "experiments" / "planner_problems.py"):
+    for f in (ROOT / "reproductions" / "planner_suite.py", ROOT / "reproductions" / "planner_problems.py"):
         for node in ast.walk(ast.parse(f.read_text())):
             if isinstance(node, ast.Import):
                 assert all(a.name.split(".")[0] != "bench" for a in node.names), f
