@@ -73,11 +73,12 @@ Parameter dataclasses carry the thesis defaults (η = 0.1, β = 0.001, c = 1).
 """
 from __future__ import annotations
 
-import math
 from collections.abc import Mapping
 from dataclasses import dataclass, fields, replace
 
 import numpy as np
+
+from maps.validate import check_fields
 
 from .errors import ControllerValueError
 from .models import QuadrotorModel
@@ -103,16 +104,7 @@ def sig(x, r: float):
 
 
 def _check(obj, positive=(), nonneg=()):
-    for f in positive:
-        v = float(getattr(obj, f))
-        if not math.isfinite(v) or v <= 0:
-            raise ControllerValueError(f"{type(obj).__name__}.{f} must be a positive finite number, got {getattr(obj, f)!r}")
-        object.__setattr__(obj, f, v)
-    for f in nonneg:
-        v = float(getattr(obj, f))
-        if not math.isfinite(v) or v < 0:
-            raise ControllerValueError(f"{type(obj).__name__}.{f} must be a non-negative finite number, got {getattr(obj, f)!r}")
-        object.__setattr__(obj, f, v)
+    check_fields(obj, positive=positive, nonneg=nonneg, accept="float-raw", error=ControllerValueError)
 
 
 def _check_ratio(obj):

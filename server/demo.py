@@ -1080,7 +1080,7 @@ def analyse_run(sc, log_dir: Path, ids, *, doc: dict, legs: list, record: dict, 
             min_sep = min(min_sep, float(sep.min()))
             hit = sep < 0
             coll_agent += int(hit[0]) + int(np.count_nonzero(hit[1:] & ~hit[:-1]))
-    if not (len(sc.world.primitives) or sc.world.grid is not None):
+    if not sc.world.has_obstacles:
         min_clear = math.inf  # open space: no obstacle, no clearance (tvf sim reports none either)
     res.update(collisions=coll_obst + coll_agent, collisions_obstacle=coll_obst, collisions_agent=coll_agent,
                min_clearance_m=None if not math.isfinite(min_clear) else round(min_clear, 4),
