@@ -32,10 +32,12 @@ import time
 from dataclasses import dataclass, field
 
 import gtsam
+import scipy.sparse as _sparse
 import numpy as np
 
 from .errors import InvalidProblemError, PlannerError
-from .graph import _local_obstacle_fn, _spheres, build_graph, check_positions, values_to_states
+from .graph import _spheres, build_graph, check_positions, values_to_states
+from .hinge_terms import HingeTerms
 from .factors.priors import state_prior_linear_factor
 from .planner import PlanProblem, PlanResult, PlanStatus, _adaptive_check_inter, dense_check, plan
 from .trajectory import Trajectory
@@ -50,6 +52,11 @@ STUCK_PROGRESS_M = 0.01
 """An incremental solution whose deepest check point is still inside an obstacle and has not come out by
 ``STUCK_PROGRESS_M`` over ``STUCK_UPDATES`` updates is given up (the batch fallback takes over)."""
 SIGMA_SWITCH = 1e-4
+CONVERGED_DECREASE = 1e-5
+"""[-] the updates stop when no hinge term changed and an update lowered the cost by less than this fraction
+(or moved no state by more than ``tol``)."""
+LINE_SEARCH_MIN = 1.0 / 16.0
+"""Smallest step of the backtracking line search along an update's Gauss–Newton step (halving from 1)."""
 """[m, m/s] σ of the switch priors: the new trajectory starts at the switch state to ~0.1 mm, 0.1 mm/s."""
 
 
@@ -69,7 +76,11 @@ class ReplanResult:
     updates: int = 0
     """iSAM2 updates run."""
     relinearized: int = 0
-    """Variables relinearised over all updates (a full batch step would relinearise every variable each step)."""
+    """Variables iSAM2 relinearised over all updates (only the separation hinges are left to iSAM2's own
+    relinearisation; the obstacle and speed hinges count in ``terms_relinearized``)."""
+    terms_relinearized: int = 0
+    """Hinge terms (an interval's obstacle hinges, a state's speed limit) linearised anew over all updates
+    (:class:`planner.hinge_terms.HingeTerms`); a batch step relinearises every term every iteration."""
     reeliminated: int = 0
     """Variables re-eliminated over all updates."""
     factors_replaced: int = 0
@@ -111,41 +122,36 @@ def _box_distance(P: np.ndarray, boxes: np.ndarray) -> np.ndarray:
     return np.sqrt(dx * dx + dy * dy).min(axis=1)
 
 
-def _memoised_obstacle(noise, k0, k1, fn) -> gtsam.CustomFactor:
-    """The interval obstacle factor ``fn(x0, x1, jac)`` on (k0, k1), answering repeated calls at the same two states
-    from a one-entry memo (error and Jacobians are computed together)."""
-    memo = {}
-    k0, k1 = int(k0), int(k1)
-
-    def cb(this, values, H):
-        x0, x1 = values.atVector(k0), values.atVector(k1)
-        key = x0.tobytes() + x1.tobytes()
-        got = memo.get(key)
-        if got is None:
-            got = fn(x0, x1, True)
-            memo.clear()
-            memo[key] = got
-        if H is not None:
-            H[0], H[1] = got[1]
-        return got[0]
-
-    return gtsam.CustomFactor(noise, [k0, k1], cb)
-
-
 class IncrementalPlanner:
     """The current plan of a team in iSAM2 (module docstring).
 
     ``problem`` is the problem the plan was made for (its SDF: the map then), ``result`` the plan
     (:func:`planner.plan`'s result, uniform support times).  ``relinearize_threshold``: iSAM2's per-variable
-    relinearisation threshold on the linear delta [m, m/s].  The updates are Powell's dogleg steps
-    (``ISAM2DoglegParams``): Gauss–Newton steps on the obstacle hinge oscillate (out of the obstacle beyond ε,
-    where the hinge has no gradient, and back in: measured on a box dropped on a 2-leader route), a trust region
-    does not.
+    relinearisation threshold [m, m/s]: a hinge term is linearised anew when one of its states moved more than
+    this since it was linearised (:class:`planner.hinge_terms.HingeTerms`), iSAM2 uses it for the separation
+    hinges.  Each update is a Gauss–Newton step of iSAM2 followed by a backtracking line search on the true
+    cost: full Gauss–Newton steps on the obstacle hinge oscillate (out of the obstacle beyond ε, where the hinge
+    has no gradient, and back in: measured on a box dropped on a 2-leader route).
+
+    After a batch fallback the graph of the new plan is built lazily, by :meth:`prepare` (the next
+    :meth:`replan` calls it): the new trajectories go out first.
     """
 
     def __init__(self, problem: PlanProblem, result: PlanResult, *, relinearize_threshold: float = 0.01):
         self._threshold = float(relinearize_threshold)
+        self._pending = None
         self._start(problem, result)
+
+    def prepare(self) -> bool:
+        """Build the incremental graph of the plan a batch fallback made, if one is waiting; returns whether it did
+        (call it when idle: otherwise the next :meth:`replan` pays for it)."""
+        if self._pending is None:
+            return False
+        problem, result, offset = self._pending
+        self._pending = None
+        self._next_offset = offset
+        self._start(problem, result)
+        return True
 
     # ------------------------------------------------------------------ graph
     def _start(self, problem: PlanProblem, result: PlanResult) -> None:
@@ -169,51 +175,145 @@ class IncrementalPlanner:
         built = build_graph(prob, p, total_time=float(times[-1] - times[0]), init_states=X, use_formation=p.use_formation,
                             cull_pairs=True)  # pair windows beyond reach carry no factor (the dense check decides)
         ip = gtsam.ISAM2Params()
-        ip.setRelinearizeThreshold(self._threshold)
-        ip.relinearizeSkip = 1
+        # every factor iSAM2 holds is linear: the GP, formation and prior factors are, and the hinges are linearised
+        # here (HingeTerms; the separation hinges by _relinearise_separation), so iSAM2 never relinearises (its
+        # linearisation point stays the first plan's states, self._theta)
+        ip.enableRelinearization = False
         ip.enableDetailedResults = False
-        dl = gtsam.ISAM2DoglegParams()
-        ip.setOptimizationParams(dl)
+        ip.findUnusedFactorSlots = True
+        gn = gtsam.ISAM2GaussNewtonParams()
+        gn.setWildfireThreshold(0.0)  # exact back-substitution: the line search evaluates the true cost at it
+        ip.setOptimizationParams(gn)
         self.isam = gtsam.ISAM2(ip)
         self.problem = prob
         self.params = p
-        self.layout = built.layout
+        self.layout = L = built.layout
         self.times = times
         self.states = X  # the current plan's support states (A, N1, D)
         self._offsets, self._radii, self._nsph = _spheres(prob.agents, prob.dim)
         self._rmax = float(np.max(self._radii)) + float(np.max(np.abs(self._offsets)))
         self._reach = p.epsilon + self._rmax + REACH_MARGIN_M
+        self._near = p.epsilon + REACH_MARGIN_M  # the same reach, on the body spheres' clearance
         from .factors.obstacle import check_coefficients
 
-        self._coef = check_coefficients(built.layout.dt, p.check_inter)[1]
-        # obstacle factors only where the map is within reach of the interval (elsewhere the hinge is zero and
-        # stays zero for any step shorter than REACH_MARGIN_M; replan() adds them where the estimate comes near)
-        self.active = self._interval_clearance(X, problem.sdf) <= self._reach      # (A, N)
+        self._coef = check_coefficients(L.dt, p.check_inter)[1]
+        vmax = [ag.v_max if (p.velocity_limit and ag.v_max is not None) else np.inf for ag in prob.agents]
+        self.terms = HingeTerms(L, self._offsets, self._radii, self._nsph, self._coef, eps=p.epsilon,
+                                sigma_obs=p.sigma_obs, v_max=vmax, sigma_velocity=p.sigma_velocity,
+                                threshold=self._threshold)
+        # the fixed factors (everything but the hinges, which HingeTerms owns) in iSAM2 and in the cost graph the
+        # line search evaluates (separation hinges included: Python-owned Values, no copies)
         g, tags = gtsam.NonlinearFactorGraph(), []
+        self._fixed: dict = {}
+        pos = {int(k): (a, i) for a, row in enumerate(L.keys) for i, k in enumerate(row)}
+        self._sep = []  # [factor, its (a, k) states (n, 2), iSAM2 index or -1, states it was linearised at]
         for i, tag in enumerate(built.tags):
-            if tag[0] == "obstacle" and not self.active[tag[1], tag[2]]:
+            if tag[0] in ("obstacle", "velocity_limit"):
                 continue
-            g.add(built.graph.at(i))
+            f = built.graph.at(i)
+            self._fixed.setdefault(tag, []).append(f)
+            if tag[0] == "separation":
+                self._sep.append([f, np.array([pos[int(k)] for k in f.keys()]), -1, None])
+                continue
+            g.add(f)
             tags.append(tag)
+        self._theta = X
+        ev = self.terms.evaluate(X, problem.sdf)
+        hg, htags, _, _ = self.terms.relinearise(ev, ev.clear <= self._near, k_from=0)
+        sg, stags, _ = self._relinearise_separation(X)
+        g.push_back(hg)
+        g.push_back(sg)
         res = self.isam.update(g, built.initial)
+        idx = list(res.getNewFactorsIndices())
         self.index: dict = {}
-        for tag, i in zip(tags, res.getNewFactorsIndices()):
+        for tag, i in zip(tags, idx[:len(tags)]):
             self.index.setdefault(tag, []).append(int(i))
+        n = len(tags)
+        self.terms.placed(htags, idx[n:n + len(htags)])
+        self._placed_separation(stags, idx[n + len(htags):])
+        self._cost_graph = None
         self.sdf = problem.sdf
         self.priors = {a: ("prior", a, 0) for a in range(len(prob.agents))}
         self.variables = int(X.shape[0] * X.shape[1])
         self.t_offset = float(getattr(self, "_next_offset", 0.0))
         """[s] plan time of the graph's first support state (after a batch fallback: the switch time)."""
 
+    def _relinearise_separation(self, X: np.ndarray):
+        """Linear factors for the separation hinges whose states moved more than the threshold since they were
+        linearised: ``(graph, slots, indices to remove)``.  GTSAM linearises each Python factor at a Python-owned
+        ``Values`` of its own four states (no copies of the whole estimate)."""
+        g, slots, remove = gtsam.NonlinearFactorGraph(), [], []
+        for j, item in enumerate(self._sep):
+            f, ak, fidx, lin = item
+            S = X[ak[:, 0], ak[:, 1]]
+            if lin is not None and float(np.max(np.abs(S - lin))) <= self._threshold:
+                continue
+            v = gtsam.Values()
+            for key, x in zip(f.keys(), S):
+                v.insert(int(key), x)
+            if fidx >= 0:
+                remove.append(fidx)
+                item[2] = -1
+            item[3] = S
+            g.add(gtsam.LinearContainerFactor(f.linearize(v), v))
+            slots.append(j)
+        return g, slots, remove
+
+    def _placed_separation(self, slots, indices) -> None:
+        for j, i in zip(slots, indices):
+            self._sep[j][2] = int(i)
+
+    def _fixed_cost(self, X: np.ndarray) -> float:
+        """Error of the fixed factors (GP, formation, priors, separation) at ``X``.
+
+        All but the separation hinges are linear with their linearisation point at 0, so their error is
+        ``½‖A x - b‖²`` with GTSAM's sparse Jacobian of them (columns in key order = agent-major, the order of
+        ``X``); the separation hinges (few: culled to the pairs within reach) are evaluated by GTSAM."""
+        if self._cost_graph is None:
+            lin, sep = gtsam.NonlinearFactorGraph(), gtsam.NonlinearFactorGraph()
+            for tag, fs in self._fixed.items():
+                for f in fs:
+                    (sep if tag[0] == "separation" else lin).add(f)
+            zero = gtsam.Values()
+            for k in self.layout.keys.reshape(-1):
+                zero.insert(int(k), np.zeros(self.layout.D))
+            T = lin.linearize(zero).sparseJacobian_()
+            n = int(self.layout.keys.size * self.layout.D)
+            i, j = T[0].astype(np.int64) - 1, T[1].astype(np.int64) - 1  # 1-based (MATLAB convention)
+            m = int(i.max()) + 1 if len(i) else 0
+            rhs = j == n
+
+
+            Am = _sparse.csr_matrix((T[2][~rhs], (i[~rhs], j[~rhs])), shape=(m, n))
+            bm = np.zeros(m)
+            np.add.at(bm, i[rhs], T[2][rhs])
+            self._cost_graph = (Am, bm, sep if sep.size() else None)
+        Am, bm, sep = self._cost_graph
+        r = Am @ X.reshape(-1) - bm
+        c = 0.5 * float(r @ r)
+        if sep is not None:
+            v = gtsam.Values()
+            keys = self.layout.keys
+            for a in range(X.shape[0]):
+                for k in range(X.shape[1]):
+                    v.insert(int(keys[a, k]), X[a, k])
+            c += float(sep.error(v))
+        return c
+
     def trajectories(self) -> dict:
         """{agent id: Trajectory} of the current plan (the last successful replan's), on the plan's clock."""
+        if self._pending is not None:
+            _, r, offset = self._pending
+            return {a: Trajectory(agent_id=a, times=tr.times - tr.times[0] + offset, states=tr.states, role=tr.role)
+                    for a, tr in r.trajectories.items()}
         times = self.times + self.t_offset
         return {ag.id: Trajectory(agent_id=ag.id, times=times, states=self.states[i])
                 for i, ag in enumerate(self.problem.agents)}
 
     def estimate(self) -> np.ndarray:
-        """(A, N1, 2·dim) the current iSAM2 estimate of every support state."""
-        return values_to_states(self.isam.calculateEstimate(), self.layout)
+        """(A, N1, 2·dim) the current iSAM2 estimate of every support state: its (fixed) linearisation point plus
+        the solved delta (keys sort agent-major: the order of the states)."""
+        return self._theta + self.isam.getDelta().vector().reshape(self._theta.shape)
 
     def _interval_clearance(self, X: np.ndarray, sdf) -> np.ndarray:
         """(A, N) smallest SDF value over each interval's check points (agent centres; the last interval also t_N)."""
@@ -241,17 +341,6 @@ class IncrementalPlanner:
         out[:, k_s:] = d[:, k_s:] <= self._reach
         return out
 
-    def _obstacle_factor(self, a: int, k: int, sdf):
-        """The interval's obstacle factor against ``sdf``, its callback memoised on the two states it reads: iSAM2's
-        dogleg evaluates a factor at the same linearisation point several times per update (measured: ~6 calls
-        per factor per update without the memo)."""
-        L, p = self.layout, self.params
-        nS = int(self._nsph[a])
-        s, t = L.check_start[k], L.check_start[k + 1]
-        noise = gtsam.noiseModel.Isotropic.Sigma(int((t - s) * nS), p.sigma_obs)
-        fn = _local_obstacle_fn(L.coef[s:t], sdf, self._offsets[a, :nS], self._radii[a, :nS], p.epsilon)
-        return _memoised_obstacle(noise, L.keys[a, k], L.keys[a, k + 1], fn)
-
     # ------------------------------------------------------------------ replan
     def replan(self, sdf, *, t_switch: float, states: dict | None = None, regions=None, max_updates: int = 30,
                tol: float = 1e-4, fallback: bool = True, cancel=None) -> ReplanResult:
@@ -259,9 +348,10 @@ class IncrementalPlanner:
 
         ``states``: {agent id: (2·dim,) state [p; v]} to start from at the switch (an agent off its tube);
         default the current plan's state there.  ``regions``: (B, 4) world boxes (x0, y0, x1, y1) where the map
-        changed; None = everything may have changed (every obstacle factor from the switch on is replaced).
+        changed; None = everything may have changed (every obstacle term from the switch on is relinearised).
         """
         t0 = time.perf_counter()
+        self.prepare()
         L, prob, p = self.layout, self.problem, self.params
         times = self.times + self.t_offset
         A, N1, dim = L.n_agents, L.n_support, prob.dim
@@ -279,59 +369,69 @@ class IncrementalPlanner:
                 if v.shape != (2 * dim,) or not np.all(np.isfinite(v)):
                     raise InvalidProblemError(f"switch state of {ag.id!r} must be {2 * dim} finite numbers [p; v]")
                 xs[i] = v
-        # -- the factor changes: switch priors, obstacle factors of the affected intervals
+        # -- the factor changes: switch priors; hinges of the changed regions relinearised on the new field
         remove, new, tags = [], gtsam.NonlinearFactorGraph(), []
         for a in range(A):
             remove += self.index.pop(self.priors[a], [])
+            self._fixed.pop(self.priors[a], None)
             tag = ("switch", a, k_s)
-            new.add(state_prior_linear_factor(int(L.keys[a, k_s]), xs[a, :dim], xs[a, dim:], SIGMA_SWITCH,
-                                              SIGMA_SWITCH, dim))
+            f = state_prior_linear_factor(int(L.keys[a, k_s]), xs[a, :dim], xs[a, dim:], SIGMA_SWITCH, SIGMA_SWITCH, dim)
+            new.add(f)
             tags.append(tag)
+            self._fixed[tag] = [f]
             self.priors[a] = tag
-        affected = self._affected_intervals(X_old, k_s, regions)
-        want = np.zeros_like(affected)
-        want[:, k_s:] = self._interval_clearance(X_old, sdf)[:, k_s:] <= self._reach
-        replaced = 0
-        for a, k in np.argwhere((affected & self.active) | (want & ~self.active)):
-            a, k = int(a), int(k)
-            remove += self.index.pop(("obstacle", a, k), [])
-            self.active[a, k] = False
-            if want[a, k]:
-                new.add(self._obstacle_factor(a, k, sdf))
-                tags.append(("obstacle", a, k))
-                self.active[a, k] = True
-                replaced += 1
-        relin = reelim = updates = 0
-        X = X_old
+        self._cost_graph = None
+        forced = self._affected_intervals(X_old, k_s, regions)
+        X = X_old.copy()
+        X[:, k_s] = xs
+        relin0 = self.terms.relinearised
+        relin = reelim = updates = replaced = 0
         depth: list[float] = []
+        f_cur = None
         while True:
-            res = self.isam.update(new, gtsam.Values(), remove)
-            for tag, i in zip(tags, res.getNewFactorsIndices()):
-                self.index.setdefault(tag, []).append(int(i))
-            updates += 1
-            relin += int(res.getVariablesRelinearized())
-            reelim += int(res.getVariablesReeliminated())
-            Xn = self.estimate()
-            moved = float(np.max(np.abs(Xn - X)))
-            X = Xn
-            # intervals the estimate brought within reach of the map get their obstacle factor at the next update
-            near = np.zeros_like(self.active)
-            cl = self._interval_clearance(X, sdf)[:, k_s:]
-            near[:, k_s:] = cl <= self._reach
-            depth.append(float(cl.min()) - self._rmax)  # < 0: some check point inside an obstacle
-            new, tags, remove = gtsam.NonlinearFactorGraph(), [], []
-            for a, k in np.argwhere(near & ~self.active):
-                a, k = int(a), int(k)
-                new.add(self._obstacle_factor(a, k, sdf))
-                tags.append(("obstacle", a, k))
-                self.active[a, k] = True
-                replaced += 1
-            if updates >= max_updates or (moved < tol and not tags):
+            ev = self.terms.evaluate(X, sdf)
+            hg, htags, hrem, made = self.terms.relinearise(ev, ev.clear <= self._near, k_from=k_s, forced=forced)
+            sg, stags, srem = self._relinearise_separation(X)
+            forced = None
+            replaced += made
+            depth.append(float(ev.clear[:, k_s:].min()))  # < 0: some body sphere inside an obstacle
+            settled = (updates and not htags and not hrem and not stags
+                       and (moved < tol or f_drop <= CONVERGED_DECREASE * f_cur))
+            if settled or updates >= max_updates:
                 break
             if len(depth) > STUCK_UPDATES and depth[-1] < 0 and depth[-1] <= depth[-1 - STUCK_UPDATES] + STUCK_PROGRESS_M:
                 break  # still inside and not getting out: the old homotopy class is blocked (batch fallback)
             if cancel is not None and (cancel() if callable(cancel) else cancel.is_set()):
                 break
+            new.push_back(hg)
+            new.push_back(sg)
+            res = self.isam.update(new, gtsam.Values(), remove + hrem + srem)
+            idx = list(res.getNewFactorsIndices())
+            for tag, i in zip(tags, idx[:len(tags)]):
+                self.index.setdefault(tag, []).append(int(i))
+            n = len(tags)
+            self.terms.placed(htags, idx[n:n + len(htags)])
+            self._placed_separation(stags, idx[n + len(htags):])
+            new, tags, remove = gtsam.NonlinearFactorGraph(), [], []
+            updates += 1
+            relin += int(res.getVariablesRelinearized())
+            reelim += int(res.getVariablesReeliminated())
+            # Gauss–Newton step of the linearised problem, damped by a backtracking line search on the true cost
+            # (a full step on a hinge overshoots: out beyond ε, where it has no gradient, and back in)
+            d = self.estimate() - X
+            d[:, :k_s + 1] = 0.0  # the past is not replanned; the switch state is fixed
+            if f_cur is None:
+                f_cur = self._fixed_cost(X) + ev.cost(k_s)
+            step = 1.0
+            while True:
+                Xt = X + step * d
+                f_t = self._fixed_cost(Xt) + self.terms.evaluate(Xt, sdf, jac=False).cost(k_s)
+                if f_t <= f_cur or step <= LINE_SEARCH_MIN:
+                    break
+                step *= 0.5
+            moved = float(np.max(np.abs(Xt - X)))
+            f_drop = f_cur - f_t
+            X, f_cur = Xt, f_t
         self.sdf = sdf
         Xs = np.concatenate([X_old[:, :k_s + 1], X[:, k_s + 1:]], axis=1)
         Xs[:, k_s] = xs  # the switch state itself: both trajectories share it
@@ -345,6 +445,7 @@ class IncrementalPlanner:
             out = ReplanResult(status=status, trajectories=trajs, mode="incremental", t_switch=float(times[k_s]),
                                k_switch=k_s, updates=updates, relinearized=relin, reeliminated=reelim,
                                factors_replaced=replaced, variables=self.variables,
+                               terms_relinearized=self.terms.relinearised - relin0,
                                time_s=time.perf_counter() - t0, min_clearance_m=min(clear.values()),
                                clearance_by_agent=clear, min_separation_m=sep,
                                message=(f"iSAM2: {updates} updates, {replaced} obstacle factors replaced" if ok
@@ -405,8 +506,7 @@ class IncrementalPlanner:
                            message=f"iSAM2 stayed in collision ({why}); batch replan: {r.message}")
         out = self._with_switch_error(out, old)
         if r.status == PlanStatus.SUCCEEDED:  # the new plan becomes the incremental graph's (new homotopy class)
-            self._next_offset = ts
-            self._start(dataclasses.replace(prob, sdf=sdf), r)
+            self._pending = (dataclasses.replace(prob, sdf=sdf), r, ts)
         return out
 
     @staticmethod

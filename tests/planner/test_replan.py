@@ -95,7 +95,15 @@ def test_closed_gap_falls_back_to_a_batch_replan_through_the_other_gap():
         i = int(np.argmin(np.abs(P[:, 0] - 4.0)))
         assert P[i, 1] < 1.3, (a, P[i])                      # through the new gap
     assert out.switch_error_m <= 1e-9 and out.switch_error_m_s <= 1e-9
-    assert ip.t_offset == pytest.approx(out.t_switch)        # the graph now holds the new plan from the switch
+    # the graph of the new plan is built after the trajectories went out (prepare), then holds it from the switch
+    tail = ip.trajectories()
+    assert tail["L1"].times[0] == pytest.approx(out.t_switch)
+    np.testing.assert_allclose(tail["L1"].sample(out.t_switch + 2.0)[0], out.trajectories["L1"].sample(out.t_switch + 2.0)[0],
+                               atol=1e-9)  # the same cubic pieces: equal to rounding
+    assert ip.prepare() and not ip.prepare()
+    assert ip.t_offset == pytest.approx(out.t_switch)
+    again = ip.replan(sdf1, t_switch=out.t_switch + 3.0, max_updates=15)  # nothing new on the map: the new plan holds
+    assert again.mode == "incremental" and again.succeeded, again.message
 
 
 def test_bad_switch_states_and_non_uniform_plans_are_refused(open_plan):

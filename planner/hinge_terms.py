@@ -1,0 +1,218 @@
+"""The plan's hinge terms linearised by the planner itself, all at once, and handed to iSAM2 as linear factors.
+
+GPMP2's nonlinear costs are hinges: the obstacle hinge of every (agent, interval) — its check points and body
+spheres against the SDF — and the soft speed limit of every support state.  GTSAM calls a ``CustomFactor``'s
+Python callback once per factor per evaluation, and inside ISAM2 every call copies the whole ``Values``
+(see :mod:`planner.solve`): O(factors × states) per update.  Here every hinge of the team is evaluated in one
+numpy pass at a given estimate (:meth:`HingeTerms.evaluate`), and a term whose linearisation is out of date —
+new, on a changed part of the map, moved more than the relinearisation threshold since it was linearised, or
+turning active — becomes a ``LinearContainerFactor`` holding its whitened Jacobian at
+the new point (:meth:`HingeTerms.relinearise`): ``e(x) ≈ e(x̄) + J (x - x̄)``, i.e. ``A = J/σ`` and
+``b = (J x̄ - e(x̄))/σ``.  A hinge inactive where it is linearised (zero error and gradient) has no factor; one
+that turns inactive keeps its factor until its states move more than the threshold (hysteresis: dropping it
+at once lets the GP prior pull the path straight back into the obstacle, an oscillation).  iSAM2 then only
+re-eliminates the cliques above the factors that changed, and never calls back into Python for them.
+
+Rows, Jacobians and whitening are those of :func:`planner.factors.obstacle.obstacle_error` and
+:func:`planner.factors.velocity_limit.velocity_limit_error` (tests check the factors against them).
+"""
+from __future__ import annotations
+
+import gtsam
+import numpy as np
+
+from .factors.base import linear
+from .factors.obstacle import interpolate_positions
+
+__all__ = ["HingeTerms", "Evaluation", "STICKY_BAND_M"]
+
+STICKY_BAND_M = 0.02
+"""[m] a hinge that had a factor keeps one while a body sphere is within this beyond ε (see relinearise)."""
+
+
+class Evaluation:
+    """Every hinge of the team at one estimate ``X`` (A, N1, D), whitened."""
+
+    __slots__ = ("X", "e", "J0", "J1", "e_end", "J_end", "clear", "ev", "Jv", "eb", "eb_end")
+
+    def __init__(self, X, e, J0, J1, e_end, J_end, clear, ev, Jv, eb=None, eb_end=None):
+        self.X, self.e, self.J0, self.J1, self.e_end, self.J_end = X, e, J0, J1, e_end, J_end
+        self.clear, self.ev, self.Jv = clear, ev, Jv
+        self.eb, self.eb_end = eb, eb_end
+        """The factor rows: ``w (ε - d)`` unclipped for every sphere closer than ε + ``STICKY_BAND_M`` (else 0),
+        and ``J0, J1, J_end`` are their Jacobians (a hinge just beyond ε keeps pushing back)."""
+        """``clear`` (A, N): the smallest body-sphere clearance over each interval's check points (the last
+        interval also t_N), [m]; < 0 inside an obstacle."""
+
+    def obstacle_active(self) -> np.ndarray:
+        """(A, N) any check point of the interval (the last one: also t_N) inside ε of an obstacle."""
+        act = (self.e > 0).any(axis=(2, 3))
+        act[:, -1] |= (self.e_end > 0).any(axis=1)
+        return act
+
+    def cost(self, k_from: int = 0) -> float:
+        """½ Σ of the squared whitened hinges of intervals / states from ``k_from`` on."""
+        c = float(np.sum(self.e[:, k_from:] ** 2)) + float(np.sum(self.e_end ** 2))
+        if self.ev is not None:
+            c += float(np.sum(self.ev[:, k_from:] ** 2))
+        return 0.5 * c
+
+
+class HingeTerms:
+    """Bookkeeping of the linearised hinge factors of one iSAM2 graph (module docstring).
+
+    ``layout``: the graph's :class:`planner.graph.Layout`; ``offsets (A, S, 2)`` / ``radii (A, S)`` /
+    ``n_spheres (A,)``: the agents' body spheres (padded, :func:`planner.graph._spheres`); ``coef (T, 4)``: one
+    interval's check coefficients; ``v_max (A,)`` [m/s] (inf = no limit); σ's as the planner's parameters.
+    """
+
+    def __init__(self, layout, offsets, radii, n_spheres, coef, *, eps: float, sigma_obs: float, v_max,
+                 sigma_velocity: float, threshold: float):
+        self.L = layout
+        A, N1, D = layout.n_agents, layout.n_support, layout.D
+        self.A, self.N, self.D, self.dim = A, N1 - 1, D, layout.dim
+        self.off, self.rad, self.nS = offsets, radii, np.asarray(n_spheres, dtype=int)
+        self.coef = np.asarray(coef, dtype=float)
+        self.eps, self.w_obs, self.w_vel = float(eps), 1.0 / float(sigma_obs), 1.0 / float(sigma_velocity)
+        vm = np.asarray(v_max, dtype=float).reshape(A)
+        self.v_max = vm
+        self.speed_agents = np.isfinite(vm)
+        self.threshold = float(threshold)
+        # per obstacle term (a, k): factor index in iSAM2 (-1 none) and the two states it was linearised at
+        self.o_idx = np.full((A, self.N), -1, dtype=np.int64)
+        self.o_lin = np.full((A, self.N, 2, D), np.nan)
+        # per speed term (a, k)
+        self.v_idx = np.full((A, N1), -1, dtype=np.int64)
+        self.v_lin = np.full((A, N1, D), np.nan)
+        self.relinearised = 0
+        """Terms (re)linearised so far."""
+
+    # ------------------------------------------------------------------ evaluation
+    def evaluate(self, X: np.ndarray, sdf, *, jac: bool = True) -> Evaluation:
+        """All hinges at ``X`` (A, N1, D) against ``sdf``, whitened, with Jacobians and each interval's clearance
+        (``jac=False``: errors only, for the line search's costs)."""
+        dim, D, eps, w = self.dim, self.D, self.eps, self.w_obs
+        P = interpolate_positions(X[:, :-1, None, :], X[:, 1:, None, :], self.coef)[..., :2]   # (A, N, T, 2)
+        A, N, T = P.shape[:3]
+        S = self.rad.shape[1]
+        C = np.concatenate([(P[:, :, :, None, :] + self.off[:, None, None]).reshape(-1, 2),
+                            (X[:, -1, None, :2] + self.off).reshape(-1, 2)])                  # spheres, then t_N
+        if jac:
+            d, g = sdf.distance_and_gradient(C)
+        else:
+            d, g = np.asarray(sdf.distance(C), dtype=float), None
+        n = A * N * T * S
+        dist = d[:n].reshape(A, N, T, S) - self.rad[:, None, None]
+        dist_e = d[n:].reshape(A, S) - self.rad
+        e = w * np.maximum(eps - dist, 0.0)
+        e_end = w * np.maximum(eps - dist_e, 0.0)
+        ev = Jv = None
+        if self.speed_agents.any():
+            V = X[..., dim:]
+            sp = np.sqrt((V * V).sum(axis=-1))                                                   # (A, N1)
+            vm = np.where(self.speed_agents, self.v_max, np.inf)[:, None]
+            act = sp > vm
+            ev = self.w_vel * np.where(act, sp - np.where(act, vm, 0.0), 0.0)
+            if jac:
+                Jv = np.zeros(X.shape)
+                Jv[..., dim:] = V * (self.w_vel * act / np.where(sp > 0, sp, 1.0))[..., None]
+        if not jac:
+            return Evaluation(X, e, None, None, e_end, None, None, ev, None)
+        band = eps + STICKY_BAND_M
+        inb, inb_e = dist < band, dist_e < band
+        G = g[:n].reshape(A, N, T, S, 2) * (-w * inb)[..., None]                                 # ∂e/∂p, whitened
+        Ge = g[n:].reshape(A, S, 2) * (-w * inb_e)[..., None]
+        c = self.coef
+        J0 = np.zeros(e.shape + (D,))
+        J1 = np.zeros_like(J0)
+        J0[..., 0:2] = c[:, 0][None, None, :, None, None] * G
+        J0[..., dim:dim + 2] = c[:, 1][None, None, :, None, None] * G
+        J1[..., 0:2] = c[:, 2][None, None, :, None, None] * G
+        J1[..., dim:dim + 2] = c[:, 3][None, None, :, None, None] * G
+        Je = np.zeros(e_end.shape + (D,))
+        Je[..., 0:2] = Ge
+        clear = dist.min(axis=(2, 3))                                                            # (A, N)
+        clear[:, -1] = np.minimum(clear[:, -1], dist_e.min(axis=1))
+        return Evaluation(X, e, J0, J1, e_end, Je, clear, ev, Jv, np.where(inb, w * (eps - dist), 0.0),
+                          np.where(inb_e, w * (eps - dist_e), 0.0))
+
+    # ------------------------------------------------------------------ factors
+    def _obstacle_factor(self, ev: Evaluation, a: int, k: int):
+        nS = int(self.nS[a])
+        e = ev.eb[a, k, :, :nS].reshape(-1)
+        J0 = ev.J0[a, k, :, :nS].reshape(-1, self.D)
+        J1 = ev.J1[a, k, :, :nS].reshape(-1, self.D)
+        if k == self.N - 1:  # the last interval also checks t_N (a function of x_{k+1} only)
+            e = np.concatenate([e, ev.eb_end[a, :nS]])
+            J0 = np.concatenate([J0, np.zeros((nS, self.D))])
+            J1 = np.concatenate([J1, ev.J_end[a, :nS]])
+        x0, x1 = ev.X[a, k], ev.X[a, k + 1]
+        b = J0 @ x0 + J1 @ x1 - e
+        return linear([int(self.L.keys[a, k]), int(self.L.keys[a, k + 1])], [J0, J1], b, whitened=True)
+
+    def _speed_factor(self, ev: Evaluation, a: int, k: int):
+        J = ev.Jv[a, k][None]
+        b = J @ ev.X[a, k] - ev.ev[a, k:k + 1]
+        return linear([int(self.L.keys[a, k])], [J], b, whitened=True)
+
+    def relinearise(self, ev: Evaluation, near: np.ndarray, *, k_from: int, forced: np.ndarray | None = None):
+        """Bring the factors up to date at ``ev``: returns ``(new graph, tags, indices to remove, obstacle factors
+        made)``.  ``near`` (A, N): obstacle terms that should be in the graph (within reach of the map);
+        ``k_from``: terms before it are dropped (the past); ``forced`` (A, N): relinearise these whatever they
+        moved (the map changed under them).  The caller records the new factors' indices with :meth:`placed`."""
+        X, thr = ev.X, self.threshold
+        keep = near.copy()
+        keep[:, :k_from] = False
+        have = self.o_idx >= 0
+        act = ev.obstacle_active()
+        moved = np.max(np.abs(np.stack([X[:, :-1], X[:, 1:]], axis=2) - self.o_lin), axis=(2, 3))
+        stale = ~(moved <= thr)                                         # NaN (never linearised) counts as stale
+        # an active factor whose hinge went inactive keeps its linearisation until its states move on, and then
+        # keeps a factor while a sphere is within STICKY_BAND_M beyond ε: dropping it at once lets the GP pull the
+        # path straight back in (the hinge has no gradient beyond ε), an oscillation
+        relin = keep & (stale | (act & ~have))
+        sticky = have & (ev.eb != 0).any(axis=(2, 3))
+        sticky[:, -1] |= have[:, -1] & (ev.eb_end != 0).any(axis=1)
+        if forced is not None:
+            relin |= keep & forced
+        drop = have & (relin | ~keep)
+        remove = [int(i) for i in self.o_idx[drop]]
+        self.o_idx[drop] = -1
+        g, tags = gtsam.NonlinearFactorGraph(), []
+        made = 0
+        for a, k in np.argwhere(relin):
+            a, k = int(a), int(k)
+            self.o_lin[a, k, 0], self.o_lin[a, k, 1] = X[a, k], X[a, k + 1]
+            if act[a, k] or sticky[a, k]:
+                g.add(self._obstacle_factor(ev, a, k))
+                tags.append(("obstacle", a, k))
+                made += 1
+        self.o_lin[~keep] = np.nan
+        if ev.ev is not None:
+            sp_keep = np.zeros_like(self.v_idx, dtype=bool)
+            sp_keep[self.speed_agents, k_from:] = True
+            vhave = self.v_idx >= 0
+            vact = ev.ev > 0
+            vmoved = np.max(np.abs(X - self.v_lin), axis=2)
+            vrel = sp_keep & (~(vmoved <= thr) | (vact & ~vhave))
+            vdrop = vhave & (vrel | ~sp_keep)
+            remove += [int(i) for i in self.v_idx[vdrop]]
+            self.v_idx[vdrop] = -1
+            for a, k in np.argwhere(vrel):
+                a, k = int(a), int(k)
+                self.v_lin[a, k] = X[a, k]
+                if vact[a, k]:
+                    g.add(self._speed_factor(ev, a, k))
+                    tags.append(("speed", a, k))
+            self.v_lin[~sp_keep] = np.nan
+            self.relinearised += int(vrel.sum())
+        self.relinearised += int(relin.sum())
+        return g, tags, remove, made
+
+    def placed(self, tags, indices) -> None:
+        """Record the iSAM2 factor indices of the factors :meth:`relinearise` made (same order)."""
+        for (kind, a, k), i in zip(tags, indices):
+            if kind == "obstacle":
+                self.o_idx[a, k] = int(i)
+            elif kind == "speed":
+                self.v_idx[a, k] = int(i)
