@@ -79,6 +79,8 @@ from dataclasses import dataclass, fields, replace
 
 import numpy as np
 
+from maps.topology import topology_adjacency
+
 from .errors import ControllerValueError
 from .formation import (CentreEstimator, FormationParams, FormationSupervisor, GapShaper, LeaderConsensus,
                         build_topology, decentralised_choices)
@@ -651,13 +653,7 @@ def formation_hook_from_scenario(scenario, *, loop: LoopParams | Mapping | None 
         decentralised = "delay_max" in section
     adjacency = pinning = None
     if isinstance(scenario.topology, Mapping):
-        A = np.zeros((len(mids), len(mids)))
-        for k, nbs in scenario.topology.items():
-            if k in mids:
-                for j in nbs:
-                    if j in mids:
-                        A[mids.index(k), mids.index(j)] = 1.0
-        pinning = np.array([1.0 if i in scenario.pinned else 0.0 for i in mids])
+        A, pinning = topology_adjacency(mids, scenario.topology, scenario.pinned)
         if not pinning.any():
             raise ControllerValueError(f"scenario {scenario.name!r}: an explicit topology needs pinned members")
         adjacency = A

@@ -19,6 +19,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from maps.topology import topology_adjacency
+
 from .errors import GraphError
 
 __all__ = ["CommGraph", "local_errors", "unreachable_agents"]
@@ -105,23 +107,7 @@ class CommGraph:
                         pinned: Sequence[str]) -> "CommGraph":
         """From ``{id: [ids it receives from]}`` (missing ids receive from nobody) and the pinned ids."""
         ids = tuple(ids)
-        pos = {k: i for i, k in enumerate(ids)}
-        n = len(ids)
-        A = np.zeros((n, n))
-        for k, nbs in receives.items():
-            if k not in pos:
-                raise GraphError(f"topology names unknown agent {k!r}; agents are {', '.join(ids)}")
-            for j in nbs:
-                if j not in pos:
-                    raise GraphError(f"agent {k!r} receives from unknown agent {j!r}")
-                if j == k:
-                    raise GraphError(f"agent {k!r} cannot receive from itself")
-                A[pos[k], pos[j]] = 1.0
-        b = np.zeros(n)
-        for k in pinned:
-            if k not in pos:
-                raise GraphError(f"pinned agent {k!r} is not in the team ({', '.join(ids)})")
-            b[pos[k]] = 1.0
+        A, b = topology_adjacency(ids, receives, pinned, strict=True, error=GraphError)
         return cls(ids=ids, adjacency=A, pinning=b)
 
     @classmethod

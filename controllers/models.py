@@ -23,8 +23,12 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from functools import partial
 
 import numpy as np
+
+from maps.kinematics import unicycle_step  # noqa: F401  (the shared exact arc; re-exported here)
+from maps.validate import finite, positive
 
 from .errors import ControllerValueError, InvalidCommandError
 
@@ -42,20 +46,8 @@ C_B = 5.233
 """[1/s] Crazyflie attitude input gain c_B (2.5)."""
 
 
-def _pos(name, v, *, allow_zero=False, allow_inf=False) -> float:
-    x = float(v)
-    bad = math.isnan(x) or (math.isinf(x) and not allow_inf) or x < 0 or (x == 0 and not allow_zero)
-    if bad:
-        raise ControllerValueError(f"{name} must be a {'non-negative' if allow_zero else 'positive'} "
-                                   f"{'' if allow_inf else 'finite '}number, got {v!r}")
-    return x
-
-
-def _finite(name, v) -> float:
-    x = float(v)
-    if not math.isfinite(x):
-        raise ControllerValueError(f"{name} must be a finite number, got {v!r}")
-    return x
+_pos = partial(positive, accept="float-raw", error=ControllerValueError)
+_finite = partial(finite, accept="float-raw", error=ControllerValueError)
 
 
 # ----------------------------------------------------------------- unicycle
@@ -176,19 +168,6 @@ def saturate_unicycle(v, w, v_max, omega_max, ids=None) -> tuple[np.ndarray, np.
     vs = np.clip(v, -v_max, v_max)
     ws = np.clip(w, -omega_max, omega_max)
     return vs, ws, (vs != v) | (ws != w)
-
-
-def unicycle_step(poses: np.ndarray, v: np.ndarray, w: np.ndarray, dt: float) -> np.ndarray:
-    """Exact unicycle integration over ``dt`` with (v, ω) held; returns new (N, 3) poses (θ wrapped)."""
-    half = 0.5 * w * dt
-    mid = poses[:, 2] + half
-    dist = v * dt * np.sinc(half / np.pi)
-    out = np.empty_like(poses)
-    out[:, 0] = poses[:, 0] + dist * np.cos(mid)
-    out[:, 1] = poses[:, 1] + dist * np.sin(mid)
-    th = poses[:, 2] + 2.0 * half
-    out[:, 2] = np.mod(th + np.pi, 2.0 * np.pi) - np.pi
-    return out
 
 
 # ---------------------------------------------------------------- quadrotor

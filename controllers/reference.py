@@ -35,6 +35,9 @@ from typing import Protocol, runtime_checkable
 
 import numpy as np
 
+from maps.kinematics import arc as _arc
+from maps.validate import number
+
 from .errors import ReferenceValueError
 
 __all__ = [
@@ -74,11 +77,8 @@ def _vec2(name, v) -> np.ndarray:
 
 
 def _num(name, v, *, positive=False, nonneg=False) -> float:
-    x = float(v)
-    if not math.isfinite(x) or (positive and x <= 0) or (nonneg and x < 0):
-        kind = "a positive" if positive else "a non-negative" if nonneg else "a"
-        raise ReferenceValueError(f"{name} must be {kind} finite number, got {v!r}")
-    return x
+    sign = "positive" if positive else "nonneg" if nonneg else None
+    return number(name, v, sign=sign, accept="float-raw", error=ReferenceValueError)
 
 
 class _Base:
@@ -239,14 +239,6 @@ class WaypointReference(_Base):
 _SNAP_S = 1e-9
 """[s] :class:`UnicycleReference`: a time this close before a node counts as the node (tick times that land
 just short of it by rounding)."""
-
-
-def _arc(x, y, th, v, w, tau):
-    """Exact unicycle motion for constant (v, ω) over τ (vectorised)."""
-    dth = w * tau
-    s = v * tau * np.sinc(dth / (2 * np.pi))  # chord length v τ sin(ωτ/2) / (ωτ/2)
-    mid = th + 0.5 * dth
-    return x + s * np.cos(mid), y + s * np.sin(mid), th + dth
 
 
 @dataclass(frozen=True, kw_only=True)

@@ -16,6 +16,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .errors import MapValueError
+from .validate import positive
 
 FREE = 0
 OCCUPIED = 100
@@ -23,9 +24,7 @@ UNKNOWN = -1
 
 
 def _check_res_origin(resolution, origin):
-    res = float(resolution)
-    if not np.isfinite(res) or res <= 0:
-        raise MapValueError(f"resolution must be a positive finite number of metres per cell, got {resolution!r}")
+    res = positive("resolution", resolution, accept="float-raw", unit=" of metres per cell")
     o = np.asarray(origin, dtype=float).reshape(-1)
     if o.shape != (2,) or not np.all(np.isfinite(o)):
         raise MapValueError(f"origin must be two finite numbers (x, y), got {origin!r}")

@@ -84,12 +84,14 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass
+from functools import partial
 
 import numpy as np
 from scipy import ndimage
 
 from .errors import MapValueError
 from .sdf import GRID_MARGIN_CELLS, GRID_OPTIMISM_CELLS, SignedDistanceField, squares_signed_distance
+from .validate import finite
 
 __all__ = ["LiveMap", "LiveMapUpdate"]
 
@@ -121,14 +123,7 @@ class LiveMapUpdate:
     """World boxes (xmin, ymin, xmax, ymax) [m, cell edges] of the windows W: the field changed nowhere else."""
 
 
-def _finite(name: str, v) -> float:
-    try:
-        f = float(v)
-    except (TypeError, ValueError):
-        raise MapValueError(f"{name} must be a number, got {v!r}") from None
-    if not math.isfinite(f):
-        raise MapValueError(f"{name} must be finite, got {v!r}")
-    return f
+_finite = partial(finite, wording="terse")
 
 
 class LiveMap:

@@ -130,6 +130,7 @@ from scipy import ndimage
 
 from .errors import MapValueError
 from .geometry import as_points
+from .validate import positive
 
 __all__ = ["SignedDistanceField", "squares_signed_distance", "GRID_MARGIN_CELLS", "GRID_OPTIMISM_CELLS",
            "SAMPLED_OPTIMISM_CELLS"]
@@ -158,10 +159,8 @@ def _as_bool_grid(occupied, what: str = "occupancy") -> np.ndarray:
 
 
 def _check_resolution(resolution) -> float:
-    res = float(resolution)
-    if not np.isfinite(res) or res <= 0:
-        raise MapValueError(f"SDF resolution must be a positive number of metres per cell, got {resolution!r}")
-    return res
+    return positive("SDF resolution", resolution, accept="float-raw", unit=" of metres per cell",
+                    wording="{name} must be a {kind}number{unit}, got {value!r}")
 
 
 def _interface_sites(occ: np.ndarray) -> np.ndarray:
@@ -290,9 +289,7 @@ class SignedDistanceField:
             raise MapValueError(f"SDF values must be a 2-D array of at least 2x2 cells, got shape {v.shape}")
         if not np.all(np.isfinite(v)):
             raise MapValueError("SDF values must be finite (found NaN or inf)")
-        res = float(resolution)
-        if not np.isfinite(res) or res <= 0:
-            raise MapValueError(f"SDF resolution must be a positive number of metres per cell, got {resolution!r}")
+        res = _check_resolution(resolution)
         o = np.asarray(origin, dtype=float).reshape(-1)
         if o.shape != (2,) or not np.all(np.isfinite(o)):
             raise MapValueError(f"SDF origin must be two finite numbers (x, y), got {origin!r}")

@@ -52,12 +52,20 @@ from .geometry import Circle, Polygon, as_points
 from .grid import FREE, OCCUPIED, OccupancyGrid
 from .sdf import SAMPLED_OPTIMISM_CELLS, SignedDistanceField
 
-__all__ = ["World"]
+__all__ = ["World", "has_obstacles"]
 
 _CHUNK = 1 << 15  # points per vectorised block at most
 BLOCK_BYTES = 32 << 20
 """[bytes] temporaries of one vectorised distance block (World.primitive_distance): 32 MiB."""
 _MAX_FIELD_CELLS = 100_000_000  # a grid world's SDF lattice (grid ∪ bounds at the map's resolution): 800 MB of values
+
+
+def has_obstacles(world) -> bool:
+    """The world has obstacles: primitives or an occupancy grid (the one test, issue 12).
+
+    Accepts None (no world: False) and any object with ``primitives`` and/or ``grid`` attributes.
+    """
+    return world is not None and (len(getattr(world, "primitives", ())) > 0 or getattr(world, "grid", None) is not None)
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -88,6 +96,11 @@ class World:
         object.__setattr__(self, "_circles", (cen, rad))
 
     # ----------------------------------------------------------- primitives
+    @property
+    def has_obstacles(self) -> bool:
+        """Any obstacle: a primitive, or an occupancy grid (even one with no occupied cell)."""
+        return has_obstacles(self)
+
     @property
     def circles(self) -> tuple[np.ndarray, np.ndarray]:
         """All circle primitives as ((M, 2) centres, (M,) radii)."""

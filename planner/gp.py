@@ -35,20 +35,15 @@ import numbers
 
 import numpy as np
 
+from maps.validate import positive
+
 from .errors import InvalidParameterError
 
 __all__ = ["transition", "process_covariance", "interpolation"]
 
 
 def _check_dt(dt, name: str = "dt", *, allow_zero: bool = False) -> float:
-    try:
-        v = float(dt)
-    except (TypeError, ValueError):
-        raise InvalidParameterError(f"{name} must be a number of seconds, got {dt!r}") from None
-    if not np.isfinite(v) or v < 0 or (v == 0 and not allow_zero):
-        kind = "non-negative" if allow_zero else "positive"
-        raise InvalidParameterError(f"{name} must be a {kind} finite number of seconds, got {dt!r}")
-    return v
+    return positive(name, dt, allow_zero=allow_zero, unit=" of seconds", error=InvalidParameterError)
 
 
 def _qc_matrix(Qc, dim: int | None) -> np.ndarray:

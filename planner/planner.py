@@ -44,16 +44,18 @@ factors and returns the numbers SPEC §7.2 asks for (figure:
 from __future__ import annotations
 
 import dataclasses
-import enum
 import math
 import numbers
 import time
 from dataclasses import dataclass, field
+from functools import partial
 from typing import Callable, Mapping
 
 import numpy as np
 
+from maps.outcome import Outcome, PlanStatus
 from maps.sdf import SignedDistanceField
+from maps.validate import positive
 
 from .errors import (GoalInCollisionError, GoalOutsideMapError, InvalidHorizonError, InvalidParameterError,
                      InvalidProblemError, NonFiniteInputError, StartInCollisionError, StartOutsideMapError)
@@ -69,17 +71,7 @@ __all__ = [
 
 
 # --------------------------------------------------------------------------- helpers
-def _pos(name: str, v, *, allow_none=False, allow_zero=False):
-    if v is None and allow_none:
-        return None
-    if isinstance(v, bool) or not isinstance(v, numbers.Real):
-        raise InvalidParameterError(f"{name} must be a number, got {v!r}")
-    f = float(v)
-    if math.isnan(f) or math.isinf(f):
-        raise NonFiniteInputError(f"{name} must be finite, got {v!r}")
-    if f < 0 or (f == 0 and not allow_zero):
-        raise InvalidParameterError(f"{name} must be {'>= 0' if allow_zero else '> 0'}, got {v!r}")
-    return f
+_pos = partial(positive, accept="real", wording="terse", error=InvalidParameterError, nonfinite_error=NonFiniteInputError)
 
 
 def _vec(name: str, v, n: int | None = None) -> np.ndarray:
@@ -535,22 +527,9 @@ def validate(problem: PlanProblem) -> None:
 
 
 # --------------------------------------------------------------------------- result
-class PlanStatus(str, enum.Enum):
-    SUCCEEDED = "SUCCEEDED"
-    NOT_CONVERGED = "NOT_CONVERGED"
-    IN_COLLISION = "IN_COLLISION"
-    TIMED_OUT = "TIMED_OUT"
-    CANCELLED = "CANCELLED"
-    NO_PATH = "NO_PATH"
-    """No collision-free route exists at some agent's body radius (the route search proved it)."""
-
-    def __str__(self) -> str:
-        return self.value
-
-
 @dataclass(frozen=True, kw_only=True)
-class PlanResult:
-    """Outcome of :func:`plan` (a failed result still carries its trajectories)."""
+class PlanResult(Outcome):
+    """Outcome of :func:`plan` (a failed result still carries its trajectories); ``succeeded``: status SUCCEEDED."""
 
     status: PlanStatus
     trajectories: dict

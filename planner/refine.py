@@ -56,10 +56,14 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field, replace
+from functools import partial
 
 import numpy as np
 
 from maps import SignedDistanceField, wrap_angle
+from maps.kinematics import arc as _arc
+from maps.outcome import Outcome, PlanStatus
+from maps.validate import positive
 
 from .errors import InvalidParameterError, InvalidProblemError, NonFiniteInputError
 
@@ -72,22 +76,13 @@ ROBOT_PRESETS = {
     "mixed": (0.22, 1.8, None),  # the thesis' mixed-team limits; body radius per robot
 }
 
-SUCCEEDED, NOT_CONVERGED, IN_COLLISION, TIMED_OUT = "SUCCEEDED", "NOT_CONVERGED", "IN_COLLISION", "TIMED_OUT"
+SUCCEEDED, NOT_CONVERGED, IN_COLLISION, TIMED_OUT = (PlanStatus.SUCCEEDED, PlanStatus.NOT_CONVERGED, PlanStatus.IN_COLLISION,
+                                                     PlanStatus.TIMED_OUT)
 _SNAP_S = 1e-9
 """[s] sampling: a time this close before a node counts as the node (float tick times landing just short)."""
 
 
-def _pos(name, value, *, allow_zero=False, allow_none=False):
-    if value is None and allow_none:
-        return None
-    try:
-        v = float(value)
-    except (TypeError, ValueError):
-        raise InvalidParameterError(f"{name} must be a number, got {value!r}") from None
-    if not np.isfinite(v) or v < 0 or (v == 0 and not allow_zero):
-        need = "non-negative" if allow_zero else "positive"
-        raise InvalidParameterError(f"{name} must be a finite {need} number, got {value!r}")
-    return v
+_pos = partial(positive, wording="finite-first", error=InvalidParameterError)
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -181,17 +176,9 @@ def _ro(a) -> np.ndarray:
     return a
 
 
-def _arc(x, y, th, v, w, tau):
-    """Exact unicycle motion for constant (v, ω) over τ (vectorised)."""
-    dth = w * tau
-    s = v * tau * np.sinc(dth / (2 * np.pi))  # chord length: v τ sin(ωτ/2)/(ωτ/2)
-    mid = th + 0.5 * dth
-    return x + s * np.cos(mid), y + s * np.sin(mid), th + dth
-
-
 @dataclass(frozen=True, kw_only=True)
-class RefinedTrajectory:
-    """A unicycle trajectory on the GP's time grid (arrays read-only).
+class RefinedTrajectory(Outcome):
+    """A unicycle trajectory on the GP's time grid (arrays read-only); ``succeeded`` is ``success``.
 
     ``v[k], omega[k]`` are applied on ``[t[k], t[k+1])``; the last entries are 0
     (after ``t[-1]`` the reference holds still).  ``theta`` is wrapped to (-π, π].
@@ -210,9 +197,9 @@ class RefinedTrajectory:
     omega: np.ndarray
     """[rad/s] (K,) turn rate on each interval (last entry 0)."""
     success: bool
-    """IPOPT converged and the dense check found no collision."""
-    status: str
-    """SUCCEEDED | NOT_CONVERGED | IN_COLLISION | TIMED_OUT."""
+    """IPOPT converged and the dense check found no collision (also :attr:`succeeded`)."""
+    status: PlanStatus
+    """SUCCEEDED | NOT_CONVERGED | IN_COLLISION | TIMED_OUT (:class:`maps.outcome.PlanStatus`, str-valued)."""
     message: str = ""
     """IPOPT's return status and notes."""
     iterations: int = 0
@@ -238,6 +225,11 @@ class RefinedTrajectory:
         K = self.t.shape[0]
         if any(getattr(self, n).shape != (K,) for n in ("x", "y", "theta", "v", "omega")):
             raise InvalidProblemError("RefinedTrajectory arrays must all have shape (K,)")
+
+    @property
+    def succeeded(self) -> bool:
+        """IPOPT converged and the dense check found no collision (the same as ``success``)."""
+        return bool(self.success)
 
     @property
     def positions(self) -> np.ndarray:

@@ -68,6 +68,8 @@ import scipy.sparse as sp
 from scipy.optimize import linear_sum_assignment
 from scipy.sparse.csgraph import breadth_first_order, maximum_flow
 
+from maps.outcome import AssignmentStatus, Outcome
+
 from .errors import PlannerValueError
 
 __all__ = [
@@ -94,8 +96,8 @@ class RoleAssignmentError(PlannerValueError):
 
 # ---------------------------------------------------------------------------- types
 @dataclass(frozen=True, kw_only=True)
-class Assignment:
-    """Result of Group Role Assignment (arrays are read-only)."""
+class Assignment(Outcome):
+    """Result of Group Role Assignment (arrays are read-only); ``succeeded`` is ``feasible``."""
 
     T: np.ndarray
     """[-] (n, m) int assignment matrix, T[i, j] = 1 when agent i takes role j."""
@@ -129,6 +131,16 @@ class Assignment:
         object.__setattr__(self, "roles", roles)
         object.__setattr__(self, "objective", float(self.objective))
         object.__setattr__(self, "gap", float(self.gap))
+
+    @property
+    def status(self) -> AssignmentStatus:
+        """FEASIBLE when :attr:`feasible`, else INFEASIBLE (:class:`maps.outcome.AssignmentStatus`)."""
+        return AssignmentStatus.FEASIBLE if self.feasible else AssignmentStatus.INFEASIBLE
+
+    @property
+    def succeeded(self) -> bool:
+        """The assignment meets every constraint (the same as ``feasible``)."""
+        return bool(self.feasible)
 
     @property
     def mapping(self) -> dict[int, int]:

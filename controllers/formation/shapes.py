@@ -22,8 +22,11 @@ Conventions (documented choices):
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from functools import partial
 
 import numpy as np
+
+from maps.validate import finite, positive
 
 from ..errors import ControllerValueError
 
@@ -42,21 +45,8 @@ def _ro(a) -> np.ndarray:
     return a
 
 
-def _finite(name: str, v) -> float:
-    try:
-        f = float(v)
-    except (TypeError, ValueError):
-        raise ControllerValueError(f"{name} must be a number, got {v!r}") from None
-    if not np.isfinite(f):
-        raise ControllerValueError(f"{name} must be finite, got {v!r}")
-    return f
-
-
-def _positive(name: str, v) -> float:
-    f = _finite(name, v)
-    if f <= 0:
-        raise ControllerValueError(f"{name} must be > 0, got {v!r}")
-    return f
+_finite = partial(finite, wording="terse", error=ControllerValueError)
+_positive = partial(positive, wording="terse", error=ControllerValueError)
 
 
 def _count(name: str, v, lo: int = 1) -> int:

@@ -212,7 +212,7 @@ def run(args) -> int:
     sc = load_scenario_arg(args.scenario)  # MapError -> exit 2 in cli.main
     method = args.avoid
     if method == "auto":
-        has_obst = len(sc.world.primitives) > 0 or sc.world.grid is not None
+        has_obst = sc.world.has_obstacles
         method = "novel" if has_obst and any(a.is_ground for a in sc.agents) else "none"
     from controllers.formation_loop import wants_formation_hook
 

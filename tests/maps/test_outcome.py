@@ -43,3 +43,23 @@ def test_outcome_mixin_success_status_and_override():
     with pytest.raises(NotImplementedError, match="success_status"):
         Bare(status="x").succeeded
 
+
+
+def test_every_result_type_says_succeeded_like_its_old_spelling():
+    """PlanResult / RefinedTrajectory / Assignment: ``succeeded`` and ``status`` beside the old names."""
+    import numpy as np
+
+    from planner import PlanStatus as P
+    from planner.refine import SUCCEEDED, RefinedTrajectory
+    from planner.roles import Assignment
+
+    assert P is PlanStatus and SUCCEEDED is PlanStatus.SUCCEEDED
+    z = np.zeros(3)
+    for ok, st in ((True, PlanStatus.SUCCEEDED), (False, PlanStatus.IN_COLLISION)):
+        r = RefinedTrajectory(t=np.arange(3.0), x=z, y=z, theta=z, v=z, omega=z, success=ok, status=st)
+        assert r.succeeded is ok and r.success is ok and isinstance(r, Outcome) and isinstance(r, Result)
+    for feasible in (True, False):
+        a = Assignment(T=np.eye(2, dtype=int), objective=0.0, solver="none", integral=True, feasible=feasible,
+                       optimal=True, gap=0.0)
+        assert a.succeeded is feasible
+        assert a.status is (AssignmentStatus.FEASIBLE if feasible else AssignmentStatus.INFEASIBLE)
