@@ -293,6 +293,7 @@ class TeamReplanner:
             ev["generation"] = self.generation
             ev["latency_ms"] = round(1e3 * (time.perf_counter() - w0), 2)
             self.stats["replans"] += 1
+        self.planner.prepare()  # after a batch fallback: the new plan's graph, built once its trajectories are out
         self.events.append(ev)
         log.info("team %s replan (%s): %s %s in %.0f ms, switch at plan t = %.2f s%s", self.team, why, res.mode,
                  ev["status"], ev["replan_ms"], res.t_switch,

@@ -188,6 +188,7 @@ class ReplanningLeaders(PlannedLeadersFormation):
                 ev["batch_ms"] = round(1e3 * (time.perf_counter() - b0), 2)
             except PlannerError as exc:  # the batch planner refuses this start / goal on this map: no figure
                 ev["batch_error"] = str(exc)
+        self.planner.prepare()  # after a batch fallback: the new plan's graph, off the latency (as the service does)
         self.events.append(ev)
         self._last_replan = t
         if res.succeeded:
