@@ -36,28 +36,6 @@ def _cases():
     yield "gap closed, another open", _two_leaders(gap, 0.6), closed, None, 0.15
 
 
-def _same_factors_lm(ip, X_old) -> float:
-    """[s] GTSAM's batch Levenberg–Marquardt on the replanned graph's own factors (every one, after the replan's
-    changes) from the old plan's values: the batch counterpart with the same factors and callbacks."""
-    import gtsam
-
-    g = ip.isam.getFactorsUnsafe()
-    graph = gtsam.NonlinearFactorGraph()
-    for i in range(g.size()):
-        f = g.at(i)
-        if f is not None:
-            graph.add(f)
-    init = gtsam.Values()
-    for a in range(ip.layout.n_agents):
-        for k in range(ip.layout.n_support):
-            init.insert(int(ip.layout.keys[a, k]), np.asarray(X_old[a, k], dtype=float))
-    prm = gtsam.LevenbergMarquardtParams()
-    prm.setMaxIterations(30)
-    t0 = time.perf_counter()
-    gtsam.LevenbergMarquardtOptimizer(graph, init, prm).optimize()
-    return time.perf_counter() - t0
-
-
 def closed_loop() -> str:
     """`tvf bench replan`'s table: the bundled replan_* scenarios in tvf sim's closed loop (TSMC + novel APF)."""
     from server.experiments.replan import bench
@@ -94,10 +72,12 @@ def scaling() -> str:
             plan(sub)
             tb.append(time.perf_counter() - t0)
         mi, mb = statistics.median(ti), statistics.median(tb)
-        rows.append(f"| {A} | {N} | {out.status.value} | {out.updates} | {out.relinearized} / {out.updates * out.variables} "
+        rows.append(f"| {A} | {N} | {out.status.value} | {out.updates} | {out.terms_relinearized} / {out.updates * A * (N - 1)} "
+                    f"| {out.reeliminated} / {out.updates * out.variables} "
                     f"| {mi * 1e3:.1f} | {mb * 1e3:.1f} | {mi / mb:.2f} |")
-    return ("| leaders | supports | status | iSAM2 updates | variables relinearised / (updates × variables) | "
-            "replan [ms] | batch plan() [ms] | ratio |\n|---|---|---|---|---|---|---|---|\n" + "\n".join(rows) + "\n")
+    return ("| leaders | supports | status | iSAM2 updates | hinge terms relinearised / (updates × intervals) | "
+            "variables re-eliminated / (updates × variables) | replan [ms] | batch plan() [ms] | ratio |\n"
+            "|---|---|---|---|---|---|---|---|---|\n" + "\n".join(rows) + "\n")
 
 
 def run() -> str:
@@ -106,14 +86,12 @@ def run() -> str:
     rows = []
     for name, prob, sdf1, regions, frac in _cases():
         r = plan(prob)
-        inc, bat, lm, last = [], [], [], None
+        inc, bat, last = [], [], None
         for _ in range(REPS):
             ip = IncrementalPlanner(prob, r)
             out = ip.replan(sdf1, t_switch=frac * r.total_time_s, regions=regions, max_updates=15)
             inc.append(out.time_s)
             last = out
-            if out.mode == "incremental":  # after a fallback the graph is the new plan's: no like-for-like batch
-                lm.append(_same_factors_lm(ip, np.stack([r.trajectories[a.id].states for a in prob.agents])))
             k = out.k_switch
             agents = tuple(dataclasses.replace(ag, start=r.trajectories[ag.id].states[k, :2],
                                                start_velocity=r.trajectories[ag.id].states[k, 2:]) for ag in prob.agents)
@@ -123,21 +101,21 @@ def run() -> str:
             plan(sub)
             bat.append(time.perf_counter() - t0)
         mi, mb = statistics.median(inc), statistics.median(bat)
-        ml = statistics.median(lm) if lm else None
         rows.append((name, last.mode, str(last.status.value if hasattr(last.status, "value") else last.status),
-                     f"{mi * 1e3:.1f}", f"{mb * 1e3:.1f}", f"{mi / mb:.2f}", "–" if ml is None else f"{ml * 1e3:.1f}", "–" if ml is None else f"{mi / ml:.2f}",
-                     str(last.updates),
-                     f"{last.relinearized}/{last.updates * last.variables}", str(last.factors_replaced),
+                     f"{mi * 1e3:.1f}", f"{mb * 1e3:.1f}", f"{mi / mb:.2f}", str(last.updates),
+                     f"{last.terms_relinearized}", f"{last.reeliminated}/{last.updates * last.variables}",
+                     str(last.factors_replaced),
                      f"{last.min_clearance_m:.3f}", f"{last.switch_error_m:.1e} / {last.switch_error_m_s:.1e}"))
-    head = ("| case | mode | status | replan median [ms] | batch plan() median [ms] | ratio | batch LM, same factors "
-            "[ms] | ratio | iSAM2 updates | variables relinearised / (updates × variables) | obstacle factors replaced | "
+    head = ("| case | mode | status | replan median [ms] | batch plan() median [ms] | ratio | iSAM2 updates | "
+            "hinge terms relinearised | variables re-eliminated / (updates × variables) | obstacle factors made | "
             "min clearance [m] | switch error [m / m/s] |")
-    sep = "|" + "---|" * 13
+    sep = "|" + "---|" * 12
     body = "\n".join("| " + " | ".join(r) + " |" for r in rows) + (
-        "\n\nScaling (median of 3): the formation factor couples every leader, so a detour of one moves all of "
-        "them and the GP chain moves every later state — iSAM2 relinearises most of the graph, and its per-factor "
-        "Python callbacks and dogleg steps cost more than the batch planner's vectorised factors as the graph "
-        "grows.\n\n" + scale)
+        "\n\nScaling (median of 3): the hinges are evaluated for the whole team in one numpy pass and only the "
+        "terms whose states moved (or that turned active) are linearised anew and handed to iSAM2 as linear "
+        "factors (planner.hinge_terms); iSAM2 re-eliminates the cliques above them.  The formation factor couples "
+        "every leader, so a detour of one still moves all of them and the re-eliminated share stays high.\n\n"
+        + scale)
     return ("## Incremental replanning (iSAM2) vs batch\n\n"
             "Closed loop (`tvf bench replan`): each replan_* scenario has obstacles the planner's map lacks; the "
             "team's LiDAR scans feed a live map (maps.live_map), triggers ask for a replan, iSAM2 replans the "
