@@ -617,17 +617,18 @@ def plot_case(case: CaseSetup, traces: dict, out_path, *, zoom_s: float = 8.0) -
     return out
 
 
-def bench(*, cases=None, plot_dir=None, overrides=None, progress=None, plan_scenario=None) -> dict:
+def bench(*, cases=None, plot_dir=None, overrides=None, progress=None, plan_scenario=None, headings=None) -> dict:
     """Adapter for ``server.commands.bench`` (``SUITES["refine"]``).
 
     ``cases``: any of :data:`CASES` (default all); ``overrides``: RefineParams fields, ``tsmc_<name>``
     TSMC parameters, ``ff_speed``; ``plot_dir``: one figure per case.  Returns ``{"rows", "markdown"}`` (rows:
-    :data:`ROW_FIELDS`, ``converged`` as in the module docstring).  ``plan_scenario``: :func:`prepare_case`.
+    :data:`ROW_FIELDS`, ``converged`` as in the module docstring).  ``plan_scenario``: :func:`prepare_case`;
+    ``headings``: names of :data:`HEADINGS` (default all; ``tvf bench refine --quick``: ``0`` only).
     """
     from .progress import suite_hook
 
     progress = suite_hook(progress)
-    res = run_suite(cases=cases, overrides=overrides, plot_dir=plot_dir, progress=progress,
+    res = run_suite(cases=cases, headings=headings, overrides=overrides, plot_dir=plot_dir, progress=progress,
                     plan_scenario=plan_scenario)
     progress("refine", 1.0)
     md = "## GP vs refined leader trajectories: tracking error\n\n" + res["markdown"]

@@ -1,4 +1,4 @@
-"""`tvf bench SUITE [--json PATH] [--md PATH] [--plot DIR] [--case NAME ...] [--controller ...] [--seed N]`.
+"""`tvf bench SUITE [--json PATH] [--md PATH] [--plot DIR] [--case NAME ...] [--controller ...] [--seed N] [--quick]`.
 
 Runs a reproduction suite and writes its rows (JSON list, one per case,
 controller and variant), a Markdown table beside the thesis' numbers
@@ -20,6 +20,9 @@ converge / succeed, 2 bad input.  A suite whose rows are measurements rather
 than pass/fail runs (``planner``: one row per planner variant) returns
 ``"ok": True`` when it ran, and the exit code follows that flag (0) instead of
 the rows' ``converged``.
+
+``--quick`` runs each suite's smallest meaningful case (:data:`QUICK`: seconds, not minutes; a smoke test of an
+install, not the reproduction); options given on the command line win over it.
 """
 from __future__ import annotations
 
@@ -43,6 +46,18 @@ SUITES = {
 }
 """Suite name -> "module:function" (the one registry of ``tvf bench`` suites); a new suite adds one line."""
 
+QUICK = {
+    "ch3": {"cases": ["point"], "controllers": ("tsmc",), "variants": ("thesis",)},
+    "apf": {"cases": ["quick", "sim1"]},  # coarse classic sweep, dt 0.05 s
+    "formation": {"cases": ["ch5_gap"], "fast": True},  # dt 0.05 s
+    "refine": {"cases": ["ch5_gp_case1"], "headings": ("0",)},
+    "planner": {"cases": ["quick", "wall_gap"], "variants": ("tvf",)},
+    "e2e": {"cases": ["ch4_sim1"]},
+    "fuzz": {"cases": ["fake"], "n": 300},
+    "replan": {"cases": ["replan_box"], "dt": 0.05},
+}
+"""Suite name -> the keyword arguments of ``tvf bench SUITE --quick`` (every suite of :data:`SUITES` has one)."""
+
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("bench", help="run a reproduction suite (ch3 ...) and write rows JSON, Markdown and figures",
@@ -61,6 +76,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--seed", type=int, default=0, help="seed for random starts / disturbances (default 0)")
     p.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
                    help="override a controller parameter in every run (e.g. eta=0.2); repeatable")
+    p.add_argument("--quick", action="store_true",
+                   help="the suite's smallest meaningful case (seconds; options given here win), e.g. to check an install")
     p.set_defaults(func=run)
 
 
@@ -109,6 +126,10 @@ def run(args) -> int:
     if args.variant:
         kw["variants"] = tuple(dict.fromkeys(args.variant))
     accepted = inspect.signature(fn).parameters
+    if getattr(args, "quick", False):
+        for k, v in QUICK.get(args.suite, {}).items():
+            if kw.get(k) is None:  # a QUICK key the suite does not take: the error below (a registry bug)
+                kw[k] = v
     for k in list(kw):
         if k not in accepted:
             if kw[k] not in (None, False, 0) or k in ("controllers", "variants"):
