@@ -1,6 +1,11 @@
 """Tracker clients (``tvf track``): one robot following its role on Zenoh.
 
-* :mod:`.core` — :class:`Tracker`, :class:`TrackerConfig` (roles, control loop, faults, publishing);
+* :mod:`.core` — :class:`Tracker`, :class:`TrackerConfig`: the composition of the parts below (control loop,
+  modes, faults, publishing);
+* :mod:`.link` — the Zenoh side of a tracker (session, subscriptions, cache queryables, publications, teardown);
+* :mod:`.view` — pure view building: received roles / trajectories / neighbour states → what the controller sees;
+* :mod:`.control` — pure control: the TSMC laws, the LiDAR APF call, braking, quadrotor height;
+* :mod:`.accounting` — run log samples, events, counters, the run log document;
 * :mod:`.plan` — :class:`PlanTrack`: a published trajectory as a per-step reference;
 * :mod:`.formation` — roles → slots, follower topology, time-varying formation shape;
 * :mod:`.plant` — state sources: built-in simulated unicycle / quadrotor, Zenoh odometry;
