@@ -46,13 +46,22 @@ def world_has_obstacles(world) -> bool:
     return bool(len(world.primitives) or world.grid is not None)
 
 
-def build_control(scenario, spec, *, avoid: bool, publish_scans: bool | None, formation_kind: str) -> ControlSetup:
+def build_control(scenario, spec, *, avoid: bool, publish_scans: bool | None, formation_kind: str,
+                  configs=None) -> ControlSetup:
     """The control of agent ``spec`` in ``scenario`` (module docstring); ``publish_scans`` None = when the
-    formation is supervised and the world has obstacles."""
+    formation is supervised and the world has obstacles.
+
+    ``configs``: the scenario's typed configs when they were composed already (an object with ``controller``
+    (TSMC), ``apf`` (:class:`controllers.apf.ApfParams`) and ``lidar`` (:class:`maps.raycast.LidarSpec`), e.g.
+    ``server.compose.Composed``); None = parse the scenario's ``controller``, ``apf`` and ``lidar`` sections here."""
     from controllers.sliding_mode import make_controller
 
     sc, a = scenario, spec
-    ctrl = make_controller("tsmc", sc.section("controller"))
+    if configs is not None and getattr(configs, "controller_kind", "tsmc") != "tsmc":
+        from ..errors import ConfigError
+
+        raise ConfigError(f"a tracker runs the TSMC; its configs were composed for {configs.controller_kind!r}")
+    ctrl = make_controller("tsmc", sc.section("controller")) if configs is None else configs.controller
     is_ground = a.is_ground
     radius = float(a.radius)
     sdf = sc.world.sdf(sc.resolution)
@@ -64,13 +73,20 @@ def build_control(scenario, spec, *, avoid: bool, publish_scans: bool | None, fo
     if is_ground and ((avoid and (obstacles or len(sc.agents) > 1)) or scans):
         from maps.raycast import LidarSpec
 
-        lid = sc.section("lidar")
-        lidar = LidarSpec(**lid) if lid else LidarSpec()
+        if configs is not None:
+            lidar = configs.lidar if configs.lidar is not None else LidarSpec()
+        else:
+            lid = sc.section("lidar")
+            lidar = LidarSpec(**lid) if lid else LidarSpec()
     if is_ground and avoid and (obstacles or len(sc.agents) > 1):
         from controllers.apf import make_apf
 
-        apf = make_apf("novel", variant="lidar", world=sc.world, overrides=sc.section("apf"),
-                       body_radius=[radius], lidar=lidar)
+        if configs is not None:
+            apf = make_apf("novel", variant="lidar", world=sc.world, params=configs.apf, body_radius=[radius],
+                           lidar=lidar)
+        else:
+            apf = make_apf("novel", variant="lidar", world=sc.world, overrides=sc.section("apf"),
+                           body_radius=[radius], lidar=lidar)
         apf.reset(1)
     if not is_ground:
         from controllers.models import QuadrotorModel

@@ -234,11 +234,15 @@ class Tracker:
     :class:`server.role_manager.RoleHost`."""
 
     def __init__(self, config: TrackerConfig, *, session=None, scenario=None, clock: TeamClock | None = None,
-                 source: StateSource | None = None):
+                 source: StateSource | None = None, configs=None):
+        """``configs``: the scenario's typed configs if composed already (``controller``, ``apf``, ``lidar``,
+        ``control_period_s``, e.g. a ``server.compose.Composed`` of ``scenario``); None = the tracker reads the
+        scenario's ``sim``, ``controller``, ``apf`` and ``lidar`` sections itself."""
         from maps.scenario import load_scenario
 
         self.config = config
         self.scenario = scenario if scenario is not None else load_scenario(config.scenario)
+        self.configs = configs
         self.spec = self.scenario.agent(config.agent)  # unknown agent -> ScenarioError (exit 2)
         self.agent = config.agent
         self.team = config.team or self.scenario.name
@@ -246,7 +250,10 @@ class Tracker:
         self.keys = Keys(config.prefix, config.ros2_namespace)
         self.clock = clock or TeamClock(epoch=config.epoch if config.epoch is not None else time.time(),
                                         scale=config.time_scale)
-        self.dt = float(config.dt or self.scenario.section("sim").get("dt", 0.02))
+        if configs is not None:
+            self.dt = float(config.dt or configs.control_period_s)
+        else:
+            self.dt = float(config.dt or self.scenario.section("sim").get("dt", 0.02))
         self.link = TrackerLink(self, session)
         self._source = source
         self._lock = threading.RLock()
@@ -293,7 +300,7 @@ class Tracker:
     # ---------------------------------------------------------------- setup
     def _build_controller(self):
         c = build_control(self.scenario, self.spec, avoid=self.config.avoid, publish_scans=self.config.publish_scans,
-                          formation_kind=self.formation_kind)
+                          formation_kind=self.formation_kind, configs=self.configs)
         self.control = c
         self.ctrl = c.ctrl
         self.is_ground = c.is_ground

@@ -54,17 +54,26 @@ def _line(team, agent, role, p0, p1, T, *, gen=0, switch_t=None, n=17, stamp=100
                            y=tuple(y.tolist()), vx=(float(v[0]),) * n, vy=(float(v[1]),) * n)
 
 
+COMPOSED = {"on": False}
+"""Build the trackers with the scenario's composed typed configs (server.compose) instead of their own parsing."""
+
+
 def _trackers(name, agents, starts):
     from maps.scenario import load_scenario
     from server.tracker import TeamClock, Tracker, TrackerConfig
 
     sc = load_scenario(name)
+    configs = None
+    if COMPOSED["on"]:
+        from server.compose import compose
+
+        configs = compose(sc, parts=("controller", "apf", "lidar"))
     clock = TeamClock(epoch=EPOCH, scale=1.0)
     out = {}
     for a in agents:
         cfg = TrackerConfig(agent=a, scenario=name, team=name, connect=("tcp/127.0.0.1:7447",), epoch=EPOCH,
                             role_manager=False, start=starts.get(a))
-        tr = Tracker(cfg, scenario=sc, clock=clock)
+        tr = Tracker(cfg, scenario=sc, clock=clock, configs=configs)
         tr._source = tr._make_source(cfg.start if cfg.start is not None else tuple(float(x) for x in tr.spec.start))
         tr.sim_t = 0.0
         out[a] = tr
@@ -163,6 +172,18 @@ def test_tracker_steps_equal_the_golden_run(name):
             np.testing.assert_array_equal(got[key], want[key], err_msg=key)
         else:
             np.testing.assert_allclose(got[key], want[key], rtol=0.0, atol=TOL, err_msg=key)
+
+
+@pytest.mark.parametrize("name", sorted(SCENARIOS))
+def test_tracker_on_composed_configs_equals_the_golden_run(name, monkeypatch):
+    """The same runs with the typed configs of the composition step (server.compose) handed to the trackers:
+    identical to the golden run to the same 1e-12 (the same parameter values, parsed once elsewhere)."""
+    pytest.importorskip("server.compose")
+    monkeypatch.setitem(COMPOSED, "on", True)
+    want = np.load(golden_path(name))
+    got = run(name)
+    for key in sorted(got):
+        np.testing.assert_allclose(got[key], want[key], rtol=0.0, atol=TOL, err_msg=key)
 
 
 def test_golden_runs_exercise_what_they_pin():
