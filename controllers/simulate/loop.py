@@ -11,6 +11,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from maps.kinematics import arc_complex, series_ok
+from maps.world import has_obstacles
 
 from ..errors import ControllerValueError, InvalidCommandError
 from ..graph import CommGraph
@@ -138,8 +139,7 @@ class Simulation(SensingMixin, StopTestsMixin, RecorderMixin, HooksMixin):
         self.use_hand = (fp == "hand") or (fp == "auto" and self.controller.kind == "smc")
         if self.use_hand and self.controller.kind == "tsmc":
             raise ControllerValueError("formation_point 'hand' is only meaningful with the SMC (hand-point) law")
-        self._has_obstacles = world is not None and (len(getattr(world, "primitives", ())) > 0
-                                                     or getattr(world, "grid", None) is not None)
+        self._has_obstacles = has_obstacles(world)
         self._clearance = Clearance(world) if self._has_obstacles else None
         self.moving = tuple(moving or ())
         """Moving discs (``position(t)``, ``radius``: maps.moving.MovingDisc): seen by the LiDAR, collided with."""
