@@ -103,9 +103,11 @@ from __future__ import annotations
 
 import cmath
 import math
-from dataclasses import dataclass, fields, replace
+from dataclasses import dataclass, replace
 
 import numpy as np
+
+from maps.params import params_from_mapping
 
 from .errors import ControllerError, ControllerValueError
 
@@ -224,13 +226,10 @@ class ApfParams:
         return self if method == "novel" else self.classic()
 
     @classmethod
-    def from_mapping(cls, values) -> "ApfParams":
-        """Build from a scenario's ``parameters.apf`` mapping; unknown names are errors."""
-        names = {f.name for f in fields(cls)}
-        bad = sorted(set(values) - names)
-        if bad:
-            raise ApfValueError(f"unknown APF parameter(s) {bad}; known: {sorted(names)}")
-        return cls(**dict(values))
+    def from_mapping(cls, values, *, where: str = "", base: "ApfParams | None" = None) -> "ApfParams":
+        """Build from a scenario's ``parameters.apf`` mapping (updating ``base``, default the defaults);
+        unknown names are errors (:func:`maps.params.params_from_mapping`; ``where`` names the mapping)."""
+        return params_from_mapping(cls, values, where=where, base=base, error=ApfValueError, noun="APF parameter")
 
 
 # --------------------------------------------------------------------------- factor functions
@@ -814,11 +813,7 @@ def make_apf(method: str = "novel", *, variant: str = "lidar", world=None, param
         raise ApfValueError(f"unknown APF variant {variant!r}; expected one of {', '.join(VARIANTS)}")
     p = params if params is not None else ApfParams()
     if overrides:
-        names = {f.name for f in fields(ApfParams)}
-        bad = sorted(set(overrides) - names)
-        if bad:
-            raise ApfValueError(f"unknown APF parameter(s) {bad}; known: {sorted(names)}")
-        p = replace(p, **dict(overrides))
+        p = ApfParams.from_mapping(overrides, base=p)
     if variant == "lidar":
         return LidarApf(p, method, body_radius=body_radius, sensor=lidar)
     return ObstacleApf(p, world, method, body_radius=body_radius)

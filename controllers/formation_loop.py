@@ -79,6 +79,7 @@ from dataclasses import dataclass, fields, replace
 
 import numpy as np
 
+from maps.params import params_from_mapping
 from maps.topology import topology_adjacency
 
 from .errors import ControllerValueError
@@ -135,14 +136,9 @@ class LoopParams:
                                        f"({self.leash_full} m)")
 
     @classmethod
-    def from_mapping(cls, values: Mapping | None) -> "LoopParams":
-        """Build from a mapping; unknown names are an error."""
-        d = dict(values or {})
-        names = {f.name for f in fields(cls)}
-        bad = sorted(set(d) - names)
-        if bad:
-            raise ControllerValueError(f"unknown loop parameter(s) {', '.join(bad)}; known: {', '.join(sorted(names))}")
-        return cls(**d)
+    def from_mapping(cls, values: Mapping | None, *, where: str = "") -> "LoopParams":
+        """Build from a mapping; unknown names are an error (:func:`maps.params.params_from_mapping`)."""
+        return params_from_mapping(cls, values, where=where, error=ControllerValueError, noun="loop parameter")
 
 
 def _finite_or_none(x):

@@ -74,10 +74,11 @@ Parameter dataclasses carry the thesis defaults (η = 0.1, β = 0.001, c = 1).
 from __future__ import annotations
 
 from collections.abc import Mapping
-from dataclasses import dataclass, fields, replace
+from dataclasses import dataclass, fields
 
 import numpy as np
 
+from maps.params import field_path, known_names, params_from_mapping
 from maps.validate import check_fields
 
 from .errors import ControllerValueError
@@ -240,20 +241,25 @@ class ControllerConfig:
                 "ground": {f.name: getattr(self.ground, f.name) for f in fields(self.ground)}}
 
 
-def make_controller(kind: str = "tsmc", overrides: Mapping | None = None) -> ControllerConfig:
+def make_controller(kind: str = "tsmc", overrides: Mapping | None = None, *, where: str = "") -> ControllerConfig:
     """Default controller of ``kind`` with flat overrides.
 
     A plain name (``eta``) sets that field in every law that has it; a
     prefixed name (``quad_eta``, ``ground_k1``) only in that law.  Unknown
-    names raise, listing the valid ones.
+    names raise, listing the valid ones; each law's values go through
+    :func:`maps.params.params_from_mapping` (``where`` names the section in errors).
     """
     if kind not in CONTROLLER_KINDS:
         raise ControllerValueError(f"controller kind must be one of {', '.join(CONTROLLER_KINDS)}, got {kind!r}")
     quad, ground = (QuadSMCParams(), GroundSMCParams()) if kind == "smc" else (QuadTSMCParams(), GroundTSMCParams())
-    qn = {f.name for f in fields(quad)}
-    gn = {f.name for f in fields(ground)}
+    qn, gn = set(known_names(type(quad))), set(known_names(type(ground)))
     qkw, gkw = {}, {}
+    if overrides is not None and not isinstance(overrides, Mapping):
+        raise ControllerValueError(f"{where + ': ' if where else ''}expected a mapping name -> value, "
+                                   f"got {type(overrides).__name__}")
     for name, val in (overrides or {}).items():
+        if not isinstance(name, str):
+            name = repr(name)
         if name.startswith("quad_") and name[5:] in qn:
             qkw[name[5:]] = val
         elif name.startswith("ground_") and name[7:] in gn:
@@ -265,13 +271,11 @@ def make_controller(kind: str = "tsmc", overrides: Mapping | None = None) -> Con
                 gkw[name] = val
         else:
             valid = sorted(qn | gn | {f"quad_{x}" for x in qn} | {f"ground_{x}" for x in gn})
-            raise ControllerValueError(f"unknown {kind} controller parameter {name!r}; valid: {', '.join(valid)}")
-    try:
-        return ControllerConfig(kind=kind, quad=replace(quad, **qkw), ground=replace(ground, **gkw))
-    except (TypeError, ValueError) as exc:
-        if isinstance(exc, ControllerValueError):
-            raise
-        raise ControllerValueError(f"bad controller parameter value: {exc}") from exc
+            at = f"{field_path(where, name)}: " if where else ""
+            raise ControllerValueError(f"{at}unknown {kind} controller parameter {name!r}; valid: {', '.join(valid)}")
+    kw = dict(where=where, error=ControllerValueError, noun="controller parameter")
+    return ControllerConfig(kind=kind, quad=params_from_mapping(type(quad), qkw, base=quad, **kw),
+                            ground=params_from_mapping(type(ground), gkw, base=ground, **kw))
 
 
 # ---------------------------------------------------------------- quadrotor

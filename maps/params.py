@@ -16,9 +16,10 @@
   (in ``base``) or annotation is a dataclass is parsed recursively, its path
   extended by the field name (``controller.quad.eta``);
 * **validation** is the class's own ``__post_init__``; a ``ValueError`` /
-  ``TypeError`` it raises gets the field path prefixed: the exception keeps
-  its type when it already is an ``error`` (its ``args`` are rewritten), any
-  other one is re-raised as ``error`` (``bad <noun> value: ...``).  The field named is the first field
+  ``TypeError`` it raises gets the field path prefixed: a package's own
+  exception (anything but a built-in one) keeps its type (its ``args`` are
+  rewritten), a built-in one (``float('abc')``) is re-raised as ``error``
+  (``bad <noun> value: ...``).  The field named is the first field
   of the mapping that the message mentions (as a word), else the only key
   of the mapping when it has one, else the mapping's own path.
 
@@ -154,13 +155,14 @@ def params_from_mapping(cls, mapping, *, where: str = "", base=None, error: type
     try:
         return dataclasses.replace(base_obj, **kw) if base_obj is not None else cls(**kw)
     except (ValueError, TypeError) as exc:
-        if not where and isinstance(exc, error):
+        own = isinstance(exc, error) or type(exc).__module__ != "builtins"  # the class's (package's) own error
+        if not where and own:
             raise
         key = _named_field(str(exc), kw)
         if key is None and len(mapping) == 1:  # one value set: it is the one that does not fit
             key = next(iter(mapping))
         pre = _prefix(field_path(where, key) if key else where) if where else ""
-        if isinstance(exc, error):
+        if own:
             exc.args = (pre + str(exc),) + tuple(exc.args[1:])
             raise
         what = "value" if noun == "key" else f"{noun} value"

@@ -54,6 +54,7 @@ from typing import Callable, Mapping
 import numpy as np
 
 from maps.outcome import Outcome, PlanStatus
+from maps.params import params_from_mapping
 from maps.sdf import SignedDistanceField
 from maps.validate import positive
 
@@ -262,18 +263,14 @@ class PlannerParams:
                 raise exc(f"{name} = {v!r} is out of range: it must lie in [{lo:g}, {hi:g}]")
 
     @classmethod
-    def from_dict(cls, d: Mapping) -> "PlannerParams":
-        """Build from a mapping (e.g. a scenario's ``parameters.planner`` section); unknown keys are errors."""
-        names = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(d) - names)
-        if unknown:
-            raise InvalidParameterError(f"unknown planner parameter(s) {unknown}; known: {sorted(names)}")
-        kw = dict(d)
-        for name in ("n_support", "check_inter", "max_iterations", "slice_intervals", "route_candidates", "max_support"):  # YAML/JSON numbers may arrive as floats
-            v = kw.get(name)
-            if isinstance(v, float) and v.is_integer():
-                kw[name] = int(v)
-        return cls(**kw)
+    def from_dict(cls, d: Mapping, *, where: str = "", base: "PlannerParams | None" = None) -> "PlannerParams":
+        """Build from a mapping (e.g. a scenario's ``parameters.planner`` section); unknown keys are errors.
+
+        :func:`maps.params.params_from_mapping` (integral floats from YAML/JSON become ints; ``where``
+        names the mapping in errors; ``base`` an instance the mapping updates, default the defaults).
+        """
+        return params_from_mapping(cls, d, where=where, base=base, error=InvalidParameterError,
+                                   noun="planner parameter")
 
 
 # --------------------------------------------------------------------------- problem

@@ -61,6 +61,7 @@ from functools import partial
 import numpy as np
 
 from maps import SignedDistanceField, wrap_angle
+from maps.params import params_from_mapping
 from maps.kinematics import arc as _arc
 from maps.outcome import Outcome, PlanStatus
 from maps.validate import positive
@@ -156,8 +157,9 @@ class RefineParams:
         object.__setattr__(self, "allow_reverse", bool(self.allow_reverse))
 
     @classmethod
-    def for_robot(cls, preset: str, **overrides) -> "RefineParams":
-        """Limits and body radius from a SPEC §1.1 preset ("burger", "waffle", "mixed"), then overrides."""
+    def for_robot(cls, preset: str, *, where: str = "", **overrides) -> "RefineParams":
+        """Limits and body radius from a SPEC §1.1 preset ("burger", "waffle", "mixed"), then overrides
+        (:func:`maps.params.params_from_mapping`: unknown names are errors; ``where`` names them in errors)."""
         if preset not in ROBOT_PRESETS:
             raise InvalidParameterError(f"unknown robot preset {preset!r}; expected one of {sorted(ROBOT_PRESETS)}")
         v, w, r = ROBOT_PRESETS[preset]
@@ -167,7 +169,7 @@ class RefineParams:
         elif "robot_radius" not in overrides:
             raise InvalidParameterError("the 'mixed' preset needs robot_radius= (body radius of this robot)")
         kw.update(overrides)
-        return cls(**kw)
+        return params_from_mapping(cls, kw, where=where, error=InvalidParameterError, noun="refine parameter")
 
 
 def _ro(a) -> np.ndarray:

@@ -508,8 +508,9 @@ def run_demo(cfg: DemoConfig, stop: threading.Event | None = None) -> DemoResult
     source = client.scenario_source(cfg.scenario) if not bundled else {"scenario": cfg.scenario}
     team = sc.name
     ids = list(sc.ids)
-    tol = float(cfg.goal_tolerance_m if cfg.goal_tolerance_m is not None
-                else sc.section("sim").get("goal_tolerance", 0.15))
+    from .compose import demo_goal_tolerance_m
+
+    tol = demo_goal_tolerance_m(sc, cfg.goal_tolerance_m)  # server.compose: one default (0.15 m)
     pass_tol = float(cfg.pass_tolerance_m if cfg.pass_tolerance_m is not None else 2.0 * tol)
     procs: dict[str, ManagedProcess] = {}
     all_procs: list[ManagedProcess] = []

@@ -89,6 +89,7 @@ from typing import Any, Callable
 from maps.errors import MapFileNotFoundError
 
 from . import errors as E
+from .compose import planner_options
 from .config import ServiceConfig
 from .keyexpr import Keys, is_valid_id
 from .client import _callback, cancel_key
@@ -456,7 +457,7 @@ class ScenarioResolver:
                 f"{cells * terms:.3g}, above limits.max_sdf_work = {lim.max_sdf_work:.3g}; use fewer obstacles or a "
                 "coarser resolution")
         # ---- the problem
-        params = {**sc.section("planner"), **req.options.planner}
+        params = planner_options(sc, req.options.planner)
         ns = _int_param(params, "n_support", DEFAULT_N_SUPPORT, "options.planner.n_support")
         if ns < 2:
             raise E.InvalidMessageError(f"n_support must be an integer >= 2, got {ns!r}", path="options.planner.n_support")
@@ -1009,7 +1010,7 @@ class PlannerService:
                 raise E.PlanInterruptedError("TIMED_OUT", f"the time budget of {timeout:g} s ran out while reading the "
                                                           "scenario")
             team = req.team or (sc.name if is_valid_id(sc.name) else "team")
-            params = {**sc.section("planner"), **req.options.planner}
+            params = dict(planner_options(sc, req.options.planner))
             plan_id = self._next_plan_id()
             if ctx is not None:
                 ctx["plan_id"] = plan_id

@@ -117,6 +117,7 @@ from planner.errors import InvalidProblemError
 from planner.sequence import LegResult, SequenceResult, plan_sequence
 
 from . import errors as E
+from .compose import control_period_s, planner_options, planner_where, refine_params, sim_t_max
 
 __all__ = ["PlanSetup", "LegSetup", "PlanOutcome", "world_sdf", "set_sdf_cache_bytes", "sdf_cache_bytes", "build_problem", "plan_scenario", "trajectory_document",
            "assign_roles_hook", "select_leader_slots", "formation_comparison", "derive_follower", "display_problem",
@@ -395,7 +396,7 @@ def _select(offs: np.ndarray, centre, goal) -> tuple[np.ndarray, str]:
 
 
 def _explicit(name: str, sc, overrides) -> bool:
-    return name in (overrides or {}) or name in sc.section("planner")
+    return name in planner_options(sc, overrides)
 
 
 class _Builder:
@@ -494,7 +495,7 @@ def build_problem(scenario, *, use_formation: bool = True, overrides: dict | Non
     """The :class:`PlanSetup` for a scenario: every leg's problem(s) (see the module doc).  ``check``: run
     between the SDF build's blocks (:func:`world_sdf`); it may raise to abort (deadline, cancel flag)."""
     sc = scenario
-    prm = PlannerParams.from_dict({**sc.section("planner"), **(overrides or {})})
+    prm = PlannerParams.from_dict(planner_options(sc, overrides), where=planner_where(sc, overrides))
     if not use_formation:
         prm = dataclasses.replace(prm, use_formation=False)
     if not (isinstance(reference_step_s, (int, float)) and math.isfinite(reference_step_s) and reference_step_s > 0):
@@ -606,7 +607,7 @@ def _reference_legs(sc, ref, prm, b, layers, nominal, agent_of, slot_of, off_of,
 
     spec = b.spec
     typ = sc.reference["type"]
-    t_max = float(sc.section("sim").get("t_max", 100.0))
+    t_max = sim_t_max(sc)
     T = min(t_max, reference_duration(ref))
     P0 = sample_reference(ref, np.array([0.0]))[0][0]
     if typ == "point" or not T > 0:
@@ -763,12 +764,10 @@ def _refine_leaders(setup: PlanSetup, result: PlanResult, progress=None) -> tupl
     whole control steps, ``RefineParams.control_period_s``) and no reversing unless the scenario's TSMC allows it
     (``controller.allow_reverse``; the heading-aware TSMC follows θ_d and clamps v ≥ 0 otherwise).
     ``progress(agent, k, n)`` is called before the k-th (0-based) of the n agents is refined."""
-    from planner.refine import RefineParams, refine
+    from planner.refine import refine
 
     spec = {a.id: a for a in setup.scenario.agents}
-    ctrl = setup.scenario.section("controller")
-    reverse = bool(ctrl.get("ground_allow_reverse", ctrl.get("allow_reverse", False)))
-    period = float(setup.scenario.section("sim").get("dt", 0.02))
+    period = control_period_s(setup.scenario)
     out, notes = {}, []
     for k, aid in enumerate(result.trajectories):
         a = spec[aid]
@@ -777,10 +776,7 @@ def _refine_leaders(setup: PlanSetup, result: PlanResult, progress=None) -> tupl
         if not a.is_ground:
             notes.append(f"{aid}: not a ground robot, not refined")
             continue
-        preset = a.type if a.type in ("burger", "waffle") else "mixed"
-        prm = RefineParams.for_robot(preset, robot_radius=a.radius, v_max=a.v_max, omega_max=a.omega_max,
-                                     allow_reverse=reverse, control_period_s=period,
-                                     max_step_s=max(RefineParams.max_step_s, period))
+        prm = refine_params(setup.scenario, a, period=period)
         out[aid] = refine(result.trajectories[aid], theta0=float(a.start[2]), params=prm, sdf=setup.problem.sdf)
     return out, notes
 
@@ -788,7 +784,7 @@ def _refine_leaders(setup: PlanSetup, result: PlanResult, progress=None) -> tupl
 def _refine_nodes(setup: PlanSetup, result: PlanResult) -> int:
     """Refinement nodes ``_refine_leaders`` would make: per ground agent, its horizon over the control period."""
     spec = {a.id: a for a in setup.scenario.agents}
-    period = float(setup.scenario.section("sim").get("dt", 0.02))
+    period = control_period_s(setup.scenario)
     if not (period > 0 and math.isfinite(period)):
         return 1 << 62
     n = 0

@@ -11,6 +11,8 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, fields
 
+from maps.params import params_from_mapping
+
 from ..errors import ControllerValueError
 
 __all__ = ["FormationParams"]
@@ -119,15 +121,9 @@ class FormationParams:
         return 2.0 * self.body_radius + self.clearance
 
     @classmethod
-    def from_section(cls, section, **overrides) -> "FormationParams":
-        """Build from a scenario ``parameters.formation`` mapping; unknown names are an error."""
+    def from_section(cls, section, *, where: str = "", **overrides) -> "FormationParams":
+        """Build from a scenario ``parameters.formation`` mapping, then ``overrides``; unknown names are an
+        error (:func:`maps.params.params_from_mapping`; ``where`` names the section in errors)."""
         d = dict(section or {})
         d.update(overrides)
-        names = {f.name for f in fields(cls)}
-        unknown = sorted(k for k in d if k not in names)
-        if unknown:
-            raise ControllerValueError(
-                f"unknown formation parameter(s) {', '.join(unknown)}; known: {', '.join(sorted(names))}")
-        if "n_neighbours" in d and isinstance(d["n_neighbours"], float) and d["n_neighbours"].is_integer():
-            d["n_neighbours"] = int(d["n_neighbours"])
-        return cls(**d)
+        return params_from_mapping(cls, d, where=where, error=ControllerValueError, noun="formation parameter")

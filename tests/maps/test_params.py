@@ -173,3 +173,23 @@ def test_infinite_values_reach_the_class_unchanged():
         rate: float = 1.0
 
     assert math.isinf(params_from_mapping(Rate, {"rate": math.inf}).rate)
+
+
+class OtherError(ValueError):
+    """A package error that is not a subclass of the caller's ``error`` (NonFiniteInputError beside InvalidParameterError)."""
+
+
+@dataclass(frozen=True, kw_only=True)
+class Finite:
+    x: float = 0.0
+
+    def __post_init__(self):
+        if not math.isfinite(self.x):
+            raise OtherError(f"x must be finite, got {self.x!r}")
+
+
+def test_a_package_error_of_another_type_keeps_its_type():
+    with pytest.raises(OtherError, match=r"^x must be finite, got nan$"):
+        params_from_mapping(Finite, {"x": math.nan}, error=GainError)
+    with pytest.raises(OtherError, match=r"^f: p\.x: x must be finite"):
+        params_from_mapping(Finite, {"x": math.nan}, where="f: p", error=GainError)
