@@ -200,11 +200,9 @@ def compose(scenario, *, controller: str = "tsmc", options: Mapping | None = Non
                 "control_period_s": control_period_s(sc), "demo_goal_tolerance_m": demo_goal_tolerance_m(
                     sc, demo_goal_tolerance)}
     if "sim" in parts:
-        from controllers.errors import ControllerValueError
         from controllers.simulate import SimConfig
 
-        kw["sim"] = params_from_mapping(SimConfig, sc.section("sim"), where=_where(sc, "sim"),
-                                        error=ControllerValueError, noun="sim parameter")
+        kw["sim"] = SimConfig.from_overrides(sc.section("sim"), where=_where(sc, "sim"))
     if "controller" in parts:
         from controllers.sliding_mode import make_controller
 

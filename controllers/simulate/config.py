@@ -3,10 +3,11 @@
 from __future__ import annotations
 
 from collections.abc import Mapping
-from dataclasses import dataclass, fields
+from dataclasses import dataclass
 
 import numpy as np
 
+from maps.params import params_from_mapping
 from maps.validate import check_fields
 
 from ..errors import ControllerValueError
@@ -84,15 +85,11 @@ class SimConfig:
         object.__setattr__(self, "seed", int(self.seed))
 
     @classmethod
-    def from_overrides(cls, overrides: Mapping | None, **base) -> "SimConfig":
-        """Defaults, then ``base``, then ``overrides`` (e.g. a scenario's ``sim`` section); unknown names raise."""
-        names = {f.name for f in fields(cls)}
-        kw = dict(base)
-        for k, v in (overrides or {}).items():
-            if k not in names:
-                raise ControllerValueError(f"unknown sim parameter {k!r}; valid: {', '.join(sorted(names))}")
-            kw[k] = v
-        return cls(**kw)
+    def from_overrides(cls, overrides: Mapping | None, *, where: str = "", **base) -> "SimConfig":
+        """Defaults, then ``base``, then ``overrides`` (e.g. a scenario's ``sim`` section); unknown names raise
+        (:func:`maps.params.params_from_mapping`; ``where`` names the section in errors)."""
+        return params_from_mapping(cls, overrides, where=where, base=base, error=ControllerValueError,
+                                   noun="sim parameter")
 
 
 @dataclass(frozen=True, kw_only=True)
