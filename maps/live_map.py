@@ -576,3 +576,22 @@ class LiveMap:
     def __repr__(self) -> str:
         return (f"LiveMap(shape={self.shape}, resolution={self.resolution}, origin={self.origin.tolist()}, "
                 f"tile={self.tile}, observed={int(self.observed().sum())} cells)")
+
+
+def first_approach(live, tracks, t_from: float, *, step: float, persist_s: float, trigger_m: float) -> float | None:
+    """[s] first time from ``t_from`` at which one of ``tracks`` — ``(trajectory, body radius)`` pairs, sampled every
+    ``step`` s — comes within ``trigger_m`` (beyond its radius) of a cell of ``live`` occupied for ``persist_s``
+    (:meth:`maps.live_map.LiveMap.persistent`); None when none does.  The replan trigger of the service and of
+    tvf sim's replanning hook (reproductions.replan)."""
+    t_hit = None
+    for tr, radius in tracks:
+        t_end = float(tr.times[-1])
+        ts = np.arange(max(t_from, float(tr.times[0])), t_end, step)
+        if not len(ts):
+            continue
+        P = np.asarray(tr.sample(ts)[0], dtype=float).reshape(len(ts), -1)[:, :2]
+        d = live.distance_to_persistent(P, persist_s) - 0.5 * live.resolution
+        near = np.flatnonzero(d - radius < trigger_m)
+        if len(near):
+            t_hit = float(ts[near[0]]) if t_hit is None else min(t_hit, float(ts[near[0]]))
+    return t_hit

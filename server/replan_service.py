@@ -36,6 +36,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from maps.live_map import first_approach  # noqa: F401  (the trigger; re-exported)
+
 from .schema import AgentTrajectory, LidarScan
 
 log = logging.getLogger("tvf.replan")
@@ -59,7 +61,7 @@ class ReplanSettings:
     """[s, team time] at most one replan per interval (noisy scans must not start a storm)."""
     persist_s: float = 3.0
     """[s, team time] only observed cells occupied without a break this long trigger (a walking person is the
-    APF's; see server.experiments.replan.ReplanParams.persist_s)."""
+    APF's; see reproductions.replan.ReplanParams.persist_s)."""
     scan_hz: float = 5.0
     """[Hz, wall] scans taken per agent (the rest are dropped)."""
     max_updates: int = 10
@@ -98,25 +100,6 @@ class ClockFit:
             return None
         k = float((ds * (P[:, 1] - P[:, 1].mean())).sum() / (ds * ds).sum())
         return float(P[:, 1].mean() + k * (wall - s0))
-
-
-def first_approach(live, tracks, t_from: float, *, step: float, persist_s: float, trigger_m: float) -> float | None:
-    """[s] first time from ``t_from`` at which one of ``tracks`` — ``(trajectory, body radius)`` pairs, sampled every
-    ``step`` s — comes within ``trigger_m`` (beyond its radius) of a cell of ``live`` occupied for ``persist_s``
-    (:meth:`maps.live_map.LiveMap.persistent`); None when none does.  The replan trigger of the service and of
-    tvf sim's replanning hook (server.experiments.replan)."""
-    t_hit = None
-    for tr, radius in tracks:
-        t_end = float(tr.times[-1])
-        ts = np.arange(max(t_from, float(tr.times[0])), t_end, step)
-        if not len(ts):
-            continue
-        P = np.asarray(tr.sample(ts)[0], dtype=float).reshape(len(ts), -1)[:, :2]
-        d = live.distance_to_persistent(P, persist_s) - 0.5 * live.resolution
-        near = np.flatnonzero(d - radius < trigger_m)
-        if len(near):
-            t_hit = float(ts[near[0]]) if t_hit is None else min(t_hit, float(ts[near[0]]))
-    return t_hit
 
 
 class TeamReplanner:

@@ -1,317 +1,33 @@
-"""`tvf bench replan`: a team discovers obstacles its map did not have and is replanned with iSAM2 (issue 16).
+"""``tvf bench replan`` with the service's planner: :mod:`reproductions.replan` with ``plan_scenario`` bound to
+:func:`server.planning.plan_scenario` (imported on first use).
 
-Each bundled ``replan_*`` scenario has obstacles in its world that the planner's map lacks
-(``world.unmapped``).  The run is ``tvf sim``'s closed loop (TSMC + novel APF, followers keeping the planned
-formation) with a replanning formation hook, :class:`ReplanningLeaders`:
-
-* every ``scan_period`` the ground robots' LiDAR scans (LDS-01, cast against the *true* world) go into a
-  :class:`maps.live_map.LiveMap` of the team (static map + log-odds observations, incremental SDF);
-* **triggers** — when the map changed and the leaders' remaining planned trajectories come within
-  ``trigger_m`` (half the planner's ε) of an observed cell occupied for ``persist_s`` (what stays: a walking
-  person's cells are freed again within seconds and left to the APF), or a leader left a ``tube_m`` tube
-  around its plan — a replan is asked for, at most one per ``min_interval_s`` (no storm from noisy scans);
-* the :class:`planner.replan.IncrementalPlanner` (iSAM2) replans from a switch time ``switch_lead_s`` ahead
-  (the trajectories match there in position and velocity), falling back to a batch replan with the global
-  route search when the incremental solution stays in collision; the hook swaps the leaders' references.
-
-Per scenario three runs: **replan** (above), **known map** (the obstacles in the planner's map from the
-start: the reference time) and **APF only** (the original plan tracked with the APF and no replanning).
-Latency = wall time from the start of the scan step that revealed the obstacle to the new trajectories in
-the hook (live-map update, SDF, trigger, replan).  ``incremental_over_batch`` = median over replans of the
-replan time / a batch ``planner.plan`` from the same switch states on the same field, timed in the same run.
+Every other name is the reproduction's (re-exported); :data:`server.commands.bench.SUITES` runs this module's
+:func:`bench`, ``tvf sim`` and ``tvf bench e2e`` its :func:`replanning_hook`.
 """
 from __future__ import annotations
 
-import dataclasses
-import math
-import statistics
-import time
-from dataclasses import dataclass
+from functools import partial
 
-import numpy as np
+from reproductions import replan as _impl
+from reproductions.replan import *  # noqa: F401,F403
 
-from controllers.formation_loop import PlannedLeadersFormation
-
-__all__ = ["ReplanParams", "ReplanningLeaders", "CASES", "replanning_hook", "run_case", "bench", "markdown_table"]
-
-CASES = ("replan_box", "replan_gap_closed", "replan_wall", "replan_person")
+__all__ = list(_impl.__all__)
 
 
-@dataclass(frozen=True, kw_only=True)
-class ReplanParams:
-    scan_period: float = 0.2
-    """[s] LiDAR period (LDS-01 5 Hz)."""
-    switch_lead_s: float = 0.5
-    """[s] the new trajectories take over this long after the scan that asked for them (≥ the replan latency)."""
-    trigger_m: float | None = None
-    """[m] remaining trajectory within this of an obstacle (beyond the body radius) after the map changed triggers;
-    None: half the planner's ε (a replanned trajectory keeps about ε — the hinge's edge — so "within ε" would
-    fire again on every scan that touches the obstacle's tiles)."""
-    tube_m: float = 0.35
-    """[m] a leader farther than this from its planned position triggers a replan from its own state."""
-    min_interval_s: float = 1.0
-    """[s, sim time] at most one replan per interval."""
-    persist_s: float = 3.0
-    """[s] only observed cells occupied without a break this long trigger: what stays (a box, a wall) is planned
-    around, what walks (a person, whose cells are taken and freed again within seconds) is left to the APF —
-    replanning round a moving obstacle's current cells chases it (measured on replan_person: 26 replans and a
-    collision at 0 s, none with the filter)."""
-    horizon_check_s: float = 0.1
-    """[s] sampling step of the remaining trajectory in the trigger test."""
-    max_updates: int = 10
-    """iSAM2 updates per replan before the incremental solution counts as stuck (then: batch fallback)."""
-    measure_batch: bool = False
-    """Also time a batch planner.plan from the same switch states at every replan (benchmarks)."""
+def plan_scenario(scenario, **kwargs):
+    """:func:`server.planning.plan_scenario` (imported here on first use: the planner loads only when planning)."""
+    from server.planning import plan_scenario as plan
+
+    return plan(scenario, **kwargs)
 
 
-class ReplanningLeaders(PlannedLeadersFormation):
-    """:class:`PlannedLeadersFormation` whose leaders are replanned on a live map (module docstring)."""
-
-    needs_points = False
-
-    def __init__(self, scenario, setup, result, params: ReplanParams = ReplanParams(), *, shape_leaders=None,
-                 forward=None):
-        from maps.live_map import LiveMap
-        from maps.raycast import LidarSpec, RayCaster
-        from planner.replan import IncrementalPlanner
-
-        ids = scenario.ids
-        self.agent_ids = list(setup.problem.agents[i].id for i in range(len(setup.problem.agents)))
-        offsets = np.array([setup.offsets[a] for a in ids], dtype=float)
-        trajs = {ids.index(a): result.trajectories[a] for a in self.agent_ids}
-        super().__init__(offsets, trajs, shape_leaders=shape_leaders, forward=forward)
-        self.params = params
-        self.scan_period = params.scan_period
-        self.scenario = scenario
-        self.problem = setup.problem
-        self.spec = LidarSpec()
-        self.caster = RayCaster(scenario.world)  # the true world: what the LiDARs see
-        self.live = LiveMap.from_world(scenario.map_world, scenario.resolution)
-        self.live.sdf()
-        self.planner = IncrementalPlanner(setup.problem, result)
-        self.ground = np.array([a.type != "crazyflie" for a in scenario.agents])
-        self.radius = {ag.id: float(ag.radius) for ag in setup.problem.agents}
-        self.trigger_m = params.trigger_m if params.trigger_m is not None else 0.5 * float(setup.problem.params.epsilon)
-        self.events: list[dict] = []
-        self.pending: list = []   # changed boxes since the last replan
-        self._next_scan = 0.0
-        self._last_replan = -math.inf
-
-    def reset(self, sim) -> None:
-        super().reset(sim)
-        self._next_scan = 0.0
-
-    def __call__(self, t, positions, headings, points):
-        if t >= self._next_scan - 1e-9:
-            self._next_scan = t + self.scan_period
-            self._sense(t, np.asarray(positions, dtype=float), np.asarray(headings, dtype=float))
-        return super().__call__(t, positions, headings, points)
-
-    # ------------------------------------------------------------------ sensing and triggers
-    def _sense(self, t: float, X: np.ndarray, H: np.ndarray) -> None:
-        from maps.raycast import scan
-
-        w0 = time.perf_counter()
-        g = np.flatnonzero(self.ground)
-        poses = np.column_stack([X[g], H[g]])
-        from maps.moving import discs_at
-
-        movers = discs_at(self.scenario.moving, t) if self.scenario.moving else None  # people the LiDAR sees
-        R = scan(poses, self.caster, self.spec, movers, self_index=np.full(len(poses), -1))
-        sp = self.spec
-        changed = False
-        for pose, r in zip(poses, np.atleast_2d(R)):
-            changed |= bool(self.live.integrate_scan(pose, r, 0.0, sp.angle_increment, sp.range_min, sp.range_max, t))
-        if changed:
-            sdf = self.live.sdf()
-            self.pending.extend(self.live.last_update.boxes)
-        why = None
-        if self.pending and self._near_obstacle(t):
-            why = "obstacle"
-        off = self._off_tube(t, X)
-        if off and why is None:
-            why = "tube"
-        if why is None or t - self._last_replan < self.params.min_interval_s:
-            return
-        self._replan(t, w0, why, X if off else None)
-
-    def _near_obstacle(self, t: float) -> bool:
-        """A leader's remaining trajectory passes within trigger_m (beyond its radius) of a persistent observed cell."""
-        from server.replan_service import first_approach
-
-        p = self.params
-        tracks = ((self.trajectories[int(i)], self.radius[self.ids[int(i)]]) for i in self.leaders)
-        return first_approach(self.live, tracks, t, step=p.horizon_check_s, persist_s=p.persist_s,
-                              trigger_m=self.trigger_m) is not None
-
-    def _off_tube(self, t: float, X: np.ndarray) -> dict:
-        out = {}
-        if t >= self.end_time:  # the plan has ended: nothing left to replan
-            return out
-        for i in self.leaders:
-            p, v, _ = self.trajectories[int(i)].sample(t)
-            if float(np.hypot(*(X[int(i)] - np.asarray(p)[:2]))) > self.params.tube_m:
-                out[int(i)] = (X[int(i)], np.asarray(v)[:2])
-        return out
-
-    # ------------------------------------------------------------------ replanning
-    def _replan(self, t: float, w0: float, why: str, X) -> None:
-        from planner import plan
-        from planner.errors import PlannerError
-
-        sdf = self.live.sdf()
-        t_sw = t + self.params.switch_lead_s
-        states = None
-        if X is not None:  # a leader left its tube: start from where the leaders are (velocity from the plan)
-            states = {}
-            for i in self.leaders:
-                p, v, _ = self.trajectories[int(i)].sample(t_sw)
-                states[self.ids[int(i)]] = np.concatenate([X[int(i)], np.asarray(v)[:2]])
-        regions = np.asarray(self.pending, dtype=float).reshape(-1, 4) if self.pending else None
-        res = self.planner.replan(sdf, t_switch=t_sw, regions=regions, states=states, max_updates=self.params.max_updates)
-        latency = time.perf_counter() - w0
-        ev = {"t": round(t, 3), "why": why, "mode": res.mode, "status": str(res.status.value), "t_switch": res.t_switch,
-              "replan_ms": round(1e3 * res.time_s, 2), "latency_ms": round(1e3 * latency, 2),
-              "updates": res.updates, "factors_replaced": res.factors_replaced,
-              "switch_error_m": res.switch_error_m, "switch_error_m_s": res.switch_error_m_s,
-              "min_clearance_m": round(res.min_clearance_m, 4) if math.isfinite(res.min_clearance_m) else None}
-        if self.params.measure_batch and res.mode != "none":
-            k = res.k_switch
-            agents = tuple(dataclasses.replace(ag, start=res.trajectories[ag.id].states[k, :2],
-                                               start_velocity=res.trajectories[ag.id].states[k, 2:])
-                           for ag in self.problem.agents)
-            sub = dataclasses.replace(self.problem, sdf=sdf, agents=agents,
-                                      params=dataclasses.replace(self.problem.params, time_scaling=False))
-            b0 = time.perf_counter()
-            try:
-                plan(sub)
-                ev["batch_ms"] = round(1e3 * (time.perf_counter() - b0), 2)
-            except PlannerError as exc:  # the batch planner refuses this start / goal on this map: no figure
-                ev["batch_error"] = str(exc)
-        self.planner.prepare()  # after a batch fallback: the new plan's graph, off the latency (as the service does)
-        self.events.append(ev)
-        self._last_replan = t
-        if res.succeeded:
-            self.pending = []
-            self.set_trajectories({self.ids.index(a): tr for a, tr in res.trajectories.items()})
-            self.end_time = max(self.end_time, max(float(tr.times[-1]) for tr in res.trajectories.values()))
-
-    def report(self) -> dict:
-        out = super().report()
-        out.update(kind="replanning_leaders", replans=list(self.events))
-        return out
+replanning_hook = partial(_impl.replanning_hook, plan_scenario=plan_scenario)
+""":func:`reproductions.replan.replanning_hook` planning with the service."""
+run_case = partial(_impl.run_case, plan_scenario=plan_scenario)
+""":func:`reproductions.replan.run_case` planning with the service."""
+bench = partial(_impl.bench, plan_scenario=plan_scenario)
+""":func:`reproductions.replan.bench` planning with the service (``tvf bench replan``)."""
 
 
-# ---------------------------------------------------------------------- runs
-def replanning_hook(sc, params: ReplanParams = ReplanParams()):
-    """``(ReplanningLeaders, plan outcome)`` for a planned scenario: what ``tvf sim`` and ``tvf bench e2e`` run
-    for a scenario with obstacles its map lacks (``world.unmapped``)."""
-    return _hook(sc, "replan", params)
-
-
-def _hook(sc, mode: str, params: ReplanParams):
-    from server.planning import plan_scenario
-
-    scp = dataclasses.replace(sc, unmapped=()) if mode == "known" else sc
-    out = plan_scenario(scp)
-    setup, result = out.setup, out.result
-    ids = sc.ids
-    lead = [ids.index(a) for a in setup.leaders]
-    starts = np.array([a.start[:2] for a in sc.agents], dtype=float)
-    d = np.asarray(sc.goals[0], dtype=float) - starts.mean(axis=0)
-    forward = d / max(float(np.hypot(*d)), 1e-9)
-    shape = (lead[0], lead[1]) if len(lead) >= 2 else None
-    if mode == "replan":
-        return ReplanningLeaders(sc, setup, result, params, shape_leaders=shape, forward=forward), out
-    offsets = np.array([setup.offsets[a] for a in ids], dtype=float)
-    trajs = {ids.index(a): result.trajectories[a] for a in setup.leaders}
-    return PlannedLeadersFormation(offsets, trajs, shape_leaders=shape, forward=forward), out
-
-
-def run_case(name: str, mode: str = "replan", *, params: ReplanParams = ReplanParams(), dt: float | None = None) -> dict:
-    """One run of a scenario: ``mode`` replan | known | apf_only (module docstring); returns a row."""
-    from controllers.apf import apf_from_scenario
-    from controllers.formation_loop import formation_metrics
-    from controllers.simulate import simulation_from_scenario
-    from maps.scenario import load_scenario
-
-    if mode not in ("replan", "known", "apf_only"):
-        raise ValueError(f"mode must be replan, known or apf_only, got {mode!r}")
-    sc = load_scenario(name)
-    hook, out = _hook(sc, mode, params)
-    over = {"collision": "count"}
-    if dt is not None:
-        over["dt"] = dt
-    sim = simulation_from_scenario(sc, "tsmc", sim_overrides=over, avoidance=apf_from_scenario(sc, "novel"),
-                                   formation=hook)
-    res = sim.run()
-    row = {"scenario": name, "mode": mode, "plan_status": str(out.result.status.value)}
-    m = formation_metrics(res, np.arange(len(res.ids)))
-    row.update(reached=bool(m["reached"]), collisions=int(m["collisions"]), time_s=m["time_s"], status=res.status,
-               min_clearance_m=m["min_clearance_m"], formation_rms_m=m["formation_rms_m"],
-               wall_time_s=round(res.wall_time_s, 2))
-    ev = getattr(hook, "events", [])
-    row["replans"] = len(ev)
-    row["replan_events"] = ev
-    lat = [e["latency_ms"] for e in ev]
-    row["replan_latency_ms_median"] = round(statistics.median(lat), 2) if lat else None
-    ratios = [e["replan_ms"] / e["batch_ms"] for e in ev if e.get("batch_ms")]
-    row["incremental_over_batch"] = round(statistics.median(ratios), 3) if ratios else None
-    inc = [e for e in ev if e["mode"] == "incremental"]
-    r_inc = [e["replan_ms"] / e["batch_ms"] for e in inc if e.get("batch_ms")]
-    row["incremental_only_over_batch"] = round(statistics.median(r_inc), 3) if r_inc else None
-    row["incremental_latency_ms_median"] = round(statistics.median([e["latency_ms"] for e in inc]), 2) if inc else None
-    row["fallbacks"] = sum(1 for e in ev if e["mode"] == "batch")
-    row["modes"] = sorted({e["mode"] for e in ev})
-    return row
-
-
-def bench(*, cases=None, progress=None, dt: float | None = None) -> dict:
-    """``{"rows", "markdown"}``: per scenario the replan run with the known-map and APF-only figures next to it.
-    A row ``converged`` when the replanned team reached the goal without a collision."""
-    from server.commands.progress import suite_progress
-
-    names = tuple(cases) if cases else CASES
-    bad = [c for c in names if c not in CASES]
-    if bad:
-        raise ValueError(f"unknown replan scenario(s) {', '.join(bad)}; replan scenarios: {', '.join(CASES)}")
-    progress = suite_progress(progress, "replan")
-    rows = []
-    params = ReplanParams(measure_batch=True)
-    for i, name in enumerate(names):
-        progress(f"{name} replan ({i + 1}/{len(names)})", i / len(names))
-        r = run_case(name, "replan", params=params, dt=dt)
-        progress(f"{name} known map ({i + 1}/{len(names)})", (i + 0.4) / len(names))
-        k = run_case(name, "known", dt=dt)
-        progress(f"{name} APF only ({i + 1}/{len(names)})", (i + 0.7) / len(names))
-        a = run_case(name, "apf_only", dt=dt)
-        r["time_ratio_vs_known_map"] = (round(r["time_s"] / k["time_s"], 3)
-                                        if r["reached"] and k["reached"] and k["time_s"] else None)
-        r["known"] = {x: k[x] for x in ("reached", "collisions", "time_s", "status", "min_clearance_m", "formation_rms_m")}
-        r["apf_only"] = {x: a[x] for x in ("reached", "collisions", "time_s", "status", "min_clearance_m")}
-        r["converged"] = bool(r["reached"] and r["collisions"] == 0)
-        rows.append(r)
-    progress("done", 1.0)
-    return {"rows": rows, "markdown": markdown_table(rows)}
-
-
-def markdown_table(rows: list[dict]) -> str:
-    f = lambda x, fmt: "–" if x is None else format(x, fmt)  # noqa: E731
-    head = ["scenario", "reached", "collisions", "time [s]", "replans (batch fallbacks)", "latency median [ms]",
-            "incremental / batch (all replans)", "incremental-only: latency [ms], / batch", "time / known map",
-            "min clearance [m]", "formation RMS [m] (known map)", "known map: time [s]", "APF only (original plan)"]
-    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
-    for r in rows:
-        a = r["apf_only"]
-        apf = (f"{'reached' if a['reached'] else a['status']}, {a['collisions']} collisions, "
-               f"{f(a['time_s'], '.1f')} s")
-        lines.append("| " + " | ".join([
-            r["scenario"], "yes" if r["reached"] else f"**no** ({r['status']})", str(r["collisions"]),
-            f(r["time_s"], ".1f"), f"{r['replans']} ({r['fallbacks']})",
-            f(r["replan_latency_ms_median"], ".1f"), f(r["incremental_over_batch"], ".2f"),
-            (f"{f(r['incremental_latency_ms_median'], '.1f')}, {f(r['incremental_only_over_batch'], '.2f')}"
-             if r["incremental_latency_ms_median"] is not None else "–"),
-            f(r["time_ratio_vs_known_map"], ".2f"), f(r["min_clearance_m"], ".3f"),
-            f"{f(r['formation_rms_m'], '.3f')} ({f(r['known']['formation_rms_m'], '.3f')})", f(r["known"]["time_s"], ".1f"),
-            apf]) + " |")
-    return "\n".join(lines) + "\n"
+def __getattr__(name: str):
+    return getattr(_impl, name)
