@@ -1,8 +1,9 @@
 """The tracker's control (pure: no Zenoh, no tracker state): the control laws, the APF call, braking, height.
 
-* :func:`build_control` — what one agent's control needs from its scenario (:class:`ControlSetup`): the TSMC
-  gains (``parameters.controller``), the LiDAR (``parameters.lidar``) and the novel LiDAR APF
-  (``parameters.apf``) of a ground robot, the quadrotor model, the body radius and the world's SDF;
+* :func:`build_control` — what one agent's control needs (:class:`ControlSetup`) from its scenario's typed configs
+  (:func:`server.compose.compose`): the TSMC gains (``parameters.controller``), the LiDAR (``parameters.lidar``)
+  and the novel LiDAR APF (``parameters.apf``) of a ground robot, the quadrotor model, the body radius and the
+  world's SDF;
 * :func:`ground_command` — the 2WMR TSMC of SPEC §3.4 (:func:`controllers.sliding_mode.ground_tsmc_complex`)
   towards the desired point ``(px, py, vx, vy, ax, ay[, θ_d, ω_d])`` plus the APF on the latest scan;
 * :func:`quad_command` — the fast TSMC of SPEC §3.3 per axis (:func:`controllers.sliding_mode.quad_tsmc`);
@@ -18,6 +19,8 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
+
+from maps.world import has_obstacles
 
 __all__ = ["ControlSetup", "build_control", "ground_command", "quad_command", "brake_command", "height_step"]
 
@@ -42,51 +45,34 @@ class ControlSetup:
     """:class:`controllers.models.QuadrotorModel` of a quadrotor, else None."""
 
 
-def world_has_obstacles(world) -> bool:
-    return bool(len(world.primitives) or world.grid is not None)
-
-
 def build_control(scenario, spec, *, avoid: bool, publish_scans: bool | None, formation_kind: str,
-                  configs=None) -> ControlSetup:
+                  configs) -> ControlSetup:
     """The control of agent ``spec`` in ``scenario`` (module docstring); ``publish_scans`` None = when the
-    formation is supervised and the world has obstacles.
-
-    ``configs``: the scenario's typed configs when they were composed already (an object with ``controller``
-    (TSMC), ``apf`` (:class:`controllers.apf.ApfParams`) and ``lidar`` (:class:`maps.raycast.LidarSpec`), e.g.
-    ``server.compose.Composed``); None = parse the scenario's ``controller``, ``apf`` and ``lidar`` sections here."""
-    from controllers.sliding_mode import make_controller
-
+    formation is supervised and the world has obstacles.  ``configs``: the scenario's typed configs
+    (:class:`server.compose.Composed` with ``controller`` (TSMC), ``apf`` (:class:`controllers.apf.ApfParams`) and
+    ``lidar`` (:class:`maps.raycast.LidarSpec`)); nothing of the scenario's parameter sections is parsed here."""
     sc, a = scenario, spec
-    if configs is not None and getattr(configs, "controller_kind", "tsmc") != "tsmc":
+    if getattr(configs, "controller_kind", "tsmc") != "tsmc":
         from ..errors import ConfigError
 
         raise ConfigError(f"a tracker runs the TSMC; its configs were composed for {configs.controller_kind!r}")
-    ctrl = make_controller("tsmc", sc.section("controller")) if configs is None else configs.controller
+    ctrl = configs.controller
     is_ground = a.is_ground
     radius = float(a.radius)
     sdf = sc.world.sdf(sc.resolution)
     apf = None
     lidar = None
     quad_model = None
-    obstacles = world_has_obstacles(sc.world)
+    obstacles = has_obstacles(sc.world)
     scans = publish_scans if publish_scans is not None else (formation_kind == "supervised" and obstacles)
     if is_ground and ((avoid and (obstacles or len(sc.agents) > 1)) or scans):
         from maps.raycast import LidarSpec
 
-        if configs is not None:
-            lidar = configs.lidar if configs.lidar is not None else LidarSpec()
-        else:
-            lid = sc.section("lidar")
-            lidar = LidarSpec(**lid) if lid else LidarSpec()
+        lidar = configs.lidar if configs.lidar is not None else LidarSpec()
     if is_ground and avoid and (obstacles or len(sc.agents) > 1):
         from controllers.apf import make_apf
 
-        if configs is not None:
-            apf = make_apf("novel", variant="lidar", world=sc.world, params=configs.apf, body_radius=[radius],
-                           lidar=lidar)
-        else:
-            apf = make_apf("novel", variant="lidar", world=sc.world, overrides=sc.section("apf"),
-                           body_radius=[radius], lidar=lidar)
+        apf = make_apf("novel", variant="lidar", world=sc.world, params=configs.apf, body_radius=[radius], lidar=lidar)
         apf.reset(1)
     if not is_ground:
         from controllers.models import QuadrotorModel

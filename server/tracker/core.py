@@ -235,13 +235,16 @@ class Tracker:
 
     def __init__(self, config: TrackerConfig, *, session=None, scenario=None, clock: TeamClock | None = None,
                  source: StateSource | None = None, configs=None):
-        """``configs``: the scenario's typed configs if composed already (``controller``, ``apf``, ``lidar``,
-        ``control_period_s``, e.g. a ``server.compose.Composed`` of ``scenario``); None = the tracker reads the
-        scenario's ``sim``, ``controller``, ``apf`` and ``lidar`` sections itself."""
+        """``configs``: the scenario's typed configs (:class:`server.compose.Composed` with ``controller``,
+        ``apf``, ``lidar``, ``control_period_s``) if composed already; None = composed here from ``scenario``."""
         from maps.scenario import load_scenario
 
         self.config = config
         self.scenario = scenario if scenario is not None else load_scenario(config.scenario)
+        if configs is None:
+            from ..compose import compose
+
+            configs = compose(self.scenario, parts=("controller", "apf", "lidar"))
         self.configs = configs
         self.spec = self.scenario.agent(config.agent)  # unknown agent -> ScenarioError (exit 2)
         self.agent = config.agent
@@ -250,10 +253,7 @@ class Tracker:
         self.keys = Keys(config.prefix, config.ros2_namespace)
         self.clock = clock or TeamClock(epoch=config.epoch if config.epoch is not None else time.time(),
                                         scale=config.time_scale)
-        if configs is not None:
-            self.dt = float(config.dt or configs.control_period_s)
-        else:
-            self.dt = float(config.dt or self.scenario.section("sim").get("dt", 0.02))
+        self.dt = float(config.dt or configs.control_period_s)
         self.link = TrackerLink(self, session)
         self._source = source
         self._lock = threading.RLock()
