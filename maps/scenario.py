@@ -145,6 +145,12 @@ class Scenario:
         return World(bounds=self.world.bounds, primitives=keep, grid=self.world.grid)
 
     @property
+    def discovers(self) -> bool:
+        """The world has obstacles the planner's map lacks (:attr:`unmapped` or :attr:`moving`): the team's LiDAR
+        discovers them, so ``tvf sim``, ``tvf demo`` and ``tvf bench e2e`` replan (docs/replanning.md)."""
+        return bool(self.unmapped or self.moving)
+
+    @property
     def ids(self) -> tuple[str, ...]:
         return tuple(a.id for a in self.agents)
 

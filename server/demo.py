@@ -549,14 +549,12 @@ def run_demo(cfg: DemoConfig, stop: threading.Event | None = None) -> DemoResult
         serve = ["serve", "--id", "demo_planner", "--connect", ep, "--planner", cfg.planner, *life]
         if cfg.ros2:
             serve.append("--ros2")
-        replan = cfg.replan if cfg.replan is not None else bool(sc.unmapped)
+        replan = cfg.replan if cfg.replan is not None else sc.discovers
         summary["replan"] = replan
-        if sc.moving:  # honest: the trackers' simulated plants and this run's collision count do not have them
-            note = (f"{len(sc.moving)} moving obstacle(s) (world.moving) are not simulated by the tracker processes: "
-                    "their LiDARs do not see them and collisions with them are not counted (tvf sim and "
-                    "tvf bench replan simulate them)")
-            summary.setdefault("notes", []).append(note)
-            print(f"tvf demo: warning: {note}", file=sys.stderr, flush=True)
+        if sc.moving:  # the trackers' simulated LiDARs see them and their clearance counts them (plan clock)
+            summary.setdefault("notes", []).append(
+                f"{len(sc.moving)} moving obstacle(s) (world.moving) on the plan's clock, in the trackers' simulated "
+                "LiDAR and clearance (a robot with its own scans sees the real world instead)")
         if replan:
             serve.append("--replan")
         planner = start("planner", serve, "ready")
@@ -1003,7 +1001,7 @@ def load_logs(log_dir: Path, ids) -> dict:
     return out
 
 
-def driven_tracks(sc, log_dir: Path, ids, record: dict) -> dict:
+def driven_tracks(sc, log_dir: Path, ids, record: dict, t0: float | None = None) -> dict:
     """agent -> ``{"t", "x", "y", "clearance", "source"}`` (numpy arrays, team time): the tracker's run log (every
     control step) when it wrote one, else the states the demo received (clearance from the exact geometry)."""
     logs = load_logs(log_dir, ids)
@@ -1030,14 +1028,23 @@ def driven_tracks(sc, log_dir: Path, ids, record: dict) -> dict:
             continue
         tr = out[a]
         if tr["clearance"] is None or len(tr["clearance"]) != len(tr["t"]):
-            tr["clearance"] = sc.world.distance(np.stack((tr["x"], tr["y"]), axis=1)) - sc.agent(a).radius
+            P = np.stack((tr["x"], tr["y"]), axis=1)
+            tr["clearance"] = sc.world.distance(P) - sc.agent(a).radius
+            if sc.moving and sc.agent(a).type != "crazyflie":  # moving obstacles on the plan's clock (t0 on)
+                from maps.moving import discs_at
+
+                t0 = float(t0 or 0.0)
+                for i, t in enumerate(tr["t"]):
+                    c, r = discs_at(sc.moving, float(t) - t0)
+                    tr["clearance"][i] = min(tr["clearance"][i],
+                                             float(np.min(np.hypot(*(c - P[i]).T) - r)) - sc.agent(a).radius)
     return out
 
 
 def analyse_run(sc, log_dir: Path, ids, *, doc: dict, legs: list, record: dict, t0: float, tol: float,
                 pass_tol: float, hold_s: float, lost=(), formation_states=()) -> dict:
     """Metrics of the module docstring from the trackers' run logs (or the received states)."""
-    tracks = driven_tracks(sc, log_dir, ids, record)
+    tracks = driven_tracks(sc, log_dir, ids, record, t0)
     res: dict = {"logs_missing": [a for a in ids if a not in tracks or tracks[a]["source"] != "log"],
                  "track_sources": {a: tracks[a]["source"] for a in tracks}}
     if not tracks:
@@ -1081,7 +1088,7 @@ def analyse_run(sc, log_dir: Path, ids, *, doc: dict, legs: list, record: dict, 
             min_sep = min(min_sep, float(sep.min()))
             hit = sep < 0
             coll_agent += int(hit[0]) + int(np.count_nonzero(hit[1:] & ~hit[:-1]))
-    if not sc.world.has_obstacles:
+    if not (sc.world.has_obstacles or sc.moving):
         min_clear = math.inf  # open space: no obstacle, no clearance (tvf sim reports none either)
     res.update(collisions=coll_obst + coll_agent, collisions_obstacle=coll_obst, collisions_agent=coll_agent,
                min_clearance_m=None if not math.isfinite(min_clear) else round(min_clear, 4),

@@ -116,12 +116,17 @@ def formation_sample(decision, leader_index: int, leg_sched, offset) -> tuple:
     return (leg, leader_index, d.zeta_total, d.member, d.scale, _GAP_CODE.get(d.state, -1), offset)
 
 
-def clearance_and_separation(smp, radius: float, sdf, peers) -> tuple[float, float]:
+def clearance_and_separation(smp, radius: float, sdf, peers, movers=None) -> tuple[float, float]:
     """``(clearance to the world, separation from the nearest peer at about the same height)`` of the robot at
-    ``smp``; ``peers``: iterable of ``(x, y, z | None, radius)`` (z None: unknown height, counted)."""
+    ``smp``; ``peers``: iterable of ``(x, y, z | None, radius)`` (z None: unknown height, counted); ``movers``:
+    ``(centres (M, 2), radii (M,))`` of moving obstacles, part of the world for a ground robot (a quadrotor
+    flies above them), or None."""
     import numpy as np
 
     clr = float(sdf.distance(np.array([[smp.x, smp.y]]))[0]) - radius
+    if movers is not None and len(movers[1]) and not (smp.z is not None and smp.z > 0.3):
+        c, r = movers
+        clr = min(clr, float(np.min(np.hypot(c[:, 0] - smp.x, c[:, 1] - smp.y) - r)) - radius)
     sep = math.inf
     for px, py, pz, r in peers:
         if pz is not None and abs(pz - smp.z) > 0.3:

@@ -634,6 +634,19 @@ class Tracker:
     def _bodies(self, t: float):
         return bodies(self._peer_bodies(t))
 
+    def _movers(self, t: float):
+        """``(centres (M, 2), radii (M,))`` of the scenario's moving obstacles (``world.moving``) at team time ``t``
+        — on the plan's clock (time since its t0, as in tvf sim), the team clock before a plan — or None.  The
+        simulated LiDAR sees them and the run log's clearance counts them; the robot's own scans (ROS 2) see the
+        real world instead."""
+        mv = self.scenario.moving
+        if not mv:
+            return None
+        from maps.moving import discs_at
+
+        t0 = self.formation.t0()
+        return discs_at(mv, t - (t0 if t0 is not None else 0.0))
+
     # ---------------------------------------------------------------- control step
     def control_step(self, t: float) -> None:
         """One control step at team time ``t`` over ``dt`` (desired point, law, APF, plant, bookkeeping)."""
@@ -682,8 +695,11 @@ class Tracker:
         bds = self._bodies(t)
         if self._scan_src is not None:  # the robot's own LaserScan (--scan-source ros2)
             self._ranges = self._scan_src.beams(self.lidar)
-        else:
-            self._ranges = scan(np.array([pose]), self.scenario.world, self.lidar, bds, self_index=None)
+        else:  # teammates and moving obstacles in the beams; only the teammates are taken out for the formation side
+            mv = self._movers(t)
+            seen = bds if mv is None else mv if bds is None else (np.concatenate([bds[0], mv[0]]),
+                                                                   np.concatenate([bds[1], mv[1]]))
+            self._ranges = scan(np.array([pose]), self.scenario.world, self.lidar, seen, self_index=None)
             if self._ros is not None and self.config.state_source == "sim":  # as a real robot's LaserScan
                 _quiet(lambda: self._ros.publish_scan(self.agent, self._ranges[0], self.lidar, t))
         self._next_scan = t + self.lidar.period
@@ -726,7 +742,7 @@ class Tracker:
         smp = self._source.state()
         if smp is None:
             return
-        clr, sep = clearance_and_separation(smp, self.radius, self.sdf, self._peer_bodies(t))
+        clr, sep = clearance_and_separation(smp, self.radius, self.sdf, self._peer_bodies(t), movers=self._movers(t))
         self.runlog.record(t, smp, self.mode, clr, sep, ground=self.is_ground, fs=self._fs)
 
     def _event(self, event: str, **kw):
