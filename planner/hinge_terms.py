@@ -86,6 +86,9 @@ class HingeTerms:
         self.v_lin = np.full((A, N1, D), np.nan)
         self.relinearised = 0
         """Terms (re)linearised so far."""
+        self.fresh = 0
+        """Terms the last :meth:`relinearise` found active without a factor (newly touching an obstacle or
+        the speed limit): the solution is not settled while there are such."""
 
     # ------------------------------------------------------------------ evaluation
     def evaluate(self, X: np.ndarray, sdf, *, jac: bool = True) -> Evaluation:
@@ -207,6 +210,9 @@ class HingeTerms:
             self.v_lin[~sp_keep] = np.nan
             self.relinearised += int(vrel.sum())
         self.relinearised += int(relin.sum())
+        self.fresh = int((keep & act & ~have).sum())
+        if ev.ev is not None:
+            self.fresh += int((sp_keep & vact & ~vhave).sum())
         return g, tags, remove, made
 
     def placed(self, tags, indices) -> None:

@@ -52,9 +52,6 @@ STUCK_PROGRESS_M = 0.01
 """An incremental solution whose deepest check point is still inside an obstacle and has not come out by
 ``STUCK_PROGRESS_M`` over ``STUCK_UPDATES`` updates is given up (the batch fallback takes over)."""
 SIGMA_SWITCH = 1e-4
-CONVERGED_DECREASE = 1e-5
-"""[-] the updates stop when no hinge term changed and an update lowered the cost by less than this fraction
-(or moved no state by more than ``tol``)."""
 LINE_SEARCH_MIN = 1.0 / 16.0
 """Smallest step of the backtracking line search along an update's Gauss–Newton step (halving from 1)."""
 """[m, m/s] σ of the switch priors: the new trajectory starts at the switch state to ~0.1 mm, 0.1 mm/s."""
@@ -194,6 +191,7 @@ class IncrementalPlanner:
         self._rmax = float(np.max(self._radii)) + float(np.max(np.abs(self._offsets)))
         self._reach = p.epsilon + self._rmax + REACH_MARGIN_M
         self._near = p.epsilon + REACH_MARGIN_M  # the same reach, on the body spheres' clearance
+        from . import route  # noqa: F401  (the batch fallback's route search: imported now, not on the latency path)
         from .factors.obstacle import check_coefficients
 
         self._coef = check_coefficients(L.dt, p.check_inter)[1]
@@ -395,8 +393,11 @@ class IncrementalPlanner:
             forced = None
             replaced += made
             depth.append(float(ev.clear[:, k_s:].min()))  # < 0: some body sphere inside an obstacle
-            settled = (updates and not htags and not hrem and not stags
-                       and (moved < tol or f_drop <= CONVERGED_DECREASE * f_cur))
+            # settled: no term newly active, and the last step moved nothing or lowered the cost by less than the
+            # batch planner's relative tolerance (GTSAM's rule); terms relinearised because they moved a little
+            # do not keep it going
+            settled = (updates and not self.terms.fresh
+                       and (moved < tol or f_drop <= p.relative_tolerance * f_cur))
             if settled or updates >= max_updates:
                 break
             if len(depth) > STUCK_UPDATES and depth[-1] < 0 and depth[-1] <= depth[-1 - STUCK_UPDATES] + STUCK_PROGRESS_M:
@@ -477,8 +478,12 @@ class IncrementalPlanner:
         # its schedule as well as the detour allows; no time scaling (it would change the switch velocity)
         pace = max(float(np.sum(np.linalg.norm(np.diff(tr.positions, axis=0), axis=1))) / max(float(tr.times[-1] - tr.times[0]), 1e-9)
                    for tr in old.values())
+        # local_obstacle_size 0: straight to the global routes — the incremental solution, a local deformation of
+        # the old plan, has just failed, so GPMP2 from the straight line (what plan() tries first when the
+        # obstacles it crosses are small) would repeat it
         p = dataclasses.replace(prob.params, factor_mode="batched", time_scaling=False, total_time=None,
-                                nominal_speed=max(prob.params.nominal_speed, min(pace, 100.0)))
+                                nominal_speed=max(prob.params.nominal_speed, min(pace, 100.0)),
+                                local_obstacle_size=0.0)
         ts = float(times[k_s])
         try:
             sub = dataclasses.replace(prob, sdf=sdf, agents=agents, params=p, initial=None)
