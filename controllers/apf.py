@@ -819,14 +819,24 @@ def make_apf(method: str = "novel", *, variant: str = "lidar", world=None, param
     return ObstacleApf(p, world, method, body_radius=body_radius)
 
 
-def apf_from_scenario(scenario, method: str = "novel", *, variant: str = "lidar", overrides=None, lidar=None):
+def apf_from_scenario(scenario, method: str = "novel", *, variant: str = "lidar", overrides=None, lidar=None,
+                      params: ApfParams | None = None):
     """:func:`make_apf` for a :class:`maps.scenario.Scenario`: its ``apf`` parameter section, the ground
-    robots' body radii (file order) and world.  ``overrides`` apply after the scenario's section."""
+    robots' body radii (file order) and world.  ``overrides`` apply after the scenario's section.
+
+    ``params``: the scenario's APF parameters composed already (``server.compose.Composed.apf``); the
+    section is then not read again (``overrides`` still apply on top).  ``lidar``: the LiDAR spec of the
+    LiDAR variant (``Composed.lidar``; None = the LDS-01 defaults of :class:`LidarApf`)."""
+    radii = [a.radius for a in scenario.agents if getattr(a, "is_ground", True)]
+    body = radii if radii else 0.105
+    if params is not None:
+        if not isinstance(params, ApfParams):
+            raise ApfValueError(f"params must be an ApfParams, got {type(params).__name__}")
+        return make_apf(method, variant=variant, world=scenario.world, params=params, overrides=overrides,
+                        body_radius=body, lidar=lidar)
     over = dict(scenario.section("apf")) if hasattr(scenario, "section") else {}
     over.update(overrides or {})
-    radii = [a.radius for a in scenario.agents if getattr(a, "is_ground", True)]
-    return make_apf(method, variant=variant, world=scenario.world, overrides=over,
-                    body_radius=radii if radii else 0.105, lidar=lidar)
+    return make_apf(method, variant=variant, world=scenario.world, overrides=over, body_radius=body, lidar=lidar)
 
 
 class ApfRecorder:

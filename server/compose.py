@@ -70,7 +70,7 @@ from maps.params import params_from_mapping
 from maps.raycast import LidarSpec
 
 __all__ = ["Composed", "compose", "planner_options", "planner_where", "sim_t_max", "control_period_s", "demo_goal_tolerance_m",
-           "refine_params", "PARTS", "TRACKER_CONTROL_PERIOD_S", "DEMO_GOAL_TOLERANCE_M"]
+           "refine_params", "plans_leaders", "PARTS", "TRACKER_CONTROL_PERIOD_S", "DEMO_GOAL_TOLERANCE_M"]
 
 TRACKER_CONTROL_PERIOD_S = 0.02
 """[s] the trackers' control period when the scenario sets no ``sim.dt`` (50 Hz; the simulator's own step
@@ -78,13 +78,28 @@ defaults to ``SimConfig.dt`` = 0.01 s)."""
 DEMO_GOAL_TOLERANCE_M = 0.15
 """[m] ``tvf demo``'s final-goal tolerance when neither ``--goal-tolerance`` nor ``sim.goal_tolerance`` is given
 (trackers over the network; the simulator's own ``SimConfig.goal_tolerance`` defaults to 0.05 m)."""
-PARTS = ("sim", "controller", "apf", "lidar", "formation", "planner", "refine")
-"""What :func:`compose` can build; ``planner`` and ``refine`` import GTSAM / CasADi."""
+PARTS = ("sim", "controller", "apf", "lidar", "formation", "planner", "refine", "roles")
+"""What :func:`compose` can build; ``planner``, ``refine`` and ``roles`` import GTSAM / CasADi (the planner package)."""
 _CHEAP = ("sim", "controller", "apf", "lidar", "formation")
 
 
-def _where(sc, section: str) -> str:
-    return f"{getattr(sc, 'source', '<scenario>')}: parameters.{section}"
+def _where(sc, section: str, overrides: Mapping | None = None) -> str:
+    """``<file>: parameters.<section>``, or ``<file>: <section>`` when overrides (the command line's) are merged
+    in (the key may come from either; as :func:`planner_where`)."""
+    return f"{getattr(sc, 'source', '<scenario>')}: {section if overrides else 'parameters.' + section}"
+
+
+def _merged(sc, section: str, overrides: Mapping | None) -> dict:
+    """The scenario's section, then ``overrides`` (one merge, as :func:`planner_options`)."""
+    merged = dict(sc.section(section))
+    merged.update(overrides or {})
+    return merged
+
+
+def plans_leaders(scenario) -> bool:
+    """The scenario asks for planned leaders (``tvf sim --formation auto``, the trackers' ``auto`` formation, the
+    e2e suite): it has a ``planner`` section, team goals and no formation set."""
+    return bool("planner" in scenario.parameters and scenario.goals and not scenario.formation_set)
 
 
 def planner_where(scenario, options: Mapping | None = None) -> str:
@@ -163,6 +178,8 @@ class Composed:
     """:class:`planner.PlannerParams` from :attr:`planner_options`."""
     refine: Mapping = field(default_factory=lambda: MappingProxyType({}))
     """Ground agent id -> :class:`planner.refine.RefineParams` (:func:`refine_params`)."""
+    roles: Any = None
+    """:class:`planner.roles.RoleParams` from ``parameters.roles`` (the trackers' role reassignment)."""
     control_period_s: float = TRACKER_CONTROL_PERIOD_S
     """[s] the trackers' control period (:func:`control_period_s`)."""
     demo_goal_tolerance_m: float = DEMO_GOAL_TOLERANCE_M
@@ -182,14 +199,24 @@ class Composed:
         """[s] the simulator's timeout (``sim.t_max``)."""
         return self.sim.t_max if self.sim is not None else sim_t_max(self.scenario)
 
+    @property
+    def plans_leaders(self) -> bool:
+        """:func:`plans_leaders` of the scenario."""
+        return plans_leaders(self.scenario)
+
 
 def compose(scenario, *, controller: str = "tsmc", options: Mapping | None = None, parts=_CHEAP,
-            demo_goal_tolerance: float | None = None) -> Composed:
+            demo_goal_tolerance: float | None = None, sim_overrides: Mapping | None = None,
+            controller_overrides: Mapping | None = None) -> Composed:
     """The :class:`Composed` configs of ``scenario`` (see the module docstring).
 
     ``controller``: the law (``smc`` / ``tsmc``); ``options``: planner options applied after
     ``parameters.planner``; ``parts``: which of :data:`PARTS` to build (default the cheap ones; add
-    ``"planner"`` / ``"refine"`` for the planner's); ``demo_goal_tolerance``: ``tvf demo --goal-tolerance``.
+    ``"planner"`` / ``"refine"`` / ``"roles"`` for the planner's); ``demo_goal_tolerance``: ``tvf demo
+    --goal-tolerance``; ``sim_overrides`` / ``controller_overrides``: the command line's values applied after
+    ``parameters.sim`` / ``parameters.controller`` (``tvf sim --sim-set / --t-max / --dt / --seed``, ``--set``),
+    merged before parsing as :func:`controllers.simulate.simulation_from_scenario` merges them (errors then
+    name ``<file>: sim.<key>`` / ``<file>: controller.<key>``).
     """
     parts = tuple(parts)
     bad = [p for p in parts if p not in PARTS]
@@ -202,11 +229,13 @@ def compose(scenario, *, controller: str = "tsmc", options: Mapping | None = Non
     if "sim" in parts:
         from controllers.simulate import SimConfig
 
-        kw["sim"] = SimConfig.from_overrides(sc.section("sim"), where=_where(sc, "sim"))
+        kw["sim"] = SimConfig.from_overrides(_merged(sc, "sim", sim_overrides),
+                                             where=_where(sc, "sim", sim_overrides))
     if "controller" in parts:
         from controllers.sliding_mode import make_controller
 
-        kw["controller"] = make_controller(controller, sc.section("controller"), where=_where(sc, "controller"))
+        kw["controller"] = make_controller(controller, _merged(sc, "controller", controller_overrides),
+                                           where=_where(sc, "controller", controller_overrides))
     if "apf" in parts:
         from controllers.apf import ApfParams
 
@@ -225,4 +254,8 @@ def compose(scenario, *, controller: str = "tsmc", options: Mapping | None = Non
     if "refine" in parts:
         period = kw["control_period_s"]
         kw["refine"] = {a.id: refine_params(sc, a, period=period) for a in sc.agents if a.is_ground}
+    if "roles" in parts:
+        from planner.roles import RoleParams
+
+        kw["roles"] = RoleParams.from_mapping(sc.section("roles"), where=_where(sc, "roles"))
     return Composed(**kw)

@@ -6,20 +6,22 @@ from collections.abc import Mapping
 
 import numpy as np
 
+from ..errors import ControllerValueError
 from ..graph import CommGraph
 from ..models import AgentConfig, Disturbance
 from ..reference import PointReference, WaypointReference, reference_from_dict
-from ..sliding_mode import make_controller
+from ..sliding_mode import ControllerConfig, make_controller
 from .config import SimConfig, Team
 from .loop import Simulation
 
 __all__ = ["simulation_from_scenario"]
 
 
-def simulation_from_scenario(scenario, controller: str = "tsmc", *, seed: int | None = None,
+def simulation_from_scenario(scenario, controller: "str | ControllerConfig" = "tsmc", *, seed: int | None = None,
                              sim_overrides: Mapping | None = None, controller_overrides: Mapping | None = None,
                              disturbance: Disturbance | None = None, avoidance=None, lidar=None,
-                             reference_speed: float | None = None, formation=None) -> Simulation:
+                             reference_speed: float | None = None, formation=None,
+                             sim_config: SimConfig | None = None) -> Simulation:
     """A :class:`Simulation` for a :class:`maps.scenario.Scenario`.
 
     * agents from the scenario's team (file order);
@@ -33,7 +35,11 @@ def simulation_from_scenario(scenario, controller: str = "tsmc", *, seed: int | 
       quadrotors only); else agents with their own ``goals`` track them;
       else the start centroid (hold position);
     * parameters: the ``controller`` and ``sim`` sections (unknown names raise),
-      then ``controller_overrides`` / ``sim_overrides``;
+      then ``controller_overrides`` / ``sim_overrides`` (and ``seed``); or the typed
+      configs composed already (``server.compose.compose``): ``controller`` a
+      :class:`ControllerConfig` and ``sim_config`` a :class:`SimConfig`, used as
+      given (the sections are not read again; overrides belong in the composition,
+      and giving them too is an error);
     * ``formation``: a formation hook (module docstring), e.g. from
       :func:`controllers.formation_loop.formation_hook_from_scenario`; it then
       supplies offsets, topology and reference, and per-agent goals are not used.
@@ -70,15 +76,29 @@ def simulation_from_scenario(scenario, controller: str = "tsmc", *, seed: int | 
         graph = CommGraph(ids=ids, adjacency=graph.adjacency, pinning=b)
     else:
         reference = PointReference(point=(starts - offsets).mean(axis=0))
-    ctrl_over = dict(scenario.section("controller"))
-    ctrl_over.update(controller_overrides or {})
-    ctrl = make_controller(controller, ctrl_over)
-    base = {} if seed is None else {"seed": seed}
-    sim_over = dict(scenario.section("sim"))
-    sim_over.update(sim_overrides or {})
-    if seed is not None:
-        sim_over["seed"] = seed
-    config = SimConfig.from_overrides(sim_over, **base)
+    if isinstance(controller, ControllerConfig):
+        if controller_overrides:
+            raise ControllerValueError("controller_overrides with a built ControllerConfig: compose the overrides "
+                                       "into it (server.compose.compose(controller_overrides=...))")
+        ctrl = controller
+    else:
+        ctrl_over = dict(scenario.section("controller"))
+        ctrl_over.update(controller_overrides or {})
+        ctrl = make_controller(controller, ctrl_over)
+    if sim_config is not None:
+        if not isinstance(sim_config, SimConfig):
+            raise ControllerValueError(f"sim_config must be a SimConfig, got {type(sim_config).__name__}")
+        if sim_overrides or seed is not None:
+            raise ControllerValueError("sim_overrides / seed with a built sim_config: compose them into it "
+                                       "(server.compose.compose(sim_overrides=...))")
+        config = sim_config
+    else:
+        base = {} if seed is None else {"seed": seed}
+        sim_over = dict(scenario.section("sim"))
+        sim_over.update(sim_overrides or {})
+        if seed is not None:
+            sim_over["seed"] = seed
+        config = SimConfig.from_overrides(sim_over, **base)
     team = Team(agents=agents, graph=graph, offsets=offsets, goals=goals)
     return Simulation(team, ctrl, reference, world=scenario.world, config=config, disturbance=disturbance,
                       avoidance=avoidance, lidar=lidar, formation=formation, moving=getattr(scenario, "moving", ()))

@@ -209,18 +209,27 @@ def run(args) -> int:
         if not args.dt > 0:
             raise UsageError(f"--dt: expected a positive number of seconds, got {args.dt}")
         sim_over["dt"] = args.dt
+    if args.seed is not None:
+        sim_over["seed"] = args.seed
     sc = load_scenario_arg(args.scenario)  # MapError -> exit 2 in cli.main
     method = args.avoid
     if method == "auto":
         has_obst = sc.world.has_obstacles
         method = "novel" if has_obst and any(a.is_ground for a in sc.agents) else "none"
+    from server.compose import compose
+
+    # the one composition (server.compose): the sim and controller sections with the command line's values, the
+    # APF section when the APF runs; errors (ControllerError -> exit 2) name the file and the field path
+    parts = ("sim", "controller") + (("apf",) if method != "none" else ())
+    configs = compose(sc, controller=args.controller, parts=parts, sim_overrides=sim_over,
+                      controller_overrides=ctrl_over)
     from controllers.formation_loop import wants_formation_hook
 
     fmode = args.formation
     if fmode == "auto":
         if not wants_formation_hook(sc):
             fmode = "off"
-        elif "planner" in sc.parameters and sc.goals and not sc.formation_set:
+        elif configs.plans_leaders:
             fmode = "planned"
         else:
             fmode = "supervised"
@@ -253,9 +262,8 @@ def run(args) -> int:
                 from reproductions.apf import TUNED_CLASSIC_OMEGA_R
 
                 over["omega_r"] = TUNED_CLASSIC_OMEGA_R
-            hook = apf_from_scenario(sc, method, variant=args.avoid_variant, overrides=over)
-        sim = simulation_from_scenario(sc, args.controller, seed=args.seed, sim_overrides=sim_over,
-                                       controller_overrides=ctrl_over, avoidance=hook, formation=fhook)
+            hook = apf_from_scenario(sc, method, variant=args.avoid_variant, overrides=over, params=configs.apf)
+        sim = simulation_from_scenario(sc, configs.controller, sim_config=configs.sim, avoidance=hook, formation=fhook)
         with fraction_callback(f"simulating {label}") as bar:
             res = sim.run(progress=bar)
     except ControllerError:
