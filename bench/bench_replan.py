@@ -113,8 +113,9 @@ def run() -> str:
     body = "\n".join("| " + " | ".join(r) + " |" for r in rows) + (
         "\n\nScaling (median of 3): the hinges are evaluated for the whole team in one numpy pass and only the "
         "terms whose states moved (or that turned active) are linearised anew and handed to iSAM2 as linear "
-        "factors (planner.hinge_terms); iSAM2 re-eliminates the cliques above them.  The formation factor couples "
-        "every leader, so a detour of one still moves all of them and the re-eliminated share stays high.\n\n"
+        "factors (planner.hinge_terms); iSAM2 re-eliminates only the cliques above them.  The formation factor "
+        "couples every leader, so a detour of one still moves all of them; the share of the graph re-eliminated "
+        "per update falls as the team and horizon grow.\n\n"
         + scale)
     return ("## Incremental replanning (iSAM2) vs batch\n\n"
             "Closed loop (`tvf bench replan`): each replan_* scenario has obstacles the planner's map lacks; the "

@@ -452,7 +452,8 @@ class IncrementalPlanner:
                                message=(f"iSAM2: {updates} updates, {replaced} obstacle factors replaced" if ok
                                         else f"iSAM2: {msg}"))
             return self._with_switch_error(out, old)
-        return self._batch(sdf, old, xs, k_s, t0, updates, relin, reelim, replaced, cancel, msg)
+        return self._batch(sdf, old, xs, k_s, t0, updates, relin, reelim, replaced, cancel, msg,
+                           terms=self.terms.relinearised - relin0)
 
     def _check(self, sdf, trajs: dict, k_s: int):
         """The planner's dense check of the trajectories from the switch on, against ``sdf``."""
@@ -469,7 +470,7 @@ class IncrementalPlanner:
         return PlanStatus.SUCCEEDED, clear, sep, "clear"
 
     def _batch(self, sdf, old: dict, xs: np.ndarray, k_s: int, t0: float, updates, relin, reelim, nrep, cancel,
-               why: str) -> ReplanResult:
+               why: str, *, terms: int = 0) -> ReplanResult:
         """The fallback: :func:`planner.plan` from the switch states on ``sdf`` (route search), stitched on."""
         prob, times, dim = self.problem, self.times + self.t_offset, self.problem.dim
         agents = tuple(dataclasses.replace(ag, start=xs[i, :dim], start_velocity=xs[i, dim:])
@@ -506,6 +507,7 @@ class IncrementalPlanner:
             status, clear, sep, _ = self._check(sdf, trajs, k_s)
         out = ReplanResult(status=status, trajectories=trajs, mode="batch", t_switch=ts, k_switch=k_s, updates=updates,
                            relinearized=relin, reeliminated=reelim, factors_replaced=nrep, variables=self.variables,
+                           terms_relinearized=terms,
                            time_s=time.perf_counter() - t0, min_clearance_m=min(clear.values()) if clear else math.inf,
                            clearance_by_agent=clear, min_separation_m=sep,
                            message=f"iSAM2 stayed in collision ({why}); batch replan: {r.message}")
