@@ -69,11 +69,13 @@ from scipy.optimize import linear_sum_assignment
 from scipy.sparse.csgraph import breadth_first_order, maximum_flow
 
 from maps.outcome import AssignmentStatus, Outcome
+from maps.params import params_from_mapping
+from maps.validate import positive
 
 from .errors import PlannerValueError
 
 __all__ = [
-    "Assignment", "RoleAssignmentError", "RoleInputError", "assign_roles", "assign_slots",
+    "Assignment", "RoleAssignmentError", "RoleInputError", "RoleParams", "assign_roles", "assign_slots",
     "qualification", "reassign",
 ]
 
@@ -95,6 +97,25 @@ class RoleAssignmentError(PlannerValueError):
 
 
 # ---------------------------------------------------------------------------- types
+@dataclass(frozen=True, kw_only=True)
+class RoleParams:
+    """Role reassignment parameters of a scenario (``parameters.roles``; composed by ``server.compose``)."""
+
+    distance_scale: float = 2.0
+    """[m] distance at which the qualification's distance term is 1/e; 0.5–10; larger lets a far agent take a
+    role almost as readily as a near one."""
+
+    def __post_init__(self):
+        object.__setattr__(self, "distance_scale", positive("RoleParams.distance_scale", self.distance_scale,
+                                                            error=RoleInputError, unit=" of metres"))
+
+    @classmethod
+    def from_mapping(cls, values, *, where: str = "", base: "RoleParams | None" = None) -> "RoleParams":
+        """From a scenario's ``parameters.roles`` mapping (updating ``base``, default the defaults); unknown names
+        are errors (:func:`maps.params.params_from_mapping`; ``where`` names the mapping)."""
+        return params_from_mapping(cls, values, where=where, base=base, error=RoleInputError, noun="roles parameter")
+
+
 @dataclass(frozen=True, kw_only=True)
 class Assignment(Outcome):
     """Result of Group Role Assignment (arrays are read-only); ``succeeded`` is ``feasible``."""

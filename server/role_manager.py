@@ -118,7 +118,8 @@ class RoleHost(Protocol):
     keys: Keys
     """Key expressions (liveliness set, roles key)."""
     scenario: Any
-    """The scenario: ``ids``, ``agents`` (type, health) and ``section("roles")`` (``distance_scale``)."""
+    """The scenario: ``ids``, ``agents`` (type, health) and its ``roles`` parameters (``distance_scale``, composed
+    by :func:`server.compose.compose` unless the host's ``configs`` carry them)."""
     clock: Any
     """The team clock (``now()``)."""
 
@@ -161,6 +162,7 @@ class RoleManager:
         self._thread = None
         self._sub = None
         self._link_down = False  # every other agent vanished at once (check())
+        self._role_params = None
 
     def start(self) -> "RoleManager":
         from .client import _callback
@@ -257,7 +259,7 @@ class RoleManager:
         new = reassign_roles(agents=list(sc.ids), roles=cur.roles, alive=alive & set(sc.ids), positions=positions,
                              role_positions=role_pos, types={a.id: a.type for a in sc.agents},
                              health={a.id: a.health for a in sc.agents},
-                             distance_scale=float(sc.section("roles").get("distance_scale", 2.0)),
+                             distance_scale=self.role_params().distance_scale,
                              leader_roles=lead_roles)
         if new == dict(cur.roles):
             return None
@@ -276,6 +278,19 @@ class RoleManager:
                      msg.generation, new)
             return msg
         return None
+
+    def role_params(self):
+        """The scenario's :class:`planner.roles.RoleParams` (``parameters.roles``): the host's composed ``configs``
+        when they carry them (:attr:`server.compose.Composed.roles`), else composed once here (the first
+        reassignment; ``planner.roles`` is imported by then)."""
+        if self._role_params is None:
+            prm = getattr(getattr(self.tracker, "configs", None), "roles", None)
+            if prm is None:
+                from .compose import compose
+
+                prm = compose(self.tracker.scenario, parts=("roles",)).roles
+            self._role_params = prm
+        return self._role_params
 
     def leader_roles(self, cur: RoleAssignment, t: float):
         """The roles whose slots lead now (the leg schedule / formation decision of server.tracker.team), or None

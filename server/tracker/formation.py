@@ -38,6 +38,8 @@ from typing import Mapping
 
 import numpy as np
 
+from ..compose import sim_t_max
+
 __all__ = ["role_slots", "role_number", "is_leader_role", "topology_for", "topology_from", "travel_direction",
            "ShapeTransform"]
 
@@ -75,7 +77,7 @@ def _selection(scenario, slot_ids):
 
     r = reference_from_dict(dict(ref))
     P, V, _A, _J = sample_reference(r, np.array([0.0]))
-    t_max = float(scenario.section("sim").get("t_max", 100.0))
+    t_max = sim_t_max(scenario)  # server.compose: the one default (SimConfig.t_max, 100 s)
     if ref.get("type") == "point" or not min(t_max, reference_duration(r)) > 0:
         return c0, P[0]
     if scenario.goals:

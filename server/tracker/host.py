@@ -40,16 +40,20 @@ def main(argv=None) -> int:
         print(f"error: {exc}", file=sys.stderr)
         return 2
 
+    from maps.scenario import load_scenario
+    from server.compose import compose
     from server.tracker import TeamClock, Tracker, TrackerConfig
 
     clock = TeamClock(epoch=args.epoch if args.epoch is not None else time.time(), scale=args.time_scale)
+    sc = load_scenario(args.scenario)  # once for every hosted tracker, and its typed configs once (server.compose)
+    configs = compose(sc, parts=("sim", "controller", "apf", "lidar"))
     trackers = []
     for a in args.agents.split(","):
         cfg = TrackerConfig(agent=a, scenario=args.scenario, connect=(args.connect,), rate_hz=args.rate,
                             time_scale=args.time_scale, epoch=clock.epoch, max_publish=args.count,
                             peer_states=args.peer_states, role_manager=False, serve_cache=args.peer_states,
                             resume=False, ros2=ros2)
-        trackers.append(Tracker(cfg, clock=clock).start())
+        trackers.append(Tracker(cfg, clock=clock, scenario=sc, configs=configs).start())
     print(f"ready {len(trackers)}", flush=True)
     if args.wait_go:
         sys.stdin.readline()

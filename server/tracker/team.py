@@ -92,6 +92,7 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
+from ..compose import compose, plans_leaders
 from ..schema import CentreEstimate, FormationState, LidarScan, TeamLegs
 from .formation import role_number, role_slots
 
@@ -131,7 +132,7 @@ def formation_kind(scenario, requested: str = "auto") -> str:
         return "off"
     if not wants_formation_hook(scenario):
         return "planned"
-    if "planner" in scenario.parameters and scenario.goals and not scenario.formation_set:
+    if plans_leaders(scenario):
         return "planned"
     return "supervised"
 
@@ -202,9 +203,11 @@ def _fin(x):
 class FormationReplica:
     """The formation supervisor of ``tvf sim`` for one scenario, stepped by a tracker (module docstring).
 
-    Works in slot space: ``slots`` are the formation's member ids (rows of every offset array)."""
+    Works in slot space: ``slots`` are the formation's member ids (rows of every offset array).  ``configs``: the
+    scenario's typed configs (:class:`server.compose.Composed`); the goal tolerance is their ``sim`` part's (composed
+    here when they have none)."""
 
-    def __init__(self, scenario, *, seed: int = 0):
+    def __init__(self, scenario, *, seed: int = 0, configs=None):
         from controllers.formation_loop import formation_hook_from_scenario
 
         hook = formation_hook_from_scenario(scenario, seed=seed)  # the scenario -> parameters code of tvf sim
@@ -220,7 +223,10 @@ class FormationReplica:
         self.adjacency_fixed, self.pinning_fixed = hook.adjacency_fixed, hook.pinning_fixed
         self.decentralised = bool(hook.decentralised)
         self.nominal = self.set.shapes[0].offsets if self.set is not None else self.shape.offsets
-        self.goal_tolerance = max(float(scenario.section("sim").get("goal_tolerance", 0.05)), 0.05)
+        sim = getattr(configs, "sim", None)
+        if sim is None:
+            sim = compose(scenario, parts=("sim",)).sim
+        self.goal_tolerance = max(float(sim.goal_tolerance), 0.05)
         self.ref = None
         if self.mode == "reference":
             from controllers.reference import reference_from_dict
@@ -507,7 +513,7 @@ class TeamFormation:
         self.kind = kind
         sc = tracker.scenario
         self.supervised = kind == "supervised"
-        self.replica = FormationReplica(sc, seed=0) if self.supervised else None
+        self.replica = FormationReplica(sc, seed=0, configs=getattr(tracker, "configs", None)) if self.supervised else None
         self.slots_of_role = role_slots(sc)
         self.legs: TeamLegs | None = None
         self.legs_raw: bytes | None = None
