@@ -68,6 +68,8 @@ from typing import Callable, Mapping, Sequence
 
 import numpy as np
 
+from maps.outcome import Outcome
+
 from .errors import InvalidProblemError, PlannerError
 from .planner import PlanProblem, PlanResult, PlanStatus, horizon, plan
 from .trajectory import Trajectory
@@ -99,8 +101,8 @@ class SequenceProgress:
 
 
 @dataclass(frozen=True, kw_only=True)
-class LegResult:
-    """One planned leg."""
+class LegResult(Outcome):
+    """One planned leg (``status`` / ``succeeded`` its merged result's)."""
 
     index: int
     """[-] leg index (0-based)."""
@@ -137,8 +139,8 @@ class LegResult:
 
 
 @dataclass(frozen=True, kw_only=True)
-class SequenceResult:
-    """Outcome of :func:`plan_sequence` (see the module doc)."""
+class SequenceResult(Outcome):
+    """Outcome of :func:`plan_sequence` (see the module doc); ``succeeded``: the status is ``SUCCEEDED``."""
 
     status: PlanStatus
     message: str
@@ -154,6 +156,8 @@ class SequenceResult:
     """{agent id: tuple of leg indices where its piece was derived}."""
     stopped_at: int | None = None
     """[-] index of the first leg that was not planned (None when every leg was planned)."""
+
+    success_status = PlanStatus.SUCCEEDED
 
     @property
     def succeeded(self) -> bool:

@@ -63,7 +63,7 @@ def sim_figures(name: str, *, dt: float | None = None, seed: int | None = None) 
     from maps.scenario import load_scenario
 
     sc = load_scenario(name)
-    has_obst = len(sc.world.primitives) > 0 or sc.world.grid is not None
+    has_obst = sc.world.has_obstacles
     method = "novel" if has_obst and any(a.is_ground for a in sc.agents) else "none"
     fmode = "off"
     if wants_formation_hook(sc):
