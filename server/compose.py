@@ -51,11 +51,13 @@ APF, LiDAR, simulator and formation configs are cheap.
   (``parameters.planner`` then the options); merging its result again is the
   identity, so callers that still pass it on as overrides get the same values.
 
-Where the tracker (server/tracker/, not changed here) should take these
-values is listed in the report of issue 12 (``control.py``: ``make_controller``
-→ :attr:`Composed.controller`, ``LidarSpec(**lid)`` → :attr:`Composed.lidar`,
-``make_apf(overrides=...)`` → ``params=`` :attr:`Composed.apf`; its ``sim.dt``
-default → :attr:`Composed.control_period_s`).
+Who takes these values: ``tvf sim`` (one :func:`compose` with the command line's overrides; the simulator
+through ``simulation_from_scenario(controller=, sim_config=)``, the APF through ``apf_from_scenario(params=)``),
+the trackers (:class:`server.tracker.core.Tracker` ``configs=``, one composition shared by the trackers of
+``server.tracker.host``; the formation replica's goal tolerance from :attr:`Composed.sim`, the role manager's
+``distance_scale`` from :attr:`Composed.roles`), ``tvf demo``'s goal tolerance (:func:`demo_goal_tolerance_m`)
+and the planner (:func:`planner_options`, :func:`sim_t_max`, :func:`refine_params` in
+:mod:`server.planning`).
 """
 from __future__ import annotations
 
@@ -66,7 +68,7 @@ from types import MappingProxyType
 from typing import Any
 
 from maps.errors import MapValueError
-from maps.params import params_from_mapping
+from maps.params import known_names, params_from_mapping
 from maps.raycast import LidarSpec
 
 __all__ = ["Composed", "compose", "planner_options", "planner_where", "sim_t_max", "control_period_s", "demo_goal_tolerance_m",
@@ -94,6 +96,16 @@ def _merged(sc, section: str, overrides: Mapping | None) -> dict:
     merged = dict(sc.section(section))
     merged.update(overrides or {})
     return merged
+
+
+def _file_keys_known(sc, section: str, overrides: Mapping | None, known, parse) -> None:
+    """With command-line ``overrides`` merged in, an unknown key of the file's section is still named where it
+    is (``<file>: parameters.<section>.<key>``): ``parse({key: value}, where)`` raises the package's own error."""
+    if not overrides:
+        return
+    for k, v in sc.section(section).items():
+        if k not in known and k not in overrides:
+            parse({k: v}, _where(sc, section))
 
 
 def plans_leaders(scenario) -> bool:
@@ -216,7 +228,8 @@ def compose(scenario, *, controller: str = "tsmc", options: Mapping | None = Non
     --goal-tolerance``; ``sim_overrides`` / ``controller_overrides``: the command line's values applied after
     ``parameters.sim`` / ``parameters.controller`` (``tvf sim --sim-set / --t-max / --dt / --seed``, ``--set``),
     merged before parsing as :func:`controllers.simulate.simulation_from_scenario` merges them (errors then
-    name ``<file>: sim.<key>`` / ``<file>: controller.<key>``).
+    name ``<file>: sim.<key>`` / ``<file>: controller.<key>``, but an unknown key of the file's own section
+    ``<file>: parameters.sim.<key>``).
     """
     parts = tuple(parts)
     bad = [p for p in parts if p not in PARTS]
@@ -229,11 +242,19 @@ def compose(scenario, *, controller: str = "tsmc", options: Mapping | None = Non
     if "sim" in parts:
         from controllers.simulate import SimConfig
 
+        _file_keys_known(sc, "sim", sim_overrides, known_names(SimConfig),
+                         lambda m, where: SimConfig.from_overrides(m, where=where))
         kw["sim"] = SimConfig.from_overrides(_merged(sc, "sim", sim_overrides),
                                              where=_where(sc, "sim", sim_overrides))
     if "controller" in parts:
         from controllers.sliding_mode import make_controller
 
+        if controller_overrides:
+            d = make_controller(controller)
+            qn, gn = known_names(type(d.quad)), known_names(type(d.ground))
+            known = {*qn, *gn, *(f"quad_{x}" for x in qn), *(f"ground_{x}" for x in gn)}
+            _file_keys_known(sc, "controller", controller_overrides, known,
+                             lambda m, where: make_controller(controller, m, where=where))
         kw["controller"] = make_controller(controller, _merged(sc, "controller", controller_overrides),
                                            where=_where(sc, "controller", controller_overrides))
     if "apf" in parts:

@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import dataclasses
 
+import numpy as np
 import pytest
 
 from controllers.apf import ApfParams
@@ -137,3 +138,156 @@ def test_composed_is_frozen_and_checked():
         c.sim = None
     with pytest.raises(MapValueError, match="control_period_s"):
         Composed(scenario=None, control_period_s=0.0)
+
+
+# --------------------------------------------------------------------------- the users take the composed configs
+def _count_compose(monkeypatch):
+    import server.compose as sc_mod
+
+    calls = []
+    real = sc_mod.compose
+
+    def counting(*a, **kw):
+        calls.append(kw.get("parts"))
+        return real(*a, **kw)
+
+    monkeypatch.setattr(sc_mod, "compose", counting)
+    return calls
+
+
+@pytest.mark.parametrize("argv", [
+    ["sim", "ch4_sim1", "--t-max", "1"],                                   # novel APF, per-agent goal
+    ["sim", "ch4_sim1", "--controller", "smc", "--apf", "classic", "--t-max", "1", "--seed", "3"],
+    ["sim", "ch5_gap", "--t-max", "1"],                                    # supervised formation hook
+    ["sim", "ch5_gp_case1", "--t-max", "1"],                               # planned leaders (GPMP2)
+    ["sim", "ch6_hetero", "--apf", "none", "--formation", "off", "--t-max", "1"],
+])
+def test_tvf_sim_composes_exactly_once(monkeypatch, capsys, argv):
+    from server.cli import main
+
+    calls = _count_compose(monkeypatch)
+    assert main(argv) in (0, 1)
+    assert capsys.readouterr().out.startswith(argv[1])  # it ran and printed its summary
+    assert len(calls) == 1, f"{argv}: compose called {len(calls)} times ({calls})"
+    # the APF's section only when the APF runs; never the LiDAR (the simulator keeps the LDS-01 defaults)
+    assert ("apf" in calls[0]) == ("none" not in argv) and "lidar" not in calls[0]
+
+
+def _scenario_file(tmp_path, **parameters):
+    import yaml
+
+    from maps.scenario import scenario_path
+
+    doc = yaml.safe_load(scenario_path("ch4_sim1").read_text())
+    for sec, vals in parameters.items():
+        doc.setdefault("parameters", {}).setdefault(sec, {}).update(vals)
+    path = tmp_path / "bad_params.yaml"
+    path.write_text(yaml.safe_dump(doc))
+    return path
+
+
+@pytest.mark.parametrize("section, key, what", [("sim", "tmax", "unknown sim parameter 'tmax'"),
+                                                ("controller", "bogus", "unknown tsmc controller parameter 'bogus'"),
+                                                ("apf", "gain_k", "unknown APF parameter 'gain_k'")])
+def test_tvf_sim_bad_parameter_in_a_file_exits_2_naming_file_and_field(tmp_path, capsys, section, key, what):
+    from server.cli import main
+
+    path = _scenario_file(tmp_path, **{section: {key: 1.0}})
+    # with command-line values merged into the sim and controller sections the file's key is still named where it is
+    assert main(["sim", str(path), "--t-max", "1", "--set", "eta=0.2"]) == 2
+    err = capsys.readouterr().err
+    assert str(path) in err and f"parameters.{section}.{key}" in err and what in err, err
+
+
+def test_tvf_sim_bad_command_line_value_names_the_merged_section(capsys):
+    from server.cli import main
+
+    assert main(["sim", "ch4_sim1", "--set", "bogus=1", "--t-max", "1"]) == 2
+    err = capsys.readouterr().err
+    assert "bundled:ch4_sim1: controller.bogus: unknown tsmc controller parameter 'bogus'" in err, err
+    assert main(["sim", "ch4_sim1", "--sim-set", "dt=-1"]) == 2
+    err = capsys.readouterr().err
+    assert "bundled:ch4_sim1: sim.dt: SimConfig.dt must be a positive" in err, err
+
+
+def test_sim_overrides_are_merged_before_parsing_as_the_simulator_merged_them():
+    sc = load_scenario("ch4_sim1")
+    over = {"t_max": 3.0, "seed": 4, "collision": "count"}
+    c = compose(sc, controller="smc", sim_overrides=over, controller_overrides={"eta": 0.2})
+    assert c.sim == SimConfig.from_overrides({**sc.section("sim"), **over})
+    assert c.controller == make_controller("smc", {**sc.section("controller"), "eta": 0.2})
+    assert compose(sc, sim_overrides={}).sim == compose(sc).sim  # empty overrides: the section's values
+
+
+def test_simulation_from_scenario_takes_the_composed_configs():
+    """The typed configs give the same Simulation inputs as the keyword path (the golden test pins the run)."""
+    from controllers.apf import apf_from_scenario
+    from controllers.simulate import simulation_from_scenario
+
+    sc = load_scenario("ch4_sim1")
+    c = compose(sc, controller="smc", sim_overrides={"t_max": 2.0, "seed": 5}, controller_overrides={"eta": 0.2})
+    a = simulation_from_scenario(sc, c.controller, sim_config=c.sim)
+    b = simulation_from_scenario(sc, "smc", seed=5, sim_overrides={"t_max": 2.0}, controller_overrides={"eta": 0.2})
+    assert a.config == b.config and a.controller == b.controller
+    ra, rb = a.run(), b.run()
+    assert ra.status == rb.status and ra.steps == rb.steps
+    np.testing.assert_array_equal(ra.positions, rb.positions)  # same operations: bit-identical
+    with pytest.raises(ControllerValueError, match="compose"):
+        simulation_from_scenario(sc, c.controller, controller_overrides={"eta": 0.1})
+    with pytest.raises(ControllerValueError, match="compose"):
+        simulation_from_scenario(sc, c.controller, sim_config=c.sim, seed=1)
+    with pytest.raises(ControllerValueError, match="SimConfig"):
+        simulation_from_scenario(sc, c.controller, sim_config={"t_max": 1.0})
+    # the APF: params= is the section composed; overrides still apply on top
+    sc2 = _sc(apf={"field_radius": 0.6})
+    p = compose(sc2).apf
+    x = apf_from_scenario(sc2, "classic", params=p, overrides={"omega_r": 0.3})
+    y = apf_from_scenario(sc2, "classic", overrides={"omega_r": 0.3})
+    assert x.params == y.params and x.params.field_radius == 0.6 and x.params.omega_r == 0.3
+
+
+def test_plans_leaders_is_the_expression_the_users_had():
+    from maps.scenario import list_scenarios
+
+    from server.compose import plans_leaders
+
+    seen = set()
+    for name in list_scenarios():
+        sc = load_scenario(name)
+        old = bool("planner" in sc.parameters and sc.goals and not sc.formation_set)
+        assert plans_leaders(sc) is old is compose(sc).plans_leaders, name
+        seen.add(old)
+    assert seen == {True, False}  # the bundled set has both kinds
+
+
+def test_roles_part_and_the_role_manager_read_one_distance_scale():
+    from planner.roles import RoleInputError, RoleParams
+
+    from server.role_manager import RoleManager
+
+    assert compose(_sc(), parts=("roles",)).roles == RoleParams() and RoleParams.distance_scale == 2.0
+    assert compose(_sc(roles={"distance_scale": 3}), parts=("roles",)).roles.distance_scale == 3.0
+    with pytest.raises(RoleInputError, match=r"^x\.yaml: parameters\.roles\.scale: unknown roles parameter 'scale'"):
+        compose(_sc(roles={"scale": 1.0}), parts=("roles",))
+    with pytest.raises(RoleInputError, match=r"parameters\.roles\.distance_scale: RoleParams\.distance_scale must be "
+                                             r"a positive"):
+        compose(_sc(roles={"distance_scale": 0.0}), parts=("roles",))
+
+    class Host:  # only what role_params reads
+        scenario = _sc(roles={"distance_scale": 4.5})
+        configs = None
+
+    rm = RoleManager(Host())
+    assert rm.role_params() == RoleParams(distance_scale=4.5) and rm.role_params() is rm.role_params()
+    Host.configs = Composed(scenario=Host.scenario, roles=RoleParams(distance_scale=1.5))
+    assert RoleManager(Host()).role_params().distance_scale == 1.5  # a host's composed configs win
+
+
+def test_formation_replica_goal_tolerance_from_the_composed_sim():
+    from server.tracker.team import FormationReplica
+
+    sc = load_scenario("ch5_gap")  # sim.goal_tolerance 0.1
+    assert FormationReplica(sc).goal_tolerance == 0.1 == compose(sc).sim.goal_tolerance
+    c = compose(sc, sim_overrides={"goal_tolerance": 0.3})
+    assert FormationReplica(sc, configs=c).goal_tolerance == 0.3  # the configs given are used, not the section
+    assert FormationReplica(sc, configs=compose(sc, sim_overrides={"goal_tolerance": 0.01})).goal_tolerance == 0.05
