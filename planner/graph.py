@@ -806,7 +806,7 @@ def _edge_deltas(edge, n_support: int, dim: int) -> np.ndarray:
 
 def build_graph(problem, params, *, total_time: float, init_states: np.ndarray | None = None,
                 use_formation: bool = True, cull_pairs: bool = False, cull_margin: float = CULL_MARGIN,
-                pair_intervals: int | None = None) -> BuiltGraph:
+                pair_intervals: int | None = None, hinges: bool = True) -> BuiltGraph:
     """Factor graph + initial values for a validated :class:`planner.PlanProblem`.
 
     ``init_states`` (A, n_support, 2·dim) overrides :func:`initial_states`.
@@ -818,6 +818,9 @@ def build_graph(problem, params, *, total_time: float, init_states: np.ndarray |
     culling rule.  ``pair_intervals``: intervals per culling window
     (default :func:`auto_pair_group`).  A formation edge's ``delta`` is one
     displacement (dim,) or one per support state (n_support, dim).
+    ``hinges`` false leaves out the obstacle and speed-limit factors of the
+    ``"interval"`` mode (for a caller that linearises them itself:
+    :class:`planner.hinge_terms.HingeTerms`).
     """
     mode = params.factor_mode
     if mode not in FACTOR_MODES:
@@ -902,8 +905,8 @@ def build_graph(problem, params, *, total_time: float, init_states: np.ndarray |
             else:
                 add(("gp", a, k), gp_prior_factor(int(kk[k]), int(kk[k + 1]), dt, qc, dim))
         counts["gp_prior"] += N
-        if mode == "batched":
-            continue  # obstacles and speed limits are in the agent group factors above
+        if mode == "batched" or (mode == "interval" and not hinges):
+            continue  # obstacles and speed limits: in the agent group factors above / linearised by the caller
         # obstacles
         nS = int(n_sph[a])
         off, rad = offsets[a, :nS], radii[a, :nS]

@@ -65,8 +65,9 @@ class ReplanResult:
     trajectories: dict
     """{agent id: Trajectory} over the whole horizon: the old plan up to ``t_switch``, the new one after."""
     mode: str
-    """``incremental`` (iSAM2), ``batch`` (fallback: global route search from the switch states) or ``none``
-    (nothing left to replan)."""
+    """``incremental`` (iSAM2 from the current plan), ``rerouted`` (the old homotopy class was blocked: a new
+    graph seeded on the global route from the switch states, solved by the same updates), ``batch`` (fallback:
+    :func:`planner.plan` from the switch states) or ``none`` (nothing left to replan)."""
     t_switch: float
     """[s] plan time at which the trackers change to the new trajectories (a support time)."""
     k_switch: int
@@ -170,7 +171,8 @@ class IncrementalPlanner:
         p = dataclasses.replace(p, check_inter=_adaptive_check_inter(prob, X, p.check_inter))
         prob = dataclasses.replace(prob, params=p)
         built = build_graph(prob, p, total_time=float(times[-1] - times[0]), init_states=X, use_formation=p.use_formation,
-                            cull_pairs=True)  # pair windows beyond reach carry no factor (the dense check decides)
+                            cull_pairs=True,  # pair windows beyond reach carry no factor (the dense check decides)
+                            hinges=False)     # obstacle and speed hinges: HingeTerms
         ip = gtsam.ISAM2Params()
         # every factor iSAM2 holds is linear: the GP, formation and prior factors are, and the hinges are linearised
         # here (HingeTerms; the separation hinges by _relinearise_separation), so iSAM2 never relinearises (its
@@ -191,7 +193,8 @@ class IncrementalPlanner:
         self._rmax = float(np.max(self._radii)) + float(np.max(np.abs(self._offsets)))
         self._reach = p.epsilon + self._rmax + REACH_MARGIN_M
         self._near = p.epsilon + REACH_MARGIN_M  # the same reach, on the body spheres' clearance
-        from . import route  # noqa: F401  (the batch fallback's route search: imported now, not on the latency path)
+        from . import route  # noqa: F401  (the fallbacks' route search: imported now, not on the latency path)
+        import skimage.graph  # noqa: F401  (which the route search imports on first use)
         from .factors.obstacle import check_coefficients
 
         self._coef = check_coefficients(L.dt, p.check_inter)[1]
@@ -383,9 +386,50 @@ class IncrementalPlanner:
         X = X_old.copy()
         X[:, k_s] = xs
         relin0 = self.terms.relinearised
+        X, st = self._iterate(X, sdf, k_s, new, tags, remove, forced, max_updates, tol, cancel)
+        self.sdf = sdf
+        status, trajs, clear, sep, msg = self._stitch(sdf, old, X_old, X, xs, k_s, times)
+        ok = status == PlanStatus.SUCCEEDED
+        why = msg
+        if not ok and fallback:
+            # the old homotopy class is blocked: a new graph on the global route from the switch states (this
+            # planner's own solver: linear iSAM2, vectorised hinges), the batch planner if that fails too
+            rr = self._reroute(sdf, old, xs, k_s, t0, why, max_updates, tol, cancel)
+            if rr is not None:
+                return rr
+        if ok or not fallback:
+            if ok:
+                self.states = np.stack([trajs[ag.id].states for ag in prob.agents])
+            out = ReplanResult(status=status, trajectories=trajs, mode="incremental", t_switch=float(times[k_s]),
+                               k_switch=k_s, updates=st["updates"], relinearized=st["relin"],
+                               reeliminated=st["reelim"], factors_replaced=st["replaced"], variables=self.variables,
+                               terms_relinearized=self.terms.relinearised - relin0,
+                               time_s=time.perf_counter() - t0, min_clearance_m=min(clear.values()),
+                               clearance_by_agent=clear, min_separation_m=sep,
+                               message=(f"iSAM2: {st['updates']} updates, {st['replaced']} obstacle factors made"
+                                        if ok else f"iSAM2: {msg}"))
+            return self._with_switch_error(out, old)
+        return self._batch(sdf, old, xs, k_s, t0, st["updates"], st["relin"], st["reelim"], st["replaced"], cancel,
+                           why, terms=self.terms.relinearised - relin0)
+
+    def _stitch(self, sdf, old: dict, X_old, X, xs, k_s: int, times):
+        """(status, trajectories, clearance, separation, message): the old plan up to the switch, ``X`` after it,
+        densely checked from the switch on."""
+        Xs = np.concatenate([X_old[:, :k_s + 1], X[:, k_s + 1:]], axis=1)
+        Xs[:, k_s] = xs  # the switch state itself: both trajectories share it
+        trajs = {ag.id: Trajectory(agent_id=ag.id, times=times, states=Xs[i], role=old[ag.id].role)
+                 for i, ag in enumerate(self.problem.agents)}
+        status, clear, sep, msg = self._check(sdf, trajs, k_s)
+        return status, trajs, clear, sep, msg
+
+    def _iterate(self, X, sdf, k_s: int, new, tags, remove, forced, max_updates: int, tol: float, cancel):
+        """iSAM2 updates from ``X`` until settled (module docstring): ``(X, {"updates", "relin", "reelim",
+        "replaced"})``.  ``new`` / ``tags`` / ``remove``: factor changes to apply with the first update."""
+        p = self.params
         relin = reelim = updates = replaced = 0
         depth: list[float] = []
         f_cur = None
+        moved = f_drop = math.inf
         while True:
             ev = self.terms.evaluate(X, sdf)
             hg, htags, hrem, made = self.terms.relinearise(ev, ev.clear <= self._near, k_from=k_s, forced=forced)
@@ -401,7 +445,7 @@ class IncrementalPlanner:
             if settled or updates >= max_updates:
                 break
             if len(depth) > STUCK_UPDATES and depth[-1] < 0 and depth[-1] <= depth[-1 - STUCK_UPDATES] + STUCK_PROGRESS_M:
-                break  # still inside and not getting out: the old homotopy class is blocked (batch fallback)
+                break  # still inside and not getting out: this homotopy class is blocked
             if cancel is not None and (cancel() if callable(cancel) else cancel.is_set()):
                 break
             new.push_back(hg)
@@ -433,27 +477,90 @@ class IncrementalPlanner:
             moved = float(np.max(np.abs(Xt - X)))
             f_drop = f_cur - f_t
             X, f_cur = Xt, f_t
-        self.sdf = sdf
-        Xs = np.concatenate([X_old[:, :k_s + 1], X[:, k_s + 1:]], axis=1)
-        Xs[:, k_s] = xs  # the switch state itself: both trajectories share it
-        trajs = {ag.id: Trajectory(agent_id=ag.id, times=times, states=Xs[i], role=old[ag.id].role)
-                 for i, ag in enumerate(prob.agents)}
+        return X, {"updates": updates, "relin": relin, "reelim": reelim, "replaced": replaced}
+
+    def _reroute(self, sdf, old: dict, xs: np.ndarray, k_s: int, t0: float, why: str, max_updates: int, tol: float,
+                 cancel):
+        """The replan on a new route (``mode="rerouted"``), or None.  The batch planner's global route search
+        (the formation centre's route with the leaders' offsets, :func:`planner.planner._formation_centre_init`;
+        one agent: its own route) from the switch states seeds a new graph at the old plan's pace and support
+        spacing, which this planner's own updates solve (every hinge linearised on ``sdf``).  On success the new
+        graph becomes this planner's; None when there is no route, the route is outside the graph's limits or the
+        solution is still in collision (then the batch planner takes over)."""
+        from types import SimpleNamespace
+
+        from .planner import _formation_centre_init
+        from .route import NoRoute, RouteParams, iter_routes, time_route
+
+        prob, p, dim = self.problem, self.params, self.problem.dim
+        if dim != 2:
+            return None
+        times = self.times + self.t_offset
+        ts = float(times[k_s])
+        pace = max(float(np.sum(np.linalg.norm(np.diff(tr.positions, axis=0), axis=1))) /
+                   max(float(tr.times[-1] - tr.times[0]), 1e-9) for tr in old.values())
+        speed = max(p.nominal_speed, min(pace, 100.0))
+        agents = tuple(dataclasses.replace(ag, start=xs[i, :dim], start_velocity=xs[i, dim:])
+                       for i, ag in enumerate(prob.agents))
+        pr = dataclasses.replace(p, total_time=None, nominal_speed=speed)
+        sub = dataclasses.replace(prob, sdf=sdf, agents=agents, initial=None, params=pr)
+        rp = RouteParams(n_routes=1, margin=p.route_margin)
+        try:
+            if len(agents) > 1:
+                init = _formation_centre_init(sub, pr, rp)
+                if init is None:
+                    return None
+                X0, Tk, _ = init
+            else:
+                a = agents[0]
+                route = next(iter_routes(sdf, a.start, a.goal, float(np.max(a.sphere_radii)), rp, agent=a.id))
+                Tk = max(route.length / speed, p.min_total_time)
+                X0 = time_route(route.points, max(p.n_support, 2), Tk, a.start_velocity, a.goal_velocity)[None]
+        except (NoRoute, StopIteration, PlannerError):
+            return None
+        dt = float(self.layout.dt)
+        n = int(math.ceil(Tk / dt)) + 1                      # the old support spacing over the route's duration
+        if n < 3 or n > max(p.max_support, p.n_support):
+            return None
+        t_new = np.arange(n) * dt
+        seed = {}
+        for i, ag in enumerate(agents):
+            P, V, _ = Trajectory(agent_id=ag.id, times=np.linspace(0.0, Tk, X0.shape[1]), states=X0[i]).sample(
+                np.minimum(t_new, Tk))
+            st = np.concatenate([np.asarray(P)[:, :dim], np.asarray(V)[:, :dim]], axis=1)
+            st[0] = xs[i]
+            st[-1, dim:] = 0.0
+            seed[ag.id] = Trajectory(agent_id=ag.id, times=t_new, states=st)
+        fresh = IncrementalPlanner.__new__(IncrementalPlanner)
+        fresh._threshold, fresh._pending, fresh._next_offset = self._threshold, None, ts
+        try:
+            fresh._start(dataclasses.replace(prob, sdf=sdf, agents=agents, initial=None),
+                         SimpleNamespace(trajectories=seed))
+        except PlannerError:
+            return None
+        r = fresh.replan(sdf, t_switch=ts, states={ag.id: xs[i] for i, ag in enumerate(agents)}, regions=None,
+                         max_updates=max_updates, tol=tol, fallback=False, cancel=cancel)
+        if r.status != PlanStatus.SUCCEEDED:
+            return None
+        trajs = {}
+        for ag in prob.agents:
+            o, nw = old[ag.id], r.trajectories[ag.id]
+            st = np.concatenate([o.states[:k_s + 1], nw.states[1:]])
+            st[k_s] = xs[[a.id for a in prob.agents].index(ag.id)]
+            trajs[ag.id] = Trajectory(agent_id=ag.id, times=np.concatenate([o.times[:k_s + 1], nw.times[1:]]),
+                                      states=st, role=o.role)
         status, clear, sep, msg = self._check(sdf, trajs, k_s)
-        ok = status == PlanStatus.SUCCEEDED
-        if ok or not fallback:
-            if ok:
-                self.states = Xs
-            out = ReplanResult(status=status, trajectories=trajs, mode="incremental", t_switch=float(times[k_s]),
-                               k_switch=k_s, updates=updates, relinearized=relin, reeliminated=reelim,
-                               factors_replaced=replaced, variables=self.variables,
-                               terms_relinearized=self.terms.relinearised - relin0,
-                               time_s=time.perf_counter() - t0, min_clearance_m=min(clear.values()),
-                               clearance_by_agent=clear, min_separation_m=sep,
-                               message=(f"iSAM2: {updates} updates, {replaced} obstacle factors replaced" if ok
-                                        else f"iSAM2: {msg}"))
-            return self._with_switch_error(out, old)
-        return self._batch(sdf, old, xs, k_s, t0, updates, relin, reelim, replaced, cancel, msg,
-                           terms=self.terms.relinearised - relin0)
+        if status != PlanStatus.SUCCEEDED:
+            return None
+        self.__dict__.update(fresh.__dict__)                 # the new plan's graph is this planner's from now on
+        out = ReplanResult(status=status, trajectories=trajs, mode="rerouted", t_switch=ts, k_switch=k_s,
+                           updates=r.updates, relinearized=r.relinearized, reeliminated=r.reeliminated,
+                           factors_replaced=r.factors_replaced, variables=self.variables,
+                           terms_relinearized=r.terms_relinearized, time_s=time.perf_counter() - t0,
+                           min_clearance_m=min(clear.values()), clearance_by_agent=clear, min_separation_m=sep,
+                           message=f"iSAM2 stayed in collision ({why}); rerouted: {r.updates} updates on the global "
+                                   f"route ({n} supports at the old pace)")
+        return self._with_switch_error(out, old)
 
     def _check(self, sdf, trajs: dict, k_s: int):
         """The planner's dense check of the trajectories from the switch on, against ``sdf``."""

@@ -74,10 +74,15 @@ def test_box_on_the_route_is_planned_around_incrementally(open_plan):
     assert old_clear < 0
 
 
-def test_closed_gap_falls_back_to_a_batch_replan_through_the_other_gap():
+@pytest.mark.parametrize("fallback", ["rerouted", "batch"])
+def test_closed_gap_is_replanned_through_the_other_gap(fallback, monkeypatch):
     """The team planned through the gap at y = 3 of a wall at x = 4; the gap closes and another opens at y = 1:
-    the incremental solution (the old homotopy class) stays in collision, so the replanner falls back to the
-    route search from the switch states and the trajectories pass the new gap; the switch stays continuous."""
+    the incremental solution (the old homotopy class) stays in collision, so the replanner reroutes — a new graph
+    seeded on the global route from the switch states, solved by its own updates — or, when that is not possible
+    (forced here), falls back to the batch planner; either way the trajectories pass the new gap, the switch stays
+    continuous, and the graph then holds the new plan from the switch (the batch one once ``prepare`` built it)."""
+    if fallback == "batch":
+        monkeypatch.setattr(IncrementalPlanner, "_reroute", lambda self, *a, **k: None)
     w0 = gap_world(1.6)
     prob = two_leaders(w0.sdf(0.05), PlannerParams(), spacing=0.6)
     r = plan(prob)
@@ -88,19 +93,18 @@ def test_closed_gap_falls_back_to_a_batch_replan_through_the_other_gap():
     sdf1 = closed.sdf(0.05)
     ip = IncrementalPlanner(prob, r)
     out = ip.replan(sdf1, t_switch=0.15 * r.total_time_s, max_updates=15)
-    assert out.mode == "batch" and out.status == PlanStatus.SUCCEEDED, out.message
+    assert out.mode == fallback and out.status == PlanStatus.SUCCEEDED, out.message
     assert out.min_clearance_m >= _margin(ip, sdf1)
     for a in ("L1", "L2"):
         P = out.trajectories[a].positions
         i = int(np.argmin(np.abs(P[:, 0] - 4.0)))
         assert P[i, 1] < 1.3, (a, P[i])                      # through the new gap
     assert out.switch_error_m <= 1e-9 and out.switch_error_m_s <= 1e-9
-    # the graph of the new plan is built after the trajectories went out (prepare), then holds it from the switch
     tail = ip.trajectories()
     assert tail["L1"].times[0] == pytest.approx(out.t_switch)
     np.testing.assert_allclose(tail["L1"].sample(out.t_switch + 2.0)[0], out.trajectories["L1"].sample(out.t_switch + 2.0)[0],
                                atol=1e-9)  # the same cubic pieces: equal to rounding
-    assert ip.prepare() and not ip.prepare()
+    assert ip.prepare() == (fallback == "batch") and not ip.prepare()
     assert ip.t_offset == pytest.approx(out.t_switch)
     again = ip.replan(sdf1, t_switch=out.t_switch + 3.0, max_updates=15)  # nothing new on the map: the new plan holds
     assert again.mode == "incremental" and again.succeeded, again.message
