@@ -806,16 +806,27 @@ def _straight_is_local(problem: PlanProblem, small: float) -> bool:
     the thesis' behaviour there, e.g. leaders passing a block on either
     side); a long obstacle (a wall, a maze) needs a global route.
     """
-    from scipy import ndimage
-
     sdf = problem.sdf
-    opt = float(getattr(sdf, "optimism_m", 0.0))
-    labels = {}
+    paths = []
     for a in problem.agents:
-        r = float(np.max(a.sphere_radii)) + opt
         seg = np.asarray(a.goal[:2] - a.start[:2])
         n = max(2, int(math.ceil(np.linalg.norm(seg) / (0.5 * sdf.resolution))) + 1)
-        pts = a.start[:2] + np.linspace(0.0, 1.0, n)[:, None] * seg
+        paths.append((a.start[:2] + np.linspace(0.0, 1.0, n)[:, None] * seg, float(np.max(a.sphere_radii))))
+    return crosses_only_small(sdf, paths, small)
+
+
+def crosses_only_small(sdf, paths, small: float) -> bool:
+    """True when every path — ``(points (n, 2), body radius)``, sampled at ≤ half the SDF resolution — is free or
+    crosses only obstacles whose connected blocked region (at the radius plus the SDF's optimism) has a bounding
+    box diagonal ≤ ``small`` [m] (the rule of :func:`_straight_is_local`; the incremental replanner asks it of
+    the old plan's remaining path)."""
+    from scipy import ndimage
+
+    opt = float(getattr(sdf, "optimism_m", 0.0))
+    labels = {}
+    for pts, radius in paths:
+        r = float(radius) + opt
+        pts = np.asarray(pts, dtype=float)[:, :2]
         hit = sdf.distance(pts) < r
         if not hit.any():
             continue

@@ -386,7 +386,11 @@ class IncrementalPlanner:
         X = X_old.copy()
         X[:, k_s] = xs
         relin0 = self.terms.relinearised
-        X, st = self._iterate(X, sdf, k_s, new, tags, remove, forced, max_updates, tol, cancel)
+        # the old plan's remaining path crosses a large obstacle of the new map (a wall, a closed gap): no local
+        # deformation gets round it (plan()'s own rule for its straight line) — one update applies the factor
+        # changes, and the reroute below takes over
+        blocked = fallback and regions is not None and not self._crosses_only_small(sdf, k_s)
+        X, st = self._iterate(X, sdf, k_s, new, tags, remove, forced, 1 if blocked else max_updates, tol, cancel)
         self.sdf = sdf
         status, trajs, clear, sep, msg = self._stitch(sdf, old, X_old, X, xs, k_s, times)
         ok = status == PlanStatus.SUCCEEDED
@@ -411,6 +415,20 @@ class IncrementalPlanner:
             return self._with_switch_error(out, old)
         return self._batch(sdf, old, xs, k_s, t0, st["updates"], st["relin"], st["reelim"], st["replaced"], cancel,
                            why, terms=self.terms.relinearised - relin0)
+
+    def _crosses_only_small(self, sdf, k_s: int) -> bool:
+        """The current plan from the switch on crosses only obstacles of ``sdf`` up to the planner's
+        ``local_obstacle_size`` (:func:`planner.planner.crosses_only_small`)."""
+        from .planner import crosses_only_small
+
+        step = 0.5 * float(sdf.resolution)
+        paths = []
+        for i, ag in enumerate(self.problem.agents):
+            tr = Trajectory(agent_id=ag.id, times=self.times[k_s:], states=self.states[i, k_s:])
+            seg = float(np.max(np.linalg.norm(np.diff(tr.positions, axis=0), axis=1), initial=0.0))
+            per = int(min(max(math.ceil(1.5 * seg / step), 1), 200))
+            paths.append((tr.dense_positions(per)[1], float(np.max(ag.sphere_radii))))
+        return crosses_only_small(sdf, paths, self.params.local_obstacle_size)
 
     def _stitch(self, sdf, old: dict, X_old, X, xs, k_s: int, times):
         """(status, trajectories, clearance, separation, message): the old plan up to the switch, ``X`` after it,
