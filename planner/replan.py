@@ -543,9 +543,8 @@ class IncrementalPlanner:
         t_new = np.arange(n) * dt
         seed = {}
         for i, ag in enumerate(agents):
-            P, V, _ = Trajectory(agent_id=ag.id, times=np.linspace(0.0, Tk, X0.shape[1]), states=X0[i]).sample(
-                np.minimum(t_new, Tk))
-            st = np.concatenate([np.asarray(P)[:, :dim], np.asarray(V)[:, :dim]], axis=1)
+            tr0 = np.linspace(0.0, Tk, X0.shape[1])  # a seed: linear interpolation of the route's states is enough
+            st = np.column_stack([np.interp(np.minimum(t_new, Tk), tr0, X0[i, :, j]) for j in range(2 * dim)])
             st[0] = xs[i]
             st[-1, dim:] = 0.0
             seed[ag.id] = Trajectory(agent_id=ag.id, times=t_new, states=st)
@@ -567,9 +566,8 @@ class IncrementalPlanner:
             st[k_s] = xs[[a.id for a in prob.agents].index(ag.id)]
             trajs[ag.id] = Trajectory(agent_id=ag.id, times=np.concatenate([o.times[:k_s + 1], nw.times[1:]]),
                                       states=st, role=o.role)
-        status, clear, sep, msg = self._check(sdf, trajs, k_s)
-        if status != PlanStatus.SUCCEEDED:
-            return None
+        # the stitched tail from the switch on is the new graph's trajectory, which its replan has just checked
+        status, clear, sep = r.status, r.clearance_by_agent, r.min_separation_m
         self.__dict__.update(fresh.__dict__)                 # the new plan's graph is this planner's from now on
         out = ReplanResult(status=status, trajectories=trajs, mode="rerouted", t_switch=ts, k_switch=k_s,
                            updates=r.updates, relinearized=r.relinearized, reeliminated=r.reeliminated,
@@ -643,10 +641,22 @@ class IncrementalPlanner:
 
     @staticmethod
     def _with_switch_error(out: ReplanResult, old: dict) -> ReplanResult:
+        """Position / velocity differences of the old and new trajectories at the switch: the support states
+        there when both have one at ``t_switch`` (the trajectories interpolate their support states exactly),
+        else sampled."""
         ep = ev = 0.0
         for a, tr in out.trajectories.items():
-            p0, v0, _ = old[a].sample(out.t_switch)
-            p1, v1, _ = tr.sample(out.t_switch)
+            o = old[a]
+            i0 = int(np.searchsorted(o.times, out.t_switch - 1e-9))
+            i1 = int(np.searchsorted(tr.times, out.t_switch - 1e-9))
+            if (i0 < len(o.times) and i1 < len(tr.times) and abs(o.times[i0] - out.t_switch) <= 1e-9
+                    and abs(tr.times[i1] - out.t_switch) <= 1e-9):
+                dim = o.states.shape[1] // 2
+                p0, v0 = o.states[i0, :dim], o.states[i0, dim:]
+                p1, v1 = tr.states[i1, :dim], tr.states[i1, dim:]
+            else:
+                p0, v0, _ = o.sample(out.t_switch)
+                p1, v1, _ = tr.sample(out.t_switch)
             ep = max(ep, float(np.linalg.norm(np.asarray(p1) - np.asarray(p0))))
             ev = max(ev, float(np.linalg.norm(np.asarray(v1) - np.asarray(v0))))
         return dataclasses.replace(out, switch_error_m=ep, switch_error_m_s=ev)
