@@ -128,3 +128,18 @@ def test_nothing_to_replan_after_the_plan_ends(open_plan):
     out = IncrementalPlanner(prob, r).replan(prob.sdf, t_switch=r.total_time_s + 1.0)
     assert out.mode == "none" and out.succeeded
     np.testing.assert_array_equal(out.trajectories["L2"].states, r.trajectories["L2"].states)
+
+
+def test_crosses_only_small_tells_a_box_from_a_wall():
+    """plan()'s small-obstacle rule on any path: a 0.6 m box (diagonal ≈ 0.85 m + radius margins) is small for
+    the default local_obstacle_size 2 m, a 4.8 m wall is not, a free path is; size 0 makes any crossing large."""
+    from planner.planner import crosses_only_small
+
+    path = np.column_stack([np.linspace(1.0, 9.0, 400), np.full(400, 3.7)])
+    box = World(bounds=(0, 0, 10, 6), primitives=(BOX,)).sdf(0.05)
+    wall = World(bounds=(0, 0, 10, 6), primitives=(Rectangle(center=[4.0, 3.6], size=[0.4, 4.8]),)).sdf(0.05)
+    free = World(bounds=(0, 0, 10, 6)).sdf(0.05)
+    assert crosses_only_small(box, [(path, 0.2)], 2.0)
+    assert not crosses_only_small(wall, [(path, 0.2)], 2.0)
+    assert crosses_only_small(free, [(path, 0.2)], 0.0)
+    assert not crosses_only_small(box, [(path, 0.2)], 0.0)
