@@ -612,8 +612,12 @@ def gpmp2_planner(job: PlanJob) -> dict:
     cost = job.cost
     if cost is not None and cost.max_support is not None:  # the cost model lowered the route's ceiling
         over["max_support"] = cost.max_support
-    out = plan_scenario(job.scenario, overrides=over, cancel=job.cancel, refine=job.request.options.refine,
-                        deadline=job.deadline, max_refine_nodes=job.max_refine_nodes)
+    from server.compose import compose  # the request's scenario and options composed once (server.compose)
+
+    refine = job.request.options.refine
+    configs = compose(job.scenario, options=over, parts=("planner", "refine") if refine else ("planner",))
+    out = plan_scenario(job.scenario, overrides=over, cancel=job.cancel, refine=refine, deadline=job.deadline,
+                        max_refine_nodes=job.max_refine_nodes, configs=configs)
     r, doc = out.result, out.document
     return {"_outcome": out,  # in process only (the replanner's problem and result); never serialised
             "status": getattr(r.status, "name", str(r.status)), "trajectory": doc, "roles": dict(doc.get("roles") or {}),

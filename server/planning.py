@@ -231,6 +231,9 @@ class PlanSetup:
     notes: tuple = ()
     legs: tuple = ()
     """:class:`LegSetup` in order (at least one)."""
+    configs: object = None
+    """The :class:`server.compose.Composed` it was built from (planner and refinement parts), or None (then the
+    scenario's sections are composed where needed, with the same results)."""
     layers: tuple = ()
     """tuples of formation member ids planned together (one layer unless slots coincide across classes)."""
     kind: str = "goal"
@@ -491,11 +494,22 @@ def _split_total_time(prm, lengths) -> list | None:
 
 
 def build_problem(scenario, *, use_formation: bool = True, overrides: dict | None = None,
-                  reference_step_s: float = REFERENCE_STEP_S, check=None) -> PlanSetup:
+                  reference_step_s: float = REFERENCE_STEP_S, check=None, configs=None) -> PlanSetup:
     """The :class:`PlanSetup` for a scenario: every leg's problem(s) (see the module doc).  ``check``: run
-    between the SDF build's blocks (:func:`world_sdf`); it may raise to abort (deadline, cancel flag)."""
+    between the SDF build's blocks (:func:`world_sdf`); it may raise to abort (deadline, cancel flag).
+    ``configs``: the scenario's :class:`server.compose.Composed` with its ``planner`` part (built with the same
+    ``overrides``), kept on the setup for the refinement; None composes the planner's parameters here."""
+    setup = _build_problem(scenario, use_formation=use_formation, overrides=overrides,
+                           reference_step_s=reference_step_s, check=check, configs=configs)
+    return setup if configs is None else dataclasses.replace(setup, configs=configs)
+
+
+def _build_problem(scenario, *, use_formation, overrides, reference_step_s, check, configs) -> PlanSetup:
     sc = scenario
-    prm = PlannerParams.from_dict(planner_options(sc, overrides), where=planner_where(sc, overrides))
+    if configs is not None and getattr(configs, "planner", None) is not None:
+        prm = configs.planner
+    else:
+        prm = PlannerParams.from_dict(planner_options(sc, overrides), where=planner_where(sc, overrides))
     if not use_formation:
         prm = dataclasses.replace(prm, use_formation=False)
     if not (isinstance(reference_step_s, (int, float)) and math.isfinite(reference_step_s) and reference_step_s > 0):
@@ -767,7 +781,8 @@ def _refine_leaders(setup: PlanSetup, result: PlanResult, progress=None) -> tupl
     from planner.refine import refine
 
     spec = {a.id: a for a in setup.scenario.agents}
-    period = control_period_s(setup.scenario)
+    cfg = setup.configs
+    period = cfg.control_period_s if cfg is not None else control_period_s(setup.scenario)
     out, notes = {}, []
     for k, aid in enumerate(result.trajectories):
         a = spec[aid]
@@ -776,7 +791,8 @@ def _refine_leaders(setup: PlanSetup, result: PlanResult, progress=None) -> tupl
         if not a.is_ground:
             notes.append(f"{aid}: not a ground robot, not refined")
             continue
-        prm = refine_params(setup.scenario, a, period=period)
+        prm = (cfg.refine[aid] if cfg is not None and cfg.refine and aid in cfg.refine
+               else refine_params(setup.scenario, a, period=period))
         out[aid] = refine(result.trajectories[aid], theta0=float(a.start[2]), params=prm, sdf=setup.problem.sdf)
     return out, notes
 
@@ -955,18 +971,19 @@ CasADi memory each."""
 def plan_scenario(scenario, *, use_formation: bool = True, overrides: dict | None = None, refine: bool = False,
                   cancel=None, progress=None, reference_step_s: float = REFERENCE_STEP_S,
                   refine_progress=None, deadline: float | None = None,
-                  max_refine_nodes: int | None = MAX_REFINE_NODES) -> PlanOutcome:
+                  max_refine_nodes: int | None = MAX_REFINE_NODES, configs=None) -> PlanOutcome:
     """Build, plan every leg (and optionally refine) a scenario; input problems raise planner/maps errors.
     ``refine_progress(agent, k, n)``: called before each agent's refinement.
 
     ``deadline`` [``time.monotonic()`` s]: building the world checks it (and ``cancel``) between blocks and raises
     :class:`server.errors.PlanInterruptedError` (PLAN_TIMED_OUT / PLAN_CANCELLED); planning gets the time left as its budget (TIMED_OUT when it runs out); refinement
     is skipped (with a note) when no time is left for it.  ``max_refine_nodes``: refinement of a plan needing
-    more nodes is skipped with a note (its memory grows with the nodes)."""
+    more nodes is skipped with a note (its memory grows with the nodes).  ``configs``: see :func:`build_problem`
+    (``tvf plan`` and the planner service compose once and pass it)."""
     t0 = time.perf_counter()
     check = E.interruption_check(deadline, cancel, "building the world (signed distance field)")
     setup = build_problem(scenario, use_formation=use_formation, overrides=overrides, reference_step_s=reference_step_s,
-                          check=check)
+                          check=check, configs=configs)
     left = None
     if deadline is not None:
         left = deadline - time.monotonic()

@@ -68,8 +68,11 @@ def run(args) -> int:
     try:
         with busy(f"planning {sc.name} ({len(sc.agents)} agents{', then refining' if args.refine else ''})",
                   delay_s=0.0) as b:
+            from server.compose import compose
+
+            configs = compose(sc, options=overrides, parts=("planner", "refine") if args.refine else ("planner",))
             out = plan_scenario(sc, use_formation=not args.no_formation, overrides=overrides, refine=args.refine,
-                                progress=_iteration_note(b),
+                                configs=configs, progress=_iteration_note(b),
                                 refine_progress=lambda aid, k, n: b.note(f"refining {aid} ({k + 1}/{n})"))
             b.note(f"{out.result.status}, {out.result.iterations} iterations{', refined' if args.refine else ''}")
     except PlannerError:

@@ -244,7 +244,7 @@ class Tracker:
         if configs is None:
             from ..compose import compose
 
-            configs = compose(self.scenario, parts=("controller", "apf", "lidar"))
+            configs = compose(self.scenario, parts=("sim", "controller", "apf", "lidar"))
         self.configs = configs
         self.spec = self.scenario.agent(config.agent)  # unknown agent -> ScenarioError (exit 2)
         self.agent = config.agent
