@@ -145,6 +145,12 @@ class Scenario:
         return World(bounds=self.world.bounds, primitives=keep, grid=self.world.grid)
 
     @property
+    def has_obstacles(self) -> bool:
+        """The robots' world has obstacles: static (:func:`maps.world.has_obstacles`) or moving (:attr:`moving`) —
+        what decides whether the APF runs by default and whether a clearance is reported."""
+        return bool(self.world.has_obstacles or self.moving)
+
+    @property
     def discovers(self) -> bool:
         """The world has obstacles the planner's map lacks (:attr:`unmapped` or :attr:`moving`): the team's LiDAR
         discovers them, so ``tvf sim``, ``tvf demo`` and ``tvf bench e2e`` replan (docs/replanning.md)."""

@@ -165,7 +165,7 @@ class DemoConfig:
     """Planner publishes nav_msgs/Path, trackers nav_msgs/Odometry (ROS 2 CDR on <agent>/plan, <agent>/odom)."""
     replan: bool | None = None
     """Planner replans from the trackers' scans (tvf serve --replan, trackers --publish-scans); None = when the
-    scenario has obstacles its map lacks (world.unmapped)."""
+    scenario has obstacles its map lacks (world.unmapped or world.moving: ``Scenario.discovers``)."""
     start_timeout_s: float = 60.0
     """[s, wall] bound on starting the processes (ready lines, liveliness tokens)."""
     reassign_grace_s: float = 3.0
@@ -1088,7 +1088,7 @@ def analyse_run(sc, log_dir: Path, ids, *, doc: dict, legs: list, record: dict, 
             min_sep = min(min_sep, float(sep.min()))
             hit = sep < 0
             coll_agent += int(hit[0]) + int(np.count_nonzero(hit[1:] & ~hit[:-1]))
-    if not (sc.world.has_obstacles or sc.moving):
+    if not sc.has_obstacles:
         min_clear = math.inf  # open space: no obstacle, no clearance (tvf sim reports none either)
     res.update(collisions=coll_obst + coll_agent, collisions_obstacle=coll_obst, collisions_agent=coll_agent,
                min_clearance_m=None if not math.isfinite(min_clear) else round(min_clear, 4),

@@ -214,7 +214,7 @@ def run(args) -> int:
     sc = load_scenario_arg(args.scenario)  # MapError -> exit 2 in cli.main
     method = args.avoid
     if method == "auto":
-        has_obst = sc.world.has_obstacles
+        has_obst = sc.has_obstacles  # static or moving
         method = "novel" if has_obst and any(a.is_ground for a in sc.agents) else "none"
     from server.compose import compose
 
@@ -239,7 +239,7 @@ def run(args) -> int:
             from controllers.formation_loop import formation_hook_from_scenario
 
             fhook = formation_hook_from_scenario(sc, seed=args.seed or 0)
-        elif fmode == "planned" and sc.unmapped:  # obstacles the map lacks: replanned from the LiDAR (iSAM2)
+        elif fmode == "planned" and sc.discovers:  # obstacles the map lacks: replanned from the LiDAR (iSAM2)
             from server.experiments.replan import replanning_hook
 
             with busy(f"planning the leaders of {sc.name} (GPMP2; replanned as the LiDAR sees more)", delay_s=0.0):

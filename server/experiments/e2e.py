@@ -41,13 +41,13 @@ RMS_TOL_M = 0.05
 
 
 def all_cases() -> tuple[str, ...]:
-    """Every bundled scenario the pipeline can run (those with obstacles their map lacks are replanned: ``tvf demo``
-    starts the planner with ``--replan`` and the trackers with ``--publish-scans``; tvf sim runs its replanning
-    hook) — not those with moving obstacles (``world.moving``): the tracker processes' simulated LiDAR and the
-    demo's collision count do not have them yet, so a row would hide the person (``tvf bench replan`` runs them)."""
-    from maps.scenario import list_scenarios, load_scenario
+    """Every bundled scenario (those with obstacles their map lacks — ``world.unmapped`` or moving ones,
+    ``world.moving`` — are replanned: ``tvf demo`` starts the planner with ``--replan`` and the trackers with
+    ``--publish-scans``, whose simulated LiDAR and clearance include the moving discs; tvf sim runs its
+    replanning hook)."""
+    from maps.scenario import list_scenarios
 
-    return tuple(n for n in list_scenarios() if not load_scenario(n).moving)
+    return tuple(list_scenarios())
 
 
 def _r(x, nd=4):
@@ -63,17 +63,19 @@ def sim_figures(name: str, *, dt: float | None = None, seed: int | None = None) 
     from maps.scenario import load_scenario
 
     sc = load_scenario(name)
-    has_obst = sc.world.has_obstacles
+    has_obst = sc.has_obstacles  # static or moving
     method = "novel" if has_obst and any(a.is_ground for a in sc.agents) else "none"
     fmode = "off"
     if wants_formation_hook(sc):
-        fmode = "planned" if ("planner" in sc.parameters and sc.goals and not sc.formation_set) else "supervised"
+        from server.compose import plans_leaders
+
+        fmode = "planned" if plans_leaders(sc) else "supervised"
     fhook = None
     if fmode == "supervised":
         from controllers.formation_loop import formation_hook_from_scenario
 
         fhook = formation_hook_from_scenario(sc, seed=seed or 0)
-    elif fmode == "planned" and sc.unmapped:
+    elif fmode == "planned" and sc.discovers:
         from server.experiments.replan import replanning_hook
 
         fhook, _ = replanning_hook(sc)

@@ -20,7 +20,6 @@ from typing import Any
 
 import numpy as np
 
-from maps.world import has_obstacles
 
 __all__ = ["ControlSetup", "build_control", "ground_command", "quad_command", "brake_command", "height_step"]
 
@@ -63,7 +62,7 @@ def build_control(scenario, spec, *, avoid: bool, publish_scans: bool | None, fo
     apf = None
     lidar = None
     quad_model = None
-    obstacles = has_obstacles(sc.world)
+    obstacles = sc.has_obstacles  # static or moving (world.moving: the simulated LiDAR sees them)
     scans = publish_scans if publish_scans is not None else (formation_kind == "supervised" and obstacles)
     if is_ground and ((avoid and (obstacles or len(sc.agents) > 1)) or scans):
         from maps.raycast import LidarSpec

@@ -101,3 +101,18 @@ def test_replans_are_rate_limited(monkeypatch):
     n = len(hook.events)
     assert 2 <= n <= T / 2.0 + 1, hook.events
     assert all(e["status"] == "SUCCEEDED" and e["why"] == "tube" for e in hook.events), hook.events
+
+
+def test_moving_obstacles_count_as_obstacles_the_map_lacks(capsys):
+    """Scenario.has_obstacles / discovers: replan_person's world is open but for a walking person, so the APF runs
+    by default and the team is replanned (tvf sim, tvf demo, tvf bench e2e), as tvf bench replan does; tvf sim
+    then reaches the goal without touching the person."""
+    from maps.scenario import load_scenario
+    from server.cli import main
+
+    person, box, open_ = load_scenario("replan_person"), load_scenario("replan_box"), load_scenario("ch5_gp_case1")
+    assert not person.world.has_obstacles and person.has_obstacles and person.discovers
+    assert box.discovers and not open_.discovers
+    assert main(["sim", "replan_person"]) == 0
+    out = capsys.readouterr().out
+    assert "novel APF" in out and "reached" in out and " 0 collision(s)" in out, out
