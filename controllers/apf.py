@@ -444,6 +444,12 @@ class LidarApf(_ApfBase):
     def __init__(self, params: ApfParams | None = None, method: str = "novel", *, body_radius=0.105,
                  scan_period: float = 0.2, range_min: float = 0.12, range_max: float = 3.5, sensor=None):
         if sensor is not None:  # any object with range_min / range_max (/ period or scan_period)
+            nb = getattr(sensor, "n_beams", N_BEAMS)
+            inc = getattr(sensor, "angle_increment", 2 * math.pi / N_BEAMS)
+            if int(nb) != N_BEAMS or not math.isclose(float(inc), 2 * math.pi / N_BEAMS, rel_tol=1e-9):
+                raise ApfValueError(f"the LiDAR APF works on a {N_BEAMS}-beam scan, one beam per degree (LDS-01); "
+                                    f"the LiDAR given has n_beams={nb}, angle_increment={inc!r} rad — use a "
+                                    f"{N_BEAMS}-beam scanner or the obstacle variant (--avoid-variant obstacle)")
             range_min = float(getattr(sensor, "range_min", range_min))
             range_max = float(getattr(sensor, "range_max", range_max))
             scan_period = float(getattr(sensor, "period", getattr(sensor, "scan_period", scan_period)))

@@ -219,8 +219,9 @@ def run(args) -> int:
     from server.compose import compose
 
     # the one composition (server.compose): the sim and controller sections with the command line's values, the
-    # APF section when the APF runs; errors (ControllerError -> exit 2) name the file and the field path
-    parts = ("sim", "controller") + (("apf",) if method != "none" else ())
+    # APF section when the APF runs, the LiDAR (as the trackers use it); errors (ControllerError -> exit 2) name the
+    # file and the field path
+    parts = ("sim", "controller", "lidar") + (("apf",) if method != "none" else ())
     configs = compose(sc, controller=args.controller, parts=parts, sim_overrides=sim_over,
                       controller_overrides=ctrl_over)
     from controllers.formation_loop import wants_formation_hook
@@ -262,8 +263,10 @@ def run(args) -> int:
                 from reproductions.apf import TUNED_CLASSIC_OMEGA_R
 
                 over["omega_r"] = TUNED_CLASSIC_OMEGA_R
-            hook = apf_from_scenario(sc, method, variant=args.avoid_variant, overrides=over, params=configs.apf)
-        sim = simulation_from_scenario(sc, configs.controller, sim_config=configs.sim, avoidance=hook, formation=fhook)
+            hook = apf_from_scenario(sc, method, variant=args.avoid_variant, overrides=over, params=configs.apf,
+                                     lidar=configs.lidar)
+        sim = simulation_from_scenario(sc, configs.controller, sim_config=configs.sim, avoidance=hook, formation=fhook,
+                                       lidar=configs.lidar)
         with fraction_callback(f"simulating {label}") as bar:
             res = sim.run(progress=bar)
     except ControllerError:

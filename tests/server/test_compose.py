@@ -169,8 +169,8 @@ def test_tvf_sim_composes_exactly_once(monkeypatch, capsys, argv):
     assert main(argv) in (0, 1)
     assert capsys.readouterr().out.startswith(argv[1])  # it ran and printed its summary
     assert len(calls) == 1, f"{argv}: compose called {len(calls)} times ({calls})"
-    # the APF's section only when the APF runs; never the LiDAR (the simulator keeps the LDS-01 defaults)
-    assert ("apf" in calls[0]) == ("none" not in argv) and "lidar" not in calls[0]
+    # the APF's section only when the APF runs; the LiDAR always (the simulator's, as the trackers')
+    assert ("apf" in calls[0]) == ("none" not in argv) and "lidar" in calls[0]
 
 
 def _scenario_file(tmp_path, **parameters):
@@ -291,3 +291,33 @@ def test_formation_replica_goal_tolerance_from_the_composed_sim():
     c = compose(sc, sim_overrides={"goal_tolerance": 0.3})
     assert FormationReplica(sc, configs=c).goal_tolerance == 0.3  # the configs given are used, not the section
     assert FormationReplica(sc, configs=compose(sc, sim_overrides={"goal_tolerance": 0.01})).goal_tolerance == 0.05
+
+
+def test_tvf_sim_uses_the_scenario_lidar_section_as_the_trackers_do(tmp_path, monkeypatch, capsys):
+    """One LiDAR per scenario: tvf sim hands the composed ``parameters.lidar`` (here a 2 m range, 10 Hz) to the
+    simulator and the APF, as the trackers use it; before, the simulator ignored the section.  A scanner the
+    LiDAR APF cannot use (180 beams; it works per degree) is refused by name, exit 2, before the run."""
+    import controllers.apf as apf_mod
+    import controllers.simulate as sim_mod
+    from server.cli import main
+
+    seen = {}
+    real_sim, real_apf = sim_mod.simulation_from_scenario, apf_mod.apf_from_scenario
+
+    def spy_sim(*a, **k):
+        seen["sim"] = k.get("lidar")
+        return real_sim(*a, **k)
+
+    def spy_apf(*a, **k):
+        seen["apf"] = k.get("lidar")
+        return real_apf(*a, **k)
+
+    monkeypatch.setattr(sim_mod, "simulation_from_scenario", spy_sim)
+    monkeypatch.setattr(apf_mod, "apf_from_scenario", spy_apf)
+    path = _scenario_file(tmp_path, lidar={"range_max": 2.0, "period": 0.1})
+    assert main(["sim", str(path), "--t-max", "1"]) == 1  # ran (1 s is not enough to arrive: exit 1, timeout)
+    want = LidarSpec(range_max=2.0, period=0.1)
+    assert seen["sim"] == want and seen["apf"] == want
+    bad = _scenario_file(tmp_path, lidar={"n_beams": 180, "angle_increment": 2 * np.pi / 180})
+    assert main(["sim", str(bad), "--t-max", "1"]) == 2
+    assert "360-beam scan" in capsys.readouterr().err
