@@ -32,11 +32,13 @@ import time
 from dataclasses import dataclass, field
 
 import gtsam
-import scipy.sparse as _sparse
 import numpy as np
+import scipy.sparse as _sparse
+
+from maps.outcome import Outcome
 
 from .errors import InvalidProblemError, PlannerError
-from .graph import _spheres, build_graph, check_positions, values_to_states
+from .graph import _spheres, build_graph, check_positions
 from .hinge_terms import HingeTerms
 from .factors.priors import state_prior_linear_factor
 from .planner import PlanProblem, PlanResult, PlanStatus, _adaptive_check_inter, dense_check, plan
@@ -58,8 +60,10 @@ LINE_SEARCH_MIN = 1.0 / 16.0
 
 
 @dataclass(frozen=True, kw_only=True)
-class ReplanResult:
-    """Outcome of :meth:`IncrementalPlanner.replan`."""
+class ReplanResult(Outcome):
+    """Outcome of :meth:`IncrementalPlanner.replan`; ``succeeded``: status SUCCEEDED (:class:`maps.outcome.Outcome`)."""
+
+    success_status = PlanStatus.SUCCEEDED
 
     status: PlanStatus
     trajectories: dict
@@ -94,10 +98,6 @@ class ReplanResult:
     switch_error_m_s: float = 0.0
     """Largest velocity difference at ``t_switch``."""
     message: str = ""
-
-    @property
-    def succeeded(self) -> bool:
-        return self.status == PlanStatus.SUCCEEDED
 
 
 def _uniform_times(trajs) -> np.ndarray:
