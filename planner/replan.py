@@ -194,7 +194,7 @@ class IncrementalPlanner:
         self._reach = p.epsilon + self._rmax + REACH_MARGIN_M
         self._near = p.epsilon + REACH_MARGIN_M  # the same reach, on the body spheres' clearance
         from . import route  # noqa: F401  (the fallbacks' route search: imported now, not on the latency path)
-        import skimage.graph  # noqa: F401  (which the route search imports on first use)
+        from skimage.graph import MCP_Geometric  # noqa: F401  (which the route search imports on first use)
         from .factors.obstacle import check_coefficients
 
         self._coef = check_coefficients(L.dt, p.check_inter)[1]
