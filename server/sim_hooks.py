@@ -13,14 +13,20 @@ import numpy as np
 
 from controllers.formation_loop import PlannedLeadersFormation
 
-__all__ = ["planned_hook"]
+__all__ = ["planned_hook", "plan_scenario"]
+
+
+def plan_scenario(scenario, **kwargs):
+    """:func:`server.planning.plan_scenario`, imported on first use (the planner loads only when planning): what
+    the service-bound reproductions (:mod:`server.experiments.refine`, :mod:`server.experiments.replan`) pass in."""
+    from server.planning import plan_scenario as plan
+
+    return plan(scenario, **kwargs)
 
 
 def planned_hook(sc, planner_overrides=None):
     """``(PlannedLeadersFormation, info)``: plan the scenario's leader slots (GPMP2 + formation factor, roles by
     E-CARGO) and wrap the trajectories in the hook (:mod:`reproductions.formation` module docstring)."""
-    from server.planning import plan_scenario
-
     t0 = time.perf_counter()
     out = plan_scenario(sc, overrides=planner_overrides)
     plan_time = time.perf_counter() - t0

@@ -11,14 +11,9 @@ from functools import partial
 from reproductions import refine as _impl
 from reproductions.refine import *  # noqa: F401,F403
 
+from server.sim_hooks import plan_scenario  # noqa: E402  (the service's planner, lazily)
+
 __all__ = list(_impl.__all__)
-
-
-def plan_scenario(scenario, **kwargs):
-    """:func:`server.planning.plan_scenario` (imported here on first use: the planner loads only when planning)."""
-    from server.planning import plan_scenario as plan
-
-    return plan(scenario, **kwargs)
 
 
 prepare_case = partial(_impl.prepare_case, plan_scenario=plan_scenario)
