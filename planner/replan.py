@@ -559,13 +559,7 @@ class IncrementalPlanner:
                          max_updates=max_updates, tol=tol, fallback=False, cancel=cancel)
         if r.status != PlanStatus.SUCCEEDED:
             return None
-        trajs = {}
-        for ag in prob.agents:
-            o, nw = old[ag.id], r.trajectories[ag.id]
-            st = np.concatenate([o.states[:k_s + 1], nw.states[1:]])
-            st[k_s] = xs[[a.id for a in prob.agents].index(ag.id)]
-            trajs[ag.id] = Trajectory(agent_id=ag.id, times=np.concatenate([o.times[:k_s + 1], nw.times[1:]]),
-                                      states=st, role=o.role)
+        trajs = self._splice(old, r.trajectories, xs, k_s, ts)
         # the stitched tail from the switch on is the new graph's trajectory, which its replan has just checked
         status, clear, sep = r.status, r.clearance_by_agent, r.min_separation_m
         self.__dict__.update(fresh.__dict__)                 # the new plan's graph is this planner's from now on
@@ -617,13 +611,7 @@ class IncrementalPlanner:
                                 k_switch=k_s, updates=updates, relinearized=relin, reeliminated=reelim,
                                 factors_replaced=nrep, variables=self.variables, time_s=time.perf_counter() - t0,
                                 message=f"iSAM2 stayed in collision ({why}); batch replan refused: {exc}")
-        trajs = {}
-        for ag in prob.agents:
-            o, n = old[ag.id], r.trajectories[ag.id]
-            st = np.concatenate([o.states[:k_s + 1], n.states[1:]])
-            st[k_s] = xs[[a.id for a in prob.agents].index(ag.id)]
-            trajs[ag.id] = Trajectory(agent_id=ag.id, times=np.concatenate([o.times[:k_s + 1], ts + n.times[1:] - n.times[0]]),
-                                      states=st, role=o.role)
+        trajs = self._splice(old, r.trajectories, xs, k_s, ts)
         status = r.status
         clear, sep = r.clearance_by_agent, r.min_separation_m
         if status == PlanStatus.SUCCEEDED:
@@ -637,6 +625,18 @@ class IncrementalPlanner:
         out = self._with_switch_error(out, old)
         if r.status == PlanStatus.SUCCEEDED:  # the new plan becomes the incremental graph's (new homotopy class)
             self._pending = (dataclasses.replace(prob, sdf=sdf), r, ts)
+        return out
+
+    def _splice(self, old: dict, new: dict, xs: np.ndarray, k_s: int, ts: float) -> dict:
+        """{agent id: Trajectory}: the old plan up to the switch support ``k_s``, then ``new`` (a plan that starts
+        at the switch states ``xs``, on any clock: moved to start at ``ts``); both share the switch state."""
+        out = {}
+        for i, ag in enumerate(self.problem.agents):
+            o, n = old[ag.id], new[ag.id]
+            st = np.concatenate([o.states[:k_s + 1], n.states[1:]])
+            st[k_s] = xs[i]
+            out[ag.id] = Trajectory(agent_id=ag.id, times=np.concatenate([o.times[:k_s + 1], ts + n.times[1:] - n.times[0]]),
+                                    states=st, role=o.role)
         return out
 
     @staticmethod
