@@ -316,16 +316,6 @@ class IncrementalPlanner:
         the solved delta (keys sort agent-major: the order of the states)."""
         return self._theta + self.isam.getDelta().vector().reshape(self._theta.shape)
 
-    def _interval_clearance(self, X: np.ndarray, sdf) -> np.ndarray:
-        """(A, N) smallest SDF value over each interval's check points (agent centres; the last interval also t_N)."""
-        L = self.layout
-        A, N = L.n_agents, L.n_support - 1
-        Pc, Pe = check_positions(X, self._coef)  # (A, N, T, dim), (A, dim)
-        T = Pc.shape[2]
-        d = np.asarray(sdf.distance(Pc[..., :2].reshape(-1, 2)), dtype=float).reshape(A, N, T).min(axis=2)
-        d[:, -1] = np.minimum(d[:, -1], np.asarray(sdf.distance(Pe[:, :2]), dtype=float))
-        return d
-
     def _affected_intervals(self, X: np.ndarray, k_s: int, regions) -> np.ndarray:
         """(A, N) bool: intervals from ``k_s`` on whose check points come within reach of a changed region."""
         L = self.layout
