@@ -32,12 +32,15 @@ class Router:
         self.session = open_session(self.config)
         return self
 
-    def close(self) -> None:
-        if self.session is not None:
-            try:
-                self.session.close()
-            finally:
-                self.session = None
+    def close(self, timeout_s: float = 4.0) -> bool:
+        """Close the session within ``timeout_s``: False when it did not return in time (it is then left to the
+        process's end)."""
+        from .tracker.link import bounded
+
+        if self.session is None:
+            return True
+        session, self.session = self.session, None
+        return bounded(session.close, timeout_s)
 
     def __enter__(self):
         return self.start()

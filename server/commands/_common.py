@@ -53,6 +53,33 @@ def exit_with_parent() -> None:
         os.kill(os.getpid(), signal.SIGTERM)
 
 
+def end_process(args, rc: int) -> int:
+    """Return ``rc`` from a command; run as a process of its own (the console entry point, or a child of
+    ``tvf demo``) end the process at once with it, after flushing stdout / stderr.  The interpreter's own
+    shutdown was seen to hang for good once Zenoh objects are finalised after their router died (main thread in a
+    futex wait, SIGTERM and --lifetime without effect), and every log is written by the time a command returns.
+    Called from Python code (``server.cli.main([...])``, the tests) it returns the code."""
+    import os
+    import sys
+
+    if os.environ.get("TVF_EXIT_WITH_PARENT") or getattr(args, "_console", False):
+        for f in (sys.stdout, sys.stderr):
+            try:
+                f.flush()
+            except Exception:  # noqa: BLE001 - a closed pipe must not keep the process alive
+                pass
+        os._exit(rc)
+    return rc
+
+
+def close_session_bounded(session, timeout_s: float | None = None) -> bool:
+    """Close a Zenoh session within ``timeout_s`` (the tracker's close timeout by default): False when it did
+    not return in time (a session stuck in an exchange with a router that is gone)."""
+    from server.tracker.link import CLOSE_TIMEOUT_S, bounded
+
+    return bounded(session.close, CLOSE_TIMEOUT_S if timeout_s is None else timeout_s)
+
+
 def lifetime_arg(p) -> None:
     p.add_argument("--lifetime", type=float, default=None, metavar="S",
                    help="exit by itself after S seconds (safety net for scripted runs)")

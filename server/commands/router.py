@@ -4,7 +4,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from ._common import exit_with_parent, lifetime_arg, stop_event_on_signals
+from ._common import end_process, exit_with_parent, lifetime_arg, stop_event_on_signals
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -18,6 +18,12 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args) -> int:
+    """The command (:func:`_run`); run as a process it then ends the process at once with its code
+    (:func:`server.commands._common.end_process`)."""
+    return end_process(args, _run(args))
+
+
+def _run(args) -> int:
     stop = stop_event_on_signals()
     exit_with_parent()
     from server.errors import ConfigError, TransportError

@@ -8,6 +8,8 @@ import time
 
 from ._common import add_endpoint_args, exit_with_parent, lifetime_arg, open_session_or_exit, stop_event_on_signals
 
+SERVICE_CLOSE_TIMEOUT_S = 8.0  # PlannerService.close waits up to 5 s for plans in flight
+
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("serve", help="run a planner service on Zenoh (queryables tvf/v1/plan, tvf/v1/planners/ID/plan)")
@@ -109,6 +111,14 @@ def request_logger(fmt: str):
 
 
 def run(args) -> int:
+    """The command (:func:`_run`); run as a process it then ends the process at once with its code
+    (:func:`server.commands._common.end_process`)."""
+    from ._common import end_process
+
+    return end_process(args, _run(args))
+
+
+def _run(args) -> int:
     # signals first: a SIGINT / SIGTERM while GTSAM loads or the router is still being reached ends the start
     # cleanly (exit 0) instead of a traceback or a default-action death
     stop = stop_event_on_signals()
@@ -134,19 +144,28 @@ def run(args) -> int:
     session, rc = open_session_or_exit("serve", cfg.transport, args.connect_timeout, stop)
     if session is None:  # the router cannot be reached (3), or stopped while connecting (0)
         return rc
+    from server.tracker.link import bounded
+
+    from ._common import close_session_bounded
+
+    svc = None
     try:
-        with PlannerService(session, cfg, planner=planner, on_request=request_logger(args.log_format)) as svc:
-            where = ", ".join([f"connect {e}" for e in cfg.transport.connect] + [f"listen {e}" for e in cfg.transport.listen])
-            print(f"tvf serve: planner {svc.id} ready on {svc.keys.plan} and {svc.keys.planner_plan(svc.id)} "
-                  f"({args.planner}; {where})", flush=True)
-            end = None if args.lifetime is None else time.monotonic() + args.lifetime
-            while not stop.is_set():
-                wait = 0.5 if end is None else min(0.5, end - time.monotonic())
-                if wait <= 0:
-                    break
-                stop.wait(wait)
-            print(f"tvf serve: planner {svc.id} stopping ({svc.stats['replied']} plans, "
-                  f"{svc.stats['errors']} errors)", flush=True)
+        svc = PlannerService(session, cfg, planner=planner, on_request=request_logger(args.log_format)).start()
+        where = ", ".join([f"connect {e}" for e in cfg.transport.connect] + [f"listen {e}" for e in cfg.transport.listen])
+        print(f"tvf serve: planner {svc.id} ready on {svc.keys.plan} and {svc.keys.planner_plan(svc.id)} "
+              f"({args.planner}; {where})", flush=True)
+        end = None if args.lifetime is None else time.monotonic() + args.lifetime
+        while not stop.is_set():
+            wait = 0.5 if end is None else min(0.5, end - time.monotonic())
+            if wait <= 0:
+                break
+            stop.wait(wait)
+        print(f"tvf serve: planner {svc.id} stopping ({svc.stats['replied']} plans, "
+              f"{svc.stats['errors']} errors)", flush=True)
     finally:
-        session.close()
+        # bounded: a Zenoh call stuck in an exchange with a router that died with the demo must not keep the
+        # process past its supervisor's grace (plans in flight get the service's own 5 s close timeout)
+        closed = svc is None or bounded(svc.close, SERVICE_CLOSE_TIMEOUT_S)
+        if not (close_session_bounded(session) and closed):
+            print("tvf serve: Zenoh did not close in time; exiting without it", file=sys.stderr, flush=True)
     return 0

@@ -122,20 +122,11 @@ def _floats(text, flag, n):
 
 
 def run(args) -> int:
-    """The command (:func:`_run`).  Run as a process (``tvf track``, or started by a supervisor such as ``tvf demo``)
-    it then ends the process at once with its code: the run log and the summary line are written by then, and the
-    interpreter's shutdown was seen to hang for good (main thread in a futex wait, SIGTERM and --lifetime without
-    effect; Zenoh objects finalised after their router died with the demo that started both).  Called from Python
-    code (``server.cli.main([...])``) it returns the code."""
-    rc = _run(args)
-    if os.environ.get("TVF_EXIT_WITH_PARENT") or getattr(args, "_console", False):
-        for f in (sys.stdout, sys.stderr):
-            try:
-                f.flush()
-            except Exception:
-                pass
-        os._exit(rc)
-    return rc
+    """The command (:func:`_run`); run as a process it then ends the process at once with its code
+    (:func:`server.commands._common.end_process`): the run log and the summary line are written by then."""
+    from ._common import end_process
+
+    return end_process(args, _run(args))
 
 
 def _run(args) -> int:
@@ -210,6 +201,6 @@ def _run(args) -> int:
 
 def _close(session) -> bool:
     """Close the session within the tracker's close timeout: False when it did not return in time."""
-    from server.tracker.core import CLOSE_TIMEOUT_S, bounded
+    from ._common import close_session_bounded
 
-    return bounded(session.close, CLOSE_TIMEOUT_S)
+    return close_session_bounded(session)

@@ -469,7 +469,9 @@ def test_trackers_agree_on_shaping_through_a_gap(fenv):
     """Four trackers of the gap scenario: each runs the supervisor replica on the scans it receives; the lowest
     id (r1) coordinates, the others use its decision; all replicas detect the gap and shrink about equally; the
     followers' offsets shrink in the gap (their lateral spacing with it) and recover after; no collision."""
-    env = fenv(gap_doc(), squeeze_planner())
+    # x3, not x4: four 40 Hz trackers and the planner share one interpreter; at x4 a machine busy with other work
+    # (one core taken) made the replicas miss the gap onset by >1 s and the follower fall back to its own replica
+    env = fenv(gap_doc(), squeeze_planner(), scale=3.0)
     agents = ["r1", "r2", "r3", "r4"]
     rs = start_all(env, agents)
     rep, t0, _ = env.plan_at(legs=False)
@@ -492,17 +494,32 @@ def test_trackers_agree_on_shaping_through_a_gap(fenv):
         assert "shaping" in o["state"] and o["state"][-1] == "clear", a
         assert abs(o["t"][o["state"].index("shaping")] - on_ref) <= 1.0, a
         assert abs(min(o["scale"]) - min(ref["scale"])) <= 0.05, a
-    # the follower used the coordinator's decisions: at every sample its scale is one r1 published within the
-    # last 2 s of team time (publication period 0.2 s + delivery + the loops' lag on a loaded machine, 0.5 s wall
-    # at x4); 1e-3: the log rounds to 1e-4
+    # the follower used the coordinator's decisions: at every sample its scale is a decision of the coordinator
+    # in effect then (its "coordinator" events): r1's, or its own replica's while r1's states were not fresh (the
+    # design's fallback, seen on a loaded machine), made before the sample and no older than the design lets a
+    # received decision be used (server.tracker.team._coordinator_msg: fresh for max(stale_s / scale,
+    # COORDINATOR_HOLD_S) wall seconds after receipt, 4 s of team time at x4) plus 0.5 s of team time for the
+    # publication period (0.2 s) and delivery.  "Before the sample" allows the follower's own loop lag (its
+    # samples carry its simulated time, which trails the team clock by up to stats["max_lag_s"] when the loop wakes
+    # late, while r1 decides on its own clock).  1e-3: the log rounds to 1e-4.  r1 coordinates most of the run.
+    from server.tracker.team import COORDINATOR_HOLD_S
+
+    fresh_team_s = max(trs["r3"].config.stale_s / env.clock.scale, COORDINATOR_HOLD_S) * env.clock.scale + 0.5
     s3 = samples(trs["r3"])
     used = np.array([np.nan if v is None else v for v in s3["scale"]])
     tt = np.array(s3["t"])
     ok = np.flatnonzero(np.isfinite(used) & (tt > t0))
-    rt, rs_ = np.array(ref["t"]), np.array(ref["scale"])
+    switches = [(e["t"], e["agent"]) for e in trs["r3"].events if e["event"] == "coordinator"]
+    assert switches, "r3 never chose a coordinator"
+    sw_t = np.array([t for t, _ in switches])
+    by = np.array([a for _, a in switches])[np.maximum(np.searchsorted(sw_t, tt, side="right") - 1, 0)]
+    traces = {a: own_trace(trs[a]) for a in agents}
+    assert np.mean(by[ok] == "r1") > 0.75, switches
+    behind_s = trs["r3"].stats["max_lag_s"] + trs["r3"].dt + 1e-6
     for i in ok[::5]:
-        win = rs_[(rt <= tt[i] + 1e-6) & (rt >= tt[i] - 2.0)]
-        assert win.size and np.min(np.abs(win - used[i])) < 1e-3, (tt[i], used[i], win)
+        rt, rs_ = np.array(traces[by[i]]["t"]), np.array(traces[by[i]]["scale"])
+        win = rs_[(rt <= tt[i] + behind_s) & (rt >= tt[i] - fresh_team_s)]
+        assert win.size and np.min(np.abs(win - used[i])) < 1e-3, (tt[i], by[i], used[i], win)
     assert np.nanmin(used) < 0.6 and used[-1] == 1.0
     # the followers' lateral spacing: squeezed while r3 is in the gap, back to the square after
     x3, y3 = np.array(s3["x"]), np.array(s3["y"])
