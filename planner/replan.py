@@ -360,6 +360,15 @@ class IncrementalPlanner:
                 if v.shape != (2 * dim,) or not np.all(np.isfinite(v)):
                     raise InvalidProblemError(f"switch state of {ag.id!r} must be {2 * dim} finite numbers [p; v]")
                 xs[i] = v
+        # the old plan's remaining path crosses a large obstacle of the new map (a wall, a closed gap): no local
+        # deformation gets round it (plan()'s own rule for its straight line) — straight to the reroute, the old
+        # graph untouched (it is replaced by the new plan's, or kept as it was when no new plan is found)
+        if fallback and regions is not None and not self._crosses_only_small(sdf, k_s):
+            why = "the remaining plan crosses a large obstacle of the live map"
+            rr = self._reroute(sdf, old, xs, k_s, t0, why, max_updates, tol, cancel)
+            if rr is not None:
+                return rr
+            return self._batch(sdf, old, xs, k_s, t0, 0, 0, 0, 0, cancel, why)
         # -- the factor changes: switch priors; hinges of the changed regions relinearised on the new field
         remove, new, tags = [], gtsam.NonlinearFactorGraph(), []
         for a in range(A):
@@ -376,15 +385,11 @@ class IncrementalPlanner:
         X = X_old.copy()
         X[:, k_s] = xs
         relin0 = self.terms.relinearised
-        # the old plan's remaining path crosses a large obstacle of the new map (a wall, a closed gap): no local
-        # deformation gets round it (plan()'s own rule for its straight line) — one update applies the factor
-        # changes, and the reroute below takes over
-        blocked = fallback and regions is not None and not self._crosses_only_small(sdf, k_s)
-        X, st = self._iterate(X, sdf, k_s, new, tags, remove, forced, 1 if blocked else max_updates, tol, cancel)
+        X, st = self._iterate(X, sdf, k_s, new, tags, remove, forced, max_updates, tol, cancel)
         self.sdf = sdf
         status, trajs, clear, sep, msg = self._stitch(sdf, old, X_old, X, xs, k_s, times)
         ok = status == PlanStatus.SUCCEEDED
-        why = msg
+        why = f"iSAM2 stayed in collision ({msg})"
         if not ok and fallback:
             # the old homotopy class is blocked: a new graph on the global route from the switch states (this
             # planner's own solver: linear iSAM2, vectorised hinges), the batch planner if that fails too
@@ -540,26 +545,32 @@ class IncrementalPlanner:
             seed[ag.id] = Trajectory(agent_id=ag.id, times=t_new, states=st)
         fresh = IncrementalPlanner.__new__(IncrementalPlanner)
         fresh._threshold, fresh._pending, fresh._next_offset = self._threshold, None, ts
+        # the new graph's start prior is the switch prior (same σ as replan()'s), and _start linearises every hinge
+        # on ``sdf`` at the seed: its updates start from there (no prior swap, no second linearisation)
+        pf = dataclasses.replace(prob.params, sigma_start=SIGMA_SWITCH, sigma_start_velocity=SIGMA_SWITCH)
         try:
-            fresh._start(dataclasses.replace(prob, sdf=sdf, agents=agents, initial=None),
+            fresh._start(dataclasses.replace(prob, sdf=sdf, agents=agents, initial=None, params=pf),
                          SimpleNamespace(trajectories=seed))
         except PlannerError:
             return None
-        r = fresh.replan(sdf, t_switch=ts, states={ag.id: xs[i] for i, ag in enumerate(agents)}, regions=None,
-                         max_updates=max_updates, tol=tol, fallback=False, cancel=cancel)
-        if r.status != PlanStatus.SUCCEEDED:
+        relin0 = fresh.terms.relinearised
+        X0 = fresh.states
+        X, st = fresh._iterate(X0.copy(), sdf, 0, gtsam.NonlinearFactorGraph(), [], [], None, max_updates, tol, cancel)
+        fresh.sdf = sdf
+        status, mine, clear, sep, _ = fresh._stitch(sdf, fresh.trajectories(), X0, X, xs, 0, fresh.times + ts)
+        if status != PlanStatus.SUCCEEDED:
             return None
-        trajs = self._splice(old, r.trajectories, xs, k_s, ts)
-        # the stitched tail from the switch on is the new graph's trajectory, which its replan has just checked
-        status, clear, sep = r.status, r.clearance_by_agent, r.min_separation_m
+        fresh.states = np.stack([mine[ag.id].states for ag in agents])
+        trajs = self._splice(old, mine, xs, k_s, ts)
+        # the stitched tail from the switch on is the new graph's trajectory, which _stitch has just checked
         self.__dict__.update(fresh.__dict__)                 # the new plan's graph is this planner's from now on
         out = ReplanResult(status=status, trajectories=trajs, mode="rerouted", t_switch=ts, k_switch=k_s,
-                           updates=r.updates, relinearized=r.relinearized, reeliminated=r.reeliminated,
-                           factors_replaced=r.factors_replaced, variables=self.variables,
-                           terms_relinearized=r.terms_relinearized, time_s=time.perf_counter() - t0,
+                           updates=st["updates"], relinearized=st["relin"], reeliminated=st["reelim"],
+                           factors_replaced=st["replaced"], variables=self.variables,
+                           terms_relinearized=self.terms.relinearised - relin0, time_s=time.perf_counter() - t0,
                            min_clearance_m=min(clear.values()), clearance_by_agent=clear, min_separation_m=sep,
-                           message=f"iSAM2 stayed in collision ({why}); rerouted: {r.updates} updates on the global "
-                                   f"route ({n} supports at the old pace)")
+                           message=f"{why}; rerouted: {st['updates']} updates on the global route ({n} supports at "
+                                   f"the old pace)")
         return self._with_switch_error(out, old)
 
     def _check(self, sdf, trajs: dict, k_s: int):
@@ -600,7 +611,7 @@ class IncrementalPlanner:
             return ReplanResult(status=PlanStatus.IN_COLLISION, trajectories=old, mode="batch", t_switch=ts,
                                 k_switch=k_s, updates=updates, relinearized=relin, reeliminated=reelim,
                                 factors_replaced=nrep, variables=self.variables, time_s=time.perf_counter() - t0,
-                                message=f"iSAM2 stayed in collision ({why}); batch replan refused: {exc}")
+                                message=f"{why}; batch replan refused: {exc}")
         trajs = self._splice(old, r.trajectories, xs, k_s, ts)
         status = r.status
         clear, sep = r.clearance_by_agent, r.min_separation_m
@@ -611,7 +622,7 @@ class IncrementalPlanner:
                            terms_relinearized=terms,
                            time_s=time.perf_counter() - t0, min_clearance_m=min(clear.values()) if clear else math.inf,
                            clearance_by_agent=clear, min_separation_m=sep,
-                           message=f"iSAM2 stayed in collision ({why}); batch replan: {r.message}")
+                           message=f"{why}; batch replan: {r.message}")
         out = self._with_switch_error(out, old)
         if r.status == PlanStatus.SUCCEEDED:  # the new plan becomes the incremental graph's (new homotopy class)
             self._pending = (dataclasses.replace(prob, sdf=sdf), r, ts)
