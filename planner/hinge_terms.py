@@ -196,8 +196,19 @@ class HingeTerms:
             sp_keep[self.speed_agents, k_from:] = True
             vhave = self.v_idx >= 0
             vact = ev.ev > 0
+            # an active speed term is relinearised when its linearisation is off by more than a move of the
+            # threshold across its direction would make it (‖v‖ − v̂₀·v ≤ thr² / 2‖v‖); a change of speed along v̂₀
+            # (what the hinge asks for) is exact in the linear model and keeps it.  Any other term: moved > thr.
             vmoved = np.max(np.abs(X - self.v_lin), axis=2)
-            vrel = sp_keep & (~(vmoved <= thr) | (vact & ~vhave))
+            dim = self.dim
+            V, V0 = X[..., dim:], self.v_lin[..., dim:]
+            sp = np.sqrt((V * V).sum(axis=-1))
+            sp0 = np.sqrt((V0 * V0).sum(axis=-1))
+            with np.errstate(invalid="ignore", divide="ignore"):
+                off = sp - (V * V0).sum(axis=-1) / sp0                  # ≥ 0; NaN where never linearised
+                bound = thr * thr / (2.0 * np.maximum(sp, thr))
+            exact = vhave & vact & (off <= bound)
+            vrel = sp_keep & ((~(vmoved <= thr) & ~exact) | (vact & ~vhave))
             vdrop = vhave & (vrel | ~sp_keep)
             remove += [int(i) for i in self.v_idx[vdrop]]
             self.v_idx[vdrop] = -1

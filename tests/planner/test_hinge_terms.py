@@ -91,3 +91,25 @@ def test_relinearise_only_what_moved_and_keep_a_hinge_that_just_left():
     touched = {(t[1], t[2]) for t in tags3}
     assert touched <= {(0, k), (0, k + 1)} and len(rem3) >= 1
     assert all(not ev3.obstacle_active()[0, kk] or (0, kk) in touched for kk in (k, k + 1))
+
+
+def test_speed_term_kept_when_only_its_speed_changes():
+    """An active speed hinge's linear model is exact for a change of speed along its linearised direction: a
+    term whose velocity only grew or shrank along it (by far more than the threshold) keeps its factor; a turn
+    of the velocity whose linearisation error ‖v‖ − v̂₀·v exceeds thr² / 2‖v‖ (a move of thr across it) gets a
+    new one; a term that went inactive loses its factor."""
+    sdf, L, off, rad, coef, terms, X = _setup(v_max=0.4)  # X moves at 0.5 m/s: every speed term active
+    ev = terms.evaluate(X, sdf)
+    near = np.ones((2, L.n_support - 1), dtype=bool)
+    g, tags, _, _ = terms.relinearise(ev, near, k_from=0)
+    speed = [t for t in tags if t[0] == "speed"]
+    assert len(speed) == 2 * L.n_support  # both agents, every state
+    terms.placed(tags, range(100, 100 + len(tags)))
+    Y = X.copy()
+    Y[1, 3, 2] = 0.45                                    # b at state 3: slower along its direction (Δ 5 cm/s)
+    Y[1, 5, 2:4] = 0.5 * np.array([np.cos(0.1), np.sin(0.1)])  # b at state 5: turned by 0.1 rad at 0.5 m/s
+    Y[1, 7, 2] = 0.3                                     # b at state 7: below the limit
+    g2, tags2, rem2, _ = terms.relinearise(terms.evaluate(Y, sdf), near, k_from=0)
+    # the turn: ‖v‖(1 − cos 0.1) = 2.5e-3 m/s > thr² / 2‖v‖ = 1e-4 m/s; the speed change: off by 0 (round-off)
+    assert {(t[1], t[2]) for t in tags2 if t[0] == "speed"} == {(1, 5)}
+    assert terms.v_idx[1, 3] >= 0 and terms.v_idx[1, 7] == -1 and len(rem2) == 2
