@@ -24,10 +24,10 @@ and formation RMS within 0.05 m):
   (four supervised trackers that also estimate the formation centre) run at ×2: at ×4 they need about 60 % of the
   two cores and, with any other load, lag and stall the followers at the gap (2 of 2 full-suite runs at ×4 missed
   map_arena5's second goal; 8 of 8 single runs at ×4 reached it).
-* replan_box / replan_gap_closed / replan_wall: the world has obstacles the planner's map lacks; `tvf demo`
-  starts the planner with `--replan` and the trackers with `--publish-scans`, so the service replans the leaders
-  from the trackers' scans (docs/replanning.md), and `tvf sim` runs its replanning hook. replan_person (a moving
-  obstacle) is left to `tvf bench replan`: the tracker processes do not simulate moving obstacles.
+* replan_box / replan_gap_closed / replan_wall / replan_person: the world has obstacles the planner's map lacks
+  (replan_person's moves: the trackers' simulated LiDAR sees it on the plan's clock); `tvf demo` starts the
+  planner with `--replan` and the trackers with `--publish-scans`, so the service replans the leaders from the
+  trackers' scans (docs/replanning.md), and `tvf sim` runs its replanning hook.
 """
 
 

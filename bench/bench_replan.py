@@ -7,6 +7,7 @@ Batch = ``planner.plan`` from the same switch states on the new map (what the fa
 from __future__ import annotations
 
 import dataclasses
+import datetime as _dt
 import statistics
 import time
 
@@ -117,16 +118,22 @@ def run() -> str:
         "couples every leader, so a detour of one still moves all of them; the share of the graph re-eliminated "
         "per update falls as the team and horizon grow.\n\n"
         + scale)
+    when = _dt.datetime.now(_dt.timezone.utc).strftime("%Y-%m-%d %H:%M UTC")
     return ("## Incremental replanning (iSAM2) vs batch\n\n"
+            f"_Measured {when} (`bench.run --only bench_replan`); absolute times move with this shared machine's "
+            "load from run to run (the batch plan() columns show it), the ratios are taken within one run._\n\n"
             "Closed loop (`tvf bench replan`): each replan_* scenario has obstacles the planner's map lacks; the "
             "team's LiDAR scans feed a live map (maps.live_map), triggers ask for a replan, iSAM2 replans the "
-            "leaders (batch fallback with the route search when it stays in collision). Latency: wall time from "
-            "the scan step that revealed the obstacle to the new trajectories in the loop. incremental / batch: "
-            "the replan's time over a planner.plan from the same switch states on the same field, same run.\n\n"
+            "leaders; when the old route is blocked (the incremental solution stays in collision, or the remaining "
+            "path crosses a large obstacle) it reroutes: a new graph seeded on the global route, solved by the "
+            "same updates (`rerouted`); the batch planner only when that fails too (`replans (batch fallbacks)`). "
+            "Latency: wall time from the scan step that revealed the obstacle to the new trajectories in the loop. "
+            "incremental / batch: the replan's time over a planner.plan from the same switch states on the same "
+            "field, same run.\n\n"
             + loop + "\n"
             f"Replanner alone (planner.replan on fixed fields): `bench/bench_replan.py`, {REPS} repetitions each, 2 leaders, 50 support states, 5 cm SDF. The replan "
             "time includes the dense check; for the fallback case it includes the failed incremental attempt and "
-            "the batch plan.\n\n" + head + "\n" + sep + "\n" + body + "\n")
+            "the batch plan.\n\n" + head + "\n" + sep + "\n" + body + "\n\n")
 
 
 if __name__ == "__main__":
