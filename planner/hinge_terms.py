@@ -91,9 +91,28 @@ class HingeTerms:
         the speed limit): the solution is not settled while there are such."""
 
     # ------------------------------------------------------------------ evaluation
-    def evaluate(self, X: np.ndarray, sdf, *, jac: bool = True) -> Evaluation:
+    def evaluate(self, X: np.ndarray, sdf, *, jac: bool = True, k_from: int = 0) -> Evaluation:
         """All hinges at ``X`` (A, N1, D) against ``sdf``, whitened, with Jacobians and each interval's clearance
-        (``jac=False``: errors only, for the line search's costs)."""
+        (``jac=False``: errors only, for the line search's costs).  ``k_from``: only the intervals and states from
+        it on are evaluated (the past of a replan: its terms are dropped); those before read as free (no error,
+        infinite clearance), so a long plan's updates cost what its remaining horizon costs."""
+        k0 = int(k_from)
+        if k0 <= 0:
+            return self._evaluate(X, sdf, jac)
+        if k0 >= X.shape[1] - 1:
+            raise ValueError(f"k_from {k0} leaves no interval of {X.shape[1] - 1}")
+        sub = self._evaluate(X[:, k0:], sdf, jac)
+
+        def pad(a, fill=0.0):
+            if a is None:
+                return None
+            out = np.full((a.shape[0], k0) + a.shape[2:], fill, dtype=a.dtype)
+            return np.concatenate([out, a], axis=1)
+
+        return Evaluation(X, pad(sub.e), pad(sub.J0), pad(sub.J1), sub.e_end, sub.J_end, pad(sub.clear, np.inf),
+                          pad(sub.ev), pad(sub.Jv), pad(sub.eb), sub.eb_end)
+
+    def _evaluate(self, X: np.ndarray, sdf, jac: bool) -> Evaluation:
         dim, D, eps, w = self.dim, self.D, self.eps, self.w_obs
         P = interpolate_positions(X[:, :-1, None, :], X[:, 1:, None, :], self.coef)[..., :2]   # (A, N, T, 2)
         A, N, T = P.shape[:3]

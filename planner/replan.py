@@ -444,7 +444,7 @@ class IncrementalPlanner:
         f_cur = None
         moved = f_drop = math.inf
         while True:
-            ev = self.terms.evaluate(X, sdf)
+            ev = self.terms.evaluate(X, sdf, k_from=k_s)
             hg, htags, hrem, made = self.terms.relinearise(ev, ev.clear <= self._near, k_from=k_s, forced=forced)
             sg, stags, srem = self._relinearise_separation(X)
             forced = None
@@ -483,7 +483,7 @@ class IncrementalPlanner:
             step = 1.0
             while True:
                 Xt = X + step * d
-                f_t = self._fixed_cost(Xt) + self.terms.evaluate(Xt, sdf, jac=False).cost(k_s)
+                f_t = self._fixed_cost(Xt) + self.terms.evaluate(Xt, sdf, jac=False, k_from=k_s).cost(k_s)
                 if f_t <= f_cur or step <= LINE_SEARCH_MIN:
                     break
                 step *= 0.5

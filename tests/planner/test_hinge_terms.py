@@ -113,3 +113,23 @@ def test_speed_term_kept_when_only_its_speed_changes():
     # the turn: ‖v‖(1 − cos 0.1) = 2.5e-3 m/s > thr² / 2‖v‖ = 1e-4 m/s; the speed change: off by 0 (round-off)
     assert {(t[1], t[2]) for t in tags2 if t[0] == "speed"} == {(1, 5)}
     assert terms.v_idx[1, 3] >= 0 and terms.v_idx[1, 7] == -1 and len(rem2) == 2
+
+
+def test_evaluation_from_a_support_on_equals_the_full_one_there():
+    """evaluate(k_from=k) is the full evaluation from interval / state k on (bit for bit: the same arithmetic on
+    a slice) and free before it (no error, infinite clearance): a replan's updates evaluate only its horizon."""
+    sdf, L, off, rad, coef, terms, X = _setup(v_max=0.4)
+    full = terms.evaluate(X, sdf)
+    k = 4
+    part = terms.evaluate(X, sdf, k_from=k)
+    for name in ("e", "J0", "J1", "clear", "ev", "Jv", "eb"):
+        a, b = getattr(full, name), getattr(part, name)
+        assert a.shape == b.shape, name
+        np.testing.assert_array_equal(b[:, k:], a[:, k:], err_msg=name)
+    for name in ("e_end", "J_end", "eb_end"):
+        np.testing.assert_array_equal(getattr(part, name), getattr(full, name), err_msg=name)
+    assert not part.e[:, :k].any() and not part.ev[:, :k].any() and np.isinf(part.clear[:, :k]).all()
+    assert full.obstacle_active()[:, k:].any()  # the grazing agent is active after k too: the check bites
+    assert part.cost(k) == full.cost(k) > 0
+    cheap = terms.evaluate(X, sdf, jac=False, k_from=k)
+    assert cheap.cost(k) == full.cost(k)
