@@ -270,6 +270,81 @@ def test_tvf_track_drives_a_ros2_robot_over_rmw_zenoh(router, make_service, clie
 import math  # noqa: E402  (used by the loopback test)
 
 
+def _box_doc() -> dict:
+    """One burger on a straight route through a box the planner's map does not have (``world.unmapped``)."""
+    return {"schema": "tvf.scenario/1", "name": "rosbox",
+            "world": {"bounds": [0.0, 0.0, 7.0, 4.0], "resolution": 0.05, "obstacles": [],
+                      "unmapped": [{"type": "rectangle", "center": [3.5, 2.0], "size": [0.6, 0.6]}]},
+            "team": [{"id": "r1", "type": "burger", "start": [0.5, 2.0, 0.0], "limits": {"v_max": 0.22, "omega_max": 1.8},
+                      "goals": [[6.5, 2.0]]}],
+            "parameters": {"sim": {"goal_tolerance": 0.1}}}
+
+
+def test_ros2_robot_laserscans_reach_the_replanning_service(router, make_service, client_session, zu, tmp_path):
+    """ROS 2 LaserScan input to the service's live map (issue 16): a separate "ROS 2 robot" process publishes
+    its LaserScans (cast against the true world, the box included) on rmw_zenoh keys; `tvf track --scan-source
+    ros2 --publish-scans` reads them for its APF and republishes them as tvf.scan/1; the planner service
+    (--replan) integrates them into the team's live map, replans the leader round the box (a new generation,
+    switched to by the tracker) and the robot reaches the goal with 0 collisions.  The service receives scans
+    from nothing else, so its replan comes from the robot's own sensor."""
+    import json
+    import threading
+
+    from server import client
+    from server.planner_service import gpmp2_planner
+    from server.ros2 import odometry_cdr_to_state
+    from tests.server.conftest import ROOT
+
+    doc = _box_doc()
+    path = tmp_path / "rosbox.json"
+    path.write_text(json.dumps(doc))
+    svc = make_service("pr2", planner=gpmp2_planner, replan=True)
+    assert zu.wait_planners(client_session, ["pr2"])
+    ep = router.endpoints[0]
+    scale, epoch = 5.0, time.time()
+    ros = ["--ros2", "rmw_zenoh", "--ros-domain", "11"]
+    robot = _spawn(["server.ros2_robot", "--agent", "r1", "--scenario", str(path), "--connect", ep, *ros,
+                    "--time-scale", str(scale), "--epoch", repr(epoch), "--lifetime", "80"], ROOT)
+    log = tmp_path / "r1.json"
+    track = None
+    poses = []
+    sub = client_session.declare_subscriber(rz.topic_key(11, "/r1/odom", ODOMETRY), lambda s: poses.append(
+        odometry_cdr_to_state(s.payload.to_bytes())))
+    try:
+        ready = threading.Event()
+        threading.Thread(target=lambda: (robot.stdout.readline(), ready.set()), daemon=True).start()
+        assert ready.wait(20), robot.stderr.read() if robot.poll() is not None else "robot not ready"
+        track = _spawn(["server.cli", "track", "--agent", "r1", "--scenario", str(path), "--connect", ep, *ros,
+                        "--state-source", "ros2", "--scan-source", "ros2", "--publish-scans",
+                        "--time-scale", str(scale), "--epoch", repr(epoch), "--rate", "50", "--no-role-manager",
+                        "--no-resume", "--lifetime", "80", "--log", str(log)], ROOT)
+        assert zu.wait_until(lambda: any("/MS/%/%/tvf_r1/%r1%scan/" in str(r.ok.key_expr) for r in
+                                         client_session.liveliness().get("@ros2_lv/11/**", timeout=1) if r.ok), 20)
+        rep = client.plan({"inline": doc, "team": "rosbox"}, 30, session=client_session)
+        assert rep.status == "SUCCEEDED"
+        assert zu.wait_until(lambda: svc.replanner("rosbox") is not None, 10)
+        rp = svc.replanner("rosbox")
+
+        def at_goal():  # odom frame: the robot starts at its odom origin facing +x (start yaw 0)
+            return bool(poses) and math.hypot(poses[-1].x + 0.5 - 6.5, poses[-1].y) < 0.25
+
+        assert zu.wait_until(at_goal, 50, 0.1), (poses[-1:], rp.events, rp.stats)
+    finally:
+        sub.undeclare()
+        t_out = _end(track) if track is not None else ("", "")
+        r_out = _end(robot)
+    res = json.loads(r_out[0].strip().splitlines()[-1])
+    assert res["collisions"] == 0 and res["min_clearance_m"] > 0, res
+    assert rp.stats["scans"] > 10, rp.stats  # the tracker's republished LaserScans, nothing else publishes any
+    ok = [e for e in rp.events if e.get("status") == "SUCCEEDED"]
+    assert ok, rp.events  # the robot's own sensor revealed the box and the service replanned round it
+    assert track.returncode == 0, t_out
+    doc_log = json.loads(log.read_text())
+    gens = [e["generation"] for e in doc_log["events"] if e["event"] == "trajectory"]
+    assert gens[0] == 0 and max(gens) >= 1, gens  # the tracker switched to the replanned generation
+    assert doc_log["stats"]["collisions_obstacle"] == 0, doc_log["stats"]
+
+
 def test_tracker_host_publishes_every_hosted_robot_on_rmw_zenoh(router, client_session, zu, capsys):
     """python -m server.tracker.host --ros2 rmw_zenoh: each hosted tracker is its own rmw_zenoh node
     (tvf_<agent>) publishing its Odometry with attachments; --count 5 = exactly 5 states each."""
