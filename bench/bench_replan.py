@@ -18,6 +18,7 @@ from planner import PlanAgent, PlannerParams, PlanProblem, plan
 from planner.replan import IncrementalPlanner
 
 REPS = 5
+REANCHOR_REPS = 10
 
 
 def _two_leaders(sdf, spacing: float = 1.0) -> PlanProblem:
@@ -81,9 +82,50 @@ def scaling() -> str:
             "|---|---|---|---|---|---|---|---|---|\n" + "\n".join(rows) + "\n")
 
 
+def reanchor() -> str:
+    """A second replan after the graph started anew from the first one's switch (planner.replan
+    ``_reanchor``) vs the same second replan on the whole graph: 6 leaders, 100 supports over 120 s, a box at 40 s,
+    a second one at 75 s; median of REANCHOR_REPS, the two variants interleaved."""
+    import planner.replan as replan_mod
+
+    A, N = 6, 100
+    sdf0 = World(bounds=(0, 0, 20, 8)).sdf(0.05)
+    ys = np.linspace(1.0, 7.0, A)
+    ag = tuple(PlanAgent(id=f"L{i}", start=[1.0, y], goal=[19.0, y]) for i, y in enumerate(ys))
+    form = {(f"L{i}", f"L{i + 1}"): [0.0, ys[i] - ys[i + 1]] for i in range(A - 1)}
+    prob = PlanProblem(sdf=sdf0, agents=ag, formation=form, params=PlannerParams(n_support=N, total_time=120.0))
+    r = plan(prob)
+    yb = float(ys[A // 2])
+    b1, b2 = (Rectangle(center=[x, yb + 0.2], size=[0.6, 0.6]) for x in (9.5, 15.0))
+    sdf1 = World(bounds=(0, 0, 20, 8), primitives=(b1,)).sdf(0.05)
+    sdf2 = World(bounds=(0, 0, 20, 8), primitives=(b1, b2)).sdf(0.05)
+    variants = (("graph from the first switch on", replan_mod.REANCHOR_FRACTION), ("whole graph (no re-anchoring)", 2.0))
+    times, last, keep = {v: [] for v, _ in variants}, {}, replan_mod.REANCHOR_FRACTION
+    try:
+        for rep in range(REANCHOR_REPS):  # the two variants interleaved, alternating which goes first
+            for label, frac in (variants if rep % 2 == 0 else variants[::-1]):
+                replan_mod.REANCHOR_FRACTION = frac
+                ip = IncrementalPlanner(prob, r)
+                ip.replan(sdf1, t_switch=40.0, regions=[[9.2, yb - 0.1, 9.8, yb + 0.5]], fallback=False)
+                ip.prepare()
+                o2 = ip.replan(sdf2, t_switch=75.0, regions=[[14.7, yb - 0.1, 15.3, yb + 0.5]], fallback=False)
+                times[label].append(o2.time_s)
+                last[label] = o2
+    finally:
+        replan_mod.REANCHOR_FRACTION = keep
+    rows = [(label, str(last[label].status.value), str(last[label].variables), str(last[label].updates),
+             f"{1e3 * statistics.median(times[label]):.1f}", f"{last[label].min_clearance_m:.3f}",
+             f"{last[label].switch_error_m:.1e}") for label, _ in variants]
+    ratio = float(rows[0][4]) / float(rows[1][4])
+    return ("| second replan on | status | support states | iSAM2 updates | replan median [ms] | min clearance [m] | "
+            "switch error [m] |\n|---|---|---|---|---|---|---|\n" + "\n".join("| " + " | ".join(x) + " |" for x in rows)
+            + f"\n\nRe-anchored / whole graph: {ratio:.2f}.\n")
+
+
 def run() -> str:
     loop = closed_loop()
     scale = scaling()
+    anchor = reanchor()
     rows = []
     for name, prob, sdf1, regions, frac in _cases():
         r = plan(prob)
@@ -117,7 +159,10 @@ def run() -> str:
         "factors (planner.hinge_terms); iSAM2 re-eliminates only the cliques above them.  The formation factor "
         "couples every leader, so a detour of one still moves all of them; the share of the graph re-eliminated "
         "per update falls as the team and horizon grow.\n\n"
-        + scale)
+        + scale + "\nThe past dropped (median of " + str(REANCHOR_REPS) + ", the two interleaved): after an incremental replan whose switch lies past a quarter "
+        "of the graph, the graph starts anew from the switch, built off the latency path (`prepare()`, which the "
+        "service and `tvf bench replan` call once the new trajectories are out): later replans no longer carry the "
+        "past's variables.\n\n" + anchor)
     when = _dt.datetime.now(_dt.timezone.utc).strftime("%Y-%m-%d %H:%M UTC")
     return ("## Incremental replanning (iSAM2) vs batch\n\n"
             f"_Measured {when} (`bench.run --only bench_replan`); absolute times move with this shared machine's "

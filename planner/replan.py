@@ -54,6 +54,10 @@ STUCK_PROGRESS_M = 0.01
 """An incremental solution whose deepest check point is still inside an obstacle and has not come out by
 ``STUCK_PROGRESS_M`` over ``STUCK_UPDATES`` updates is given up (the batch fallback takes over)."""
 SIGMA_SWITCH = 1e-4
+REANCHOR_FRACTION = 0.25
+"""After an incremental replan whose switch support is at least this share of the graph (and
+``REANCHOR_MIN_SUPPORTS``), the graph starts anew from the switch (:meth:`IncrementalPlanner._reanchor`)."""
+REANCHOR_MIN_SUPPORTS = 4
 LINE_SEARCH_MIN = 1.0 / 16.0
 """Smallest step of the backtracking line search along an update's Gauss–Newton step (halving from 1)."""
 """[m, m/s] σ of the switch priors: the new trajectory starts at the switch state to ~0.1 mm, 0.1 mm/s."""
@@ -399,6 +403,7 @@ class IncrementalPlanner:
         if ok or not fallback:
             if ok:
                 self.states = np.stack([trajs[ag.id].states for ag in prob.agents])
+                self._reanchor(sdf, k_s)
             out = ReplanResult(status=status, trajectories=trajs, mode="incremental", t_switch=float(times[k_s]),
                                k_switch=k_s, updates=st["updates"], relinearized=st["relin"],
                                reeliminated=st["reelim"], factors_replaced=st["replaced"], variables=self.variables,
@@ -410,6 +415,28 @@ class IncrementalPlanner:
             return self._with_switch_error(out, old)
         return self._batch(sdf, old, xs, k_s, t0, st["updates"], st["relin"], st["reelim"], st["replaced"], cancel,
                            why, terms=self.terms.relinearised - relin0)
+
+    def _reanchor(self, sdf, k_s: int) -> None:
+        """After a successful incremental replan from support ``k_s``: when the past makes up at least
+        ``REANCHOR_FRACTION`` of the graph, queue a graph of the plan from the switch on (its first support state the
+        switch state), built by :meth:`prepare` off the latency path.  The past is never replanned, so dropping it
+        loses nothing; later updates then cost what the remaining horizon costs (iSAM2, the fixed cost's
+        Jacobian, the separation hinges' loop) — the graph's past "marginalised" by starting anew."""
+        N1 = self.layout.n_support
+        if k_s < max(REANCHOR_MIN_SUPPORTS, REANCHOR_FRACTION * N1) or N1 - k_s < 3:
+            return
+        dim = self.problem.dim
+        xs = self.states[:, k_s]
+        agents = tuple(dataclasses.replace(ag, start=xs[i, :dim], start_velocity=xs[i, dim:])
+                       for i, ag in enumerate(self.problem.agents))
+        t_rel = self.times[k_s:] - self.times[k_s]
+        tail = {ag.id: Trajectory(agent_id=ag.id, times=t_rel, states=self.states[i, k_s:])
+                for i, ag in enumerate(agents)}
+        pf = dataclasses.replace(self.params, sigma_start=SIGMA_SWITCH, sigma_start_velocity=SIGMA_SWITCH)
+        from types import SimpleNamespace
+
+        self._pending = (dataclasses.replace(self.problem, sdf=sdf, agents=agents, initial=None, params=pf),
+                         SimpleNamespace(trajectories=tail), float(self.t_offset + self.times[k_s]))
 
     def _crosses_only_small(self, sdf, k_s: int) -> bool:
         """The current plan from the switch on crosses only obstacles of ``sdf`` up to the planner's

@@ -143,3 +143,35 @@ def test_crosses_only_small_tells_a_box_from_a_wall():
     assert not crosses_only_small(wall, [(path, 0.2)], 2.0)
     assert crosses_only_small(free, [(path, 0.2)], 0.0)
     assert not crosses_only_small(box, [(path, 0.2)], 0.0)
+
+
+def test_the_graph_starts_anew_from_the_switch_after_an_incremental_replan(open_plan):
+    """After an incremental replan from a switch past a quarter of the plan, prepare() builds the graph of the plan
+    from the switch on: fewer variables (the past dropped), its trajectories the replanned plan from the switch
+    (exactly: the same support states on the same clock), and a second replan from it (a second box further on)
+    still matches the current plan at its switch (≤ 1e-9: they share the support state) and clears both boxes.
+    A replan from the first quarter keeps the graph (nothing is queued)."""
+    prob, r = open_plan
+    T = r.total_time_s
+    box2 = Rectangle(center=[7.5, 2.3], size=[0.5, 0.5])  # on L2's route (y = 2.5), past the first box
+    sdf1 = World(bounds=(0, 0, 10, 6), primitives=(BOX,)).sdf(0.05)
+    sdf2 = World(bounds=(0, 0, 10, 6), primitives=(BOX, box2)).sdf(0.05)
+    early = IncrementalPlanner(prob, r)
+    assert early.replan(sdf1, t_switch=0.1 * T, regions=BOX_REGION).succeeded and not early.prepare()
+    ip = IncrementalPlanner(prob, r)
+    n0 = ip.variables
+    out = ip.replan(sdf1, t_switch=0.3 * T, regions=BOX_REGION)
+    assert out.mode == "incremental" and out.succeeded, out.message
+    k = out.k_switch
+    assert ip.prepare()
+    assert ip.variables == n0 - 2 * k  # 2 agents: k support states each dropped
+    now = ip.trajectories()
+    for a in ("L1", "L2"):
+        assert now[a].times[0] == pytest.approx(out.t_switch, abs=1e-12)
+        np.testing.assert_allclose(now[a].times, out.trajectories[a].times[k:], atol=1e-9)
+        np.testing.assert_array_equal(now[a].states, out.trajectories[a].states[k:])
+    out2 = ip.replan(sdf2, t_switch=0.6 * T, regions=[[7.25, 2.05, 7.75, 2.55]])
+    assert out2.succeeded, out2.message
+    assert out2.switch_error_m <= 1e-9 and out2.switch_error_m_s <= 1e-9
+    assert out2.min_clearance_m >= _margin(ip, sdf2)
+    assert sdf2.distance(now["L2"].positions).min() < 0  # the plan before the second replan hit box 2
