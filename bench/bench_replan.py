@@ -46,18 +46,23 @@ def closed_loop() -> str:
     return out["markdown"]
 
 
+def _column(A: int, N: int):
+    """(problem, its plan, middle leader's y): A leaders in a column (formation chain) from x = 1 to 19 m in an
+    open 20 m x 8 m world, N supports over 120 s."""
+    sdf0 = World(bounds=(0, 0, 20, 8)).sdf(0.05)
+    ys = np.linspace(1.0, 7.0, A)
+    ag = tuple(PlanAgent(id=f"L{i}", start=[1.0, y], goal=[19.0, y]) for i, y in enumerate(ys))
+    form = {(f"L{i}", f"L{i + 1}"): [0.0, ys[i] - ys[i + 1]] for i in range(A - 1)}
+    prob = PlanProblem(sdf=sdf0, agents=ag, formation=form, params=PlannerParams(n_support=N, total_time=120.0))
+    return prob, plan(prob), float(ys[A // 2])
+
+
 def scaling() -> str:
     """Incremental vs batch as the team and horizon grow: A leaders in a column (formation chain), N supports,
     a box dropped on the middle leader's route, switch at 30 s of 120 s."""
-    sdf0 = World(bounds=(0, 0, 20, 8)).sdf(0.05)
     rows = []
     for A, N in ((2, 50), (6, 100), (8, 200)):
-        ys = np.linspace(1.0, 7.0, A)
-        ag = tuple(PlanAgent(id=f"L{i}", start=[1.0, y], goal=[19.0, y]) for i, y in enumerate(ys))
-        form = {(f"L{i}", f"L{i + 1}"): [0.0, ys[i] - ys[i + 1]] for i in range(A - 1)}
-        prob = PlanProblem(sdf=sdf0, agents=ag, formation=form, params=PlannerParams(n_support=N, total_time=120.0))
-        r = plan(prob)
-        yb = float(ys[A // 2])
+        prob, r, yb = _column(A, N)
         sdf1 = World(bounds=(0, 0, 20, 8), primitives=(Rectangle(center=[12.0, yb + 0.2], size=[0.6, 0.6]),)).sdf(0.05)
         ti, tb, out = [], [], None
         for _ in range(3):
@@ -88,14 +93,7 @@ def reanchor() -> str:
     a second one at 75 s; median of REANCHOR_REPS, the two variants interleaved."""
     import planner.replan as replan_mod
 
-    A, N = 6, 100
-    sdf0 = World(bounds=(0, 0, 20, 8)).sdf(0.05)
-    ys = np.linspace(1.0, 7.0, A)
-    ag = tuple(PlanAgent(id=f"L{i}", start=[1.0, y], goal=[19.0, y]) for i, y in enumerate(ys))
-    form = {(f"L{i}", f"L{i + 1}"): [0.0, ys[i] - ys[i + 1]] for i in range(A - 1)}
-    prob = PlanProblem(sdf=sdf0, agents=ag, formation=form, params=PlannerParams(n_support=N, total_time=120.0))
-    r = plan(prob)
-    yb = float(ys[A // 2])
+    prob, r, yb = _column(6, 100)
     b1, b2 = (Rectangle(center=[x, yb + 0.2], size=[0.6, 0.6]) for x in (9.5, 15.0))
     sdf1 = World(bounds=(0, 0, 20, 8), primitives=(b1,)).sdf(0.05)
     sdf2 = World(bounds=(0, 0, 20, 8), primitives=(b1, b2)).sdf(0.05)

@@ -2,6 +2,7 @@
 loopback exchange with a stand-in "ROS 2 node" that speaks only rmw_zenoh's keys."""
 from __future__ import annotations
 
+import contextlib
 import time
 
 import numpy as np
@@ -203,6 +204,46 @@ def _end(p, timeout=10):
     return out, err
 
 
+@contextlib.contextmanager
+def _ros2_robot_tracked(client_session, zu, ep, scenario: str, *, domain: int, scale: float, lifetime: float, log,
+                        track_args=()):
+    """A separate "ROS 2 robot" process (server.ros2_robot) and the `tvf track --ros2 rmw_zenoh --state-source ros2
+    --scan-source ros2` process driving it, on one epoch; yields a namespace with the robot's odometry ``poses``
+    (its odom frame) once the tracker's scan subscription is in the ROS 2 graph; on exit both are ended (SIGTERM)
+    and ``robot_out`` / ``track_out`` / ``track`` hold their outputs and the tracker's process."""
+    import threading
+    from types import SimpleNamespace
+
+    from server.ros2 import odometry_cdr_to_state
+    from tests.server.conftest import ROOT
+
+    epoch = time.time()
+    ros = ["--ros2", "rmw_zenoh", "--ros-domain", str(domain)]
+    run = SimpleNamespace(poses=[], track=None, robot_out=("", ""), track_out=("", ""))
+    robot = _spawn(["server.ros2_robot", "--agent", "r1", "--scenario", scenario, "--connect", ep, *ros,
+                    "--time-scale", str(scale), "--epoch", repr(epoch), "--lifetime", str(lifetime)], ROOT)
+    sub = client_session.declare_subscriber(rz.topic_key(domain, "/r1/odom", ODOMETRY), lambda s: run.poses.append(
+        odometry_cdr_to_state(s.payload.to_bytes())))
+    try:
+        ready = threading.Event()
+        threading.Thread(target=lambda: (robot.stdout.readline(), ready.set()), daemon=True).start()
+        assert ready.wait(20), robot.stderr.read() if robot.poll() is not None else "robot not ready"
+        run.track = _spawn(["server.cli", "track", "--agent", "r1", "--scenario", scenario, "--connect", ep, *ros,
+                            "--state-source", "ros2", "--scan-source", "ros2", *track_args,
+                            "--time-scale", str(scale), "--epoch", repr(epoch), "--rate", "50", "--no-role-manager",
+                            "--no-resume", "--lifetime", str(lifetime), "--log", str(log)], ROOT)
+        # the ROS 2 graph sees both nodes' entities (what `ros2 topic list` reads)
+        assert zu.wait_until(lambda: any("/MS/%/%/tvf_r1/%r1%scan/" in str(r.ok.key_expr) for r in
+                                         client_session.liveliness().get(f"@ros2_lv/{domain}/**", timeout=1)
+                                         if r.ok), 20)
+        yield run
+    finally:
+        sub.undeclare()
+        if run.track is not None:
+            run.track_out = _end(run.track)
+        run.robot_out = _end(robot)
+
+
 def test_tvf_track_drives_a_ros2_robot_over_rmw_zenoh(router, make_service, client_session, zu, tmp_path):
     """The whole loop through ROS 2 messages only: a separate "ROS 2 robot" process (server.ros2_robot:
     Odometry in its odom frame and LaserScan out, Twist in, on rmw_zenoh keys with attachments) is driven by
@@ -211,58 +252,35 @@ def test_tvf_track_drives_a_ros2_robot_over_rmw_zenoh(router, make_service, clie
     is reached (within 0.25 m: the scenario's 0.07 m tolerance plus the straight reference's end being
     approached after the detour, at x5 time over loopback) with 0 collisions."""
     import json
-    import threading
 
     from server import client
-    from server.ros2 import OdomFrame, odometry_cdr_to_state
-    from tests.server.conftest import ROOT
+    from server.ros2 import OdomFrame
 
     make_service("pa")
     assert zu.wait_planners(client_session, ["pa"])
-    ep = router.endpoints[0]
-    scale, epoch = 5.0, time.time()
-    ros = ["--ros2", "rmw_zenoh", "--ros-domain", "9"]
-    robot = _spawn(["server.ros2_robot", "--agent", "r1", "--scenario", "ch4_sim1", "--connect", ep, *ros,
-                    "--time-scale", str(scale), "--epoch", repr(epoch), "--lifetime", "60"], ROOT)
     log = tmp_path / "r1.json"
-    track = None
-    poses = []
     start = OdomFrame(0.0, 0.0, 0.7853981634)
-    sub = client_session.declare_subscriber(rz.topic_key(9, "/r1/odom", ODOMETRY), lambda s: poses.append(
-        odometry_cdr_to_state(s.payload.to_bytes())))
-    try:
-        ready = threading.Event()
-        threading.Thread(target=lambda: (robot.stdout.readline(), ready.set()), daemon=True).start()
-        assert ready.wait(20), robot.stderr.read() if robot.poll() is not None else "robot not ready"
-        track = _spawn(["server.cli", "track", "--agent", "r1", "--scenario", "ch4_sim1", "--connect", ep, *ros,
-                        "--state-source", "ros2", "--scan-source", "ros2", "--time-scale", str(scale),
-                        "--epoch", repr(epoch), "--rate", "50", "--no-role-manager", "--no-resume",
-                        "--lifetime", "60", "--log", str(log)], ROOT)
-        # the ROS 2 graph sees both nodes' entities (what `ros2 topic list` reads)
-        assert zu.wait_until(lambda: any("/MS/%/%/tvf_r1/%r1%scan/" in str(r.ok.key_expr) for r in
-                                         client_session.liveliness().get("@ros2_lv/9/**", timeout=1) if r.ok), 20)
+    with _ros2_robot_tracked(client_session, zu, router.endpoints[0], "ch4_sim1", domain=9, scale=5.0, lifetime=60,
+                             log=log) as run:
         rep = client.plan({"scenario": "ch4_sim1", "options": {"planner": {"total_time": 36.0}}}, 10,
                           session=client_session)
         assert rep.status == "SUCCEEDED"
 
         def at_goal():
-            if not poses:
+            if not run.poses:
                 return False
-            x, y, *_ = start.to_map(poses[-1].x, poses[-1].y, poses[-1].yaw)
+            p = run.poses[-1]
+            x, y, *_ = start.to_map(p.x, p.y, p.yaw)
             return math.hypot(x - 5.0, y - 5.0) < 0.25
 
-        assert zu.wait_until(at_goal, 40, 0.1), poses[-1:]
-    finally:
-        sub.undeclare()
-        t_out = _end(track) if track is not None else ("", "")
-        r_out = _end(robot)
-    res = json.loads(r_out[0].strip().splitlines()[-1])
+        assert zu.wait_until(at_goal, 40, 0.1), run.poses[-1:]
+    res = json.loads(run.robot_out[0].strip().splitlines()[-1])
     # 0 collisions although the reference runs 0.07 m from the cylinder's centre: the APF, fed only by the
     # robot's LaserScans (the tracker's map raycast is off with --scan-source ros2), took it round
     assert res["collisions"] == 0 and res["min_clearance_m"] > 0, res
     assert res["scans_sent"] > 20 and res["commands"] > 50, res
     assert math.hypot(res["x"] - 5.0, res["y"] - 5.0) < 0.25, res
-    assert track.returncode == 0 and "tvf track: r1 stopping" in t_out[0], t_out
+    assert run.track.returncode == 0 and "tvf track: r1 stopping" in run.track_out[0], run.track_out
     doc = json.loads(log.read_text())
     assert doc["stats"]["collisions_obstacle"] == 0, doc["stats"]
 
@@ -288,62 +306,37 @@ def test_ros2_robot_laserscans_reach_the_replanning_service(router, make_service
     switched to by the tracker) and the robot reaches the goal with 0 collisions.  The service receives scans
     from nothing else, so its replan comes from the robot's own sensor."""
     import json
-    import threading
 
     from server import client
     from server.planner_service import gpmp2_planner
-    from server.ros2 import odometry_cdr_to_state
-    from tests.server.conftest import ROOT
 
     doc = _box_doc()
     path = tmp_path / "rosbox.json"
     path.write_text(json.dumps(doc))
     svc = make_service("pr2", planner=gpmp2_planner, replan=True)
     assert zu.wait_planners(client_session, ["pr2"])
-    ep = router.endpoints[0]
-    scale, epoch = 5.0, time.time()
-    ros = ["--ros2", "rmw_zenoh", "--ros-domain", "11"]
-    robot = _spawn(["server.ros2_robot", "--agent", "r1", "--scenario", str(path), "--connect", ep, *ros,
-                    "--time-scale", str(scale), "--epoch", repr(epoch), "--lifetime", "80"], ROOT)
     log = tmp_path / "r1.json"
-    track = None
-    poses = []
-    sub = client_session.declare_subscriber(rz.topic_key(11, "/r1/odom", ODOMETRY), lambda s: poses.append(
-        odometry_cdr_to_state(s.payload.to_bytes())))
-    try:
-        ready = threading.Event()
-        threading.Thread(target=lambda: (robot.stdout.readline(), ready.set()), daemon=True).start()
-        assert ready.wait(20), robot.stderr.read() if robot.poll() is not None else "robot not ready"
-        track = _spawn(["server.cli", "track", "--agent", "r1", "--scenario", str(path), "--connect", ep, *ros,
-                        "--state-source", "ros2", "--scan-source", "ros2", "--publish-scans",
-                        "--time-scale", str(scale), "--epoch", repr(epoch), "--rate", "50", "--no-role-manager",
-                        "--no-resume", "--lifetime", "80", "--log", str(log)], ROOT)
-        assert zu.wait_until(lambda: any("/MS/%/%/tvf_r1/%r1%scan/" in str(r.ok.key_expr) for r in
-                                         client_session.liveliness().get("@ros2_lv/11/**", timeout=1) if r.ok), 20)
+    with _ros2_robot_tracked(client_session, zu, router.endpoints[0], str(path), domain=11, scale=5.0, lifetime=80,
+                             log=log, track_args=("--publish-scans",)) as run:
         rep = client.plan({"inline": doc, "team": "rosbox"}, 30, session=client_session)
         assert rep.status == "SUCCEEDED"
         assert zu.wait_until(lambda: svc.replanner("rosbox") is not None, 10)
         rp = svc.replanner("rosbox")
 
         def at_goal():  # odom frame: the robot starts at its odom origin facing +x (start yaw 0)
-            return bool(poses) and math.hypot(poses[-1].x + 0.5 - 6.5, poses[-1].y) < 0.25
+            return bool(run.poses) and math.hypot(run.poses[-1].x + 0.5 - 6.5, run.poses[-1].y) < 0.25
 
-        assert zu.wait_until(at_goal, 50, 0.1), (poses[-1:], rp.events, rp.stats)
-    finally:
-        sub.undeclare()
-        t_out = _end(track) if track is not None else ("", "")
-        r_out = _end(robot)
-    res = json.loads(r_out[0].strip().splitlines()[-1])
+        assert zu.wait_until(at_goal, 50, 0.1), (run.poses[-1:], rp.events, rp.stats)
+    res = json.loads(run.robot_out[0].strip().splitlines()[-1])
     assert res["collisions"] == 0 and res["min_clearance_m"] > 0, res
     assert rp.stats["scans"] > 10, rp.stats  # the tracker's republished LaserScans, nothing else publishes any
     ok = [e for e in rp.events if e.get("status") == "SUCCEEDED"]
     assert ok, rp.events  # the robot's own sensor revealed the box and the service replanned round it
-    assert track.returncode == 0, t_out
+    assert run.track.returncode == 0, run.track_out
     doc_log = json.loads(log.read_text())
     gens = [e["generation"] for e in doc_log["events"] if e["event"] == "trajectory"]
     assert gens[0] == 0 and max(gens) >= 1, gens  # the tracker switched to the replanned generation
     assert doc_log["stats"]["collisions_obstacle"] == 0, doc_log["stats"]
-
 
 def test_tracker_host_publishes_every_hosted_robot_on_rmw_zenoh(router, client_session, zu, capsys):
     """python -m server.tracker.host --ros2 rmw_zenoh: each hosted tracker is its own rmw_zenoh node
