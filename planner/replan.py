@@ -433,9 +433,18 @@ class IncrementalPlanner:
         tail = {ag.id: Trajectory(agent_id=ag.id, times=t_rel, states=self.states[i, k_s:])
                 for i, ag in enumerate(agents)}
         pf = dataclasses.replace(self.params, sigma_start=SIGMA_SWITCH, sigma_start_velocity=SIGMA_SWITCH)
+        edges = []
+        for e in self.problem.formation:  # per-support displacements and weights: from the switch on (not their mean)
+            d, w = np.asarray(e.delta, dtype=float), e.weight
+            if d.ndim == 2 and d.shape[0] == N1:
+                d = d[k_s:]
+            if w is not None and np.asarray(w).shape[0] == N1:
+                w = np.asarray(w, dtype=float)[k_s:]
+            edges.append(dataclasses.replace(e, delta=d, weight=w))
         from types import SimpleNamespace
 
-        self._pending = (dataclasses.replace(self.problem, sdf=sdf, agents=agents, initial=None, params=pf),
+        self._pending = (dataclasses.replace(self.problem, sdf=sdf, agents=agents, formation=tuple(edges), initial=None,
+                                             params=pf),
                          SimpleNamespace(trajectories=tail), float(self.t_offset + self.times[k_s]))
 
     def _crosses_only_small(self, sdf, k_s: int) -> bool:

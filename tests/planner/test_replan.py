@@ -175,3 +175,28 @@ def test_the_graph_starts_anew_from_the_switch_after_an_incremental_replan(open_
     assert out2.switch_error_m <= 1e-9 and out2.switch_error_m_s <= 1e-9
     assert out2.min_clearance_m >= _margin(ip, sdf2)
     assert sdf2.distance(now["L2"].positions).min() < 0  # the plan before the second replan hit box 2
+
+
+def test_the_graph_started_anew_keeps_the_formations_per_support_displacements_and_weights():
+    """A formation with one displacement and one weight per support state (a time-varying formation, weights the
+    planner lowers in narrow passages): the graph started anew from the switch takes them from the switch on,
+    exactly — not their mean, and not dropped (which would enforce the formation where the plan released it)."""
+    from planner.planner import FormationEdge
+
+    sdf0 = World(bounds=(0, 0, 10, 6)).sdf(0.05)
+    base = two_leaders(sdf0, PlannerParams(n_support=30))
+    n = 30
+    delta = np.column_stack([np.zeros(n), np.linspace(1.0, 0.8, n)])
+    weight = np.linspace(1.0, 0.4, n)
+    prob = dataclasses.replace(base, formation=(FormationEdge(a="L1", b="L2", delta=delta, weight=weight),))
+    r = plan(prob)
+    assert r.succeeded and len(r.trajectories["L1"].times) == n
+    sdf1 = World(bounds=(0, 0, 10, 6), primitives=(BOX,)).sdf(0.05)
+    ip = IncrementalPlanner(prob, r)
+    out = ip.replan(sdf1, t_switch=0.3 * r.total_time_s, regions=BOX_REGION)
+    assert out.mode == "incremental" and out.succeeded, out.message
+    k = out.k_switch
+    assert ip.prepare()
+    (e,) = ip.problem.formation
+    np.testing.assert_array_equal(e.delta, delta[k:])
+    np.testing.assert_array_equal(e.weight, weight[k:])
