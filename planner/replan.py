@@ -30,6 +30,7 @@ import dataclasses
 import math
 import time
 from dataclasses import dataclass, field
+from types import SimpleNamespace
 
 import gtsam
 import numpy as np
@@ -416,6 +417,23 @@ class IncrementalPlanner:
         return self._batch(sdf, old, xs, k_s, t0, st["updates"], st["relin"], st["reelim"], st["replaced"], cancel,
                            why, terms=self.terms.relinearised - relin0)
 
+    def _switch_agents(self, xs: np.ndarray) -> tuple:
+        """The problem's agents starting at the switch states ``xs`` (A, 2·dim) [p; v]."""
+        dim = self.problem.dim
+        return tuple(dataclasses.replace(ag, start=xs[i, :dim], start_velocity=xs[i, dim:])
+                     for i, ag in enumerate(self.problem.agents))
+
+    @staticmethod
+    def _switch_prior(params):
+        """``params`` with the start prior at the switch prior's σ (a graph that starts at the switch)."""
+        return dataclasses.replace(params, sigma_start=SIGMA_SWITCH, sigma_start_velocity=SIGMA_SWITCH)
+
+    @staticmethod
+    def _pace(old: dict) -> float:
+        """[m/s] the old plan's pace: its fastest agent's mean speed along its path."""
+        return max(float(np.sum(np.linalg.norm(np.diff(tr.positions, axis=0), axis=1))) /
+                   max(float(tr.times[-1] - tr.times[0]), 1e-9) for tr in old.values())
+
     def _reanchor(self, sdf, k_s: int) -> None:
         """After a successful incremental replan from support ``k_s``: when the past makes up at least
         ``REANCHOR_FRACTION`` of the graph, queue a graph of the plan from the switch on (its first support state the
@@ -425,14 +443,11 @@ class IncrementalPlanner:
         N1 = self.layout.n_support
         if k_s < max(REANCHOR_MIN_SUPPORTS, REANCHOR_FRACTION * N1) or N1 - k_s < 3:
             return
-        dim = self.problem.dim
-        xs = self.states[:, k_s]
-        agents = tuple(dataclasses.replace(ag, start=xs[i, :dim], start_velocity=xs[i, dim:])
-                       for i, ag in enumerate(self.problem.agents))
+        agents = self._switch_agents(self.states[:, k_s])
         t_rel = self.times[k_s:] - self.times[k_s]
         tail = {ag.id: Trajectory(agent_id=ag.id, times=t_rel, states=self.states[i, k_s:])
                 for i, ag in enumerate(agents)}
-        pf = dataclasses.replace(self.params, sigma_start=SIGMA_SWITCH, sigma_start_velocity=SIGMA_SWITCH)
+        pf = self._switch_prior(self.params)
         edges = []
         for e in self.problem.formation:  # per-support displacements and weights: from the switch on (not their mean)
             d, w = np.asarray(e.delta, dtype=float), e.weight
@@ -441,8 +456,6 @@ class IncrementalPlanner:
             if w is not None and np.asarray(w).shape[0] == N1:
                 w = np.asarray(w, dtype=float)[k_s:]
             edges.append(dataclasses.replace(e, delta=d, weight=w))
-        from types import SimpleNamespace
-
         self._pending = (dataclasses.replace(self.problem, sdf=sdf, agents=agents, formation=tuple(edges), initial=None,
                                              params=pf),
                          SimpleNamespace(trajectories=tail), float(self.t_offset + self.times[k_s]))
@@ -536,8 +549,6 @@ class IncrementalPlanner:
         spacing, which this planner's own updates solve (every hinge linearised on ``sdf``).  On success the new
         graph becomes this planner's; None when there is no route, the route is outside the graph's limits or the
         solution is still in collision (then the batch planner takes over)."""
-        from types import SimpleNamespace
-
         from .planner import _formation_centre_init
         from .route import NoRoute, RouteParams, iter_routes, time_route
 
@@ -546,11 +557,8 @@ class IncrementalPlanner:
             return None
         times = self.times + self.t_offset
         ts = float(times[k_s])
-        pace = max(float(np.sum(np.linalg.norm(np.diff(tr.positions, axis=0), axis=1))) /
-                   max(float(tr.times[-1] - tr.times[0]), 1e-9) for tr in old.values())
-        speed = max(p.nominal_speed, min(pace, 100.0))
-        agents = tuple(dataclasses.replace(ag, start=xs[i, :dim], start_velocity=xs[i, dim:])
-                       for i, ag in enumerate(prob.agents))
+        speed = max(p.nominal_speed, min(self._pace(old), 100.0))
+        agents = self._switch_agents(xs)
         pr = dataclasses.replace(p, total_time=None, nominal_speed=speed)
         sub = dataclasses.replace(prob, sdf=sdf, agents=agents, initial=None, params=pr)
         rp = RouteParams(n_routes=1, margin=p.route_margin)
@@ -583,7 +591,7 @@ class IncrementalPlanner:
         fresh._threshold, fresh._pending, fresh._next_offset = self._threshold, None, ts
         # the new graph's start prior is the switch prior (same σ as replan()'s), and _start linearises every hinge
         # on ``sdf`` at the seed: its updates start from there (no prior swap, no second linearisation)
-        pf = dataclasses.replace(prob.params, sigma_start=SIGMA_SWITCH, sigma_start_velocity=SIGMA_SWITCH)
+        pf = self._switch_prior(prob.params)
         try:
             fresh._start(dataclasses.replace(prob, sdf=sdf, agents=agents, initial=None, params=pf),
                          SimpleNamespace(trajectories=seed))
@@ -626,13 +634,11 @@ class IncrementalPlanner:
     def _batch(self, sdf, old: dict, xs: np.ndarray, k_s: int, t0: float, updates, relin, reelim, nrep, cancel,
                why: str, *, terms: int = 0) -> ReplanResult:
         """The fallback: :func:`planner.plan` from the switch states on ``sdf`` (route search), stitched on."""
-        prob, times, dim = self.problem, self.times + self.t_offset, self.problem.dim
-        agents = tuple(dataclasses.replace(ag, start=xs[i, :dim], start_velocity=xs[i, dim:])
-                       for i, ag in enumerate(prob.agents))
+        prob, times = self.problem, self.times + self.t_offset
+        agents = self._switch_agents(xs)
         # the route's horizon at the old plan's pace (its fastest agent's mean speed), not slower: the team keeps
         # its schedule as well as the detour allows; no time scaling (it would change the switch velocity)
-        pace = max(float(np.sum(np.linalg.norm(np.diff(tr.positions, axis=0), axis=1))) / max(float(tr.times[-1] - tr.times[0]), 1e-9)
-                   for tr in old.values())
+        pace = self._pace(old)
         # local_obstacle_size 0: straight to the global routes — the incremental solution, a local deformation of
         # the old plan, has just failed, so GPMP2 from the straight line (what plan() tries first when the
         # obstacles it crosses are small) would repeat it

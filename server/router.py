@@ -32,15 +32,15 @@ class Router:
         self.session = open_session(self.config)
         return self
 
-    def close(self, timeout_s: float = 4.0) -> bool:
-        """Close the session within ``timeout_s``: False when it did not return in time (it is then left to the
-        process's end)."""
-        from .tracker.link import bounded
+    def close(self, timeout_s: float | None = None) -> bool:
+        """Close the session within ``timeout_s`` (the trackers' close timeout by default): False when it did not
+        return in time (it is then left to the process's end)."""
+        from .tracker.link import CLOSE_TIMEOUT_S, bounded
 
         if self.session is None:
             return True
         session, self.session = self.session, None
-        return bounded(session.close, timeout_s)
+        return bounded(session.close, CLOSE_TIMEOUT_S if timeout_s is None else timeout_s)
 
     def __enter__(self):
         return self.start()

@@ -6,7 +6,8 @@ import argparse
 import sys
 import time
 
-from ._common import add_endpoint_args, exit_with_parent, lifetime_arg, open_session_or_exit, stop_event_on_signals
+from ._common import (add_endpoint_args, close_session_bounded, end_process, exit_with_parent, lifetime_arg,
+                      open_session_or_exit, stop_event_on_signals)
 
 SERVICE_CLOSE_TIMEOUT_S = 8.0  # PlannerService.close waits up to 5 s for plans in flight
 
@@ -113,8 +114,6 @@ def request_logger(fmt: str):
 def run(args) -> int:
     """The command (:func:`_run`); run as a process it then ends the process at once with its code
     (:func:`server.commands._common.end_process`)."""
-    from ._common import end_process
-
     return end_process(args, _run(args))
 
 
@@ -145,8 +144,6 @@ def _run(args) -> int:
     if session is None:  # the router cannot be reached (3), or stopped while connecting (0)
         return rc
     from server.tracker.link import bounded
-
-    from ._common import close_session_bounded
 
     svc = None
     try:

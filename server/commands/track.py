@@ -13,7 +13,8 @@ import argparse
 import os
 import sys
 
-from ._common import add_endpoint_args, exit_with_parent, lifetime_arg, open_session_or_exit, stop_event_on_signals
+from ._common import (add_endpoint_args, close_session_bounded, end_process, exit_with_parent, lifetime_arg,
+                      open_session_or_exit, stop_event_on_signals)
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -124,8 +125,6 @@ def _floats(text, flag, n):
 def run(args) -> int:
     """The command (:func:`_run`); run as a process it then ends the process at once with its code
     (:func:`server.commands._common.end_process`): the run log and the summary line are written by then."""
-    from ._common import end_process
-
     return end_process(args, _run(args))
 
 
@@ -201,6 +200,4 @@ def _run(args) -> int:
 
 def _close(session) -> bool:
     """Close the session within the tracker's close timeout: False when it did not return in time."""
-    from ._common import close_session_bounded
-
     return close_session_bounded(session)
