@@ -15,7 +15,7 @@ import numpy as np
 
 from maps import Rectangle, World
 from planner import PlanAgent, PlannerParams, PlanProblem, plan
-from planner.replan import IncrementalPlanner
+from planner.replan import REANCHOR_FRACTION, IncrementalPlanner
 
 REPS = 5
 REANCHOR_REPS = 10
@@ -91,26 +91,20 @@ def reanchor() -> str:
     """A second replan after the graph started anew from the first one's switch (planner.replan
     ``_reanchor``) vs the same second replan on the whole graph: 6 leaders, 100 supports over 120 s, a box at 40 s,
     a second one at 75 s; median of REANCHOR_REPS, the two variants interleaved."""
-    import planner.replan as replan_mod
-
     prob, r, yb = _column(6, 100)
     b1, b2 = (Rectangle(center=[x, yb + 0.2], size=[0.6, 0.6]) for x in (9.5, 15.0))
     sdf1 = World(bounds=(0, 0, 20, 8), primitives=(b1,)).sdf(0.05)
     sdf2 = World(bounds=(0, 0, 20, 8), primitives=(b1, b2)).sdf(0.05)
-    variants = (("graph from the first switch on", replan_mod.REANCHOR_FRACTION), ("whole graph (no re-anchoring)", 2.0))
-    times, last, keep = {v: [] for v, _ in variants}, {}, replan_mod.REANCHOR_FRACTION
-    try:
-        for rep in range(REANCHOR_REPS):  # the two variants interleaved, alternating which goes first
-            for label, frac in (variants if rep % 2 == 0 else variants[::-1]):
-                replan_mod.REANCHOR_FRACTION = frac
-                ip = IncrementalPlanner(prob, r)
-                ip.replan(sdf1, t_switch=40.0, regions=[[9.2, yb - 0.1, 9.8, yb + 0.5]], fallback=False)
-                ip.prepare()
-                o2 = ip.replan(sdf2, t_switch=75.0, regions=[[14.7, yb - 0.1, 15.3, yb + 0.5]], fallback=False)
-                times[label].append(o2.time_s)
-                last[label] = o2
-    finally:
-        replan_mod.REANCHOR_FRACTION = keep
+    variants = (("graph from the first switch on", REANCHOR_FRACTION), ("whole graph (no re-anchoring)", 2.0))
+    times, last = {v: [] for v, _ in variants}, {}
+    for rep in range(REANCHOR_REPS):  # the two variants interleaved, alternating which goes first
+        for label, frac in (variants if rep % 2 == 0 else variants[::-1]):
+            ip = IncrementalPlanner(prob, r, reanchor_fraction=frac)
+            ip.replan(sdf1, t_switch=40.0, regions=[[9.2, yb - 0.1, 9.8, yb + 0.5]], fallback=False)
+            ip.prepare()
+            o2 = ip.replan(sdf2, t_switch=75.0, regions=[[14.7, yb - 0.1, 15.3, yb + 0.5]], fallback=False)
+            times[label].append(o2.time_s)
+            last[label] = o2
     rows = [(label, str(last[label].status.value), str(last[label].variables), str(last[label].updates),
              f"{1e3 * statistics.median(times[label]):.1f}", f"{last[label].min_clearance_m:.3f}",
              f"{last[label].switch_error_m:.1e}") for label, _ in variants]

@@ -56,8 +56,8 @@ STUCK_PROGRESS_M = 0.01
 ``STUCK_PROGRESS_M`` over ``STUCK_UPDATES`` updates is given up (the batch fallback takes over)."""
 SIGMA_SWITCH = 1e-4
 REANCHOR_FRACTION = 0.25
-"""After an incremental replan whose switch support is at least this share of the graph (and
-``REANCHOR_MIN_SUPPORTS``), the graph starts anew from the switch (:meth:`IncrementalPlanner._reanchor`)."""
+"""Default ``reanchor_fraction``: after an incremental replan whose switch support is at least this share of the
+graph (and ``REANCHOR_MIN_SUPPORTS``), the graph starts anew from the switch (:meth:`IncrementalPlanner._reanchor`)."""
 REANCHOR_MIN_SUPPORTS = 4
 LINE_SEARCH_MIN = 1.0 / 16.0
 """Smallest step of the backtracking line search along an update's Gauss–Newton step (halving from 1)."""
@@ -137,11 +137,15 @@ class IncrementalPlanner:
     has no gradient, and back in: measured on a box dropped on a 2-leader route).
 
     After a batch fallback the graph of the new plan is built lazily, by :meth:`prepare` (the next
-    :meth:`replan` calls it): the new trajectories go out first.
+    :meth:`replan` calls it): the new trajectories go out first.  ``reanchor_fraction``: after an incremental
+    replan whose switch support is at least this share of the graph, :meth:`prepare` also starts the graph anew
+    from the switch (:meth:`_reanchor`; > 1: never).
     """
 
-    def __init__(self, problem: PlanProblem, result: PlanResult, *, relinearize_threshold: float = 0.01):
+    def __init__(self, problem: PlanProblem, result: PlanResult, *, relinearize_threshold: float = 0.01,
+                 reanchor_fraction: float = REANCHOR_FRACTION):
         self._threshold = float(relinearize_threshold)
+        self._reanchor_fraction = float(reanchor_fraction)
         self._pending = None
         self._start(problem, result)
 
@@ -436,12 +440,12 @@ class IncrementalPlanner:
 
     def _reanchor(self, sdf, k_s: int) -> None:
         """After a successful incremental replan from support ``k_s``: when the past makes up at least
-        ``REANCHOR_FRACTION`` of the graph, queue a graph of the plan from the switch on (its first support state the
+        ``reanchor_fraction`` of the graph, queue a graph of the plan from the switch on (its first support state the
         switch state), built by :meth:`prepare` off the latency path.  The past is never replanned, so dropping it
         loses nothing; later updates then cost what the remaining horizon costs (iSAM2, the fixed cost's
         Jacobian, the separation hinges' loop) — the graph's past "marginalised" by starting anew."""
         N1 = self.layout.n_support
-        if k_s < max(REANCHOR_MIN_SUPPORTS, REANCHOR_FRACTION * N1) or N1 - k_s < 3:
+        if k_s < max(REANCHOR_MIN_SUPPORTS, self._reanchor_fraction * N1) or N1 - k_s < 3:
             return
         agents = self._switch_agents(self.states[:, k_s])
         t_rel = self.times[k_s:] - self.times[k_s]
@@ -588,7 +592,8 @@ class IncrementalPlanner:
             st[-1, dim:] = 0.0
             seed[ag.id] = Trajectory(agent_id=ag.id, times=t_new, states=st)
         fresh = IncrementalPlanner.__new__(IncrementalPlanner)
-        fresh._threshold, fresh._pending, fresh._next_offset = self._threshold, None, ts
+        fresh._threshold, fresh._reanchor_fraction = self._threshold, self._reanchor_fraction
+        fresh._pending, fresh._next_offset = None, ts
         # the new graph's start prior is the switch prior (same σ as replan()'s), and _start linearises every hinge
         # on ``sdf`` at the seed: its updates start from there (no prior swap, no second linearisation)
         pf = self._switch_prior(prob.params)

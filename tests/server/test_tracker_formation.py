@@ -498,7 +498,7 @@ def test_trackers_agree_on_shaping_through_a_gap(fenv):
     # in effect then (its "coordinator" events): r1's, or its own replica's while r1's states were not fresh (the
     # design's fallback, seen on a loaded machine), made before the sample and no older than the design lets a
     # received decision be used (server.tracker.team._coordinator_msg: fresh for max(stale_s / scale,
-    # COORDINATOR_HOLD_S) wall seconds after receipt, 4 s of team time at x4) plus 0.5 s of team time for the
+    # COORDINATOR_HOLD_S) wall seconds after receipt, 3 s of team time at x3) plus 0.5 s of team time for the
     # publication period (0.2 s) and delivery.  "Before the sample" allows the follower's own loop lag (its
     # samples carry its simulated time, which trails the team clock by up to stats["max_lag_s"] when the loop wakes
     # late, while r1 decides on its own clock).  1e-3: the log rounds to 1e-4.  r1 coordinates most of the run.
@@ -513,11 +513,11 @@ def test_trackers_agree_on_shaping_through_a_gap(fenv):
     assert switches, "r3 never chose a coordinator"
     sw_t = np.array([t for t, _ in switches])
     by = np.array([a for _, a in switches])[np.maximum(np.searchsorted(sw_t, tt, side="right") - 1, 0)]
-    traces = {a: own_trace(trs[a]) for a in agents}
+    traces = {a: (np.array(tr["t"]), np.array(tr["scale"])) for a, tr in ((a, own_trace(trs[a])) for a in agents)}
     assert np.mean(by[ok] == "r1") > 0.75, switches
     behind_s = trs["r3"].stats["max_lag_s"] + trs["r3"].dt + 1e-6
     for i in ok[::5]:
-        rt, rs_ = np.array(traces[by[i]]["t"]), np.array(traces[by[i]]["scale"])
+        rt, rs_ = traces[by[i]]
         win = rs_[(rt <= tt[i] + behind_s) & (rt >= tt[i] - fresh_team_s)]
         assert win.size and np.min(np.abs(win - used[i])) < 1e-3, (tt[i], by[i], used[i], win)
     assert np.nanmin(used) < 0.6 and used[-1] == 1.0
