@@ -31,6 +31,9 @@ What one :class:`Tracker` does (one robot per process; tests and the benchmark h
   (``mode = holding``); a newer trajectory (later ``stamp``) replaces it at once.  A neighbour whose state is
   older than ``stale_s`` (team time) is ignored; a follower with no fresh neighbour brakes to a stop
   (``mode = stopping`` → ``stopped``) instead of chasing old data, and resumes when fresh states return.
+  The window is widened by this tracker's own lateness while it catches up (:meth:`Tracker.stale_window`):
+  a loop that could not run for a while could not hear its neighbours either, so that silence is its own,
+  not theirs.
   A restarted tracker fetches the latest roles and trajectories, and resumes the simulated robot from
   the newest state of itself that the other trackers still hold (they serve the last states, roles
   and trajectories they know on ``get``, so the team does not depend on a living planner for that).
@@ -274,6 +277,7 @@ class Tracker:
         self._hold: tuple[float, float] | None = None
         self._last_cmd = (0.0, 0.0)
         self.sim_t: float | None = None
+        self._late = 0.0  # team seconds the running burst started late (stale_window)
         self.started = False
         self.closed = False
         self.role_manager = None
@@ -462,7 +466,15 @@ class Tracker:
         st = self.peer_state(agent)
         if st is None:
             return None
-        return extrapolate(st, t, self.config.stale_s)
+        return extrapolate(st, t, self.stale_window())
+
+    def stale_window(self) -> float:
+        """Team seconds a peer's message stays fresh: ``stale_s`` plus how late this loop woke for the burst it
+        is running (:meth:`spin`).  Without the second term a stall of this tracker's own process longer than
+        ``stale_s`` (no control step and no message handled) made every neighbour look silent on waking, and a
+        follower braked behind leaders that had never stopped talking.  A neighbour that really went silent is
+        still dropped once it has been silent for ``stale_s`` of this tracker's running time."""
+        return self.config.stale_s + self._late
 
     def _peer_bodies(self, t: float) -> list[tuple]:
         """``(x, y, z | None, radius)`` of every peer with a state, at team time ``t``."""
@@ -776,6 +788,7 @@ class Tracker:
         n = 0
         cap = self.config.max_burst
         c0 = time.thread_time()
+        self._late = max(0.0, t_team - self.sim_t - self.dt)
         while self.sim_t + self.dt <= t_team + 1e-9 and n < cap:
             self.control_step(self.sim_t)
             self.sim_t += self.dt

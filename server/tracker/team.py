@@ -791,7 +791,7 @@ class TeamFormation:
 
     def cloud(self, t: float) -> np.ndarray | None:
         """Merged world-frame cloud of the fresh scans of the ground robots (own scan included)."""
-        stale = self.tr.config.stale_s
+        stale = self.tr.stale_window()
         parts = []
         if self.own_scan is not None and t - self.own_scan[0] <= stale:
             parts.append(self.own_scan[3])
@@ -859,7 +859,7 @@ class TeamFormation:
 
     def _centre_step(self, t, smp):
         rep, c = self.replica, self.centre
-        stale = self.tr.config.stale_s
+        stale = self.tr.stale_window()
         holder = {s: a for a, s in self.slot_of_agent().items()}
         nb = {}
         for j in c.nbrs:
@@ -897,7 +897,7 @@ class TeamFormation:
             out.append(np.asarray(self.centre.estimate, dtype=float))
         for a in list(self._centre_raw):
             m = self._centre_msg(a)
-            if m is not None and t - m.t <= self.tr.config.stale_s:
+            if m is not None and t - m.t <= self.tr.stale_window():
                 out.append(np.asarray(m.estimate, dtype=float))
         return out
 

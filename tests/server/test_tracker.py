@@ -375,7 +375,9 @@ def test_follower_keeps_its_offset(team):
     and ends on the team goal plus its offset."""
     rs = {a: team.start(a) for a in ("r1", "r2", "r3")}
     assert team.wait_alive(rs)
-    rep = team.plan()
+    # the leaders drive at 80 % of the burger's 0.22 m/s (3.5 m in 20 s): a follower needs a speed margin to
+    # close a gap it fell behind by (at 16 s the leaders ran at 0.219 m/s, and a deficit from one late loop stayed)
+    rep = team.plan(open_doc(parameters={"planner": {"total_time": 20.0, "n_support": 21}, "sim": {"dt": 0.04}}))
     assert rep.roles["r3"] == "F1"
     assert wait_until(lambda: rs["r3"].tracker.view.kind == "follower", 5.0)
     assert {j for j, _ in rs["r3"].tracker.view.neighbours} == {"r1", "r2"}
