@@ -9,6 +9,7 @@ import signal
 import time
 
 import numpy as np
+import pytest
 
 from server.client import LatestFollower, fetch_latest
 from server.keyexpr import Keys
@@ -198,3 +199,60 @@ def test_agent_disappears_roles_reassigned_and_republished(router, sessions, mak
     finally:
         roles.close()
         team.close()
+
+
+def _stepped_follower(stale_s: float):
+    """ch5_gp_case1's follower F1 with its two leaders' states handed in by hand (no Zenoh, golden-test style):
+    ``(tracker, neighbours, publish(t))``, where ``publish(t)`` delivers both leaders' states stamped ``t``."""
+    from maps.scenario import load_scenario
+    from server.schema import RobotState, RoleAssignment
+    from server.tracker import TeamClock, TrackerConfig, role_slots
+
+    name = "ch5_gp_case1"
+    sc = load_scenario(name)
+    roles = {s: r for r, s in role_slots(sc).items()}
+    leaders = tuple(sorted(a for a, r in roles.items() if r.startswith("L")))
+    me = next(a for a, r in roles.items() if r == "F1")
+    cfg = TrackerConfig(agent=me, scenario=name, team=name, connect=("tcp/127.0.0.1:7447",), epoch=1.0e9,
+                        role_manager=False, stale_s=stale_s)
+    tr = Tracker(cfg, scenario=sc, clock=TeamClock(epoch=1.0e9, scale=1.0))
+    tr._source = tr._make_source(tuple(float(x) for x in tr.spec.start))
+    tr.sim_t = 0.0
+    tr.offer_roles(RoleAssignment(team=name, plan_id="p", planner_id="q", stamp=100.0, roles=roles, leaders=leaders))
+
+    def publish(t):
+        for a in leaders:  # at rest on their starts: the follower's slot target does not move
+            x, y, yaw = sc.agent(a).start
+            tr._raw_states[a] = RobotState(team=name, agent=a, stamp=1.0e9 + t, t=t, x=x, y=y, yaw=yaw, vx=0.0, vy=0.0).to_json()
+    return tr, leaders, publish
+
+
+def test_a_tracker_late_by_its_own_stall_does_not_take_its_neighbours_for_silent():
+    """The stale window is ``stale_s`` plus this loop's own lateness (Tracker.stale_window): a follower whose own
+    loop wakes 5 s late (its process stalled: it could not have heard anything either) still follows on states
+    5.5 s old; on time, the same neighbours silent for longer than ``stale_s`` make it brake."""
+    stale = 1.0
+    tr, leaders, publish = _stepped_follower(stale)
+    publish(0.0)
+    tr.spin(tr.dt)
+    assert tr.view.kind == "follower" and tr.mode == "following"
+    # a stall: the next wake-up is 5 s late; the burst runs with states up to 5 s + one step old
+    publish(0.5)
+    t_wake = 5.5
+    tr.spin(t_wake)
+    assert tr.stale_window() == pytest.approx(stale + t_wake - 2 * tr.dt, abs=1e-9)
+    assert tr.mode == "following"
+    assert tr.peer_position(leaders[0], tr.sim_t)[4]
+    # the stalled neighbours' queued states arrive; on time from here (one step per spin), and silent again:
+    # after stale_s of it the follower brakes
+    publish(t_wake)
+    modes = []
+    while tr.sim_t < t_wake + 2.0 * stale:
+        tr.spin(tr.sim_t + tr.dt)
+        modes.append((round(tr.sim_t, 6), tr.mode))
+        assert tr.stale_window() == pytest.approx(stale, abs=1e-9)
+    stop_at = next(t for t, m in modes if m != "following")
+    # a step at t sees the state of t_wake fresh while t - t_wake <= stale_s (steps are taken at sim_t before
+    # it advances by dt): the first non-following record is within one step after t_wake + stale_s
+    assert t_wake + stale < stop_at <= t_wake + stale + 2 * tr.dt + 1e-9, modes[:5]
+    assert modes[-1][1] in ("stopping", "stopped")
