@@ -372,7 +372,7 @@ class IncrementalPlanner:
         # the old plan's remaining path crosses a large obstacle of the new map (a wall, a closed gap): no local
         # deformation gets round it (plan()'s own rule for its straight line) — straight to the reroute, the old
         # graph untouched (it is replaced by the new plan's, or kept as it was when no new plan is found)
-        if fallback and regions is not None and not self._crosses_only_small(sdf, k_s):
+        if fallback and not self._crosses_only_small(sdf, k_s):
             why = "the remaining plan crosses a large obstacle of the live map"
             rr = self._reroute(sdf, old, xs, k_s, t0, why, max_updates, tol, cancel)
             if rr is not None:
