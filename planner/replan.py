@@ -421,6 +421,13 @@ class IncrementalPlanner:
         return self._batch(sdf, old, xs, k_s, t0, st["updates"], st["relin"], st["reelim"], st["replaced"], cancel,
                            why, terms=self.terms.relinearised - relin0)
 
+    def switch_time(self, t_switch: float) -> float:
+        """[s] the support time :meth:`replan` switches at when asked for ``t_switch``: the first support time at or
+        after it (the plan's last one when it ends before), on the plan's clock."""
+        times = next(iter(self.trajectories().values())).times
+        k = int(np.searchsorted(times, float(t_switch) - 1e-9))
+        return float(times[min(k, len(times) - 1)])
+
     def _switch_agents(self, xs: np.ndarray) -> tuple:
         """The problem's agents starting at the switch states ``xs`` (A, 2·dim) [p; v]."""
         dim = self.problem.dim

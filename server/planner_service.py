@@ -1083,8 +1083,9 @@ class PlannerService:
 
     def _track_replanning(self, team: str, plan_id: str, sc, outcome, sent: dict) -> None:
         """Replace the team's replanner by one for this plan (server.replan_service), when the plan is one a
-        :class:`planner.replan.IncrementalPlanner` takes (one leg, planar, GP trajectories): else the team has
-        none and the reason is logged."""
+        :class:`planner.replan.IncrementalPlanner` takes (one leg, planar; refined leader trajectories are
+        replanned on the GP plan they were refined from, server.refined_splice): else the team has none and the
+        reason is logged."""
         from planner.errors import PlannerError
 
         with self._lock:
@@ -1096,8 +1097,6 @@ class PlannerService:
             why = "no planner outcome in process"
         elif len(outcome.setup.legs) != 1 or outcome.setup.problem.dim != 2:
             why = "only one-leg planar plans are replanned"
-        elif any(m.theta is not None for m in sent.values()):
-            why = "refined (unicycle) trajectories are not replanned"
         if why is None:
             from .replan_service import TeamReplanner
 

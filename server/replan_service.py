@@ -38,6 +38,7 @@ import numpy as np
 
 from maps.live_map import first_approach  # noqa: F401  (the trigger; re-exported)
 
+from .refined_splice import refined_splice, refined_state
 from .schema import AgentTrajectory, LidarScan
 
 log = logging.getLogger("tvf.replan")
@@ -100,6 +101,13 @@ class ClockFit:
             return None
         k = float((ds * (P[:, 1] - P[:, 1].mean())).sum() / (ds * ds).sum())
         return float(P[:, 1].mean() + k * (wall - s0))
+
+
+def _switch_jump(old: AgentTrajectory, new: AgentTrajectory, t_s: float) -> tuple[float, float]:
+    """[m, m/s] position and velocity differences of two refined trajectories at ``t_s`` (the new one's first
+    interval after the switch against the old arc there)."""
+    (p0, _), (p1, _) = refined_state(old, t_s), refined_state(new, t_s)
+    return float(np.hypot(*(p1[:2] - p0[:2]))), float(np.hypot(*(p1[2:] - p0[2:])))
 
 
 class TeamReplanner:
@@ -248,6 +256,12 @@ class TeamReplanner:
         regions = np.asarray(self.pending_boxes, dtype=float).reshape(-1, 4) if self.pending_boxes else None
         lead = self.settings.switch_lead_s
         r0 = time.perf_counter()
+        refined = [a for a, m in self.messages.items() if m.theta is not None]
+        if refined:  # the trackers follow the refined (unicycle) trajectories: the replan starts on them
+            t_s = self.planner.switch_time(tp + lead)
+            states = dict(states or {})
+            for a in refined:
+                states.setdefault(a, refined_state(self.messages[a], t_s)[0])
         res = self.planner.replan(sdf, t_switch=tp + lead, regions=regions, states=states,
                                   max_updates=self.settings.max_updates)
         took = time.perf_counter() - r0
@@ -260,18 +274,26 @@ class TeamReplanner:
             self.pending_boxes = []
             self._last_switch = float(res.t_switch)
             self.generation += 1
-            items = []
+            items, jumps = [], []
             for a, tr in res.trajectories.items():
                 old = self.messages[a]
+                if old.theta is not None:  # refined: the old nodes to the switch, the replan in unicycle form after
+                    fields = refined_splice(old, tr, res.t_switch)
+                else:
+                    fields = {"t": tuple(float(x) for x in tr.times), "x": tuple(float(v) for v in tr.states[:, 0]),
+                              "y": tuple(float(v) for v in tr.states[:, 1]),
+                              "vx": tuple(float(v) for v in tr.states[:, 2]),
+                              "vy": tuple(float(v) for v in tr.states[:, 3])}
                 msg = AgentTrajectory(team=self.team, agent=a, plan_id=self.plan_id, planner_id=self.planner_id,
                                       stamp=self.stamp, role=old.role, t0=old.t0, generation=self.generation,
-                                      switch_t=float(res.t_switch),
-                                      t=tuple(float(x) for x in tr.times), x=tuple(float(v) for v in tr.states[:, 0]),
-                                      y=tuple(float(v) for v in tr.states[:, 1]),
-                                      vx=tuple(float(v) for v in tr.states[:, 2]),
-                                      vy=tuple(float(v) for v in tr.states[:, 3]))
+                                      switch_t=float(res.t_switch), **fields)
+                if old.theta is not None:
+                    jumps.append(_switch_jump(old, msg, float(res.t_switch)))
                 self.messages[a] = msg
                 items.append((self.keys.trajectory(self.team, a), msg.to_json()))
+            if jumps:  # measured on what the trackers follow (the refined references), not on the GP plan
+                ev["switch_error_m"] = max(j[0] for j in jumps)
+                ev["switch_error_m_s"] = max(j[1] for j in jumps)
             self.publish(items)
             ev["generation"] = self.generation
             ev["latency_ms"] = round(1e3 * (time.perf_counter() - w0), 2)

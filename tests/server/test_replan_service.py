@@ -51,21 +51,8 @@ def test_scans_of_an_unmapped_box_make_the_service_publish_a_new_generation(make
         rp = svc.replanner(team)
         assert rp is not None and rp.leaders == ["r1", "r2"]
         sc = load_scenario("replan_box")
-        spec = LidarSpec()
         g0 = {a: got[(a, 0)] for a in ("r1", "r2")}
-        put_t = None
-        for k in range(41):  # 2 … 10 s of team time, 5 Hz (a cell must stay occupied 3 s to trigger)
-            t = 2.0 + 0.2 * k
-            for a in ("r1", "r2"):
-                p, v, _ = _traj_sample(g0[a], t)
-                pose = (float(p[0]), float(p[1]), float(np.arctan2(v[1], v[0])))
-                msg = LidarScan.of(agent=a, team=team, t=t, stamp=time.time(), pose=pose,
-                                   ranges=scan(np.array(pose), sc.world, spec), spec=spec)
-                client_session.put(KEYS.scan(a), msg.to_json())
-            time.sleep(0.25)  # the service takes ≤ 5 scans per second per agent
-            if ("r1", 1) in got:
-                put_t = t
-                break
+        put_t = _scan_until_replanned(client_session, team, sc, g0, got, _traj_sample)
         assert wait_until(lambda: ("r1", 1) in got and ("r2", 1) in got, 20.0), rp.events
         g1 = {a: got[(a, 1)] for a in ("r1", "r2")}
         for a in ("r1", "r2"):
@@ -86,6 +73,83 @@ def test_scans_of_an_unmapped_box_make_the_service_publish_a_new_generation(make
         late = [AgentTrajectory.from_json(r.ok.payload.to_bytes())
                 for r in client_session.get(KEYS.trajectory(team, "r1"), timeout=5.0) if r.ok is not None]
         assert late and max(m.generation for m in late) == 1
+    finally:
+        sub.undeclare()
+
+
+def _scan_until_replanned(session, team, sc, g0, got, sample):
+    """Put the scans the leaders would take where generation 0 (``g0``) has them at t = 2…10 s (5 Hz, cast against
+    the true world) until generation 1 arrives in ``got``; returns the team time of the last scan put (None: none
+    revealed enough).  ``sample(msg, t)`` -> (p, v, _): the trajectory as the trackers follow it."""
+    spec = LidarSpec()
+    for k in range(41):  # a cell must stay occupied 3 s to trigger
+        t = 2.0 + 0.2 * k
+        for a, m in g0.items():
+            p, v, _ = sample(m, t)
+            pose = (float(p[0]), float(p[1]), float(np.arctan2(v[1], v[0])))
+            msg = LidarScan.of(agent=a, team=team, t=t, stamp=time.time(), pose=pose,
+                               ranges=scan(np.array(pose), sc.world, spec), spec=spec)
+            session.put(KEYS.scan(a), msg.to_json())
+        time.sleep(0.25)  # the service takes ≤ 5 scans per second per agent
+        if all((a, 1) in got for a in g0):
+            return t
+    return None
+
+
+def _refined_sample(msg: AgentTrajectory, t: float):
+    from server.refined_splice import refined_state
+
+    x, _ = refined_state(msg, t)
+    return x[:2], x[2:], None
+
+
+def test_a_refined_plan_is_replanned_and_stays_refined(make_service, client_session):
+    """replan_box with ``refine: true``: the leaders follow refined (unicycle) trajectories; the service replans
+    them on the GP plan they were refined from, starting at the refined state at the switch, and publishes
+    generation 1 in the same unicycle form (server.refined_splice): equal to generation 0 before switch_t (the
+    same nodes: 1e-9 m, m/s), within the issue's 1 cm and 1 cm/s at it, clear of the box after it."""
+    from server.tracker.clock import TeamClock
+    from server.tracker.plan import PlanTrack
+
+    svc = make_service("pr", planner=gpmp2_planner, replan=True)
+    assert wait_planners(client_session, ["pr"])
+    team = "rr"
+    got: dict = {}
+
+    def on_traj(sample):
+        m = AgentTrajectory.from_json(sample.payload.to_bytes())
+        got.setdefault((m.agent, m.generation), m)
+
+    sub = client_session.declare_subscriber(KEYS.team_trajectories(team), on_traj)
+    try:
+        req = {"schema": "tvf.plan_request/1", "scenario": "replan_box", "team": team,
+               "options": {"t0": 0.0, "refine": True}}
+        replies = list(client_session.get(KEYS.plan, payload=json.dumps(req).encode(), timeout=120.0))
+        assert len(replies) == 1 and replies[0].ok is not None
+        assert wait_until(lambda: ("r1", 0) in got and ("r2", 0) in got)
+        g0 = {a: got[(a, 0)] for a in ("r1", "r2")}
+        assert all(m.theta is not None for m in g0.values())  # refined
+        rp = svc.replanner(team)
+        assert rp is not None, "a refined plan must get a replanner"
+        sc = load_scenario("replan_box")
+        _scan_until_replanned(client_session, team, sc, g0, got, _refined_sample)
+        assert wait_until(lambda: ("r1", 1) in got and ("r2", 1) in got, 20.0), rp.events
+        clock = TeamClock(epoch=0.0, scale=1.0)
+        for a in ("r1", "r2"):
+            old, new = g0[a], got[(a, 1)]
+            assert new.theta is not None and new.switch_t is not None and new.t0 == old.t0 == 0.0
+            o, n = PlanTrack.of(old, clock), PlanTrack.of(new, clock)
+            for t in np.linspace(0.0, new.switch_t - 1e-6, 60):
+                assert np.allclose(o.sample(t)[:4], n.sample(t)[:4], atol=1e-9, rtol=0), (a, t)
+            s0, s1 = o.sample(new.switch_t), n.sample(new.switch_t)
+            assert np.hypot(s0[0] - s1[0], s0[1] - s1[1]) <= 0.01 and np.hypot(s0[2] - s1[2], s0[3] - s1[3]) <= 0.01
+        tt = np.linspace(0.0, got[("r1", 1)].t[-1], 3000)
+        P0 = np.array([PlanTrack.of(g0["r1"], clock).sample(t)[:2] for t in tt])
+        P1 = np.array([PlanTrack.of(got[("r1", 1)], clock).sample(t)[:2] for t in tt])
+        assert float(np.min(sc.world.distance(P0))) < 0        # generation 0 hits the box
+        assert float(np.min(sc.world.distance(P1))) > 0.105    # generation 1 clears it (r1's radius)
+        ev = rp.events[-1]
+        assert ev["generation"] == 1 and ev["switch_error_m"] <= 0.01 and ev["switch_error_m_s"] <= 0.01
     finally:
         sub.undeclare()
 
