@@ -166,6 +166,9 @@ class DemoConfig:
     replan: bool | None = None
     """Planner replans from the trackers' scans (tvf serve --replan, trackers --publish-scans); None = when the
     scenario has obstacles its map lacks (world.unmapped or world.moving: ``Scenario.discovers``)."""
+    refine: bool = False
+    """Ask for refined (unicycle) leader trajectories (the plan request's ``options.refine``); a replanning planner
+    publishes its new generations refined too (docs/replanning.md)."""
     start_timeout_s: float = 60.0
     """[s, wall] bound on starting the processes (ready lines, liveliness tokens)."""
     reassign_grace_s: float = 3.0
@@ -551,6 +554,7 @@ def run_demo(cfg: DemoConfig, stop: threading.Event | None = None) -> DemoResult
             serve.append("--ros2")
         replan = cfg.replan if cfg.replan is not None else sc.discovers
         summary["replan"] = replan
+        summary["refine"] = cfg.refine
         if sc.moving:  # the trackers' simulated LiDARs see them and their clearance counts them (plan clock)
             summary.setdefault("notes", []).append(
                 f"{len(sc.moving)} moving obstacle(s) (world.moving) on the plan's clock, in the trackers' simulated "
@@ -568,7 +572,8 @@ def run_demo(cfg: DemoConfig, stop: threading.Event | None = None) -> DemoResult
         session = open_session(TransportConfig(mode="client", connect=(ep,)))
         keys = Keys()
         # ---- 1. plan (nothing published, no tracker yet)
-        base = {**source, "team": team, "options": {"timeout_s": cfg.plan_timeout_s}}
+        base = {**source, "team": team, "options": {"timeout_s": cfg.plan_timeout_s,
+                                                     **({"refine": True} if cfg.refine else {})}}
         t_req = time.perf_counter()
         reply = _plan(client, session, {**base, "request_id": "demo_plan",
                                         "options": {**base["options"], "publish": False}},

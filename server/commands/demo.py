@@ -41,6 +41,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="inject a fault: KIND[:AGENT][@T|@gap][+DURATION], KIND = kill_tracker, pause_tracker, "
                         "restart_router; T team seconds after the start or gap (the plan's narrowest point); "
                         "DURATION wall seconds of pause / router downtime (repeatable)")
+    p.add_argument("--refine", action="store_true",
+                   help="ask for refined (unicycle) leader trajectories (the plan request's options.refine); with "
+                        "replanning, new generations are refined too")
     p.add_argument("--reassign-grace", type=float, default=3.0, metavar="S",
                    help="the trackers' --reassign-grace: wall seconds an agent must be gone before its role is "
                         "reassigned (default 3)")
@@ -114,7 +117,7 @@ def run(args) -> int:
         cfg = DemoConfig(out=args.out, scenario=args.scenario, time_scale=args.time_scale, rate_hz=args.rate,
                          planner=args.planner, budget_s=args.budget, plan_timeout_s=args.plan_timeout,
                          goal_tolerance_m=args.goal_tolerance, hold_s=args.hold, faults=faults, ros2=_demo_ros2(args),
-                         reassign_grace_s=args.reassign_grace,
+                         reassign_grace_s=args.reassign_grace, refine=args.refine,
                          plot=not args.no_plot, verbose=not args.quiet)
     except ValueError as exc:
         print(f"tvf demo: error: {exc}", file=sys.stderr)
