@@ -50,6 +50,13 @@ __all__ = ["IncrementalPlanner", "ReplanResult", "REACH_MARGIN_M"]
 REACH_MARGIN_M = 0.3
 """[m] slack added to ε + body radius when selecting the intervals a changed region affects: covers the
 estimate moving during the update (the intervals are chosen at the estimate before it)."""
+SEED_PAD_M = 1.2
+"""[m] path length either side of a colliding stretch that :meth:`IncrementalPlanner._local_seed` re-seeds with it
+(at least 2 supports): the detour's bend spread over it costs the GP prior less than the collision costs.  On
+replan_box, 2 supports (0.3 m) let the updates pull the path back into the box and 4 (0.6 m) cost 48 ms; 8 (1.2 m)
+settle in 5 updates (27 ms)."""
+SEED_WINDOW_M = 1.0
+"""[m] how far beyond a colliding stretch the local detour's route search looks (:meth:`_local_seed`)."""
 STUCK_UPDATES = 2
 STUCK_PROGRESS_M = 0.01
 """An incremental solution whose deepest check point is still inside an obstacle and has not come out by
@@ -393,6 +400,7 @@ class IncrementalPlanner:
         forced = self._affected_intervals(X_old, k_s, regions)
         X = X_old.copy()
         X[:, k_s] = xs
+        X, seeded = self._local_seed(sdf, X, k_s) if fallback else (X, 0)
         relin0 = self.terms.relinearised
         X, st = self._iterate(X, sdf, k_s, new, tags, remove, forced, max_updates, tol, cancel)
         self.sdf = sdf
@@ -416,6 +424,7 @@ class IncrementalPlanner:
                                time_s=time.perf_counter() - t0, min_clearance_m=min(clear.values()),
                                clearance_by_agent=clear, min_separation_m=sep,
                                message=(f"iSAM2: {st['updates']} updates, {st['replaced']} obstacle factors made"
+                                        + (f", {seeded} agent(s) started on a local detour" if seeded else "")
                                         if ok else f"iSAM2: {msg}"))
             return self._with_switch_error(out, old)
         return self._batch(sdf, old, xs, k_s, t0, st["updates"], st["relin"], st["reelim"], st["replaced"], cancel,
@@ -470,6 +479,67 @@ class IncrementalPlanner:
         self._pending = (dataclasses.replace(self.problem, sdf=sdf, agents=agents, formation=tuple(edges), initial=None,
                                              params=pf),
                          SimpleNamespace(trajectories=tail), float(self.t_offset + self.times[k_s]))
+
+    def _local_seed(self, sdf, X: np.ndarray, k_s: int) -> tuple[np.ndarray, int]:
+        """``(X, agents re-seeded)``: each agent whose remaining path (from ``k_s`` on) runs into an obstacle of
+        ``sdf`` gets its colliding stretch (plus :data:`SEED_PAD_M` of path either side) re-seeded on a
+        detour: a route search (:func:`planner.route.iter_routes`) in a window of ``sdf`` round the stretch
+        (:data:`SEED_WINDOW_M` beyond it), the stretch's supports spread evenly along the route at their old times.
+
+        The updates then start beside the obstacle instead of through it.  Started through it, the hinges of a
+        path straddling a new obstacle push the states back along the path, not round it (the observed obstacle
+        is often only the faces the LiDAR saw), and the solution stays in collision: the reroute with the global
+        route search and a new graph took over, at several times the cost.  Only the initial values change; the
+        graph, its factors and the switch state are untouched.  An agent whose window has no route keeps its
+        path (the reroute decides)."""
+        from maps.sdf import SignedDistanceField
+
+        from .route import NoRoute, RouteParams, iter_routes
+
+        L = self.layout
+        N1, dim = L.n_support, self.problem.dim
+        if dim != 2 or N1 - k_s < 3:
+            return X, 0
+        ev = self.terms.evaluate(X, sdf, k_from=k_s)
+        res, V = float(sdf.resolution), sdf.values
+        seeded = 0
+        X = X.copy()
+        rp = RouteParams(n_routes=1, margin=self.params.route_margin)
+        for a, ag in enumerate(self.problem.agents):
+            bad = np.flatnonzero(ev.clear[a, k_s:] < 0.0) + k_s
+            if bad.size == 0:
+                continue
+            seg = float(np.mean(np.linalg.norm(np.diff(X[a, k_s:, :2], axis=0), axis=1)))
+            pad = max(2, int(math.ceil(SEED_PAD_M / max(seg, 1e-9))))
+            ka = max(k_s, int(bad[0]) - pad)
+            kb = min(N1 - 1, int(bad[-1]) + 1 + pad)
+            if kb - ka < 2:
+                continue
+            P = X[a, ka:kb + 1, :2]
+            r = float(np.max(ag.sphere_radii))
+            lo = P.min(axis=0) - SEED_WINDOW_M - r
+            hi = P.max(axis=0) + SEED_WINDOW_M + r
+            c0, r0 = np.maximum(np.floor((lo - sdf.origin) / res).astype(int), 0)
+            c1, r1 = np.minimum(np.ceil((hi - sdf.origin) / res).astype(int) + 1, (V.shape[1], V.shape[0]))
+            if r1 - r0 < 3 or c1 - c0 < 3:
+                continue
+            win = SignedDistanceField(V[r0:r1, c0:c1], res, sdf.origin + res * np.array([c0, r0]),
+                                      optimism_m=sdf.optimism_m)
+            try:
+                route = next(iter_routes(win, P[0], P[-1], r, rp, agent=ag.id))
+            except (NoRoute, StopIteration, PlannerError):
+                continue
+            n = kb - ka + 1
+            pts = np.asarray(route.points, dtype=float)
+            arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(pts, axis=0), axis=1))])
+            s_k = np.linspace(0.0, arc[-1], n)
+            Q = np.column_stack([np.interp(s_k, arc, pts[:, 0]), np.interp(s_k, arc, pts[:, 1])])
+            t = self.times[ka:kb + 1]
+            Vq = np.gradient(Q, t, axis=0)
+            X[a, ka + 1:kb, :2] = Q[1:-1]
+            X[a, ka + 1:kb, dim:dim + 2] = Vq[1:-1]
+            seeded += 1
+        return X, seeded
 
     def _crosses_only_small(self, sdf, k_s: int) -> bool:
         """The current plan from the switch on crosses only obstacles of ``sdf`` up to the planner's

@@ -110,6 +110,32 @@ def test_closed_gap_is_replanned_through_the_other_gap(fallback, monkeypatch):
     assert again.mode == "incremental" and again.succeeded, again.message
 
 
+@pytest.mark.parametrize("seed", [True, False])
+def test_a_slab_across_the_route_is_passed_by_a_local_detour_without_a_reroute(open_plan, seed, monkeypatch):
+    """What a LiDAR sees of a box straight ahead is its front face: a 0.1 m slab across L1's route.  Started through
+    it, the hinges push the states back along the path, not round it, and the incremental solution stays in
+    collision (then the global reroute takes over: ``seed=False`` shows it).  With the local seed the colliding
+    stretch starts on a detour found by a route search in a window round it: the replan stays incremental (the
+    same graph), clears the slab by the planner's margin and matches the old plan at the switch (≤ 1e-9)."""
+    prob, r = open_plan
+    y = float(prob.agents[0].start[1])
+    sdf1 = World(bounds=(0, 0, 10, 6), primitives=(Rectangle(center=[5.75, y], size=[0.1, 0.6]),)).sdf(0.05)
+    ip = IncrementalPlanner(prob, r)
+    if not seed:
+        monkeypatch.setattr(ip, "_local_seed", lambda sdf, X, k_s: (X, 0))
+    out = ip.replan(sdf1, t_switch=0.25 * r.total_time_s, regions=[[5.6, y - 0.4, 5.9, y + 0.4]], max_updates=15)
+    assert out.status == PlanStatus.SUCCEEDED, out.message
+    if not seed:
+        assert out.mode == "rerouted" and "stayed in collision" in out.message
+        return
+    assert out.mode == "incremental" and "1 agent(s) started on a local detour" in out.message, out.message
+    assert out.min_clearance_m >= _margin(ip, sdf1)
+    assert out.switch_error_m <= 1e-9 and out.switch_error_m_s <= 1e-9
+    k = out.k_switch
+    for a, tr in out.trajectories.items():  # the past is untouched
+        np.testing.assert_array_equal(tr.states[:k + 1], r.trajectories[a].states[:k + 1])
+
+
 def test_bad_switch_states_and_non_uniform_plans_are_refused(open_plan):
     prob, r = open_plan
     ip = IncrementalPlanner(prob, r)
