@@ -50,6 +50,10 @@ __all__ = ["IncrementalPlanner", "ReplanResult", "REACH_MARGIN_M"]
 REACH_MARGIN_M = 0.3
 """[m] slack added to ε + body radius when selecting the intervals a changed region affects: covers the
 estimate moving during the update (the intervals are chosen at the estimate before it)."""
+REROUTE_SEARCH_CELL_M = 0.1
+"""[m] the reroute's route search lattice (block-min coarsening, never optimistic; a lattice without a route
+is searched again on the field's own, planner.route.iter_routes): its route only seeds the updates, and the
+dense check decides.  At the planner's 5 cm the search is about a third of a reroute's time."""
 SEED_PAD_M = 1.2
 """[m] path length either side of a colliding stretch that :meth:`IncrementalPlanner._local_seed` re-seeds with it
 (at least 2 supports): the detour's bend spread over it costs the GP prior less than the collision costs.  On
@@ -642,7 +646,7 @@ class IncrementalPlanner:
         agents = self._switch_agents(xs)
         pr = dataclasses.replace(p, total_time=None, nominal_speed=speed)
         sub = dataclasses.replace(prob, sdf=sdf, agents=agents, initial=None, params=pr)
-        rp = RouteParams(n_routes=1, margin=p.route_margin)
+        rp = RouteParams(n_routes=1, margin=p.route_margin, search_cell=REROUTE_SEARCH_CELL_M)
         try:
             if len(agents) > 1:
                 init = _formation_centre_init(sub, pr, rp)
