@@ -1,6 +1,7 @@
 """Replanning in the planner service (server.replan_service, issue 16): scans on Zenoh → a new plan generation."""
 from __future__ import annotations
 
+import contextlib
 import json
 import time
 
@@ -33,21 +34,8 @@ def test_scans_of_an_unmapped_box_make_the_service_publish_a_new_generation(make
     put on <p>/robots/<agent>/scan; the service publishes generation 1 of the same plan (same stamp and t0) with
     switch_t after the scan that revealed the box, equal to generation 0 before switch_t (1e-6 m, m/s), and
     clear of the box."""
-    svc = make_service("pr", planner=gpmp2_planner, replan=True)
-    assert wait_planners(client_session, ["pr"])
     team = "rb"
-    got: dict = {}
-
-    def on_traj(sample):
-        m = AgentTrajectory.from_json(sample.payload.to_bytes())
-        got.setdefault((m.agent, m.generation), m)
-
-    sub = client_session.declare_subscriber(KEYS.team_trajectories(team), on_traj)
-    try:
-        req = {"schema": "tvf.plan_request/1", "scenario": "replan_box", "team": team, "options": {"t0": 0.0}}
-        replies = list(client_session.get(KEYS.plan, payload=json.dumps(req).encode(), timeout=60.0))
-        assert len(replies) == 1 and replies[0].ok is not None
-        assert wait_until(lambda: ("r1", 0) in got and ("r2", 0) in got)
+    with _planned_replan_box(make_service, client_session, team, {"t0": 0.0}) as (svc, got):
         rp = svc.replanner(team)
         assert rp is not None and rp.leaders == ["r1", "r2"]
         sc = load_scenario("replan_box")
@@ -73,6 +61,27 @@ def test_scans_of_an_unmapped_box_make_the_service_publish_a_new_generation(make
         late = [AgentTrajectory.from_json(r.ok.payload.to_bytes())
                 for r in client_session.get(KEYS.trajectory(team, "r1"), timeout=5.0) if r.ok is not None]
         assert late and max(m.generation for m in late) == 1
+
+
+@contextlib.contextmanager
+def _planned_replan_box(make_service, session, team: str, options: dict):
+    """A replanning service that has planned replan_box for ``team`` (request ``options``) and published generation
+    0 of both leaders: yields ``(service, got)``, ``got[(agent, generation)]`` the first message of each."""
+    svc = make_service("pr", planner=gpmp2_planner, replan=True)
+    assert wait_planners(session, ["pr"])
+    got: dict = {}
+
+    def on_traj(sample):
+        m = AgentTrajectory.from_json(sample.payload.to_bytes())
+        got.setdefault((m.agent, m.generation), m)
+
+    sub = session.declare_subscriber(KEYS.team_trajectories(team), on_traj)
+    try:
+        req = {"schema": "tvf.plan_request/1", "scenario": "replan_box", "team": team, "options": options}
+        replies = list(session.get(KEYS.plan, payload=json.dumps(req).encode(), timeout=120.0))
+        assert len(replies) == 1 and replies[0].ok is not None
+        assert wait_until(lambda: ("r1", 0) in got and ("r2", 0) in got)
+        yield svc, got
     finally:
         sub.undeclare()
 
@@ -111,22 +120,8 @@ def test_a_refined_plan_is_replanned_and_stays_refined(make_service, client_sess
     from server.tracker.clock import TeamClock
     from server.tracker.plan import PlanTrack
 
-    svc = make_service("pr", planner=gpmp2_planner, replan=True)
-    assert wait_planners(client_session, ["pr"])
     team = "rr"
-    got: dict = {}
-
-    def on_traj(sample):
-        m = AgentTrajectory.from_json(sample.payload.to_bytes())
-        got.setdefault((m.agent, m.generation), m)
-
-    sub = client_session.declare_subscriber(KEYS.team_trajectories(team), on_traj)
-    try:
-        req = {"schema": "tvf.plan_request/1", "scenario": "replan_box", "team": team,
-               "options": {"t0": 0.0, "refine": True}}
-        replies = list(client_session.get(KEYS.plan, payload=json.dumps(req).encode(), timeout=120.0))
-        assert len(replies) == 1 and replies[0].ok is not None
-        assert wait_until(lambda: ("r1", 0) in got and ("r2", 0) in got)
+    with _planned_replan_box(make_service, client_session, team, {"t0": 0.0, "refine": True}) as (svc, got):
         g0 = {a: got[(a, 0)] for a in ("r1", "r2")}
         assert all(m.theta is not None for m in g0.values())  # refined
         rp = svc.replanner(team)
@@ -150,8 +145,6 @@ def test_a_refined_plan_is_replanned_and_stays_refined(make_service, client_sess
         assert float(np.min(sc.world.distance(P1))) > 0.105    # generation 1 clears it (r1's radius)
         ev = rp.events[-1]
         assert ev["generation"] == 1 and ev["switch_error_m"] <= 0.01 and ev["switch_error_m_s"] <= 0.01
-    finally:
-        sub.undeclare()
 
 
 def test_clock_fit_recovers_the_team_clock():
