@@ -59,8 +59,19 @@ SEED_PAD_M = 1.2
 (at least 2 supports): the detour's bend spread over it costs the GP prior less than the collision costs.  On
 replan_box, 2 supports (0.3 m) let the updates pull the path back into the box and 4 (0.6 m) cost 48 ms; 8 (1.2 m)
 settle in 5 updates (27 ms)."""
+SEED_ALONG_COS = 0.7
+"""[-] an agent's colliding stretch is re-seeded only when, at its deepest support, the field's gradient is within
+about 45° of the path (|cos| ≥ this): the hinges would push it back along the path.  A gradient across the path
+pushes it round the obstacle by itself (a whole box seen off-centre: 4 updates either way, the seed only costing
+its search and the relinearisation of the moved stretch)."""
 SEED_WINDOW_M = 1.0
 """[m] how far beyond a colliding stretch the local detour's route search looks (:meth:`_local_seed`)."""
+SETTLE_RELATIVE = 1e-2
+"""[-] the updates have settled when a step lowers the cost by less than this share of it (or the planner's own
+``relative_tolerance``, if larger), no term is newly active and the step is taken.  At 1 % a step moves the
+states by 1–2 cm, below what the trackers follow to; a replan is on the latency path.  Measured on replan_wall's
+reroute: the cost fell 0.3–0.6 % per update after the third, for six more updates (9 → 4 updates, same
+clearance and time to goal); replan_person 6 → 4, replan_gap_closed 7 → 5."""
 STUCK_UPDATES = 2
 STUCK_PROGRESS_M = 0.01
 """An incremental solution whose deepest check point is still inside an obstacle and has not come out by
@@ -508,10 +519,20 @@ class IncrementalPlanner:
         res, V = float(sdf.resolution), sdf.values
         seeded = 0
         X = X.copy()
-        rp = RouteParams(n_routes=1, margin=self.params.route_margin)
+        rp = RouteParams(n_routes=1, margin=self.params.route_margin, search_cell=REROUTE_SEARCH_CELL_M,
+                         smooth_iterations=0)  # a seed: the updates smooth it
         for a, ag in enumerate(self.problem.agents):
             bad = np.flatnonzero(ev.clear[a, k_s:] < 0.0) + k_s
             if bad.size == 0:
+                continue
+            # where the path is deepest in the obstacle, does the field push the states back along the path (a face
+            # across it: seed) or sideways (round it: the updates manage by themselves, and a seed only costs)?
+            Pb = X[a, int(bad[0]):int(bad[-1]) + 2, :2]
+            d, g = sdf.distance_and_gradient(Pb)
+            j = int(np.argmin(d))
+            tng = X[a, int(bad[0]) + j, dim:dim + 2]
+            gn, tn = float(np.linalg.norm(g[j])), float(np.linalg.norm(tng))
+            if gn > 1e-9 and tn > 1e-9 and abs(float(g[j] @ tng)) / (gn * tn) < SEED_ALONG_COS:
                 continue
             seg = float(np.mean(np.linalg.norm(np.diff(X[a, k_s:, :2], axis=0), axis=1)))
             pad = max(2, int(math.ceil(SEED_PAD_M / max(seg, 1e-9))))
@@ -584,11 +605,11 @@ class IncrementalPlanner:
             forced = None
             replaced += made
             depth.append(float(ev.clear[:, k_s:].min()))  # < 0: some body sphere inside an obstacle
-            # settled: no term newly active, and the last step moved nothing or lowered the cost by less than the
-            # batch planner's relative tolerance (GTSAM's rule); terms relinearised because they moved a little
-            # do not keep it going
+            # settled: no term newly active, and the last step moved nothing or lowered the cost by less than
+            # SETTLE_RELATIVE of it (the batch planner's relative tolerance when larger); terms relinearised
+            # because they moved a little do not keep it going
             settled = (updates and not self.terms.fresh
-                       and (moved < tol or f_drop <= p.relative_tolerance * f_cur))
+                       and (moved < tol or f_drop <= max(p.relative_tolerance, SETTLE_RELATIVE) * f_cur))
             if settled or updates >= max_updates:
                 break
             if len(depth) > STUCK_UPDATES and depth[-1] < 0 and depth[-1] <= depth[-1 - STUCK_UPDATES] + STUCK_PROGRESS_M:

@@ -56,6 +56,9 @@ def test_box_on_the_route_is_planned_around_incrementally(open_plan):
     T = r.total_time_s
     out = ip.replan(sdf1, t_switch=0.25 * T, regions=BOX_REGION)
     assert out.mode == "incremental" and out.status == PlanStatus.SUCCEEDED, out.message
+    # the whole box, 0.2 m off the route: its field pushes the path sideways, so no local detour is seeded
+    # (planner.replan.SEED_ALONG_COS; the slab test below is the other side of the rule)
+    assert "local detour" not in out.message
     assert out.min_clearance_m >= _margin(ip, sdf1)
     assert out.switch_error_m <= 1e-9 and out.switch_error_m_s <= 1e-9
     k = out.k_switch
