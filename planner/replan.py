@@ -147,6 +147,11 @@ def _box_distance(P: np.ndarray, boxes: np.ndarray) -> np.ndarray:
     return np.sqrt(dx * dx + dy * dy).min(axis=1)
 
 
+def _switch_index(times: np.ndarray, t_switch: float) -> int:
+    """Index of the first support time at or after ``t_switch`` (``len(times)`` when the plan ends before)."""
+    return int(np.searchsorted(times, float(t_switch) - 1e-9))
+
+
 class IncrementalPlanner:
     """The current plan of a team in iSAM2 (module docstring).
 
@@ -377,7 +382,7 @@ class IncrementalPlanner:
         L, prob, p = self.layout, self.problem, self.params
         times = self.times + self.t_offset
         A, N1, dim = L.n_agents, L.n_support, prob.dim
-        k_s = int(np.searchsorted(times, float(t_switch) - 1e-9))
+        k_s = _switch_index(times, t_switch)
         old = self.trajectories()
         if k_s >= N1 - 1:
             return ReplanResult(status=PlanStatus.SUCCEEDED, trajectories=old, mode="none",
@@ -415,9 +420,9 @@ class IncrementalPlanner:
         forced = self._affected_intervals(X_old, k_s, regions)
         X = X_old.copy()
         X[:, k_s] = xs
-        X, seeded = self._local_seed(sdf, X, k_s) if fallback else (X, 0)
+        X, seeded, ev0 = self._local_seed(sdf, X, k_s) if fallback else (X, 0, None)
         relin0 = self.terms.relinearised
-        X, st = self._iterate(X, sdf, k_s, new, tags, remove, forced, max_updates, tol, cancel)
+        X, st = self._iterate(X, sdf, k_s, new, tags, remove, forced, max_updates, tol, cancel, ev0=ev0)
         self.sdf = sdf
         status, trajs, clear, sep, msg = self._stitch(sdf, old, X_old, X, xs, k_s, times)
         ok = status == PlanStatus.SUCCEEDED
@@ -449,8 +454,7 @@ class IncrementalPlanner:
         """[s] the support time :meth:`replan` switches at when asked for ``t_switch``: the first support time at or
         after it (the plan's last one when it ends before), on the plan's clock."""
         times = next(iter(self.trajectories().values())).times
-        k = int(np.searchsorted(times, float(t_switch) - 1e-9))
-        return float(times[min(k, len(times) - 1)])
+        return float(times[min(_switch_index(times, t_switch), len(times) - 1)])
 
     def _switch_agents(self, xs: np.ndarray) -> tuple:
         """The problem's agents starting at the switch states ``xs`` (A, 2·dim) [p; v]."""
@@ -495,8 +499,8 @@ class IncrementalPlanner:
                                              params=pf),
                          SimpleNamespace(trajectories=tail), float(self.t_offset + self.times[k_s]))
 
-    def _local_seed(self, sdf, X: np.ndarray, k_s: int) -> tuple[np.ndarray, int]:
-        """``(X, agents re-seeded)``: each agent whose remaining path (from ``k_s`` on) runs into an obstacle of
+    def _local_seed(self, sdf, X: np.ndarray, k_s: int) -> tuple:
+        """``(X, agents re-seeded, evaluation)``: each agent whose remaining path (from ``k_s`` on) runs into an obstacle of
         ``sdf`` gets its colliding stretch (plus :data:`SEED_PAD_M` of path either side) re-seeded on a
         detour: a route search (:func:`planner.route.iter_routes`) in a window of ``sdf`` round the stretch
         (:data:`SEED_WINDOW_M` beyond it), the stretch's supports spread evenly along the route at their old times.
@@ -506,7 +510,8 @@ class IncrementalPlanner:
         is often only the faces the LiDAR saw), and the solution stays in collision: the reroute with the global
         route search and a new graph took over, at several times the cost.  Only the initial values change; the
         graph, its factors and the switch state are untouched.  An agent whose window has no route keeps its
-        path (the reroute decides)."""
+        path (the reroute decides).  ``evaluation``: the hinges at the returned ``X`` when nothing was re-seeded
+        (the first update's own), else None."""
         from maps.sdf import SignedDistanceField
 
         from .route import NoRoute, RouteParams, iter_routes
@@ -514,7 +519,7 @@ class IncrementalPlanner:
         L = self.layout
         N1, dim = L.n_support, self.problem.dim
         if dim != 2 or N1 - k_s < 3:
-            return X, 0
+            return X, 0, None
         ev = self.terms.evaluate(X, sdf, k_from=k_s)
         res, V = float(sdf.resolution), sdf.values
         seeded = 0
@@ -564,7 +569,7 @@ class IncrementalPlanner:
             X[a, ka + 1:kb, :2] = Q[1:-1]
             X[a, ka + 1:kb, dim:dim + 2] = Vq[1:-1]
             seeded += 1
-        return X, seeded
+        return X, seeded, (None if seeded else ev)
 
     def _crosses_only_small(self, sdf, k_s: int) -> bool:
         """The current plan from the switch on crosses only obstacles of ``sdf`` up to the planner's
@@ -590,16 +595,19 @@ class IncrementalPlanner:
         status, clear, sep, msg = self._check(sdf, trajs, k_s)
         return status, trajs, clear, sep, msg
 
-    def _iterate(self, X, sdf, k_s: int, new, tags, remove, forced, max_updates: int, tol: float, cancel):
+    def _iterate(self, X, sdf, k_s: int, new, tags, remove, forced, max_updates: int, tol: float, cancel, *,
+                 ev0=None):
         """iSAM2 updates from ``X`` until settled (module docstring): ``(X, {"updates", "relin", "reelim",
-        "replaced"})``.  ``new`` / ``tags`` / ``remove``: factor changes to apply with the first update."""
+        "replaced"})``.  ``new`` / ``tags`` / ``remove``: factor changes to apply with the first update; ``ev0``:
+        the hinges' evaluation at ``X`` from ``k_s`` on on ``sdf``, if the caller has it."""
         p = self.params
         relin = reelim = updates = replaced = 0
         depth: list[float] = []
         f_cur = None
         moved = f_drop = math.inf
         while True:
-            ev = self.terms.evaluate(X, sdf, k_from=k_s)
+            ev = ev0 if ev0 is not None else self.terms.evaluate(X, sdf, k_from=k_s)
+            ev0 = None
             hg, htags, hrem, made = self.terms.relinearise(ev, ev.clear <= self._near, k_from=k_s, forced=forced)
             sg, stags, srem = self._relinearise_separation(X)
             forced = None

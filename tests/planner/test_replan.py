@@ -125,7 +125,7 @@ def test_a_slab_across_the_route_is_passed_by_a_local_detour_without_a_reroute(o
     sdf1 = World(bounds=(0, 0, 10, 6), primitives=(Rectangle(center=[5.75, y], size=[0.1, 0.6]),)).sdf(0.05)
     ip = IncrementalPlanner(prob, r)
     if not seed:
-        monkeypatch.setattr(ip, "_local_seed", lambda sdf, X, k_s: (X, 0))
+        monkeypatch.setattr(ip, "_local_seed", lambda sdf, X, k_s: (X, 0, None))
     out = ip.replan(sdf1, t_switch=0.25 * r.total_time_s, regions=[[5.6, y - 0.4, 5.9, y + 0.4]], max_updates=15)
     assert out.status == PlanStatus.SUCCEEDED, out.message
     if not seed:
