@@ -14,8 +14,9 @@ switch (:func:`refined_splice`):
 * after it, nodes every ``period`` (the old node spacing) on the GP trajectory: position ``p(t_j)``, heading
   the direction of ``v(t_j)`` (kept while the robot is at rest), ``ω_j`` the heading change over the interval
   and ``v_j`` the speed that makes the arc's chord as long as the GP's chord.  Each node's pose is exact; between
-  nodes the arc leaves the GP curve by well under a millimetre at 0.1 s nodes (tested), and at a node the
-  reference position jumps by what the chord's direction differs from the arc's (the same order).
+  nodes the arc leaves the GP curve by about a·Δ²/8 (a held speed against the GP's acceleration a over a node
+  interval Δ: under a millimetre at 0.1 s nodes and 0.85 m/s², tested), and at a node the reference position jumps
+  by what the chord's direction differs from the arc's (the same order).
 
 The tail is not re-optimised for the unicycle (no CasADi refinement on the latency path): the GP replan respects
 the planner's speed limit and the held-control form is what the trackers' heading-aware TSMC takes.
@@ -75,11 +76,11 @@ def refined_splice(old: AgentTrajectory, new, t_switch: float, period: float | N
     P, V = P[:, :2], V[:, :2]
     p_s, th_s = refined_state(old, ts)
     P[0] = p_s[:2]                                            # the old arc's pose at the switch, exactly
-    sp = np.hypot(V[:, 0], V[:, 1])
-    th = np.empty(len(tj))
+    moving = np.hypot(V[:, 0], V[:, 1]) > _REST_M_S
+    moving[0] = True                                          # node 0: the old heading
+    th = np.arctan2(V[:, 1], V[:, 0])
     th[0] = th_s
-    for j in range(1, len(tj)):
-        th[j] = math.atan2(V[j, 1], V[j, 0]) if sp[j] > _REST_M_S else th[j - 1]
+    th = th[np.maximum.accumulate(np.where(moving, np.arange(len(tj)), 0))]   # at rest: the last heading held
     th[1:] = th[0] + np.cumsum((np.diff(th) + np.pi) % (2.0 * np.pi) - np.pi)   # unwrapped: no 2π jumps
     h = np.diff(tj)
     w = np.diff(th) / h

@@ -279,11 +279,8 @@ class TeamReplanner:
                 old = self.messages[a]
                 if old.theta is not None:  # refined: the old nodes to the switch, the replan in unicycle form after
                     fields = refined_splice(old, tr, res.t_switch)
-                else:
-                    fields = {"t": tuple(float(x) for x in tr.times), "x": tuple(float(v) for v in tr.states[:, 0]),
-                              "y": tuple(float(v) for v in tr.states[:, 1]),
-                              "vx": tuple(float(v) for v in tr.states[:, 2]),
-                              "vy": tuple(float(v) for v in tr.states[:, 3])}
+                else:  # the planner.Trajectory.to_dict form, as generation 0 was published
+                    fields = {k: tuple(v) for k, v in tr.to_dict().items() if k != "role"}
                 msg = AgentTrajectory(team=self.team, agent=a, plan_id=self.plan_id, planner_id=self.planner_id,
                                       stamp=self.stamp, role=old.role, t0=old.t0, generation=self.generation,
                                       switch_t=float(res.t_switch), **fields)
