@@ -206,24 +206,22 @@ def _stepped_follower(stale_s: float):
     ``(tracker, neighbours, publish(t))``, where ``publish(t)`` delivers both leaders' states stamped ``t``."""
     from maps.scenario import load_scenario
     from server.schema import RobotState, RoleAssignment
-    from server.tracker import TeamClock, TrackerConfig, role_slots
+    from server.tracker import role_slots
+
+    from test_golden_tracker import EPOCH, _trackers  # noqa: E402  (tests/server)
 
     name = "ch5_gp_case1"
     sc = load_scenario(name)
     roles = {s: r for r, s in role_slots(sc).items()}
     leaders = tuple(sorted(a for a, r in roles.items() if r.startswith("L")))
     me = next(a for a, r in roles.items() if r == "F1")
-    cfg = TrackerConfig(agent=me, scenario=name, team=name, connect=("tcp/127.0.0.1:7447",), epoch=1.0e9,
-                        role_manager=False, stale_s=stale_s)
-    tr = Tracker(cfg, scenario=sc, clock=TeamClock(epoch=1.0e9, scale=1.0))
-    tr._source = tr._make_source(tuple(float(x) for x in tr.spec.start))
-    tr.sim_t = 0.0
+    tr = _trackers(name, [me], {}, stale_s=stale_s)[me]
     tr.offer_roles(RoleAssignment(team=name, plan_id="p", planner_id="q", stamp=100.0, roles=roles, leaders=leaders))
 
     def publish(t):
         for a in leaders:  # at rest on their starts: the follower's slot target does not move
             x, y, yaw = sc.agent(a).start
-            tr._raw_states[a] = RobotState(team=name, agent=a, stamp=1.0e9 + t, t=t, x=x, y=y, yaw=yaw, vx=0.0, vy=0.0).to_json()
+            tr._raw_states[a] = RobotState(team=name, agent=a, stamp=EPOCH + t, t=t, x=x, y=y, yaw=yaw, vx=0.0, vy=0.0).to_json()
     return tr, leaders, publish
 
 

@@ -58,7 +58,9 @@ COMPOSED = {"on": False}
 """Build the trackers with the scenario's composed typed configs (server.compose) instead of their own parsing."""
 
 
-def _trackers(name, agents, starts):
+def _trackers(name, agents, starts, **config):
+    """{agent: Tracker} of scenario ``name`` on the fixed-epoch clock, stepped by hand (no Zenoh, no role manager);
+    ``config``: further TrackerConfig fields."""
     from maps.scenario import load_scenario
     from server.tracker import TeamClock, Tracker, TrackerConfig
 
@@ -72,7 +74,7 @@ def _trackers(name, agents, starts):
     out = {}
     for a in agents:
         cfg = TrackerConfig(agent=a, scenario=name, team=name, connect=("tcp/127.0.0.1:7447",), epoch=EPOCH,
-                            role_manager=False, start=starts.get(a))
+                            role_manager=False, start=starts.get(a), **config)
         tr = Tracker(cfg, scenario=sc, clock=clock, configs=configs)
         tr._source = tr._make_source(cfg.start if cfg.start is not None else tuple(float(x) for x in tr.spec.start))
         tr.sim_t = 0.0
