@@ -26,7 +26,10 @@ def stop_event_on_signals() -> threading.Event:
             if ev.signum is None:
                 ev.signum = signum
                 ev.reason = signal.Signals(signum).name
-            ev.set()
+            # set from another thread: the handler runs in the main thread between two bytecodes, possibly while
+            # that thread holds the event's own lock inside ev.wait(); ev.set() here then waited for it for good
+            # (seen: `tvf track` hung on SIGINT in about 1 of 12 runs, its main thread in the handler's set)
+            threading.Thread(target=ev.set, name="tvf-signal", daemon=True).start()
 
         for sig in (signal.SIGINT, signal.SIGTERM):
             signal.signal(sig, handler)
