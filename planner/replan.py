@@ -187,6 +187,16 @@ class IncrementalPlanner:
         self._start(problem, result)
         return True
 
+    def shift(self, dt: float) -> None:
+        """Move the plan ``dt`` [s] later on the plan's clock (a chained later leg whose earlier leg was replanned
+        longer or shorter: :class:`planner.sequence_replan.SequenceReplanner`).  Nothing else changes: the graph's
+        factors are on support indices, not times."""
+        dt = float(dt)
+        self.t_offset += dt
+        if self._pending is not None:
+            problem, result, offset = self._pending
+            self._pending = (problem, result, offset + dt)
+
     # ------------------------------------------------------------------ graph
     def _start(self, problem: PlanProblem, result: PlanResult) -> None:
         trajs = [result.trajectories[a.id] for a in problem.agents]

@@ -1068,7 +1068,7 @@ class PlannerService:
             with self._lock:
                 self.stats["published"] += len(publish)
             if self.config.replan:
-                self._track_replanning(team, plan_id, sc, res.get("_outcome"), sent)
+                self._track_replanning(team, plan_id, sc, res.get("_outcome"), sent, legs)
         mc = res.get("min_clearance_m")
         reply = PlanReply(request_id=request_id, planner_id=self.id, plan_id=plan_id, team=team, scenario=sc.name[:256],
                           status=status, agents=tuple(sc.ids), iterations=int(res.get("iterations", 0)),
@@ -1081,11 +1081,12 @@ class PlannerService:
             raise E.PlanOutcomeError(status, f"plan {status}: {reply.message}".rstrip(": "), result=reply)
         return _Outcome(True, reply.to_json(), publish=publish, reply=reply)
 
-    def _track_replanning(self, team: str, plan_id: str, sc, outcome, sent: dict) -> None:
+    def _track_replanning(self, team: str, plan_id: str, sc, outcome, sent: dict, legs=None) -> None:
         """Replace the team's replanner by one for this plan (server.replan_service), when the plan is one a
-        :class:`planner.replan.IncrementalPlanner` takes (one leg, planar; refined leader trajectories are
-        replanned on the GP plan they were refined from, server.refined_splice): else the team has none and the
-        reason is logged."""
+        :class:`planner.sequence_replan.SequenceReplanner` takes (every leg planar and of one group; refined
+        trajectories are replanned on the GP plan they were refined from, server.refined_splice): else the team
+        has none and the reason is logged.  ``legs``: the plan's published leg schedule (republished with moved
+        legs)."""
         from planner.errors import PlannerError
 
         with self._lock:
@@ -1093,18 +1094,16 @@ class PlannerService:
         if old is not None:
             old.close()
         why = None
-        if outcome is None or self.session is None:
+        if outcome is None or self.session is None or outcome.sequence is None:
             why = "no planner outcome in process"
-        elif len(outcome.setup.legs) != 1 or outcome.setup.problem.dim != 2:
-            why = "only one-leg planar plans are replanned"
         if why is None:
             from .replan_service import TeamReplanner
 
-            leaders = {a.id for a in outcome.setup.problem.agents}
+            planned = set(outcome.result.trajectories)  # every agent planned in some leg (derived in the others)
             try:
                 rp = TeamReplanner(self.session, self.keys, team=team, plan_id=plan_id, planner_id=self.id,
                                    scenario=outcome.setup.scenario, outcome=outcome,
-                                   messages={a: m for a, m in sent.items() if a in leaders},
+                                   messages={a: m for a, m in sent.items() if a in planned}, legs=legs,
                                    publish=lambda items, team=team: self._publish_replan(team, items))
             except PlannerError as exc:
                 why = str(exc)

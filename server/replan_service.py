@@ -1,8 +1,8 @@
 """Replanning in the planner service (issue 16): a live map per team from its trackers' scans, triggers, iSAM2.
 
 A :class:`PlannerService` started with ``replan=True`` keeps one :class:`TeamReplanner` per team whose last plan
-it made (one leg, uniform support times — what :class:`planner.replan.IncrementalPlanner` takes).  The
-replanner
+it made (planar legs of one group each: what :class:`planner.sequence_replan.SequenceReplanner` takes — one
+:class:`planner.replan.IncrementalPlanner` per leg of a goal sequence).  The replanner
 
 * subscribes to ``<p>/robots/*/scan`` (``tvf.scan/1``) and takes the scans of the team's agents (team id
   matched), at most ``scan_hz`` per agent; a worker thread (not the Zenoh callback) integrates them into a
@@ -20,6 +20,11 @@ replanner
   puts it on the same clock), ``generation`` + 1 and ``switch_t``; before ``switch_t`` it equals the previous
   generation, so a tracker that takes it on receipt changes its reference only from ``switch_t`` on.  The
   late-joiner cache keeps the newest generation.
+* goal sequences: the leg running at the switch is replanned, and every later leg whose leaders' pieces now
+  pass near an obstacle; a leg that ends later moves the legs after it.  Every agent with a trajectory (a
+  leader of some leg: its followed legs' pieces are derived again from the new leaders) gets the new
+  generation, and the leg schedule (``tvf.legs/1``) is published again with the new leg times and the same
+  ``generation``.  The triggers look at the legs' leaders only (a follower's derived piece is not what it drives).
 
 Two planners replanning the same team publish competing generations; trackers take the highest
 ``(generation, planner_id)`` (the same everywhere).  A restarted planner has no replanner for the old plan:
@@ -110,6 +115,17 @@ def _switch_jump(old: AgentTrajectory, new: AgentTrajectory, t_s: float) -> tupl
     return float(np.hypot(*(p1[:2] - p0[:2]))), float(np.hypot(*(p1[2:] - p0[2:])))
 
 
+def _rescheduled(legs, leg_times, generation: int):
+    """``legs`` (:class:`~server.schema.TeamLegs`) with the planned legs' times replaced by ``leg_times`` and the
+    replan ``generation``."""
+    import dataclasses
+
+    entries = list(legs.legs)
+    for k, (ts, te) in enumerate(leg_times[:len(entries)]):
+        entries[k] = dataclasses.replace(entries[k], t_start=float(ts), t_end=float(te))
+    return dataclasses.replace(legs, legs=tuple(entries), generation=int(generation))
+
+
 class TeamReplanner:
     """The live map and incremental planner of one team's current plan (module docstring).
 
@@ -117,14 +133,17 @@ class TeamReplanner:
     """
 
     def __init__(self, session, keys, *, team: str, plan_id: str, planner_id: str, scenario, outcome,
-                 messages: dict, publish, settings: ReplanSettings = ReplanSettings()):
+                 messages: dict, publish, settings: ReplanSettings = ReplanSettings(), legs=None):
         from maps.live_map import LiveMap
-        from planner.replan import IncrementalPlanner
+        from planner.sequence_replan import SequenceReplanner
+
+        from .planning import derive_follower
 
         self.session, self.keys, self.team, self.plan_id, self.planner_id = session, keys, team, plan_id, planner_id
         self.settings = settings
         self.publish = publish
-        self.messages = dict(messages)  # leader agent -> AgentTrajectory of the current generation
+        self.messages = dict(messages)  # agent with a trajectory -> AgentTrajectory of the current generation
+        self.legs_msg = legs  # server.schema.TeamLegs of the current generation (None: a plan without a schedule)
         any_msg = next(iter(self.messages.values()))
         self.stamp = any_msg.stamp
         self.t0_given = any_msg.t0
@@ -132,11 +151,12 @@ class TeamReplanner:
         self.agents = set(scenario.ids)
         self.live = LiveMap.from_world(scenario.map_world, scenario.resolution)
         self.live.sdf()
-        problem = outcome.setup.problem
-        self.planner = IncrementalPlanner(problem, outcome.result)
-        self.leaders = [a.id for a in problem.agents]
-        self.radius = {a.id: float(a.radius) for a in problem.agents}
-        eps = float(problem.params.epsilon)
+        setup = outcome.setup
+        self.planner = SequenceReplanner(outcome.sequence, derive=lambda a, leg: derive_follower(setup, a, leg))
+        self.planner.prepare(0.0)  # the first leg's graph now, not on the first replan's latency path
+        self.leaders = list(dict.fromkeys(a for k in range(len(self.planner.legs)) for a in self.planner.leaders(k)))
+        self.radius = {a.id: float(a.radius) for a in scenario.agents}
+        eps = float(setup.problem.params.epsilon)
         self.trigger_m = settings.trigger_m if settings.trigger_m is not None else 0.5 * eps
         self.clock = ClockFit()
         self.pending_boxes: list = []
@@ -225,6 +245,7 @@ class TeamReplanner:
             why = why or "tube"
             states = off
         if why is None or t_team - self._last_replan < self.settings.min_interval_s:
+            self.planner.prepare(tp)  # the running leg's graph, built between replans (cheap when it is there)
             return None
         self._last_replan = t_team
         return self._replan(tp, w0, why, states, t_hit)
@@ -234,9 +255,9 @@ class TeamReplanner:
         "Remaining" starts at the last generation's switch time when that is still ahead: before it the trajectory
         is already committed to the trackers."""
         st = self.settings
-        return first_approach(self.live, ((tr, self.radius[a]) for a, tr in self.planner.trajectories().items()),
-                              max(tp, self._last_switch), step=st.horizon_check_s, persist_s=st.persist_s,
-                              trigger_m=self.trigger_m)
+        t_from = max(tp, self._last_switch)
+        return first_approach(self.live, ((tr, self.radius[a]) for a, tr in self.planner.planned_pieces(t_from)),
+                              t_from, step=st.horizon_check_s, persist_s=st.persist_s, trigger_m=self.trigger_m)
 
     def _off_tube(self, scans, tp: float) -> dict | None:
         trajs = self.planner.trajectories()
@@ -246,6 +267,8 @@ class TeamReplanner:
             if tr is None:
                 continue
             ps = self.plan_time(s.t)
+            if s.agent not in self.planner.leaders(self.planner.leg_at(ps)):
+                continue  # it follows in this leg: its derived piece is not what it drives
             p, v, _ = tr.sample(ps)
             if float(np.hypot(s.x - p[0], s.y - p[1])) > self.settings.tube_m:
                 out[s.agent] = np.array([s.x, s.y, v[0], v[1]], dtype=float)
@@ -263,20 +286,25 @@ class TeamReplanner:
             for a in refined:
                 states.setdefault(a, refined_state(self.messages[a], t_s)[0])
         res = self.planner.replan(sdf, t_switch=tp + lead, regions=regions, states=states,
-                                  max_updates=self.settings.max_updates)
+                                  max_updates=self.settings.max_updates, trigger_m=self.trigger_m)
         took = time.perf_counter() - r0
         self._replan_wall_s = max(took, 0.5 * (self._replan_wall_s + took))
         ev = {"t_plan": round(tp, 3), "why": why, "mode": res.mode, "lead_s": round(lead, 3), "status": str(res.status.value),
               "t_switch": round(res.t_switch, 4), "replan_ms": round(1e3 * res.time_s, 2),
               "latency_ms": round(1e3 * (time.perf_counter() - w0), 2), "updates": res.updates,
-              "switch_error_m": res.switch_error_m, "switch_error_m_s": res.switch_error_m_s}
+              "switch_error_m": res.switch_error_m, "switch_error_m_s": res.switch_error_m_s,
+              "leg": res.leg, "legs_replanned": list(res.legs_replanned), "shift_s": round(res.shift_s, 4)}
+        if res.failed_legs:
+            ev["failed_legs"] = list(res.failed_legs)
         if res.succeeded and res.mode != "none":
             self.pending_boxes = []
             self._last_switch = float(res.t_switch)
             self.generation += 1
             items, jumps = [], []
             for a, tr in res.trajectories.items():
-                old = self.messages[a]
+                old = self.messages.get(a)
+                if old is None:  # an agent the plan published no trajectory for
+                    continue
                 if old.theta is not None:  # refined: the old nodes to the switch, the replan in unicycle form after
                     fields = refined_splice(old, tr, res.t_switch)
                 else:  # the planner.Trajectory.to_dict form, as generation 0 was published
@@ -291,11 +319,14 @@ class TeamReplanner:
             if jumps:  # measured on what the trackers follow (the refined references), not on the GP plan
                 ev["switch_error_m"] = max(j[0] for j in jumps)
                 ev["switch_error_m_s"] = max(j[1] for j in jumps)
+            if self.legs_msg is not None:  # the schedule with the new leg times, of the same generation
+                self.legs_msg = _rescheduled(self.legs_msg, res.leg_times, self.generation)
+                items.append((self.keys.legs(self.team), self.legs_msg.to_json()))
             self.publish(items)
             ev["generation"] = self.generation
             ev["latency_ms"] = round(1e3 * (time.perf_counter() - w0), 2)
             self.stats["replans"] += 1
-        self.planner.prepare()  # after a batch fallback: the new plan's graph, built once its trajectories are out
+        self.planner.prepare(tp)  # after a batch fallback: the new plan's graph, built once its trajectories are out
         self.events.append(ev)
         log.info("team %s replan (%s): %s %s in %.0f ms, switch at plan t = %.2f s%s", self.team, why, res.mode,
                  ev["status"], ev["replan_ms"], res.t_switch,

@@ -793,6 +793,8 @@ class TeamLegs(Message):
     t0: float | None = F("[s] time origin on the team clock (as AgentTrajectory.t0); null = the stamp on the team clock",
                          None)
     legs: tuple[LegEntry, ...] = F("the legs in order (docs/trajectory.md legs[k])", max_items=10000)
+    generation: int = F("[-] replan generation of the plan the schedule belongs to (0: as planned; a replan that moves "
+                        "later legs republishes the schedule with its trajectories' generation)", 0, minimum=0)
 
     def _check(self):
         if not self.legs:

@@ -112,6 +112,13 @@ HEIGHT_RATE = 0.5
 """[m/s] largest change of a quadrotor's commanded height per second (the altitude PID's reference is rate-limited)."""
 
 
+def _legs_rank(m: TeamLegs) -> tuple:
+    """Order of leg schedules: the newer plan (stamp), then the higher replan generation of that plan (a replan that
+    moved later legs; it keeps the plan's stamp), then the planner id — the trajectories' order
+    (:func:`server.tracker.view._traj_rank`)."""
+    return (m.stamp, m.plan_id, m.generation, m.planner_id)
+
+
 def formation_kind(scenario, requested: str = "auto") -> str:
     """``supervised`` | ``planned`` | ``off`` for a scenario, as ``tvf sim --formation auto`` decides:
     supervised for a formation set or a formation with goals and ``topology: auto`` (no planner section),
@@ -604,12 +611,12 @@ class TeamFormation:
         if not isinstance(msg, TeamLegs) or msg.team != self._team:
             return
         with self.tr._lock:
-            if self.legs is not None and (msg.stamp, msg.plan_id) <= (self.legs.stamp, self.legs.plan_id):
+            if self.legs is not None and _legs_rank(msg) <= _legs_rank(self.legs):
                 return
             self.legs = msg
             self.legs_raw = msg.to_json()
             self.tr._dirty = True
-        self.tr._event("legs", plan_id=msg.plan_id, n_legs=len(msg.legs))
+        self.tr._event("legs", plan_id=msg.plan_id, n_legs=len(msg.legs), generation=msg.generation)
 
     def offer_legs(self, msg: TeamLegs) -> None:
         """Take a leg schedule given in process (tests, a co-located planner)."""

@@ -1,0 +1,287 @@
+"""Incremental replanning of a chained plan (:mod:`planner.sequence`): one :class:`IncrementalPlanner` per leg.
+
+A goal sequence is planned as legs, each leg its own problem (its leaders; followers' pieces derived from
+them), chained end to start.  :class:`SequenceReplanner` keeps that structure live while the team drives it:
+
+* the **switch leg** — the leg running at the switch time — is replanned with its leg's
+  :class:`~planner.replan.IncrementalPlanner` from the switch (its module docstring: iSAM2, the reroute and
+  the batch fallback), built on first use (:meth:`SequenceReplanner.prepare` builds it off the latency path);
+* every **later leg** whose planned pieces now pass closer than ``trigger_m`` (beyond the body radius; the
+  planner's ε/2 by default, the service's trigger) to an obstacle of the new field is replanned too, from its
+  own start (the switch at its first support: the start stays where the earlier leg ends);
+* a replanned leg that ends **later or earlier** (a reroute or batch fallback has its own horizon; an
+  incremental replan keeps the leg's) moves every later leg by the same amount: their pieces, start and end
+  times and planners are shifted (:meth:`IncrementalPlanner.shift`).  A leg still starts exactly at its
+  predecessor's end state: a replan keeps the leg's goal priors, so its end state is the one the next leg was
+  planned from;
+* **derived pieces** (agents that follow in a leg) are derived again from the leg's new leader trajectories
+  with the ``derive`` callback :func:`planner.sequence.plan_sequence` used.
+
+:meth:`SequenceReplanner.trajectories` joins each agent's pieces into one trajectory over the whole sequence
+(:func:`planner.sequence.concatenate`), :meth:`SequenceReplanner.leg_times` gives the leg schedule.  Only
+planar legs of one group are taken (a group per vehicle class is planned apart: not replanned).  Numbers are SI.
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+from dataclasses import dataclass, field
+from typing import Callable
+
+import numpy as np
+
+from maps.outcome import Outcome
+
+from .errors import InvalidProblemError
+from .planner import PlanStatus, dense_check
+from .replan import IncrementalPlanner, ReplanResult
+from .sequence import LegResult, SequenceResult, concatenate, shift_trajectory
+
+__all__ = ["SequenceReplanner", "SequenceReplanResult"]
+
+
+@dataclass(frozen=True, kw_only=True)
+class SequenceReplanResult(Outcome):
+    """Outcome of :meth:`SequenceReplanner.replan`; ``succeeded``: the switch leg's replan succeeded (later legs
+    that could not be replanned keep their old pieces and are named in ``failed_legs`` / ``message``)."""
+
+    success_status = PlanStatus.SUCCEEDED
+
+    status: PlanStatus
+    trajectories: dict
+    """{agent id: Trajectory} over the whole sequence: the old plan up to ``t_switch``, the new one after."""
+    mode: str
+    """The switch leg's :attr:`ReplanResult.mode` (``none``: it was not changed)."""
+    t_switch: float
+    """[s] plan time at which the trackers change to the new trajectories."""
+    leg: int
+    """Index of the switch leg."""
+    legs_replanned: tuple = ()
+    """Indices of the legs whose pieces changed."""
+    failed_legs: tuple = ()
+    """Later legs whose replan failed (their old pieces are kept, moved with the schedule)."""
+    shift_s: float = 0.0
+    """[s] how much later the legs after the switch leg (and the plan's end) now run."""
+    leg_times: tuple = ()
+    """((t_start, t_end), ...) [s] of every leg after the replan."""
+    results: dict = field(default_factory=dict)
+    """{leg index: ReplanResult} of every leg that was replanned."""
+    updates: int = 0
+    time_s: float = 0.0
+    min_clearance_m: float = math.inf
+    switch_error_m: float = 0.0
+    switch_error_m_s: float = 0.0
+    message: str = ""
+
+
+@dataclass(kw_only=True)
+class _Leg:
+    index: int
+    source: LegResult
+    """The leg as planned (problem with the chained starts, the planner's result)."""
+    t_start: float
+    t_end: float
+    planned: dict
+    """{agent id: Trajectory} of the leg's planned agents over the whole leg, on the plan's clock (after a replan:
+    its result, the old plan up to the switch and the new one after; a reroute's graph holds only the latter)."""
+    derived: dict
+    planner: IncrementalPlanner | None = None
+
+    @property
+    def problem(self):
+        return self.source.problems[0]
+
+    def pieces(self) -> dict:
+        """{agent id: Trajectory} of every agent in this leg (planned, then derived), on the plan's clock."""
+        return {**self.planned, **self.derived}
+
+    def shift(self, dt: float) -> None:
+        self.t_start += dt
+        self.t_end += dt
+        self.planned = {a: shift_trajectory(tr, dt) for a, tr in self.planned.items()}
+        self.derived = {a: shift_trajectory(tr, dt) for a, tr in self.derived.items()}
+        if self.planner is not None:
+            self.planner.shift(dt)
+
+
+class SequenceReplanner:
+    """The live plan of a chained sequence, replanned leg by leg (module docstring).
+
+    ``sequence``: :func:`planner.sequence.plan_sequence`'s result (every leg one planar problem); ``derive``: the
+    callback the sequence was planned with (``derive(agent_id, LegResult) -> Trajectory``), needed when a leg has
+    derived pieces.  ``planner_options``: passed to every leg's :class:`IncrementalPlanner`.
+    """
+
+    def __init__(self, sequence: SequenceResult, *, derive: Callable | None = None, **planner_options):
+        if not sequence.legs:
+            raise InvalidProblemError("the sequence has no planned leg to replan")
+        for lg in sequence.legs:
+            if len(lg.problems) != 1:
+                raise InvalidProblemError(f"leg {lg.index} is planned as {len(lg.problems)} groups (one per vehicle "
+                                          f"class); only legs of one group are replanned")
+            if lg.problems[0].dim != 2:
+                raise InvalidProblemError(f"leg {lg.index} is planned in {lg.problems[0].dim}-D; only planar legs "
+                                          f"are replanned")
+            if lg.derived and derive is None:
+                raise InvalidProblemError(f"leg {lg.index} has derived pieces ({', '.join(sorted(lg.derived))}): "
+                                          f"replanning it needs the derive callback it was planned with")
+        self._derive = derive
+        self._options = dict(planner_options)
+        self.roles = {a: tr.role for a, tr in sequence.trajectories.items()}
+        self.agents = tuple(sequence.trajectories)
+        self.legs = [_Leg(index=lg.index, source=lg, t_start=float(lg.t_start), t_end=float(lg.t_end),
+                          planned={a: tr for a, tr in lg.result.trajectories.items()}, derived=dict(lg.derived))
+                     for lg in sequence.legs]
+
+    # ------------------------------------------------------------------ the plan
+    def leg_at(self, t: float) -> int:
+        """Index of the leg running at plan time ``t``: the last with ``t_start <= t`` (leg 0 before the start)."""
+        k = 0
+        for lg in self.legs:
+            if lg.t_start <= t + 1e-9:
+                k = lg.index
+            else:
+                break
+        return k
+
+    def leaders(self, k: int) -> tuple:
+        """The agents planned in leg ``k``."""
+        return tuple(a.id for a in self.legs[k].problem.agents)
+
+    def leg_times(self) -> tuple:
+        """((t_start, t_end), ...) [s] of every leg on the plan's clock."""
+        return tuple((lg.t_start, lg.t_end) for lg in self.legs)
+
+    def trajectories(self) -> dict:
+        """{agent id: Trajectory} over the whole sequence (each agent's leg pieces joined)."""
+        pieces = [lg.pieces() for lg in self.legs]
+        return {a: concatenate([p[a] for p in pieces if a in p], agent_id=a, role=self.roles.get(a))
+                for a in self.agents}
+
+    def planned_pieces(self, t_from: float = -math.inf):
+        """``(agent id, Trajectory)`` of every planned (not derived) piece of the legs that end after ``t_from``:
+        what the leaders will drive (the replan trigger looks at these)."""
+        for lg in self.legs:
+            if lg.t_end > t_from:
+                yield from lg.planned.items()
+
+    def switch_time(self, t_switch: float) -> float:
+        """[s] the support time :meth:`replan` switches at when asked for ``t_switch`` (the switch leg's first
+        support time at or after it; the plan's last when it ends before)."""
+        lg = self.legs[self.leg_at(t_switch)]
+        times = np.asarray(next(iter(lg.planned.values())).times, dtype=float)
+        i = int(np.searchsorted(times, t_switch - 1e-9))
+        return float(times[min(i, len(times) - 1)])
+
+    def _planner(self, lg: _Leg) -> IncrementalPlanner:
+        if lg.planner is None:
+            res = dataclasses.replace(lg.source.result, trajectories=dict(lg.planned))
+            lg.planner = IncrementalPlanner(lg.problem, res, **self._options)
+        return lg.planner
+
+    def prepare(self, t: float | None = None) -> bool:
+        """Off the latency path: build the planner of the leg running at plan time ``t`` (when given) and the graph
+        a batch fallback left waiting; planners of legs that ended before ``t`` are dropped (their pieces kept).
+        Returns whether it did anything."""
+        did = False
+        for lg in self.legs:
+            if lg.planner is not None and t is not None and lg.t_end < t:
+                lg.planner = None
+                did = True
+            elif lg.planner is not None:
+                did |= lg.planner.prepare()
+        if t is not None:
+            lg = self.legs[self.leg_at(t)]
+            if lg.planner is None:
+                self._planner(lg)
+                did = True
+        return did
+
+    # ------------------------------------------------------------------ replanning
+    def _apply(self, lg: _Leg, res: ReplanResult) -> float:
+        """Take a successful replan of leg ``lg``: its new end, derived pieces again; returns how much later it ends."""
+        end = max(float(tr.times[-1]) for tr in res.trajectories.values())
+        dt = end - lg.t_end
+        lg.t_end = end
+        lg.planned = dict(res.trajectories)
+        if lg.derived:
+            leg = dataclasses.replace(lg.source, result=dataclasses.replace(lg.source.result,
+                                                                            trajectories=dict(res.trajectories)),
+                                      t_start=lg.t_start, t_end=lg.t_end, derived={})
+            lg.derived = {a: self._derive(a, leg) for a in lg.derived}
+        if abs(dt) > 1e-12:
+            for later in self.legs[lg.index + 1:]:
+                later.shift(dt)
+        return dt
+
+    def _needs_replan(self, lg: _Leg, sdf, trigger_m: float | None) -> bool:
+        """Whether a later leg's planned pieces come closer than the trigger distance to an obstacle of ``sdf``."""
+        prob = dataclasses.replace(lg.problem, sdf=sdf)
+        clear, _, _ = dense_check(prob, lg.planned, prob.params.dense_check_step)
+        trig = trigger_m if trigger_m is not None else 0.5 * float(prob.params.epsilon)
+        return min(clear.values()) < max(trig, float(prob.params.collision_margin))
+
+    def replan(self, sdf, *, t_switch: float, states: dict | None = None, regions=None, max_updates: int = 30,
+               tol: float = 1e-4, fallback: bool = True, trigger_m: float | None = None,
+               cancel=None) -> SequenceReplanResult:
+        """Replan on ``sdf`` from ``t_switch`` (module docstring).  ``states``: {agent id: [p; v]} switch states of
+        agents planned in the switch leg (others are ignored: they follow); ``regions``: the changed world boxes
+        (:meth:`IncrementalPlanner.replan`)."""
+        t0 = time.perf_counter()
+        old = self.trajectories()
+        k = self.leg_at(t_switch)
+        lg = self.legs[k]
+        mine = set(self.leaders(k))
+        st = {a: v for a, v in (states or {}).items() if a in mine} or None
+        ip = self._planner(lg)
+        res = ip.replan(sdf, t_switch=t_switch, states=st, regions=regions, max_updates=max_updates, tol=tol,
+                        fallback=fallback, cancel=cancel)
+        results = {k: res}
+        if not res.succeeded:
+            return SequenceReplanResult(status=res.status, trajectories=old, mode=res.mode, t_switch=res.t_switch,
+                                        leg=k, results=results, updates=res.updates, leg_times=self.leg_times(),
+                                        time_s=time.perf_counter() - t0,
+                                        message=self._named(k, res.message))
+        replanned, failed, shift = [], [], 0.0
+        if res.mode != "none":
+            shift += self._apply(lg, res)
+            replanned.append(k)
+        for later in self.legs[k + 1:]:
+            if not self._needs_replan(later, sdf, trigger_m):
+                continue
+            rj = self._planner(later).replan(sdf, t_switch=later.t_start, regions=regions, max_updates=max_updates,
+                                             tol=tol, fallback=fallback, cancel=cancel)
+            results[later.index] = rj
+            if rj.succeeded and rj.mode != "none":
+                shift += self._apply(later, rj)
+                replanned.append(later.index)
+            elif not rj.succeeded:
+                failed.append(later.index)
+        new = self.trajectories()
+        ep, ev = _switch_error(old, new, res.t_switch)
+        clear = min((r.min_clearance_m for i, r in results.items() if i in replanned), default=math.inf)
+        msg = "; ".join(self._named(i, results[i].message) for i in replanned) or self._named(k, res.message)
+        if failed:
+            msg += "; not replanned (old pieces kept): " + "; ".join(self._named(i, results[i].message) for i in failed)
+        return SequenceReplanResult(status=res.status, trajectories=new, mode=res.mode, t_switch=res.t_switch, leg=k,
+                                    legs_replanned=tuple(replanned), failed_legs=tuple(failed), shift_s=shift,
+                                    leg_times=self.leg_times(), results=results,
+                                    updates=sum(r.updates for r in results.values()), time_s=time.perf_counter() - t0,
+                                    min_clearance_m=clear, switch_error_m=ep, switch_error_m_s=ev, message=msg)
+
+    def _named(self, k: int, message: str) -> str:
+        return message if len(self.legs) == 1 else f"leg {k} of {len(self.legs)}: {message}"
+
+
+def _switch_error(old: dict, new: dict, t_s: float) -> tuple[float, float]:
+    """[m, m/s] the largest position and velocity differences of the agents' old and new trajectories at ``t_s``."""
+    ep = ev = 0.0
+    for a, tr in new.items():
+        if a not in old:
+            continue
+        p0, v0, _ = old[a].sample(t_s)
+        p1, v1, _ = tr.sample(t_s)
+        ep = max(ep, float(np.linalg.norm(np.asarray(p1) - np.asarray(p0))))
+        ev = max(ev, float(np.linalg.norm(np.asarray(v1) - np.asarray(v0))))
+    return ep, ev

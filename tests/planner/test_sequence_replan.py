@@ -1,0 +1,163 @@
+"""Replanning a chained goal sequence leg by leg (planner.sequence_replan): later legs, time shifts, derived pieces."""
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from maps import Rectangle, World
+from planner import PlanAgent, PlannerParams, PlanProblem, PlanStatus
+from planner.errors import InvalidProblemError
+from planner.planner import dense_check
+from planner.replan import IncrementalPlanner
+from planner.sequence import concatenate, plan_sequence
+from planner.sequence_replan import SequenceReplanner
+from planner.trajectory import Trajectory
+
+BOUNDS = (0, 0, 14, 6)
+SPACING = 1.0
+FOLLOWER_OFFSET = np.array([-1.0, 0.0])  # F behind the leaders' midpoint
+
+
+def _problem(sdf, x0: float, x1: float) -> PlanProblem:
+    ag = (PlanAgent(id="L1", start=[x0, 3.0 + SPACING / 2], goal=[x1, 3.0 + SPACING / 2]),
+          PlanAgent(id="L2", start=[x0, 3.0 - SPACING / 2], goal=[x1, 3.0 - SPACING / 2]))
+    return PlanProblem(sdf=sdf, agents=ag, formation={("L1", "L2"): [0.0, SPACING]},
+                       params=PlannerParams(n_support=24))
+
+
+def _derive(agent_id, leg) -> Trajectory:
+    """The follower "F": the leaders' midpoint plus FOLLOWER_OFFSET, at the leaders' support times."""
+    tr = leg.result.trajectories
+    S = 0.5 * (tr["L1"].states + tr["L2"].states)
+    S[:, :2] += FOLLOWER_OFFSET
+    return Trajectory(agent_id=agent_id, times=tr["L1"].times, states=S)
+
+
+@pytest.fixture(scope="module")
+def two_legs():
+    """Two leaders planned over two legs on the open map, (1, y) -> (6, y) -> (12, y); a follower "F" (never
+    planned) gets a derived piece in both, as plan_sequence's derive gives one to an agent that follows."""
+    sdf0 = World(bounds=BOUNDS).sdf(0.05)
+    seq = plan_sequence([_problem(sdf0, 1.0, 6.0), _problem(sdf0, 6.0, 12.0)])
+    assert seq.succeeded
+    legs_r = tuple(dataclasses.replace(lg, derived={"F": _derive("F", lg)}) for lg in seq.legs)
+    trajs = dict(seq.trajectories)
+    trajs["F"] = concatenate([lg.derived["F"] for lg in legs_r], agent_id="F")
+    return dataclasses.replace(seq, legs=legs_r, trajectories=trajs), sdf0
+
+
+def _world(*prims):
+    return World(bounds=BOUNDS, primitives=tuple(prims)).sdf(0.05)
+
+
+def _margin(prob, sdf):
+    return prob.params.collision_margin + sdf.optimism_m
+
+
+def test_a_box_on_a_later_leg_is_replanned_from_the_running_leg(two_legs):
+    """A box on L1's route in leg 1 while the team drives leg 0: leg 1 is replanned too (its pieces came within the
+    trigger distance), leg 0's plan before the switch is unchanged (1e-9), the new leg 1 clears the box by the
+    planner's margin, the follower's leg-1 piece is derived again from the new leaders, and the legs meet (the
+    second starts at the first's end state: 1e-4 m, m/s — the goal prior's σ)."""
+    seq, _ = two_legs
+    box = Rectangle(center=[9.0, 3.7], size=[0.6, 0.6])
+    sdf1 = _world(box)
+    sr = SequenceReplanner(seq, derive=_derive)
+    old = sr.trajectories()
+    t_sw = 0.5 * seq.legs[0].t_end
+    out = sr.replan(sdf1, t_switch=t_sw, regions=[[8.7, 3.4, 9.3, 4.0]])
+    assert out.succeeded and out.leg == 0, out.message
+    assert 1 in out.legs_replanned and not out.failed_legs
+    assert out.shift_s == pytest.approx(0.0, abs=1e-9)  # incremental: the leg keeps its horizon
+    assert out.leg_times[1] == pytest.approx((seq.legs[1].t_start, seq.legs[1].t_end))
+    new = out.trajectories
+    tt = np.linspace(0.0, out.t_switch, 30)
+    for a in ("L1", "L2", "F"):
+        assert np.allclose(old[a].sample(tt)[0], new[a].sample(tt)[0], atol=1e-9, rtol=0), a
+    leg1 = {a: Trajectory(agent_id=a, times=new[a].times[new[a].times >= seq.legs[1].t_start - 1e-9],
+                          states=new[a].states[new[a].times >= seq.legs[1].t_start - 1e-9]) for a in ("L1", "L2")}
+    prob1 = dataclasses.replace(seq.legs[1].problems[0], sdf=sdf1)
+    clear, _, _ = dense_check(prob1, leg1)
+    assert min(clear.values()) >= _margin(prob1, sdf1)
+    old1 = {a: Trajectory(agent_id=a, times=old[a].times[old[a].times >= seq.legs[1].t_start - 1e-9],
+                          states=old[a].states[old[a].times >= seq.legs[1].t_start - 1e-9]) for a in ("L1", "L2")}
+    assert dense_check(prob1, old1)[0]["L1"] < 0  # the old leg 1 runs through the box
+    # F's leg-1 piece follows the new leaders
+    ts = np.linspace(seq.legs[1].t_start, seq.legs[1].t_end, 40)
+    mid = 0.5 * (new["L1"].sample(ts)[0] + new["L2"].sample(ts)[0]) + FOLLOWER_OFFSET
+    assert np.allclose(new["F"].sample(ts)[0], mid, atol=1e-6)
+    assert not np.allclose(old["F"].sample(ts)[0], new["F"].sample(ts)[0], atol=0.02)
+    tj = out.leg_times[0][1]
+    for a in ("L1", "L2"):
+        p0, v0, _ = new[a].sample(tj - 1e-9)
+        p1, v1, _ = new[a].sample(tj + 1e-9)
+        assert np.allclose(p0, p1, atol=1e-4) and np.allclose(v0, v1, atol=1e-4)
+
+
+def test_a_longer_detour_moves_the_later_legs(two_legs):
+    """A wall across leg 0's route (the reroute: a new horizon at the old pace): leg 0 ends later and leg 1 runs
+    exactly that much later, unchanged otherwise (its pieces at t + shift are the old ones at t, 1e-4 m — the
+    rerouted leg's end state, where leg 1 starts, is the goal prior's to σ)."""
+    seq, _ = two_legs
+    wall = Rectangle(center=[3.5, 3.0], size=[0.3, 3.0])
+    sdf1 = _world(wall)
+    sr = SequenceReplanner(seq, derive=_derive)
+    old = sr.trajectories()
+    out = sr.replan(sdf1, t_switch=0.15 * seq.legs[0].t_end, regions=[[3.35, 1.5, 3.65, 4.5]])
+    assert out.succeeded and out.mode in ("rerouted", "batch"), out.message
+    assert out.legs_replanned == (0,)
+    assert out.shift_s > 1.0  # round the wall is longer
+    (s0, e0), (s1, e1) = out.leg_times
+    assert e0 == pytest.approx(seq.legs[0].t_end + out.shift_s) and s1 == pytest.approx(e0)
+    assert e1 == pytest.approx(seq.legs[1].t_end + out.shift_s)
+    ts = np.linspace(seq.legs[1].t_start, seq.legs[1].t_end, 50)
+    for a in ("L1", "L2", "F"):
+        assert np.allclose(out.trajectories[a].sample(ts + out.shift_s)[0], old[a].sample(ts)[0], atol=1e-4), a
+        assert out.trajectories[a].times[-1] == pytest.approx(e1)
+    # the planners of the later legs are on the moved clock too: a replan of leg 1 now starts at its new start
+    assert sr.switch_time(s1 + 0.01) > s1 and sr.leg_at(s1 + 0.01) == 1
+
+
+def test_one_leg_replans_as_the_incremental_planner_does(two_legs):
+    """A one-leg sequence is replanned exactly as IncrementalPlanner replans the leg (same trajectories, 1e-12)."""
+    seq, _ = two_legs
+    one = dataclasses.replace(seq, legs=(dataclasses.replace(seq.legs[0], derived={}),), n_legs=1,
+                              trajectories=dict(seq.legs[0].result.trajectories))
+    box = Rectangle(center=[3.5, 3.7], size=[0.6, 0.6])
+    sdf1 = _world(box)
+    region = [[3.2, 3.4, 3.8, 4.0]]
+    a = SequenceReplanner(one).replan(sdf1, t_switch=4.0, regions=region)
+    b = IncrementalPlanner(one.legs[0].problems[0], one.legs[0].result).replan(sdf1, t_switch=4.0, regions=region)
+    assert a.succeeded and b.succeeded and a.mode == b.mode
+    for ag in ("L1", "L2"):
+        np.testing.assert_allclose(a.trajectories[ag].states, b.trajectories[ag].states, atol=1e-12, rtol=0)
+    assert a.switch_error_m == pytest.approx(b.switch_error_m, abs=1e-12)
+
+
+def test_sequences_it_cannot_replan_are_refused_by_name(two_legs):
+    seq, sdf0 = two_legs
+    with pytest.raises(InvalidProblemError, match="derive callback"):
+        SequenceReplanner(seq)  # F is derived
+    lg = seq.legs[0]
+    grouped = dataclasses.replace(seq, legs=(dataclasses.replace(lg, problems=(lg.problems[0], lg.problems[0])),))
+    with pytest.raises(InvalidProblemError, match="leg 0 is planned as 2 groups"):
+        SequenceReplanner(grouped, derive=_derive)
+    with pytest.raises(InvalidProblemError, match="no planned leg"):
+        SequenceReplanner(dataclasses.replace(seq, legs=()))
+
+
+def test_a_failed_switch_leg_changes_nothing(two_legs):
+    """The switch state inside an obstacle of the new map: the replan fails, names the leg, and the plan is kept."""
+    seq, _ = two_legs
+    sr = SequenceReplanner(seq, derive=_derive)
+    old = sr.trajectories()
+    t_sw = 0.5 * seq.legs[0].t_end
+    p = old["L1"].sample(sr.switch_time(t_sw))[0]
+    sdf1 = _world(Rectangle(center=list(p), size=[1.2, 1.2]))
+    out = sr.replan(sdf1, t_switch=t_sw)
+    assert not out.succeeded and out.status != PlanStatus.SUCCEEDED
+    assert out.message.startswith("leg 0 of 2: ")
+    for a in old:
+        np.testing.assert_array_equal(sr.trajectories()[a].states, old[a].states)
