@@ -37,6 +37,7 @@ from .errors import InvalidProblemError
 from .planner import PlanStatus, dense_check
 from .replan import IncrementalPlanner, ReplanResult
 from .sequence import LegResult, SequenceResult, concatenate, shift_trajectory
+from .trajectory import Trajectory
 
 __all__ = ["SequenceReplanner", "SequenceReplanResult"]
 
@@ -204,10 +205,10 @@ class SequenceReplanner:
         end = max(float(tr.times[-1]) for tr in res.trajectories.values())
         dt = end - lg.t_end
         lg.t_end = end
-        lg.planned = dict(res.trajectories)
+        lg.planned = {a: _joined(lg.planned[a], tr) for a, tr in res.trajectories.items()}
         if lg.derived:
             leg = dataclasses.replace(lg.source, result=dataclasses.replace(lg.source.result,
-                                                                            trajectories=dict(res.trajectories)),
+                                                                            trajectories=dict(lg.planned)),
                                       t_start=lg.t_start, t_end=lg.t_end, derived={})
             lg.derived = {a: self._derive(a, leg) for a in lg.derived}
         if abs(dt) > 1e-12:
@@ -272,6 +273,17 @@ class SequenceReplanner:
 
     def _named(self, k: int, message: str) -> str:
         return message if len(self.legs) == 1 else f"leg {k} of {len(self.legs)}: {message}"
+
+
+def _joined(old: Trajectory, new: Trajectory) -> Trajectory:
+    """``new`` preceded by ``old``'s supports before it: a replan's trajectories start where its graph starts (the
+    leg's start, or the switch it was last started anew from), and the leg's piece must cover the whole leg."""
+    t0 = float(new.times[0])
+    keep = np.asarray(old.times) < t0 - 1e-9
+    if not keep.any():
+        return new
+    return Trajectory(agent_id=new.agent_id, times=np.concatenate([np.asarray(old.times)[keep], new.times]),
+                      states=np.vstack([np.asarray(old.states)[keep], new.states]), role=new.role or old.role)
 
 
 def _switch_error(old: dict, new: dict, t_s: float) -> tuple[float, float]:

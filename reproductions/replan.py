@@ -225,6 +225,10 @@ def _hook(sc, mode: str, params: ReplanParams, plan_scenario):
     forward = d / max(float(np.hypot(*d)), 1e-9)
     shape = (lead[0], lead[1]) if len(lead) >= 2 else None
     if mode == "replan":
+        if len(setup.legs) > 1:
+            raise ValueError(f"{sc.name} is a sequence of {len(setup.legs)} legs: tvf sim replans one-leg plans only; "
+                             f"a goal sequence is replanned by the planner service (tvf demo --scenario {sc.name}, "
+                             f"tvf serve --replan)")
         return ReplanningLeaders(sc, setup, result, params, shape_leaders=shape, forward=forward), out
     offsets = np.array([setup.offsets[a] for a in ids], dtype=float)
     trajs = {ids.index(a): result.trajectories[a] for a in setup.leaders}

@@ -161,3 +161,28 @@ def test_a_failed_switch_leg_changes_nothing(two_legs):
     assert out.message.startswith("leg 0 of 2: ")
     for a in old:
         np.testing.assert_array_equal(sr.trajectories()[a].states, old[a].states)
+
+
+def test_a_second_replan_after_the_leg_graph_started_anew_keeps_the_whole_leg(two_legs):
+    """After a replan late in a leg the leg's graph starts anew from the switch (IncrementalPlanner re-anchoring), so
+    the next replan's trajectories begin there; the leg's pieces still cover the whole leg: the plan starts at 0,
+    equals the previous one before the second switch (1e-9) and the legs still meet."""
+    seq, _ = two_legs
+    sr = SequenceReplanner(seq, derive=_derive)
+    T0 = seq.legs[0].t_end
+    first = sr.replan(_world(Rectangle(center=[4.5, 3.7], size=[0.6, 0.6])), t_switch=0.4 * T0,
+                      regions=[[4.2, 3.4, 4.8, 4.0]])
+    assert first.succeeded, first.message
+    assert sr.prepare(0.4 * T0)  # the graph from the switch on (re-anchored), off the latency path
+    assert sr.legs[0].planner.t_offset + sr.legs[0].planner.times[0] > 0.0
+    before = sr.trajectories()
+    boxes = (Rectangle(center=[4.5, 3.7], size=[0.6, 0.6]), Rectangle(center=[5.3, 2.3], size=[0.4, 0.4]))
+    second = sr.replan(_world(*boxes), t_switch=0.6 * T0, regions=[[5.1, 2.1, 5.5, 2.5]])
+    assert second.succeeded and second.mode != "none", second.message
+    assert np.max(np.abs(second.trajectories["L2"].positions[:, 1] - before["L2"].positions[:, 1])) > 0.05
+    for a in ("L1", "L2", "F"):
+        tr = second.trajectories[a]
+        assert tr.times[0] == 0.0 and tr.times[-1] == pytest.approx(second.leg_times[1][1])
+        tt = np.linspace(0.0, second.t_switch - 1e-6, 40)
+        assert np.allclose(before[a].sample(tt)[0], tr.sample(tt)[0], atol=1e-9, rtol=0), a
+    assert second.switch_error_m <= 1e-9 and second.switch_error_m_s <= 1e-9

@@ -12,7 +12,7 @@ from maps.raycast import LidarSpec, scan
 from maps.scenario import load_scenario
 from server.keyexpr import Keys
 from server.planner_service import gpmp2_planner
-from server.schema import AgentTrajectory, LidarScan
+from server.schema import AgentTrajectory, LidarScan, TeamLegs
 from server.replan_service import ClockFit
 
 from conftest import wait_planners, wait_until  # noqa: E402  (tests/server/conftest.py)
@@ -64,9 +64,11 @@ def test_scans_of_an_unmapped_box_make_the_service_publish_a_new_generation(make
 
 
 @contextlib.contextmanager
-def _planned_replan_box(make_service, session, team: str, options: dict):
-    """A replanning service that has planned replan_box for ``team`` (request ``options``) and published generation
-    0 of both leaders: yields ``(service, got)``, ``got[(agent, generation)]`` the first message of each."""
+def _planned_replan_box(make_service, session, team: str, options: dict, scenario: str = "replan_box",
+                        agents=("r1", "r2")):
+    """A replanning service that has planned ``scenario`` for ``team`` (request ``options``) and published generation
+    0 of ``agents``: yields ``(service, got)``, ``got[(agent, generation)]`` the first message of each, and
+    ``got[("legs", generation)]`` the leg schedules."""
     svc = make_service("pr", planner=gpmp2_planner, replan=True)
     assert wait_planners(session, ["pr"])
     got: dict = {}
@@ -75,24 +77,31 @@ def _planned_replan_box(make_service, session, team: str, options: dict):
         m = AgentTrajectory.from_json(sample.payload.to_bytes())
         got.setdefault((m.agent, m.generation), m)
 
-    sub = session.declare_subscriber(KEYS.team_trajectories(team), on_traj)
+    def on_legs(sample):
+        m = TeamLegs.from_json(sample.payload.to_bytes())
+        got.setdefault(("legs", m.generation), m)
+
+    subs = [session.declare_subscriber(KEYS.team_trajectories(team), on_traj),
+            session.declare_subscriber(KEYS.legs(team), on_legs)]
     try:
-        req = {"schema": "tvf.plan_request/1", "scenario": "replan_box", "team": team, "options": options}
+        req = {"schema": "tvf.plan_request/1", "scenario": scenario, "team": team, "options": options}
         replies = list(session.get(KEYS.plan, payload=json.dumps(req).encode(), timeout=120.0))
         assert len(replies) == 1 and replies[0].ok is not None
-        assert wait_until(lambda: ("r1", 0) in got and ("r2", 0) in got)
+        assert wait_until(lambda: all((a, 0) in got for a in agents))
         yield svc, got
     finally:
-        sub.undeclare()
+        for sub in subs:
+            sub.undeclare()
 
 
-def _scan_until_replanned(session, team, sc, g0, got, sample):
-    """Put the scans the leaders would take where generation 0 (``g0``) has them at t = 2…10 s (5 Hz, cast against
-    the true world) until generation 1 arrives in ``got``; returns the team time of the last scan put (None: none
-    revealed enough).  ``sample(msg, t)`` -> (p, v, _): the trajectory as the trackers follow it."""
+def _scan_until_replanned(session, team, sc, g0, got, sample, t_begin: float = 2.0):
+    """Put the scans the agents of ``g0`` would take where generation 0 has them at t = t_begin … t_begin + 8 s
+    (5 Hz, cast against the true world) until generation 1 of all of them arrives in ``got``; returns the team
+    time of the last scan put (None: none revealed enough).  ``sample(msg, t)`` -> (p, v, _): the trajectory as
+    the trackers follow it."""
     spec = LidarSpec()
     for k in range(41):  # a cell must stay occupied 3 s to trigger
-        t = 2.0 + 0.2 * k
+        t = t_begin + 0.2 * k
         for a, m in g0.items():
             p, v, _ = sample(m, t)
             pose = (float(p[0]), float(p[1]), float(np.arctan2(v[1], v[0])))
@@ -103,6 +112,45 @@ def _scan_until_replanned(session, team, sc, g0, got, sample):
         if all((a, 1) in got for a in g0):
             return t
     return None
+
+
+def test_a_goal_sequence_is_replanned_and_its_schedule_republished(make_service, client_session):
+    """replan_two_goals (two team goals, leaders r1, r2 then r1, r3; a box the map lacks on r1's route of leg 1)
+    through a replanning service: scans taken where leg 1's leaders are planned to be make the service replan leg
+    1 (the one running at the switch).  Every agent with a trajectory gets generation 1, equal to generation 0
+    before switch_t (1e-6 m, m/s; r2 follows in leg 1: its derived piece is derived again); r1's clears the box;
+    the leg schedule comes again as generation 1 with the leg times the trajectories have."""
+    team = "rs"
+    agents = ("r1", "r2", "r3")  # r4 leads in no leg: it has no trajectory
+    with _planned_replan_box(make_service, client_session, team, {"t0": 0.0}, "replan_two_goals", agents) as (svc, got):
+        rp = svc.replanner(team)
+        assert rp is not None and rp.leaders == ["r1", "r2", "r3"]
+        legs0 = got[("legs", 0)]
+        assert [lg.leaders for lg in legs0.legs] == [("r1", "r2"), ("r1", "r3")]
+        t1 = legs0.legs[1].t_start
+        sc = load_scenario("replan_two_goals")
+        g0 = {a: got[(a, 0)] for a in agents}
+        _scan_until_replanned(client_session, team, sc, {a: g0[a] for a in ("r1", "r3")}, got, _traj_sample,
+                              t_begin=t1)
+        assert wait_until(lambda: all((a, 1) in got for a in agents) and ("legs", 1) in got, 20.0), rp.events
+        ev = rp.events[-1]
+        assert ev["generation"] == 1 and ev["leg"] == 1 and ev["legs_replanned"] == [1], ev
+        for a in agents:
+            old, new = g0[a], got[(a, 1)]
+            assert new.switch_t is not None and new.switch_t > t1 and new.stamp == old.stamp
+            for t in np.linspace(0.0, new.switch_t, 40):
+                p0, v0, _ = _traj_sample(old, t)
+                p1, v1, _ = _traj_sample(new, t)
+                assert np.allclose(p0, p1, atol=1e-6) and np.allclose(v0, v1, atol=1e-6), (a, t)
+        _, _, tr0 = _traj_sample(g0["r1"], 0.0)
+        _, _, tr1 = _traj_sample(got[("r1", 1)], 0.0)
+        assert float(np.min(sc.world.distance(tr0.positions))) < 0        # generation 0 hits the box
+        assert float(np.min(sc.world.distance(tr1.positions))) > 0.105    # generation 1 clears it (r1's radius)
+        legs1 = got[("legs", 1)]
+        assert legs1.stamp == legs0.stamp and legs1.plan_id == legs0.plan_id
+        assert legs1.legs[1].t_end == pytest.approx(float(got[("r1", 1)].t[-1]), abs=1e-9)
+        assert legs1.legs[0].t_end == pytest.approx(legs1.legs[1].t_start, abs=1e-9)
+        assert [lg.leaders for lg in legs1.legs] == [lg.leaders for lg in legs0.legs]
 
 
 def _refined_sample(msg: AgentTrajectory, t: float):

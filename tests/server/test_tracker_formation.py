@@ -409,6 +409,40 @@ def test_leg_clock_waits_for_the_previous_goal():
     assert any(e["event"] == "leg_timeout" and e["leg"] == 1 for e in tr.events)
 
 
+def test_a_replanned_schedule_of_the_same_plan_replaces_the_old_one():
+    """A planned formation (replan_two_goals) runs its legs by the schedule's times.  A replan that moved leg 1
+    5 s later republishes the schedule as generation 1 of the same plan (same stamp): it replaces generation 0
+    and the leg change moves with it; generation 0 arriving late afterwards (a late-joiner reply) is ignored."""
+    from maps.scenario import load_scenario
+    from server.schema import RoleAssignment
+    from server.tracker import TeamClock, TrackerConfig
+
+    sc = load_scenario("replan_two_goals")
+    tr = Tracker(TrackerConfig(agent="r1", scenario="replan_two_goals", team=TEAM), scenario=sc,
+                 clock=TeamClock(epoch=0.0))
+    assert tr.formation_kind == "planned"
+    roles = {"r1": "L1", "r2": "L2", "r3": "F1", "r4": "F2"}
+    tr.offer_roles(RoleAssignment(team=TEAM, plan_id="p1", planner_id="q", stamp=1.0, roles=roles))
+    tr._rebuild_view()
+    fm = tr.formation
+    fm._team = TEAM
+
+    def legs(gen: int, t1: float) -> TeamLegs:
+        return TeamLegs(team=TEAM, plan_id="p1", planner_id="q", stamp=1.0, t0=100.0, generation=gen, legs=(
+            LegEntry(index=0, t_start=0.0, t_end=t1, leaders=("r1", "r2"), roles=roles, goal=(6.0, 3.0)),
+            LegEntry(index=1, t_start=t1, t_end=t1 + 30.0, leaders=("r1", "r3"), roles=roles, goal=(6.0, 7.8))))
+
+    fm.offer_legs(legs(0, 33.0))
+    tr._rebuild_view()
+    assert fm.leg_at(100.0 + 35.0)[0] == 1 and fm.leg_at(100.0 + 35.0)[2] == ("r1", "r3")
+    fm.offer_legs(legs(1, 38.0))
+    assert fm.schedule().generation == 1
+    assert fm.leg_at(100.0 + 35.0)[0] == 0 and fm.leg_at(100.0 + 38.5)[0] == 1
+    assert fm.plan_end(100.0) == pytest.approx(68.0)
+    fm.offer_legs(legs(0, 33.0))  # the old generation, late
+    assert fm.schedule().generation == 1 and fm.leg_at(100.0 + 35.0)[0] == 0
+
+
 def test_messages_round_trip_and_legs_from_a_document():
     d = Decision(t=3.0, seq=4, source="r1", leg=1, goal_index=1, goal=(2.0, 1.0), leaders=("r1", "r3"),
                  offsets={"r1": (0.5, 0.5), "r3": (-0.5, 0.5), "q1": (0.0, 0.0)}, neighbours={"q1": ("r1", "r3")},
