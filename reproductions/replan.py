@@ -205,7 +205,8 @@ class ReplanningLeaders(PlannedLeadersFormation):
 # ---------------------------------------------------------------------- runs
 def replanning_hook(sc, params: ReplanParams = ReplanParams(), *, plan_scenario=None):
     """``(ReplanningLeaders, plan outcome)`` for a planned scenario: what ``tvf sim`` and ``tvf bench e2e`` run
-    for a scenario with obstacles its map lacks (``world.unmapped``).  ``plan_scenario(scenario) -> outcome``
+    for a scenario with obstacles its map lacks (``world.unmapped``).  A goal sequence (several legs) is not
+    replanned here: its hook is the plain :class:`PlannedLeadersFormation` (the APF avoids what the map lacks).  ``plan_scenario(scenario) -> outcome``
     plans the leaders (the service's :func:`server.planning.plan_scenario`; :mod:`server.experiments.replan`
     binds it)."""
     return _hook(sc, "replan", params, plan_scenario)
@@ -224,12 +225,10 @@ def _hook(sc, mode: str, params: ReplanParams, plan_scenario):
     d = np.asarray(sc.goals[0], dtype=float) - starts.mean(axis=0)
     forward = d / max(float(np.hypot(*d)), 1e-9)
     shape = (lead[0], lead[1]) if len(lead) >= 2 else None
-    if mode == "replan":
-        if len(setup.legs) > 1:
-            raise ValueError(f"{sc.name} is a sequence of {len(setup.legs)} legs: tvf sim replans one-leg plans only; "
-                             f"a goal sequence is replanned by the planner service (tvf demo --scenario {sc.name}, "
-                             f"tvf serve --replan)")
+    if mode == "replan" and len(setup.legs) == 1:
         return ReplanningLeaders(sc, setup, result, params, shape_leaders=shape, forward=forward), out
+    # the known map, APF only, or a goal sequence (tvf sim replans one-leg plans; the planner service replans
+    # sequences: planner.sequence_replan): the plan as it is, tracked with the APF
     offsets = np.array([setup.offsets[a] for a in ids], dtype=float)
     trajs = {ids.index(a): result.trajectories[a] for a in setup.leaders}
     return PlannedLeadersFormation(offsets, trajs, shape_leaders=shape, forward=forward), out
