@@ -371,23 +371,30 @@ def test_leader_path_arc_length_and_trailing_point():
     assert q0 == pytest.approx((-1.0, 0.0), abs=1e-6)
 
 
-def test_leg_clock_waits_for_the_previous_goal():
-    """The leg clock (server.tracker.team): leg 1 does not begin at its planned start while the supervisor has
-    not seen the team reach goal 0; it begins when it has (the later legs' pieces then play Δ later, the
-    leaders hold leg 0's end meanwhile), and a goal that is never reached lets the next leg begin after
-    LEG_WAIT_S."""
+def _r1_with_roles(sc, name: str):
+    """``(tracker, its formation, roles)``: r1's tracker of the four-robot scenario ``sc`` with the roles of plan p1
+    (r1, r2 lead) taken."""
     from server.schema import RoleAssignment
     from server.tracker import TeamClock, TrackerConfig
-    from server.tracker.team import LEG_WAIT_S
 
-    sc = _scenario(three_goal_doc())
-    tr = Tracker(TrackerConfig(agent="r1", scenario="x", team=TEAM), scenario=sc, clock=TeamClock(epoch=0.0))
-    assert tr.formation_kind == "supervised"
+    tr = Tracker(TrackerConfig(agent="r1", scenario=name, team=TEAM), scenario=sc, clock=TeamClock(epoch=0.0))
     roles = {"r1": "L1", "r2": "L2", "r3": "F1", "r4": "F2"}
     tr.offer_roles(RoleAssignment(team=TEAM, plan_id="p1", planner_id="q", stamp=1.0, roles=roles))
     tr._rebuild_view()
     fm = tr.formation
     fm._team = TEAM
+    return tr, fm, roles
+
+
+def test_leg_clock_waits_for_the_previous_goal():
+    """The leg clock (server.tracker.team): leg 1 does not begin at its planned start while the supervisor has
+    not seen the team reach goal 0; it begins when it has (the later legs' pieces then play Δ later, the
+    leaders hold leg 0's end meanwhile), and a goal that is never reached lets the next leg begin after
+    LEG_WAIT_S."""
+    from server.tracker.team import LEG_WAIT_S
+
+    tr, fm, roles = _r1_with_roles(_scenario(three_goal_doc()), "x")
+    assert tr.formation_kind == "supervised"
     legs = TeamLegs(team=TEAM, plan_id="p1", planner_id="q", stamp=1.0, t0=100.0, legs=(
         LegEntry(index=0, t_start=0.0, t_end=10.0, leaders=("r1", "r2"), roles=roles, goal=(2.3, 0.0)),
         LegEntry(index=1, t_start=10.0, t_end=25.0, leaders=("r1", "r3"), roles=roles, goal=(2.3, 1.8)),
@@ -414,18 +421,9 @@ def test_a_replanned_schedule_of_the_same_plan_replaces_the_old_one():
     5 s later republishes the schedule as generation 1 of the same plan (same stamp): it replaces generation 0
     and the leg change moves with it; generation 0 arriving late afterwards (a late-joiner reply) is ignored."""
     from maps.scenario import load_scenario
-    from server.schema import RoleAssignment
-    from server.tracker import TeamClock, TrackerConfig
 
-    sc = load_scenario("replan_two_goals")
-    tr = Tracker(TrackerConfig(agent="r1", scenario="replan_two_goals", team=TEAM), scenario=sc,
-                 clock=TeamClock(epoch=0.0))
+    tr, fm, roles = _r1_with_roles(load_scenario("replan_two_goals"), "replan_two_goals")
     assert tr.formation_kind == "planned"
-    roles = {"r1": "L1", "r2": "L2", "r3": "F1", "r4": "F2"}
-    tr.offer_roles(RoleAssignment(team=TEAM, plan_id="p1", planner_id="q", stamp=1.0, roles=roles))
-    tr._rebuild_view()
-    fm = tr.formation
-    fm._team = TEAM
 
     def legs(gen: int, t1: float) -> TeamLegs:
         return TeamLegs(team=TEAM, plan_id="p1", planner_id="q", stamp=1.0, t0=100.0, generation=gen, legs=(
