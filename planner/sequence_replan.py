@@ -135,6 +135,17 @@ class SequenceReplanner:
                           planned={a: tr for a, tr in lg.result.trajectories.items()}, derived=dict(lg.derived))
                      for lg in sequence.legs]
 
+    @classmethod
+    def one_leg(cls, problem, result, **planner_options) -> "SequenceReplanner":
+        """The replanner of a one-leg plan: ``problem`` and :func:`planner.plan`'s ``result`` for it."""
+        trajs = {a.id: result.trajectories[a.id] for a in problem.agents}
+        t_end = max(float(tr.times[-1]) for tr in trajs.values())
+        t_start = min(float(tr.times[0]) for tr in trajs.values())
+        leg = LegResult(index=0, problems=(problem,), results=(result,), result=result, t_start=t_start, t_end=t_end)
+        seq = SequenceResult(status=result.status, message=result.message, legs=(leg,), n_legs=1, trajectories=trajs,
+                             planned_legs={a: (0,) for a in trajs}, derived_legs={})
+        return cls(seq, **planner_options)
+
     # ------------------------------------------------------------------ the plan
     def leg_at(self, t: float) -> int:
         """Index of the leg running at plan time ``t``: the last with ``t_start <= t`` (leg 0 before the start)."""

@@ -12,7 +12,9 @@ formation) with a replanning formation hook, :class:`ReplanningLeaders`:
   around its plan — a replan is asked for, at most one per ``min_interval_s`` (no storm from noisy scans);
 * the :class:`planner.replan.IncrementalPlanner` (iSAM2) replans from a switch time ``switch_lead_s`` ahead
   (the trajectories match there in position and velocity), falling back to a batch replan with the global
-  route search when the incremental solution stays in collision; the hook swaps the leaders' references.
+  route search when the incremental solution stays in collision; the hook swaps the leaders' references.  A
+  goal sequence is replanned leg by leg (:class:`planner.sequence_replan.SequenceReplanner`: the running leg,
+  and the later legs the new obstacle is near; later legs move with a leg that ends later).
 
 Per scenario three runs: **replan** (above), **known map** (the obstacles in the planner's map from the
 start: the reference time) and **APF only** (the original plan tracked with the APF and no replanning).
@@ -34,7 +36,7 @@ from controllers.formation_loop import PlannedLeadersFormation
 
 __all__ = ["ReplanParams", "ReplanningLeaders", "CASES", "replanning_hook", "run_case", "bench", "markdown_table"]
 
-CASES = ("replan_box", "replan_gap_closed", "replan_wall", "replan_person")
+CASES = ("replan_box", "replan_gap_closed", "replan_wall", "replan_person", "replan_two_goals")
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -70,10 +72,10 @@ class ReplanningLeaders(PlannedLeadersFormation):
     needs_points = False
 
     def __init__(self, scenario, setup, result, params: ReplanParams = ReplanParams(), *, shape_leaders=None,
-                 forward=None):
+                 forward=None, sequence=None, derive=None):
         from maps.live_map import LiveMap
         from maps.raycast import LidarSpec, RayCaster
-        from planner.replan import IncrementalPlanner
+        from planner.sequence_replan import SequenceReplanner
 
         ids = scenario.ids
         self.agent_ids = list(setup.problem.agents[i].id for i in range(len(setup.problem.agents)))
@@ -88,9 +90,12 @@ class ReplanningLeaders(PlannedLeadersFormation):
         self.caster = RayCaster(scenario.world)  # the true world: what the LiDARs see
         self.live = LiveMap.from_world(scenario.map_world, scenario.resolution)
         self.live.sdf()
-        self.planner = IncrementalPlanner(setup.problem, result)
+        # a goal sequence (``sequence`` with the plan's ``derive``): leg by leg; one leg: the problem and its result
+        self.planner = (SequenceReplanner(sequence, derive=derive) if sequence is not None and len(sequence.legs) > 1
+                        else SequenceReplanner.one_leg(setup.problem, result))
+        self.planner.prepare(0.0)
         self.ground = np.array([a.type != "crazyflie" for a in scenario.agents])
-        self.radius = {ag.id: float(ag.radius) for ag in setup.problem.agents}
+        self.radius = {ag.id: float(ag.radius) for ag in scenario.agents}
         self.trigger_m = params.trigger_m if params.trigger_m is not None else 0.5 * float(setup.problem.params.epsilon)
         self.events: list[dict] = []
         self.pending: list = []   # changed boxes since the last replan
@@ -132,15 +137,17 @@ class ReplanningLeaders(PlannedLeadersFormation):
         if off and why is None:
             why = "tube"
         if why is None or t - self._last_replan < self.params.min_interval_s:
+            self.planner.prepare(t)  # the running leg's graph, between replans
             return
         self._replan(t, w0, why, X if off else None)
 
     def _near_obstacle(self, t: float) -> bool:
-        """A leader's remaining trajectory passes within trigger_m (beyond its radius) of a persistent observed cell."""
+        """A leader's remaining trajectory (the planned pieces of the legs to come) passes within trigger_m (beyond its
+        radius) of a persistent observed cell."""
         from maps.live_map import first_approach
 
         p = self.params
-        tracks = ((self.trajectories[int(i)], self.radius[self.ids[int(i)]]) for i in self.leaders)
+        tracks = ((tr, self.radius[a]) for a, tr in self.planner.planned_pieces(t))
         return first_approach(self.live, tracks, t, step=p.horizon_check_s, persist_s=p.persist_s,
                               trigger_m=self.trigger_m) is not None
 
@@ -148,7 +155,10 @@ class ReplanningLeaders(PlannedLeadersFormation):
         out = {}
         if t >= self.end_time:  # the plan has ended: nothing left to replan
             return out
+        lead = set(self.planner.leaders(self.planner.leg_at(t)))  # who is planned in the leg running now
         for i in self.leaders:
+            if self.ids[int(i)] not in lead:
+                continue  # a derived piece here: a replan would not start from this agent's state
             p, v, _ = self.trajectories[int(i)].sample(t)
             if float(np.hypot(*(X[int(i)] - np.asarray(p)[:2]))) > self.params.tube_m:
                 out[int(i)] = (X[int(i)], np.asarray(v)[:2])
@@ -168,33 +178,43 @@ class ReplanningLeaders(PlannedLeadersFormation):
                 p, v, _ = self.trajectories[int(i)].sample(t_sw)
                 states[self.ids[int(i)]] = np.concatenate([X[int(i)], np.asarray(v)[:2]])
         regions = np.asarray(self.pending, dtype=float).reshape(-1, 4) if self.pending else None
-        res = self.planner.replan(sdf, t_switch=t_sw, regions=regions, states=states, max_updates=self.params.max_updates)
+        res = self.planner.replan(sdf, t_switch=t_sw, regions=regions, states=states, max_updates=self.params.max_updates,
+                                  trigger_m=self.trigger_m)
         latency = time.perf_counter() - w0
         ev = {"t": round(t, 3), "why": why, "mode": res.mode, "status": str(res.status.value), "t_switch": res.t_switch,
               "replan_ms": round(1e3 * res.time_s, 2), "latency_ms": round(1e3 * latency, 2),
-              "updates": res.updates, "factors_replaced": res.factors_replaced,
+              "updates": res.updates, "factors_replaced": sum(r.factors_replaced for r in res.results.values()),
               "switch_error_m": res.switch_error_m, "switch_error_m_s": res.switch_error_m_s,
               "min_clearance_m": round(res.min_clearance_m, 4) if math.isfinite(res.min_clearance_m) else None}
-        if self.params.measure_batch and res.mode != "none":
-            k = res.k_switch
-            agents = tuple(dataclasses.replace(ag, start=res.trajectories[ag.id].states[k, :2],
-                                               start_velocity=res.trajectories[ag.id].states[k, 2:])
-                           for ag in self.problem.agents)
-            sub = dataclasses.replace(self.problem, sdf=sdf, agents=agents,
-                                      params=dataclasses.replace(self.problem.params, time_scaling=False))
-            b0 = time.perf_counter()
-            try:
-                plan(sub)
+        if len(self.planner.legs) > 1:
+            ev.update(leg=res.leg, legs_replanned=list(res.legs_replanned), shift_s=round(res.shift_s, 4))
+        if self.params.measure_batch and res.legs_replanned:
+            # the batch planner on every replanned leg, from the same switch states on the same field
+            b0, err = time.perf_counter(), None
+            for i in res.legs_replanned:
+                rr, prob = res.results[i], self.planner.legs[i].problem
+                k = rr.k_switch
+                agents = tuple(dataclasses.replace(ag, start=rr.trajectories[ag.id].states[k, :2],
+                                                   start_velocity=rr.trajectories[ag.id].states[k, 2:])
+                               for ag in prob.agents)
+                sub = dataclasses.replace(prob, sdf=sdf, agents=agents,
+                                          params=dataclasses.replace(prob.params, time_scaling=False))
+                try:
+                    plan(sub)
+                except PlannerError as exc:  # the batch planner refuses this start / goal on this map: no figure
+                    err = str(exc)
+            if err is None:
                 ev["batch_ms"] = round(1e3 * (time.perf_counter() - b0), 2)
-            except PlannerError as exc:  # the batch planner refuses this start / goal on this map: no figure
-                ev["batch_error"] = str(exc)
-        self.planner.prepare()  # after a batch fallback: the new plan's graph, off the latency (as the service does)
+            else:
+                ev["batch_error"] = err
+        self.planner.prepare(t)  # after a batch fallback: the new plan's graph, off the latency (as the service does)
         self.events.append(ev)
         self._last_replan = t
         if res.succeeded:
             self.pending = []
-            self.set_trajectories({self.ids.index(a): tr for a, tr in res.trajectories.items()})
-            self.end_time = max(self.end_time, max(float(tr.times[-1]) for tr in res.trajectories.values()))
+            mine = {a: tr for a, tr in res.trajectories.items() if a in self.agent_ids}  # this hook's leaders
+            self.set_trajectories({self.ids.index(a): tr for a, tr in mine.items()})
+            self.end_time = max(self.end_time, max(float(tr.times[-1]) for tr in mine.values()))
 
     def report(self) -> dict:
         out = super().report()
@@ -205,8 +225,8 @@ class ReplanningLeaders(PlannedLeadersFormation):
 # ---------------------------------------------------------------------- runs
 def replanning_hook(sc, params: ReplanParams = ReplanParams(), *, plan_scenario=None):
     """``(ReplanningLeaders, plan outcome)`` for a planned scenario: what ``tvf sim`` and ``tvf bench e2e`` run
-    for a scenario with obstacles its map lacks (``world.unmapped``).  A goal sequence (several legs) is not
-    replanned here: its hook is the plain :class:`PlannedLeadersFormation` (the APF avoids what the map lacks).  ``plan_scenario(scenario) -> outcome``
+    for a scenario with obstacles its map lacks (``world.unmapped``); a goal sequence is replanned leg by leg
+    (:class:`planner.sequence_replan.SequenceReplanner`, with the outcome's ``derive``).  ``plan_scenario(scenario) -> outcome``
     plans the leaders (the service's :func:`server.planning.plan_scenario`; :mod:`server.experiments.replan`
     binds it)."""
     return _hook(sc, "replan", params, plan_scenario)
@@ -225,10 +245,9 @@ def _hook(sc, mode: str, params: ReplanParams, plan_scenario):
     d = np.asarray(sc.goals[0], dtype=float) - starts.mean(axis=0)
     forward = d / max(float(np.hypot(*d)), 1e-9)
     shape = (lead[0], lead[1]) if len(lead) >= 2 else None
-    if mode == "replan" and len(setup.legs) == 1:
-        return ReplanningLeaders(sc, setup, result, params, shape_leaders=shape, forward=forward), out
-    # the known map, APF only, or a goal sequence (tvf sim replans one-leg plans; the planner service replans
-    # sequences: planner.sequence_replan): the plan as it is, tracked with the APF
+    if mode == "replan":
+        return ReplanningLeaders(sc, setup, result, params, shape_leaders=shape, forward=forward,
+                                 sequence=out.sequence, derive=getattr(out, "derive", None)), out
     offsets = np.array([setup.offsets[a] for a in ids], dtype=float)
     trajs = {ids.index(a): result.trajectories[a] for a in setup.leaders}
     return PlannedLeadersFormation(offsets, trajs, shape_leaders=shape, forward=forward), out

@@ -263,6 +263,11 @@ class PlanOutcome:
     sequence: SequenceResult | None = None
     """per-leg results."""
 
+    def derive(self, agent_id: str, leg: LegResult) -> Trajectory:
+        """``agent_id``'s piece in ``leg`` (where it follows), derived as the plan derived it (:func:`derive_follower`):
+        the ``derive`` callback of :class:`planner.sequence_replan.SequenceReplanner`."""
+        return derive_follower(self.setup, agent_id, leg)
+
 
 def select_leader_slots(offsets: np.ndarray, centre, goal) -> tuple[np.ndarray, str]:
     """Indices of the leader slots and which rule chose them."""

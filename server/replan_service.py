@@ -137,8 +137,6 @@ class TeamReplanner:
         from maps.live_map import LiveMap
         from planner.sequence_replan import SequenceReplanner
 
-        from .planning import derive_follower
-
         self.session, self.keys, self.team, self.plan_id, self.planner_id = session, keys, team, plan_id, planner_id
         self.settings = settings
         self.publish = publish
@@ -152,7 +150,7 @@ class TeamReplanner:
         self.live = LiveMap.from_world(scenario.map_world, scenario.resolution)
         self.live.sdf()
         setup = outcome.setup
-        self.planner = SequenceReplanner(outcome.sequence, derive=lambda a, leg: derive_follower(setup, a, leg))
+        self.planner = SequenceReplanner(outcome.sequence, derive=outcome.derive)
         self.planner.prepare(0.0)  # the first leg's graph now, not on the first replan's latency path
         self.leaders = list(dict.fromkeys(a for k in range(len(self.planner.legs)) for a in self.planner.leaders(k)))
         self.radius = {a.id: float(a.radius) for a in scenario.agents}

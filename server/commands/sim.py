@@ -31,7 +31,6 @@ metrics, and ``--plot`` the snapshot, shape-error and ζ/height figures.
 from __future__ import annotations
 
 import argparse
-import sys
 from pathlib import Path
 
 
@@ -242,13 +241,10 @@ def run(args) -> int:
 
             fhook = formation_hook_from_scenario(sc, seed=args.seed or 0)
         elif fmode == "planned" and sc.discovers:  # obstacles the map lacks: replanned from the LiDAR (iSAM2)
-            from server.experiments.replan import ReplanningLeaders, replanning_hook
+            from server.experiments.replan import replanning_hook
 
             with busy(f"planning the leaders of {sc.name} (GPMP2; replanned as the LiDAR sees more)", delay_s=0.0):
                 fhook, _info = replanning_hook(sc)
-            if not isinstance(fhook, ReplanningLeaders):  # a goal sequence
-                print(f"tvf sim: {sc.name} is a goal sequence: tvf sim does not replan it (the APF avoids what its "
-                      f"map lacks); tvf demo --scenario {sc.name} replans it in the planner service", file=sys.stderr)
         elif fmode == "planned":
             from server.sim_hooks import planned_hook
 

@@ -26,6 +26,22 @@ def test_box_the_map_did_not_have_is_seen_and_planned_around():
     assert row["min_clearance_m"] > 0.05
 
 
+def test_a_goal_sequence_is_replanned_leg_by_leg_in_the_closed_loop():
+    """replan_two_goals in tvf sim's closed loop: the box on r1's route of leg 2 is seen and planned around (leg 1,
+    0-based, replanned; the leg schedule moves by the replan's shift), the team reaches both goals without a
+    collision; the same plan tracked with the APF alone collides (the box is on the route).  dt 0.05 s keeps the
+    test short (same loop)."""
+    row = run_case("replan_two_goals", "replan", dt=0.05)
+    assert row["reached"] and row["collisions"] == 0, row
+    ev = row["replan_events"]
+    assert ev and all(e["status"] == "SUCCEEDED" for e in ev), ev
+    assert any(1 in e["legs_replanned"] for e in ev), ev
+    for e in ev:
+        assert e["switch_error_m"] <= 1e-6 and e["switch_error_m_s"] <= 1e-6
+    apf = run_case("replan_two_goals", "apf_only", dt=0.05)
+    assert not (apf["reached"] and apf["collisions"] == 0), apf
+
+
 def _hook_for(name, **prm):
     from server.planning import plan_scenario
 
