@@ -5,7 +5,9 @@ them), chained end to start.  :class:`SequenceReplanner` keeps that structure li
 
 * the **switch leg** — the leg running at the switch time — is replanned with its leg's
   :class:`~planner.replan.IncrementalPlanner` from the switch (its module docstring: iSAM2, the reroute and
-  the batch fallback), built on first use (:meth:`SequenceReplanner.prepare` builds it off the latency path);
+  the batch fallback), built on first use (:meth:`SequenceReplanner.prepare` builds it off the latency path):
+  always in a one-leg plan or when one of its agents gives its own switch state (off its tube), otherwise when
+  its pieces from the switch on pass closer than ``trigger_m`` to an obstacle of the new field;
 * every **later leg** whose planned pieces now pass closer than ``trigger_m`` (beyond the body radius; the
   planner's ε/2 by default, the service's trigger) to an obstacle of the new field is replanned too, from its
   own start (the switch at its first support: the start stays where the earlier leg ends);
@@ -53,7 +55,8 @@ class SequenceReplanResult(Outcome):
     trajectories: dict
     """{agent id: Trajectory} over the whole sequence: the old plan up to ``t_switch``, the new one after."""
     mode: str
-    """The switch leg's :attr:`ReplanResult.mode` (``none``: it was not changed)."""
+    """The :attr:`ReplanResult.mode` of the first leg replanned (the switch leg when it was); ``none``: no leg
+    changed."""
     t_switch: float
     """[s] plan time at which the trackers change to the new trajectories."""
     leg: int
@@ -193,8 +196,8 @@ class SequenceReplanner:
         return lg.planner
 
     def prepare(self, t: float | None = None) -> bool:
-        """Off the latency path: build the planner of the leg running at plan time ``t`` (when given) and the graph
-        a batch fallback left waiting; planners of legs that ended before ``t`` are dropped (their pieces kept).
+        """Off the latency path: build the planners of the leg running at plan time ``t`` (when given) and of the next
+        leg, and the graph a batch fallback left waiting; planners of legs that ended before ``t`` are dropped (their pieces kept).
         Returns whether it did anything."""
         did = False
         for lg in self.legs:
@@ -203,11 +206,12 @@ class SequenceReplanner:
                 did = True
             elif lg.planner is not None:
                 did |= lg.planner.prepare()
-        if t is not None:
-            lg = self.legs[self.leg_at(t)]
-            if lg.planner is None:
-                self._planner(lg)
-                did = True
+        if t is not None:  # the running leg and the next (a trigger may be about it)
+            k = self.leg_at(t)
+            for lg in self.legs[k:k + 2]:
+                if lg.planner is None:
+                    self._planner(lg)
+                    did = True
         return did
 
     # ------------------------------------------------------------------ replanning
@@ -227,10 +231,16 @@ class SequenceReplanner:
                 later.shift(dt)
         return dt
 
-    def _needs_replan(self, lg: _Leg, sdf, trigger_m: float | None) -> bool:
-        """Whether a later leg's planned pieces come closer than the trigger distance to an obstacle of ``sdf``."""
+    def _needs_replan(self, lg: _Leg, sdf, trigger_m: float | None, t_from: float | None = None) -> bool:
+        """Whether the leg's planned pieces (from the support at ``t_from`` on, when given) come closer than the
+        trigger distance to an obstacle of ``sdf``."""
         prob = dataclasses.replace(lg.problem, sdf=sdf)
-        clear, _, _ = dense_check(prob, lg.planned, prob.params.dense_check_step)
+        own = lg.planned
+        if t_from is not None:
+            own = {a: _from(tr, t_from) for a, tr in own.items()}
+            if any(len(tr.times) < 2 for tr in own.values()):
+                return False
+        clear, _, _ = dense_check(prob, own, prob.params.dense_check_step)
         trig = trigger_m if trigger_m is not None else 0.5 * float(prob.params.epsilon)
         return min(clear.values()) < max(trig, float(prob.params.collision_margin))
 
@@ -246,19 +256,22 @@ class SequenceReplanner:
         lg = self.legs[k]
         mine = set(self.leaders(k))
         st = {a: v for a, v in (states or {}).items() if a in mine} or None
-        ip = self._planner(lg)
-        res = ip.replan(sdf, t_switch=t_switch, states=st, regions=regions, max_updates=max_updates, tol=tol,
-                        fallback=fallback, cancel=cancel)
-        results = {k: res}
-        if not res.succeeded:
-            return SequenceReplanResult(status=res.status, trajectories=old, mode=res.mode, t_switch=res.t_switch,
-                                        leg=k, results=results, updates=res.updates, leg_times=self.leg_times(),
-                                        time_s=time.perf_counter() - t0,
-                                        message=self._named(k, res.message))
-        replanned, failed, shift = [], [], 0.0
-        if res.mode != "none":
-            shift += self._apply(lg, res)
-            replanned.append(k)
+        t_s = self.switch_time(t_switch)
+        results, replanned, failed, shift = {}, [], [], 0.0
+        # the switch leg: always when it is the only leg (or an agent of it gives its own switch state); in a
+        # sequence only when its remaining pieces come near an obstacle (the trigger may be about a later leg)
+        if len(self.legs) == 1 or st is not None or self._needs_replan(lg, sdf, trigger_m, t_from=t_s):
+            res = self._planner(lg).replan(sdf, t_switch=t_switch, states=st, regions=regions, max_updates=max_updates,
+                                           tol=tol, fallback=fallback, cancel=cancel)
+            results[k] = res
+            if not res.succeeded:
+                return SequenceReplanResult(status=res.status, trajectories=old, mode=res.mode, t_switch=res.t_switch,
+                                            leg=k, results=results, updates=res.updates, leg_times=self.leg_times(),
+                                            time_s=time.perf_counter() - t0, message=self._named(k, res.message))
+            t_s = res.t_switch
+            if res.mode != "none":
+                shift += self._apply(lg, res)
+                replanned.append(k)
         for later in self.legs[k + 1:]:
             if not self._needs_replan(later, sdf, trigger_m):
                 continue
@@ -271,12 +284,14 @@ class SequenceReplanner:
             elif not rj.succeeded:
                 failed.append(later.index)
         new = self.trajectories()
-        ep, ev = _switch_error(old, new, res.t_switch)
+        ep, ev = _switch_error(old, new, t_s)
         clear = min((r.min_clearance_m for i, r in results.items() if i in replanned), default=math.inf)
-        msg = "; ".join(self._named(i, results[i].message) for i in replanned) or self._named(k, res.message)
+        msg = "; ".join(self._named(i, results[i].message) for i in replanned) or (
+            self._named(k, results[k].message) if k in results else "no leg comes near an obstacle of the new map")
         if failed:
             msg += "; not replanned (old pieces kept): " + "; ".join(self._named(i, results[i].message) for i in failed)
-        return SequenceReplanResult(status=res.status, trajectories=new, mode=res.mode, t_switch=res.t_switch, leg=k,
+        mode = results[replanned[0]].mode if replanned else (results[k].mode if k in results else "none")
+        return SequenceReplanResult(status=PlanStatus.SUCCEEDED, trajectories=new, mode=mode, t_switch=t_s, leg=k,
                                     legs_replanned=tuple(replanned), failed_legs=tuple(failed), shift_s=shift,
                                     leg_times=self.leg_times(), results=results,
                                     updates=sum(r.updates for r in results.values()), time_s=time.perf_counter() - t0,
@@ -284,6 +299,12 @@ class SequenceReplanner:
 
     def _named(self, k: int, message: str) -> str:
         return message if len(self.legs) == 1 else f"leg {k} of {len(self.legs)}: {message}"
+
+
+def _from(tr: Trajectory, t: float) -> Trajectory:
+    """``tr`` from its support at or before ``t`` on."""
+    i = max(int(np.searchsorted(tr.times, t + 1e-9)) - 1, 0)
+    return Trajectory(agent_id=tr.agent_id, times=tr.times[i:], states=tr.states[i:], role=tr.role)
 
 
 def _joined(old: Trajectory, new: Trajectory) -> Trajectory:

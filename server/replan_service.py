@@ -294,7 +294,7 @@ class TeamReplanner:
               "leg": res.leg, "legs_replanned": list(res.legs_replanned), "shift_s": round(res.shift_s, 4)}
         if res.failed_legs:
             ev["failed_legs"] = list(res.failed_legs)
-        if res.succeeded and res.mode != "none":
+        if res.succeeded and res.legs_replanned:
             self.pending_boxes = []
             self._last_switch = float(res.t_switch)
             self.generation += 1

@@ -57,8 +57,8 @@ def _margin(prob, sdf):
 
 
 def test_a_box_on_a_later_leg_is_replanned_from_the_running_leg(two_legs):
-    """A box on L1's route in leg 1 while the team drives leg 0: leg 1 is replanned too (its pieces came within the
-    trigger distance), leg 0's plan before the switch is unchanged (1e-9), the new leg 1 clears the box by the
+    """A box on L1's route in leg 1 while the team drives leg 0: leg 1 is replanned (its pieces came within the
+    trigger distance), leg 0 is not (nothing new near it) and is unchanged before the switch (1e-9), the new leg 1 clears the box by the
     planner's margin, the follower's leg-1 piece is derived again from the new leaders, and the legs meet (the
     second starts at the first's end state: 1e-4 m, m/s — the goal prior's σ)."""
     seq, _ = two_legs
@@ -69,7 +69,8 @@ def test_a_box_on_a_later_leg_is_replanned_from_the_running_leg(two_legs):
     t_sw = 0.5 * seq.legs[0].t_end
     out = sr.replan(sdf1, t_switch=t_sw, regions=[[8.7, 3.4, 9.3, 4.0]])
     assert out.succeeded and out.leg == 0, out.message
-    assert 1 in out.legs_replanned and not out.failed_legs
+    assert out.legs_replanned == (1,) and not out.failed_legs  # leg 0 passes nowhere near the box: left as it is
+    assert 0 not in out.results and out.mode == "incremental"
     assert out.shift_s == pytest.approx(0.0, abs=1e-9)  # incremental: the leg keeps its horizon
     assert out.leg_times[1] == pytest.approx((seq.legs[1].t_start, seq.legs[1].t_end))
     new = out.trajectories
