@@ -170,10 +170,11 @@ class IncrementalPlanner:
     """
 
     def __init__(self, problem: PlanProblem, result: PlanResult, *, relinearize_threshold: float = 0.01,
-                 reanchor_fraction: float = REANCHOR_FRACTION):
+                 reanchor_fraction: float = REANCHOR_FRACTION, t_offset: float = 0.0):
         self._threshold = float(relinearize_threshold)
         self._reanchor_fraction = float(reanchor_fraction)
         self._pending = None
+        self._next_offset = float(t_offset)  # [s] plan time of the result's time 0
         self._start(problem, result)
 
     def prepare(self) -> bool:

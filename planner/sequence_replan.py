@@ -29,6 +29,7 @@ import dataclasses
 import math
 import time
 from dataclasses import dataclass, field
+from types import SimpleNamespace
 from typing import Callable
 
 import numpy as np
@@ -132,6 +133,7 @@ class SequenceReplanner:
                                           f"replanning it needs the derive callback it was planned with")
         self._derive = derive
         self._options = dict(planner_options)
+        self._t_prepared = -math.inf
         self.roles = {a: tr.role for a, tr in sequence.trajectories.items()}
         self.agents = tuple(sequence.trajectories)
         self.legs = [_Leg(index=lg.index, source=lg, t_start=float(lg.t_start), t_end=float(lg.t_end),
@@ -190,9 +192,30 @@ class SequenceReplanner:
         return float(times[min(i, len(times) - 1)])
 
     def _planner(self, lg: _Leg) -> IncrementalPlanner:
+        """The leg's planner, built on first use from its pieces.  Pieces a batch fallback replanned change their
+        support spacing at the switch: the graph then starts at the last change (the agents' states there its
+        start, held by the switch prior), as the fallback's own graph did."""
         if lg.planner is None:
-            res = dataclasses.replace(lg.source.result, trajectories=dict(lg.planned))
-            lg.planner = IncrementalPlanner(lg.problem, res, **self._options)
+            first = next(iter(lg.planned.values()))
+            d = np.diff(np.asarray(first.times, dtype=float))
+            changes = np.flatnonzero(np.abs(d - d[-1]) > 1e-9 * max(1.0, abs(float(d[-1]))))
+            j = int(changes[-1]) + 1 if changes.size else 0
+            if j == 0:
+                res = dataclasses.replace(lg.source.result, trajectories=dict(lg.planned))
+                lg.planner = IncrementalPlanner(lg.problem, res, **self._options)
+            else:
+                prob = lg.problem
+                dim = prob.dim
+                agents = tuple(dataclasses.replace(ag, start=lg.planned[ag.id].states[j, :dim],
+                                                   start_velocity=lg.planned[ag.id].states[j, dim:])
+                               for ag in prob.agents)
+                t_j = float(first.times[j])
+                tail = {a: Trajectory(agent_id=a, times=tr.times[j:] - t_j, states=tr.states[j:], role=tr.role)
+                        for a, tr in lg.planned.items()}
+                prob = dataclasses.replace(prob, agents=agents, initial=None,
+                                           params=IncrementalPlanner._switch_prior(prob.params))
+                lg.planner = IncrementalPlanner(prob, SimpleNamespace(trajectories=tail), t_offset=t_j,
+                                                **self._options)
         return lg.planner
 
     def prepare(self, t: float | None = None) -> bool:
@@ -200,6 +223,8 @@ class SequenceReplanner:
         leg, and the graph a batch fallback left waiting; planners of legs that ended before ``t`` are dropped (their pieces kept).
         Returns whether it did anything."""
         did = False
+        if t is not None:  # by the latest time asked for: a late scan's older time builds nothing again
+            self._t_prepared = t = max(t, self._t_prepared)
         for lg in self.legs:
             if lg.planner is not None and t is not None and lg.t_end < t:
                 lg.planner = None

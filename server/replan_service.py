@@ -206,8 +206,12 @@ class TeamReplanner:
                 try:
                     self.step(batch)
                 except Exception as exc:  # never let a bad scan end the team's replanning
+                    from planner.errors import PlannerError
+
                     self.stats["failed"] += 1
-                    log.warning("replanning of team %s: %s: %s", self.team, type(exc).__name__, exc)
+                    # the planner refusing an input is said in a line; anything else is a bug: its traceback too
+                    log.warning("replanning of team %s: %s: %s", self.team, type(exc).__name__, exc,
+                                exc_info=not isinstance(exc, PlannerError))
 
     def plan_time(self, t_team: float) -> float | None:
         """Plan time (the trajectories' clock) of team time ``t_team``; None while the clock is unknown."""

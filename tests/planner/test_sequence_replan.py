@@ -187,3 +187,35 @@ def test_a_second_replan_after_the_leg_graph_started_anew_keeps_the_whole_leg(tw
         tt = np.linspace(0.0, second.t_switch - 1e-6, 40)
         assert np.allclose(before[a].sample(tt)[0], tr.sample(tt)[0], atol=1e-9, rtol=0), a
     assert second.switch_error_m <= 1e-9 and second.switch_error_m_s <= 1e-9
+
+
+def test_a_leg_the_batch_planner_replanned_is_built_again_from_its_pieces(two_legs, monkeypatch):
+    """A batch fallback changes the leg's support spacing at the switch.  A planner built again from those pieces
+    (its graph dropped: SequenceReplanner.prepare drops the graphs of ended legs) starts at the last spacing
+    change, and replans as any: the plan before the new switch unchanged (1e-9), the new box cleared."""
+    seq, _ = two_legs
+    monkeypatch.setattr(IncrementalPlanner, "_reroute", lambda self, *a, **k: None)  # straight to the batch planner
+    sr = SequenceReplanner(seq, derive=_derive)
+    T0 = seq.legs[0].t_end
+    wall = Rectangle(center=[3.5, 3.0], size=[0.3, 3.0])
+    first = sr.replan(_world(wall), t_switch=0.15 * T0, regions=[[3.35, 1.5, 3.65, 4.5]])
+    assert first.succeeded and first.mode == "batch", first.message
+    d = np.diff(sr.legs[0].planned["L1"].times)
+    assert np.ptp(d) > 1e-3  # two spacings: the old plan's to the switch, the batch plan's after
+    monkeypatch.undo()
+    sr.prepare(first.t_switch)
+    sr.legs[0].planner = None  # as if dropped
+    before = sr.trajectories()
+    t2 = first.t_switch + 0.5 * (first.leg_times[0][1] - first.t_switch)
+    box = Rectangle(center=list(np.asarray(before["L2"].sample(t2 + 4.0)[0]) + [0.0, -0.2]), size=[0.4, 0.4])
+    second = sr.replan(_world(wall, box), t_switch=t2)
+    assert second.succeeded and second.legs_replanned and second.legs_replanned[0] == 0, second.message
+    assert sr.legs[0].planner.t_offset == pytest.approx(first.t_switch)  # the graph starts at the spacing change
+    tt = np.linspace(0.0, second.t_switch - 1e-6, 40)
+    for a in ("L1", "L2", "F"):
+        assert np.allclose(before[a].sample(tt)[0], second.trajectories[a].sample(tt)[0], atol=1e-9, rtol=0), a
+    prob = dataclasses.replace(seq.legs[0].problems[0], sdf=_world(wall, box))
+    leg0 = {a: Trajectory(agent_id=a, times=tr.times[tr.times <= second.leg_times[0][1] + 1e-9],
+                          states=tr.states[tr.times <= second.leg_times[0][1] + 1e-9])
+            for a, tr in second.trajectories.items() if a in ("L1", "L2")}
+    assert min(dense_check(prob, leg0)[0].values()) >= _margin(prob, prob.sdf)
