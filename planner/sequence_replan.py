@@ -183,6 +183,23 @@ class SequenceReplanner:
             if lg.t_end > t_from:
                 yield from lg.planned.items()
 
+    def off_tube(self, observations, tube_m: float) -> dict:
+        """{agent id: (position (2,), planned velocity (2,))} of the observed agents farther than ``tube_m`` [m] from
+        where the plan has them (the replan trigger "a team member left a tube around its plan").  ``observations``:
+        ``(agent id, plan time, (x, y))``; only agents planned in the leg running at that time count (a follower
+        does not drive its derived piece)."""
+        out = {}
+        for a, t, xy in observations:
+            lg = self.legs[self.leg_at(t)]
+            tr = lg.planned.get(a)
+            if tr is None:
+                continue
+            p, v, _ = tr.sample(t)
+            xy = np.asarray(xy, dtype=float)[:2]
+            if float(np.hypot(*(xy - np.asarray(p, dtype=float)[:2]))) > tube_m:
+                out[a] = (xy, np.asarray(v, dtype=float)[:2])
+        return out
+
     def switch_time(self, t_switch: float) -> float:
         """[s] the support time :meth:`replan` switches at when asked for ``t_switch`` (the switch leg's first
         support time at or after it; the plan's last when it ends before)."""

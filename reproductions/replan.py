@@ -152,17 +152,10 @@ class ReplanningLeaders(PlannedLeadersFormation):
                               trigger_m=self.trigger_m) is not None
 
     def _off_tube(self, t: float, X: np.ndarray) -> dict:
-        out = {}
+        """{agent: (position, planned velocity)} of the hook's leaders off their tube now (none after the plan)."""
         if t >= self.end_time:  # the plan has ended: nothing left to replan
-            return out
-        lead = set(self.planner.leaders(self.planner.leg_at(t)))  # who is planned in the leg running now
-        for i in self.leaders:
-            if self.ids[int(i)] not in lead:
-                continue  # a derived piece here: a replan would not start from this agent's state
-            p, v, _ = self.trajectories[int(i)].sample(t)
-            if float(np.hypot(*(X[int(i)] - np.asarray(p)[:2]))) > self.params.tube_m:
-                out[int(i)] = (X[int(i)], np.asarray(v)[:2])
-        return out
+            return {}
+        return self.planner.off_tube(((self.ids[int(i)], t, X[int(i)]) for i in self.leaders), self.params.tube_m)
 
     # ------------------------------------------------------------------ replanning
     def _replan(self, t: float, w0: float, why: str, X) -> None:

@@ -262,19 +262,10 @@ class TeamReplanner:
                               t_from, step=st.horizon_check_s, persist_s=st.persist_s, trigger_m=self.trigger_m)
 
     def _off_tube(self, scans, tp: float) -> dict | None:
-        trajs = self.planner.trajectories()
-        out = {}
-        for s in scans:
-            tr = trajs.get(s.agent)
-            if tr is None:
-                continue
-            ps = self.plan_time(s.t)
-            if s.agent not in self.planner.leaders(self.planner.leg_at(ps)):
-                continue  # it follows in this leg: its derived piece is not what it drives
-            p, v, _ = tr.sample(ps)
-            if float(np.hypot(s.x - p[0], s.y - p[1])) > self.settings.tube_m:
-                out[s.agent] = np.array([s.x, s.y, v[0], v[1]], dtype=float)
-        return out or None
+        """{agent: [x, y, vx, vy]} switch states of the leaders whose scan pose is off their tube (where they are,
+        the plan's velocity), None when none is."""
+        off = self.planner.off_tube(((s.agent, self.plan_time(s.t), (s.x, s.y)) for s in scans), self.settings.tube_m)
+        return {a: np.concatenate([p, v]) for a, (p, v) in off.items()} or None
 
     def _replan(self, tp: float, w0: float, why: str, states, t_hit: float | None = None) -> dict:
         sdf = self.live.sdf()

@@ -219,3 +219,20 @@ def test_a_leg_the_batch_planner_replanned_is_built_again_from_its_pieces(two_le
                           states=tr.states[tr.times <= second.leg_times[0][1] + 1e-9])
             for a, tr in second.trajectories.items() if a in ("L1", "L2")}
     assert min(dense_check(prob, leg0)[0].values()) >= _margin(prob, prob.sdf)
+
+
+def test_off_tube_names_the_leaders_away_from_their_plan_only(two_legs):
+    """off_tube: a leader 0.4 m from its planned position is off a 0.35 m tube (its position and the plan's velocity
+    there are returned), one 0.3 m away is not; the follower F is never (its piece is derived, not driven), nor an
+    agent the plan does not know."""
+    seq, _ = two_legs
+    sr = SequenceReplanner(seq, derive=_derive)
+    tr = sr.trajectories()
+    t = 0.5 * seq.legs[0].t_end
+    p = {a: np.asarray(tr[a].sample(t)[0])[:2] for a in ("L1", "L2", "F")}
+    obs = [("L1", t, p["L1"] + [0.0, 0.4]), ("L2", t, p["L2"] + [0.3, 0.0]), ("F", t, p["F"] + [2.0, 0.0]),
+           ("nobody", t, (0.0, 0.0))]
+    off = sr.off_tube(obs, 0.35)
+    assert set(off) == {"L1"}
+    np.testing.assert_allclose(off["L1"][0], p["L1"] + [0.0, 0.4])
+    np.testing.assert_allclose(off["L1"][1], np.asarray(tr["L1"].sample(t)[1])[:2], atol=1e-12)
