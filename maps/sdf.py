@@ -393,6 +393,19 @@ class SignedDistanceField:
         """(xmin, ymin, xmax, ymax) of the samples' hull (where interpolation is defined)."""
         return (self._lo[0], self._lo[1], self._hi[0], self._hi[1])
 
+    def window(self, lo, hi, *, min_cells: int = 3) -> "SignedDistanceField | None":
+        """The field's samples over the world box ``lo`` .. ``hi`` (x, y; widened to whole cells, clipped to the
+        grid) as a field of their own: the same values, resolution and optimism, so it answers like this one inside
+        its extent.  None when the box leaves fewer than ``min_cells`` samples along a side."""
+        lo, hi = np.asarray(lo, dtype=float).reshape(2), np.asarray(hi, dtype=float).reshape(2)
+        res = self.resolution
+        c0, r0 = np.maximum(np.floor((lo - self.origin) / res).astype(int), 0)
+        c1, r1 = np.minimum(np.ceil((hi - self.origin) / res).astype(int) + 1, (self._cols, self._rows))
+        if r1 - r0 < min_cells or c1 - c0 < min_cells:
+            return None
+        return SignedDistanceField._owned(np.array(self.values[r0:r1, c0:c1]), res,
+                                          self.origin + res * np.array([c0, r0], dtype=float), self._optimism)
+
     def contains(self, points) -> np.ndarray:
         """(N,) True where a point lies on the grid (inside the hull of the samples)."""
         p = as_points(points)

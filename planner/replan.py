@@ -523,8 +523,6 @@ class IncrementalPlanner:
         graph, its factors and the switch state are untouched.  An agent whose window has no route keeps its
         path (the reroute decides).  ``evaluation``: the hinges at the returned ``X`` when nothing was re-seeded
         (the first update's own), else None."""
-        from maps.sdf import SignedDistanceField
-
         from .route import NoRoute, RouteParams, iter_routes
 
         L = self.layout
@@ -532,7 +530,6 @@ class IncrementalPlanner:
         if dim != 2 or N1 - k_s < 3:
             return X, 0, None
         ev = self.terms.evaluate(X, sdf, k_from=k_s)
-        res, V = float(sdf.resolution), sdf.values
         seeded = 0
         X = X.copy()
         rp = RouteParams(n_routes=1, margin=self.params.route_margin, search_cell=REROUTE_SEARCH_CELL_M,
@@ -560,12 +557,9 @@ class IncrementalPlanner:
             r = float(np.max(ag.sphere_radii))
             lo = P.min(axis=0) - SEED_WINDOW_M - r
             hi = P.max(axis=0) + SEED_WINDOW_M + r
-            c0, r0 = np.maximum(np.floor((lo - sdf.origin) / res).astype(int), 0)
-            c1, r1 = np.minimum(np.ceil((hi - sdf.origin) / res).astype(int) + 1, (V.shape[1], V.shape[0]))
-            if r1 - r0 < 3 or c1 - c0 < 3:
+            win = sdf.window(lo, hi)
+            if win is None:
                 continue
-            win = SignedDistanceField(V[r0:r1, c0:c1], res, sdf.origin + res * np.array([c0, r0]),
-                                      optimism_m=sdf.optimism_m)
             try:
                 route = next(iter_routes(win, P[0], P[-1], r, rp, agent=ag.id))
             except (NoRoute, StopIteration, PlannerError):

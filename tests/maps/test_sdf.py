@@ -116,3 +116,20 @@ def test_bad_points_shape():
     sdf = SignedDistanceField(np.zeros((3, 3)), 1.0, (0, 0))
     with pytest.raises(MapValueError, match=r"\(N, 2\)"):
         sdf.distance(np.zeros((4, 3)))
+
+
+def test_window_answers_as_the_whole_field_inside_its_extent():
+    """SignedDistanceField.window: the samples over a box (widened to whole cells, clipped to the grid) as a field of
+    their own, which gives the same distance and gradient inside its extent (1e-12: the same bilinear cells) and
+    keeps the optimism; a box with too few samples gives None."""
+    sdf = World(bounds=(0, 0, 6, 4), primitives=(Rectangle(center=[3.0, 2.0], size=[1.0, 0.6]),)).sdf(0.05)
+    win = sdf.window([2.03, 1.01], [4.47, 2.99])
+    x0, y0, x1, y1 = win.extent
+    assert x0 <= 2.03 and y0 <= 1.01 and x1 >= 4.47 and y1 >= 2.99 and x1 - x0 < 2.6
+    assert win.optimism_m == sdf.optimism_m and win.resolution == sdf.resolution
+    P = np.random.default_rng(1).uniform([x0, y0], [x1, y1], size=(500, 2))
+    np.testing.assert_allclose(win.distance(P), sdf.distance(P), atol=1e-12, rtol=0)
+    np.testing.assert_allclose(win.gradient(P), sdf.gradient(P), atol=1e-12, rtol=0)
+    clipped = sdf.window([-5.0, -5.0], [0.5, 0.5])
+    assert np.allclose(clipped.extent[:2], sdf.extent[:2]) and clipped.extent[2] < 0.6  # clipped at the grid's corner
+    assert sdf.window([10.0, 10.0], [11.0, 11.0]) is None and sdf.window([1.0, 1.0], [1.04, 1.04]) is None
