@@ -42,7 +42,15 @@ from .replan import IncrementalPlanner, ReplanResult
 from .sequence import LegResult, SequenceResult, concatenate, shift_trajectory
 from .trajectory import Trajectory
 
-__all__ = ["SequenceReplanner", "SequenceReplanResult"]
+__all__ = ["SequenceReplanner", "SequenceReplanResult", "OFF_PLAN_M", "NEW_OBSTACLE_TOL_M"]
+
+OFF_PLAN_M = 0.05
+"""[m] a switch state farther than this from the plan's position there is "off the plan" (the switch leg of a
+sequence is then replanned from it)."""
+NEW_OBSTACLE_TOL_M = 1e-3
+"""[m] a leg's clearance on the new field must fall by more than this (or the field's resolution, if larger: a live
+map's field of the same map differs by about that) below its clearance on the field it was planned on for new
+obstacles to count as near it, unless it is in collision."""
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -85,6 +93,11 @@ class _Leg:
     index: int
     source: LegResult
     """The leg as planned (problem with the chained starts, the planner's result)."""
+    problem: object
+    """The leg's problem (chained starts) with the sequence's time budget: the one the first leg was given, not what
+    was left of it when the sequence reached this leg."""
+    sdf: object
+    """The field the leg's pieces were last planned on (a later leg is replanned when a new field makes them worse)."""
     t_start: float
     t_end: float
     planned: dict
@@ -92,10 +105,6 @@ class _Leg:
     its result, the old plan up to the switch and the new one after; a reroute's graph holds only the latter)."""
     derived: dict
     planner: IncrementalPlanner | None = None
-
-    @property
-    def problem(self):
-        return self.source.problems[0]
 
     def pieces(self) -> dict:
         """{agent id: Trajectory} of every agent in this leg (planned, then derived), on the plan's clock."""
@@ -136,9 +145,14 @@ class SequenceReplanner:
         self._t_prepared = -math.inf
         self.roles = {a: tr.role for a, tr in sequence.trajectories.items()}
         self.agents = tuple(sequence.trajectories)
-        self.legs = [_Leg(index=lg.index, source=lg, t_start=float(lg.t_start), t_end=float(lg.t_end),
-                          planned={a: tr for a, tr in lg.result.trajectories.items()}, derived=dict(lg.derived))
-                     for lg in sequence.legs]
+        budget = sequence.legs[0].problems[0].params.time_budget_s
+        self.legs = []
+        for lg in sequence.legs:
+            prob = lg.problems[0]
+            prob = dataclasses.replace(prob, params=dataclasses.replace(prob.params, time_budget_s=budget))
+            self.legs.append(_Leg(index=lg.index, source=lg, problem=prob, sdf=prob.sdf, t_start=float(lg.t_start),
+                                  t_end=float(lg.t_end), planned={a: tr for a, tr in lg.result.trajectories.items()},
+                                  derived=dict(lg.derived)))
 
     @classmethod
     def one_leg(cls, problem, result, **planner_options) -> "SequenceReplanner":
@@ -204,6 +218,8 @@ class SequenceReplanner:
         """[s] the support time :meth:`replan` switches at when asked for ``t_switch`` (the switch leg's first
         support time at or after it; the plan's last when it ends before)."""
         lg = self.legs[self.leg_at(t_switch)]
+        if lg.planner is not None:  # its graph's supports (after a re-anchor: from the last switch on)
+            return lg.planner.switch_time(t_switch)
         times = np.asarray(next(iter(lg.planned.values())).times, dtype=float)
         i = int(np.searchsorted(times, t_switch - 1e-9))
         return float(times[min(i, len(times) - 1)])
@@ -257,8 +273,10 @@ class SequenceReplanner:
         return did
 
     # ------------------------------------------------------------------ replanning
-    def _apply(self, lg: _Leg, res: ReplanResult) -> float:
-        """Take a successful replan of leg ``lg``: its new end, derived pieces again; returns how much later it ends."""
+    def _apply(self, lg: _Leg, res: ReplanResult, sdf) -> float:
+        """Take a successful replan of leg ``lg`` on ``sdf``: its new end, derived pieces again; returns how much later
+        it ends."""
+        lg.sdf = sdf
         end = max(float(tr.times[-1]) for tr in res.trajectories.values())
         dt = end - lg.t_end
         lg.t_end = end
@@ -275,16 +293,23 @@ class SequenceReplanner:
 
     def _needs_replan(self, lg: _Leg, sdf, trigger_m: float | None, t_from: float | None = None) -> bool:
         """Whether the leg's planned pieces (from the support at ``t_from`` on, when given) come closer than the
-        trigger distance to an obstacle of ``sdf``."""
-        prob = dataclasses.replace(lg.problem, sdf=sdf)
+        trigger distance to an obstacle of ``sdf``, and closer than on the field they were planned on (what was
+        already there — a doorway the plan passes close by — is not a reason)."""
         own = lg.planned
         if t_from is not None:
             own = {a: _from(tr, t_from) for a, tr in own.items()}
             if any(len(tr.times) < 2 for tr in own.values()):
                 return False
-        clear, _, _ = dense_check(prob, own, prob.params.dense_check_step)
-        trig = trigger_m if trigger_m is not None else 0.5 * float(prob.params.epsilon)
-        return min(clear.values()) < max(trig, float(prob.params.collision_margin))
+        prob = lg.problem
+        margin = float(prob.params.collision_margin) + float(getattr(sdf, "optimism_m", 0.0))
+        trig = max(trigger_m if trigger_m is not None else 0.5 * float(prob.params.epsilon), margin)
+        new = min(dense_check(dataclasses.replace(prob, sdf=sdf), own, prob.params.dense_check_step)[0].values())
+        if new < margin:  # in collision on the new field: whatever it was before
+            return True
+        if new >= trig:
+            return False
+        was = min(dense_check(dataclasses.replace(prob, sdf=lg.sdf), own, prob.params.dense_check_step)[0].values())
+        return new < was - max(NEW_OBSTACLE_TOL_M, float(sdf.resolution))
 
     def replan(self, sdf, *, t_switch: float, states: dict | None = None, regions=None, max_updates: int = 30,
                tol: float = 1e-4, fallback: bool = True, trigger_m: float | None = None,
@@ -300,9 +325,13 @@ class SequenceReplanner:
         st = {a: v for a, v in (states or {}).items() if a in mine} or None
         t_s = self.switch_time(t_switch)
         results, replanned, failed, shift = {}, [], [], 0.0
-        # the switch leg: always when it is the only leg (or an agent of it gives its own switch state); in a
-        # sequence only when its remaining pieces come near an obstacle (the trigger may be about a later leg)
-        if len(self.legs) == 1 or st is not None or self._needs_replan(lg, sdf, trigger_m, t_from=t_s):
+        # the switch leg: always when it is the only leg; in a sequence when an agent of it starts off its plan
+        # (its own switch state) or its remaining pieces come near a new obstacle (the trigger may be about a later
+        # leg).  A refined reference's state, within centimetres of the plan, is not "off" it.
+        off = st is not None and any(
+            float(np.linalg.norm(np.asarray(v, dtype=float)[:2] - np.asarray(lg.planned[a].sample(t_s)[0])[:2]))
+            > OFF_PLAN_M for a, v in st.items())
+        if len(self.legs) == 1 or off or self._needs_replan(lg, sdf, trigger_m, t_from=t_s):
             res = self._planner(lg).replan(sdf, t_switch=t_switch, states=st, regions=regions, max_updates=max_updates,
                                            tol=tol, fallback=fallback, cancel=cancel)
             results[k] = res
@@ -312,7 +341,7 @@ class SequenceReplanner:
                                             time_s=time.perf_counter() - t0, message=self._named(k, res.message))
             t_s = res.t_switch
             if res.mode != "none":
-                shift += self._apply(lg, res)
+                shift += self._apply(lg, res, sdf)
                 replanned.append(k)
         for later in self.legs[k + 1:]:
             if not self._needs_replan(later, sdf, trigger_m):
@@ -321,7 +350,7 @@ class SequenceReplanner:
                                              tol=tol, fallback=fallback, cancel=cancel)
             results[later.index] = rj
             if rj.succeeded and rj.mode != "none":
-                shift += self._apply(later, rj)
+                shift += self._apply(later, rj, sdf)
                 replanned.append(later.index)
             elif not rj.succeeded:
                 failed.append(later.index)

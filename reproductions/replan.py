@@ -204,7 +204,8 @@ class ReplanningLeaders(PlannedLeadersFormation):
         self.events.append(ev)
         self._last_replan = t
         if res.succeeded:
-            self.pending = []
+            if not res.failed_legs:  # a later leg that could not be replanned keeps its trigger
+                self.pending = []
             mine = {a: tr for a, tr in res.trajectories.items() if a in self.agent_ids}  # this hook's leaders
             self.set_trajectories({self.ids.index(a): tr for a, tr in mine.items()})
             self.end_time = max(self.end_time, max(float(tr.times[-1]) for tr in mine.values()))

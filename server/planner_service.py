@@ -626,6 +626,16 @@ def gpmp2_planner(job: PlanJob) -> dict:
             "message": r.message + _refine_note(doc.get("refined"), job.request.options.refine)}
 
 
+def _trackers_supervise(sc) -> bool:
+    """The trackers run a supervised formation for ``sc`` (their ``auto`` formation, server.tracker.team.formation_kind):
+    a formation with a set or team goals and ``topology: auto``, and no planner section."""
+    from controllers.formation_loop import wants_formation_hook
+
+    from .compose import plans_leaders
+
+    return sc.formation is not None and wants_formation_hook(sc) and not plans_leaders(sc)
+
+
 def _refine_note(refined, asked: bool) -> str:
     """Reply-message suffix naming the refined agents and those whose GP trajectory is published instead."""
     if not asked:
@@ -1096,6 +1106,9 @@ class PlannerService:
         why = None
         if outcome is None or self.session is None or outcome.sequence is None:
             why = "no planner outcome in process"
+        elif len(outcome.sequence.legs) > 1 and _trackers_supervise(sc):
+            why = ("a goal sequence of a supervised formation: its trackers begin each leg on their own clock (once "
+                   "the team reached the goal), which the replanner's plan clock does not follow")
         if why is None:
             from .replan_service import TeamReplanner
 

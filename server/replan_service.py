@@ -289,8 +289,9 @@ class TeamReplanner:
               "leg": res.leg, "legs_replanned": list(res.legs_replanned), "shift_s": round(res.shift_s, 4)}
         if res.failed_legs:
             ev["failed_legs"] = list(res.failed_legs)
-        if res.succeeded and res.legs_replanned:
-            self.pending_boxes = []
+        if res.succeeded and res.legs_replanned and not self._stop.is_set():  # a closed replanner publishes nothing
+            if not res.failed_legs:  # a later leg that could not be replanned keeps its trigger
+                self.pending_boxes = []
             self._last_switch = float(res.t_switch)
             self.generation += 1
             items, jumps = [], []

@@ -744,10 +744,17 @@ class TeamFormation:
     def _advance_leg(self, t: float, tab) -> tuple[int, float]:
         """This tracker's own leg state machine (the coordinator's is the one in use): leg k+1 begins at its due
         time ``t0 + t_start(k+1) + Δ_k``, but not before the supervisor's centre reached leg k's goal (goal legs),
-        at most ``LEG_WAIT_S`` later; the wait shifts the clock of the legs after it."""
+        at most ``LEG_WAIT_S`` later; the wait shifts the clock of the legs after it.  A schedule of the same plan
+        that arrives again (a replan moved its legs: a higher ``generation``) keeps the running leg, how late it
+        began and the goals reached."""
         legs, t0, starts, _ = tab
         st = self._leg_state
-        if st is None or st[2] is not legs:
+        if st is not None and st[2] is not legs and st[2].plan_id == legs.plan_id and st[0] < len(starts) \
+                and st[2].legs[st[0]].t_start is not None:
+            # the same plan's schedule again (a replan moved its legs): keep the running leg and how late it began
+            k, start, old = st
+            st = (k, start + (starts[k] - old.legs[k].t_start), legs)
+        elif st is None or st[2] is not legs:
             k = max(0, bisect_right(starts, t - t0 + 1e-9) - 1)
             st = (k, t0 + starts[k], legs)
             self._reached = {}

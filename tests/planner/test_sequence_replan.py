@@ -236,3 +236,38 @@ def test_off_tube_names_the_leaders_away_from_their_plan_only(two_legs):
     assert set(off) == {"L1"}
     np.testing.assert_allclose(off["L1"][0], p["L1"] + [0.0, 0.4])
     np.testing.assert_allclose(off["L1"][1], np.asarray(tr["L1"].sample(t)[1])[:2], atol=1e-12)
+
+
+def test_a_later_leg_close_to_what_its_map_already_had_is_not_replanned(two_legs):
+    """A later leg's pieces that already passed close to an obstacle of the map they were planned on (a doorway
+    post within the trigger distance) are not a reason to replan it: only a new field that makes them worse is."""
+    seq, _ = two_legs
+    p = seq.legs[1].result.trajectories["L1"].sample(0.5 * (seq.legs[1].t_start + seq.legs[1].t_end))[0]
+    r1 = seq.legs[1].problems[0].agents[0].radius
+    post = Rectangle(center=[float(p[0]), float(p[1]) + r1 + 0.05 + 0.1], size=[0.2, 0.2])  # 0.05 m beyond L1's body
+    mapped = _world(post)
+    legs = tuple(dataclasses.replace(lg, problems=(dataclasses.replace(lg.problems[0], sdf=mapped),))
+                 for lg in seq.legs)
+    seq_m = dataclasses.replace(seq, legs=legs)
+    prob1 = legs[1].problems[0]
+    assert min(dense_check(prob1, seq.legs[1].result.trajectories)[0].values()) < 0.5 * prob1.params.epsilon
+    sr = SequenceReplanner(seq_m, derive=_derive)
+    elsewhere = Rectangle(center=[3.0, 0.6], size=[0.3, 0.3])  # a new box far from every route
+    out = sr.replan(_world(post, elsewhere), t_switch=0.5 * seq.legs[0].t_end)
+    assert out.succeeded and out.legs_replanned == () and out.mode == "none", out.message
+    box = Rectangle(center=[9.0, 3.7], size=[0.6, 0.6])  # and one on L1's route of leg 1
+    out = sr.replan(_world(post, elsewhere, box), t_switch=0.5 * seq.legs[0].t_end)
+    assert out.succeeded and out.legs_replanned == (1,), out.message
+
+
+def test_the_legs_keep_the_sequence_time_budget_not_what_was_left_of_it(two_legs):
+    """Each leg's problem is the chained one, whose planner budget was what the sequence had left when it reached the
+    leg; a replan's batch fallback gets the sequence's budget (the first leg's) instead."""
+    seq, _ = two_legs
+    legs = list(seq.legs)
+    for k, b in ((0, 30.0), (1, 1e-6)):
+        p = legs[k].problems[0]
+        legs[k] = dataclasses.replace(legs[k], problems=(dataclasses.replace(
+            p, params=dataclasses.replace(p.params, time_budget_s=b)),))
+    sr = SequenceReplanner(dataclasses.replace(seq, legs=tuple(legs)), derive=_derive)
+    assert [lg.problem.params.time_budget_s for lg in sr.legs] == [30.0, 30.0]

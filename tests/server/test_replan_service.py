@@ -241,3 +241,13 @@ def test_trackers_keep_the_highest_generation_whatever_the_arrival_order():
     for m in (_msg(3), _msg(0, stamp=200.0, plan="p2", x0=0.5)):
         Tracker._on_traj(tr, "k", m)
     assert tr._trajs["k"].plan_id == "p2"
+
+
+def test_goal_sequences_of_supervised_formations_are_not_replanned():
+    """A supervised formation's trackers begin each leg on their own clock (once the team reached the goal), which the
+    replanner's plan clock does not follow: its goal sequences get no replanner; a planned formation's do."""
+    from server.planner_service import _trackers_supervise
+
+    assert _trackers_supervise(load_scenario("ch5_three_goals"))
+    assert not _trackers_supervise(load_scenario("replan_two_goals"))
+    assert not _trackers_supervise(load_scenario("replan_box"))

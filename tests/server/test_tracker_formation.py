@@ -416,6 +416,34 @@ def test_leg_clock_waits_for_the_previous_goal():
     assert any(e["event"] == "leg_timeout" and e["leg"] == 1 for e in tr.events)
 
 
+def test_a_rescheduled_plan_keeps_the_leg_clock_of_a_supervised_team():
+    """Supervised leg clock: leg 1 began 4 s late (the team reached goal 0 late).  A replan then moves leg 2 5 s
+    later (generation 1 of the same plan's schedule): the running leg and its 4 s lateness are kept (not reset to
+    the nominal clock), and leg 2 becomes due at its new start + 4 s."""
+    tr, fm, roles = _r1_with_roles(_scenario(three_goal_doc()), "x")
+
+    def legs(gen: int, t2: float) -> TeamLegs:
+        return TeamLegs(team=TEAM, plan_id="p1", planner_id="q", stamp=1.0, t0=100.0, generation=gen, legs=(
+            LegEntry(index=0, t_start=0.0, t_end=10.0, leaders=("r1", "r2"), roles=roles, goal=(2.3, 0.0)),
+            LegEntry(index=1, t_start=10.0, t_end=t2, leaders=("r1", "r3"), roles=roles, goal=(2.3, 1.8)),
+            LegEntry(index=2, t_start=t2, t_end=t2 + 15.0, leaders=("r3", "r4"), roles=roles, goal=(0.5, 1.8))))
+
+    fm.offer_legs(legs(0, 25.0))
+    tr._rebuild_view()
+    fm._advance_leg(105.0, fm._schedule_table())
+    fm._reached[0] = 114.0
+    assert fm._advance_leg(114.2, fm._schedule_table()) == (1, 114.0)
+    fm.offer_legs(legs(1, 30.0))
+    tr._rebuild_view()
+    tab = fm._schedule_table()
+    assert tab[0].generation == 1
+    assert fm._advance_leg(120.0, tab) == (1, 114.0)
+    assert fm.plan_time(120.0) == (pytest.approx(116.0), False)  # still 4 s late
+    fm._reached[1] = 133.0
+    assert fm._advance_leg(133.9, tab)[0] == 1  # due at 100 + 30 + 4 = 134
+    assert fm._advance_leg(134.1, tab) == (2, pytest.approx(134.0))
+
+
 def test_a_replanned_schedule_of_the_same_plan_replaces_the_old_one():
     """A planned formation (replan_two_goals) runs its legs by the schedule's times.  A replan that moved leg 1
     5 s later republishes the schedule as generation 1 of the same plan (same stamp): it replaces generation 0
