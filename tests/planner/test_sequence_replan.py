@@ -271,3 +271,17 @@ def test_the_legs_keep_the_sequence_time_budget_not_what_was_left_of_it(two_legs
             p, params=dataclasses.replace(p.params, time_budget_s=b)),))
     sr = SequenceReplanner(dataclasses.replace(seq, legs=tuple(legs)), derive=_derive)
     assert [lg.problem.params.time_budget_s for lg in sr.legs] == [30.0, 30.0]
+
+
+def test_a_later_leg_that_cannot_be_replanned_keeps_its_pieces_and_is_named(two_legs):
+    """A box over L1's goal of leg 1 (no replan can end there): the replan still succeeds for what it could do, leg
+    1 is named in failed_legs and keeps its old pieces (the service then keeps the trigger's regions)."""
+    seq, _ = two_legs
+    sr = SequenceReplanner(seq, derive=_derive)
+    old = sr.trajectories()
+    g = seq.legs[1].result.trajectories["L1"].positions[-1]
+    out = sr.replan(_world(Rectangle(center=list(g), size=[0.5, 0.5])), t_switch=0.5 * seq.legs[0].t_end)
+    assert out.succeeded and out.failed_legs == (1,) and 1 not in out.legs_replanned, out.message
+    assert "not replanned (old pieces kept)" in out.message and "leg 1 of 2" in out.message
+    for a in ("L1", "L2", "F"):
+        np.testing.assert_array_equal(out.trajectories[a].states, old[a].states)
