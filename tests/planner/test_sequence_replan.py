@@ -285,3 +285,36 @@ def test_a_later_leg_that_cannot_be_replanned_keeps_its_pieces_and_is_named(two_
     assert "not replanned (old pieces kept)" in out.message and "leg 1 of 2" in out.message
     for a in ("L1", "L2", "F"):
         np.testing.assert_array_equal(out.trajectories[a].states, old[a].states)
+
+
+def test_switch_time_is_the_leg_graphs_own_after_it_started_anew(two_legs):
+    """After a re-anchor the leg's graph starts at the last switch: a switch asked for before it is made there (the
+    graph has no earlier support), and switch_time says so (a refined reference is sampled there)."""
+    seq, _ = two_legs
+    sr = SequenceReplanner(seq, derive=_derive)
+    T0 = seq.legs[0].t_end
+    first = sr.replan(_world(Rectangle(center=[4.5, 3.7], size=[0.6, 0.6])), t_switch=0.4 * T0,
+                      regions=[[4.2, 3.4, 4.8, 4.0]])
+    assert first.succeeded and sr.prepare(0.4 * T0)
+    dt = float(np.diff(seq.legs[0].result.trajectories["L1"].times)[0])
+    assert sr.switch_time(first.t_switch - 2.5 * dt) == pytest.approx(first.t_switch)
+    assert sr.switch_time(first.t_switch + 0.5 * dt) == pytest.approx(first.t_switch + dt)
+
+
+def test_a_switch_state_within_centimetres_of_the_plan_does_not_make_the_switch_leg_replan(two_legs):
+    """In a sequence the switch leg is replanned from given switch states only when one is off the plan (OFF_PLAN_M):
+    2 cm off (a refined reference's state) leaves leg 0 as it is; 0.3 m off replans it from there."""
+    from planner.sequence_replan import OFF_PLAN_M
+
+    seq, sdf0 = two_legs
+    sr = SequenceReplanner(seq, derive=_derive)
+    t_sw = 0.5 * seq.legs[0].t_end
+    t_s = sr.switch_time(t_sw)
+    p, v, _ = sr.trajectories()["L1"].sample(t_s)
+    near = {"L1": np.concatenate([np.asarray(p)[:2] + [0.0, 0.4 * OFF_PLAN_M], np.asarray(v)[:2]])}
+    out = sr.replan(sdf0, t_switch=t_sw, states=near)
+    assert out.succeeded and out.legs_replanned == () and out.mode == "none", out.message
+    off = {"L1": np.concatenate([np.asarray(p)[:2] + [0.0, 0.3], np.asarray(v)[:2]])}
+    out = sr.replan(sdf0, t_switch=t_sw, states=off)
+    assert out.succeeded and out.legs_replanned[:1] == (0,), out.message
+    assert out.switch_error_m == pytest.approx(0.3, abs=1e-6)  # it starts where L1 is

@@ -99,15 +99,10 @@ def _scan_until_replanned(session, team, sc, g0, got, sample, t_begin: float = 2
     (5 Hz, cast against the true world) until generation 1 of all of them arrives in ``got``; returns the team
     time of the last scan put (None: none revealed enough).  ``sample(msg, t)`` -> (p, v, _): the trajectory as
     the trackers follow it."""
-    spec = LidarSpec()
     for k in range(41):  # a cell must stay occupied 3 s to trigger
         t = t_begin + 0.2 * k
-        for a, m in g0.items():
-            p, v, _ = sample(m, t)
-            pose = (float(p[0]), float(p[1]), float(np.arctan2(v[1], v[0])))
-            msg = LidarScan.of(agent=a, team=team, t=t, stamp=time.time(), pose=pose,
-                               ranges=scan(np.array(pose), sc.world, spec), spec=spec)
-            session.put(KEYS.scan(a), msg.to_json())
+        for msg in _scans_at(team, sc, g0, t, sample):
+            session.put(KEYS.scan(msg.agent), msg.to_json())
         time.sleep(0.25)  # the service takes ≤ 5 scans per second per agent
         if all((a, 1) in got for a in g0):
             return t
@@ -151,6 +146,37 @@ def test_a_goal_sequence_is_replanned_and_its_schedule_republished(make_service,
         assert legs1.legs[1].t_end == pytest.approx(float(got[("r1", 1)].t[-1]), abs=1e-9)
         assert legs1.legs[0].t_end == pytest.approx(legs1.legs[1].t_start, abs=1e-9)
         assert [lg.leaders for lg in legs1.legs] == [lg.leaders for lg in legs0.legs]
+
+
+def _scans_at(team, sc, g0, t: float, sample) -> list:
+    """The LidarScans the agents of ``g0`` take at team time ``t`` where generation 0 has them (cast against the true
+    world); ``sample(msg, t)`` -> (p, v, _)."""
+    spec = LidarSpec()
+    out = []
+    for a, m in g0.items():
+        p, v, _ = sample(m, t)
+        pose = (float(p[0]), float(p[1]), float(np.arctan2(v[1], v[0])))
+        out.append(LidarScan.of(agent=a, team=team, t=t, stamp=time.time(), pose=pose,
+                                ranges=scan(np.array(pose), sc.world, spec), spec=spec))
+    return out
+
+
+def test_a_closed_replanner_publishes_nothing(make_service, client_session):
+    """A replan that finishes after its replanner was closed (the service closing, or a new plan replacing it)
+    publishes nothing: the scans that reveal the box still make it replan, but no generation goes out."""
+    team = "rc"
+    with _planned_replan_box(make_service, client_session, team, {"t0": 0.0}) as (svc, got):
+        rp = svc.replanner(team)
+        rp.close()  # its worker has ended: step() below runs as a replan still in flight at the close would
+        published = []
+        rp.publish = published.append
+        sc = load_scenario("replan_box")
+        g0 = {a: got[(a, 0)] for a in ("r1", "r2")}
+        events = [ev for k in range(41) if (ev := rp.step(_scans_at(team, sc, g0, 2.0 + 0.2 * k, _traj_sample)))]
+        assert events and all(e["status"] == "SUCCEEDED" for e in events), events
+        assert all("generation" not in e for e in events) and not published
+        time.sleep(0.5)
+        assert ("r1", 1) not in got and ("r2", 1) not in got
 
 
 def _refined_sample(msg: AgentTrajectory, t: float):
