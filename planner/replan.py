@@ -45,7 +45,7 @@ from .factors.priors import state_prior_linear_factor
 from .planner import PlanProblem, PlanResult, PlanStatus, _adaptive_check_inter, dense_check, plan
 from .trajectory import Trajectory
 
-__all__ = ["IncrementalPlanner", "ReplanResult", "REACH_MARGIN_M"]
+__all__ = ["IncrementalPlanner", "ReplanResult", "REACH_MARGIN_M", "switch_error"]
 
 REACH_MARGIN_M = 0.3
 """[m] slack added to ε + body radius when selecting the intervals a changed region affects: covers the
@@ -150,6 +150,11 @@ def _box_distance(P: np.ndarray, boxes: np.ndarray) -> np.ndarray:
 def _switch_index(times: np.ndarray, t_switch: float) -> int:
     """Index of the first support time at or after ``t_switch`` (``len(times)`` when the plan ends before)."""
     return int(np.searchsorted(times, float(t_switch) - 1e-9))
+
+
+def _switch_support_time(times: np.ndarray, t_switch: float) -> float:
+    """[s] the first support time at or after ``t_switch``; the last one when the plan ends before."""
+    return float(times[min(_switch_index(times, t_switch), len(times) - 1)])
 
 
 class IncrementalPlanner:
@@ -464,8 +469,7 @@ class IncrementalPlanner:
     def switch_time(self, t_switch: float) -> float:
         """[s] the support time :meth:`replan` switches at when asked for ``t_switch``: the first support time at or
         after it (the plan's last one when it ends before), on the plan's clock."""
-        times = next(iter(self.trajectories().values())).times
-        return float(times[min(_switch_index(times, t_switch), len(times) - 1)])
+        return _switch_support_time(next(iter(self.trajectories().values())).times, t_switch)
 
     def _switch_agents(self, xs: np.ndarray) -> tuple:
         """The problem's agents starting at the switch states ``xs`` (A, 2·dim) [p; v]."""
@@ -804,22 +808,31 @@ class IncrementalPlanner:
 
     @staticmethod
     def _with_switch_error(out: ReplanResult, old: dict) -> ReplanResult:
-        """Position / velocity differences of the old and new trajectories at the switch: the support states
-        there when both have one at ``t_switch`` (the trajectories interpolate their support states exactly),
-        else sampled."""
-        ep = ev = 0.0
-        for a, tr in out.trajectories.items():
-            o = old[a]
-            i0 = int(np.searchsorted(o.times, out.t_switch - 1e-9))
-            i1 = int(np.searchsorted(tr.times, out.t_switch - 1e-9))
-            if (i0 < len(o.times) and i1 < len(tr.times) and abs(o.times[i0] - out.t_switch) <= 1e-9
-                    and abs(tr.times[i1] - out.t_switch) <= 1e-9):
-                dim = o.states.shape[1] // 2
-                p0, v0 = o.states[i0, :dim], o.states[i0, dim:]
-                p1, v1 = tr.states[i1, :dim], tr.states[i1, dim:]
-            else:
-                p0, v0, _ = o.sample(out.t_switch)
-                p1, v1, _ = tr.sample(out.t_switch)
-            ep = max(ep, float(np.linalg.norm(np.asarray(p1) - np.asarray(p0))))
-            ev = max(ev, float(np.linalg.norm(np.asarray(v1) - np.asarray(v0))))
+        """``out`` with the position / velocity differences of the old and new trajectories at the switch
+        (:func:`switch_error`)."""
+        ep, ev = switch_error(old, out.trajectories, out.t_switch)
         return dataclasses.replace(out, switch_error_m=ep, switch_error_m_s=ev)
+
+
+def switch_error(old: dict, new: dict, t_s: float) -> tuple[float, float]:
+    """[m, m/s] the largest position and velocity differences of the agents' ``old`` and ``new`` trajectories at
+    ``t_s`` (agents of ``new`` that ``old`` has): the support states there when both have one at ``t_s`` (the
+    trajectories interpolate their support states exactly), else sampled."""
+    ep = ev = 0.0
+    for a, tr in new.items():
+        o = old.get(a)
+        if o is None:
+            continue
+        i0 = _switch_index(o.times, t_s)
+        i1 = _switch_index(tr.times, t_s)
+        if (i0 < len(o.times) and i1 < len(tr.times) and abs(o.times[i0] - t_s) <= 1e-9
+                and abs(tr.times[i1] - t_s) <= 1e-9):
+            dim = o.states.shape[1] // 2
+            p0, v0 = o.states[i0, :dim], o.states[i0, dim:]
+            p1, v1 = tr.states[i1, :dim], tr.states[i1, dim:]
+        else:
+            p0, v0, _ = o.sample(t_s)
+            p1, v1, _ = tr.sample(t_s)
+        ep = max(ep, float(np.linalg.norm(np.asarray(p1) - np.asarray(p0))))
+        ev = max(ev, float(np.linalg.norm(np.asarray(v1) - np.asarray(v0))))
+    return ep, ev

@@ -38,7 +38,7 @@ from maps.outcome import Outcome
 
 from .errors import InvalidProblemError
 from .planner import PlanStatus, dense_check
-from .replan import IncrementalPlanner, ReplanResult
+from .replan import IncrementalPlanner, ReplanResult, _switch_support_time, switch_error
 from .sequence import LegResult, SequenceResult, concatenate, shift_trajectory
 from .trajectory import Trajectory
 
@@ -220,9 +220,7 @@ class SequenceReplanner:
         lg = self.legs[self.leg_at(t_switch)]
         if lg.planner is not None:  # its graph's supports (after a re-anchor: from the last switch on)
             return lg.planner.switch_time(t_switch)
-        times = np.asarray(next(iter(lg.planned.values())).times, dtype=float)
-        i = int(np.searchsorted(times, t_switch - 1e-9))
-        return float(times[min(i, len(times) - 1)])
+        return _switch_support_time(np.asarray(next(iter(lg.planned.values())).times, dtype=float), t_switch)
 
     def _planner(self, lg: _Leg) -> IncrementalPlanner:
         """The leg's planner, built on first use from its pieces.  Pieces a batch fallback replanned change their
@@ -355,7 +353,7 @@ class SequenceReplanner:
             elif not rj.succeeded:
                 failed.append(later.index)
         new = self.trajectories()
-        ep, ev = _switch_error(old, new, t_s)
+        ep, ev = switch_error(old, new, t_s)
         clear = min((r.min_clearance_m for i, r in results.items() if i in replanned), default=math.inf)
         msg = "; ".join(self._named(i, results[i].message) for i in replanned) or (
             self._named(k, results[k].message) if k in results else "no leg comes near an obstacle of the new map")
@@ -387,16 +385,3 @@ def _joined(old: Trajectory, new: Trajectory) -> Trajectory:
         return new
     return Trajectory(agent_id=new.agent_id, times=np.concatenate([np.asarray(old.times)[keep], new.times]),
                       states=np.vstack([np.asarray(old.states)[keep], new.states]), role=new.role or old.role)
-
-
-def _switch_error(old: dict, new: dict, t_s: float) -> tuple[float, float]:
-    """[m, m/s] the largest position and velocity differences of the agents' old and new trajectories at ``t_s``."""
-    ep = ev = 0.0
-    for a, tr in new.items():
-        if a not in old:
-            continue
-        p0, v0, _ = old[a].sample(t_s)
-        p1, v1, _ = tr.sample(t_s)
-        ep = max(ep, float(np.linalg.norm(np.asarray(p1) - np.asarray(p0))))
-        ev = max(ev, float(np.linalg.norm(np.asarray(v1) - np.asarray(v0))))
-    return ep, ev

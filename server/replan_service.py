@@ -32,6 +32,7 @@ trackers keep the last generation they have.
 """
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
 import threading
@@ -118,8 +119,6 @@ def _switch_jump(old: AgentTrajectory, new: AgentTrajectory, t_s: float) -> tupl
 def _rescheduled(legs, leg_times, generation: int):
     """``legs`` (:class:`~server.schema.TeamLegs`) with the planned legs' times replaced by ``leg_times`` and the
     replan ``generation``."""
-    import dataclasses
-
     entries = list(legs.legs)
     for k, (ts, te) in enumerate(leg_times[:len(entries)]):
         entries[k] = dataclasses.replace(entries[k], t_start=float(ts), t_end=float(te))
