@@ -89,6 +89,7 @@ from .factors.gp_prior import gp_prior_blocks, gp_prior_factor, gp_prior_linear_
 from .factors.obstacle import check_coefficients, hinge, interpolate_positions, obstacle_error
 from .factors.priors import state_prior_factor, state_prior_linear_factor
 from .factors.separation import separation_error, separation_hinge
+from .errors import InvalidProblemError
 from .factors.velocity_limit import velocity_limit_error
 
 __all__ = ["FACTOR_MODES", "INITIALISATIONS", "CULL_MARGIN", "Layout", "BuiltGraph", "BatchEvaluator", "build_graph",
@@ -308,8 +309,9 @@ class BatchEvaluator:
 
     def __init__(self, layout: Layout, sdf, offsets, radii, eps_obs: float, coef, *, v_max=None, group: int = 4,
                  pairs=(), radius_sum=(), eps_sep: float = 0.0, pair_windows=None, active=None,
-                 sigma_obs: float = 1.0, sigma_velocity: float = 1.0, sigma_separation: float = 1.0):
+                 sigma_obs: float = 1.0, sigma_velocity: float = 1.0, sigma_separation: float = 1.0, movers=()):
         self.L = layout
+        self.movers = tuple(movers)  # maps.moving.PredictedDisc, on the plan's clock (support k at k·dt)
         A, N, D, dim = layout.n_agents, layout.n_support - 1, layout.D, layout.dim
         self.sdf = sdf
         self.eps_obs = float(eps_obs)
@@ -321,6 +323,9 @@ class BatchEvaluator:
         self._rad = radii[:, None, None]
         self._off_end, self._rad_end = offsets, radii
         self._c = [self.w_obs * self.coef[:, i][:, None, None] for i in range(4)]   # (T, 1, 1) each, whitened
+        if self.movers:  # check point j of interval k at k·Δt + jΔt/T (planner.factors.obstacle.check_coefficients)
+            self._t_checks = (np.arange(N)[:, None] * layout.dt + np.arange(T)[None, :] * (layout.dt / T))[None]
+            self._t_end = np.full(A, N * layout.dt)
         vm = np.full(A, np.inf) if v_max is None else np.asarray(v_max, dtype=float).reshape(A)
         self.vel_agent = np.flatnonzero(np.isfinite(vm))
         self.v_max = vm
@@ -410,7 +415,9 @@ class BatchEvaluator:
         # obstacles at all (agent, interval, check point, sphere)
         p = interpolate_positions(X[:, :-1, None, :], X[:, 1:, None, :], self.coef)   # (A, N, T, dim)
         self._P = p
-        e, G = hinge(p[..., :2], self.sdf, self._off, self._rad, self.eps_obs)      # (A, N, T, S), (..., 2)
+        mv = self.movers
+        e, G = hinge(p[..., :2], self.sdf, self._off, self._rad, self.eps_obs,      # (A, N, T, S), (..., 2)
+                     times=self._t_checks if mv else None, movers=mv)
         c0, c1, c2, c3 = self._c
         J0, J1 = self._Jo0, self._Jo1
         J0[..., 0:2] = c0 * G
@@ -422,7 +429,8 @@ class BatchEvaluator:
         J[self._d1] = J1
         self.e[self._de] = self.w_obs * e
         # obstacles at the final support states
-        ee, Ge = hinge(X[:, N, :2], self.sdf, self._off_end, self._rad_end, self.eps_obs)   # (A, S), (A, S, 2)
+        ee, Ge = hinge(X[:, N, :2], self.sdf, self._off_end, self._rad_end, self.eps_obs,   # (A, S), (A, S, 2)
+                       times=self._t_end if mv else None, movers=mv)
         J[self._dEo, 0:2] = self.w_obs * Ge
         self.e[self._dEeo] = self.w_obs * ee
         # speed limits at the support states
@@ -881,7 +889,8 @@ def build_graph(problem, params, *, total_time: float, init_states: np.ndarray |
         batch = BatchEvaluator(L, sdf, offsets, radii, params.epsilon, coef1, v_max=vmax, group=group, pairs=pairs,
                                radius_sum=rsum, eps_sep=params.separation_epsilon, pair_windows=pwins,
                                active=np.zeros((len(pairs), len(pwins)), dtype=bool), sigma_obs=params.sigma_obs,
-                               sigma_velocity=params.sigma_velocity, sigma_separation=params.sigma_separation)
+                               sigma_velocity=params.sigma_velocity, sigma_separation=params.sigma_separation,
+                               movers=problem.movers)
         for a in range(A):
             for gi in range(len(batch.groups)):
                 ks = batch.agent_group_keys(a, gi)
@@ -907,6 +916,8 @@ def build_graph(problem, params, *, total_time: float, init_states: np.ndarray |
         counts["gp_prior"] += N
         if mode == "batched" or (mode == "interval" and not hinges):
             continue  # obstacles and speed limits: in the agent group factors above / linearised by the caller
+        if problem.movers:
+            raise InvalidProblemError(f"movers (space-time obstacles) need factor_mode 'batched', got {mode!r}")
         # obstacles
         nS = int(n_sph[a])
         off, rad = offsets[a, :nS], radii[a, :nS]

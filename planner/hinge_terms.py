@@ -89,6 +89,15 @@ class HingeTerms:
         self.fresh = 0
         """Terms the last :meth:`relinearise` found active without a factor (newly touching an obstacle or
         the speed limit): the solution is not settled while there are such."""
+        self.movers: tuple = ()
+        """:class:`maps.moving.PredictedDisc` obstacles (space-time: each check point against the discs at its own
+        time), on the clock of :attr:`t0`."""
+        self.t0 = 0.0
+        """[s] time of the graph's first support state on the movers' clock."""
+
+    def set_movers(self, movers, t0: float) -> None:
+        """Evaluate the hinges against ``movers`` too from now on (support k at ``t0 + k·dt``)."""
+        self.movers, self.t0 = tuple(movers), float(t0)
 
     # ------------------------------------------------------------------ evaluation
     def evaluate(self, X: np.ndarray, sdf, *, jac: bool = True, k_from: int = 0) -> Evaluation:
@@ -98,10 +107,10 @@ class HingeTerms:
         infinite clearance), so a long plan's updates cost what its remaining horizon costs."""
         k0 = int(k_from)
         if k0 <= 0:
-            return self._evaluate(X, sdf, jac)
+            return self._evaluate(X, sdf, jac, 0)
         if k0 >= X.shape[1] - 1:
             raise ValueError(f"k_from {k0} leaves no interval of {X.shape[1] - 1}")
-        sub = self._evaluate(X[:, k0:], sdf, jac)
+        sub = self._evaluate(X[:, k0:], sdf, jac, k0)
 
         def pad(a, fill=0.0):
             if a is None:
@@ -112,7 +121,15 @@ class HingeTerms:
         return Evaluation(X, pad(sub.e), pad(sub.J0), pad(sub.J1), sub.e_end, sub.J_end, pad(sub.clear, np.inf),
                           pad(sub.ev), pad(sub.Jv), pad(sub.eb), sub.eb_end)
 
-    def _evaluate(self, X: np.ndarray, sdf, jac: bool) -> Evaluation:
+    def _times(self, A: int, N: int, T: int, S: int, k0: int) -> np.ndarray:
+        """Times of the sphere centres of :meth:`_evaluate` (intervals from ``k0``, then t_N), movers' clock."""
+        dt = float(self.L.dt)
+        tk = self.t0 + (k0 + np.arange(N)) * dt                                                  # (N,)
+        tc = tk[:, None] + np.arange(T)[None, :] * (dt / T)                                      # (N, T): τ_j = jΔt/T
+        return np.concatenate([np.broadcast_to(tc[None, :, :, None], (A, N, T, S)).reshape(-1),
+                               np.full(A * S, self.t0 + (k0 + N) * dt)])
+
+    def _evaluate(self, X: np.ndarray, sdf, jac: bool, k0: int = 0) -> Evaluation:
         dim, D, eps, w = self.dim, self.D, self.eps, self.w_obs
         P = interpolate_positions(X[:, :-1, None, :], X[:, 1:, None, :], self.coef)[..., :2]   # (A, N, T, 2)
         A, N, T = P.shape[:3]
@@ -123,6 +140,10 @@ class HingeTerms:
             d, g = sdf.distance_and_gradient(C)
         else:
             d, g = np.asarray(sdf.distance(C), dtype=float), None
+        if self.movers:
+            from maps.moving import with_discs
+
+            d, g = with_discs(d, g, C, self._times(A, N, T, S, k0), self.movers)
         n = A * N * T * S
         dist = d[:n].reshape(A, N, T, S) - self.rad[:, None, None]
         dist_e = d[n:].reshape(A, S) - self.rad

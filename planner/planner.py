@@ -399,6 +399,10 @@ class FormationMember:
         object.__setattr__(self, "edges", edges)
 
 
+MAX_MOVERS = 64
+"""Moving obstacles one problem may carry (:attr:`PlanProblem.movers`)."""
+
+
 @dataclass(frozen=True, kw_only=True)
 class PlanProblem:
     """Everything :func:`plan` needs: the SDF, the planned agents, optional formation and parameters."""
@@ -417,6 +421,11 @@ class PlanProblem:
     """Optional formation set (:class:`FormationMember`, widest first, ``min_width`` strictly decreasing, each
     with the same edge pairs as ``formation``): the planner then lets δ_ab(t) change along the route — the
     widest member in open space, narrower ones where the route's free width is below M_i (SPEC §6)."""
+    movers: tuple = ()
+    """Optional moving obstacles predicted over the plan (:class:`maps.moving.PredictedDisc`, on the plan's clock:
+    t = 0 at the start states, at most :data:`MAX_MOVERS`): space-time hinges, every check point against the discs
+    at its own time.  Needs the ``"batched"`` factor mode; a plan with movers is not re-timed (a slower plan would
+    meet them at other times)."""
 
     def __post_init__(self):
         if not isinstance(self.sdf, SignedDistanceField):
@@ -466,6 +475,15 @@ class PlanProblem:
             if any(b >= a for a, b in zip(widths, widths[1:])):
                 raise InvalidProblemError(f"formation set min_width must strictly decrease (widest first), got {widths}")
         object.__setattr__(self, "formation_set", fset)
+        from maps.moving import PredictedDisc
+
+        movers = tuple(self.movers)
+        if len(movers) > MAX_MOVERS:
+            raise InvalidProblemError(f"{len(movers)} movers, more than {MAX_MOVERS}")
+        for m in movers:
+            if not isinstance(m, PredictedDisc):
+                raise InvalidProblemError(f"movers must be maps.moving.PredictedDisc, got {type(m).__name__}")
+        object.__setattr__(self, "movers", movers)
         if not isinstance(self.params, PlannerParams):
             raise InvalidProblemError("params must be a PlannerParams")
         if self.initial is not None:
@@ -706,7 +724,7 @@ def _solve(problem: PlanProblem, params: PlannerParams, T: float, X0: np.ndarray
     trajs = {a.id: Trajectory(agent_id=a.id, times=times, states=X[i]) for i, a in enumerate(problem.agents)}
     peak = _dense_speed(trajs)
     scale = 1.0
-    if params.time_scaling:
+    if params.time_scaling and not problem.movers:
         trajs, scale, peak = _time_scale(problem, trajs, peak)
     clear, sep, _ = dense_check(problem, trajs, params.dense_check_step)
     min_clear = min(clear.values())

@@ -42,7 +42,7 @@ from .errors import InvalidProblemError, PlannerError
 from .graph import _spheres, build_graph, check_positions
 from .hinge_terms import HingeTerms
 from .factors.priors import state_prior_linear_factor
-from .planner import PlanProblem, PlanResult, PlanStatus, _adaptive_check_inter, dense_check, plan
+from .planner import MAX_MOVERS, PlanProblem, PlanResult, PlanStatus, _adaptive_check_inter, dense_check, plan
 from .trajectory import Trajectory
 
 __all__ = ["IncrementalPlanner", "ReplanResult", "REACH_MARGIN_M", "switch_error"]
@@ -180,6 +180,9 @@ class IncrementalPlanner:
         self._reanchor_fraction = float(reanchor_fraction)
         self._pending = None
         self._next_offset = float(t_offset)  # [s] plan time of the result's time 0
+        self.movers = tuple(m.shifted(-self._next_offset) for m in problem.movers)
+        """Predicted moving discs the hinges avoid (:class:`maps.moving.PredictedDisc`), on the plan's clock (the
+        times of :meth:`trajectories`); :meth:`replan` ``movers=`` replaces them."""
         self._start(problem, result)
 
     def prepare(self) -> bool:
@@ -199,6 +202,7 @@ class IncrementalPlanner:
         factors are on support indices, not times."""
         dt = float(dt)
         self.t_offset += dt
+        self.terms.t0 += dt  # the movers stay where they are on the plan's clock
         if self._pending is not None:
             problem, result, offset = self._pending
             self._pending = (problem, result, offset + dt)
@@ -219,7 +223,8 @@ class IncrementalPlanner:
                 w = None
             edges.append(dataclasses.replace(e, delta=d, weight=w))
         p = dataclasses.replace(problem.params, factor_mode="interval", n_support=N1)
-        prob = dataclasses.replace(problem, formation=tuple(edges), params=p)
+        # the movers are this planner's (plan clock, self.movers), never its problem's: HingeTerms evaluates them
+        prob = dataclasses.replace(problem, formation=tuple(edges), params=p, movers=())
         p = dataclasses.replace(p, check_inter=_adaptive_check_inter(prob, X, p.check_inter))
         prob = dataclasses.replace(prob, params=p)
         built = build_graph(prob, p, total_time=float(times[-1] - times[0]), init_states=X, use_formation=p.use_formation,
@@ -254,6 +259,7 @@ class IncrementalPlanner:
         self.terms = HingeTerms(L, self._offsets, self._radii, self._nsph, self._coef, eps=p.epsilon,
                                 sigma_obs=p.sigma_obs, v_max=vmax, sigma_velocity=p.sigma_velocity,
                                 threshold=self._threshold)
+        self.terms.set_movers(getattr(self, "movers", ()), float(getattr(self, "_next_offset", 0.0)) + float(times[0]))
         # the fixed factors (everything but the hinges, which HingeTerms owns) in iSAM2 and in the cost graph the
         # line search evaluates (separation hinges included: Python-owned Values, no copies)
         g, tags = gtsam.NonlinearFactorGraph(), []
@@ -384,17 +390,47 @@ class IncrementalPlanner:
         out[:, k_s:] = d[:, k_s:] <= self._reach
         return out
 
+    def _mover_intervals(self, X: np.ndarray, k_s: int, movers) -> np.ndarray:
+        """(A, N) bool: intervals from ``k_s`` on whose check points come within reach of one of ``movers`` at
+        the check points' own times."""
+        L = self.layout
+        A, N = L.n_agents, L.n_support - 1
+        out = np.zeros((A, N), dtype=bool)
+        if not movers:
+            return out
+        from maps.moving import predicted_distance
+
+        Pc, Pe = check_positions(X, self._coef)                       # (A, N, T, dim), (A, dim)
+        T = Pc.shape[2]
+        dt = float(L.dt)
+        tk = self.t_offset + float(self.times[0]) + np.arange(N) * dt
+        tc = np.broadcast_to((tk[:, None] + np.arange(T)[None, :] * (dt / T))[None], (A, N, T))
+        d, _ = predicted_distance(Pc[..., :2].reshape(-1, 2), tc.reshape(-1), movers)
+        out[:, k_s:] = (d.reshape(A, N, T).min(axis=2) <= self._reach)[:, k_s:]
+        return out
+
     # ------------------------------------------------------------------ replan
     def replan(self, sdf, *, t_switch: float, states: dict | None = None, regions=None, max_updates: int = 30,
-               tol: float = 1e-4, fallback: bool = True, cancel=None) -> ReplanResult:
+               tol: float = 1e-4, fallback: bool = True, cancel=None, movers=None) -> ReplanResult:
         """Replan on ``sdf`` (the live map's field, same extent conventions as the plan's) from ``t_switch``.
 
         ``states``: {agent id: (2·dim,) state [p; v]} to start from at the switch (an agent off its tube);
         default the current plan's state there.  ``regions``: (B, 4) world boxes (x0, y0, x1, y1) where the map
         changed; None = everything may have changed (every obstacle term from the switch on is relinearised).
+        ``movers``: the moving obstacles predicted now (:class:`maps.moving.PredictedDisc`, plan clock), replacing
+        :attr:`movers` (None: keep them); the terms near the old and the new predictions are relinearised.
         """
         t0 = time.perf_counter()
         self.prepare()
+        old_movers = self.movers
+        if movers is not None:
+            from maps.moving import PredictedDisc
+
+            movers = tuple(movers)
+            if len(movers) > MAX_MOVERS or not all(isinstance(m, PredictedDisc) for m in movers):
+                raise InvalidProblemError(f"movers must be at most {MAX_MOVERS} maps.moving.PredictedDisc")
+            self.movers = movers
+            self.terms.set_movers(movers, self.t_offset + float(self.times[0]))
         L, prob, p = self.layout, self.problem, self.params
         times = self.times + self.t_offset
         A, N1, dim = L.n_agents, L.n_support, prob.dim
@@ -434,6 +470,8 @@ class IncrementalPlanner:
             self.priors[a] = tag
         self._cost_graph = None
         forced = self._affected_intervals(X_old, k_s, regions)
+        if movers is not None:
+            forced |= self._mover_intervals(X_old, k_s, old_movers + self.movers)
         X = X_old.copy()
         X[:, k_s] = xs
         X, seeded, ev0 = self._local_seed(sdf, X, k_s) if fallback else (X, 0, None)
@@ -712,7 +750,7 @@ class IncrementalPlanner:
             seed[ag.id] = Trajectory(agent_id=ag.id, times=t_new, states=st)
         fresh = IncrementalPlanner.__new__(IncrementalPlanner)
         fresh._threshold, fresh._reanchor_fraction = self._threshold, self._reanchor_fraction
-        fresh._pending, fresh._next_offset = None, ts
+        fresh._pending, fresh._next_offset, fresh.movers = None, ts, self.movers
         # the new graph's start prior is the switch prior (same σ as replan()'s), and _start linearises every hinge
         # on ``sdf`` at the seed: its updates start from there (no prior swap, no second linearisation)
         pf = self._switch_prior(prob.params)
@@ -771,7 +809,8 @@ class IncrementalPlanner:
                                 local_obstacle_size=0.0)
         ts = float(times[k_s])
         try:
-            sub = dataclasses.replace(prob, sdf=sdf, agents=agents, params=p, initial=None)
+            sub = dataclasses.replace(prob, sdf=sdf, agents=agents, params=p, initial=None,
+                                      movers=tuple(m.shifted(ts) for m in self.movers))
             r = plan(sub, cancel=cancel)
         except PlannerError as exc:  # e.g. the switch state or a goal inside what the live map now shows
             return ReplanResult(status=PlanStatus.IN_COLLISION, trajectories=old, mode="batch", t_switch=ts,

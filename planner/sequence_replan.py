@@ -311,10 +311,11 @@ class SequenceReplanner:
 
     def replan(self, sdf, *, t_switch: float, states: dict | None = None, regions=None, max_updates: int = 30,
                tol: float = 1e-4, fallback: bool = True, trigger_m: float | None = None,
-               cancel=None) -> SequenceReplanResult:
+               cancel=None, movers=None) -> SequenceReplanResult:
         """Replan on ``sdf`` from ``t_switch`` (module docstring).  ``states``: {agent id: [p; v]} switch states of
-        agents planned in the switch leg (others are ignored: they follow); ``regions``: the changed world boxes
-        (:meth:`IncrementalPlanner.replan`)."""
+        agents planned in the switch leg (others are ignored: they follow); ``regions``: the changed world boxes;
+        ``movers``: the moving obstacles predicted now, plan clock (both :meth:`IncrementalPlanner.replan`) — given
+        and not empty, the switch leg is replanned for them."""
         t0 = time.perf_counter()
         old = self.trajectories()
         k = self.leg_at(t_switch)
@@ -329,9 +330,9 @@ class SequenceReplanner:
         off = st is not None and any(
             float(np.linalg.norm(np.asarray(v, dtype=float)[:2] - np.asarray(lg.planned[a].sample(t_s)[0])[:2]))
             > OFF_PLAN_M for a, v in st.items())
-        if len(self.legs) == 1 or off or self._needs_replan(lg, sdf, trigger_m, t_from=t_s):
+        if len(self.legs) == 1 or off or movers or self._needs_replan(lg, sdf, trigger_m, t_from=t_s):
             res = self._planner(lg).replan(sdf, t_switch=t_switch, states=st, regions=regions, max_updates=max_updates,
-                                           tol=tol, fallback=fallback, cancel=cancel)
+                                           tol=tol, fallback=fallback, cancel=cancel, movers=movers)
             results[k] = res
             if not res.succeeded:
                 return SequenceReplanResult(status=res.status, trajectories=old, mode=res.mode, t_switch=res.t_switch,
@@ -345,7 +346,7 @@ class SequenceReplanner:
             if not self._needs_replan(later, sdf, trigger_m):
                 continue
             rj = self._planner(later).replan(sdf, t_switch=later.t_start, regions=regions, max_updates=max_updates,
-                                             tol=tol, fallback=fallback, cancel=cancel)
+                                             tol=tol, fallback=fallback, cancel=cancel, movers=movers)
             results[later.index] = rj
             if rj.succeeded and rj.mode != "none":
                 shift += self._apply(later, rj, sdf)

@@ -8,8 +8,10 @@ formation) with a replanning formation hook, :class:`ReplanningLeaders`:
   :class:`maps.live_map.LiveMap` of the team (static map + log-odds observations, incremental SDF);
 * **triggers** — when the map changed and the leaders' remaining planned trajectories come within
   ``trigger_m`` (half the planner's ε) of an observed cell occupied for ``persist_s`` (what stays: a walking
-  person's cells are freed again within seconds and left to the APF), or a leader left a ``tube_m`` tube
-  around its plan — a replan is asked for, at most one per ``min_interval_s`` (no storm from noisy scans);
+  person's cells are freed again within seconds), or a tracked mover's prediction (the returns no map
+  explains, :class:`maps.mover_tracker.MoverTracker`) comes that close to a leader's plan at the same time, or
+  a leader left a ``tube_m`` tube around its plan — a replan is asked for, at most one per ``min_interval_s``
+  (no storm from noisy scans); every replan avoids the movers' predictions in space-time;
 * the :class:`planner.replan.IncrementalPlanner` (iSAM2) replans from a switch time ``switch_lead_s`` ahead
   (the trajectories match there in position and velocity), falling back to a batch replan with the global
   route search when the incremental solution stays in collision; the hook swaps the leaders' references.  A
@@ -36,6 +38,9 @@ from controllers.formation_loop import PlannedLeadersFormation
 
 __all__ = ["ReplanParams", "ReplanningLeaders", "CASES", "replanning_hook", "run_case", "bench", "markdown_table"]
 
+MOVER_TOL_M = 0.05
+"""[m] a prediction that brings a leader's plan this much closer than the one it was made with triggers again."""
+
 CASES = ("replan_box", "replan_gap_closed", "replan_wall", "replan_person", "replan_two_goals")
 
 
@@ -55,15 +60,28 @@ class ReplanParams:
     """[s, sim time] at most one replan per interval."""
     persist_s: float = 3.0
     """[s] only observed cells occupied without a break this long trigger: what stays (a box, a wall) is planned
-    around, what walks (a person, whose cells are taken and freed again within seconds) is left to the APF —
-    replanning round a moving obstacle's current cells chases it (measured on replan_person: 26 replans and a
-    collision at 0 s, none with the filter)."""
+    around, what walks (a person, whose cells are taken and freed again within seconds) is tracked as a mover
+    (``track_movers``) — replanning round a moving obstacle's current cells chases it (measured on
+    replan_person: 26 replans and a collision at 0 s, none with the filter)."""
     horizon_check_s: float = 0.1
     """[s] sampling step of the remaining trajectory in the trigger test."""
     max_updates: int = 10
     """iSAM2 updates per replan before the incremental solution counts as stuck (then: batch fallback)."""
     measure_batch: bool = False
     """Also time a batch planner.plan from the same switch states at every replan (benchmarks)."""
+    track_movers: bool = True
+    """Track what the LiDAR sees move (:class:`maps.mover_tracker.MoverTracker`, on the returns neither the map nor
+    a persistent observed cell explains) and plan around its prediction in space-time: a mover predicted within
+    ``trigger_m`` of a leader's remaining trajectory (at the same time) triggers a replan, and every replan
+    carries the predictions (:class:`maps.moving.PredictedDisc`).  False: movers are left to the APF."""
+    tracker: object = None
+    """:class:`maps.mover_tracker.TrackerParams` (None: its defaults)."""
+    static_m: float = 0.1
+    """[m] returns within this of the planner's map or of a persistent observed cell are not movers."""
+    mover_trigger_s: float = 5.0
+    """[s] how far ahead a predicted mover near a leader's plan triggers (shorter than the tracker's horizon, which
+    the replan avoids it over: the window slides on with every scan, and the one the plan was made for covers
+    it for a few seconds more)."""
 
 
 class ReplanningLeaders(PlannedLeadersFormation):
@@ -101,6 +119,12 @@ class ReplanningLeaders(PlannedLeadersFormation):
         self.pending: list = []   # changed boxes since the last replan
         self._next_scan = 0.0
         self._last_replan = -math.inf
+        from maps.mover_tracker import MoverTracker, TrackerParams
+
+        self.tracker = MoverTracker(params.tracker or TrackerParams()) if params.track_movers else None
+        self.map_sdf = scenario.map_world.sdf(scenario.resolution)  # what the planner's map explains
+        self.predicted: tuple = ()   # the movers' predictions now (plan clock)
+        self.planned_with: tuple = ()  # the predictions the last replan had
 
     def reset(self, sim) -> None:
         super().reset(sim)
@@ -130,9 +154,13 @@ class ReplanningLeaders(PlannedLeadersFormation):
         if changed:
             sdf = self.live.sdf()
             self.pending.extend(self.live.last_update.boxes)
+        if self.tracker is not None:
+            self._track(t, poses, np.atleast_2d(R))
         why = None
         if self.pending and self._near_obstacle(t):
             why = "obstacle"
+        elif self.predicted and self._near_mover(t):
+            why = "mover"
         off = self._off_tube(t, X)
         if off and why is None:
             why = "tube"
@@ -150,6 +178,59 @@ class ReplanningLeaders(PlannedLeadersFormation):
         tracks = ((tr, self.radius[a]) for a, tr in self.planner.planned_pieces(t))
         return first_approach(self.live, tracks, t, step=p.horizon_check_s, persist_s=p.persist_s,
                               trigger_m=self.trigger_m) is not None
+
+    def _track(self, t: float, poses: np.ndarray, R: np.ndarray) -> None:
+        """The scan step's returns that neither the planner's map nor a persistent observed cell explains, to the
+        mover tracker; :attr:`predicted` from it."""
+        sp, p = self.spec, self.params
+        ang = poses[:, 2:3] + np.arange(R.shape[1])[None, :] * sp.angle_increment
+        ok = np.isfinite(R) & (R > sp.range_min) & (R < sp.range_max)
+        Rk = np.where(ok, R, 0.0)
+        H = np.stack([poses[:, :1] + Rk * np.cos(ang), poses[:, 1:2] + Rk * np.sin(ang)], axis=-1)[ok]
+        O = np.broadcast_to(poses[:, None, :2], R.shape + (2,))[ok]
+        if len(H):
+            keep = (self.map_sdf.distance(H) > p.static_m) & (self.live.distance_to_persistent(H, p.persist_s)
+                                                              > p.static_m)
+            H, O = H[keep], O[keep]
+        self.tracker.update(t, H, O)
+        self.predicted = self.tracker.predictions(t, freed=self._freed)
+
+    def _freed(self, points) -> np.ndarray:
+        """(k,) the live map has seen the cells round ``points`` (k, 2) — each point's cell and its 8 neighbours —
+        free since (beams passed through them: log-odds below 0; a static obstacle's cells, where the beams stop,
+        never are — and a return on a face may fall in the free cell next to it)."""
+        P = np.asarray(points, dtype=float).reshape(-1, 2)
+        L = self.live.log_odds
+        H, W = L.shape
+        c = np.rint((P[:, 0] - self.live.origin[0]) / self.live.resolution).astype(int)
+        r = np.rint((P[:, 1] - self.live.origin[1]) / self.live.resolution).astype(int)
+        d = np.arange(-1, 2)
+        rr = np.clip(r[:, None, None] + d[None, :, None], 0, H - 1)
+        cc = np.clip(c[:, None, None] + d[None, None, :], 0, W - 1)
+        return np.all(L[rr, cc] < 0.0, axis=(1, 2))
+
+    def _near_mover(self, t: float) -> bool:
+        """A predicted mover comes within ``trigger_m`` (beyond both radii) of a leader's remaining trajectory at
+        the same time, over the predictions' horizon — and closer than the predictions the plan was last made
+        with (by ``MOVER_TOL_M``): a replanned trajectory keeps only about the hinge's reach from the prediction,
+        so an estimate that moves by centimetres would otherwise ask again at every scan."""
+        from maps.moving import predicted_distance
+
+        p = self.params
+        t1 = min(max(m.t_end for m in self.predicted), t + p.mover_trigger_s)
+        for a, tr in self.planner.planned_pieces(t):
+            ts = np.arange(max(t, float(tr.times[0])), min(t1, float(tr.times[-1])), p.horizon_check_s)
+            if not len(ts):
+                continue
+            P = np.asarray(tr.sample(ts)[0], dtype=float).reshape(len(ts), -1)[:, :2]
+            d = predicted_distance(P, ts, self.predicted)[0] - self.radius[a]
+            near = d < self.trigger_m
+            if not near.any():
+                continue
+            was = predicted_distance(P, ts, self.planned_with)[0] - self.radius[a]
+            if np.any(d[near] < was[near] - MOVER_TOL_M):
+                return True
+        return False
 
     def _off_tube(self, t: float, X: np.ndarray) -> dict:
         """{agent: (position, planned velocity)} of the hook's leaders off their tube now (none after the plan)."""
@@ -171,10 +252,12 @@ class ReplanningLeaders(PlannedLeadersFormation):
                 p, v, _ = self.trajectories[int(i)].sample(t_sw)
                 states[self.ids[int(i)]] = np.concatenate([X[int(i)], np.asarray(v)[:2]])
         regions = np.asarray(self.pending, dtype=float).reshape(-1, 4) if self.pending else None
+        movers = self.predicted if self.tracker is not None else None
+        self.planned_with = self.predicted
         res = self.planner.replan(sdf, t_switch=t_sw, regions=regions, states=states, max_updates=self.params.max_updates,
-                                  trigger_m=self.trigger_m)
+                                  trigger_m=self.trigger_m, movers=movers)
         latency = time.perf_counter() - w0
-        ev = {"t": round(t, 3), "why": why, "mode": res.mode, "status": str(res.status.value), "t_switch": res.t_switch,
+        ev = {"t": round(t, 3), "why": why, "movers": len(movers or ()), "mode": res.mode, "status": str(res.status.value), "t_switch": res.t_switch,
               "replan_ms": round(1e3 * res.time_s, 2), "latency_ms": round(1e3 * latency, 2),
               "updates": res.updates, "factors_replaced": sum(r.factors_replaced for r in res.results.values()),
               "switch_error_m": res.switch_error_m, "switch_error_m_s": res.switch_error_m_s,
@@ -190,7 +273,8 @@ class ReplanningLeaders(PlannedLeadersFormation):
                 agents = tuple(dataclasses.replace(ag, start=rr.trajectories[ag.id].states[k, :2],
                                                    start_velocity=rr.trajectories[ag.id].states[k, 2:])
                                for ag in prob.agents)
-                sub = dataclasses.replace(prob, sdf=sdf, agents=agents,
+                ts = float(rr.trajectories[prob.agents[0].id].times[k])  # the sub-problem's t = 0 on the plan clock
+                sub = dataclasses.replace(prob, sdf=sdf, agents=agents, movers=tuple(m.shifted(ts) for m in movers or ()),
                                           params=dataclasses.replace(prob.params, time_scaling=False))
                 try:
                     plan(sub)

@@ -66,14 +66,21 @@ def interpolate_positions(x0, x1, coef):
             + c[:, 2] * x1[..., :dim] + c[:, 3] * x1[..., dim:])
 
 
-def hinge(points_xy, sdf, offsets, radii, eps: float):
+def hinge(points_xy, sdf, offsets, radii, eps: float, *, times=None, movers=()):
     """Sphere hinge errors ``e (..., S)`` and ``G = ∂e/∂p (..., S, 2)`` at centre positions ``(..., 2)``.
 
-    ``offsets (..., S, 2)`` and ``radii (..., S)`` broadcast against the points' leading axes.
+    ``offsets (..., S, 2)`` and ``radii (..., S)`` broadcast against the points' leading axes.  ``movers``
+    (:class:`maps.moving.PredictedDisc`): space-time obstacles too, each point against them at its ``times``
+    (broadcasting against the points' leading axes) — the nearer of the field and the discs counts.
     """
     centres = points_xy[..., None, :] + offsets
     shp = centres.shape
     d, g = sdf.distance_and_gradient(centres.reshape(-1, 2))
+    if movers:
+        from maps.moving import with_discs
+
+        tt = np.broadcast_to(np.asarray(times, dtype=float)[..., None], shp[:-1]).reshape(-1)
+        d, g = with_discs(d, g, centres.reshape(-1, 2), tt, movers)
     dist = d.reshape(shp[:-1]) - radii
     active = dist < eps
     e = np.where(active, eps - dist, 0.0)

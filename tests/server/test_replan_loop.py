@@ -42,6 +42,21 @@ def test_a_goal_sequence_is_replanned_leg_by_leg_in_the_closed_loop():
     assert not (apf["reached"] and apf["collisions"] == 0), apf
 
 
+def test_a_walking_person_is_tracked_and_planned_around_in_space_time():
+    """replan_person: the LiDAR returns no map explains are tracked (maps.mover_tracker); once the person is a
+    mover, its prediction near a leader's plan triggers a replan that avoids it where it will be, so the APF never
+    has to push a leader out of its tube.  Without the tracker the same run has only tube replans (the APF pushes
+    r1 off its plan as the person walks by) and the formation error is larger.  dt 0.05 s (same loop)."""
+    row = run_case("replan_person", "replan", dt=0.05)
+    assert row["reached"] and row["collisions"] == 0, row
+    ev = row["replan_events"]
+    assert ev and all(e["why"] == "mover" and e["movers"] == 1 and e["status"] == "SUCCEEDED" for e in ev), ev
+    assert all(e["switch_error_m"] <= 1e-6 and e["switch_error_m_s"] <= 1e-6 for e in ev), ev
+    blind = run_case("replan_person", "replan", dt=0.05, params=ReplanParams(track_movers=False))
+    assert blind["replan_events"] and all(e["why"] == "tube" for e in blind["replan_events"]), blind["replan_events"]
+    assert row["formation_rms_m"] < blind["formation_rms_m"], (row["formation_rms_m"], blind["formation_rms_m"])
+
+
 def _hook_for(name, **prm):
     from server.planning import plan_scenario
 

@@ -120,6 +120,7 @@ def test_a_goal_sequence_is_replanned_and_its_schedule_republished(make_service,
     with _planned_replan_box(make_service, client_session, team, {"t0": 0.0}, "replan_two_goals", agents) as (svc, got):
         rp = svc.replanner(team)
         assert rp is not None and rp.leaders == ["r1", "r2", "r3"]
+        assert wait_until(lambda: ("legs", 0) in got)  # published after the trajectories: may come a moment later
         legs0 = got[("legs", 0)]
         assert [lg.leaders for lg in legs0.legs] == [("r1", "r2"), ("r1", "r3")]
         t1 = legs0.legs[1].t_start

@@ -1,0 +1,106 @@
+"""maps.mover_tracker: clusters of LiDAR returns, Kalman tracks, which tracks are movers, their predictions;
+maps.moving.PredictedDisc and predicted_distance."""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from maps.errors import MapValueError
+from maps.mover_tracker import MoverTracker, TrackerParams
+from maps.moving import PredictedDisc, predicted_distance, with_discs
+
+
+def _face(centre, radius, sensor, n=9):
+    """``n`` returns on the half of a disc's rim that faces ``sensor`` (what a LiDAR sees)."""
+    c, s = np.asarray(centre, float), np.asarray(sensor, float)
+    toward = math.atan2(*(s - c)[::-1])
+    a = toward + np.linspace(-0.45 * math.pi, 0.45 * math.pi, n)
+    return c + radius * np.column_stack([np.cos(a), np.sin(a)])
+
+
+def _walk(tracker, *, v=(0.0, 0.25), start=(5.8, 0.5), sensor=(3.0, 2.0), steps=15, dt=0.2, radius=0.25,
+          freed=None):
+    for i in range(steps):
+        t = i * dt
+        c = np.asarray(start) + np.asarray(v) * t
+        H = _face(c, radius, sensor)
+        tracker.update(t, H, np.broadcast_to(sensor, H.shape))
+    return t
+
+
+def test_predicted_disc_distance_and_window():
+    """Centre c0 + v (t - t0), radius r + growth (t - t0), nothing outside [t0, t_end]; the gradient points away
+    from the disc (unit).  Exact arithmetic: 1e-12."""
+    d = PredictedDisc(centre=[1.0, 0.0], velocity=[0.0, 1.0], radius=0.5, t0=2.0, t_end=4.0, growth=0.1)
+    P = np.array([[3.0, 1.0], [3.0, 1.0], [1.0, 5.0]])
+    dist, g = predicted_distance(P, [3.0, 1.0, 5.0], [d])
+    assert dist[0] == pytest.approx(2.0 - 0.6, abs=1e-12)
+    np.testing.assert_allclose(g[0], [1.0, 0.0], atol=1e-12)
+    assert math.isinf(dist[1]) and math.isinf(dist[2])  # before t0, after t_end
+    s = d.shifted(2.0)
+    assert (s.t0, s.t_end) == (0.0, 2.0)
+    dd, gg = with_discs(np.array([1.0, 1.0, 0.3]), np.zeros((3, 2)), P, [3.0, 1.0, 5.0], [d])
+    np.testing.assert_allclose(dd, [1.0, 1.0, 0.3])  # the field's 1.0 < 1.4: the field wins
+    for bad in (dict(radius=0.0), dict(t_end=1.0), dict(growth=-1.0), dict(centre=[np.nan, 0.0])):
+        kw = dict(centre=[0, 0], velocity=[0, 0], radius=0.3, t0=2.0, t_end=3.0) | bad
+        with pytest.raises(MapValueError):
+            PredictedDisc(**kw)
+
+
+def test_a_walking_disc_becomes_a_mover_with_its_velocity():
+    """A 0.25 m disc walking at 0.25 m/s, seen from one side at 5 Hz: after ~2.5 s one mover whose filtered
+    velocity is within 0.05 m/s of the truth and whose centre is within 0.1 m (the face's centroid, pushed back by
+    2r/π: a few cm of bias), predicted ahead at constant velocity."""
+    tr = MoverTracker()
+    t = _walk(tr, freed=None)
+    movers = tr.movers()
+    assert len(movers) == 1
+    m = movers[0]
+    np.testing.assert_allclose(m.x[2:], [0.0, 0.25], atol=0.05)
+    truth = np.array([5.8, 0.5]) + np.array([0.0, 0.25]) * t
+    assert np.hypot(*(m.x[:2] - truth)) < 0.1
+    (p,) = tr.predictions(t)
+    assert p.t0 == t and p.t_end == pytest.approx(t + tr.params.horizon_s)
+    c, r = p.at([t + 4.0])
+    assert np.hypot(*(c[0] - (truth + [0.0, 1.0]))) < 0.25  # 4 s ahead: velocity error × 4 s
+    assert r[0] == pytest.approx(m.radius + 4.0 * tr.params.growth)
+    # the cells it has left must be free again: a map that still holds them makes it no mover (a wall's face)
+    assert tr.movers(freed=lambda pts: np.zeros(len(pts), bool)) == []
+    assert len(tr.movers(freed=lambda pts: np.ones(len(pts), bool))) == 1
+
+
+def test_still_objects_wide_clusters_and_jumping_returns_are_no_movers():
+    """A disc standing still, a 2 m wall face, and returns that jump about at random are tracked or dropped but
+    never movers."""
+    still = MoverTracker()
+    _walk(still, v=(0.0, 0.0))
+    assert still.tracks and still.movers() == []
+    wall = MoverTracker()
+    for i in range(15):
+        H = np.column_stack([np.full(40, 6.0), np.linspace(1.0, 3.0, 40) + 0.05 * i])  # a sliding 2 m face
+        wall.update(0.2 * i, H, np.broadcast_to([3.0, 2.0], H.shape))
+    assert wall.tracks == []  # wider than max_extent_m: never tracked
+    rng = np.random.default_rng(0)
+    noise = MoverTracker()
+    for i in range(40):
+        c = rng.uniform([3.0, 1.0], [5.0, 3.0], size=(8, 2))
+        H = (c[:, None, :] + rng.normal(0, 0.05, size=(8, 6, 2))).reshape(-1, 2)
+        noise.update(0.2 * i, H, np.broadcast_to([2.0, 2.0], H.shape))
+    assert noise.movers() == []
+
+
+def test_tracker_input_is_checked():
+    tr = MoverTracker()
+    with pytest.raises(MapValueError, match="origins"):
+        tr.update(0.0, np.zeros((3, 2)), np.zeros((2, 2)))
+    with pytest.raises(MapValueError, match="finite"):
+        tr.update(0.0, np.full((3, 2), np.nan), np.zeros((3, 2)))
+    with pytest.raises(MapValueError, match="gate_m"):
+        TrackerParams(gate_m=-1.0)
+    with pytest.raises(MapValueError, match="min_hits"):
+        TrackerParams(min_hits=0)
+    tr.update(1.0, np.zeros((0, 2)), np.zeros((0, 2)))
+    tr.update(0.5, _face([1, 1], 0.25, [0, 0]), np.zeros((9, 2)))  # a late step is ignored
+    assert tr.t == 1.0 and tr.tracks == []

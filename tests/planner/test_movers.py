@@ -1,0 +1,99 @@
+"""Space-time obstacles (PlanProblem.movers, IncrementalPlanner.replan(movers=)): a disc predicted to walk across
+a leader's straight route is avoided at the time it is there, by the batch planner and by an iSAM2 replan."""
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from maps import World
+from maps.moving import PredictedDisc, predicted_distance
+from planner import PlannerParams, plan
+from planner.errors import InvalidProblemError
+from planner.replan import IncrementalPlanner
+
+from gpmp2_worlds import two_leaders
+
+
+@pytest.fixture(scope="module")
+def crossing():
+    """The open two-leader plan and a 0.25 m disc walking +y at 0.25 m/s through L1's route (y = 3.5, x = 5) when
+    L1 gets there (t ≈ T/2)."""
+    sdf = World(bounds=(0, 0, 10, 6)).sdf(0.05)
+    prob = two_leaders(sdf, PlannerParams(time_scaling=False))
+    r = plan(prob)
+    assert r.succeeded
+    T = r.total_time_s
+    t0 = 0.3 * T
+    disc = PredictedDisc(centre=[5.0, 3.5 - 0.25 * (0.5 * T - t0)], velocity=[0.0, 0.25], radius=0.25, t0=t0,
+                         t_end=0.8 * T)
+    return prob, r, disc
+
+
+def _mover_clearance(trajs, disc, radius):
+    """[m] smallest body clearance from the disc, sampled every ~25 ms, where and when the disc is."""
+    out = {}
+    for a, tr in trajs.items():
+        ts = np.linspace(tr.times[0], tr.times[-1], 2000)
+        d, _ = predicted_distance(np.asarray(tr.sample(ts)[0])[:, :2], ts, [disc])
+        out[a] = float(d.min()) - radius
+    return out
+
+
+def test_batch_plan_avoids_a_predicted_mover(crossing):
+    """Without the mover L1 runs through it (clearance < 0); with it both leaders keep clear of the disc at every
+    time (the hinge's equilibrium with the GP prior: > 2 cm, well inside ε), and the plan is not re-timed."""
+    prob, r, disc = crossing
+    R = float(prob.agents[0].radius)
+    assert _mover_clearance(r.trajectories, disc, R)["L1"] < 0
+    rm = plan(dataclasses.replace(prob, movers=(disc,)))
+    assert rm.succeeded, rm.message
+    assert min(_mover_clearance(rm.trajectories, disc, R).values()) > 0.02
+    assert rm.total_time_s == pytest.approx(r.total_time_s)
+    # the static field alone is the same as before: the mover is no obstacle of the map
+    assert rm.min_clearance_m > 0.5
+
+
+def test_incremental_replan_avoids_a_predicted_mover(crossing):
+    """iSAM2 from 0.3 T with the prediction: only the intervals near the disc's path in space-time are
+    relinearised, the switch is seamless (support state shared: 1e-9) and the leaders clear the disc."""
+    prob, r, disc = crossing
+    R = float(prob.agents[0].radius)
+    ip = IncrementalPlanner(prob, r)
+    out = ip.replan(prob.sdf, t_switch=0.3 * r.total_time_s, movers=(disc,))
+    assert out.mode == "incremental" and out.succeeded, out.message
+    assert out.switch_error_m <= 1e-9 and out.switch_error_m_s <= 1e-9
+    assert min(_mover_clearance(out.trajectories, disc, R).values()) > 0.02
+    n_after = 2 * (len(r.trajectories["L1"].times) - 1 - out.k_switch)
+    assert 0 < out.factors_replaced < n_after / 2
+    assert ip.movers == (disc,)
+    # movers=() clears them: the next replan lets the path relax back towards the straight line
+    back = ip.replan(prob.sdf, t_switch=0.35 * r.total_time_s, movers=())
+    assert back.succeeded and ip.movers == ()
+    assert _mover_clearance(back.trajectories, disc, R)["L1"] < min(_mover_clearance(out.trajectories, disc,
+                                                                                     R).values())
+
+
+def test_mover_clock_follows_the_graph(crossing):
+    """A graph whose plan starts later (t_offset) sees the disc on the plan's clock: the same replan, moved by
+    10 s together with the prediction, gives the same trajectories moved by 10 s (1e-9)."""
+    prob, r, disc = crossing
+    a = IncrementalPlanner(prob, r).replan(prob.sdf, t_switch=0.3 * r.total_time_s, movers=(disc,))
+    b = IncrementalPlanner(prob, r, t_offset=10.0).replan(prob.sdf, t_switch=0.3 * r.total_time_s + 10.0,
+                                                          movers=(disc.shifted(-10.0),))
+    for ag in ("L1", "L2"):
+        np.testing.assert_allclose(b.trajectories[ag].times, a.trajectories[ag].times + 10.0, atol=1e-9)
+        np.testing.assert_allclose(b.trajectories[ag].states, a.trajectories[ag].states, atol=1e-9)
+
+
+def test_movers_are_checked(crossing):
+    prob, r, disc = crossing
+    with pytest.raises(InvalidProblemError, match="PredictedDisc"):
+        dataclasses.replace(prob, movers=((5.0, 3.0),))
+    with pytest.raises(InvalidProblemError, match="more than"):
+        dataclasses.replace(prob, movers=(disc,) * 65)
+    with pytest.raises(InvalidProblemError, match="batched"):
+        plan(dataclasses.replace(prob, movers=(disc,), params=dataclasses.replace(prob.params, factor_mode="interval")))
+    with pytest.raises(InvalidProblemError, match="PredictedDisc"):
+        IncrementalPlanner(prob, r).replan(prob.sdf, t_switch=1.0, movers=["not a disc"])
