@@ -26,9 +26,9 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .errors import MapValueError
-from .moving import PredictedDisc
+from .moving import PredictedDisc, predicted_distance
 
-__all__ = ["TrackerParams", "Track", "MoverTracker"]
+__all__ = ["TrackerParams", "Track", "MoverTracker", "MoverWatch", "scan_returns"]
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -263,3 +263,89 @@ class MoverTracker:
             out.append(PredictedDisc(centre=c, velocity=tr.x[2:], radius=tr.radius, t0=t - t_offset,
                                      t_end=t + p.horizon_s - t_offset, growth=p.growth))
         return tuple(out)
+
+
+def scan_returns(pose, ranges, angle_min: float, angle_increment: float, range_min: float, range_max: float):
+    """``(returns (k, 2), origins (k, 2))``: the world points of a planar scan's valid returns (``range_min <
+    r < range_max``, finite; beam k at ``yaw + angle_min + k·angle_increment``) and the sensor position of each."""
+    x, y, yaw = (float(v) for v in pose)
+    r = np.asarray(ranges, dtype=float).reshape(-1)
+    ok = np.isfinite(r) & (r > range_min) & (r < range_max)
+    a = yaw + angle_min + np.flatnonzero(ok) * angle_increment
+    H = np.column_stack([x + r[ok] * np.cos(a), y + r[ok] * np.sin(a)])
+    return H, np.broadcast_to(np.array([x, y]), H.shape)
+
+
+class MoverWatch:
+    """A team's movers as its replanner sees them: the tracker fed with the returns the planner's map and the live
+    map's persistent cells do not explain, the predictions on the plan's clock, and the trigger.
+
+    ``live``: the team's :class:`maps.live_map.LiveMap`; ``map_sdf``: the planner's map (what it explains);
+    ``persist_s`` [s]: what the live map holds that long is an obstacle of the map, not a mover; ``static_m`` [m]:
+    returns within this of either are explained; ``trigger_s`` [s] / ``tol_m`` [m]: see :meth:`near`.
+    """
+
+    def __init__(self, live, map_sdf, params: TrackerParams = TrackerParams(), *, persist_s: float,
+                 static_m: float = 0.1, trigger_s: float = 5.0, tol_m: float = 0.05):
+        self.live, self.map_sdf = live, map_sdf
+        self.tracker = MoverTracker(params)
+        self.persist_s, self.static_m = float(persist_s), float(static_m)
+        self.trigger_s, self.tol_m = float(trigger_s), float(tol_m)
+        self.predicted: tuple = ()
+        """The movers' predictions after the last :meth:`update` (:class:`maps.moving.PredictedDisc`, plan clock)."""
+        self.planned_with: tuple = ()
+        """The predictions the last replan was given (:meth:`planned`)."""
+
+    def update(self, t: float, returns, origins, *, t_offset: float = 0.0) -> tuple:
+        """One scan step at ``t`` [s] (the scans' clock; plan time = ``t - t_offset``): the step's returns (k, 2)
+        and their sensor positions (k, 2).  Returns :attr:`predicted`."""
+        H = np.asarray(returns, dtype=float).reshape(-1, 2)
+        O = np.asarray(origins, dtype=float).reshape(-1, 2)
+        if len(H):
+            keep = ((np.asarray(self.map_sdf.distance(H)) > self.static_m)
+                    & (self.live.distance_to_persistent(H, self.persist_s) > self.static_m))
+            H, O = H[keep], O[keep]
+        self.tracker.update(t, H, O)
+        self.predicted = self.tracker.predictions(t, freed=self.freed, t_offset=t_offset)
+        return self.predicted
+
+    def freed(self, points) -> np.ndarray:
+        """(k,) the live map has seen the cells round ``points`` (k, 2) — each point's cell and its 8 neighbours —
+        free since (beams passed through them: log-odds below 0; a static obstacle's cells, where the beams stop,
+        never are — and a return on a face may fall in the free cell next to it)."""
+        P = np.asarray(points, dtype=float).reshape(-1, 2)
+        L = self.live.log_odds
+        H, W = L.shape
+        c = np.rint((P[:, 0] - self.live.origin[0]) / self.live.resolution).astype(int)
+        r = np.rint((P[:, 1] - self.live.origin[1]) / self.live.resolution).astype(int)
+        d = np.arange(-1, 2)
+        rr = np.clip(r[:, None, None] + d[None, :, None], 0, H - 1)
+        cc = np.clip(c[:, None, None] + d[None, None, :], 0, W - 1)
+        return np.all(L[rr, cc] < 0.0, axis=(1, 2))
+
+    def near(self, tracks, t_from: float, *, step: float, trigger_m: float) -> bool:
+        """A predicted mover comes within ``trigger_m`` (beyond both radii) of one of ``tracks`` — ``(trajectory,
+        body radius)`` pairs on the plan's clock, sampled every ``step`` s from ``t_from`` — at the same time,
+        within the next ``trigger_s`` (shorter than the tracker's horizon, which a replan avoids the mover over:
+        the window slides on with every scan, and the one the plan was made for covers it a few seconds more), and
+        closer by ``tol_m`` than the predictions the plan was made with (a replanned trajectory keeps only about
+        the hinge's reach from a prediction, so an estimate that moves by centimetres would ask at every scan)."""
+        if not self.predicted:
+            return False
+        t1 = min(max(m.t_end for m in self.predicted), t_from + self.trigger_s)
+        for tr, radius in tracks:
+            ts = np.arange(max(t_from, float(tr.times[0])), min(t1, float(tr.times[-1])), step)
+            if not len(ts):
+                continue
+            P = np.asarray(tr.sample(ts)[0], dtype=float).reshape(len(ts), -1)[:, :2]
+            d = predicted_distance(P, ts, self.predicted)[0] - radius
+            near = d < trigger_m
+            if near.any() and np.any(d[near] < predicted_distance(P[near], ts[near], self.planned_with)[0]
+                                     - radius - self.tol_m):
+                return True
+        return False
+
+    def planned(self) -> tuple:
+        """Mark the current predictions as the ones a replan is given; returns them."""
+        self.planned_with = self.predicted
+        return self.predicted

@@ -119,12 +119,12 @@ class ReplanningLeaders(PlannedLeadersFormation):
         self.pending: list = []   # changed boxes since the last replan
         self._next_scan = 0.0
         self._last_replan = -math.inf
-        from maps.mover_tracker import MoverTracker, TrackerParams
+        from maps.mover_tracker import MoverWatch, TrackerParams
 
-        self.tracker = MoverTracker(params.tracker or TrackerParams()) if params.track_movers else None
-        self.map_sdf = scenario.map_world.sdf(scenario.resolution)  # what the planner's map explains
-        self.predicted: tuple = ()   # the movers' predictions now (plan clock)
-        self.planned_with: tuple = ()  # the predictions the last replan had
+        self.movers = (MoverWatch(self.live, scenario.map_world.sdf(scenario.resolution), params.tracker or TrackerParams(),
+                                  persist_s=params.persist_s, static_m=params.static_m,
+                                  trigger_s=params.mover_trigger_s, tol_m=MOVER_TOL_M)
+                       if params.track_movers else None)
 
     def reset(self, sim) -> None:
         super().reset(sim)
@@ -154,12 +154,18 @@ class ReplanningLeaders(PlannedLeadersFormation):
         if changed:
             sdf = self.live.sdf()
             self.pending.extend(self.live.last_update.boxes)
-        if self.tracker is not None:
-            self._track(t, poses, np.atleast_2d(R))
+        if self.movers is not None:
+            from maps.mover_tracker import scan_returns
+
+            got = [scan_returns(pose, r, 0.0, sp.angle_increment, sp.range_min, sp.range_max)
+                   for pose, r in zip(poses, np.atleast_2d(R))]
+            self.movers.update(t, np.concatenate([h for h, _ in got]), np.concatenate([o for _, o in got]))
         why = None
         if self.pending and self._near_obstacle(t):
             why = "obstacle"
-        elif self.predicted and self._near_mover(t):
+        elif self.movers is not None and self.movers.near(
+                ((tr, self.radius[a]) for a, tr in self.planner.planned_pieces(t)), t,
+                step=self.params.horizon_check_s, trigger_m=self.trigger_m):
             why = "mover"
         off = self._off_tube(t, X)
         if off and why is None:
@@ -178,59 +184,6 @@ class ReplanningLeaders(PlannedLeadersFormation):
         tracks = ((tr, self.radius[a]) for a, tr in self.planner.planned_pieces(t))
         return first_approach(self.live, tracks, t, step=p.horizon_check_s, persist_s=p.persist_s,
                               trigger_m=self.trigger_m) is not None
-
-    def _track(self, t: float, poses: np.ndarray, R: np.ndarray) -> None:
-        """The scan step's returns that neither the planner's map nor a persistent observed cell explains, to the
-        mover tracker; :attr:`predicted` from it."""
-        sp, p = self.spec, self.params
-        ang = poses[:, 2:3] + np.arange(R.shape[1])[None, :] * sp.angle_increment
-        ok = np.isfinite(R) & (R > sp.range_min) & (R < sp.range_max)
-        Rk = np.where(ok, R, 0.0)
-        H = np.stack([poses[:, :1] + Rk * np.cos(ang), poses[:, 1:2] + Rk * np.sin(ang)], axis=-1)[ok]
-        O = np.broadcast_to(poses[:, None, :2], R.shape + (2,))[ok]
-        if len(H):
-            keep = (self.map_sdf.distance(H) > p.static_m) & (self.live.distance_to_persistent(H, p.persist_s)
-                                                              > p.static_m)
-            H, O = H[keep], O[keep]
-        self.tracker.update(t, H, O)
-        self.predicted = self.tracker.predictions(t, freed=self._freed)
-
-    def _freed(self, points) -> np.ndarray:
-        """(k,) the live map has seen the cells round ``points`` (k, 2) — each point's cell and its 8 neighbours —
-        free since (beams passed through them: log-odds below 0; a static obstacle's cells, where the beams stop,
-        never are — and a return on a face may fall in the free cell next to it)."""
-        P = np.asarray(points, dtype=float).reshape(-1, 2)
-        L = self.live.log_odds
-        H, W = L.shape
-        c = np.rint((P[:, 0] - self.live.origin[0]) / self.live.resolution).astype(int)
-        r = np.rint((P[:, 1] - self.live.origin[1]) / self.live.resolution).astype(int)
-        d = np.arange(-1, 2)
-        rr = np.clip(r[:, None, None] + d[None, :, None], 0, H - 1)
-        cc = np.clip(c[:, None, None] + d[None, None, :], 0, W - 1)
-        return np.all(L[rr, cc] < 0.0, axis=(1, 2))
-
-    def _near_mover(self, t: float) -> bool:
-        """A predicted mover comes within ``trigger_m`` (beyond both radii) of a leader's remaining trajectory at
-        the same time, over the predictions' horizon — and closer than the predictions the plan was last made
-        with (by ``MOVER_TOL_M``): a replanned trajectory keeps only about the hinge's reach from the prediction,
-        so an estimate that moves by centimetres would otherwise ask again at every scan."""
-        from maps.moving import predicted_distance
-
-        p = self.params
-        t1 = min(max(m.t_end for m in self.predicted), t + p.mover_trigger_s)
-        for a, tr in self.planner.planned_pieces(t):
-            ts = np.arange(max(t, float(tr.times[0])), min(t1, float(tr.times[-1])), p.horizon_check_s)
-            if not len(ts):
-                continue
-            P = np.asarray(tr.sample(ts)[0], dtype=float).reshape(len(ts), -1)[:, :2]
-            d = predicted_distance(P, ts, self.predicted)[0] - self.radius[a]
-            near = d < self.trigger_m
-            if not near.any():
-                continue
-            was = predicted_distance(P, ts, self.planned_with)[0] - self.radius[a]
-            if np.any(d[near] < was[near] - MOVER_TOL_M):
-                return True
-        return False
 
     def _off_tube(self, t: float, X: np.ndarray) -> dict:
         """{agent: (position, planned velocity)} of the hook's leaders off their tube now (none after the plan)."""
@@ -252,8 +205,7 @@ class ReplanningLeaders(PlannedLeadersFormation):
                 p, v, _ = self.trajectories[int(i)].sample(t_sw)
                 states[self.ids[int(i)]] = np.concatenate([X[int(i)], np.asarray(v)[:2]])
         regions = np.asarray(self.pending, dtype=float).reshape(-1, 4) if self.pending else None
-        movers = self.predicted if self.tracker is not None else None
-        self.planned_with = self.predicted
+        movers = self.movers.planned() if self.movers is not None else None
         res = self.planner.replan(sdf, t_switch=t_sw, regions=regions, states=states, max_updates=self.params.max_updates,
                                   trigger_m=self.trigger_m, movers=movers)
         latency = time.perf_counter() - w0

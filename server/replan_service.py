@@ -12,8 +12,10 @@ it made (planar legs of one group each: what :class:`planner.sequence_replan.Seq
   trajectories' publication stamp — a least-squares fit ``t = k·(stamp − epoch)`` over the recent scans gives
   it (error ≈ publication delay × time scale: milliseconds; it only shifts when a trigger fires);
 * triggers a replan when the map changed and a leader's remaining trajectory comes within ``trigger_m`` of an
-  observed cell occupied for at least ``persist_s`` (what stays; a walking person is left to the APF), or a leader's scan pose is farther than ``tube_m`` from its plan (then the
-  leader's switch state starts where it is); at most one replan per ``min_interval_s`` of team time;
+  observed cell occupied for at least ``persist_s`` (what stays), or a tracked mover's prediction comes that close
+  to a leader's plan at the same time (the scans' returns no map explains, :class:`maps.mover_tracker.MoverWatch`;
+  every replan avoids the predictions in space-time), or a leader's scan pose is farther than ``tube_m`` from its
+  plan (then the leader's switch state starts where it is); at most one replan per ``min_interval_s`` of team time;
 * replans with iSAM2 from the first support time ``switch_lead_s`` ahead (batch fallback with the global
   route search when the incremental solution stays in collision) and publishes every leader's new
   :class:`~server.schema.AgentTrajectory`: same ``plan_id``, ``stamp`` and ``t0`` as the plan (so a tracker
@@ -67,13 +69,18 @@ class ReplanSettings:
     min_interval_s: float = 2.0
     """[s, team time] at most one replan per interval (noisy scans must not start a storm)."""
     persist_s: float = 3.0
-    """[s, team time] only observed cells occupied without a break this long trigger (a walking person is the
-    APF's; see reproductions.replan.ReplanParams.persist_s)."""
+    """[s, team time] only observed cells occupied without a break this long trigger (a walking person is tracked as
+    a mover instead; see reproductions.replan.ReplanParams.persist_s)."""
     scan_hz: float = 5.0
     """[Hz, wall] scans taken per agent (the rest are dropped)."""
     max_updates: int = 10
     """iSAM2 updates before the incremental solution counts as stuck."""
     horizon_check_s: float = 0.1
+    track_movers: bool = True
+    """Track what the scans see move and plan around its prediction in space-time
+    (:class:`maps.mover_tracker.MoverWatch`; see reproductions.replan.ReplanParams.track_movers)."""
+    mover_trigger_s: float = 5.0
+    """[s, plan time] how far ahead a predicted mover near a leader's plan triggers (MoverWatch.near)."""
 
 
 class ClockFit:
@@ -156,6 +163,10 @@ class TeamReplanner:
         eps = float(setup.problem.params.epsilon)
         self.trigger_m = settings.trigger_m if settings.trigger_m is not None else 0.5 * eps
         self.clock = ClockFit()
+        from maps.mover_tracker import MoverWatch
+
+        self.movers = (MoverWatch(self.live, scenario.map_world.sdf(scenario.resolution), persist_s=settings.persist_s,
+                                  trigger_s=settings.mover_trigger_s) if settings.track_movers else None)
         self.pending_boxes: list = []
         self.events: list[dict] = []
         self.stats = {"scans": 0, "scans_dropped": 0, "replans": 0, "failed": 0}
@@ -236,11 +247,23 @@ class TeamReplanner:
         tp = self.plan_time(t_team)
         if tp is None:
             return None
+        if self.movers is not None:
+            from maps.mover_tracker import scan_returns
+
+            got = [scan_returns((s.x, s.y, s.yaw), [np.inf if v is None else v for v in s.ranges], s.angle_min,
+                                s.angle_increment, s.range_min, s.range_max) for s in scans]
+            self.movers.update(t_team, np.concatenate([h for h, _ in got]), np.concatenate([o for _, o in got]),
+                               t_offset=t_team - tp)
         why, states, t_hit = None, None, None
         if self.pending_boxes:
             t_hit = self._near_obstacle(tp)
             if t_hit is not None:
                 why = "obstacle"
+        if why is None and self.movers is not None:
+            t_from = max(tp, self._last_switch)
+            if self.movers.near(((tr, self.radius[a]) for a, tr in self.planner.planned_pieces(t_from)), t_from,
+                                step=self.settings.horizon_check_s, trigger_m=self.trigger_m):
+                why = "mover"
         off = self._off_tube(scans, tp)
         if off:
             why = why or "tube"
@@ -277,11 +300,12 @@ class TeamReplanner:
             states = dict(states or {})
             for a in refined:
                 states.setdefault(a, refined_state(self.messages[a], t_s)[0])
+        movers = self.movers.planned() if self.movers is not None else None
         res = self.planner.replan(sdf, t_switch=tp + lead, regions=regions, states=states,
-                                  max_updates=self.settings.max_updates, trigger_m=self.trigger_m)
+                                  max_updates=self.settings.max_updates, trigger_m=self.trigger_m, movers=movers)
         took = time.perf_counter() - r0
         self._replan_wall_s = max(took, 0.5 * (self._replan_wall_s + took))
-        ev = {"t_plan": round(tp, 3), "why": why, "mode": res.mode, "lead_s": round(lead, 3), "status": str(res.status.value),
+        ev = {"t_plan": round(tp, 3), "why": why, "movers": len(movers or ()), "mode": res.mode, "lead_s": round(lead, 3), "status": str(res.status.value),
               "t_switch": round(res.t_switch, 4), "replan_ms": round(1e3 * res.time_s, 2),
               "latency_ms": round(1e3 * (time.perf_counter() - w0), 2), "updates": res.updates,
               "switch_error_m": res.switch_error_m, "switch_error_m_s": res.switch_error_m_s,

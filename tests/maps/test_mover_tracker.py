@@ -104,3 +104,46 @@ def test_tracker_input_is_checked():
     tr.update(1.0, np.zeros((0, 2)), np.zeros((0, 2)))
     tr.update(0.5, _face([1, 1], 0.25, [0, 0]), np.zeros((9, 2)))  # a late step is ignored
     assert tr.t == 1.0 and tr.tracks == []
+
+
+def test_mover_watch_filters_returns_and_triggers_once_per_prediction():
+    """MoverWatch: returns on the planner's map are explained (no track); a walking disc's returns become a
+    prediction on the plan clock (t_offset); a straight trajectory it will cross within trigger_s triggers, the
+    same predictions once planned do not (tol_m), nor a crossing beyond trigger_s."""
+    from maps import Rectangle, World
+    from maps.live_map import LiveMap
+    from maps.mover_tracker import MoverWatch
+    from planner.trajectory import Trajectory
+
+    world = World(bounds=(0, 0, 10, 6), primitives=(Rectangle(center=[8.0, 1.0], size=[0.6, 0.6]),))
+    live = LiveMap.from_world(world, 0.05)
+    w = MoverWatch(live, world.sdf(0.05), persist_s=3.0, trigger_s=5.0)
+    wall = _face([8.0, 1.0], 0.3, [6.0, 1.0])  # on the map's box
+    for i in range(15):
+        w.update(0.2 * i, wall, np.broadcast_to([6.0, 1.0], wall.shape))
+    assert w.tracker.tracks == [] and w.predicted == ()
+    w = MoverWatch(live, world.sdf(0.05), persist_s=3.0, trigger_s=5.0)
+    w.freed = lambda pts: np.ones(len(pts), bool)  # the live map here never saw the cells cleared
+    for i in range(15):
+        t = 0.2 * i
+        H = _face(np.array([5.0, 0.5]) + [0.0, 0.25 * t], 0.25, [3.0, 2.0])
+        w.update(100.0 + t, H, np.broadcast_to([3.0, 2.0], H.shape), t_offset=100.0)  # team time = plan + 100
+    (p,) = w.predicted
+    assert p.t0 == pytest.approx(2.8)
+    # the disc reaches y = 2 at t ≈ 6.5 s (plan clock): a leader along y = 2 passing x = 5 then
+    ts = np.linspace(0.0, 20.0, 41)
+    x = 5.0 + (ts - 6.5) * 0.3
+    tr = Trajectory(agent_id="a", times=ts, states=np.column_stack([x, np.full_like(ts, 2.0), np.full_like(ts, 0.3),
+                                                                      np.zeros_like(ts)]))
+    assert w.near([(tr, 0.1)], 2.8, step=0.1, trigger_m=0.1)
+    # where the disc is at t = 9 s: inside the tracker's 8 s horizon, beyond the 5 s trigger window
+    c9 = p.at([9.0])[0][0]
+    late = Trajectory(agent_id="a", times=ts, states=np.column_stack([c9[0] + (ts - 9.0) * 1.0,
+                                                                      np.full_like(ts, c9[1]), np.ones_like(ts),
+                                                                      np.zeros_like(ts)]))
+    assert not w.near([(late, 0.1)], 2.8, step=0.1, trigger_m=0.1)
+    w.trigger_s = 8.0
+    assert w.near([(late, 0.1)], 2.8, step=0.1, trigger_m=0.1)
+    w.trigger_s = 5.0
+    assert w.planned() == w.predicted
+    assert not w.near([(tr, 0.1)], 2.8, step=0.1, trigger_m=0.1)

@@ -151,15 +151,54 @@ def test_a_goal_sequence_is_replanned_and_its_schedule_republished(make_service,
 
 def _scans_at(team, sc, g0, t: float, sample) -> list:
     """The LidarScans the agents of ``g0`` take at team time ``t`` where generation 0 has them (cast against the true
-    world); ``sample(msg, t)`` -> (p, v, _)."""
+    world, its moving discs where they are at ``t``); ``sample(msg, t)`` -> (p, v, _)."""
+    from maps.moving import discs_at
+
     spec = LidarSpec()
+    movers = discs_at(sc.moving, t) if sc.moving else None
     out = []
     for a, m in g0.items():
         p, v, _ = sample(m, t)
         pose = (float(p[0]), float(p[1]), float(np.arctan2(v[1], v[0])))
         out.append(LidarScan.of(agent=a, team=team, t=t, stamp=time.time(), pose=pose,
-                                ranges=scan(np.array(pose), sc.world, spec), spec=spec))
+                                ranges=scan(np.array(pose), sc.world, spec, movers), spec=spec))
     return out
+
+
+def test_a_walking_person_seen_in_the_scans_is_planned_around(make_service, client_session):
+    """replan_person through a replanning service: the leaders' scans (where generation 0 has them, the person
+    where it walks) make the service track the person and replan for its prediction ("mover", one mover) before
+    it crosses; the new generation keeps the leaders farther from where the person really is at each time than
+    generation 0 did (which runs r1 through it), and is seamless at the switch (1e-6)."""
+    team = "rp"
+    with _planned_replan_box(make_service, client_session, team, {"t0": 0.0}, "replan_person") as (svc, got):
+        rp = svc.replanner(team)
+        # step() by hand, on the test's clock (no scans come over Zenoh for this team: its worker stays idle)
+        published = []
+        rp.publish = published.extend
+        sc = load_scenario("replan_person")
+        g0 = {a: got[(a, 0)] for a in ("r1", "r2")}
+        events = []
+        for k in range(60):  # 10 … 22 s at 5 Hz: the person walks from y = 0.3 at 0.25 m/s
+            ev = rp.step(_scans_at(team, sc, g0, 10.0 + 0.2 * k, _traj_sample))
+            if ev:
+                events.append(ev)
+                break
+        assert events and events[0]["why"] == "mover" and events[0]["movers"] == 1, (events, rp.events)
+        ev = events[0]
+        assert ev["status"] == "SUCCEEDED" and ev["generation"] == 1
+        assert ev["switch_error_m"] <= 1e-6 and ev["switch_error_m_s"] <= 1e-6
+        person = sc.moving[0]
+        new = {m.agent: m for m in (AgentTrajectory.from_json(b) for k, b in published if "/trajectory" in str(k))}
+
+        def clearance(msg):
+            ts = np.arange(ev["t_switch"], msg.t[-1], 0.05)
+            P = np.array([_traj_sample(msg, t)[0][:2] for t in ts])
+            C = np.array([person.position(t) for t in ts])
+            return float(np.min(np.hypot(*(P - C).T))) - person.radius
+
+        assert min(clearance(new[a]) for a in ("r1", "r2")) > min(clearance(g0[a]) for a in ("r1", "r2")) + 0.1
+        assert min(clearance(new[a]) for a in ("r1", "r2")) > 0.105  # beyond a burger's radius
 
 
 def test_a_closed_replanner_publishes_nothing(make_service, client_session):
