@@ -145,6 +145,15 @@ def _run(args) -> int:
         return rc
     from server.tracker.link import bounded
 
+    if cfg.replan:  # one line per replan (why, mode, time, switch, generation) in the planner's log
+        import logging
+
+        h = logging.StreamHandler(sys.stdout)
+        h.setFormatter(logging.Formatter("tvf serve: %(message)s"))
+        lg = logging.getLogger("tvf.replan")
+        lg.setLevel(logging.INFO)
+        lg.addHandler(h)
+        lg.propagate = False
     svc = None
     try:
         svc = PlannerService(session, cfg, planner=planner, on_request=request_logger(args.log_format)).start()
