@@ -290,7 +290,11 @@ class IncrementalPlanner:
         n = len(tags)
         self.terms.placed(htags, idx[n:n + len(htags)])
         self._placed_separation(stags, idx[n + len(htags):])
-        self._cost_graph = None
+        self._cost_graph = self._cost_priors = None
+        # key -> (agent, support) and -> its rank in the agent-major state vector (the order of X)
+        self._key_pos = pos
+        self._key_index = {int(k): i for i, k in enumerate(L.keys.reshape(-1))}
+        self._fixed_cost(X)  # the line search's cost system, built with the graph (off a replan's latency path)
         self.sdf = problem.sdf
         self.priors = {a: ("prior", a, 0) for a in range(len(prob.agents))}
         self.variables = int(X.shape[0] * X.shape[1])
@@ -327,37 +331,66 @@ class IncrementalPlanner:
 
         All but the separation hinges are linear with their linearisation point at 0, so their error is
         ``½‖A x - b‖²`` with GTSAM's sparse Jacobian of them (columns in key order = agent-major, the order of
-        ``X``); the separation hinges (few: culled to the pairs within reach) are evaluated by GTSAM."""
+        ``X``); the separation hinges (few: culled to the pairs within reach) are evaluated by GTSAM.  The start
+        and switch priors (what a replan changes) are a second, small ``A x - b``: the rest is linearised once
+        per graph."""
         if self._cost_graph is None:
-            lin, sep = gtsam.NonlinearFactorGraph(), gtsam.NonlinearFactorGraph()
+            lin, sep = [], gtsam.NonlinearFactorGraph()
             for tag, fs in self._fixed.items():
+                if tag[0] in ("prior", "switch"):
+                    continue
                 for f in fs:
-                    (sep if tag[0] == "separation" else lin).add(f)
-            zero = gtsam.Values()
-            for k in self.layout.keys.reshape(-1):
-                zero.insert(int(k), np.zeros(self.layout.D))
-            T = lin.linearize(zero).sparseJacobian_()
-            n = int(self.layout.keys.size * self.layout.D)
-            i, j = T[0].astype(np.int64) - 1, T[1].astype(np.int64) - 1  # 1-based (MATLAB convention)
-            m = int(i.max()) + 1 if len(i) else 0
-            rhs = j == n
-
-
-            Am = _sparse.csr_matrix((T[2][~rhs], (i[~rhs], j[~rhs])), shape=(m, n))
-            bm = np.zeros(m)
-            np.add.at(bm, i[rhs], T[2][rhs])
-            self._cost_graph = (Am, bm, sep if sep.size() else None)
+                    if tag[0] == "separation":
+                        sep.add(f)
+                    else:
+                        lin.append(f)
+            # the separation hinges' own states only (a Values insert costs ~2 µs: the whole team's would be most of
+            # the call)
+            used = sorted({self._key_pos[int(k)] for i in range(sep.size()) for k in sep.at(i).keys()})
+            self._cost_graph = self._sparse_cost(lin) + ((sep, used) if sep.size() else None,)
+        if self._cost_priors is None:
+            self._cost_priors = self._sparse_cost([f for tag, fs in self._fixed.items() if tag[0] in ("prior", "switch")
+                                                   for f in fs])
         Am, bm, sep = self._cost_graph
-        r = Am @ X.reshape(-1) - bm
-        c = 0.5 * float(r @ r)
+        x = X.reshape(-1)
+        r = Am @ x - bm
+        Ap, bp = self._cost_priors
+        rp = Ap @ x - bp
+        c = 0.5 * (float(r @ r) + float(rp @ rp))
         if sep is not None:
+            graph, used = sep
             v = gtsam.Values()
             keys = self.layout.keys
-            for a in range(X.shape[0]):
-                for k in range(X.shape[1]):
-                    v.insert(int(keys[a, k]), X[a, k])
-            c += float(sep.error(v))
+            for a, k in used:
+                v.insert(int(keys[a, k]), X[a, k])
+            c += float(graph.error(v))
         return c
+
+    def _sparse_cost(self, factors) -> tuple:
+        """``(A, b)``: the linear ``factors`` (linearisation point 0) as one sparse system over the whole state
+        vector (columns agent-major, the order of ``X``)."""
+        D = self.layout.D
+        n = int(self.layout.keys.size * D)
+        g = gtsam.NonlinearFactorGraph()
+        for f in factors:
+            g.add(f)
+        keys = sorted({int(k) for f in factors for k in f.keys()})
+        if not keys:
+            return _sparse.csr_matrix((0, n)), np.zeros(0)
+        zero = gtsam.Values()
+        for k in keys:
+            zero.insert(k, np.zeros(D))
+        T = g.linearize(zero).sparseJacobian_()
+        i, j = T[0].astype(np.int64) - 1, T[1].astype(np.int64) - 1  # 1-based (MATLAB convention)
+        m = int(i.max()) + 1 if len(i) else 0
+        rhs = j == len(keys) * D  # columns: the graph's keys in sorted order, then b
+        # a column of the sub-system (its key's rank among the sorted keys, the component) -> the whole vector's
+        glob = np.array([self._key_index[k] for k in keys], dtype=np.int64)
+        cols = glob[j[~rhs] // D] * D + j[~rhs] % D
+        Am = _sparse.csr_matrix((T[2][~rhs], (i[~rhs], cols)), shape=(m, n))
+        bm = np.zeros(m)
+        np.add.at(bm, i[rhs], T[2][rhs])
+        return Am, bm
 
     def trajectories(self) -> dict:
         """{agent id: Trajectory} of the current plan (the last successful replan's), on the plan's clock."""
@@ -468,7 +501,7 @@ class IncrementalPlanner:
             tags.append(tag)
             self._fixed[tag] = [f]
             self.priors[a] = tag
-        self._cost_graph = None
+        self._cost_priors = None
         forced = self._affected_intervals(X_old, k_s, regions)
         if movers is not None:
             forced |= self._mover_intervals(X_old, k_s, old_movers + self.movers)
@@ -693,10 +726,13 @@ class IncrementalPlanner:
             step = 1.0
             while True:
                 Xt = X + step * d
-                f_t = self._fixed_cost(Xt) + self.terms.evaluate(Xt, sdf, jac=False, k_from=k_s).cost(k_s)
+                # the full step with Jacobians: accepted (the common case), it is the next update's evaluation
+                ev_t = self.terms.evaluate(Xt, sdf, jac=step == 1.0, k_from=k_s)
+                f_t = self._fixed_cost(Xt) + ev_t.cost(k_s)
                 if f_t <= f_cur or step <= LINE_SEARCH_MIN:
                     break
                 step *= 0.5
+            ev0 = ev_t if step == 1.0 else None
             moved = float(np.max(np.abs(Xt - X)))
             f_drop = f_cur - f_t
             X, f_cur = Xt, f_t
