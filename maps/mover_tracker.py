@@ -136,18 +136,19 @@ class MoverTracker:
         adj = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(n, n)) if len(pairs) else \
             coo_matrix((n, n))
         k, lab = connected_components(adj, directed=False)
+        order = np.argsort(lab, kind="stable")
+        bounds = np.searchsorted(lab[order], np.arange(k + 1))
         out = []
-        for c in range(k):
-            pts = H[lab == c]
-            if len(pts) < p.min_returns:
-                continue
+        for c in np.flatnonzero(np.diff(bounds) >= p.min_returns):  # one slice per cluster of enough returns
+            idx = order[bounds[c]:bounds[c + 1]]
+            pts = H[idx]
             ext = float(np.max(np.ptp(pts, axis=0))) if len(pts) > 1 else 0.0
             ext = max(ext, float(np.max(np.linalg.norm(pts - pts.mean(axis=0), axis=1))) * 2.0)
             if ext > p.max_extent_m:
                 continue
             r = max(0.5 * ext, p.min_radius)
             cen = pts.mean(axis=0)
-            away = cen - O[lab == c].mean(axis=0)
+            away = cen - O[idx].mean(axis=0)
             na = float(np.hypot(*away))
             if na > 1e-9:
                 cen = cen + away / na * (2.0 * r / math.pi)
