@@ -332,6 +332,8 @@ def bench(*, cases=None, progress=None, dt: float | None = None, plan_scenario=N
     bad = [c for c in names if c not in CASES]
     if bad:
         raise ValueError(f"unknown replan scenario(s) {', '.join(bad)}; replan scenarios: {', '.join(CASES)}")
+    from maps.scenario import load_scenario
+
     progress = suite_hook(progress)
     rows = []
     params = ReplanParams(measure_batch=True)
@@ -347,6 +349,13 @@ def bench(*, cases=None, progress=None, dt: float | None = None, plan_scenario=N
         r["known"] = {x: k[x] for x in ("reached", "collisions", "time_s", "status", "min_clearance_m", "formation_rms_m")}
         r["apf_only"] = {x: a[x] for x in ("reached", "collisions", "time_s", "status", "min_clearance_m")}
         r["converged"] = bool(r["reached"] and r["collisions"] == 0)
+        if load_scenario(name).moving:  # the same run with the movers left to the APF and the tube (no tracker)
+            progress(f"{name} movers untracked ({i + 1}/{len(names)})", (i + 0.85) / len(names))
+            u = run_case(name, "replan", params=dataclasses.replace(params, track_movers=False), dt=dt,
+                         plan_scenario=plan_scenario)
+            r["untracked"] = {x: u[x] for x in ("reached", "collisions", "time_s", "replans", "incremental_over_batch",
+                                                "replan_latency_ms_median", "formation_rms_m", "min_clearance_m")}
+            r["untracked"]["why"] = sorted({e["why"] for e in u["replan_events"]})
         rows.append(r)
     progress("done", 1.0)
     return {"rows": rows, "markdown": markdown_table(rows)}
@@ -371,4 +380,21 @@ def markdown_table(rows: list[dict]) -> str:
             f(r["time_ratio_vs_known_map"], ".2f"), f(r["min_clearance_m"], ".3f"),
             f"{f(r['formation_rms_m'], '.3f')} ({f(r['known']['formation_rms_m'], '.3f')})", f(r["known"]["time_s"], ".1f"),
             apf]) + " |")
+    moving = [r for r in rows if "untracked" in r]
+    if moving:
+        lines += ["", "Moving obstacles tracked (maps.mover_tracker, space-time hinges: the rows above) and not (the "
+                      "same run with `track_movers=False`: the person is left to the APF and the tube trigger):", "",
+                  "| scenario | movers | reached | collisions | time [s] | replans (why) | latency median [ms] | "
+                  "incremental / batch | min clearance [m] | formation RMS [m] |", "|" + "---|" * 10]
+        for r in moving:
+            u = r["untracked"]
+            whys = lambda x: ", ".join(x) or "–"  # noqa: E731
+            lines.append(f"| {r['scenario']} | tracked | {'yes' if r['reached'] else 'no'} | {r['collisions']} | "
+                         f"{f(r['time_s'], '.1f')} | {r['replans']} ({whys(sorted({e['why'] for e in r['replan_events']}))}) | "
+                         f"{f(r['replan_latency_ms_median'], '.1f')} | {f(r['incremental_over_batch'], '.2f')} | "
+                         f"{f(r['min_clearance_m'], '.3f')} | {f(r['formation_rms_m'], '.3f')} |")
+            lines.append(f"| {r['scenario']} | untracked | {'yes' if u['reached'] else 'no'} | {u['collisions']} | "
+                         f"{f(u['time_s'], '.1f')} | {u['replans']} ({whys(u['why'])}) | "
+                         f"{f(u['replan_latency_ms_median'], '.1f')} | {f(u['incremental_over_batch'], '.2f')} | "
+                         f"{f(u['min_clearance_m'], '.3f')} | {f(u['formation_rms_m'], '.3f')} |")
     return "\n".join(lines) + "\n"
