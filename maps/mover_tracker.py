@@ -67,16 +67,21 @@ class TrackerParams:
     growth: float = 0.05
     """[m/s] the predicted disc's radius grows this much per second ahead (velocity uncertainty)."""
     max_tracks: int = 64
-    """Tracks kept at most (the oldest unconfirmed ones go first): bounded work under spurious returns."""
+    """Tracks kept at most (the confirmed ones seen most, then the newest): bounded work under spurious returns."""
+    max_clusters: int = 128
+    """Clusters taken per scan step at most (those of the most returns): bounded work under clutter."""
+    max_late_s: float = 0.5
+    """[s] a scan step up to this much older than the tracks is taken as of their time (a robot whose scans come
+    a little late); older ones are dropped."""
 
     def __post_init__(self):
         for name in ("cluster_m", "gate_m", "max_extent_m", "min_radius", "min_speed", "free_after_s", "max_age_s",
-                     "max_miss_fraction", "max_innovation_m",
+                     "max_miss_fraction", "max_innovation_m", "max_late_s",
                      "accel_sigma", "meas_sigma", "horizon_s", "growth"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
                 raise MapValueError(f"tracker {name} must be a finite number >= 0, got {v!r}")
-        for name in ("min_hits", "max_tracks", "min_returns"):
+        for name in ("min_hits", "max_tracks", "min_returns", "max_clusters"):
             v = getattr(self, name)
             if not (isinstance(v, int) and v >= 1):
                 raise MapValueError(f"tracker {name} must be an integer >= 1, got {v!r}")
@@ -147,30 +152,39 @@ class MoverTracker:
             if ext > p.max_extent_m:
                 continue
             r = max(0.5 * ext, p.min_radius)
-            cen = pts.mean(axis=0)
-            away = cen - O[idx].mean(axis=0)
-            na = float(np.hypot(*away))
-            if na > 1e-9:
-                cen = cen + away / na * (2.0 * r / math.pi)
-            out.append((cen, r, pts))
+            # behind the face, away from the sensors: the mean of the beams' unit directions (≈ 1 long when every
+            # sensor looks from one side, ≈ 0 when they look from opposite sides and the returns ring the disc)
+            u = pts - O[idx]
+            away = (u / np.maximum(np.hypot(u[:, 0], u[:, 1]), 1e-9)[:, None]).mean(axis=0)
+            out.append((pts.mean(axis=0) + away * (2.0 * r / math.pi), r, pts))
+        if len(out) > p.max_clusters:
+            out = sorted(out, key=lambda c: len(c[2]), reverse=True)[:p.max_clusters]
         return out
 
     # ------------------------------------------------------------------ tracking
-    def update(self, t: float, hits, origins) -> None:
-        """One scan step at ``t`` [s]: the returns ``hits`` (K, 2) no map explains, seen from ``origins`` (K, 2)."""
+    def update(self, t: float, hits, origins, *, view: float | None = None) -> None:
+        """One scan step at ``t`` [s]: the returns ``hits`` (K, 2) no map explains, seen from ``origins`` (K, 2).
+        ``view`` [m]: the sensors' range — a track farther than it from every sensor position of the step (the
+        step's ``origins``) was out of sight, not missed (scans that come one robot at a time); None: every track
+        not seen is a miss."""
         t = float(t)
         if not math.isfinite(t):
             raise MapValueError(f"t must be finite, got {t!r}")
         if self.t is not None and t < self.t:
-            return  # a late step: the tracks are already past it
+            if self.t - t > self.params.max_late_s:
+                return  # too late: the tracks are past it
+            t = self.t
         p = self.params
         cl = self.clusters(hits, origins)
+        sensors = np.unique(np.asarray(origins, dtype=float).reshape(-1, 2), axis=0) if view is not None else None
         for tr in self.tracks:
             self._predict(tr, t)
         if cl and self.tracks:
             from scipy.optimize import linear_sum_assignment
 
-            C = np.array([[float(np.hypot(*(c[0] - tr.x[:2]))) for c in cl] for tr in self.tracks])
+            from scipy.spatial.distance import cdist
+
+            C = cdist(np.array([tr.x[:2] for tr in self.tracks]), np.array([c[0] for c in cl]))
             big = 1e6
             rows, cols = linear_sum_assignment(np.where(C <= p.gate_m, C, big))
             used, hit = set(), set()
@@ -184,16 +198,21 @@ class MoverTracker:
         else:
             new, hit = cl, set()
         for i, tr in enumerate(self.tracks):
-            if i not in hit:
-                tr.misses += 1
+            if i in hit:
+                continue
+            if sensors is not None and (not len(sensors)
+                                        or float(np.min(np.hypot(*(sensors - tr.x[:2]).T))) > float(view)):
+                continue  # out of this step's sight
+            tr.misses += 1
         for cen, r, pts in new:
             P = np.diag([p.meas_sigma ** 2, p.meas_sigma ** 2, 1.0, 1.0])
             self.tracks.append(Track(id=self._next_id, x=np.array([cen[0], cen[1], 0.0, 0.0]), P=P, t=t, radius=r,
                                      seen=[(t, pts)]))
             self._next_id += 1
         self.tracks = [tr for tr in self.tracks if t - tr.seen[-1][0] <= p.max_age_s]
-        if len(self.tracks) > p.max_tracks:  # confirmed first, then the most seen
-            self.tracks.sort(key=lambda tr: (tr.hits >= p.min_hits, tr.hits), reverse=True)
+        if len(self.tracks) > p.max_tracks:  # confirmed first (the most seen), then the newest: clutter goes first
+            self.tracks.sort(key=lambda tr: (tr.hits >= p.min_hits, tr.hits if tr.hits >= p.min_hits else tr.id),
+                             reverse=True)
             del self.tracks[p.max_tracks:]
         self.t = t
 
@@ -235,7 +254,7 @@ class MoverTracker:
         for tr in self.tracks:
             if tr.hits < p.min_hits or tr.speed < p.min_speed or tr.misses > p.max_miss_fraction * (tr.hits + tr.misses):
                 continue
-            if math.sqrt(float(np.mean(np.square(tr.innovations)))) > p.max_innovation_m:
+            if not tr.innovations or math.sqrt(float(np.mean(np.square(tr.innovations)))) > p.max_innovation_m:
                 continue
             old = [(ts, pts) for ts, pts in tr.seen if ts <= tr.t - p.free_after_s]
             if not old:
@@ -297,17 +316,22 @@ class MoverWatch:
         self.planned_with: tuple = ()
         """The predictions the last replan was given (:meth:`planned`)."""
 
-    def update(self, t: float, returns, origins, *, t_offset: float = 0.0) -> tuple:
+    def update(self, t: float, returns, origins, *, t_offset: float = 0.0, view: float | None = None) -> tuple:
         """One scan step at ``t`` [s] (the scans' clock; plan time = ``t - t_offset``): the step's returns (k, 2)
-        and their sensor positions (k, 2).  Returns :attr:`predicted`."""
-        H = np.asarray(returns, dtype=float).reshape(-1, 2)
-        O = np.asarray(origins, dtype=float).reshape(-1, 2)
+        and their sensor positions (k, 2); ``view``: :meth:`MoverTracker.update`.  Returns :attr:`predicted`."""
+        try:
+            H = np.asarray(returns, dtype=float).reshape(-1, 2)
+            O = np.asarray(origins, dtype=float).reshape(-1, 2)
+        except (TypeError, ValueError):
+            raise MapValueError("returns and origins must be (k, 2) arrays of metres") from None
+        if len(H) != len(O) or not (np.all(np.isfinite(H)) and np.all(np.isfinite(O))):
+            raise MapValueError(f"returns and origins must be finite and as many, got {len(H)} and {len(O)}")
         if len(H):
             keep = ((np.asarray(self.map_sdf.distance(H)) > self.static_m)
                     & (self.live.distance_to_persistent(H, self.persist_s) > self.static_m))
             H, O = H[keep], O[keep]
-        self.tracker.update(t, H, O)
-        self.predicted = self.tracker.predictions(t, freed=self.freed, t_offset=t_offset)
+        self.tracker.update(t, H, O, view=view)
+        self.predicted = self.tracker.predictions(freed=self.freed, t_offset=t_offset)
         return self.predicted
 
     def freed(self, points) -> np.ndarray:
@@ -346,7 +370,7 @@ class MoverWatch:
                 return True
         return False
 
-    def planned(self) -> tuple:
-        """Mark the current predictions as the ones a replan is given; returns them."""
-        self.planned_with = self.predicted
-        return self.predicted
+    def planned(self, predictions) -> None:
+        """The predictions a replan that succeeded was given (:meth:`near` compares with them; a replan that failed
+        leaves the old ones, so the same conflict asks again)."""
+        self.planned_with = tuple(predictions)

@@ -100,17 +100,18 @@ class HingeTerms:
         self.movers, self.t0 = tuple(movers), float(t0)
 
     # ------------------------------------------------------------------ evaluation
-    def evaluate(self, X: np.ndarray, sdf, *, jac: bool = True, k_from: int = 0) -> Evaluation:
+    def evaluate(self, X: np.ndarray, sdf, *, jac: bool = True, k_from: int = 0, movers: bool = True) -> Evaluation:
         """All hinges at ``X`` (A, N1, D) against ``sdf``, whitened, with Jacobians and each interval's clearance
         (``jac=False``: errors only, for the line search's costs).  ``k_from``: only the intervals and states from
         it on are evaluated (the past of a replan: its terms are dropped); those before read as free (no error,
-        infinite clearance), so a long plan's updates cost what its remaining horizon costs."""
+        infinite clearance), so a long plan's updates cost what its remaining horizon costs.  ``movers`` False:
+        the field alone (not :attr:`movers`)."""
         k0 = int(k_from)
         if k0 <= 0:
-            return self._evaluate(X, sdf, jac, 0)
+            return self._evaluate(X, sdf, jac, 0, movers)
         if k0 >= X.shape[1] - 1:
             raise ValueError(f"k_from {k0} leaves no interval of {X.shape[1] - 1}")
-        sub = self._evaluate(X[:, k0:], sdf, jac, k0)
+        sub = self._evaluate(X[:, k0:], sdf, jac, k0, movers)
 
         def pad(a, fill=0.0):
             if a is None:
@@ -129,7 +130,7 @@ class HingeTerms:
         return np.concatenate([np.broadcast_to(tc[None, :, :, None], (A, N, T, S)).reshape(-1),
                                np.full(A * S, self.t0 + (k0 + N) * dt)])
 
-    def _evaluate(self, X: np.ndarray, sdf, jac: bool, k0: int = 0) -> Evaluation:
+    def _evaluate(self, X: np.ndarray, sdf, jac: bool, k0: int = 0, movers: bool = True) -> Evaluation:
         dim, D, eps, w = self.dim, self.D, self.eps, self.w_obs
         P = interpolate_positions(X[:, :-1, None, :], X[:, 1:, None, :], self.coef)[..., :2]   # (A, N, T, 2)
         A, N, T = P.shape[:3]
@@ -140,7 +141,7 @@ class HingeTerms:
             d, g = sdf.distance_and_gradient(C)
         else:
             d, g = np.asarray(sdf.distance(C), dtype=float), None
-        if self.movers:
+        if movers and self.movers:
             from maps.moving import with_discs
 
             d, g = with_discs(d, g, C, self._times(A, N, T, S, k0), self.movers)

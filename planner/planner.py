@@ -525,6 +525,17 @@ def _clearance(sdf, agent: PlanAgent, xy: np.ndarray) -> np.ndarray:
     return d.min(axis=1)
 
 
+def _mover_clearance(movers, agent: PlanAgent, xy: np.ndarray, times: np.ndarray) -> np.ndarray:
+    """(M,) minimal body clearance of ``agent`` at positions xy (M, 2) at ``times`` (M,) from the predicted
+    ``movers`` (inf where none is)."""
+    from maps.moving import predicted_distance
+
+    c = xy[:, None, :] + agent.sphere_offsets[None]
+    t = np.broadcast_to(np.asarray(times, dtype=float)[:, None], c.shape[:2])
+    d = predicted_distance(c.reshape(-1, 2), t.reshape(-1), movers)[0].reshape(len(xy), -1) - agent.sphere_radii[None]
+    return d.min(axis=1)
+
+
 def validate(problem: PlanProblem) -> None:
     """Raise the specific :class:`PlannerError` for a start/goal outside the map or in collision."""
     sdf = problem.sdf
@@ -592,7 +603,8 @@ def dense_check(problem: PlanProblem, trajectories: Mapping[str, Trajectory], st
 
     Samples every interval so that no agent moves more than ``step`` [m]
     (default half the SDF resolution) between samples.  Returns
-    ``(clearance_by_agent, min_separation, times)``.
+    ``(clearance_by_agent, min_separation, times)``.  The problem's ``movers`` count as obstacles where and when
+    they are (the trajectories' times on the movers' clock).
     """
     step = step if step is not None else 0.5 * problem.sdf.resolution
     trajs = [trajectories[a.id] for a in problem.agents]
@@ -608,6 +620,8 @@ def dense_check(problem: PlanProblem, trajectories: Mapping[str, Trajectory], st
         times, p = t.dense_positions(per)
         pos[a.id] = p
         clear[a.id] = float(_clearance(problem.sdf, a, p[:, :2]).min())
+        if problem.movers:
+            clear[a.id] = min(clear[a.id], float(_mover_clearance(problem.movers, a, p[:, :2], times).min()))
     sep = math.inf
     ags = problem.agents
     for i in range(len(ags)):

@@ -180,7 +180,8 @@ class IncrementalPlanner:
         self._reanchor_fraction = float(reanchor_fraction)
         self._pending = None
         self._next_offset = float(t_offset)  # [s] plan time of the result's time 0
-        self.movers = tuple(m.shifted(-self._next_offset) for m in problem.movers)
+        t_first = float(next(iter(result.trajectories.values())).times[0])  # the start states' time, result clock
+        self.movers = tuple(m.shifted(-(self._next_offset + t_first)) for m in problem.movers)
         """Predicted moving discs the hinges avoid (:class:`maps.moving.PredictedDisc`), on the plan's clock (the
         times of :meth:`trajectories`); :meth:`replan` ``movers=`` replaces them."""
         self._start(problem, result)
@@ -605,12 +606,15 @@ class IncrementalPlanner:
         if dim != 2 or N1 - k_s < 3:
             return X, 0, None
         ev = self.terms.evaluate(X, sdf, k_from=k_s)
+        # the stretches in an obstacle of the map: a detour round a predicted mover is not on it (its hinges move
+        # the path in space-time; the route search knows only the map)
+        static = ev if not self.terms.movers else self.terms.evaluate(X, sdf, k_from=k_s, movers=False)
         seeded = 0
         X = X.copy()
         rp = RouteParams(n_routes=1, margin=self.params.route_margin, search_cell=REROUTE_SEARCH_CELL_M,
                          smooth_iterations=0)  # a seed: the updates smooth it
         for a, ag in enumerate(self.problem.agents):
-            bad = np.flatnonzero(ev.clear[a, k_s:] < 0.0) + k_s
+            bad = np.flatnonzero(static.clear[a, k_s:] < 0.0) + k_s
             if bad.size == 0:
                 continue
             # where the path is deepest in the obstacle, does the field push the states back along the path (a face
@@ -816,8 +820,9 @@ class IncrementalPlanner:
         return self._with_switch_error(out, old)
 
     def _check(self, sdf, trajs: dict, k_s: int):
-        """The planner's dense check of the trajectories from the switch on, against ``sdf``."""
-        prob = dataclasses.replace(self.problem, sdf=sdf)
+        """The planner's dense check of the trajectories from the switch on, against ``sdf`` and the predicted
+        :attr:`movers` (plan clock: the trajectories' own)."""
+        prob = dataclasses.replace(self.problem, sdf=sdf, movers=self.movers)
         tail = {a: Trajectory(agent_id=a, times=tr.times[k_s:], states=tr.states[k_s:]) for a, tr in trajs.items()}
         clear, sep, _ = dense_check(prob, tail, self.params.dense_check_step)
         margin = self.params.collision_margin + float(getattr(sdf, "optimism_m", 0.0))

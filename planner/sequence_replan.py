@@ -289,10 +289,12 @@ class SequenceReplanner:
                 later.shift(dt)
         return dt
 
-    def _needs_replan(self, lg: _Leg, sdf, trigger_m: float | None, t_from: float | None = None) -> bool:
+    def _needs_replan(self, lg: _Leg, sdf, trigger_m: float | None, t_from: float | None = None,
+                      movers: tuple = ()) -> bool:
         """Whether the leg's planned pieces (from the support at ``t_from`` on, when given) come closer than the
-        trigger distance to an obstacle of ``sdf``, and closer than on the field they were planned on (what was
-        already there — a doorway the plan passes close by — is not a reason)."""
+        trigger distance to an obstacle of ``sdf`` or to a predicted mover of ``movers`` (plan clock) when and
+        where it is, and closer than on the field they were planned on (what was already there — a doorway the
+        plan passes close by — is not a reason)."""
         own = lg.planned
         if t_from is not None:
             own = {a: _from(tr, t_from) for a, tr in own.items()}
@@ -301,7 +303,8 @@ class SequenceReplanner:
         prob = lg.problem
         margin = float(prob.params.collision_margin) + float(getattr(sdf, "optimism_m", 0.0))
         trig = max(trigger_m if trigger_m is not None else 0.5 * float(prob.params.epsilon), margin)
-        new = min(dense_check(dataclasses.replace(prob, sdf=sdf), own, prob.params.dense_check_step)[0].values())
+        new = min(dense_check(dataclasses.replace(prob, sdf=sdf, movers=tuple(movers)), own,
+                              prob.params.dense_check_step)[0].values())
         if new < margin:  # in collision on the new field: whatever it was before
             return True
         if new >= trig:
@@ -343,7 +346,7 @@ class SequenceReplanner:
                 shift += self._apply(lg, res, sdf)
                 replanned.append(k)
         for later in self.legs[k + 1:]:
-            if not self._needs_replan(later, sdf, trigger_m):
+            if not self._needs_replan(later, sdf, trigger_m, movers=movers or ()):
                 continue
             rj = self._planner(later).replan(sdf, t_switch=later.t_start, regions=regions, max_updates=max_updates,
                                              tol=tol, fallback=fallback, cancel=cancel, movers=movers)

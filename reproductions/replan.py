@@ -159,7 +159,8 @@ class ReplanningLeaders(PlannedLeadersFormation):
 
             got = [scan_returns(pose, r, 0.0, sp.angle_increment, sp.range_min, sp.range_max)
                    for pose, r in zip(poses, np.atleast_2d(R))]
-            self.movers.update(t, np.concatenate([h for h, _ in got]), np.concatenate([o for _, o in got]))
+            self.movers.update(t, np.concatenate([h for h, _ in got]), np.concatenate([o for _, o in got]),
+                               view=sp.range_max)
         why = None
         if self.pending and self._near_obstacle(t):
             why = "obstacle"
@@ -205,7 +206,7 @@ class ReplanningLeaders(PlannedLeadersFormation):
                 p, v, _ = self.trajectories[int(i)].sample(t_sw)
                 states[self.ids[int(i)]] = np.concatenate([X[int(i)], np.asarray(v)[:2]])
         regions = np.asarray(self.pending, dtype=float).reshape(-1, 4) if self.pending else None
-        movers = self.movers.planned() if self.movers is not None else None
+        movers = self.movers.predicted if self.movers is not None else None
         res = self.planner.replan(sdf, t_switch=t_sw, regions=regions, states=states, max_updates=self.params.max_updates,
                                   trigger_m=self.trigger_m, movers=movers)
         latency = time.perf_counter() - w0
@@ -242,6 +243,8 @@ class ReplanningLeaders(PlannedLeadersFormation):
         if res.succeeded:
             if not res.failed_legs:  # a later leg that could not be replanned keeps its trigger
                 self.pending = []
+            if self.movers is not None:  # a failed replan keeps the movers' trigger too
+                self.movers.planned(movers)
             mine = {a: tr for a, tr in res.trajectories.items() if a in self.agent_ids}  # this hook's leaders
             self.set_trajectories({self.ids.index(a): tr for a, tr in mine.items()})
             self.end_time = max(self.end_time, max(float(tr.times[-1]) for tr in mine.values()))

@@ -247,13 +247,13 @@ class TeamReplanner:
         tp = self.plan_time(t_team)
         if tp is None:
             return None
-        if self.movers is not None:
+        if self.movers is not None:  # one tracker step per scan, in time order: each robot's returns at its time
             from maps.mover_tracker import scan_returns
 
-            got = [scan_returns((s.x, s.y, s.yaw), [np.inf if v is None else v for v in s.ranges], s.angle_min,
-                                s.angle_increment, s.range_min, s.range_max) for s in scans]
-            self.movers.update(t_team, np.concatenate([h for h, _ in got]), np.concatenate([o for _, o in got]),
-                               t_offset=t_team - tp)
+            for s in sorted(scans, key=lambda s: s.t):
+                H, O = scan_returns((s.x, s.y, s.yaw), [np.inf if v is None else v for v in s.ranges], s.angle_min,
+                                    s.angle_increment, s.range_min, s.range_max)
+                self.movers.update(s.t, H, O, t_offset=t_team - tp, view=s.range_max)
         why, states, t_hit = None, None, None
         if self.pending_boxes:
             t_hit = self._near_obstacle(tp)
@@ -300,7 +300,7 @@ class TeamReplanner:
             states = dict(states or {})
             for a in refined:
                 states.setdefault(a, refined_state(self.messages[a], t_s)[0])
-        movers = self.movers.planned() if self.movers is not None else None
+        movers = self.movers.predicted if self.movers is not None else None
         res = self.planner.replan(sdf, t_switch=tp + lead, regions=regions, states=states,
                                   max_updates=self.settings.max_updates, trigger_m=self.trigger_m, movers=movers)
         took = time.perf_counter() - r0
@@ -315,6 +315,8 @@ class TeamReplanner:
         if res.succeeded and res.legs_replanned and not self._stop.is_set():  # a closed replanner publishes nothing
             if not res.failed_legs:  # a later leg that could not be replanned keeps its trigger
                 self.pending_boxes = []
+            if self.movers is not None:  # a failed replan keeps the movers' trigger too
+                self.movers.planned(movers)
             self._last_switch = float(res.t_switch)
             self.generation += 1
             items, jumps = [], []

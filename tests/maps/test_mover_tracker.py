@@ -102,8 +102,10 @@ def test_tracker_input_is_checked():
     with pytest.raises(MapValueError, match="min_hits"):
         TrackerParams(min_hits=0)
     tr.update(1.0, np.zeros((0, 2)), np.zeros((0, 2)))
-    tr.update(0.5, _face([1, 1], 0.25, [0, 0]), np.zeros((9, 2)))  # a late step is ignored
+    tr.update(0.4, _face([1, 1], 0.25, [0, 0]), np.zeros((9, 2)))  # later than max_late_s (0.5 s): ignored
     assert tr.t == 1.0 and tr.tracks == []
+    tr.update(0.7, _face([1, 1], 0.25, [0, 0]), np.zeros((9, 2)))  # a little late: taken as of the tracks' time
+    assert tr.t == 1.0 and len(tr.tracks) == 1 and tr.tracks[0].t == 1.0
 
 
 def test_mover_watch_filters_returns_and_triggers_once_per_prediction():
@@ -145,5 +147,53 @@ def test_mover_watch_filters_returns_and_triggers_once_per_prediction():
     w.trigger_s = 8.0
     assert w.near([(late, 0.1)], 2.8, step=0.1, trigger_m=0.1)
     w.trigger_s = 5.0
-    assert w.planned() == w.predicted
+    w.planned(w.predicted)
     assert not w.near([(tr, 0.1)], 2.8, step=0.1, trigger_m=0.1)
+
+
+def test_scans_one_robot_at_a_time_do_not_count_as_misses_out_of_view():
+    """The service steps the tracker per scan: robot A (near) sees the walking disc, robot B 15 m away (beyond the
+    3.5 m view) sees nothing.  With ``view`` B's steps are no misses and the disc is a mover; without it every B
+    step is a miss and it never is (max_miss_fraction)."""
+    def run(view):
+        tr = MoverTracker()
+        for i in range(30):
+            t = 0.1 * i
+            if i % 2 == 0:
+                H = _face(np.array([5.8, 0.5]) + [0.0, 0.25 * t], 0.25, [3.0, 2.0])
+                tr.update(t, H, np.broadcast_to([3.0, 2.0], H.shape), view=view)
+            else:
+                tr.update(t, np.zeros((0, 2)), np.zeros((0, 2)) + [-10.0, -10.0], view=view)
+        return tr
+
+    seen = run(3.5)
+    assert len(seen.movers()) == 1 and seen.tracks[0].misses == 0
+    assert run(None).movers() == []
+
+
+def test_clusters_and_tracks_are_bounded_and_a_new_object_gets_a_track():
+    """Clutter: at most max_clusters clusters a step (the largest), at most max_tracks tracks, and a new object
+    still gets a track when the cap is full (unconfirmed clutter goes first, oldest first)."""
+    rng = np.random.default_rng(2)
+    c = rng.uniform(0, 30, size=(300, 2))
+    H = (c[:, None, :] + rng.normal(0, 0.03, size=(300, 6, 2))).reshape(-1, 2)
+    tr = MoverTracker(TrackerParams(max_clusters=50, max_tracks=20))
+    assert len(tr.clusters(H, np.zeros_like(H))) == 50
+    tr.update(0.0, H, np.zeros_like(H))
+    assert len(tr.tracks) == 20
+    new = _face([40.0, 40.0], 0.25, [38.0, 40.0])
+    tr.update(0.2, np.vstack([H[:60], new]), np.zeros((60 + len(new), 2)))
+    assert any(np.hypot(*(t.x[:2] - [40.0, 40.0])) < 0.3 for t in tr.tracks)
+
+
+def test_a_disc_seen_from_both_sides_is_not_pushed_off_centre():
+    """Returns all round a disc (two robots on opposite sides): the centre is the returns' centroid (within 3 cm),
+    not pushed 2r/π away from the sensors' mean; seen from one side it is pushed back onto the centre."""
+    c = np.array([5.0, 2.0])
+    a, b = _face(c, 0.25, [3.0, 2.0]), _face(c, 0.25, [7.0, 2.0])
+    H = np.vstack([a, b])
+    O = np.vstack([np.broadcast_to([3.0, 2.0], a.shape), np.broadcast_to([7.0, 2.0], b.shape)])
+    (cen, r, _), = MoverTracker(TrackerParams(cluster_m=0.3)).clusters(H, O)
+    assert np.hypot(*(cen - c)) < 0.03
+    (cen1, _, _), = MoverTracker().clusters(a, np.broadcast_to([3.0, 2.0], a.shape))
+    assert np.hypot(*(cen1 - c)) < 0.06 and cen1[0] > a[:, 0].mean()

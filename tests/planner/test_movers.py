@@ -51,8 +51,19 @@ def test_batch_plan_avoids_a_predicted_mover(crossing):
     assert rm.succeeded, rm.message
     assert min(_mover_clearance(rm.trajectories, disc, R).values()) > 0.02
     assert rm.total_time_s == pytest.approx(r.total_time_s)
-    # the static field alone is the same as before: the mover is no obstacle of the map
-    assert rm.min_clearance_m > 0.5
+    # the dense check counts the mover (the map is open: its clearance is the mover's); 1 cm: its sampling
+    # against the 2000 samples here
+    assert rm.min_clearance_m == pytest.approx(min(_mover_clearance(rm.trajectories, disc, R).values()), abs=0.01)
+
+
+def test_a_mover_no_replan_gets_round_is_no_success(crossing):
+    """A disc predicted to stand on the leaders' goals past the plan's end: neither iSAM2 nor the fallbacks get
+    round it, and the replan says so (IN_COLLISION, not SUCCEEDED with trajectories through the prediction)."""
+    prob, r, _ = crossing
+    T = r.total_time_s
+    wall = PredictedDisc(centre=[9.0, 3.0], velocity=[0.0, 0.0], radius=1.0, t0=0.3 * T, t_end=1.5 * T)
+    out = IncrementalPlanner(prob, r).replan(prob.sdf, t_switch=0.3 * T, movers=(wall,))
+    assert not out.succeeded and out.status.value == "IN_COLLISION", (out.mode, out.message)
 
 
 def test_incremental_replan_avoids_a_predicted_mover(crossing):

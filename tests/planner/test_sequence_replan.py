@@ -318,3 +318,29 @@ def test_a_switch_state_within_centimetres_of_the_plan_does_not_make_the_switch_
     out = sr.replan(sdf0, t_switch=t_sw, states=off)
     assert out.succeeded and out.legs_replanned[:1] == (0,), out.message
     assert out.switch_error_m == pytest.approx(0.3, abs=1e-6)  # it starts where L1 is
+
+
+def test_a_mover_predicted_on_a_later_leg_replans_that_leg(two_legs):
+    """A person predicted to cross L1's route in leg 1 (not leg 0's): given the prediction while the team drives
+    leg 0, the sequence replans leg 1 too (its pieces come near the disc when it is there), and the new leg 1
+    keeps the leaders clear of the disc at every time it is predicted."""
+    from maps.moving import PredictedDisc, predicted_distance
+
+    seq, sdf0 = two_legs
+    lg1 = seq.legs[1]
+    tr = lg1.result.trajectories["L1"]
+    t_x = float(np.interp(9.0, tr.positions[:, 0], tr.times))  # L1 at x = 9 (a leg's times: the plan clock)
+    t_sw = 0.5 * seq.legs[0].t_end
+    disc = PredictedDisc(centre=[9.0, 3.5 - 0.25 * (t_x - t_sw)], velocity=[0.0, 0.25], radius=0.25, t0=t_sw,
+                         t_end=lg1.t_end)
+    sr = SequenceReplanner(seq, derive=_derive)
+    out = sr.replan(sdf0, t_switch=t_sw, movers=(disc,))
+    assert out.succeeded and 1 in out.legs_replanned, out.message
+    new = sr.trajectories()
+    for a in ("L1", "L2"):
+        ts = np.linspace(t_sw, float(new[a].times[-1]), 3000)
+        d, _ = predicted_distance(np.asarray(new[a].sample(ts)[0])[:, :2], ts, [disc])
+        assert float(d.min()) - 0.2 > 0.02, a  # body radius 0.2 m; > 2 cm: the hinge's equilibrium
+    old = seq.trajectories["L1"]
+    ts = np.linspace(t_sw, float(old.times[-1]), 3000)
+    assert float(predicted_distance(np.asarray(old.sample(ts)[0])[:, :2], ts, [disc])[0].min()) - 0.2 < 0
