@@ -144,7 +144,11 @@ class MoverTracker:
         order = np.argsort(lab, kind="stable")
         bounds = np.searchsorted(lab[order], np.arange(k + 1))
         out = []
-        for c in np.flatnonzero(np.diff(bounds) >= p.min_returns):  # one slice per cluster of enough returns
+        size = np.diff(bounds)
+        big = np.flatnonzero(size >= p.min_returns)
+        if len(big) > 2 * p.max_clusters:  # bounded work: the largest (twice the cap: some are too wide)
+            big = big[np.argsort(size[big], kind="stable")[::-1][:2 * p.max_clusters]]
+        for c in big:  # one slice per cluster of enough returns
             idx = order[bounds[c]:bounds[c + 1]]
             pts = H[idx]
             ext = float(np.max(np.ptp(pts, axis=0))) if len(pts) > 1 else 0.0
