@@ -145,8 +145,11 @@ class MoverTracker:
         bounds = np.searchsorted(lab[order], np.arange(k + 1))
         out = []
         size = np.diff(bounds)
-        big = np.flatnonzero(size >= p.min_returns)
-        if len(big) > 2 * p.max_clusters:  # bounded work: the largest (twice the cap: some are too wide)
+        Hs = H[order]
+        box = (np.maximum.reduceat(Hs, bounds[:-1], axis=0) - np.minimum.reduceat(Hs, bounds[:-1], axis=0)).max(axis=1)
+        # enough returns, and not wider than a mover even by the bounding box (a lower bound of the extent below)
+        big = np.flatnonzero((size >= p.min_returns) & (box <= p.max_extent_m))
+        if len(big) > 2 * p.max_clusters:  # bounded work: the largest (twice the cap: a few more are too wide)
             big = big[np.argsort(size[big], kind="stable")[::-1][:2 * p.max_clusters]]
         for c in big:  # one slice per cluster of enough returns
             idx = order[bounds[c]:bounds[c + 1]]
@@ -166,49 +169,50 @@ class MoverTracker:
         return out
 
     # ------------------------------------------------------------------ tracking
-    def update(self, t: float, hits, origins, *, view: float | None = None) -> None:
+    def update(self, t: float, hits, origins, *, scans=None) -> None:
         """One scan step at ``t`` [s]: the returns ``hits`` (K, 2) no map explains, seen from ``origins`` (K, 2).
-        ``view`` [m]: the sensors' range — a track farther than it from every sensor position of the step (the
-        step's ``origins``) was out of sight, not missed (scans that come one robot at a time); None: every track
-        not seen is a miss."""
+
+        ``scans``: the step's scans as ``(pose (x, y, yaw), ranges, angle_min, angle_increment, range_max)``; a
+        track no cluster matched is a miss only if one of them could have seen it (in range, and the beam towards
+        it reached it: not occluded) — scans that come one robot at a time.  None: every track not matched is a
+        miss.  A step older than the tracks (up to ``max_late_s``) is matched against the tracks as they were then
+        and only counts hits (no correction, no new track, no miss); an older one is dropped."""
         t = float(t)
         if not math.isfinite(t):
             raise MapValueError(f"t must be finite, got {t!r}")
-        if self.t is not None and t < self.t:
-            if self.t - t > self.params.max_late_s:
-                return  # too late: the tracks are past it
-            t = self.t
         p = self.params
+        late = self.t is not None and t < self.t
+        if late and self.t - t > p.max_late_s:
+            return  # too late: the tracks are past it
         cl = self.clusters(hits, origins)
-        sensors = np.unique(np.asarray(origins, dtype=float).reshape(-1, 2), axis=0) if view is not None else None
-        for tr in self.tracks:
-            self._predict(tr, t)
+        if not late:
+            for tr in self.tracks:
+                self._predict(tr, t)
+        hit, used = set(), set()
         if cl and self.tracks:
             from scipy.optimize import linear_sum_assignment
-
             from scipy.spatial.distance import cdist
 
-            C = cdist(np.array([tr.x[:2] for tr in self.tracks]), np.array([c[0] for c in cl]))
-            big = 1e6
-            rows, cols = linear_sum_assignment(np.where(C <= p.gate_m, C, big))
-            used, hit = set(), set()
+            X = np.array([tr.x[:2] - tr.x[2:] * (tr.t - t) if late else tr.x[:2] for tr in self.tracks])
+            C = cdist(X, np.array([c[0] for c in cl]))
+            rows, cols = linear_sum_assignment(np.where(C <= p.gate_m, C, 1e6))
             for i, j in zip(rows, cols):
                 if C[i, j] > p.gate_m:
                     continue
-                self._correct(self.tracks[i], *cl[j], t)
+                if late:
+                    self.tracks[i].hits += 1
+                else:
+                    self._correct(self.tracks[i], *cl[j], t)
                 used.add(j)
                 hit.add(i)
-            new = [c for j, c in enumerate(cl) if j not in used]
-        else:
-            new, hit = cl, set()
+        if late:
+            return
         for i, tr in enumerate(self.tracks):
-            if i in hit:
+            if i not in hit and (scans is None or any(_could_see(s, tr) for s in scans)):
+                tr.misses += 1
+        for j, (cen, r, pts) in enumerate(cl):
+            if j in used:
                 continue
-            if sensors is not None and (not len(sensors)
-                                        or float(np.min(np.hypot(*(sensors - tr.x[:2]).T))) > float(view)):
-                continue  # out of this step's sight
-            tr.misses += 1
-        for cen, r, pts in new:
             P = np.diag([p.meas_sigma ** 2, p.meas_sigma ** 2, 1.0, 1.0])
             self.tracks.append(Track(id=self._next_id, x=np.array([cen[0], cen[1], 0.0, 0.0]), P=P, t=t, radius=r,
                                      seen=[(t, pts)]))
@@ -289,6 +293,25 @@ class MoverTracker:
         return tuple(out)
 
 
+def _could_see(scan, tr: Track) -> bool:
+    """Whether ``scan`` = (pose, ranges, angle_min, angle_increment, range_max) could have seen the track: in
+    range, and the beam towards its centre returned no nearer than its near side (not occluded)."""
+    pose, ranges, a0, inc, rmax = scan
+    x, y, yaw = (float(v) for v in pose)
+    dx, dy = float(tr.x[0]) - x, float(tr.x[1]) - y
+    d = math.hypot(dx, dy)
+    r = np.asarray(ranges, dtype=float).reshape(-1)
+    if d > rmax or not len(r) or inc == 0:
+        return False
+    k = int(round(((math.atan2(dy, dx) - yaw - a0) % (2 * math.pi)) / inc))
+    if k >= len(r):
+        k -= int(round(2 * math.pi / abs(inc)))  # a full turn's beams: the index wraps
+        if not 0 <= k < len(r):
+            return False  # outside the scan's field of view
+    rk = r[k]
+    return not (np.isfinite(rk) and rk < d - tr.radius)
+
+
 def scan_returns(pose, ranges, angle_min: float, angle_increment: float, range_min: float, range_max: float):
     """``(returns (k, 2), origins (k, 2))``: the world points of a planar scan's valid returns (``range_min <
     r < range_max``, finite; beam k at ``yaw + angle_min + k·angle_increment``) and the sensor position of each."""
@@ -320,9 +343,10 @@ class MoverWatch:
         self.planned_with: tuple = ()
         """The predictions the last replan was given (:meth:`planned`)."""
 
-    def update(self, t: float, returns, origins, *, t_offset: float = 0.0, view: float | None = None) -> tuple:
+    def update(self, t: float, returns, origins, *, t_offset: float = 0.0, scans=None) -> tuple:
         """One scan step at ``t`` [s] (the scans' clock; plan time = ``t - t_offset``): the step's returns (k, 2)
-        and their sensor positions (k, 2); ``view``: :meth:`MoverTracker.update`.  Returns :attr:`predicted`."""
+        and their sensor positions (k, 2); ``scans``: the step's scans (:meth:`MoverTracker.update`).  Returns
+        :attr:`predicted`."""
         try:
             H = np.asarray(returns, dtype=float).reshape(-1, 2)
             O = np.asarray(origins, dtype=float).reshape(-1, 2)
@@ -334,7 +358,7 @@ class MoverWatch:
             keep = ((np.asarray(self.map_sdf.distance(H)) > self.static_m)
                     & (self.live.distance_to_persistent(H, self.persist_s) > self.static_m))
             H, O = H[keep], O[keep]
-        self.tracker.update(t, H, O, view=view)
+        self.tracker.update(t, H, O, scans=scans)
         self.predicted = self.tracker.predictions(freed=self.freed, t_offset=t_offset)
         return self.predicted
 

@@ -66,7 +66,7 @@ from .trajectory import Trajectory
 
 __all__ = [
     "PlannerParams", "PlanAgent", "FormationEdge", "FormationMember", "PlanProblem", "PlanStatus", "PlanResult", "Planner",
-    "plan", "validate", "horizon", "dense_check", "FormationMetrics", "FormationComparison",
+    "plan", "validate", "horizon", "dense_check", "mover_clearance", "FormationMetrics", "FormationComparison",
     "formation_metrics", "compare_formation", "Progress",
 ]
 
@@ -525,6 +525,37 @@ def _clearance(sdf, agent: PlanAgent, xy: np.ndarray) -> np.ndarray:
     return d.min(axis=1)
 
 
+def _dense_samples(problem: PlanProblem, trajectories: Mapping[str, Trajectory], step: float) -> dict:
+    """{agent id: (times, positions)}: every interval sampled so that no agent moves more than ``step`` [m]."""
+    trajs = [trajectories[a.id] for a in problem.agents]
+    seg = max(float(np.max(np.linalg.norm(np.diff(t.positions, axis=0), axis=1), initial=0.0)) for t in trajs)
+    vmax = max(float(np.max(np.linalg.norm(t.velocities, axis=1), initial=0.0)) for t in trajs)
+    dtm = max(float(np.max(np.diff(t.times))) for t in trajs)
+    # the cubic between two states travels at most ~ max(chord, 1.5·|v|·dt) (Hermite bound, generous)
+    travel = max(seg, 1.5 * vmax * dtm)
+    per = int(min(max(math.ceil(travel / step), 1), 400))
+    return {a.id: t.dense_positions(per) for a, t in zip(problem.agents, trajs)}
+
+
+def _mover_min(movers, agent: PlanAgent, xy: np.ndarray, times: np.ndarray, margin: float) -> float:
+    """[m] the smallest clearance from the predicted ``movers`` along the samples, counted from the start: a
+    trajectory that starts inside a prediction closer than ``margin`` (the person next to the robot now: the APF's
+    business) is held to not getting deeper than that, not to the margin it cannot have."""
+    mc = _mover_clearance(movers, agent, xy, times)
+    return float(mc.min()) + max(0.0, margin - float(mc[0]))
+
+
+def mover_clearance(problem: PlanProblem, trajectories: Mapping[str, Trajectory], movers,
+                    step: float | None = None) -> dict:
+    """{agent id: [m] smallest body clearance from the predicted ``movers`` along dense samples} (as
+    :func:`dense_check` counts it; inf where none comes near)."""
+    step = step if step is not None else 0.5 * problem.sdf.resolution
+    margin = problem.params.collision_margin + float(getattr(problem.sdf, "optimism_m", 0.0))
+    samples = _dense_samples(problem, trajectories, step)
+    return {a.id: _mover_min(tuple(movers), a, samples[a.id][1][:, :2], samples[a.id][0], margin) if movers
+            else math.inf for a in problem.agents}
+
+
 def _mover_clearance(movers, agent: PlanAgent, xy: np.ndarray, times: np.ndarray) -> np.ndarray:
     """(M,) minimal body clearance of ``agent`` at positions xy (M, 2) at ``times`` (M,) from the predicted
     ``movers`` (inf where none is)."""
@@ -604,24 +635,19 @@ def dense_check(problem: PlanProblem, trajectories: Mapping[str, Trajectory], st
     Samples every interval so that no agent moves more than ``step`` [m]
     (default half the SDF resolution) between samples.  Returns
     ``(clearance_by_agent, min_separation, times)``.  The problem's ``movers`` count as obstacles where and when
-    they are (the trajectories' times on the movers' clock).
+    they are (the trajectories' times on the movers' clock): :func:`mover_clearance`.
     """
     step = step if step is not None else 0.5 * problem.sdf.resolution
-    trajs = [trajectories[a.id] for a in problem.agents]
-    seg = max(float(np.max(np.linalg.norm(np.diff(t.positions, axis=0), axis=1), initial=0.0)) for t in trajs)
-    vmax = max(float(np.max(np.linalg.norm(t.velocities, axis=1), initial=0.0)) for t in trajs)
-    dtm = max(float(np.max(np.diff(t.times))) for t in trajs)
-    # the cubic between two states travels at most ~ max(chord, 1.5·|v|·dt) (Hermite bound, generous)
-    travel = max(seg, 1.5 * vmax * dtm)
-    per = int(min(max(math.ceil(travel / step), 1), 400))
+    samples = _dense_samples(problem, trajectories, step)
     pos = {}
     clear = {}
-    for a, t in zip(problem.agents, trajs):
-        times, p = t.dense_positions(per)
+    margin = problem.params.collision_margin + float(getattr(problem.sdf, "optimism_m", 0.0))
+    for a in problem.agents:
+        times, p = samples[a.id]
         pos[a.id] = p
         clear[a.id] = float(_clearance(problem.sdf, a, p[:, :2]).min())
         if problem.movers:
-            clear[a.id] = min(clear[a.id], float(_mover_clearance(problem.movers, a, p[:, :2], times).min()))
+            clear[a.id] = min(clear[a.id], _mover_min(problem.movers, a, p[:, :2], times, margin))
     sep = math.inf
     ags = problem.agents
     for i in range(len(ags)):

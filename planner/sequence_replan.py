@@ -37,7 +37,7 @@ import numpy as np
 from maps.outcome import Outcome
 
 from .errors import InvalidProblemError
-from .planner import PlanStatus, dense_check
+from .planner import PlanStatus, dense_check, mover_clearance
 from .replan import IncrementalPlanner, ReplanResult, _switch_support_time, switch_error
 from .sequence import LegResult, SequenceResult, concatenate, shift_trajectory
 from .trajectory import Trajectory
@@ -105,6 +105,8 @@ class _Leg:
     its result, the old plan up to the switch and the new one after; a reroute's graph holds only the latter)."""
     derived: dict
     planner: IncrementalPlanner | None = None
+    movers: tuple = ()
+    """The predicted movers (plan clock) the leg was last replanned with."""
 
     def pieces(self) -> dict:
         """{agent id: Trajectory} of every agent in this leg (planned, then derived), on the plan's clock."""
@@ -271,10 +273,12 @@ class SequenceReplanner:
         return did
 
     # ------------------------------------------------------------------ replanning
-    def _apply(self, lg: _Leg, res: ReplanResult, sdf) -> float:
+    def _apply(self, lg: _Leg, res: ReplanResult, sdf, movers=None) -> float:
         """Take a successful replan of leg ``lg`` on ``sdf``: its new end, derived pieces again; returns how much later
         it ends."""
         lg.sdf = sdf
+        if movers is not None:
+            lg.movers = tuple(movers)
         end = max(float(tr.times[-1]) for tr in res.trajectories.values())
         dt = end - lg.t_end
         lg.t_end = end
@@ -303,14 +307,21 @@ class SequenceReplanner:
         prob = lg.problem
         margin = float(prob.params.collision_margin) + float(getattr(sdf, "optimism_m", 0.0))
         trig = max(trigger_m if trigger_m is not None else 0.5 * float(prob.params.epsilon), margin)
-        new = min(dense_check(dataclasses.replace(prob, sdf=sdf, movers=tuple(movers)), own,
-                              prob.params.dense_check_step)[0].values())
+        step = prob.params.dense_check_step
+        tol = max(NEW_OBSTACLE_TOL_M, float(sdf.resolution))
+        if movers:  # the movers on their own (a doorway passed close by must not hide one), against the last ones
+            new = min(mover_clearance(prob, own, movers, step).values())
+            if new < margin:
+                return True
+            if new < trig and new < min(mover_clearance(prob, own, lg.movers, step).values()) - tol:
+                return True
+        new = min(dense_check(dataclasses.replace(prob, sdf=sdf), own, step)[0].values())
         if new < margin:  # in collision on the new field: whatever it was before
             return True
         if new >= trig:
             return False
-        was = min(dense_check(dataclasses.replace(prob, sdf=lg.sdf), own, prob.params.dense_check_step)[0].values())
-        return new < was - max(NEW_OBSTACLE_TOL_M, float(sdf.resolution))
+        was = min(dense_check(dataclasses.replace(prob, sdf=lg.sdf), own, step)[0].values())
+        return new < was - tol
 
     def replan(self, sdf, *, t_switch: float, states: dict | None = None, regions=None, max_updates: int = 30,
                tol: float = 1e-4, fallback: bool = True, trigger_m: float | None = None,
@@ -343,7 +354,7 @@ class SequenceReplanner:
                                             time_s=time.perf_counter() - t0, message=self._named(k, res.message))
             t_s = res.t_switch
             if res.mode != "none":
-                shift += self._apply(lg, res, sdf)
+                shift += self._apply(lg, res, sdf, movers)
                 replanned.append(k)
         for later in self.legs[k + 1:]:
             if not self._needs_replan(later, sdf, trigger_m, movers=movers or ()):
@@ -352,7 +363,7 @@ class SequenceReplanner:
                                              tol=tol, fallback=fallback, cancel=cancel, movers=movers)
             results[later.index] = rj
             if rj.succeeded and rj.mode != "none":
-                shift += self._apply(later, rj, sdf)
+                shift += self._apply(later, rj, sdf, movers)
                 replanned.append(later.index)
             elif not rj.succeeded:
                 failed.append(later.index)

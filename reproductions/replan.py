@@ -160,7 +160,8 @@ class ReplanningLeaders(PlannedLeadersFormation):
             got = [scan_returns(pose, r, 0.0, sp.angle_increment, sp.range_min, sp.range_max)
                    for pose, r in zip(poses, np.atleast_2d(R))]
             self.movers.update(t, np.concatenate([h for h, _ in got]), np.concatenate([o for _, o in got]),
-                               view=sp.range_max)
+                               scans=[(pose, r, 0.0, sp.angle_increment, sp.range_max)
+                                      for pose, r in zip(poses, np.atleast_2d(R))])
         why = None
         if self.pending and self._near_obstacle(t):
             why = "obstacle"

@@ -251,9 +251,10 @@ class TeamReplanner:
             from maps.mover_tracker import scan_returns
 
             for s in sorted(scans, key=lambda s: s.t):
-                H, O = scan_returns((s.x, s.y, s.yaw), [np.inf if v is None else v for v in s.ranges], s.angle_min,
-                                    s.angle_increment, s.range_min, s.range_max)
-                self.movers.update(s.t, H, O, t_offset=t_team - tp, view=s.range_max)
+                r = np.array([np.inf if v is None else v for v in s.ranges], dtype=float)
+                H, O = scan_returns((s.x, s.y, s.yaw), r, s.angle_min, s.angle_increment, s.range_min, s.range_max)
+                self.movers.update(s.t, H, O, t_offset=t_team - tp,
+                                   scans=[((s.x, s.y, s.yaw), r, s.angle_min, s.angle_increment, s.range_max)])
         why, states, t_hit = None, None, None
         if self.pending_boxes:
             t_hit = self._near_obstacle(tp)

@@ -104,8 +104,8 @@ def test_tracker_input_is_checked():
     tr.update(1.0, np.zeros((0, 2)), np.zeros((0, 2)))
     tr.update(0.4, _face([1, 1], 0.25, [0, 0]), np.zeros((9, 2)))  # later than max_late_s (0.5 s): ignored
     assert tr.t == 1.0 and tr.tracks == []
-    tr.update(0.7, _face([1, 1], 0.25, [0, 0]), np.zeros((9, 2)))  # a little late: taken as of the tracks' time
-    assert tr.t == 1.0 and len(tr.tracks) == 1 and tr.tracks[0].t == 1.0
+    tr.update(0.7, _face([1, 1], 0.25, [0, 0]), np.zeros((9, 2)))  # a little late: matched only (no new track)
+    assert tr.t == 1.0 and tr.tracks == []
 
 
 def test_mover_watch_filters_returns_and_triggers_once_per_prediction():
@@ -151,24 +151,48 @@ def test_mover_watch_filters_returns_and_triggers_once_per_prediction():
     assert not w.near([(tr, 0.1)], 2.8, step=0.1, trigger_m=0.1)
 
 
-def test_scans_one_robot_at_a_time_do_not_count_as_misses_out_of_view():
-    """The service steps the tracker per scan: robot A (near) sees the walking disc, robot B 15 m away (beyond the
-    3.5 m view) sees nothing.  With ``view`` B's steps are no misses and the disc is a mover; without it every B
-    step is a miss and it never is (max_miss_fraction)."""
-    def run(view):
+def test_a_track_is_missed_only_by_a_scan_that_could_see_it():
+    """Scans one robot at a time: robot A sees the walking disc; robot B's scans have no return on it.  B 15 m
+    away (beyond its 3.5 m range) or with a wall between (its beam towards the disc returns short) does not miss
+    it, and the disc is a mover; B 2 m away with a clear view (no return that way) misses it every other step,
+    and it never is one (max_miss_fraction).  Without scans every step that does not match is a miss."""
+    inc = 2 * math.pi / 360
+
+    def run(b_pose, b_range):
         tr = MoverTracker()
         for i in range(30):
             t = 0.1 * i
             if i % 2 == 0:
                 H = _face(np.array([5.8, 0.5]) + [0.0, 0.25 * t], 0.25, [3.0, 2.0])
-                tr.update(t, H, np.broadcast_to([3.0, 2.0], H.shape), view=view)
+                tr.update(t, H, np.broadcast_to([3.0, 2.0], H.shape),
+                          scans=[((3.0, 2.0, 0.0), np.full(360, np.inf), 0.0, inc, 3.5)])
             else:
-                tr.update(t, np.zeros((0, 2)), np.zeros((0, 2)) + [-10.0, -10.0], view=view)
+                scans = None if b_pose is None else [(b_pose, np.full(360, b_range), 0.0, inc, 3.5)]
+                tr.update(t, np.zeros((0, 2)), np.zeros((0, 2)), scans=scans)
         return tr
 
-    seen = run(3.5)
-    assert len(seen.movers()) == 1 and seen.tracks[0].misses == 0
-    assert run(None).movers() == []
+    far = run((-10.0, -10.0, 0.0), np.inf)
+    assert len(far.movers()) == 1 and far.tracks[0].misses == 0
+    walled = run((5.8, 3.5, 0.0), 0.5)  # every beam of B returns at 0.5 m: the disc (≥ 2 m away) is hidden
+    assert len(walled.movers()) == 1 and walled.tracks[0].misses == 0
+    clear = run((5.8, 3.5, 0.0), np.inf)
+    assert clear.movers() == [] and clear.tracks[0].misses >= 10
+    assert run(None, None).movers() == []
+
+
+def test_a_late_scan_counts_as_seen_without_moving_the_track():
+    """A scan 0.3 s older than the tracks (a robot whose scans come late) is matched against where the track was
+    then: a hit, no correction (its position would be 0.3 s old), no new track."""
+    tr = MoverTracker()
+    _walk(tr, steps=10)  # t = 0 … 1.8 s
+    (t0,) = tr.tracks
+    x, hits = t0.x.copy(), t0.hits
+    t_late = 1.5
+    H = _face(np.array([5.8, 0.5]) + [0.0, 0.25 * t_late], 0.25, [3.0, 2.0])
+    tr.update(t_late, H, np.broadcast_to([3.0, 2.0], H.shape))
+    assert len(tr.tracks) == 1 and tr.tracks[0].hits == hits + 1
+    np.testing.assert_array_equal(tr.tracks[0].x, x)
+    assert tr.t == pytest.approx(1.8)
 
 
 def test_clusters_and_tracks_are_bounded_and_a_new_object_gets_a_track():

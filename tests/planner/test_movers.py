@@ -108,3 +108,16 @@ def test_movers_are_checked(crossing):
         plan(dataclasses.replace(prob, movers=(disc,), params=dataclasses.replace(prob.params, factor_mode="interval")))
     with pytest.raises(InvalidProblemError, match="PredictedDisc"):
         IncrementalPlanner(prob, r).replan(prob.sdf, t_switch=1.0, movers=["not a disc"])
+
+
+def test_a_mover_beside_the_switch_state_does_not_fail_every_replan(crossing):
+    """A person 0.1 m beside L1 at the switch (inside the prediction's margin already: the APF's business), walking
+    away at 1 m/s: the replan succeeds (the dense check holds a trajectory that starts inside a prediction to not
+    getting deeper, not to the margin it cannot have), instead of failing after every fallback."""
+    prob, r, _ = crossing
+    ip = IncrementalPlanner(prob, r)
+    ts = ip.switch_time(0.3 * r.total_time_s)
+    p = np.asarray(r.trajectories["L1"].sample(ts)[0])[:2]
+    near = PredictedDisc(centre=p + [0.0, 0.1], velocity=[0.0, 1.0], radius=0.15, t0=ts, t_end=ts + 8.0)
+    out = ip.replan(prob.sdf, t_switch=ts, movers=(near,))
+    assert out.succeeded and out.mode == "incremental", out.message

@@ -344,3 +344,7 @@ def test_a_mover_predicted_on_a_later_leg_replans_that_leg(two_legs):
     old = seq.trajectories["L1"]
     ts = np.linspace(t_sw, float(old.times[-1]), 3000)
     assert float(predicted_distance(np.asarray(old.sample(ts)[0])[:, :2], ts, [disc])[0].min()) - 0.2 < 0
+    # the same prediction again, with a trigger just below ε (the replanned leg keeps ~0.185 m from the disc):
+    # leg 1 was planned round it, so it is not replanned again (its clearance is compared with the last movers')
+    again = sr.replan(sdf0, t_switch=t_sw + 0.2, movers=(disc,), trigger_m=0.19)
+    assert again.succeeded and 1 not in again.legs_replanned, again.message
