@@ -172,7 +172,8 @@ class MoverTracker:
     def update(self, t: float, hits, origins, *, scans=None) -> None:
         """One scan step at ``t`` [s]: the returns ``hits`` (K, 2) no map explains, seen from ``origins`` (K, 2).
 
-        ``scans``: the step's scans as ``(pose (x, y, yaw), ranges, angle_min, angle_increment, range_max)``; a
+        ``scans``: the step's scans as ``(pose (x, y, yaw), ranges, angle_min, angle_increment, range_min,
+        range_max)``; a
         track no cluster matched is a miss only if one of them could have seen it (in range, and the beam towards
         it reached it: not occluded) — scans that come one robot at a time.  None: every track not matched is a
         miss.  A step older than the tracks (up to ``max_late_s``) is matched against the tracks as they were then
@@ -294,9 +295,9 @@ class MoverTracker:
 
 
 def _could_see(scan, tr: Track) -> bool:
-    """Whether ``scan`` = (pose, ranges, angle_min, angle_increment, range_max) could have seen the track: in
-    range, and the beam towards its centre returned no nearer than its near side (not occluded)."""
-    pose, ranges, a0, inc, rmax = scan
+    """Whether ``scan`` = (pose, ranges, angle_min, angle_increment, range_min, range_max) could have seen the
+    track: in range, and the beam towards its centre returned no nearer than its near side (not occluded)."""
+    pose, ranges, a0, inc, _, rmax = scan
     x, y, yaw = (float(v) for v in pose)
     dx, dy = float(tr.x[0]) - x, float(tr.x[1]) - y
     d = math.hypot(dx, dy)
@@ -361,6 +362,14 @@ class MoverWatch:
         self.tracker.update(t, H, O, scans=scans)
         self.predicted = self.tracker.predictions(freed=self.freed, t_offset=t_offset)
         return self.predicted
+
+    def scan_step(self, t: float, scans, *, t_offset: float = 0.0) -> tuple:
+        """:meth:`update` with the returns of ``scans`` — ``(pose (x, y, yaw), ranges, angle_min, angle_increment,
+        range_min, range_max)`` each, LaserScan conventions (:func:`scan_returns`) — taken at ``t``."""
+        scans = list(scans)
+        got = [scan_returns(*s) for s in scans]
+        return self.update(t, np.concatenate([h for h, _ in got]).reshape(-1, 2),
+                           np.concatenate([o for _, o in got]).reshape(-1, 2), t_offset=t_offset, scans=scans)
 
     def freed(self, points) -> np.ndarray:
         """(k,) the live map has seen the cells round ``points`` (k, 2) — each point's cell and its 8 neighbours —

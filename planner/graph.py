@@ -86,7 +86,7 @@ from . import keys as K
 from .factors import base
 from .factors.formation import formation_factor
 from .factors.gp_prior import gp_prior_blocks, gp_prior_factor, gp_prior_linear_factor
-from .factors.obstacle import check_coefficients, hinge, interpolate_positions, obstacle_error
+from .factors.obstacle import check_coefficients, check_times, hinge, interpolate_positions, obstacle_error
 from .factors.priors import state_prior_factor, state_prior_linear_factor
 from .factors.separation import separation_error, separation_hinge
 from .errors import InvalidProblemError
@@ -323,8 +323,8 @@ class BatchEvaluator:
         self._rad = radii[:, None, None]
         self._off_end, self._rad_end = offsets, radii
         self._c = [self.w_obs * self.coef[:, i][:, None, None] for i in range(4)]   # (T, 1, 1) each, whitened
-        if self.movers:  # check point j of interval k at k·Δt + jΔt/T (planner.factors.obstacle.check_coefficients)
-            self._t_checks = (np.arange(N)[:, None] * layout.dt + np.arange(T)[None, :] * (layout.dt / T))[None]
+        if self.movers:  # check point j of interval k at k·Δt + jΔt/T
+            self._t_checks = check_times(0.0, layout.dt, 0, N, T)[None]
             self._t_end = np.full(A, N * layout.dt)
         vm = np.full(A, np.inf) if v_max is None else np.asarray(v_max, dtype=float).reshape(A)
         self.vel_agent = np.flatnonzero(np.isfinite(vm))

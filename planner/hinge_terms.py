@@ -22,7 +22,7 @@ import gtsam
 import numpy as np
 
 from .factors.base import linear
-from .factors.obstacle import interpolate_positions
+from .factors.obstacle import check_times, interpolate_positions
 
 __all__ = ["HingeTerms", "Evaluation", "STICKY_BAND_M"]
 
@@ -125,8 +125,7 @@ class HingeTerms:
     def _times(self, A: int, N: int, T: int, S: int, k0: int) -> np.ndarray:
         """Times of the sphere centres of :meth:`_evaluate` (intervals from ``k0``, then t_N), movers' clock."""
         dt = float(self.L.dt)
-        tk = self.t0 + (k0 + np.arange(N)) * dt                                                  # (N,)
-        tc = tk[:, None] + np.arange(T)[None, :] * (dt / T)                                      # (N, T): τ_j = jΔt/T
+        tc = check_times(self.t0, dt, k0, N, T)                                                  # (N, T)
         return np.concatenate([np.broadcast_to(tc[None, :, :, None], (A, N, T, S)).reshape(-1),
                                np.full(A * S, self.t0 + (k0 + N) * dt)])
 

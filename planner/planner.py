@@ -403,6 +403,20 @@ MAX_MOVERS = 64
 """Moving obstacles one problem may carry (:attr:`PlanProblem.movers`)."""
 
 
+def checked_movers(movers) -> tuple:
+    """``movers`` as a tuple of at most :data:`MAX_MOVERS` :class:`maps.moving.PredictedDisc`; else
+    :class:`InvalidProblemError` naming what is wrong."""
+    from maps.moving import PredictedDisc
+
+    movers = tuple(movers)
+    if len(movers) > MAX_MOVERS:
+        raise InvalidProblemError(f"{len(movers)} movers, more than {MAX_MOVERS}")
+    for m in movers:
+        if not isinstance(m, PredictedDisc):
+            raise InvalidProblemError(f"movers must be maps.moving.PredictedDisc, got {type(m).__name__}")
+    return movers
+
+
 @dataclass(frozen=True, kw_only=True)
 class PlanProblem:
     """Everything :func:`plan` needs: the SDF, the planned agents, optional formation and parameters."""
@@ -475,15 +489,7 @@ class PlanProblem:
             if any(b >= a for a, b in zip(widths, widths[1:])):
                 raise InvalidProblemError(f"formation set min_width must strictly decrease (widest first), got {widths}")
         object.__setattr__(self, "formation_set", fset)
-        from maps.moving import PredictedDisc
-
-        movers = tuple(self.movers)
-        if len(movers) > MAX_MOVERS:
-            raise InvalidProblemError(f"{len(movers)} movers, more than {MAX_MOVERS}")
-        for m in movers:
-            if not isinstance(m, PredictedDisc):
-                raise InvalidProblemError(f"movers must be maps.moving.PredictedDisc, got {type(m).__name__}")
-        object.__setattr__(self, "movers", movers)
+        object.__setattr__(self, "movers", checked_movers(self.movers))
         if not isinstance(self.params, PlannerParams):
             raise InvalidProblemError("params must be a PlannerParams")
         if self.initial is not None:

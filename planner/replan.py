@@ -42,7 +42,7 @@ from .errors import InvalidProblemError, PlannerError
 from .graph import _spheres, build_graph, check_positions
 from .hinge_terms import HingeTerms
 from .factors.priors import state_prior_linear_factor
-from .planner import MAX_MOVERS, PlanProblem, PlanResult, PlanStatus, _adaptive_check_inter, dense_check, plan
+from .planner import PlanProblem, PlanResult, PlanStatus, _adaptive_check_inter, checked_movers, dense_check, plan
 from .trajectory import Trajectory
 
 __all__ = ["IncrementalPlanner", "ReplanResult", "REACH_MARGIN_M", "switch_error"]
@@ -292,8 +292,7 @@ class IncrementalPlanner:
         self.terms.placed(htags, idx[n:n + len(htags)])
         self._placed_separation(stags, idx[n + len(htags):])
         self._cost_graph = self._cost_priors = None
-        # key -> (agent, support) and -> its rank in the agent-major state vector (the order of X)
-        self._key_pos = pos
+        # key -> its rank in the agent-major state vector (the order of X)
         self._key_index = {int(k): i for i, k in enumerate(L.keys.reshape(-1))}
         self._fixed_cost(X)  # the line search's cost system, built with the graph (off a replan's latency path)
         self.sdf = problem.sdf
@@ -347,7 +346,7 @@ class IncrementalPlanner:
                         lin.append(f)
             # the separation hinges' own states only (a Values insert costs ~2 µs: the whole team's would be most of
             # the call)
-            used = sorted({self._key_pos[int(k)] for i in range(sep.size()) for k in sep.at(i).keys()})
+            used = sorted({(int(a), int(k)) for item in self._sep for a, k in item[1]})
             self._cost_graph = self._sparse_cost(lin) + ((sep, used) if sep.size() else None,)
         if self._cost_priors is None:
             self._cost_priors = self._sparse_cost([f for tag, fs in self._fixed.items() if tag[0] in ("prior", "switch")
@@ -434,11 +433,11 @@ class IncrementalPlanner:
             return out
         from maps.moving import predicted_distance
 
+        from .factors.obstacle import check_times
+
         Pc, Pe = check_positions(X, self._coef)                       # (A, N, T, dim), (A, dim)
         T = Pc.shape[2]
-        dt = float(L.dt)
-        tk = self.t_offset + float(self.times[0]) + np.arange(N) * dt
-        tc = np.broadcast_to((tk[:, None] + np.arange(T)[None, :] * (dt / T))[None], (A, N, T))
+        tc = np.broadcast_to(check_times(self.t_offset + float(self.times[0]), float(L.dt), 0, N, T)[None], (A, N, T))
         d, _ = predicted_distance(Pc[..., :2].reshape(-1, 2), tc.reshape(-1), movers)
         out[:, k_s:] = (d.reshape(A, N, T).min(axis=2) <= self._reach)[:, k_s:]
         return out
@@ -458,11 +457,7 @@ class IncrementalPlanner:
         self.prepare()
         old_movers = self.movers
         if movers is not None:
-            from maps.moving import PredictedDisc
-
-            movers = tuple(movers)
-            if len(movers) > MAX_MOVERS or not all(isinstance(m, PredictedDisc) for m in movers):
-                raise InvalidProblemError(f"movers must be at most {MAX_MOVERS} maps.moving.PredictedDisc")
+            movers = checked_movers(movers)
             self.movers = movers
             self.terms.set_movers(movers, self.t_offset + float(self.times[0]))
         L, prob, p = self.layout, self.problem, self.params

@@ -38,9 +38,6 @@ from controllers.formation_loop import PlannedLeadersFormation
 
 __all__ = ["ReplanParams", "ReplanningLeaders", "CASES", "replanning_hook", "run_case", "bench", "markdown_table"]
 
-MOVER_TOL_M = 0.05
-"""[m] a prediction that brings a leader's plan this much closer than the one it was made with triggers again."""
-
 CASES = ("replan_box", "replan_gap_closed", "replan_wall", "replan_person", "replan_two_goals")
 
 
@@ -121,9 +118,9 @@ class ReplanningLeaders(PlannedLeadersFormation):
         self._last_replan = -math.inf
         from maps.mover_tracker import MoverWatch, TrackerParams
 
-        self.movers = (MoverWatch(self.live, scenario.map_world.sdf(scenario.resolution), params.tracker or TrackerParams(),
+        self.movers = (MoverWatch(self.live, setup.problem.sdf, params.tracker or TrackerParams(),  # the planner's map
                                   persist_s=params.persist_s, static_m=params.static_m,
-                                  trigger_s=params.mover_trigger_s, tol_m=MOVER_TOL_M)
+                                  trigger_s=params.mover_trigger_s)
                        if params.track_movers else None)
 
     def reset(self, sim) -> None:
@@ -155,12 +152,7 @@ class ReplanningLeaders(PlannedLeadersFormation):
             sdf = self.live.sdf()
             self.pending.extend(self.live.last_update.boxes)
         if self.movers is not None:
-            from maps.mover_tracker import scan_returns
-
-            got = [scan_returns(pose, r, 0.0, sp.angle_increment, sp.range_min, sp.range_max)
-                   for pose, r in zip(poses, np.atleast_2d(R))]
-            self.movers.update(t, np.concatenate([h for h, _ in got]), np.concatenate([o for _, o in got]),
-                               scans=[(pose, r, 0.0, sp.angle_increment, sp.range_max)
+            self.movers.scan_step(t, [(pose, r, 0.0, sp.angle_increment, sp.range_min, sp.range_max)
                                       for pose, r in zip(poses, np.atleast_2d(R))])
         why = None
         if self.pending and self._near_obstacle(t):

@@ -165,7 +165,7 @@ class TeamReplanner:
         self.clock = ClockFit()
         from maps.mover_tracker import MoverWatch
 
-        self.movers = (MoverWatch(self.live, scenario.map_world.sdf(scenario.resolution), persist_s=settings.persist_s,
+        self.movers = (MoverWatch(self.live, setup.problem.sdf, persist_s=settings.persist_s,  # the planner's map
                                   trigger_s=settings.mover_trigger_s) if settings.track_movers else None)
         self.pending_boxes: list = []
         self.events: list[dict] = []
@@ -248,13 +248,10 @@ class TeamReplanner:
         if tp is None:
             return None
         if self.movers is not None:  # one tracker step per scan, in time order: each robot's returns at its time
-            from maps.mover_tracker import scan_returns
-
             for s in sorted(scans, key=lambda s: s.t):
                 r = np.array([np.inf if v is None else v for v in s.ranges], dtype=float)
-                H, O = scan_returns((s.x, s.y, s.yaw), r, s.angle_min, s.angle_increment, s.range_min, s.range_max)
-                self.movers.update(s.t, H, O, t_offset=t_team - tp,
-                                   scans=[((s.x, s.y, s.yaw), r, s.angle_min, s.angle_increment, s.range_max)])
+                self.movers.scan_step(s.t, [((s.x, s.y, s.yaw), r, s.angle_min, s.angle_increment, s.range_min,
+                                             s.range_max)], t_offset=t_team - tp)
         why, states, t_hit = None, None, None
         if self.pending_boxes:
             t_hit = self._near_obstacle(tp)

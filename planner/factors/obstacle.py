@@ -37,7 +37,7 @@ import numpy as np
 
 from .. import gp
 
-__all__ = ["check_coefficients", "interpolate_positions", "hinge", "obstacle_error"]
+__all__ = ["check_coefficients", "check_times", "interpolate_positions", "hinge", "obstacle_error"]
 
 
 def check_coefficients(dt: float, check_inter: int, *, include_end: bool = False):
@@ -52,6 +52,12 @@ def check_coefficients(dt: float, check_inter: int, *, include_end: bool = False
     coef.setflags(write=False)
     tau.setflags(write=False)
     return tau, coef
+
+
+def check_times(t0: float, dt: float, k0: int, n: int, T: int) -> np.ndarray:
+    """(n, T) [s] times of the check points of intervals ``k0 … k0 + n - 1`` of a graph whose support k is at
+    ``t0 + k·dt``: check point j at ``τ_j = jΔt/T`` into its interval (:func:`check_coefficients`, T = m + 1)."""
+    return (t0 + (k0 + np.arange(n)) * dt)[:, None] + np.arange(T)[None, :] * (dt / T)
 
 
 def interpolate_positions(x0, x1, coef):

@@ -165,9 +165,9 @@ def test_a_track_is_missed_only_by_a_scan_that_could_see_it():
             if i % 2 == 0:
                 H = _face(np.array([5.8, 0.5]) + [0.0, 0.25 * t], 0.25, [3.0, 2.0])
                 tr.update(t, H, np.broadcast_to([3.0, 2.0], H.shape),
-                          scans=[((3.0, 2.0, 0.0), np.full(360, np.inf), 0.0, inc, 3.5)])
+                          scans=[((3.0, 2.0, 0.0), np.full(360, np.inf), 0.0, inc, 0.12, 3.5)])
             else:
-                scans = None if b_pose is None else [(b_pose, np.full(360, b_range), 0.0, inc, 3.5)]
+                scans = None if b_pose is None else [(b_pose, np.full(360, b_range), 0.0, inc, 0.12, 3.5)]
                 tr.update(t, np.zeros((0, 2)), np.zeros((0, 2)), scans=scans)
         return tr
 
