@@ -143,7 +143,7 @@ def make_layout(n_agents: int, n_support: int, dim: int, dt: float, check_inter:
     tau = np.concatenate([np.tile(tau_i, n_int - 1), tau_e])
     interval = np.concatenate([np.repeat(np.arange(n_int - 1), T), np.full(T + 1, n_int - 1)])
     start = np.append(np.arange(n_int) * T, n_int * T + 1)
-    keys = np.array([[K.state_key(a, k) for k in range(n_support)] for a in range(n_agents)], dtype=np.int64)
+    keys = K.state_keys(n_agents, n_support)
     for arr in (coef, tau, interval, start, keys):
         arr.setflags(write=False)
     return Layout(n_agents=n_agents, n_support=n_support, dim=dim, dt=dt, keys=keys, check_interval=interval,
@@ -812,6 +812,40 @@ def _edge_deltas(edge, n_support: int, dim: int) -> np.ndarray:
                      f"got shape {d.shape}")
 
 
+def separation_pairs(agents, params) -> tuple[np.ndarray, np.ndarray]:
+    """``(pairs (P, 2), radius sums (P,))``: every agent pair with a separation hinge (none when the problem's
+    ``use_separation`` is off) and its r_a + r_b (or 2·``separation_radius``)."""
+    pairs, rsum = [], []
+    if params.use_separation:
+        for a in range(len(agents)):
+            for b in range(a + 1, len(agents)):
+                pairs.append((a, b))
+                rsum.append(2.0 * params.separation_radius if params.separation_radius is not None
+                            else agents[a].radius + agents[b].radius)
+    return np.asarray(pairs, dtype=np.int64).reshape(-1, 2), np.asarray(rsum, dtype=float)
+
+
+def formation_linear_at(layout: Layout, a: int, b: int, k: int, delta, sigma: float, weight: float = 1.0):
+    """The native formation factor of agents ``a``, ``b`` at support ``k``: ``p_a - p_b - δ`` whitened by
+    σ / ``weight``."""
+    dim = layout.dim
+    S = np.eye(dim, 2 * dim) * (weight / sigma)
+    return base.linear([int(layout.keys[a, k]), int(layout.keys[b, k])], [S, -S],
+                       np.asarray(delta, dtype=float) * (weight / sigma), whitened=True)
+
+
+def interval_separation_factors(layout: Layout, a: int, b: int, k0: int, k1: int, rsum: float, eps: float,
+                                noise) -> list:
+    """The ``"interval"`` mode's separation hinges of agents ``a``, ``b`` over intervals ``[k0, k1)``: one
+    self-evaluating factor per interval on its four states; ``noise(rows)`` gives the noise model."""
+    out = []
+    for k in range(k0, k1):
+        s, t = layout.check_start[k], layout.check_start[k + 1]
+        ks = [int(layout.keys[a, k]), int(layout.keys[a, k + 1]), int(layout.keys[b, k]), int(layout.keys[b, k + 1])]
+        out.append(base.custom(noise(int(t - s)), ks, _local_separation_fn(layout.coef[s:t], rsum, eps)))
+    return out
+
+
 def build_graph(problem, params, *, total_time: float, init_states: np.ndarray | None = None,
                 use_formation: bool = True, cull_pairs: bool = False, cull_margin: float = CULL_MARGIN,
                 pair_intervals: int | None = None, hinges: bool = True) -> BuiltGraph:
@@ -849,17 +883,7 @@ def build_graph(problem, params, *, total_time: float, init_states: np.ndarray |
     _, coef1 = check_coefficients(dt, params.check_inter)
 
     # ---- separation pairs and their culling windows
-    pairs, rsum = [], []
-    if params.use_separation:
-        for a in range(A):
-            for b in range(a + 1, A):
-                pairs.append((a, b))
-                if params.separation_radius is not None:
-                    rsum.append(2.0 * params.separation_radius)
-                else:
-                    rsum.append(agents[a].radius + agents[b].radius)
-    pairs = np.asarray(pairs, dtype=np.int64).reshape(-1, 2)
-    rsum = np.asarray(rsum, dtype=float)
+    pairs, rsum = separation_pairs(agents, params)
     pwins = windows(N, pair_intervals if pair_intervals is not None else auto_pair_group(N))
     X0 = initial_states(problem, params, total_time) if init_states is None else np.asarray(init_states, dtype=float)
 
@@ -952,19 +976,16 @@ def build_graph(problem, params, *, total_time: float, init_states: np.ndarray |
     # ---- formation factors (interior support states; the ends are fixed by the priors)
     if use_formation:
         ids = {ag.id: i for i, ag in enumerate(agents)}
-        Sel = np.eye(dim, D) / params.sigma_formation
         for ei, edge in enumerate(problem.formation):
             a, b = ids[edge.a], ids[edge.b]
             delta = _edge_deltas(edge, N1, dim)
-            wb = delta / params.sigma_formation  # whitened, one row per support state
             wt = getattr(edge, "weight", None)
             wt = np.ones(N1) if wt is None else np.asarray(wt, dtype=float)
             for k in range(1, N1 - 1):
                 if wt[k] < 1e-3:
                     continue  # the formation is released here (a passage narrower than the formation)
                 if native:
-                    add(("formation", ei, k), base.linear([int(L.keys[a, k]), int(L.keys[b, k])], [Sel * wt[k], -Sel * wt[k]],
-                                      wb[k] * wt[k], whitened=True))
+                    add(("formation", ei, k), formation_linear_at(L, a, b, k, delta[k], params.sigma_formation, wt[k]))
                 else:
                     add(("formation", ei, k), formation_factor(int(L.keys[a, k]), int(L.keys[b, k]), delta[k],
                                            params.sigma_formation / wt[k]))
@@ -980,15 +1001,14 @@ def build_graph(problem, params, *, total_time: float, init_states: np.ndarray |
             ks = batch.pair_window_keys(p, w)
             rows = (k1 - k0) * batch.T + (1 if k1 == N else 0)
             return [gtsam.CustomFactor(unit(rows), ks, _pair_window_cb(batch, p, w))]
+        if mode == "interval":
+            return interval_separation_factors(L, a, b, k0, k1, float(rsum[p]), eps_sep, lambda r: noise(r, sig_sep))
         out = []
         for k in range(k0, k1):
             s, t = L.check_start[k], L.check_start[k + 1]
             ks = [int(L.keys[a, k]), int(L.keys[a, k + 1]), int(L.keys[b, k]), int(L.keys[b, k + 1])]
-            if mode == "interval":
-                out.append(base.custom(noise(t - s, sig_sep), ks, _local_separation_fn(L.coef[s:t], rsum[p], eps_sep)))
-            else:
-                for c in range(s, t):
-                    out.append(base.custom(noise(1, sig_sep), ks, _local_separation_fn(L.coef[c:c + 1], rsum[p], eps_sep)))
+            for c in range(s, t):  # "naive": one factor per check point
+                out.append(base.custom(noise(1, sig_sep), ks, _local_separation_fn(L.coef[c:c + 1], rsum[p], eps_sep)))
         return out
 
     built = BuiltGraph(graph=g, initial=gtsam.Values(), layout=L, batch=batch, counts=counts, pairs=pairs,

@@ -21,7 +21,7 @@ from __future__ import annotations
 import gtsam
 import numpy as np
 
-from .factors.base import linear
+from .factors.base import linear_graph, zero_values
 from .factors.obstacle import check_times, interpolate_positions
 
 __all__ = ["HingeTerms", "Evaluation", "STICKY_BAND_M"]
@@ -180,23 +180,43 @@ class HingeTerms:
                           np.where(inb_e, w * (eps - dist_e), 0.0))
 
     # ------------------------------------------------------------------ factors
-    def _obstacle_factor(self, ev: Evaluation, a: int, k: int):
-        nS = int(self.nS[a])
-        e = ev.eb[a, k, :, :nS].reshape(-1)
-        J0 = ev.J0[a, k, :, :nS].reshape(-1, self.D)
-        J1 = ev.J1[a, k, :, :nS].reshape(-1, self.D)
-        if k == self.N - 1:  # the last interval also checks t_N (a function of x_{k+1} only)
-            e = np.concatenate([e, ev.eb_end[a, :nS]])
-            J0 = np.concatenate([J0, np.zeros((nS, self.D))])
-            J1 = np.concatenate([J1, ev.J_end[a, :nS]])
-        x0, x1 = ev.X[a, k], ev.X[a, k + 1]
-        b = J0 @ x0 + J1 @ x1 - e
-        return linear([int(self.L.keys[a, k]), int(self.L.keys[a, k + 1])], [J0, J1], b, whitened=True)
+    def _obstacle_rows(self, ev: Evaluation, ak: np.ndarray) -> list:
+        """``[(keys, [A0, A1], b)]`` of the linearised obstacle factors of the (agent, interval) rows ``ak`` (in
+        that order): ``A = J``, ``b = J x̄ - e`` (whitened), computed per agent in one pass."""
+        out, D, N = [], self.D, self.N
+        for a in np.unique(ak[:, 0]):
+            a = int(a)
+            ks = ak[ak[:, 0] == a, 1]
+            nS = int(self.nS[a])
+            E = ev.eb[a, ks, :, :nS].reshape(len(ks), -1)
+            J0 = ev.J0[a, ks, :, :nS].reshape(len(ks), -1, D)
+            J1 = ev.J1[a, ks, :, :nS].reshape(len(ks), -1, D)
+            B = (np.einsum("krd,kd->kr", J0, ev.X[a, ks]) + np.einsum("krd,kd->kr", J1, ev.X[a, ks + 1]) - E)
+            keys = self.L.keys[a]
+            for i, k in enumerate(ks):
+                k = int(k)
+                A0, A1, b = J0[i], J1[i], B[i]
+                if k == N - 1:  # the last interval also checks t_N (a function of x_{k+1} only)
+                    Je = ev.J_end[a, :nS]
+                    A0 = np.concatenate([A0, np.zeros((nS, D))])
+                    A1 = np.concatenate([A1, Je])
+                    b = np.concatenate([b, Je @ ev.X[a, k + 1] - ev.eb_end[a, :nS]])
+                out.append(([int(keys[k]), int(keys[k + 1])], [A0, A1], b))
+        return out
 
-    def _speed_factor(self, ev: Evaluation, a: int, k: int):
-        J = ev.Jv[a, k][None]
-        b = J @ ev.X[a, k] - ev.ev[a, k:k + 1]
-        return linear([int(self.L.keys[a, k])], [J], b, whitened=True)
+    def _speed_rows(self, ev: Evaluation, ak: np.ndarray) -> list:
+        """``[(keys, [A], b)]`` of the linearised speed factors of the (agent, support) rows ``ak``."""
+        a, k = ak[:, 0], ak[:, 1]
+        J = ev.Jv[a, k]                                                       # (n, D)
+        b = np.einsum("nd,nd->n", J, ev.X[a, k]) - ev.ev[a, k]
+        return [([int(self.L.keys[int(ai), int(ki)])], [J[i][None]], b[i:i + 1]) for i, (ai, ki) in enumerate(ak)]
+
+    def _zero(self) -> gtsam.Values:
+        """A zero linearisation point over every key of the layout (made once: the batch factors share it)."""
+        z = getattr(self, "_zero_values", None)
+        if z is None:
+            z = self._zero_values = zero_values(self.L.keys.reshape(-1), self.D)
+        return z
 
     def relinearise(self, ev: Evaluation, near: np.ndarray, *, k_from: int, forced: np.ndarray | None = None):
         """Bring the factors up to date at ``ev``: returns ``(new graph, tags, indices to remove, obstacle factors
@@ -221,15 +241,12 @@ class HingeTerms:
         drop = have & (relin | ~keep)
         remove = [int(i) for i in self.o_idx[drop]]
         self.o_idx[drop] = -1
-        g, tags = gtsam.NonlinearFactorGraph(), []
-        made = 0
-        for a, k in np.argwhere(relin):
-            a, k = int(a), int(k)
-            self.o_lin[a, k, 0], self.o_lin[a, k, 1] = X[a, k], X[a, k + 1]
-            if act[a, k] or sticky[a, k]:
-                g.add(self._obstacle_factor(ev, a, k))
-                tags.append(("obstacle", a, k))
-                made += 1
+        self.o_lin[relin, 0] = X[:, :-1][relin]
+        self.o_lin[relin, 1] = X[:, 1:][relin]
+        mk = np.argwhere(relin & (act | sticky))                       # row-major: agent, then interval
+        rows = self._obstacle_rows(ev, mk) if len(mk) else []
+        tags = [("obstacle", int(a), int(k)) for a, k in mk]
+        made = len(mk)
         self.o_lin[~keep] = np.nan
         if ev.ev is not None:
             sp_keep = np.zeros_like(self.v_idx, dtype=bool)
@@ -252,18 +269,18 @@ class HingeTerms:
             vdrop = vhave & (vrel | ~sp_keep)
             remove += [int(i) for i in self.v_idx[vdrop]]
             self.v_idx[vdrop] = -1
-            for a, k in np.argwhere(vrel):
-                a, k = int(a), int(k)
-                self.v_lin[a, k] = X[a, k]
-                if vact[a, k]:
-                    g.add(self._speed_factor(ev, a, k))
-                    tags.append(("speed", a, k))
+            self.v_lin[vrel] = X[vrel]
+            vk = np.argwhere(vrel & vact)
+            if len(vk):
+                rows += self._speed_rows(ev, vk)
+                tags += [("speed", int(a), int(k)) for a, k in vk]
             self.v_lin[~sp_keep] = np.nan
             self.relinearised += int(vrel.sum())
         self.relinearised += int(relin.sum())
         self.fresh = int((keep & act & ~have).sum())
         if ev.ev is not None:
             self.fresh += int((sp_keep & vact & ~vhave).sum())
+        g = linear_graph(rows, self._zero()) if rows else gtsam.NonlinearFactorGraph()
         return g, tags, remove, made
 
     def placed(self, tags, indices) -> None:

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import gtsam
 
-__all__ = ["STATE_CHAR", "MAX_SUPPORT", "MAX_AGENTS", "state_key", "decode_state_key"]
+__all__ = ["STATE_CHAR", "MAX_SUPPORT", "MAX_AGENTS", "state_key", "state_keys", "decode_state_key"]
 
 STATE_CHAR = "x"
 _SHIFT = 20
@@ -25,6 +25,18 @@ def state_key(agent: int, k: int) -> int:
     if not (0 <= agent < MAX_AGENTS and 0 <= k < MAX_SUPPORT):
         raise ValueError(f"state key out of range: agent {agent} (< {MAX_AGENTS}), k {k} (< {MAX_SUPPORT})")
     return gtsam.symbol(STATE_CHAR, (agent << _SHIFT) | k)
+
+
+def state_keys(n_agents: int, n_support: int):
+    """(n_agents, n_support) int64 array of :func:`state_key` for every agent and support index (vectorised: a
+    symbol is the character in the top byte, the index below it)."""
+    import numpy as np
+
+    if not (0 <= n_agents <= MAX_AGENTS and 0 <= n_support <= MAX_SUPPORT):
+        raise ValueError(f"state keys out of range: {n_agents} agents (≤ {MAX_AGENTS}), {n_support} supports "
+                         f"(≤ {MAX_SUPPORT})")
+    idx = (np.arange(n_agents, dtype=np.int64)[:, None] << _SHIFT) | np.arange(n_support, dtype=np.int64)[None, :]
+    return (np.int64(ord(STATE_CHAR)) << np.int64(56)) | idx
 
 
 def decode_state_key(key: int) -> tuple[int, int]:

@@ -39,7 +39,10 @@ import scipy.sparse as _sparse
 from maps.outcome import Outcome
 
 from .errors import InvalidProblemError, PlannerError
-from .graph import _spheres, build_graph, check_positions
+from .factors.base import linear_graph
+from .factors.gp_prior import gp_prior_blocks
+from .graph import (_spheres, auto_pair_group, build_graph, check_positions, interval_separation_factors,
+                    make_layout, pair_window_distances, windows)
 from .hinge_terms import HingeTerms
 from .factors.priors import state_prior_linear_factor
 from .planner import PlanProblem, PlanResult, PlanStatus, _adaptive_check_inter, checked_movers, dense_check, plan
@@ -64,6 +67,13 @@ SEED_ALONG_COS = 0.7
 about 45° of the path (|cos| ≥ this): the hinges would push it back along the path.  A gradient across the path
 pushes it round the obstacle by itself (a whole box seen off-centre: 4 updates either way, the seed only costing
 its search and the relinearisation of the moved stretch)."""
+SEED_RAMP_FRACTION = 0.2
+"""[-] share of a reroute seed's duration spent reaching cruise speed from the switch, and again coming to rest
+(:func:`_retimed_seed`): cruise = 1.25× the mean speed (the smoothstep's peak is 1.5×)."""
+SEED_SPEED_FRACTION = 1.0
+"""[-] a reroute seed's cruise speed is at most this share of the slowest planned agent's ``v_max``.  Lower leaves
+room for the leaders off the centre line, which go faster than it in the turns, but stretches the reroute's
+duration: 0.9 made replan_wall 58.3 s instead of 56.4 s (known map: 45.5 s), for the same 3 updates."""
 SEED_WINDOW_M = 1.0
 """[m] how far beyond a colliding stretch the local detour's route search looks (:meth:`_local_seed`)."""
 SETTLE_RELATIVE = 1e-2
@@ -127,6 +137,49 @@ class ReplanResult(Outcome):
     message: str = ""
 
 
+def _retimed_seed(X0: np.ndarray, T0: float, v0: float, v_cap: float, dt: float) -> np.ndarray:
+    """(A, n, 2·dim) a reroute's seed at support spacing ``dt``: the route states ``X0`` (A, m, 2·dim), timed
+    rest to rest over ``T0`` (:func:`planner.route.time_route`'s smoothstep, whose peak speed is 1.5× its mean),
+    re-timed along the same paths with a trapezoidal speed profile of the formation centre: from ``v0`` (the
+    team's speed at the switch) over the first :data:`SEED_RAMP_FRACTION` of the time, cruise, to rest over the
+    last; same duration, cruise ≤ ``v_cap`` (the duration stretched where it would exceed it).  A seed above the
+    speed limit starts every speed hinge active (the updates spend two of their five pulling it back, measured
+    on replan_gap_closed); one that leaves the switch at rest starts with a velocity jump against the switch
+    prior."""
+    A, m, D = X0.shape
+    dim = D // 2
+    P0 = X0[..., :dim]
+    C = P0.mean(axis=0)
+    L = float(np.sum(np.linalg.norm(np.diff(C, axis=0), axis=1)))
+    f, T = SEED_RAMP_FRACTION, float(T0)
+    if L <= 1e-9 or T <= 0:
+        n = int(math.ceil(T / dt)) + 1
+        return np.repeat(X0[:, :1], max(n, 1), axis=1)
+    v0 = min(max(v0, 0.0), v_cap)
+    vc = (L - 0.5 * v0 * f * T) / (T * (1.0 - f))
+    if vc > v_cap:
+        vc = v_cap
+        T = L / (0.5 * v0 * f + vc * (1.0 - f))
+    vc = max(vc, 1e-9)
+    n = int(math.ceil(T / dt - 1e-9)) + 1
+    t = np.minimum(np.arange(n) * dt, T)
+    ta = f * T
+    s = np.where(t < ta, v0 * t + (vc - v0) * t * t / (2.0 * ta),
+                 np.where(t <= T - ta, 0.5 * (v0 + vc) * ta + vc * (t - ta),
+                          L - vc * (T - t) ** 2 / (2.0 * ta)))
+    frac = np.clip(s / L, 0.0, 1.0)
+    tau = np.interp(frac, _SMOOTHSTEP, _TAU)                     # the smoothstep's progress inverted
+    t_r = tau * (m - 1)                                          # index into X0's uniform time grid
+    j = np.arange(m)
+    P = np.stack([np.stack([np.interp(t_r, j, P0[a, :, d]) for d in range(dim)], axis=-1) for a in range(A)])
+    V = np.gradient(P, np.arange(n) * dt, axis=1) if n > 1 else np.zeros_like(P)
+    return np.concatenate([P, V], axis=-1)
+
+
+_TAU = np.linspace(0.0, 1.0, 2001)
+_SMOOTHSTEP = 3 * _TAU ** 2 - 2 * _TAU ** 3
+
+
 def _uniform_times(trajs) -> np.ndarray:
     times = np.asarray(trajs[0].times, dtype=float)
     for tr in trajs[1:]:
@@ -188,7 +241,14 @@ class IncrementalPlanner:
 
     def prepare(self) -> bool:
         """Build the incremental graph of the plan a batch fallback made, if one is waiting; returns whether it did
-        (call it when idle: otherwise the next :meth:`replan` pays for it)."""
+        (call it when idle: otherwise the next :meth:`replan` pays for it).  Also hands iSAM2 the factors the last
+        replan's final relinearisation made (:meth:`_iterate` stops without an update for them)."""
+        carry, self._carry = getattr(self, "_carry", None), None
+        if carry is not None and self._pending is None:
+            g, htags, stags, remove = carry
+            idx = list(self.isam.update(g, gtsam.Values(), remove).getNewFactorsIndices())
+            self.terms.placed(htags, idx[:len(htags)])
+            self._placed_separation(stags, idx[len(htags):])
         if self._pending is None:
             return False
         problem, result, offset = self._pending
@@ -256,6 +316,7 @@ class IncrementalPlanner:
         from .factors.obstacle import check_coefficients
 
         self._coef = check_coefficients(L.dt, p.check_inter)[1]
+        self._gp_blocks = gp_prior_blocks(float(L.dt), p.qc, prob.dim)  # what a grown graph's new GP factors share
         vmax = [ag.v_max if (p.velocity_limit and ag.v_max is not None) else np.inf for ag in prob.agents]
         self.terms = HingeTerms(L, self._offsets, self._radii, self._nsph, self._coef, eps=p.epsilon,
                                 sigma_obs=p.sigma_obs, v_max=vmax, sigma_velocity=p.sigma_velocity,
@@ -267,6 +328,7 @@ class IncrementalPlanner:
         self._fixed: dict = {}
         pos = {int(k): (a, i) for a, row in enumerate(L.keys) for i, k in enumerate(row)}
         self._sep = []  # [factor, its (a, k) states (n, 2), iSAM2 index or -1, states it was linearised at]
+        self._pairs, self._rsum, self._cull_margin = built.pairs, built.radius_sum, built.cull_margin
         for i, tag in enumerate(built.tags):
             if tag[0] in ("obstacle", "velocity_limit"):
                 continue
@@ -365,6 +427,28 @@ class IncrementalPlanner:
                 v.insert(int(keys[a, k]), X[a, k])
             c += float(graph.error(v))
         return c
+
+    def _rows_cost(self, rows) -> tuple:
+        """``(A, b)`` of whitened linear rows ``[(keys, blocks, b)]`` (:func:`planner.factors.base.linear_graph`'s
+        input) over the whole state vector, assembled in numpy (what :meth:`_sparse_cost` gets from GTSAM)."""
+        D = self.layout.D
+        n = int(self.layout.keys.size * D)
+        if not rows:
+            return _sparse.csr_matrix((0, n)), np.zeros(0)
+        I, J, V, B = [], [], [], []
+        r0 = 0
+        for keys, As, b in rows:
+            m = len(b)
+            for key, Ak in zip(keys, As):
+                c0 = self._key_index[int(key)] * D
+                ii, jj = np.nonzero(Ak)
+                I.append(ii + r0)
+                J.append(jj + c0)
+                V.append(Ak[ii, jj])
+            B.append(np.asarray(b, dtype=float).reshape(-1))
+            r0 += m
+        Am = _sparse.csr_matrix((np.concatenate(V), (np.concatenate(I), np.concatenate(J))), shape=(r0, n))
+        return Am, np.concatenate(B)
 
     def _sparse_cost(self, factors) -> tuple:
         """``(A, b)``: the linear ``factors`` (linearisation point 0) as one sparse system over the whole state
@@ -675,10 +759,11 @@ class IncrementalPlanner:
         return status, trajs, clear, sep, msg
 
     def _iterate(self, X, sdf, k_s: int, new, tags, remove, forced, max_updates: int, tol: float, cancel, *,
-                 ev0=None):
+                 ev0=None, values=None):
         """iSAM2 updates from ``X`` until settled (module docstring): ``(X, {"updates", "relin", "reelim",
-        "replaced"})``.  ``new`` / ``tags`` / ``remove``: factor changes to apply with the first update; ``ev0``:
-        the hinges' evaluation at ``X`` from ``k_s`` on on ``sdf``, if the caller has it."""
+        "replaced"})``.  ``new`` / ``tags`` / ``remove``: factor changes to apply with the first update, ``values``
+        the new variables it brings; ``ev0``: the hinges' evaluation at ``X`` from ``k_s`` on on ``sdf``, if the
+        caller has it."""
         p = self.params
         relin = reelim = updates = replaced = 0
         depth: list[float] = []
@@ -697,15 +782,27 @@ class IncrementalPlanner:
             # because they moved a little do not keep it going
             settled = (updates and not self.terms.fresh
                        and (moved < tol or f_drop <= max(p.relative_tolerance, SETTLE_RELATIVE) * f_cur))
-            if settled or updates >= max_updates:
-                break
-            if len(depth) > STUCK_UPDATES and depth[-1] < 0 and depth[-1] <= depth[-1 - STUCK_UPDATES] + STUCK_PROGRESS_M:
-                break  # still inside and not getting out: this homotopy class is blocked
-            if cancel is not None and (cancel() if callable(cancel) else cancel.is_set()):
+            stop = (settled or updates >= max_updates
+                    # still inside and not getting out: this homotopy class is blocked
+                    or (len(depth) > STUCK_UPDATES and depth[-1] < 0
+                        and depth[-1] <= depth[-1 - STUCK_UPDATES] + STUCK_PROGRESS_M)
+                    or (cancel is not None and (cancel() if callable(cancel) else cancel.is_set())))
+            if stop:
+                # the bookkeeping already counts this relinearisation: its factors go to iSAM2 with the next update
+                # (prepare(), off the latency path), else the terms it dropped would stay in the graph untracked
+                g = gtsam.NonlinearFactorGraph()
+                g.push_back(hg)
+                g.push_back(sg)
+                self._carry = (g, htags, stags, hrem + srem)
+                if values is not None or new.size() or remove:  # the first update's own changes (none yet applied)
+                    res = self.isam.update(new, values if values is not None else gtsam.Values(), remove)
+                    for tag, i in zip(tags, res.getNewFactorsIndices()):
+                        self.index.setdefault(tag, []).append(int(i))
                 break
             new.push_back(hg)
             new.push_back(sg)
-            res = self.isam.update(new, gtsam.Values(), remove + hrem + srem)
+            res = self.isam.update(new, values if values is not None else gtsam.Values(), remove + hrem + srem)
+            values = None
             idx = list(res.getNewFactorsIndices())
             for tag, i in zip(tags, idx[:len(tags)]):
                 self.index.setdefault(tag, []).append(int(i))
@@ -772,17 +869,33 @@ class IncrementalPlanner:
         except (NoRoute, StopIteration, PlannerError):
             return None
         dt = float(self.layout.dt)
-        n = int(math.ceil(Tk / dt)) + 1                      # the old support spacing over the route's duration
+        vm = [float(ag.v_max) for ag in agents if p.velocity_limit and ag.v_max is not None]
+        S = _retimed_seed(X0, Tk, float(np.linalg.norm(xs[:, dim:].mean(axis=0))),
+                          SEED_SPEED_FRACTION * min(vm) if vm else math.inf, dt)
+        n = S.shape[1]                                       # the old support spacing over the route's duration
         if n < 3 or n > max(p.max_support, p.n_support):
             return None
         t_new = np.arange(n) * dt
         seed = {}
         for i, ag in enumerate(agents):
-            tr0 = np.linspace(0.0, Tk, X0.shape[1])  # a seed: linear interpolation of the route's states is enough
-            st = np.column_stack([np.interp(np.minimum(t_new, Tk), tr0, X0[i, :, j]) for j in range(2 * dim)])
+            st = S[i]
             st[0] = xs[i]
             st[-1, dim:] = 0.0
             seed[ag.id] = Trajectory(agent_id=ag.id, times=t_new, states=st)
+        grown = self._reroute_in_place(sdf, old, np.stack([seed[ag.id].states for ag in agents]), xs, k_s,
+                                       max_updates, tol, cancel)
+        if grown is not False:
+            if grown is None:
+                return None
+            status, trajs, clear, sep, st = grown
+            out = ReplanResult(status=status, trajectories=trajs, mode="rerouted", t_switch=ts, k_switch=k_s,
+                               updates=st["updates"], relinearized=st["relin"], reeliminated=st["reelim"],
+                               factors_replaced=st["replaced"], variables=self.variables,
+                               terms_relinearized=self.terms.relinearised, time_s=time.perf_counter() - t0,
+                               min_clearance_m=min(clear.values()), clearance_by_agent=clear, min_separation_m=sep,
+                               message=f"{why}; rerouted: {st['updates']} updates on the global route ({n} supports at "
+                                       f"the old pace, in the plan's graph)")
+            return self._with_switch_error(out, old)
         fresh = IncrementalPlanner.__new__(IncrementalPlanner)
         fresh._threshold, fresh._reanchor_fraction = self._threshold, self._reanchor_fraction
         fresh._pending, fresh._next_offset, fresh.movers = None, ts, self.movers
@@ -813,6 +926,150 @@ class IncrementalPlanner:
                            message=f"{why}; rerouted: {st['updates']} updates on the global route ({n} supports at "
                                    f"the old pace)")
         return self._with_switch_error(out, old)
+
+    def _reroute_in_place(self, sdf, old: dict, seed: np.ndarray, xs: np.ndarray, k_s: int, max_updates: int,
+                          tol: float, cancel):
+        """The reroute in this planner's own graph: ``(status, trajectories, clearance, separation, stats)`` of a
+        successful one, None when it failed (the graph is then rebuilt from the current plan by :meth:`prepare`),
+        False when the graph cannot take it (the fresh graph of :meth:`_reroute` then).
+
+        ``seed`` (A, n, 2·dim): the route's states from the switch support ``k_s`` on, at the graph's support
+        spacing.  Every factor but the hinges is linear and does not depend on where it was linearised, so a new
+        homotopy class needs no new graph: the start (or last switch) and goal priors are removed, the switch
+        prior put at ``k_s`` and the goal prior at ``k_s + n - 1``; the supports beyond the old goal are added with
+        their GP and formation factors; every hinge from the switch on is linearised anew at the seed (a new
+        :class:`HingeTerms`, the separation windows culled at the seed) — then the same updates as any replan.
+        The past stays in the graph (never replanned; :meth:`_reanchor` drops it as after an incremental replan).
+        Not for a route shorter than what is left of the graph (the supports past its goal would have no factor
+        to hold them) nor for per-support formation displacements or weights (they belong to the old route)."""
+        prob, p, L0 = self.problem, self.params, self.layout
+        A, N1, dim, D = L0.n_agents, L0.n_support, prob.dim, L0.D
+        n = int(seed.shape[1])
+        N1n = k_s + n
+        if N1n < N1 or any(np.asarray(e.delta).shape != (dim,) or e.weight is not None for e in prob.formation):
+            return False
+        saved = dict(self.__dict__, _fixed=dict(self._fixed), index=dict(self.index), priors=dict(self.priors))
+        # a failed incremental attempt's last relinearisation is not in iSAM2 yet: the factors it dropped go now,
+        # what it made is superseded (every hinge and separation window is made anew below)
+        carry, self._carry = getattr(self, "_carry", None), None
+        remove = list(carry[3]) if carry is not None else []
+        X = np.concatenate([self.states[:, :k_s], seed], axis=1)
+        X[:, k_s] = xs
+        ci = _adaptive_check_inter(SimpleNamespace(agents=prob.agents, sdf=sdf), X, p.check_inter)
+        pn = dataclasses.replace(p, n_support=N1n, check_inter=ci)
+        dt = float(L0.dt)
+        L = make_layout(A, N1n, dim, dt, ci)
+        from .factors.obstacle import check_coefficients
+
+        self._coef = check_coefficients(dt, ci)[1]
+        vmax = [ag.v_max if (p.velocity_limit and ag.v_max is not None) else np.inf for ag in prob.agents]
+        # every hinge from the switch on is linearised anew at the seed (the past's are dropped: never replanned)
+        remove += [int(i) for i in self.terms.o_idx[self.terms.o_idx >= 0]]
+        remove += [int(i) for i in self.terms.v_idx[self.terms.v_idx >= 0]]
+        self.terms = HingeTerms(L, self._offsets, self._radii, self._nsph, self._coef, eps=p.epsilon,
+                                sigma_obs=p.sigma_obs, v_max=vmax, sigma_velocity=p.sigma_velocity,
+                                threshold=self._threshold)
+        self.terms.set_movers(self.movers, self.t_offset + float(self.times[0]))
+        new, tags = gtsam.NonlinearFactorGraph(), []
+        for a, ag in enumerate(prob.agents):
+            for tag in (self.priors[a], ("prior", a, N1 - 1)):
+                remove += self.index.pop(tag, [])
+                self._fixed.pop(tag, None)
+            for tag, f in ((("switch", a, k_s), state_prior_linear_factor(
+                                int(L.keys[a, k_s]), xs[a, :dim], xs[a, dim:], SIGMA_SWITCH, SIGMA_SWITCH, dim)),
+                           (("prior", a, N1n - 1), state_prior_linear_factor(
+                                int(L.keys[a, -1]), ag.goal, ag.goal_velocity, p.sigma_goal, p.sigma_goal_velocity,
+                                dim))):
+                new.add(f)
+                tags.append(tag)
+                self._fixed[tag] = [f]
+            self.priors[a] = ("switch", a, k_s)
+        # the new supports' GP factors, and the formation factors of the new interior supports (the old goal's too):
+        # as rows, made in one call and put in the line search's cost system without a round trip through GTSAM
+        A0, A1, b0 = self._gp_blocks
+        rows, rtags = [], []
+        for a in range(A):
+            for k in range(N1 - 1, N1n - 1):
+                rows.append(([int(L.keys[a, k]), int(L.keys[a, k + 1])], [A0, A1], b0))
+                rtags.append(("gp", a, k))
+        if p.use_formation:
+            ids = {ag.id: i for i, ag in enumerate(prob.agents)}
+            Sf = np.eye(dim, D) / p.sigma_formation
+            for ei, e in enumerate(prob.formation):
+                ia, ib = ids[e.a], ids[e.b]
+                wb = np.asarray(e.delta, dtype=float) / p.sigma_formation
+                for k in range(max(N1 - 1, 1), N1n - 1):
+                    rows.append(([int(L.keys[ia, k]), int(L.keys[ib, k])], [Sf, -Sf], wb))
+                    rtags.append(("formation", ei, k))
+        made = linear_graph(rows, self.terms._zero())
+        for i, tag in enumerate(rtags):
+            self._fixed[tag] = [made.at(i)]
+        new.push_back(made)
+        tags += rtags
+        # the separation windows anew on the grown layout, culled at the seed (build_graph's rule), the future's only
+        remove += [int(item[2]) for item in self._sep if item[2] >= 0]
+        for tag in [t for t in self._fixed if t[0] == "separation"]:
+            del self._fixed[tag]
+        self._sep = []
+        if len(self._pairs):
+            pw = windows(N1n - 1, auto_pair_group(N1n - 1))
+            Pc, Pe = check_positions(X, self._coef)
+            add = self._rsum + p.separation_epsilon + self._cull_margin
+            d = pair_window_distances(Pc, Pe, self._pairs, pw, add + self._cull_margin)
+            noises: dict = {}
+
+            def noise(rows):
+                if rows not in noises:
+                    noises[rows] = gtsam.noiseModel.Isotropic.Sigma(rows, p.sigma_separation)
+                return noises[rows]
+
+            for q, w in np.argwhere((d < add[:, None]) & (pw[:, 1] > k_s)[None]):
+                a, b = (int(x) for x in self._pairs[q])
+                k0, k1 = (int(x) for x in pw[w])
+                fs = interval_separation_factors(L, a, b, k0, k1, float(self._rsum[q]), p.separation_epsilon, noise)
+                self._fixed[("separation", int(q), int(w))] = fs
+                for k, f in zip(range(k0, k1), fs):
+                    self._sep.append([f, np.array([[a, k], [a, k + 1], [b, k], [b, k + 1]]), -1, None])
+        vals = gtsam.Values()
+        for a in range(A):
+            for k in range(N1, N1n):
+                vals.insert(int(L.keys[a, k]), X[a, k])
+        # the line search's cost system: the old rows on the grown state vector, the new factors' rows below them
+        Am0, bm0, _ = self._cost_graph
+        coo = Am0.tocoo()
+        node, comp = coo.col // D, coo.col % D
+        cols = ((node // N1) * N1n + node % N1) * D + comp
+        self._key_index = {int(k): i for i, k in enumerate(L.keys.reshape(-1))}
+        self.layout, self.params = L, pn
+        self.problem = dataclasses.replace(prob, params=pn)
+        Am1, bm1 = self._rows_cost(rows)
+        Am = _sparse.vstack([_sparse.csr_matrix((coo.data, (coo.row, cols)), shape=(Am0.shape[0], A * N1n * D)),
+                             Am1]).tocsr()
+        sepg = gtsam.NonlinearFactorGraph()
+        for item in self._sep:
+            sepg.add(item[0])
+        used = sorted({(int(a), int(k)) for item in self._sep for a, k in item[1]})
+        self._cost_graph = (Am, np.concatenate([bm0, bm1]), (sepg, used) if sepg.size() else None)
+        self._cost_priors = None
+        self._theta = np.concatenate([self._theta, X[:, N1:]], axis=1)
+        self.times = np.concatenate([self.times, self.times[-1] + dt * np.arange(1, N1n - N1 + 1)])
+        self.variables = int(A * N1n)
+        X_old = self.states
+        X, st = self._iterate(X, sdf, k_s, new, tags, remove, None, max_updates, tol, cancel, values=vals)
+        self.sdf = sdf
+        status, trajs, clear, sep, _ = self._stitch(sdf, old, X_old, X, xs, k_s, self.times + self.t_offset)
+        if status != PlanStatus.SUCCEEDED:
+            # the graph holds the failed route now: back to the current plan's state, its graph rebuilt lazily
+            self.__dict__.clear()
+            self.__dict__.update(saved)
+            t_first = float(self.times[0])
+            self._pending = (self.problem, SimpleNamespace(trajectories={
+                ag.id: Trajectory(agent_id=ag.id, times=self.times - t_first, states=self.states[i])
+                for i, ag in enumerate(self.problem.agents)}), self.t_offset + t_first)
+            return None
+        self.states = np.stack([trajs[ag.id].states for ag in prob.agents])
+        self._reanchor(sdf, k_s)
+        return status, trajs, clear, sep, st
 
     def _check(self, sdf, trajs: dict, k_s: int):
         """The planner's dense check of the trajectories from the switch on, against ``sdf`` and the predicted

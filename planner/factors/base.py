@@ -18,7 +18,7 @@ from typing import Callable, Sequence
 import gtsam
 import numpy as np
 
-__all__ = ["custom", "linear", "whitener"]
+__all__ = ["custom", "linear", "linear_graph", "zero_values", "whitener"]
 
 
 def custom(noise, keys: Sequence[int], fn: Callable) -> gtsam.CustomFactor:
@@ -85,3 +85,33 @@ def linear(keys: Sequence[int], blocks: Sequence[np.ndarray], b: np.ndarray, R: 
     for k, A in zip(keys, As):
         lin.insert(k, np.zeros(A.shape[1]))
     return gtsam.LinearContainerFactor(jf, lin)
+
+
+def zero_values(keys, dim: int) -> gtsam.Values:
+    """``gtsam.Values`` holding a zero vector of size ``dim`` for each of ``keys`` (a linearisation point at 0)."""
+    v = gtsam.Values()
+    z = np.zeros(int(dim))
+    for k in keys:
+        v.insert(int(k), z)
+    return v
+
+
+def linear_graph(factors, zero: gtsam.Values) -> gtsam.NonlinearFactorGraph:
+    """Native factors of :func:`linear` (``whitened=True``) for many at once: ``factors`` is a sequence of
+    ``(keys, blocks, b)``, ``zero`` a :func:`zero_values` holding at least their keys (shared, not copied per
+    factor).  One C++ call wraps them all (``LinearContainerFactor.ConvertLinearGraph``): about a quarter of the
+    cost of one :func:`linear` call each, what a replan's hundreds of relinearised hinges add up to."""
+    gfg = gtsam.GaussianFactorGraph()
+    for keys, As, b in factors:
+        b = np.asarray(b, dtype=float).reshape(-1)
+        m = b.shape[0]
+        unit = _UNIT.get(m)
+        if unit is None:
+            unit = _UNIT[m] = gtsam.noiseModel.Unit.Create(m)
+        if len(keys) == 1:
+            gfg.add(gtsam.JacobianFactor(int(keys[0]), As[0], b, unit))
+        elif len(keys) == 2:
+            gfg.add(gtsam.JacobianFactor(int(keys[0]), As[0], int(keys[1]), As[1], b, unit))
+        else:  # pragma: no cover - no hinge has more than two keys
+            raise ValueError("linear_graph takes factors of one or two keys")
+    return gtsam.LinearContainerFactor.ConvertLinearGraph(gfg, zero)

@@ -33,6 +33,8 @@ matrix products, which numpy runs slowly).
 """
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 
 from .. import gp
@@ -42,8 +44,14 @@ __all__ = ["check_coefficients", "check_times", "interpolate_positions", "hinge"
 
 def check_coefficients(dt: float, check_inter: int, *, include_end: bool = False):
     """``(tau, coef)`` for one interval: ``τ = 0, Δt/(m+1), …, mΔt/(m+1)`` (``m = check_inter``),
-    plus ``Δt`` when ``include_end``; ``coef (T, 4) = (λ_pp, λ_pv, ψ_pp, ψ_pv)`` from :func:`planner.gp.interpolation`."""
-    m = int(check_inter)
+    plus ``Δt`` when ``include_end``; ``coef (T, 4) = (λ_pp, λ_pv, ψ_pp, ψ_pv)`` from :func:`planner.gp.interpolation`.
+    Read-only arrays, cached per (Δt, m, include_end): a graph, its layout and its replans ask for the same ones."""
+    return _check_coefficients(float(dt), int(check_inter), bool(include_end))
+
+
+@functools.lru_cache(maxsize=256)
+def _check_coefficients(dt: float, check_inter: int, include_end: bool):
+    m = check_inter
     tau = np.arange(m + 1) * (dt / (m + 1))
     if include_end:
         tau = np.append(tau, dt)
