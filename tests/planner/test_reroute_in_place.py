@@ -1,0 +1,188 @@
+"""The reroute in the plan's own graph (planner.replan.IncrementalPlanner._reroute_in_place), the bookkeeping of
+the factors iSAM2 holds, the reroute seed's timing and the batched factor construction it relies on."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+import gtsam
+
+from maps import Rectangle, World
+from planner import PlannerParams, PlanStatus, plan
+from planner.factors.base import linear, linear_graph, zero_values
+from planner.keys import state_key, state_keys
+from planner.replan import IncrementalPlanner, ReplanResult, _retimed_seed
+from planner.route import time_route
+
+from gpmp2_worlds import gap_world, two_leaders
+
+CLOSED = World(bounds=(0, 0, 10, 6), primitives=(
+    Rectangle(center=[4.0, 3.6], size=[0.4, 4.8]),      # the planned gap (y 2.2 .. 3.8) closed
+    Rectangle(center=[4.0, 0.1], size=[0.4, 0.2])))     # another one open at y 0.2 .. 1.2
+BOX = World(bounds=(0, 0, 10, 6), primitives=(Rectangle(center=[6.0, 3.7], size=[0.6, 0.6]),))
+
+
+@pytest.fixture(scope="module")
+def gap_plan():
+    prob = two_leaders(gap_world(1.6).sdf(0.05), PlannerParams(), spacing=0.6)
+    r = plan(prob)
+    assert r.succeeded
+    return prob, r
+
+
+@pytest.fixture(scope="module")
+def open_plan():
+    prob = two_leaders(World(bounds=(0, 0, 10, 6)).sdf(0.05), PlannerParams())
+    r = plan(prob)
+    assert r.succeeded
+    return prob, r
+
+
+def _untracked(ip) -> tuple[set, set]:
+    """(factors iSAM2 holds that no bookkeeping knows, indices the bookkeeping knows that iSAM2 does not hold)."""
+    known = set()
+    for v in ip.index.values():
+        known |= {int(i) for i in v}
+    known |= {int(i) for i in ip.terms.o_idx[ip.terms.o_idx >= 0]} | {int(i) for i in ip.terms.v_idx[ip.terms.v_idx >= 0]}
+    known |= {int(it[2]) for it in ip._sep if it[2] >= 0}
+    fg = ip.isam.getFactorsUnsafe()
+    held = {i for i in range(fg.size()) if fg.exists(i)}
+    return held - known, known - held
+
+
+@pytest.mark.parametrize("case", ["incremental", "rerouted", "rerouted_fresh"])
+def test_every_factor_isam2_holds_is_tracked_after_a_replan(case, gap_plan, open_plan, monkeypatch):
+    """A replan's last relinearisation (the one that finds the updates settled) changes the hinge bookkeeping:
+    the factors it dropped must leave iSAM2 and the ones it made must enter it (prepare(), which the next replan
+    calls first).  Before, they stayed in the graph untracked — stale hinges counted twice by later replans (2 on
+    this reroute).  Checked after the replan and prepare(), and again after a second replan."""
+    if case == "rerouted_fresh":
+        monkeypatch.setattr(IncrementalPlanner, "_reroute_in_place", lambda self, *a, **k: False)
+    prob, r = open_plan if case == "incremental" else gap_plan
+    sdf1 = BOX.sdf(0.05) if case == "incremental" else CLOSED.sdf(0.05)
+    ip = IncrementalPlanner(prob, r)
+    assert _untracked(ip) == (set(), set())
+    out = ip.replan(sdf1, t_switch=0.15 * r.total_time_s, max_updates=15)
+    assert out.succeeded and out.mode == case.replace("_fresh", ""), out.message
+    ip.prepare()
+    assert _untracked(ip) == (set(), set())
+    again = ip.replan(sdf1, t_switch=out.t_switch + 4.0, max_updates=15)
+    assert again.succeeded, again.message
+    ip.prepare()
+    assert _untracked(ip) == (set(), set())
+
+
+def test_the_reroute_in_the_plans_graph_equals_the_reroute_in_a_new_graph(gap_plan, monkeypatch):
+    """Every factor but the hinges is linear, so growing the plan's graph (priors moved, supports added, every hinge
+    linearised anew at the seed) solves the same problem as a new graph from the switch: the same trajectories to
+    1e-8 m (measured 1e-11: the same linear algebra in another elimination order), the same number of updates."""
+    prob, r = gap_plan
+    sdf1 = CLOSED.sdf(0.05)
+    outs = {}
+    for case in ("in_place", "fresh"):
+        if case == "fresh":
+            monkeypatch.setattr(IncrementalPlanner, "_reroute_in_place", lambda self, *a, **k: False)
+        ip = IncrementalPlanner(prob, r)
+        outs[case] = ip.replan(sdf1, t_switch=0.15 * r.total_time_s, max_updates=15)
+        assert outs[case].mode == "rerouted" and outs[case].succeeded, outs[case].message
+    a, b = outs["in_place"], outs["fresh"]
+    assert "in the plan's graph" in a.message and "in the plan's graph" not in b.message
+    assert a.updates == b.updates
+    for ag in a.trajectories:
+        np.testing.assert_allclose(a.trajectories[ag].times, b.trajectories[ag].times, atol=1e-9)
+        np.testing.assert_allclose(a.trajectories[ag].states, b.trajectories[ag].states, atol=1e-8)
+
+
+def test_a_failed_reroute_in_the_plans_graph_keeps_the_plan_and_rebuilds_its_graph(gap_plan, monkeypatch):
+    """Fault injection: the grown graph's solution fails its dense check and the batch fallback finds nothing.  The
+    replan reports the failure with the old trajectories, the planner still holds the old plan (its graph, which
+    the failed attempt changed, rebuilt by prepare()), nothing leaks, and the next replan works from there."""
+    prob, r = gap_plan
+    sdf1 = CLOSED.sdf(0.05)
+    ip = IncrementalPlanner(prob, r)
+    before = ip.trajectories()
+    n0 = ip.layout.n_support
+    real_check = IncrementalPlanner._check
+
+    def check(self, sdf, trajs, k_s):
+        status, clear, sep, msg = real_check(self, sdf, trajs, k_s)
+        if self.layout.n_support != n0:  # the grown graph's solution
+            return PlanStatus.IN_COLLISION, clear, sep, "injected"
+        return status, clear, sep, msg
+
+    def no_batch(self, sdf, old, xs, k_s, t0, *a, **k):
+        return ReplanResult(status=PlanStatus.IN_COLLISION, trajectories=old, mode="batch", t_switch=0.0, k_switch=k_s,
+                            message="batch: injected failure")
+
+    monkeypatch.setattr(IncrementalPlanner, "_check", check)
+    monkeypatch.setattr(IncrementalPlanner, "_batch", no_batch)
+    out = ip.replan(sdf1, t_switch=0.15 * r.total_time_s, max_updates=15)
+    assert out.status == PlanStatus.IN_COLLISION and out.mode == "batch"
+    kept = ip.trajectories()
+    for ag in before:
+        np.testing.assert_array_equal(kept[ag].times, before[ag].times)
+        np.testing.assert_array_equal(kept[ag].states, before[ag].states)
+    assert ip.layout.n_support == n0
+    assert ip.prepare()  # the graph of the current plan, rebuilt
+    assert _untracked(ip) == (set(), set())
+    monkeypatch.undo()
+    again = ip.replan(sdf1, t_switch=0.15 * r.total_time_s, max_updates=15)
+    assert again.succeeded and again.mode == "rerouted", again.message
+    ip.prepare()
+    assert _untracked(ip) == (set(), set())
+
+
+def test_the_reroute_seed_keeps_the_route_and_its_duration_under_the_speed_cap():
+    """_retimed_seed: the same paths, from the switch speed to rest, cruise ≤ the cap (tolerance 1 %: velocities are
+    central differences of the piecewise-quadratic arc length); the smoothstep seed it replaces peaks at 1.5× the
+    mean speed.  Without the cap binding, the duration is kept (to one support); with it, stretched."""
+    pts = np.array([[0.0, 0.0], [3.0, 0.0], [3.0, 2.0]])
+    L, T0, dt = 5.0, 5.0 / 0.15, 0.5
+    X0 = np.stack([time_route(pts, 80, T0), time_route(pts + [0.0, 0.5], 80, T0)])
+    assert np.linalg.norm(X0[0, :, 2:], axis=1).max() > 1.45 * 0.15        # the smoothstep's peak
+    S = _retimed_seed(X0, T0, 0.1, 0.22, dt)
+    n = S.shape[1]
+    assert (n - 2) * dt < T0 <= (n - 1) * dt + 1e-9
+    sp = np.linalg.norm(S[:, :, 2:], axis=2)
+    assert sp.max() <= 0.22 * 1.01 and sp[:, -1].max() < 0.03 and sp[:, 1].max() < 0.15
+    np.testing.assert_allclose(S[:, 0, :2], X0[:, 0, :2], atol=1e-12)
+    np.testing.assert_allclose(S[:, -1, :2], X0[:, -1, :2], atol=1e-9)
+    # the seed stays on the route's polyline: within the corner cut of interpolating X0's samples (0.063 m apart)
+    P = S[0, :, :2]
+    leg1 = np.hypot(np.clip(P[:, 0], 0, 3) - P[:, 0], P[:, 1])
+    leg2 = np.hypot(P[:, 0] - 3.0, np.clip(P[:, 1], 0, 2) - P[:, 1])
+    assert np.minimum(leg1, leg2).max() < 0.05
+    capped = _retimed_seed(X0, T0, 0.1, 0.12, dt)
+    assert np.linalg.norm(capped[:, :, 2:], axis=2).max() <= 0.12 * 1.01
+    assert capped.shape[1] > n                                               # stretched to keep under the cap
+    fast_start = _retimed_seed(X0, T0, 5.0, 0.22, dt)                        # a switch speed above the cap: clipped
+    assert np.linalg.norm(fast_start[:, 1:, 2:], axis=2).max() <= 0.22 * 1.01
+
+
+def test_state_keys_are_the_state_keys():
+    K = state_keys(3, 7)
+    assert K.dtype == np.int64 and K.shape == (3, 7)
+    assert all(int(K[a, k]) == state_key(a, k) for a in range(3) for k in range(7))
+    with pytest.raises(ValueError):
+        state_keys(1, 1 << 21)
+
+
+def test_linear_graph_gives_the_factors_linear_gives():
+    """The batched construction (one ConvertLinearGraph call, a shared zero linearisation point) has the same error
+    at any values as linear() one by one (1e-12 relative: the same whitened rows)."""
+    rng = np.random.default_rng(3)
+    keys = [state_key(0, k) for k in range(4)]
+    rows = [([keys[0], keys[1]], [rng.normal(size=(5, 4)), rng.normal(size=(5, 4))], rng.normal(size=5)),
+            ([keys[2]], [rng.normal(size=(2, 4))], rng.normal(size=2)),
+            ([keys[3], keys[1]], [rng.normal(size=(3, 4)), rng.normal(size=(3, 4))], rng.normal(size=3))]
+    g = linear_graph(rows, zero_values(keys, 4))
+    one = gtsam.NonlinearFactorGraph()
+    for k, As, b in rows:
+        one.add(linear(k, As, b, whitened=True))
+    v = gtsam.Values()
+    for k in keys:
+        v.insert(k, rng.normal(size=4))
+    assert g.size() == len(rows)
+    assert g.error(v) == pytest.approx(one.error(v), rel=1e-12)
+    for i in range(len(rows)):
+        assert g.at(i).error(v) == pytest.approx(one.at(i).error(v), rel=1e-12)
