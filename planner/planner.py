@@ -887,7 +887,9 @@ def crosses_only_small(sdf, paths, small: float) -> bool:
     from scipy import ndimage
 
     opt = float(getattr(sdf, "optimism_m", 0.0))
-    labels = {}
+    res = float(sdf.resolution)
+    rows, cols = sdf.values.shape
+    pad = int(math.ceil(small / res)) + 2
     for pts, radius in paths:
         r = float(radius) + opt
         pts = np.asarray(pts, dtype=float)[:, :2]
@@ -896,18 +898,21 @@ def crosses_only_small(sdf, paths, small: float) -> bool:
             continue
         if small <= 0:
             return False
-        if r not in labels:
-            lab, _ = ndimage.label(sdf.values < r, structure=np.ones((3, 3), bool))
-            labels[r] = (lab, ndimage.find_objects(lab))
-        lab, boxes = labels[r]
-        u = np.rint((pts[hit] - sdf.origin) / sdf.resolution).astype(int)
-        u[:, 0] = np.clip(u[:, 0], 0, lab.shape[1] - 1)
-        u[:, 1] = np.clip(u[:, 1], 0, lab.shape[0] - 1)
-        for k in np.unique(lab[u[:, 1], u[:, 0]]):
+        u = np.rint((pts[hit] - sdf.origin) / res).astype(int)
+        u[:, 0] = np.clip(u[:, 0], 0, cols - 1)
+        u[:, 1] = np.clip(u[:, 1], 0, rows - 1)
+        # the blocked regions are labelled in a window reaching ``small`` (+2 cells) beyond the hit cells only: a
+        # region that leaves the window spans more than ``small`` from its hit cell (its box in the window already
+        # says so), one that does not is whole in it — the same answer as labelling the whole lattice
+        r0, c0 = max(int(u[:, 1].min()) - pad, 0), max(int(u[:, 0].min()) - pad, 0)
+        r1, c1 = min(int(u[:, 1].max()) + pad + 1, rows), min(int(u[:, 0].max()) + pad + 1, cols)
+        lab, _ = ndimage.label(sdf.values[r0:r1, c0:c1] < r, structure=np.ones((3, 3), bool))
+        boxes = ndimage.find_objects(lab)
+        for k in np.unique(lab[u[:, 1] - r0, u[:, 0] - c0]):
             if k == 0:
                 continue
             rs, cs = boxes[k - 1]
-            if math.hypot(rs.stop - rs.start, cs.stop - cs.start) * sdf.resolution > small:
+            if math.hypot(rs.stop - rs.start, cs.stop - cs.start) * res > small:
                 return False
     return True
 

@@ -17,9 +17,11 @@ the map changes (obstacles the static map did not have, seen by the team) :meth:
 4. runs iSAM2 updates — each one relinearises only the variables whose linear delta exceeds the threshold and
    re-eliminates only the cliques above the changed factors — until the estimate moves less than ``tol``;
 5. checks the new trajectories densely against the new SDF (the planner's own criterion); when the incremental
-   solution stays in collision (the old route's homotopy class is blocked: a closed gap, a wall) it **falls
-   back to a batch replan** with :func:`planner.plan` from the switch states (global route search: a new
-   homotopy class) and restarts the incremental graph on that plan.
+   solution stays in collision (the old route's homotopy class is blocked: a closed gap, a wall) it
+   **reroutes**: the global route search from the switch states seeds the same updates in the plan's own graph,
+   grown to the route's length (:meth:`IncrementalPlanner._reroute_in_place`; a new graph from the switch when it
+   cannot be grown), and when that fails too it **falls back to a batch replan** with :func:`planner.plan` from
+   the switch states (global route search: a new homotopy class) and restarts the incremental graph on that plan.
 
 The plan must have uniform support times (a single-leg plan; :mod:`planner.sequence` documents chain legs
 separately).  Numbers are SI: metres, seconds.
@@ -39,12 +41,12 @@ import scipy.sparse as _sparse
 from maps.outcome import Outcome
 
 from .errors import InvalidProblemError, PlannerError
-from .factors.base import linear_graph
+from .factors.base import linear, linear_graph
 from .factors.gp_prior import gp_prior_blocks
 from .graph import (_spheres, auto_pair_group, build_graph, check_positions, interval_separation_factors,
                     make_layout, pair_window_distances, windows)
 from .hinge_terms import HingeTerms
-from .factors.priors import state_prior_linear_factor
+from .factors.priors import state_prior_rows
 from .planner import PlanProblem, PlanResult, PlanStatus, _adaptive_check_inter, checked_movers, dense_check, plan
 from .trajectory import Trajectory
 
@@ -137,7 +139,8 @@ class ReplanResult(Outcome):
     message: str = ""
 
 
-def _retimed_seed(X0: np.ndarray, T0: float, v0: float, v_cap: float, dt: float) -> np.ndarray:
+def _retimed_seed(X0: np.ndarray, T0: float, v0: float, v_cap: float, dt: float,
+                  max_n: int = 100_000) -> np.ndarray | None:
     """(A, n, 2·dim) a reroute's seed at support spacing ``dt``: the route states ``X0`` (A, m, 2·dim), timed
     rest to rest over ``T0`` (:func:`planner.route.time_route`'s smoothstep, whose peak speed is 1.5× its mean),
     re-timed along the same paths with a trapezoidal speed profile of the formation centre: from ``v0`` (the
@@ -145,22 +148,29 @@ def _retimed_seed(X0: np.ndarray, T0: float, v0: float, v_cap: float, dt: float)
     last; same duration, cruise ≤ ``v_cap`` (the duration stretched where it would exceed it).  A seed above the
     speed limit starts every speed hinge active (the updates spend two of their five pulling it back, measured
     on replan_gap_closed); one that leaves the switch at rest starts with a velocity jump against the switch
-    prior."""
+    prior.  ``v0`` counts up to the mean speed (faster, the seed would reach the goal early and wait).  None when
+    the seed would need more than ``max_n`` supports."""
     A, m, D = X0.shape
     dim = D // 2
     P0 = X0[..., :dim]
     C = P0.mean(axis=0)
     L = float(np.sum(np.linalg.norm(np.diff(C, axis=0), axis=1)))
-    f, T = SEED_RAMP_FRACTION, float(T0)
-    if L <= 1e-9 or T <= 0:
+    f, T = SEED_RAMP_FRACTION, max(float(T0), 0.0)
+    if L <= 1e-9 or T <= 0:  # nowhere to go: the start, at rest
         n = int(math.ceil(T / dt)) + 1
-        return np.repeat(X0[:, :1], max(n, 1), axis=1)
-    v0 = min(max(v0, 0.0), v_cap)
-    vc = (L - 0.5 * v0 * f * T) / (T * (1.0 - f))
+        if n > max_n:
+            return None
+        S = np.repeat(X0[:, :1], max(n, 1), axis=1)
+        S[:, :, dim:] = 0.0
+        return S
+    v_cap = v_cap if v_cap > 0 else math.inf
+    v0 = min(max(v0, 0.0), v_cap, L / T)
+    vc = (L - 0.5 * v0 * f * T) / (T * (1.0 - f))                 # ≥ L/T ≥ v0: the ramp accelerates
     if vc > v_cap:
         vc = v_cap
         T = L / (0.5 * v0 * f + vc * (1.0 - f))
-    vc = max(vc, 1e-9)
+    if T / dt > max_n:
+        return None
     n = int(math.ceil(T / dt - 1e-9)) + 1
     t = np.minimum(np.arange(n) * dt, T)
     ta = f * T
@@ -253,6 +263,8 @@ class IncrementalPlanner:
             return False
         problem, result, offset = self._pending
         self._pending = None
+        if callable(problem):
+            problem = problem()
         self._next_offset = offset
         self._start(problem, result)
         return True
@@ -353,9 +365,12 @@ class IncrementalPlanner:
         n = len(tags)
         self.terms.placed(htags, idx[n:n + len(htags)])
         self._placed_separation(stags, idx[n + len(htags):])
-        self._cost_graph = self._cost_priors = None
+        self._cost_graph = None
         # key -> its rank in the agent-major state vector (the order of X)
         self._key_index = {int(k): i for i, k in enumerate(L.keys.reshape(-1))}
+        # per prior tag: its rows of the cost system (a replan replaces the switch priors only)
+        self._prior_cost = {tag: self._prior_block_of(fs[0]) for tag, fs in self._fixed.items()
+                            if tag[0] in ("prior", "switch")}
         self._fixed_cost(X)  # the line search's cost system, built with the graph (off a replan's latency path)
         self.sdf = problem.sdf
         self.priors = {a: ("prior", a, 0) for a in range(len(prob.agents))}
@@ -410,15 +425,15 @@ class IncrementalPlanner:
             # the call)
             used = sorted({(int(a), int(k)) for item in self._sep for a, k in item[1]})
             self._cost_graph = self._sparse_cost(lin) + ((sep, used) if sep.size() else None,)
-        if self._cost_priors is None:
-            self._cost_priors = self._sparse_cost([f for tag, fs in self._fixed.items() if tag[0] in ("prior", "switch")
-                                                   for f in fs])
         Am, bm, sep = self._cost_graph
         x = X.reshape(-1)
         r = Am @ x - bm
-        Ap, bp = self._cost_priors
-        rp = Ap @ x - bp
-        c = 0.5 * (float(r @ r) + float(rp @ rp))
+        c = float(r @ r)
+        D = self.layout.D
+        for c0, Ap, bp in self._prior_cost.values():
+            rp = Ap @ x[c0:c0 + D] - bp
+            c += float(rp @ rp)
+        c *= 0.5
         if sep is not None:
             graph, used = sep
             v = gtsam.Values()
@@ -427,6 +442,40 @@ class IncrementalPlanner:
                 v.insert(int(keys[a, k]), X[a, k])
             c += float(graph.error(v))
         return c
+
+    def _past_cost(self, X: np.ndarray, k_s: int) -> float:
+        """The part of :meth:`_fixed_cost` at ``X`` from the linear rows and priors on supports ≤ ``k_s`` only (the
+        past and the switch state, which the updates do not move); the separation hinges count as the future."""
+        Am, bm, _ = self._cost_graph
+        N1, D = self.layout.n_support, self.layout.D
+        cached = getattr(self, "_row_kmax", None)
+        if cached is None or cached[0] is not Am:
+            kc = (np.arange(Am.shape[1]) // D) % N1                  # support index of each column (agent-major)
+            kmax = np.full(Am.shape[0], N1, dtype=np.int64)
+            nz = np.diff(Am.indptr) > 0
+            if nz.any():
+                kmax[nz] = np.maximum.reduceat(kc[Am.indices], Am.indptr[:-1][nz])
+            cached = self._row_kmax = (Am, kmax)
+        m = cached[1] <= k_s
+        x = X.reshape(-1)
+        r = Am[m] @ x - bm[m] if m.any() else np.zeros(0)
+        c = float(r @ r)
+        for c0, Ap, bp in self._prior_cost.values():
+            if (c0 // D) % N1 <= k_s:
+                rp = Ap @ x[c0:c0 + D] - bp
+                c += float(rp @ rp)
+        return 0.5 * c
+
+    def _prior_block(self, row) -> tuple:
+        """``(c0, A, b)``: a one-key linear row ``(keys, [A], b)`` (a prior) on the state vector's ``[c0, c0 + D)``."""
+        keys, As, b = row
+        return self._key_index[int(keys[0])] * self.layout.D, np.asarray(As[0], dtype=float), np.asarray(b, dtype=float)
+
+    def _prior_block_of(self, f) -> tuple:
+        """:meth:`_prior_block` of a one-key linear factor, from GTSAM's Jacobian of it."""
+        Am, bm = self._sparse_cost([f])
+        c0 = self._key_index[int(f.keys()[0])] * self.layout.D
+        return c0, Am[:, c0:c0 + self.layout.D].toarray(), bm
 
     def _rows_cost(self, rows) -> tuple:
         """``(A, b)`` of whitened linear rows ``[(keys, blocks, b)]`` (:func:`planner.factors.base.linear_graph`'s
@@ -575,13 +624,15 @@ class IncrementalPlanner:
         for a in range(A):
             remove += self.index.pop(self.priors[a], [])
             self._fixed.pop(self.priors[a], None)
+            self._prior_cost.pop(self.priors[a], None)
             tag = ("switch", a, k_s)
-            f = state_prior_linear_factor(int(L.keys[a, k_s]), xs[a, :dim], xs[a, dim:], SIGMA_SWITCH, SIGMA_SWITCH, dim)
+            row = state_prior_rows(int(L.keys[a, k_s]), xs[a, :dim], xs[a, dim:], SIGMA_SWITCH, SIGMA_SWITCH, dim)
+            f = linear(*row, whitened=True)
             new.add(f)
             tags.append(tag)
             self._fixed[tag] = [f]
+            self._prior_cost[tag] = self._prior_block(row)
             self.priors[a] = tag
-        self._cost_priors = None
         forced = self._affected_intervals(X_old, k_s, regions)
         if movers is not None:
             forced |= self._mover_intervals(X_old, k_s, old_movers + self.movers)
@@ -595,8 +646,8 @@ class IncrementalPlanner:
         ok = status == PlanStatus.SUCCEEDED
         why = f"iSAM2 stayed in collision ({msg})"
         if not ok and fallback:
-            # the old homotopy class is blocked: a new graph on the global route from the switch states (this
-            # planner's own solver: linear iSAM2, vectorised hinges), the batch planner if that fails too
+            # the old homotopy class is blocked: the global route from the switch states seeds this planner's own
+            # solver (linear iSAM2, vectorised hinges) in its grown graph, the batch planner if that fails too
             rr = self._reroute(sdf, old, xs, k_s, t0, why, max_updates, tol, cancel)
             if rr is not None:
                 return rr
@@ -648,22 +699,27 @@ class IncrementalPlanner:
         N1 = self.layout.n_support
         if k_s < max(REANCHOR_MIN_SUPPORTS, self._reanchor_fraction * N1) or N1 - k_s < 3:
             return
-        agents = self._switch_agents(self.states[:, k_s])
         t_rel = self.times[k_s:] - self.times[k_s]
         tail = {ag.id: Trajectory(agent_id=ag.id, times=t_rel, states=self.states[i, k_s:])
-                for i, ag in enumerate(agents)}
-        pf = self._switch_prior(self.params)
-        edges = []
-        for e in self.problem.formation:  # per-support displacements and weights: from the switch on (not their mean)
-            d, w = np.asarray(e.delta, dtype=float), e.weight
-            if d.ndim == 2 and d.shape[0] == N1:
-                d = d[k_s:]
-            if w is not None and np.asarray(w).shape[0] == N1:
-                w = np.asarray(w, dtype=float)[k_s:]
-            edges.append(dataclasses.replace(e, delta=d, weight=w))
-        self._pending = (dataclasses.replace(self.problem, sdf=sdf, agents=agents, formation=tuple(edges), initial=None,
-                                             params=pf),
-                         SimpleNamespace(trajectories=tail), float(self.t_offset + self.times[k_s]))
+                for i, ag in enumerate(self.problem.agents)}
+        problem, params, xs = self.problem, self.params, self.states[:, k_s].copy()
+
+        def anchored():  # the problem from the switch on, made by prepare() (validation costs ~1 ms: off the latency)
+            dim = problem.dim
+            agents = tuple(dataclasses.replace(ag, start=xs[i, :dim], start_velocity=xs[i, dim:])
+                           for i, ag in enumerate(problem.agents))
+            edges = []
+            for e in problem.formation:  # per-support displacements and weights: from the switch on (not their mean)
+                d, w = np.asarray(e.delta, dtype=float), e.weight
+                if d.ndim == 2 and d.shape[0] == N1:
+                    d = d[k_s:]
+                if w is not None and np.asarray(w).shape[0] == N1:
+                    w = np.asarray(w, dtype=float)[k_s:]
+                edges.append(dataclasses.replace(e, delta=d, weight=w))
+            return dataclasses.replace(problem, sdf=sdf, agents=agents, formation=tuple(edges), initial=None,
+                                       params=self._switch_prior(params))
+
+        self._pending = (anchored, SimpleNamespace(trajectories=tail), float(self.t_offset + self.times[k_s]))
 
     def _local_seed(self, sdf, X: np.ndarray, k_s: int) -> tuple:
         """``(X, agents re-seeded, evaluation)``: each agent whose remaining path (from ``k_s`` on) runs into an obstacle of
@@ -781,7 +837,7 @@ class IncrementalPlanner:
             # SETTLE_RELATIVE of it (the batch planner's relative tolerance when larger); terms relinearised
             # because they moved a little do not keep it going
             settled = (updates and not self.terms.fresh
-                       and (moved < tol or f_drop <= max(p.relative_tolerance, SETTLE_RELATIVE) * f_cur))
+                       and (moved < tol or f_drop <= max(p.relative_tolerance, SETTLE_RELATIVE) * (f_cur - f_past)))
             stop = (settled or updates >= max_updates
                     # still inside and not getting out: this homotopy class is blocked
                     or (len(depth) > STUCK_UPDATES and depth[-1] < 0
@@ -819,6 +875,9 @@ class IncrementalPlanner:
             d[:, :k_s + 1] = 0.0  # the past is not replanned; the switch state is fixed
             if f_cur is None:
                 f_cur = self._fixed_cost(X) + ev.cost(k_s)
+                # the factors on the past and the switch state alone: a constant of these updates, left out of the
+                # relative settle test (a graph that keeps its past would settle sooner than one from the switch)
+                f_past = self._past_cost(X, k_s)
             step = 1.0
             while True:
                 Xt = X + step * d
@@ -838,9 +897,10 @@ class IncrementalPlanner:
                  cancel):
         """The replan on a new route (``mode="rerouted"``), or None.  The batch planner's global route search
         (the formation centre's route with the leaders' offsets, :func:`planner.planner._formation_centre_init`;
-        one agent: its own route) from the switch states seeds a new graph at the old plan's pace and support
-        spacing, which this planner's own updates solve (every hinge linearised on ``sdf``).  On success the new
-        graph becomes this planner's; None when there is no route, the route is outside the graph's limits or the
+        one agent: its own route) from the switch states, re-timed (:func:`_retimed_seed`) at the old plan's pace
+        and support spacing, seeds this planner's own updates (every hinge linearised on ``sdf``): in its own graph,
+        grown to the route's length (:meth:`_reroute_in_place`), else in a new graph from the switch, which then
+        becomes this planner's.  None when there is no route, the route is outside the graph's limits or the
         solution is still in collision (then the batch planner takes over)."""
         from .planner import _formation_centre_init
         from .route import NoRoute, RouteParams, iter_routes, time_route
@@ -865,16 +925,18 @@ class IncrementalPlanner:
                 a = agents[0]
                 route = next(iter_routes(sdf, a.start, a.goal, float(np.max(a.sphere_radii)), rp, agent=a.id))
                 Tk = max(route.length / speed, p.min_total_time)
-                X0 = time_route(route.points, max(p.n_support, 2), Tk, a.start_velocity, a.goal_velocity)[None]
+                m = int(min(max(p.n_support, math.ceil(route.length / p.route_spacing) + 1),
+                            max(p.max_support, p.n_support)))           # plan()'s own rule for a route's states
+                X0 = time_route(route.points, max(m, 2), Tk, a.start_velocity, a.goal_velocity)[None]
         except (NoRoute, StopIteration, PlannerError):
             return None
         dt = float(self.layout.dt)
         vm = [float(ag.v_max) for ag in agents if p.velocity_limit and ag.v_max is not None]
         S = _retimed_seed(X0, Tk, float(np.linalg.norm(xs[:, dim:].mean(axis=0))),
-                          SEED_SPEED_FRACTION * min(vm) if vm else math.inf, dt)
-        n = S.shape[1]                                       # the old support spacing over the route's duration
-        if n < 3 or n > max(p.max_support, p.n_support):
+                          SEED_SPEED_FRACTION * min(vm) if vm else math.inf, dt, max(p.max_support, p.n_support))
+        if S is None or S.shape[1] < 3:
             return None
+        n = S.shape[1]                                       # the old support spacing over the route's duration
         t_new = np.arange(n) * dt
         seed = {}
         for i, ag in enumerate(agents):
@@ -946,7 +1008,8 @@ class IncrementalPlanner:
         A, N1, dim, D = L0.n_agents, L0.n_support, prob.dim, L0.D
         n = int(seed.shape[1])
         N1n = k_s + n
-        if N1n < N1 or any(np.asarray(e.delta).shape != (dim,) or e.weight is not None for e in prob.formation):
+        if (N1n < N1 or N1n > max(p.max_support, p.n_support)  # the graph does not grow without bound either
+                or any(np.asarray(e.delta).shape != (dim,) or e.weight is not None for e in prob.formation)):
             return False
         saved = dict(self.__dict__, _fixed=dict(self._fixed), index=dict(self.index), priors=dict(self.priors))
         # a failed incremental attempt's last relinearisation is not in iSAM2 yet: the factors it dropped go now,
@@ -955,7 +1018,7 @@ class IncrementalPlanner:
         remove = list(carry[3]) if carry is not None else []
         X = np.concatenate([self.states[:, :k_s], seed], axis=1)
         X[:, k_s] = xs
-        ci = _adaptive_check_inter(SimpleNamespace(agents=prob.agents, sdf=sdf), X, p.check_inter)
+        ci = _adaptive_check_inter(SimpleNamespace(agents=prob.agents, sdf=sdf), X[:, k_s:], p.check_inter)
         pn = dataclasses.replace(p, n_support=N1n, check_inter=ci)
         dt = float(L0.dt)
         L = make_layout(A, N1n, dim, dt, ci)
@@ -970,20 +1033,21 @@ class IncrementalPlanner:
                                 sigma_obs=p.sigma_obs, v_max=vmax, sigma_velocity=p.sigma_velocity,
                                 threshold=self._threshold)
         self.terms.set_movers(self.movers, self.t_offset + float(self.times[0]))
-        new, tags = gtsam.NonlinearFactorGraph(), []
+        new, tags, prior_rows = gtsam.NonlinearFactorGraph(), [], {}
         for a, ag in enumerate(prob.agents):
             for tag in (self.priors[a], ("prior", a, N1 - 1)):
                 remove += self.index.pop(tag, [])
                 self._fixed.pop(tag, None)
-            for tag, f in ((("switch", a, k_s), state_prior_linear_factor(
-                                int(L.keys[a, k_s]), xs[a, :dim], xs[a, dim:], SIGMA_SWITCH, SIGMA_SWITCH, dim)),
-                           (("prior", a, N1n - 1), state_prior_linear_factor(
-                                int(L.keys[a, -1]), ag.goal, ag.goal_velocity, p.sigma_goal, p.sigma_goal_velocity,
-                                dim))):
-                new.add(f)
-                tags.append(tag)
-                self._fixed[tag] = [f]
+            prior_rows[("switch", a, k_s)] = state_prior_rows(int(L.keys[a, k_s]), xs[a, :dim], xs[a, dim:],
+                                                              SIGMA_SWITCH, SIGMA_SWITCH, dim)
+            prior_rows[("prior", a, N1n - 1)] = state_prior_rows(int(L.keys[a, -1]), ag.goal, ag.goal_velocity,
+                                                                 p.sigma_goal, p.sigma_goal_velocity, dim)
             self.priors[a] = ("switch", a, k_s)
+        for tag, row in prior_rows.items():
+            f = linear(*row, whitened=True)
+            new.add(f)
+            tags.append(tag)
+            self._fixed[tag] = [f]
         # the new supports' GP factors, and the formation factors of the new interior supports (the old goal's too):
         # as rows, made in one call and put in the line search's cost system without a round trip through GTSAM
         A0, A1, b0 = self._gp_blocks
@@ -1012,7 +1076,8 @@ class IncrementalPlanner:
             del self._fixed[tag]
         self._sep = []
         if len(self._pairs):
-            pw = windows(N1n - 1, auto_pair_group(N1n - 1))
+            # the windows from the switch on, as a graph from the switch would group them
+            pw = windows(N1n - 1 - k_s, auto_pair_group(N1n - 1 - k_s)) + k_s
             Pc, Pe = check_positions(X, self._coef)
             add = self._rsum + p.separation_epsilon + self._cull_margin
             d = pair_window_distances(Pc, Pe, self._pairs, pw, add + self._cull_margin)
@@ -1050,7 +1115,7 @@ class IncrementalPlanner:
             sepg.add(item[0])
         used = sorted({(int(a), int(k)) for item in self._sep for a, k in item[1]})
         self._cost_graph = (Am, np.concatenate([bm0, bm1]), (sepg, used) if sepg.size() else None)
-        self._cost_priors = None
+        self._prior_cost = {tag: self._prior_block(row) for tag, row in prior_rows.items()}
         self._theta = np.concatenate([self._theta, X[:, N1:]], axis=1)
         self.times = np.concatenate([self.times, self.times[-1] + dt * np.arange(1, N1n - N1 + 1)])
         self.variables = int(A * N1n)
@@ -1062,8 +1127,9 @@ class IncrementalPlanner:
             # the graph holds the failed route now: back to the current plan's state, its graph rebuilt lazily
             self.__dict__.clear()
             self.__dict__.update(saved)
+            self.isam = None  # the grown one; prepare() builds the current plan's anew (on the live map, as _batch)
             t_first = float(self.times[0])
-            self._pending = (self.problem, SimpleNamespace(trajectories={
+            self._pending = (dataclasses.replace(self.problem, sdf=sdf), SimpleNamespace(trajectories={
                 ag.id: Trajectory(agent_id=ag.id, times=self.times - t_first, states=self.states[i])
                 for i, ag in enumerate(self.problem.agents)}), self.t_offset + t_first)
             return None

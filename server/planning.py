@@ -738,6 +738,15 @@ def _reference_legs(sc, ref, prm, b, layers, nominal, agent_of, slot_of, off_of,
 
 
 # --------------------------------------------------------------------------- derived followers
+def _states_at(tr: Trajectory, times: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``tr``'s positions and velocities at ``times``: its support states when those are its support times (what
+    sampling there gives, exactly), else sampled once."""
+    if len(tr.times) == len(times) and np.array_equal(tr.times, times):
+        return tr.positions, tr.velocities
+    p, v, _ = tr.sample(times)
+    return p, v
+
+
 def derive_follower(setup: PlanSetup, agent_id: str, leg: LegResult) -> Trajectory:
     """``agent_id``'s piece in ``leg`` (where it follows) from that leg's leaders of its layer (module doc)."""
     layer = next((ly for ly in setup.layers if setup.slot_of.get(agent_id) in ly), None)
@@ -746,8 +755,9 @@ def derive_follower(setup: PlanSetup, agent_id: str, leg: LegResult) -> Trajecto
     if not lead:
         raise InvalidProblemError(f"agent {agent_id!r} has no leader of its layer in leg {leg.index} to follow")
     times = np.asarray(trajs[lead[0]].times)
-    P = np.mean([trajs[a].sample(times)[0] for a in lead], axis=0)
-    V = np.mean([trajs[a].sample(times)[1] for a in lead], axis=0)
+    at = [_states_at(trajs[a], times) for a in lead]
+    P = np.mean([p for p, _ in at], axis=0)
+    V = np.mean([v for _, v in at], axis=0)
     d = setup.offsets[agent_id] - np.mean([setup.offsets[a] for a in lead], axis=0)
     th, thd = setup.rotation(times) if setup.rotation is not None else (np.zeros_like(times), np.zeros_like(times))
     c, s = np.cos(th), np.sin(th)

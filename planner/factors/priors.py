@@ -11,7 +11,7 @@ import numpy as np
 
 from .base import custom, linear
 
-__all__ = ["state_prior_error", "prior_selector", "state_prior_factor", "state_prior_linear_factor"]
+__all__ = ["state_prior_error", "prior_selector", "state_prior_factor", "state_prior_linear_factor", "state_prior_rows"]
 
 
 def prior_selector(dim: int, with_velocity: bool) -> np.ndarray:
@@ -41,8 +41,15 @@ def state_prior_factor(key: int, position, velocity, sigma_p: float, sigma_v: fl
     return custom(noise, [key], lambda x, jac: state_prior_error(x, mean, S, jac=jac))
 
 
-def state_prior_linear_factor(key: int, position, velocity, sigma_p: float, sigma_v: float | None, dim: int):
-    """Native linear form."""
+def state_prior_rows(key: int, position, velocity, sigma_p: float, sigma_v: float | None, dim: int):
+    """``(keys, [A], b)``: the prior's whitened rows ``A x - b`` (:func:`planner.factors.base.linear_graph`'s
+    input)."""
     mean, sig = _mean_sigmas(position, velocity, sigma_p, sigma_v, dim)
     S = prior_selector(dim, sigma_v is not None)
-    return linear([key], [S], mean, sigmas=sig)
+    return [int(key)], [S / sig[:, None]], mean / sig
+
+
+def state_prior_linear_factor(key: int, position, velocity, sigma_p: float, sigma_v: float | None, dim: int):
+    """Native linear form."""
+    keys, As, b = state_prior_rows(key, position, velocity, sigma_p, sigma_v, dim)
+    return linear(keys, As, b, whitened=True)

@@ -181,6 +181,54 @@ def test_crosses_only_small_tells_a_box_from_a_wall():
     assert not crosses_only_small(box, [(path, 0.2)], 0.0)
 
 
+def _crosses_only_small_whole_lattice(sdf, paths, small):
+    """Reference for the windowed labelling: every blocked region of the whole lattice labelled (the rule as
+    written before session 9)."""
+    import math
+
+    from scipy import ndimage
+
+    opt = float(getattr(sdf, "optimism_m", 0.0))
+    for pts, radius in paths:
+        r = float(radius) + opt
+        hit = sdf.distance(pts) < r
+        if not hit.any():
+            continue
+        if small <= 0:
+            return False
+        lab, _ = ndimage.label(sdf.values < r, structure=np.ones((3, 3), bool))
+        boxes = ndimage.find_objects(lab)
+        u = np.rint((pts[hit] - sdf.origin) / sdf.resolution).astype(int)
+        u[:, 0] = np.clip(u[:, 0], 0, lab.shape[1] - 1)
+        u[:, 1] = np.clip(u[:, 1], 0, lab.shape[0] - 1)
+        for k in np.unique(lab[u[:, 1], u[:, 0]]):
+            if k and math.hypot(boxes[k - 1][0].stop - boxes[k - 1][0].start,
+                                boxes[k - 1][1].stop - boxes[k - 1][1].start) * sdf.resolution > small:
+                return False
+    return True
+
+
+def test_crosses_only_small_labels_a_window_with_the_whole_lattices_answer():
+    """The rule labels the blocked regions only in a window reaching ``small`` beyond the hit cells (5 ms → < 1 ms a
+    replan on replan_two_goals' map); on 60 random worlds of boxes and bars (sizes round the threshold, some
+    touching the border) and random straight paths it answers exactly as labelling the whole lattice, both ways."""
+    from planner.planner import crosses_only_small
+
+    rng = np.random.default_rng(11)
+    answers = set()
+    for _ in range(60):
+        prims = tuple(Rectangle(center=rng.uniform([0, 0], [10, 6]), size=rng.uniform([0.1, 0.1], [2.5, 2.5]))
+                      for _ in range(int(rng.integers(1, 7))))
+        sdf = World(bounds=(0, 0, 10, 6), primitives=prims).sdf(0.1)
+        a, b = rng.uniform([0, 0], [10, 6], size=(2, 2))
+        path = a + np.linspace(0.0, 1.0, 300)[:, None] * (b - a)
+        small = float(rng.uniform(0.5, 3.0))
+        want = _crosses_only_small_whole_lattice(sdf, [(path, 0.2)], small)
+        assert crosses_only_small(sdf, [(path, 0.2)], small) == want
+        answers.add(want)
+    assert answers == {True, False}
+
+
 def test_the_graph_starts_anew_from_the_switch_after_an_incremental_replan(open_plan):
     """After an incremental replan from a switch past a quarter of the plan, prepare() builds the graph of the plan
     from the switch on: fewer variables (the past dropped), its trajectories the replanned plan from the switch

@@ -123,7 +123,8 @@ def test_a_failed_reroute_in_the_plans_graph_keeps_the_plan_and_rebuilds_its_gra
         np.testing.assert_array_equal(kept[ag].times, before[ag].times)
         np.testing.assert_array_equal(kept[ag].states, before[ag].states)
     assert ip.layout.n_support == n0
-    assert ip.prepare()  # the graph of the current plan, rebuilt
+    assert ip.prepare()  # the graph of the current plan, rebuilt on the live map (as the batch fallback's would be)
+    assert ip.sdf is sdf1 and ip.problem.sdf is sdf1
     assert _untracked(ip) == (set(), set())
     monkeypatch.undo()
     again = ip.replan(sdf1, t_switch=0.15 * r.total_time_s, max_updates=15)
@@ -186,3 +187,27 @@ def test_linear_graph_gives_the_factors_linear_gives():
     assert g.error(v) == pytest.approx(one.error(v), rel=1e-12)
     for i in range(len(rows)):
         assert g.at(i).error(v) == pytest.approx(one.at(i).error(v), rel=1e-12)
+
+
+@pytest.mark.parametrize("case", ["incremental", "rerouted"])
+def test_the_line_search_cost_is_gtsams_error_of_the_fixed_factors(case, gap_plan, open_plan):
+    """The line search's cost of the fixed factors (GP, formation, priors, separation; its own sparse rows, the grown
+    graph's columns moved and new rows assembled in numpy, the priors as dense blocks) equals GTSAM's error of the
+    same factors, at the plan and at a perturbed estimate (1e-9 relative: the same whitened rows summed in another
+    order)."""
+    prob, r = open_plan if case == "incremental" else gap_plan
+    sdf1 = BOX.sdf(0.05) if case == "incremental" else CLOSED.sdf(0.05)
+    ip = IncrementalPlanner(prob, r)
+    out = ip.replan(sdf1, t_switch=0.15 * r.total_time_s, max_updates=15)
+    assert out.succeeded and out.mode == case, out.message
+    g = gtsam.NonlinearFactorGraph()
+    for fs in ip._fixed.values():
+        for f in fs:
+            g.add(f)
+    rng = np.random.default_rng(5)
+    for X in (ip.states, ip.states + rng.normal(scale=0.05, size=ip.states.shape)):
+        v = gtsam.Values()
+        for a in range(X.shape[0]):
+            for k in range(X.shape[1]):
+                v.insert(int(ip.layout.keys[a, k]), X[a, k])
+        assert ip._fixed_cost(X) == pytest.approx(g.error(v), rel=1e-9)
