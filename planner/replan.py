@@ -458,7 +458,7 @@ class IncrementalPlanner:
             cached = self._row_kmax = (Am, kmax)
         m = cached[1] <= k_s
         x = X.reshape(-1)
-        r = Am[m] @ x - bm[m] if m.any() else np.zeros(0)
+        r = (Am @ x - bm)[m]
         c = float(r @ r)
         for c0, Ap, bp in self._prior_cost.values():
             if (c0 // D) % N1 <= k_s:
@@ -484,20 +484,25 @@ class IncrementalPlanner:
         n = int(self.layout.keys.size * D)
         if not rows:
             return _sparse.csr_matrix((0, n)), np.zeros(0)
-        I, J, V, B = [], [], [], []
-        r0 = 0
-        for keys, As, b in rows:
-            m = len(b)
-            for key, Ak in zip(keys, As):
-                c0 = self._key_index[int(key)] * D
-                ii, jj = np.nonzero(Ak)
-                I.append(ii + r0)
-                J.append(jj + c0)
-                V.append(Ak[ii, jj])
-            B.append(np.asarray(b, dtype=float).reshape(-1))
-            r0 += m
-        Am = _sparse.csr_matrix((np.concatenate(V), (np.concatenate(I), np.concatenate(J))), shape=(r0, n))
-        return Am, np.concatenate(B)
+        # rows of one shape (number of keys, rows) in one numpy pass each: their blocks stacked
+        m = np.array([len(b) for _, _, b in rows])
+        r0 = np.concatenate([[0], np.cumsum(m)[:-1]])
+        groups: dict = {}
+        for i, (keys, As, _) in enumerate(rows):
+            groups.setdefault((len(keys), int(m[i])), []).append(i)
+        I, J, V = [], [], []
+        for (nk, mi), idx in groups.items():
+            K = np.array([[self._key_index[int(k)] for k in rows[i][0]] for i in idx], dtype=np.int64)   # (g, nk)
+            Ab = np.array([rows[i][1] for i in idx], dtype=float)                                       # (g, nk, mi, D)
+            ii = r0[idx][:, None, None, None] + np.arange(mi)[None, None, :, None]
+            jj = K[:, :, None, None] * D + np.arange(D)[None, None, None, :]
+            I.append(np.broadcast_to(ii, Ab.shape).reshape(-1))
+            J.append(np.broadcast_to(jj, Ab.shape).reshape(-1))
+            V.append(Ab.reshape(-1))
+        V = np.concatenate(V)
+        nz = V != 0.0
+        Am = _sparse.csr_matrix((V[nz], (np.concatenate(I)[nz], np.concatenate(J)[nz])), shape=(int(m.sum()), n))
+        return Am, np.concatenate([np.asarray(b, dtype=float).reshape(-1) for _, _, b in rows])
 
     def _sparse_cost(self, factors) -> tuple:
         """``(A, b)``: the linear ``factors`` (linearisation point 0) as one sparse system over the whole state
