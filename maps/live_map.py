@@ -583,14 +583,20 @@ def first_approach(live, tracks, t_from: float, *, step: float, persist_s: float
     ``step`` s — comes within ``trigger_m`` (beyond its radius) of a cell of ``live`` occupied for ``persist_s``
     (:meth:`maps.live_map.LiveMap.persistent`); None when none does.  The replan trigger of the service and of
     tvf sim's replanning hook (reproductions.replan)."""
-    t_hit = None
+    samples = []
     for tr, radius in tracks:
         t_end = float(tr.times[-1])
         ts = np.arange(max(t_from, float(tr.times[0])), t_end, step)
-        if not len(ts):
-            continue
-        P = np.asarray(tr.sample(ts)[0], dtype=float).reshape(len(ts), -1)[:, :2]
-        d = live.distance_to_persistent(P, persist_s) - 0.5 * live.resolution
+        if len(ts):
+            samples.append((ts, np.asarray(tr.sample(ts)[0], dtype=float).reshape(len(ts), -1)[:, :2], float(radius)))
+    if not samples:
+        return None
+    # one query of the persistent cells for every track's samples (the cells and their k-d tree made once)
+    d_all = live.distance_to_persistent(np.concatenate([P for _, P, _ in samples]), persist_s) - 0.5 * live.resolution
+    t_hit, i0 = None, 0
+    for ts, P, radius in samples:
+        d = d_all[i0:i0 + len(P)]
+        i0 += len(P)
         near = np.flatnonzero(d - radius < trigger_m)
         if len(near):
             t_hit = float(ts[near[0]]) if t_hit is None else min(t_hit, float(ts[near[0]]))

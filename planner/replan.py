@@ -1193,7 +1193,7 @@ class IncrementalPlanner:
                            clearance_by_agent=clear, min_separation_m=sep,
                            message=f"{why}; batch replan: {r.message}")
         out = self._with_switch_error(out, old)
-        if r.status == PlanStatus.SUCCEEDED:  # the new plan becomes the incremental graph's (new homotopy class)
+        if status == PlanStatus.SUCCEEDED:  # the new plan becomes the incremental graph's (new homotopy class)
             self._pending = (dataclasses.replace(prob, sdf=sdf), r, ts)
         return out
 

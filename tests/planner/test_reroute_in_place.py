@@ -211,3 +211,29 @@ def test_the_line_search_cost_is_gtsams_error_of_the_fixed_factors(case, gap_pla
             for k in range(X.shape[1]):
                 v.insert(int(ip.layout.keys[a, k]), X[a, k])
         assert ip._fixed_cost(X) == pytest.approx(g.error(v), rel=1e-9)
+
+
+def test_a_batch_fallback_that_fails_its_check_keeps_the_plan(gap_plan, monkeypatch):
+    """The batch planner succeeds but the stitched trajectories fail the replanner's dense check (fault injection):
+    the replan reports the failure and the planner keeps its plan — the batch plan does not become its graph (it
+    did before: the trackers kept the old trajectories while the planner replanned from the rejected ones)."""
+    prob, r = gap_plan
+    sdf1 = CLOSED.sdf(0.05)
+    ip = IncrementalPlanner(prob, r)
+    before = ip.trajectories()
+    monkeypatch.setattr(IncrementalPlanner, "_reroute", lambda self, *a, **k: None)
+    real_check = IncrementalPlanner._check
+    calls = []
+
+    def check(self, sdf, trajs, k_s):
+        calls.append(1)
+        status, clear, sep, msg = real_check(self, sdf, trajs, k_s)
+        return PlanStatus.IN_COLLISION, clear, sep, "injected"
+
+    monkeypatch.setattr(IncrementalPlanner, "_check", check)
+    out = ip.replan(sdf1, t_switch=0.15 * r.total_time_s, max_updates=15)
+    assert out.mode == "batch" and out.status == PlanStatus.IN_COLLISION and calls, out.message
+    assert not ip.prepare()
+    kept = ip.trajectories()
+    for ag in before:
+        np.testing.assert_array_equal(kept[ag].states, before[ag].states)
