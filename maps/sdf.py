@@ -433,6 +433,23 @@ class SignedDistanceField:
             val = val - np.hypot(out[:, 0], out[:, 1])
         return val
 
+    def distance_at(self, x: float, y: float) -> float:
+        """:meth:`distance` of the one point (x, y) [m], in plain floats (a control loop's per-step clearance: a
+        tenth of the numpy call's cost for one point), the same bilinear interpolation and extension outside."""
+        lx, ly, hx, hy = float(self._lo[0]), float(self._lo[1]), float(self._hi[0]), float(self._hi[1])
+        qx = lx if x < lx else (hx if x > hx else x)
+        qy = ly if y < ly else (hy if y > hy else y)
+        ux, uy = (qx - lx) / self.resolution, (qy - ly) / self.resolution
+        i, j = min(math.floor(ux), self._cols - 2), min(math.floor(uy), self._rows - 2)
+        fx, fy = ux - i, uy - j
+        b = j * self._cols + i
+        v = self._v
+        v00, v10, v01, v11 = float(v[b]), float(v[b + 1]), float(v[b + self._cols]), float(v[b + self._cols + 1])
+        val = (1 - fy) * (v00 + fx * (v10 - v00)) + fy * (v01 + fx * (v11 - v01))
+        if qx != x or qy != y:
+            val -= math.hypot(x - qx, y - qy)
+        return val
+
     def gradient(self, points) -> np.ndarray:
         """(N, 2) gradient [m/m] of :meth:`distance`, exact for the bilinear interpolant."""
         return self.distance_and_gradient(points)[1]

@@ -264,10 +264,10 @@ class SequenceReplanner:
                 did = True
             elif lg.planner is not None:
                 did |= lg.planner.prepare()
-        if t is not None:  # the running leg and the next (a trigger may be about it)
+        if t is not None:  # the running leg and the next (a trigger may be about it); none once the last has ended
             k = self.leg_at(t)
             for lg in self.legs[k:k + 2]:
-                if lg.planner is None:
+                if lg.planner is None and lg.t_end >= t:
                     self._planner(lg)
                     did = True
         return did
@@ -301,9 +301,9 @@ class SequenceReplanner:
         plan passes close by — is not a reason)."""
         own = lg.planned
         if t_from is not None:
+            if any(float(tr.times[-1]) <= t_from + 1e-9 for tr in own.values()):
+                return False  # nothing of the leg left after t_from
             own = {a: _from(tr, t_from) for a, tr in own.items()}
-            if any(len(tr.times) < 2 for tr in own.values()):
-                return False
         prob = lg.problem
         margin = float(prob.params.collision_margin) + float(getattr(sdf, "optimism_m", 0.0))
         trig = max(trigger_m if trigger_m is not None else 0.5 * float(prob.params.epsilon), margin)
@@ -332,6 +332,11 @@ class SequenceReplanner:
         and not empty, the switch leg is replanned for them."""
         t0 = time.perf_counter()
         old = self.trajectories()
+        if t_switch >= self.legs[-1].t_end:  # the plan has ended: nothing to replan, no leg planner to build
+            return SequenceReplanResult(status=PlanStatus.SUCCEEDED, trajectories=old, mode="none",
+                                        t_switch=float(self.legs[-1].t_end), leg=len(self.legs) - 1,
+                                        leg_times=self.leg_times(), time_s=time.perf_counter() - t0,
+                                        message="the plan ends before the switch time")
         k = self.leg_at(t_switch)
         lg = self.legs[k]
         mine = set(self.leaders(k))

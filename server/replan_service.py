@@ -84,36 +84,54 @@ class ReplanSettings:
 
 
 class ClockFit:
-    """Team time as a linear function of wall time, fitted to (stamp, t) pairs of recent scans."""
+    """Team time as a linear function of wall time, fitted to (stamp, t) pairs of recent scans.
+
+    A scan's ``t`` is its tracker's simulated time, which can only lag the team clock at its ``stamp``
+    (publication delay; a tracker short of CPU running behind, by seconds at ``tvf demo``'s ×8), never lead it.
+    So the slope is fitted within each source (each tracker's own lag drops out with its own mean) and the offset
+    is the upper envelope: the least-lagging scan tells the clock.  A plain least-squares fit took the average lag:
+    the service then put the plan seconds later than the trackers did and saw leaders on their plan as off their
+    tube (a tube replan every 2 s of team time)."""
 
     def __init__(self, n: int = 200):
         self.pairs: deque = deque(maxlen=n)
 
-    def add(self, stamp: float, t: float) -> None:
+    def add(self, stamp: float, t: float, source: str | None = None) -> None:
         if math.isfinite(stamp) and math.isfinite(t):
-            self.pairs.append((float(stamp), float(t)))
+            self.pairs.append((float(stamp), float(t), source))
+
+    def _fit(self):
+        if len(self.pairs) < 2:
+            return None
+        S = np.array([p[0] for p in self.pairs])
+        T = np.array([p[1] for p in self.pairs])
+        if float(np.ptp(S)) < 0.2:
+            return None
+        src = [p[2] for p in self.pairs]
+        keys = {k: i for i, k in enumerate(dict.fromkeys(src))}
+        g = np.array([keys[k] for k in src])
+        n = np.bincount(g).astype(float)
+        ds = S - (np.bincount(g, S) / n)[g]                    # within-source deviations: each own lag drops out
+        dt = T - (np.bincount(g, T) / n)[g]
+        den = float((ds * ds).sum())
+        if den <= 0.0:
+            return None
+        k = float((ds * dt).sum() / den)
+        s0 = float(S.mean())
+        return k, s0, float(np.max(T - k * (S - s0)))
 
     def scale(self) -> float | None:
         """Team seconds per wall second (the run's time scale); None until the fit exists."""
-        if len(self.pairs) < 2:
-            return None
-        P = np.asarray(self.pairs)
-        ds = P[:, 0] - P[:, 0].mean()
-        if float(np.ptp(P[:, 0])) < 0.2:
-            return None
-        return float((ds * (P[:, 1] - P[:, 1].mean())).sum() / (ds * ds).sum())
+        f = self._fit()
+        return None if f is None else f[0]
 
     def team_of_wall(self, wall: float) -> float | None:
         """Team time at Unix time ``wall``; None until two scans at least 0.2 s (wall) apart were seen."""
-        if len(self.pairs) < 2:
+        f = self._fit()
+        if f is None:
             return None
-        P = np.asarray(self.pairs)
-        s0 = P[:, 0].mean()
-        ds = P[:, 0] - s0
-        if float(np.ptp(P[:, 0])) < 0.2:
-            return None
-        k = float((ds * (P[:, 1] - P[:, 1].mean())).sum() / (ds * ds).sum())
-        return float(P[:, 1].mean() + k * (wall - s0))
+        k, s0, c = f
+        return float(c + k * (wall - s0))
 
 
 def _switch_jump(old: AgentTrajectory, new: AgentTrajectory, t_s: float) -> tuple[float, float]:
@@ -235,7 +253,7 @@ class TeamReplanner:
         w0 = time.perf_counter()
         changed = False
         for s in scans:
-            self.clock.add(s.stamp, s.t)
+            self.clock.add(s.stamp, s.t, s.agent)
             r = np.array([np.inf if v is None else v for v in s.ranges], dtype=float)
             changed |= bool(self.live.integrate_scan((s.x, s.y, s.yaw), r, s.angle_min, s.angle_increment,
                                                      s.range_min, s.range_max, s.t))

@@ -657,7 +657,11 @@ class Tracker:
         from maps.moving import discs_at
 
         t0 = self.formation.t0()
-        return discs_at(mv, t - (t0 if t0 is not None else 0.0))
+        tm = t - (t0 if t0 is not None else 0.0)
+        last = getattr(self, "_movers_at", None)
+        if last is None or last[0] != tm:  # one evaluation per step (the scan and the log's clearance ask alike)
+            last = self._movers_at = (tm, discs_at(mv, tm))
+        return last[1]
 
     # ---------------------------------------------------------------- control step
     def control_step(self, t: float) -> None:

@@ -133,3 +133,15 @@ def test_window_answers_as_the_whole_field_inside_its_extent():
     clipped = sdf.window([-5.0, -5.0], [0.5, 0.5])
     assert np.allclose(clipped.extent[:2], sdf.extent[:2]) and clipped.extent[2] < 0.6  # clipped at the grid's corner
     assert sdf.window([10.0, 10.0], [11.0, 11.0]) is None and sdf.window([1.0, 1.0], [1.04, 1.04]) is None
+
+
+def test_distance_at_is_distance_for_one_point():
+    """The scalar lookup of the control loops (a tracker's clearance every step) is the vectorised one's value
+    exactly (0 difference: the same floating-point operations), on the grid, on its edges and outside it."""
+    from maps import Rectangle, World
+
+    sdf = World(bounds=(0, 0, 10, 6), primitives=(Rectangle(center=[4.0, 3.0], size=[1.0, 2.0]),)).sdf(0.05)
+    rng = np.random.default_rng(0)
+    lo, hi = np.asarray(sdf.extent[:2]), np.asarray(sdf.extent[2:])
+    P = np.vstack([rng.uniform(lo - 1.0, hi + 1.0, size=(3000, 2)), [lo, hi, [lo[0], hi[1]], [4.0, 3.0]]])
+    np.testing.assert_array_equal(np.array([sdf.distance_at(x, y) for x, y in P]), sdf.distance(P))

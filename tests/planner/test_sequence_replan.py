@@ -348,3 +348,29 @@ def test_a_mover_predicted_on_a_later_leg_replans_that_leg(two_legs):
     # leg 1 was planned round it, so it is not replanned again (its clearance is compared with the last movers')
     again = sr.replan(sdf0, t_switch=t_sw + 0.2, movers=(disc,), trigger_m=0.19)
     assert again.succeeded and 1 not in again.legs_replanned, again.message
+
+
+def test_prepare_after_the_last_leg_builds_nothing(two_legs, monkeypatch):
+    """Once the plan time is past the last leg's end there is nothing left to replan: prepare() drops the leg
+    planners and builds none again.  Before, it dropped the last leg's planner and built it anew on every call (the
+    service calls it on every scan step): an IncrementalPlanner per scan for the rest of the run, half the
+    planner service's CPU in the ×8 demo, which starved the trackers into tube replans."""
+    seq, sdf0 = two_legs
+    sr = SequenceReplanner(seq, derive=_derive)
+    built = []
+    real = SequenceReplanner._planner
+
+    def counting(self, lg):
+        built.append(lg.index)
+        return real(self, lg)
+
+    monkeypatch.setattr(SequenceReplanner, "_planner", counting)
+    assert sr.prepare(0.0) and built == [0, 1]
+    t_after = sr.legs[-1].t_end + 1.0
+    sr.prepare(t_after)
+    n = len(built)
+    for k in range(3):
+        assert not sr.prepare(t_after + k)
+    assert len(built) == n and all(lg.planner is None for lg in sr.legs)
+    out = sr.replan(sdf0, t_switch=t_after + 5.0)  # a replan asked for after the end: nothing to do, nothing built
+    assert out.succeeded and len(built) == n

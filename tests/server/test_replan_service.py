@@ -274,6 +274,25 @@ def test_clock_fit_recovers_the_team_clock():
     assert fit.scale() == pytest.approx(k, rel=1e-3)  # the run's time scale
 
 
+def test_clock_fit_follows_the_least_lagging_tracker():
+    """A tracker short of CPU runs behind the team clock: its scans carry its simulated time, seconds older than
+    their stamps.  The fit takes the clock from the least-lagging scans (a scan's time can only lag its stamp's
+    team time): with one tracker on time and one 3 s behind at ×8, it is within 20 ms of the team clock; the
+    least-squares offset (the average lag, 1.5 s) put the plan 1.5 s later than the trackers and called leaders
+    on their plan off their tube."""
+    rng = np.random.default_rng(1)
+    epoch, k = 1.7e9, 8.0
+    fit = ClockFit()
+    for w in np.linspace(epoch + 1.0, epoch + 3.0, 120):
+        late = rng.random() < 0.5                                          # two trackers, interleaved
+        fit.add(w + rng.uniform(0.0, 2e-3), k * (w - epoch) - (3.0 if late else 0.0), "r2" if late else "r1")
+    assert fit.scale() == pytest.approx(k, rel=1e-2)
+    assert fit.team_of_wall(epoch + 3.5) == pytest.approx(k * 3.5, abs=0.02)
+    P = np.asarray([p[:2] for p in fit.pairs])
+    ls = float(P[:, 1].mean() + k * (epoch + 3.5 - P[:, 0].mean()))
+    assert abs(ls - k * 3.5) > 1.0                                        # what the least-squares offset said
+
+
 def _msg(gen: int, stamp: float = 100.0, planner: str = "pa", plan: str = "p1", x0: float = 0.0) -> AgentTrajectory:
     return AgentTrajectory(team="rb", agent="r1", plan_id=plan, planner_id=planner, stamp=stamp, role="L1", t0=0.0,
                            generation=gen, switch_t=None if gen == 0 else 1.0, t=(0.0, 1.0, 2.0),
