@@ -172,6 +172,8 @@ def _retimed_seed(X0: np.ndarray, T0: float, v0: float, v_cap: float, dt: float,
     if T / dt > max_n:
         return None
     n = int(math.ceil(T / dt - 1e-9)) + 1
+    if n > max_n:
+        return None
     t = np.minimum(np.arange(n) * dt, T)
     ta = f * T
     s = np.where(t < ta, v0 * t + (vc - v0) * t * t / (2.0 * ta),

@@ -158,6 +158,10 @@ def test_the_reroute_seed_keeps_the_route_and_its_duration_under_the_speed_cap()
     assert capped.shape[1] > n                                               # stretched to keep under the cap
     fast_start = _retimed_seed(X0, T0, 5.0, 0.22, dt)                        # a switch speed above the cap: clipped
     assert np.linalg.norm(fast_start[:, 1:, 2:], axis=2).max() <= 0.22 * 1.01
+    assert _retimed_seed(X0, T0, 0.1, 1e-12, dt, 1000) is None               # more supports than allowed: none
+    assert _retimed_seed(X0, T0, 0.1, 0.22, dt, n - 1) is None and _retimed_seed(X0, T0, 0.1, 0.22, dt, n) is not None
+    still = _retimed_seed(np.repeat(X0[:, :1], 5, axis=1), T0, 0.3, 0.22, dt)  # no route length: at rest
+    assert np.all(still[:, :, 2:] == 0.0) and np.allclose(still[:, :, :2], X0[:, :1, :2])
 
 
 def test_state_keys_are_the_state_keys():
