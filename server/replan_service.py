@@ -365,7 +365,7 @@ class TeamReplanner:
         self.events.append(ev)
         log.info("team %s replan (%s): %s %s in %.0f ms, switch at plan t = %.2f s%s", self.team, why, res.mode,
                  ev["status"], ev["replan_ms"], res.t_switch,
-                 f", generation {self.generation}" if "generation" in ev else "")
+                 f", generation {self.generation}" if "generation" in ev else f": {res.message}")
         return ev
 
     def close(self) -> None:
