@@ -186,6 +186,10 @@ class PlannerParams:
     """[m] the dense check reports IN_COLLISION when any body clearance is below this."""
     dense_check_step: float | None = None
     """[m] maximal travel between dense-check samples; None = half the SDF resolution."""
+    mover_check_s: float | None = None
+    """[s] the dense check holds a trajectory to the margin against the problem's predicted movers only over this
+    long from its start; None = over their whole prediction.  The incremental replanner uses
+    :data:`planner.replan.MOVER_CHECK_S` (a far prediction is too uncertain to refuse a replan on)."""
 
     def __post_init__(self):
         for name in ("qc", "sigma_obs", "nominal_speed", "min_total_time", "sigma_start", "sigma_goal",
@@ -198,7 +202,8 @@ class PlannerParams:
             object.__setattr__(self, name, float(v))
         if self.epsilon < 0 or self.separation_epsilon < 0:
             raise InvalidParameterError("epsilon and separation_epsilon must be >= 0 m")
-        for name in ("sigma_start_velocity", "sigma_goal_velocity", "separation_radius", "dense_check_step"):
+        for name in ("sigma_start_velocity", "sigma_goal_velocity", "separation_radius", "dense_check_step",
+                     "mover_check_s"):
             object.__setattr__(self, name, _pos(name, getattr(self, name), allow_none=True))
         tt = self.total_time
         if tt is not None:
@@ -252,7 +257,7 @@ class PlannerParams:
         "absolute_tolerance": (0.0, 1e6), "lm_lambda_initial": (1e-12, 1e12), "time_budget_s": (1e-9, 1e6),
         "slice_intervals": (1, 1000), "local_obstacle_size": (0.0, 1e4), "route_candidates": (1, 10),
         "route_spacing": (1e-2, 1e3), "max_support": (2, 20_000), "route_margin": (0.0, 10.0),
-        "collision_margin": (-1.0, 10.0), "dense_check_step": (1e-4, 10.0),
+        "collision_margin": (-1.0, 10.0), "dense_check_step": (1e-4, 10.0), "mover_check_s": (1e-3, 1e4),
     }
 
     def _check_ranges(self):
@@ -543,10 +548,16 @@ def _dense_samples(problem: PlanProblem, trajectories: Mapping[str, Trajectory],
     return {a.id: t.dense_positions(per) for a, t in zip(problem.agents, trajs)}
 
 
-def _mover_min(movers, agent: PlanAgent, xy: np.ndarray, times: np.ndarray, margin: float) -> float:
-    """[m] the smallest clearance from the predicted ``movers`` along the samples, counted from the start: a
-    trajectory that starts inside a prediction closer than ``margin`` (the person next to the robot now: the APF's
-    business) is held to not getting deeper than that, not to the margin it cannot have."""
+def _mover_min(movers, agent: PlanAgent, xy: np.ndarray, times: np.ndarray, margin: float,
+               horizon_s: float | None = None) -> float:
+    """[m] the smallest clearance from the predicted ``movers`` along the samples (those within ``horizon_s`` of the
+    start; None: all), counted from the start: a trajectory that starts inside a prediction closer than ``margin``
+    (the person next to the robot now: the APF's business) is held to not getting deeper than that, not to the
+    margin it cannot have."""
+    if horizon_s is not None:
+        times = np.asarray(times, dtype=float)
+        near = times <= times[0] + float(horizon_s)
+        xy, times = xy[near], times[near]
     mc = _mover_clearance(movers, agent, xy, times)
     return float(mc.min()) + max(0.0, margin - float(mc[0]))
 
@@ -558,8 +569,8 @@ def mover_clearance(problem: PlanProblem, trajectories: Mapping[str, Trajectory]
     step = step if step is not None else 0.5 * problem.sdf.resolution
     margin = problem.params.collision_margin + float(getattr(problem.sdf, "optimism_m", 0.0))
     samples = _dense_samples(problem, trajectories, step)
-    return {a.id: _mover_min(tuple(movers), a, samples[a.id][1][:, :2], samples[a.id][0], margin) if movers
-            else math.inf for a in problem.agents}
+    return {a.id: _mover_min(tuple(movers), a, samples[a.id][1][:, :2], samples[a.id][0], margin,
+                             problem.params.mover_check_s) if movers else math.inf for a in problem.agents}
 
 
 def _mover_clearance(movers, agent: PlanAgent, xy: np.ndarray, times: np.ndarray) -> np.ndarray:
@@ -653,7 +664,8 @@ def dense_check(problem: PlanProblem, trajectories: Mapping[str, Trajectory], st
         pos[a.id] = p
         clear[a.id] = float(_clearance(problem.sdf, a, p[:, :2]).min())
         if problem.movers:
-            clear[a.id] = min(clear[a.id], _mover_min(problem.movers, a, p[:, :2], times, margin))
+            clear[a.id] = min(clear[a.id], _mover_min(problem.movers, a, p[:, :2], times, margin,
+                                                      problem.params.mover_check_s))
     sep = math.inf
     ags = problem.agents
     for i in range(len(ags)):

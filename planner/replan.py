@@ -52,6 +52,15 @@ from .trajectory import Trajectory
 
 __all__ = ["IncrementalPlanner", "ReplanResult", "REACH_MARGIN_M", "switch_error"]
 
+MOVER_CHECK_S = 5.0
+"""[s] a replan's dense check holds the trajectories to the margin against the predicted movers over this long from
+the switch (``PlannerParams.mover_check_s``; the window in which :class:`maps.mover_tracker.MoverWatch` triggers a
+replan for a prediction).  Beyond it a prediction has grown 5 cm per second ahead and is too uncertain to refuse a
+replan on: the hinges still keep the plan away from it, and the replan its trigger asks for once it comes within
+the window deals with it.  Held over the whole 8 s prediction, a person crossing the team's path made both the
+incremental and the batch solution fail in ``tvf demo --scenario replan_person`` (clearance −0.105 m and 0.000 m
+against the margin 0.013 m, against the disc grown by 0.3–0.4 m): no new generation, and the APF alone carried a
+leader past the person at 0.02–0.07 m."""
 REACH_MARGIN_M = 0.3
 """[m] slack added to ε + body radius when selecting the intervals a changed region affects: covers the
 estimate moving during the update (the intervals are chosen at the estimate before it)."""
@@ -297,7 +306,7 @@ class IncrementalPlanner:
             if w is not None and np.asarray(w).shape[0] != N1:
                 w = None
             edges.append(dataclasses.replace(e, delta=d, weight=w))
-        p = dataclasses.replace(problem.params, factor_mode="interval", n_support=N1)
+        p = dataclasses.replace(problem.params, factor_mode="interval", n_support=N1, mover_check_s=MOVER_CHECK_S)
         # the movers are this planner's (plan clock, self.movers), never its problem's: HingeTerms evaluates them
         prob = dataclasses.replace(problem, formation=tuple(edges), params=p, movers=())
         p = dataclasses.replace(p, check_inter=_adaptive_check_inter(prob, X, p.check_inter))

@@ -12,6 +12,7 @@ from maps.moving import PredictedDisc, predicted_distance
 from planner import PlannerParams, plan
 from planner.errors import InvalidProblemError
 from planner.replan import IncrementalPlanner
+from planner.trajectory import Trajectory
 
 from gpmp2_worlds import two_leaders
 
@@ -57,13 +58,44 @@ def test_batch_plan_avoids_a_predicted_mover(crossing):
 
 
 def test_a_mover_no_replan_gets_round_is_no_success(crossing):
-    """A disc predicted to stand on the leaders' goals past the plan's end: neither iSAM2 nor the fallbacks get
-    round it, and the replan says so (IN_COLLISION, not SUCCEEDED with trajectories through the prediction)."""
+    """A disc wider than the world coming head-on at 3 m/s, met within MOVER_CHECK_S of the switch (and over them
+    for 4 s): neither iSAM2 nor the fallbacks get round it, and the replan says so (IN_COLLISION, not SUCCEEDED
+    with trajectories through the prediction)."""
+    from planner.replan import MOVER_CHECK_S
+
     prob, r, _ = crossing
     T = r.total_time_s
-    wall = PredictedDisc(centre=[9.0, 3.0], velocity=[0.0, 0.0], radius=1.0, t0=0.3 * T, t_end=1.5 * T)
-    out = IncrementalPlanner(prob, r).replan(prob.sdf, t_switch=0.3 * T, movers=(wall,))
+    ts = 0.3 * T
+    x = float(r.trajectories["L1"].sample(ts)[0][0])
+    wall = PredictedDisc(centre=[x + 8.0, 3.0], velocity=[-3.0, 0.0], radius=6.0, t0=ts, t_end=1.5 * T)
+    assert (8.0 - 6.0) / 3.0 < MOVER_CHECK_S                                     # met inside the window
+    out = IncrementalPlanner(prob, r).replan(prob.sdf, t_switch=ts, movers=(wall,))
     assert not out.succeeded and out.status.value == "IN_COLLISION", (out.mode, out.message)
+
+
+def test_a_replan_is_not_refused_on_a_prediction_beyond_the_check_window(crossing):
+    """A disc predicted to stand on the leaders' goals past the plan's end (more than MOVER_CHECK_S after the
+    switch): plan() held to the whole prediction reports the goals inside it (clearance below the margin, not
+    SUCCEEDED), the replan — held to the margin over the window, the far prediction left to a later replan —
+    succeeds and keeps the near term clear of it.  Before, the replan failed too: no new generation at all while a
+    person crossed the team's path in tvf demo."""
+    from planner.replan import MOVER_CHECK_S
+
+    prob, r, _ = crossing
+    T = r.total_time_s
+    ts = 0.3 * T
+    goal = PredictedDisc(centre=[9.0, 3.0], velocity=[0.0, 0.0], radius=1.0, t0=ts, t_end=1.5 * T)
+    assert 0.7 * T > MOVER_CHECK_S + 5.0                                          # the goals are far beyond the window
+    full = plan(dataclasses.replace(prob, movers=(goal.shifted(ts),),
+                                    params=dataclasses.replace(prob.params, time_scaling=False)))
+    assert not full.succeeded, full.message
+    out = IncrementalPlanner(prob, r).replan(prob.sdf, t_switch=ts, movers=(goal,))
+    assert out.succeeded, (out.mode, out.message)
+    R = float(prob.agents[0].radius)
+    near = {a: Trajectory(agent_id=a, times=tr.times[tr.times <= out.t_switch + MOVER_CHECK_S + 1e-9],
+                          states=tr.states[tr.times <= out.t_switch + MOVER_CHECK_S + 1e-9])
+            for a, tr in out.trajectories.items()}
+    assert min(_mover_clearance(near, goal, R).values()) > 0.0
 
 
 def test_incremental_replan_avoids_a_predicted_mover(crossing):
