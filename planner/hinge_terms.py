@@ -84,6 +84,7 @@ class HingeTerms:
         # per speed term (a, k)
         self.v_idx = np.full((A, N1), -1, dtype=np.int64)
         self.v_lin = np.full((A, N1, D), np.nan)
+        self._zero_values = None  # gtsam.Values, made by _zero on first use
         self.relinearised = 0
         """Terms (re)linearised so far."""
         self.fresh = 0
@@ -213,10 +214,9 @@ class HingeTerms:
 
     def _zero(self) -> gtsam.Values:
         """A zero linearisation point over every key of the layout (made once: the batch factors share it)."""
-        z = getattr(self, "_zero_values", None)
-        if z is None:
-            z = self._zero_values = zero_values(self.L.keys.reshape(-1), self.D)
-        return z
+        if self._zero_values is None:
+            self._zero_values = zero_values(self.L.keys.reshape(-1), self.D)
+        return self._zero_values
 
     def relinearise(self, ev: Evaluation, near: np.ndarray, *, k_from: int, forced: np.ndarray | None = None):
         """Bring the factors up to date at ``ev``: returns ``(new graph, tags, indices to remove, obstacle factors

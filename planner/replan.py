@@ -264,7 +264,7 @@ class IncrementalPlanner:
         """Build the incremental graph of the plan a batch fallback made, if one is waiting; returns whether it did
         (call it when idle: otherwise the next :meth:`replan` pays for it).  Also hands iSAM2 the factors the last
         replan's final relinearisation made (:meth:`_iterate` stops without an update for them)."""
-        carry, self._carry = getattr(self, "_carry", None), None
+        carry, self._carry = self._carry, None
         if carry is not None and self._pending is None:
             g, htags, stags, remove = carry
             idx = list(self.isam.update(g, gtsam.Values(), remove).getNewFactorsIndices())
@@ -377,6 +377,7 @@ class IncrementalPlanner:
         self.terms.placed(htags, idx[n:n + len(htags)])
         self._placed_separation(stags, idx[n + len(htags):])
         self._cost_graph = None
+        self._carry = None  # the last replan's final relinearisation, for prepare() to hand to iSAM2
         # key -> its rank in the agent-major state vector (the order of X)
         self._key_index = {int(k): i for i, k in enumerate(L.keys.reshape(-1))}
         # per prior tag: its rows of the cost system (a replan replaces the switch priors only)
@@ -423,28 +424,13 @@ class IncrementalPlanner:
         and switch priors (what a replan changes) are a second, small ``A x - b``: the rest is linearised once
         per graph."""
         if self._cost_graph is None:
-            lin, sep = [], gtsam.NonlinearFactorGraph()
-            for tag, fs in self._fixed.items():
-                if tag[0] in ("prior", "switch"):
-                    continue
-                for f in fs:
-                    if tag[0] == "separation":
-                        sep.add(f)
-                    else:
-                        lin.append(f)
-            # the separation hinges' own states only (a Values insert costs ~2 µs: the whole team's would be most of
-            # the call)
-            used = sorted({(int(a), int(k)) for item in self._sep for a, k in item[1]})
-            self._cost_graph = self._sparse_cost(lin) + ((sep, used) if sep.size() else None,)
+            lin = [f for tag, fs in self._fixed.items() if tag[0] not in ("prior", "switch", "separation")
+                   for f in fs]
+            self._cost_graph = self._sparse_cost(lin) + (self._separation_cost(),)
         Am, bm, sep = self._cost_graph
         x = X.reshape(-1)
         r = Am @ x - bm
-        c = float(r @ r)
-        D = self.layout.D
-        for c0, Ap, bp in self._prior_cost.values():
-            rp = Ap @ x[c0:c0 + D] - bp
-            c += float(rp @ rp)
-        c *= 0.5
+        c = 0.5 * float(r @ r) + self._prior_sum(x)
         if sep is not None:
             graph, used = sep
             v = gtsam.Values()
@@ -470,9 +456,26 @@ class IncrementalPlanner:
         m = cached[1] <= k_s
         x = X.reshape(-1)
         r = (Am @ x - bm)[m]
-        c = float(r @ r)
+        return 0.5 * float(r @ r) + self._prior_sum(x, k_s)
+
+    def _separation_cost(self):
+        """``(graph, (a, k) states)`` of the separation hinges for :meth:`_fixed_cost` (GTSAM evaluates them at a
+        ``Values`` of their own states only: an insert costs ~2 µs, the whole team's would be most of the call), or
+        None when there are none."""
+        if not self._sep:
+            return None
+        g = gtsam.NonlinearFactorGraph()
+        for item in self._sep:
+            g.add(item[0])
+        return g, sorted({(int(a), int(k)) for item in self._sep for a, k in item[1]})
+
+    def _prior_sum(self, x: np.ndarray, k_max: int | None = None) -> float:
+        """½ Σ of the priors' squared whitened rows at the state vector ``x`` (only those on supports ≤ ``k_max``,
+        when given)."""
+        D, N1 = self.layout.D, self.layout.n_support
+        c = 0.0
         for c0, Ap, bp in self._prior_cost.values():
-            if (c0 // D) % N1 <= k_s:
+            if k_max is None or (c0 // D) % N1 <= k_max:
                 rp = Ap @ x[c0:c0 + D] - bp
                 c += float(rp @ rp)
         return 0.5 * c
@@ -962,18 +965,13 @@ class IncrementalPlanner:
             seed[ag.id] = Trajectory(agent_id=ag.id, times=t_new, states=st)
         grown = self._reroute_in_place(sdf, old, np.stack([seed[ag.id].states for ag in agents]), xs, k_s,
                                        max_updates, tol, cancel)
+        if grown is None:
+            return None
         if grown is not False:
-            if grown is None:
-                return None
             status, trajs, clear, sep, st = grown
-            out = ReplanResult(status=status, trajectories=trajs, mode="rerouted", t_switch=ts, k_switch=k_s,
-                               updates=st["updates"], relinearized=st["relin"], reeliminated=st["reelim"],
-                               factors_replaced=st["replaced"], variables=self.variables,
-                               terms_relinearized=self.terms.relinearised, time_s=time.perf_counter() - t0,
-                               min_clearance_m=min(clear.values()), clearance_by_agent=clear, min_separation_m=sep,
-                               message=f"{why}; rerouted: {st['updates']} updates on the global route ({n} supports at "
-                                       f"the old pace, in the plan's graph)")
-            return self._with_switch_error(out, old)
+            return self._rerouted(old, status, trajs, clear, sep, st, self.terms.relinearised, ts, k_s, t0,
+                                  f"{why}; rerouted: {st['updates']} updates on the global route ({n} supports at "
+                                  f"the old pace, in the plan's graph)")
         fresh = IncrementalPlanner.__new__(IncrementalPlanner)
         fresh._threshold, fresh._reanchor_fraction = self._threshold, self._reanchor_fraction
         fresh._pending, fresh._next_offset, fresh.movers = None, ts, self.movers
@@ -996,13 +994,18 @@ class IncrementalPlanner:
         trajs = self._splice(old, mine, xs, k_s, ts)
         # the stitched tail from the switch on is the new graph's trajectory, which _stitch has just checked
         self.__dict__.update(fresh.__dict__)                 # the new plan's graph is this planner's from now on
+        return self._rerouted(old, status, trajs, clear, sep, st, self.terms.relinearised - relin0, ts, k_s, t0,
+                              f"{why}; rerouted: {st['updates']} updates on the global route ({n} supports at the "
+                              f"old pace)")
+
+    def _rerouted(self, old: dict, status, trajs: dict, clear: dict, sep: float, st: dict, terms: int, ts: float,
+                  k_s: int, t0: float, message: str) -> ReplanResult:
+        """The :class:`ReplanResult` of a successful reroute (either graph), with its switch error."""
         out = ReplanResult(status=status, trajectories=trajs, mode="rerouted", t_switch=ts, k_switch=k_s,
                            updates=st["updates"], relinearized=st["relin"], reeliminated=st["reelim"],
-                           factors_replaced=st["replaced"], variables=self.variables,
-                           terms_relinearized=self.terms.relinearised - relin0, time_s=time.perf_counter() - t0,
-                           min_clearance_m=min(clear.values()), clearance_by_agent=clear, min_separation_m=sep,
-                           message=f"{why}; rerouted: {st['updates']} updates on the global route ({n} supports at "
-                                   f"the old pace)")
+                           factors_replaced=st["replaced"], variables=self.variables, terms_relinearized=terms,
+                           time_s=time.perf_counter() - t0, min_clearance_m=min(clear.values()),
+                           clearance_by_agent=clear, min_separation_m=sep, message=message)
         return self._with_switch_error(out, old)
 
     def _reroute_in_place(self, sdf, old: dict, seed: np.ndarray, xs: np.ndarray, k_s: int, max_updates: int,
@@ -1030,7 +1033,7 @@ class IncrementalPlanner:
         saved = dict(self.__dict__, _fixed=dict(self._fixed), index=dict(self.index), priors=dict(self.priors))
         # a failed incremental attempt's last relinearisation is not in iSAM2 yet: the factors it dropped go now,
         # what it made is superseded (every hinge and separation window is made anew below)
-        carry, self._carry = getattr(self, "_carry", None), None
+        carry, self._carry = self._carry, None
         remove = list(carry[3]) if carry is not None else []
         X = np.concatenate([self.states[:, :k_s], seed], axis=1)
         X[:, k_s] = xs
@@ -1126,11 +1129,7 @@ class IncrementalPlanner:
         Am1, bm1 = self._rows_cost(rows)
         Am = _sparse.vstack([_sparse.csr_matrix((coo.data, (coo.row, cols)), shape=(Am0.shape[0], A * N1n * D)),
                              Am1]).tocsr()
-        sepg = gtsam.NonlinearFactorGraph()
-        for item in self._sep:
-            sepg.add(item[0])
-        used = sorted({(int(a), int(k)) for item in self._sep for a, k in item[1]})
-        self._cost_graph = (Am, np.concatenate([bm0, bm1]), (sepg, used) if sepg.size() else None)
+        self._cost_graph = (Am, np.concatenate([bm0, bm1]), self._separation_cost())
         self._prior_cost = {tag: self._prior_block(row) for tag, row in prior_rows.items()}
         self._theta = np.concatenate([self._theta, X[:, N1:]], axis=1)
         self.times = np.concatenate([self.times, self.times[-1] + dt * np.arange(1, N1n - N1 + 1)])
