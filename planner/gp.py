@@ -101,25 +101,35 @@ def process_covariance(dt, Qc, *, dim: int | None = None) -> np.ndarray:
 
 
 def _interp_1d(dt: float, tau: np.ndarray):
-    """One-axis Λ(τ), Ψ(τ) and their τ-derivatives for an array of τ: four (M, 2, 2) arrays."""
-    t = tau
-    z = np.zeros_like(t)
-    o = np.ones_like(t)
-    # Q1(τ), Φ1(Δt-τ)ᵀ = [[1, 0], [Δt-τ, 1]], Q1(Δt)⁻¹
-    q_tau = np.stack([np.stack([t**3 / 3, t**2 / 2], -1), np.stack([t**2 / 2, t], -1)], -2)
-    s = dt - t
-    phi_t_T = np.stack([np.stack([o, z], -1), np.stack([s, o], -1)], -2)
-    q_inv = np.array([[12.0 / dt**3, -6.0 / dt**2], [-6.0 / dt**2, 4.0 / dt]])
-    phi_dt = np.array([[1.0, dt], [0.0, 1.0]])
-    psi = q_tau @ phi_t_T @ q_inv
-    phi_tau = np.stack([np.stack([o, t], -1), np.stack([z, o], -1)], -2)
-    lam = phi_tau - psi @ phi_dt
-    # derivatives in τ
-    dq = np.stack([np.stack([t**2, t], -1), np.stack([t, o], -1)], -2)
-    dphi_t_T = np.stack([np.stack([z, z], -1), np.stack([-o, z], -1)], -2)
-    dpsi = (dq @ phi_t_T + q_tau @ dphi_t_T) @ q_inv
-    dphi_tau = np.stack([np.stack([z, o], -1), np.stack([z, z], -1)], -2)
-    dlam = dphi_tau - dpsi @ phi_dt
+    """One-axis Λ(τ), Ψ(τ) and their τ-derivatives for an array of τ: four (M, 2, 2) arrays.
+
+    Ψ(τ) = Q1(τ) Φ1(Δt-τ)ᵀ Q1(Δt)⁻¹ and Λ(τ) = Φ1(τ) - Ψ(τ) Φ1(Δt) multiply out to the cubic Hermite basis in
+    s = τ/Δt (position row) and its τ-derivative (velocity row); written element by element, as the matrix
+    products cost ~10× more for the few τ a trajectory is sampled at (``tests/planner/test_gp.py`` checks them
+    against the definition)."""
+    s = np.asarray(tau, dtype=float) / dt
+    s2 = s * s
+    s3 = s2 * s
+    M = s.shape[0]
+    lam, psi = np.empty((M, 2, 2)), np.empty((M, 2, 2))
+    dlam, dpsi = np.empty((M, 2, 2)), np.empty((M, 2, 2))
+    h = 3.0 * s2 - 2.0 * s3                       # Hermite h01 (position of x_{k+1})
+    dh = (6.0 * s - 6.0 * s2) / dt                # its τ-derivative
+    ddh = (6.0 - 12.0 * s) / (dt * dt)
+    psi[:, 0, 0] = h
+    psi[:, 0, 1] = (s3 - s2) * dt                 # h11·Δt (velocity of x_{k+1})
+    psi[:, 1, 0] = dh
+    psi[:, 1, 1] = 3.0 * s2 - 2.0 * s
+    lam[:, 0, 0] = 1.0 - h
+    lam[:, 0, 1] = (s - 2.0 * s2 + s3) * dt       # h10·Δt
+    lam[:, 1, 0] = -dh
+    lam[:, 1, 1] = 1.0 - 4.0 * s + 3.0 * s2
+    dpsi[:, 0, :] = psi[:, 1, :]
+    dpsi[:, 1, 0] = ddh
+    dpsi[:, 1, 1] = (6.0 * s - 2.0) / dt
+    dlam[:, 0, :] = lam[:, 1, :]
+    dlam[:, 1, 0] = -ddh
+    dlam[:, 1, 1] = (6.0 * s - 4.0) / dt
     return lam, psi, dlam, dpsi
 
 

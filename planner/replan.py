@@ -568,11 +568,17 @@ class IncrementalPlanner:
             out[:, k_s:] = True
             return out
         boxes = np.asarray(regions, dtype=float).reshape(-1, 4)
-        Pc, Pe = check_positions(X, self._coef)
+        Pc, Pe = check_positions(X[:, k_s:], self._coef)              # the remaining horizon only
+        # the boxes within reach of the remaining check points' bounding box: a scan changes tiles all round the
+        # team, most of them far from its plan
+        lo, hi = Pc[..., :2].min(axis=(0, 1, 2)) - self._reach, Pc[..., :2].max(axis=(0, 1, 2)) + self._reach
+        boxes = boxes[(boxes[:, 0] <= hi[0]) & (boxes[:, 2] >= lo[0]) & (boxes[:, 1] <= hi[1]) & (boxes[:, 3] >= lo[1])]
+        if not len(boxes):
+            return out
         T = Pc.shape[2]
-        d = _box_distance(Pc[..., :2].reshape(-1, 2), boxes).reshape(A, N, T).min(axis=2)
+        d = _box_distance(Pc[..., :2].reshape(-1, 2), boxes).reshape(A, N - k_s, T).min(axis=2)
         d[:, -1] = np.minimum(d[:, -1], _box_distance(Pe[:, :2], boxes))
-        out[:, k_s:] = d[:, k_s:] <= self._reach
+        out[:, k_s:] = d <= self._reach
         return out
 
     def _mover_intervals(self, X: np.ndarray, k_s: int, movers) -> np.ndarray:
@@ -587,11 +593,12 @@ class IncrementalPlanner:
 
         from .factors.obstacle import check_times
 
-        Pc, Pe = check_positions(X, self._coef)                       # (A, N, T, dim), (A, dim)
+        Pc, _ = check_positions(X[:, k_s:], self._coef)               # (A, N - k_s, T, dim): the remaining horizon
         T = Pc.shape[2]
-        tc = np.broadcast_to(check_times(self.t_offset + float(self.times[0]), float(L.dt), 0, N, T)[None], (A, N, T))
+        tc = np.broadcast_to(check_times(self.t_offset + float(self.times[0]), float(L.dt), k_s, N - k_s, T)[None],
+                             (A, N - k_s, T))
         d, _ = predicted_distance(Pc[..., :2].reshape(-1, 2), tc.reshape(-1), movers)
-        out[:, k_s:] = (d.reshape(A, N, T).min(axis=2) <= self._reach)[:, k_s:]
+        out[:, k_s:] = d.reshape(A, N - k_s, T).min(axis=2) <= self._reach
         return out
 
     # ------------------------------------------------------------------ replan
