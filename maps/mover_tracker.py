@@ -343,6 +343,7 @@ class MoverWatch:
         """The movers' predictions after the last :meth:`update` (:class:`maps.moving.PredictedDisc`, plan clock)."""
         self.planned_with: tuple = ()
         """The predictions the last replan was given (:meth:`planned`)."""
+        self._t_offset = 0.0  # the last update's plan clock offset (:meth:`exclusion`)
 
     def update(self, t: float, returns, origins, *, t_offset: float = 0.0, scans=None) -> tuple:
         """One scan step at ``t`` [s] (the scans' clock; plan time = ``t - t_offset``): the step's returns (k, 2)
@@ -361,7 +362,26 @@ class MoverWatch:
             H, O = H[keep], O[keep]
         self.tracker.update(t, H, O, scans=scans)
         self.predicted = self.tracker.predictions(freed=self.freed, t_offset=t_offset)
+        self._t_offset = float(t_offset)
         return self.predicted
+
+    def exclusion(self, t: float) -> tuple | None:
+        """``(centres (M, 2), radii (M,))`` [m] of the movers of the last :meth:`update` where they are at ``t`` [s]
+        (the scans' clock), each disc grown by half ``cluster_m`` (the returns lie on its face, about its radius
+        from the estimated centre); None without movers.  For :meth:`maps.live_map.LiveMap.integrate_scan`
+        ``exclude=``: a confirmed mover's returns stay out of the live map's occupancy.  The planner avoids the
+        mover's predictions in space and time; the cells it stands on now, in the planning field as well, would
+        put a leader passing beside it "in collision" with the map (the replan refuses that start) and make its
+        wake an obstacle until the beams clear it.  A mover that stops is no mover any more: its returns go into
+        the map again (and stay there as what persists)."""
+        if not self.predicted:
+            return None
+        cen, rad = [], []
+        for m in self.predicted:
+            c, r = m.at(min(max(float(t) - self._t_offset, m.t0), m.t_end))
+            cen.append(c[0])
+            rad.append(float(r[0]) + 0.5 * self.tracker.params.cluster_m)
+        return np.array(cen), np.array(rad)
 
     def scan_step(self, t: float, scans, *, t_offset: float = 0.0) -> tuple:
         """:meth:`update` with the returns of ``scans`` — ``(pose (x, y, yaw), ranges, angle_min, angle_increment,

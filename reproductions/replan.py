@@ -79,6 +79,10 @@ class ReplanParams:
     """[s] how far ahead a predicted mover near a leader's plan triggers (shorter than the tracker's horizon, which
     the replan avoids it over: the window slides on with every scan, and the one the plan was made for covers
     it for a few seconds more)."""
+    movers_off_map: bool = True
+    """A confirmed mover's returns stay out of the live map (:meth:`maps.mover_tracker.MoverWatch.exclusion`): the
+    replans avoid its predictions, not the cells it stands on (False: every return is mapped; a leader beside the
+    person then starts "in collision" with the planning field)."""
 
 
 class ReplanningLeaders(PlannedLeadersFormation):
@@ -146,8 +150,10 @@ class ReplanningLeaders(PlannedLeadersFormation):
         R = scan(poses, self.caster, self.spec, movers, self_index=np.full(len(poses), -1))
         sp = self.spec
         changed = False
+        ex = self.movers.exclusion(t) if self.movers is not None and self.params.movers_off_map else None
         for pose, r in zip(poses, np.atleast_2d(R)):
-            changed |= bool(self.live.integrate_scan(pose, r, 0.0, sp.angle_increment, sp.range_min, sp.range_max, t))
+            changed |= bool(self.live.integrate_scan(pose, r, 0.0, sp.angle_increment, sp.range_min, sp.range_max, t,
+                                                     exclude=ex))
         if changed:
             sdf = self.live.sdf()
             self.pending.extend(self.live.last_update.boxes)

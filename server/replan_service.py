@@ -81,6 +81,8 @@ class ReplanSettings:
     (:class:`maps.mover_tracker.MoverWatch`; see reproductions.replan.ReplanParams.track_movers)."""
     mover_trigger_s: float = 5.0
     """[s, plan time] how far ahead a predicted mover near a leader's plan triggers (MoverWatch.near)."""
+    movers_off_map: bool = True
+    """A confirmed mover's returns stay out of the live map (see reproductions.replan.ReplanParams.movers_off_map)."""
 
 
 class ClockFit:
@@ -255,8 +257,9 @@ class TeamReplanner:
         for s in scans:
             self.clock.add(s.stamp, s.t, s.agent)
             r = np.array([np.inf if v is None else v for v in s.ranges], dtype=float)
+            ex = (self.movers.exclusion(s.t) if self.movers is not None and self.settings.movers_off_map else None)
             changed |= bool(self.live.integrate_scan((s.x, s.y, s.yaw), r, s.angle_min, s.angle_increment,
-                                                     s.range_min, s.range_max, s.t))
+                                                     s.range_min, s.range_max, s.t, exclude=ex))
             self.stats["scans"] += 1
         if changed:
             self.live.sdf()

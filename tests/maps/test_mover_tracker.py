@@ -221,3 +221,57 @@ def test_a_disc_seen_from_both_sides_is_not_pushed_off_centre():
     assert np.hypot(*(cen - c)) < 0.03
     (cen1, _, _), = MoverTracker().clusters(a, np.broadcast_to([3.0, 2.0], a.shape))
     assert np.hypot(*(cen1 - c)) < 0.06 and cen1[0] > a[:, 0].mean()
+
+
+def _person_walk(exclude: bool, steps: int = 40):
+    """A LiDAR at (4.5, 3) watching a disc (r 0.25 m) walk across at 0.5 m/s in an empty room, each scan
+    integrated into a LiveMap (with the watch's exclusion, or not) and fed to a MoverWatch: (live, watch, disc)."""
+    from maps import World
+    from maps.live_map import LiveMap
+    from maps.mover_tracker import MoverWatch
+    from maps.moving import MovingDisc, discs_at
+    from maps.raycast import LidarSpec, RayCaster, scan
+
+    world = World(bounds=(0, 0, 10, 6), primitives=())
+    live = LiveMap.from_world(world, 0.05)
+    w = MoverWatch(live, world.sdf(0.05), persist_s=3.0)
+    person = MovingDisc(radius=0.25, path=np.array([[6.0, 0.6], [6.0, 5.4]]), speed=0.5)
+    caster, spec, pose = RayCaster(world), LidarSpec(), np.array([4.5, 3.0, 0.0])
+    for i in range(steps):
+        t = 0.2 * i
+        r = scan(pose, caster, spec, discs_at([person], t))
+        ex = w.exclusion(t) if exclude else None
+        live.integrate_scan(pose, r, 0.0, spec.angle_increment, spec.range_min, spec.range_max, t, exclude=ex)
+        w.scan_step(t, [(pose, r, 0.0, spec.angle_increment, spec.range_min, spec.range_max)])
+    return live, w, person
+
+
+def test_a_confirmed_movers_returns_stay_out_of_the_live_map():
+    """MoverWatch.exclusion: no disc before a mover is confirmed; after, the disc where the mover is at the scan's
+    time (centre within 0.1 m of the true one: the tracker's estimate; radius ≥ the true one), and with it
+    passed to integrate_scan the cells round the person stay free, while without it they are occupied.  The
+    mover is still tracked (its returns still reach the tracker) and the cells it left are free either way."""
+    live, w, person = _person_walk(True, steps=3)
+    assert w.exclusion(0.4) is None  # three scans: no mover yet
+    live, w, person = _person_walk(True)
+    t = 0.2 * 39
+    ex = w.exclusion(t)
+    assert ex is not None and len(ex[0]) == 1
+    assert np.hypot(*(ex[0][0] - person.position(t))) < 0.1
+    assert ex[1][0] >= 0.25
+    def near(lv, when):
+        return int(lv.occupied()[np.hypot(*(_cells(lv) - person.position(when)[:, None, None])) < 0.4].sum())
+
+    assert near(live, t) == 0
+    assert len(w.predicted) == 1
+    mapped, w2, _ = _person_walk(False)
+    assert near(mapped, t) > 0
+    assert len(w2.predicted) == 1
+    assert near(live, 1.0) == 0 and near(mapped, 1.0) == 0  # where it walked 7 s ago: cleared by the beams
+
+
+def _cells(live):
+    """(2, H, W) world coordinates of the live map's cell centres."""
+    H, W = live.shape
+    c, r = np.meshgrid(np.arange(W), np.arange(H))
+    return np.stack([live.origin[0] + c * live.resolution, live.origin[1] + r * live.resolution])
