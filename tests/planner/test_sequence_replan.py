@@ -236,6 +236,11 @@ def test_off_tube_names_the_leaders_away_from_their_plan_only(two_legs):
     assert set(off) == {"L1"}
     np.testing.assert_allclose(off["L1"][0], p["L1"] + [0.0, 0.4])
     np.testing.assert_allclose(off["L1"][1], np.asarray(tr["L1"].sample(t)[1])[:2], atol=1e-12)
+    # after the plan's end nobody is off a tube (a replan from there changes nothing): a leader 1 m from its goal
+    t_end = seq.legs[-1].t_end
+    goal = np.asarray(tr["L1"].sample(t_end)[0])[:2]
+    assert set(sr.off_tube([("L1", t_end - 0.5, goal + [1.0, 0.0])], 0.35)) == {"L1"}
+    assert sr.off_tube([("L1", t_end, goal + [1.0, 0.0]), ("L1", t_end + 5.0, goal + [1.0, 0.0])], 0.35) == {}
 
 
 def test_a_later_leg_close_to_what_its_map_already_had_is_not_replanned(two_legs):
