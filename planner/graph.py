@@ -825,13 +825,19 @@ def separation_pairs(agents, params) -> tuple[np.ndarray, np.ndarray]:
     return np.asarray(pairs, dtype=np.int64).reshape(-1, 2), np.asarray(rsum, dtype=float)
 
 
+def formation_rows_at(layout: Layout, a: int, b: int, k: int, delta, sigma: float, weight: float = 1.0) -> tuple:
+    """``(keys, [A_a, A_b], b)`` of the formation factor of agents ``a``, ``b`` at support ``k``: ``p_a - p_b - δ``
+    whitened by σ / ``weight`` (the rows of :func:`formation_linear_at`, for :func:`planner.factors.base.linear_graph`
+    and a cost system built without GTSAM)."""
+    S = np.eye(layout.dim, 2 * layout.dim) * (weight / sigma)
+    return ([int(layout.keys[a, k]), int(layout.keys[b, k])], [S, -S],
+            np.asarray(delta, dtype=float) * (weight / sigma))
+
+
 def formation_linear_at(layout: Layout, a: int, b: int, k: int, delta, sigma: float, weight: float = 1.0):
     """The native formation factor of agents ``a``, ``b`` at support ``k``: ``p_a - p_b - δ`` whitened by
     σ / ``weight``."""
-    dim = layout.dim
-    S = np.eye(dim, 2 * dim) * (weight / sigma)
-    return base.linear([int(layout.keys[a, k]), int(layout.keys[b, k])], [S, -S],
-                       np.asarray(delta, dtype=float) * (weight / sigma), whitened=True)
+    return base.linear(*formation_rows_at(layout, a, b, k, delta, sigma, weight), whitened=True)
 
 
 def interval_separation_factors(layout: Layout, a: int, b: int, k0: int, k1: int, rsum: float, eps: float,

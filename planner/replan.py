@@ -43,8 +43,8 @@ from maps.outcome import Outcome
 from .errors import InvalidProblemError, PlannerError
 from .factors.base import linear, linear_graph
 from .factors.gp_prior import gp_prior_blocks
-from .graph import (_spheres, auto_pair_group, build_graph, check_positions, interval_separation_factors,
-                    make_layout, pair_window_distances, windows)
+from .graph import (_spheres, auto_pair_group, build_graph, check_positions, formation_rows_at,
+                    interval_separation_factors, make_layout, pair_window_distances, windows)
 from .hinge_terms import HingeTerms
 from .factors.priors import state_prior_rows
 from .planner import PlanProblem, PlanResult, PlanStatus, _adaptive_check_inter, checked_movers, dense_check, plan
@@ -1084,12 +1084,9 @@ class IncrementalPlanner:
                 rtags.append(("gp", a, k))
         if p.use_formation:
             ids = {ag.id: i for i, ag in enumerate(prob.agents)}
-            Sf = np.eye(dim, D) / p.sigma_formation
             for ei, e in enumerate(prob.formation):
-                ia, ib = ids[e.a], ids[e.b]
-                wb = np.asarray(e.delta, dtype=float) / p.sigma_formation
                 for k in range(max(N1 - 1, 1), N1n - 1):
-                    rows.append(([int(L.keys[ia, k]), int(L.keys[ib, k])], [Sf, -Sf], wb))
+                    rows.append(formation_rows_at(L, ids[e.a], ids[e.b], k, e.delta, p.sigma_formation))
                     rtags.append(("formation", ei, k))
         made = linear_graph(rows, self.terms._zero())
         for i, tag in enumerate(rtags):
