@@ -281,7 +281,7 @@ def squares_signed_distance(occupied, *, check=None) -> np.ndarray:
 class SignedDistanceField:
     """Signed distance field with bilinear value and gradient, vectorised over (N, 2) points."""
 
-    __slots__ = ("values", "resolution", "origin", "_optimism", "_rows", "_cols", "_lo", "_hi", "_v")
+    __slots__ = ("values", "resolution", "origin", "_optimism", "_rows", "_cols", "_lo", "_hi", "_v", "_imax")
 
     def __init__(self, values, resolution: float, origin, *, optimism_m: float | None = None):
         v = np.array(values, dtype=float)
@@ -318,6 +318,7 @@ class SignedDistanceField:
         self._lo = o.copy()
         self._hi = o + np.array([self._cols - 1, self._rows - 1], dtype=float) * res
         self._v = v.ravel()  # flat view for fast gathers
+        self._imax = np.array([self._cols - 2, self._rows - 2], dtype=np.int64)  # last cell's lower corner
 
     @property
     def optimism_m(self) -> float:
@@ -412,15 +413,15 @@ class SignedDistanceField:
         return np.all((p >= self._lo) & (p <= self._hi), axis=1)
 
     def _locate(self, p: np.ndarray):
-        q = np.clip(p, self._lo, self._hi)
-        u = (q - self._lo) / self.resolution  # (N, 2): col, row in cell units
-        i0 = np.minimum(np.floor(u).astype(np.int64), np.array([self._cols - 2, self._rows - 2]))
+        q = np.minimum(np.maximum(p, self._lo), self._hi)  # np.clip's wrapper costs more than both for few points
+        u = (q - self._lo) / self.resolution  # (N, 2): col, row in cell units, >= 0: truncation is the floor
+        i0 = u.astype(np.int64)
+        np.minimum(i0, self._imax, out=i0)
         f = u - i0
         base = i0[:, 1] * self._cols + i0[:, 0]
         v = self._v
-        v00, v10 = v[base], v[base + 1]
-        v01, v11 = v[base + self._cols], v[base + self._cols + 1]
-        return q, f, v00, v10, v01, v11
+        c = self._cols
+        return q, f, v[base], v[base + 1], v[base + c], v[base + (c + 1)]
 
     def distance(self, points) -> np.ndarray:
         """(N,) signed distance [m] at world points (N, 2), bilinear; extended outside (see module doc)."""
