@@ -193,7 +193,6 @@ class TeamReplanner:
         self._inbox: dict[str, LidarScan] = {}
         self._last_take: dict[str, float] = {}
         self._last_replan = -math.inf
-        self._replan_wall_s = 0.3  # [s, wall] recent replan duration (sets the switch lead)
         self._last_switch = -math.inf  # [s, plan time] switch time of the last published generation
         self._wake = threading.Event()
         self._stop = threading.Event()
@@ -312,7 +311,6 @@ class TeamReplanner:
         sdf = self.live.sdf()
         regions = np.asarray(self.pending_boxes, dtype=float).reshape(-1, 4) if self.pending_boxes else None
         lead = self.settings.switch_lead_s
-        r0 = time.perf_counter()
         refined = [a for a, m in self.messages.items() if m.theta is not None]
         if refined:  # the trackers follow the refined (unicycle) trajectories: the replan starts on them
             t_s = self.planner.switch_time(tp + lead)
@@ -322,8 +320,6 @@ class TeamReplanner:
         movers = self.movers.predicted if self.movers is not None else None
         res = self.planner.replan(sdf, t_switch=tp + lead, regions=regions, states=states,
                                   max_updates=self.settings.max_updates, trigger_m=self.trigger_m, movers=movers)
-        took = time.perf_counter() - r0
-        self._replan_wall_s = max(took, 0.5 * (self._replan_wall_s + took))
         ev = {"t_plan": round(tp, 3), "why": why, "movers": len(movers or ()), "mode": res.mode, "lead_s": round(lead, 3), "status": str(res.status.value),
               "t_switch": round(res.t_switch, 4), "replan_ms": round(1e3 * res.time_s, 2),
               "latency_ms": round(1e3 * (time.perf_counter() - w0), 2), "updates": res.updates,
