@@ -223,9 +223,10 @@ def test_a_disc_seen_from_both_sides_is_not_pushed_off_centre():
     assert np.hypot(*(cen1 - c)) < 0.06 and cen1[0] > a[:, 0].mean()
 
 
-def _person_walk(exclude: bool, steps: int = 40):
-    """A LiDAR at (4.5, 3) watching a disc (r 0.25 m) walk across at 0.5 m/s in an empty room, each scan
-    integrated into a LiveMap (with the watch's exclusion, or not) and fed to a MoverWatch: (live, watch, disc)."""
+def _person_walk(exclude: bool, steps: int = 40, end=(6.0, 5.4)):
+    """A LiDAR at (4.5, 3) watching a disc (r 0.25 m) walk from (6, 0.6) towards ``end`` at 0.5 m/s (and stay there)
+    in an empty room, each scan integrated into a LiveMap (with the watch's exclusion, or not) and fed to a
+    MoverWatch: (live, watch, disc)."""
     from maps import World
     from maps.live_map import LiveMap
     from maps.mover_tracker import MoverWatch
@@ -235,7 +236,7 @@ def _person_walk(exclude: bool, steps: int = 40):
     world = World(bounds=(0, 0, 10, 6), primitives=())
     live = LiveMap.from_world(world, 0.05)
     w = MoverWatch(live, world.sdf(0.05), persist_s=3.0)
-    person = MovingDisc(radius=0.25, path=np.array([[6.0, 0.6], [6.0, 5.4]]), speed=0.5)
+    person = MovingDisc(radius=0.25, path=np.array([[6.0, 0.6], list(end)]), speed=0.5)
     caster, spec, pose = RayCaster(world), LidarSpec(), np.array([4.5, 3.0, 0.0])
     for i in range(steps):
         t = 0.2 * i
@@ -275,3 +276,14 @@ def _cells(live):
     H, W = live.shape
     c, r = np.meshgrid(np.arange(W), np.arange(H))
     return np.stack([live.origin[0] + c * live.resolution, live.origin[1] + r * live.resolution])
+
+
+def test_a_mover_that_stops_is_mapped_again():
+    """A person who walks 2 m and then stands still stops being a mover (its filtered speed falls below
+    min_speed): no exclusion any more, and its returns make occupied cells where it stands (after 6 s standing;
+    the replan trigger then sees what persists)."""
+    live, w, person = _person_walk(True, steps=50, end=(6.0, 2.6))  # arrives at t = 4 s, scans until 9.8 s
+    t = 0.2 * 49
+    assert w.exclusion(t) is None and w.predicted == ()
+    occ = live.occupied()[np.hypot(*(_cells(live) - person.position(t)[:, None, None])) < 0.4]
+    assert int(occ.sum()) > 0
