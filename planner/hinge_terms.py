@@ -33,16 +33,34 @@ STICKY_BAND_M = 0.02
 class Evaluation:
     """Every hinge of the team at one estimate ``X`` (A, N1, D), whitened."""
 
-    __slots__ = ("X", "e", "J0", "J1", "e_end", "J_end", "clear", "ev", "Jv", "eb", "eb_end")
+    __slots__ = ("X", "e", "G", "coef", "e_end", "J_end", "clear", "ev", "Jv", "eb", "eb_end", "_J")
 
-    def __init__(self, X, e, J0, J1, e_end, J_end, clear, ev, Jv, eb=None, eb_end=None):
-        self.X, self.e, self.J0, self.J1, self.e_end, self.J_end = X, e, J0, J1, e_end, J_end
+    def __init__(self, X, e, G, coef, e_end, J_end, clear, ev, Jv, eb=None, eb_end=None):
+        self.X, self.e, self.G, self.coef, self.e_end, self.J_end = X, e, G, coef, e_end, J_end
         self.clear, self.ev, self.Jv = clear, ev, Jv
         self.eb, self.eb_end = eb, eb_end
         """The factor rows: ``w (ε - d)`` unclipped for every sphere closer than ε + ``STICKY_BAND_M`` (else 0),
         and ``J0, J1, J_end`` are their Jacobians (a hinge just beyond ε keeps pushing back)."""
         """``clear`` (A, N): the smallest body-sphere clearance over each interval's check points (the last
         interval also t_N), [m]; < 0 inside an obstacle."""
+        self._J = None
+        """``G`` (A, N, T, S, 2): ∂e/∂p of every row at its check point (whitened); :attr:`J0` / :attr:`J1` are made
+        from it with the check coefficients ``coef`` (T, 4) only when asked for (the factors need a few rows)."""
+
+    @property
+    def J0(self) -> np.ndarray:
+        """(A, N, T, S, D) ∂e/∂x_k of every obstacle row."""
+        return self._jacobians()[0]
+
+    @property
+    def J1(self) -> np.ndarray:
+        """(A, N, T, S, D) ∂e/∂x_{k+1} of every obstacle row."""
+        return self._jacobians()[1]
+
+    def _jacobians(self):
+        if self._J is None:
+            self._J = interval_jacobians(self.G, self.coef, self.X.shape[-1])
+        return self._J
 
     def obstacle_active(self) -> np.ndarray:
         """(A, N) any check point of the interval (the last one: also t_N) inside ε of an obstacle."""
@@ -56,6 +74,21 @@ class Evaluation:
         if self.ev is not None:
             c += float(np.sum(self.ev[:, k_from:] ** 2))
         return 0.5 * c
+
+
+def interval_jacobians(G: np.ndarray, coef: np.ndarray, D: int) -> tuple:
+    """``(J0, J1)`` (..., T, S, D) of obstacle rows whose ∂e/∂p at the check points is ``G`` (..., T, S, 2): a check
+    point's position is ``c0 p_k + c1 v_k + c2 p_{k+1} + c3 v_{k+1}`` (``coef`` (T, 4))."""
+    K = coef[:, None, :, None] * G[..., None, :]                          # (..., T, S, 4, 2): c_j ∂e/∂p
+    if D == 4:  # planar: [p; v] is exactly [c0 G, c1 G] and [c2 G, c3 G]
+        sh = G.shape[:-1] + (4,)
+        return K[..., 0:2, :].reshape(sh), K[..., 2:4, :].reshape(sh)
+    dim = D // 2
+    J0 = np.zeros(G.shape[:-1] + (D,))
+    J1 = np.zeros_like(J0)
+    J0[..., 0:2], J0[..., dim:dim + 2] = K[..., 0, :], K[..., 1, :]
+    J1[..., 0:2], J1[..., dim:dim + 2] = K[..., 2, :], K[..., 3, :]
+    return J0, J1
 
 
 class HingeTerms:
@@ -120,7 +153,7 @@ class HingeTerms:
             out = np.full((a.shape[0], k0) + a.shape[2:], fill, dtype=a.dtype)
             return np.concatenate([out, a], axis=1)
 
-        return Evaluation(X, pad(sub.e), pad(sub.J0), pad(sub.J1), sub.e_end, sub.J_end, pad(sub.clear, np.inf),
+        return Evaluation(X, pad(sub.e), pad(sub.G), self.coef, sub.e_end, sub.J_end, pad(sub.clear, np.inf),
                           pad(sub.ev), pad(sub.Jv), pad(sub.eb), sub.eb_end)
 
     def _times(self, A: int, N: int, T: int, S: int, k0: int) -> np.ndarray:
@@ -161,23 +194,16 @@ class HingeTerms:
                 Jv = np.zeros(X.shape)
                 Jv[..., dim:] = V * (self.w_vel * act / np.where(sp > 0, sp, 1.0))[..., None]
         if not jac:
-            return Evaluation(X, e, None, None, e_end, None, None, ev, None)
+            return Evaluation(X, e, None, self.coef, e_end, None, None, ev, None)
         band = eps + STICKY_BAND_M
         inb, inb_e = dist < band, dist_e < band
         G = g[:n].reshape(A, N, T, S, 2) * (-w * inb)[..., None]                                 # ∂e/∂p, whitened
         Ge = g[n:].reshape(A, S, 2) * (-w * inb_e)[..., None]
-        c = self.coef
-        J0 = np.zeros(e.shape + (D,))
-        J1 = np.zeros_like(J0)
-        J0[..., 0:2] = c[:, 0][None, None, :, None, None] * G
-        J0[..., dim:dim + 2] = c[:, 1][None, None, :, None, None] * G
-        J1[..., 0:2] = c[:, 2][None, None, :, None, None] * G
-        J1[..., dim:dim + 2] = c[:, 3][None, None, :, None, None] * G
         Je = np.zeros(e_end.shape + (D,))
         Je[..., 0:2] = Ge
         clear = dist.min(axis=(2, 3))                                                            # (A, N)
         clear[:, -1] = np.minimum(clear[:, -1], dist_e.min(axis=1))
-        return Evaluation(X, e, J0, J1, e_end, Je, clear, ev, Jv, np.where(inb, w * (eps - dist), 0.0),
+        return Evaluation(X, e, G, self.coef, e_end, Je, clear, ev, Jv, np.where(inb, w * (eps - dist), 0.0),
                           np.where(inb_e, w * (eps - dist_e), 0.0))
 
     # ------------------------------------------------------------------ factors
@@ -190,9 +216,9 @@ class HingeTerms:
             ks = ak[ak[:, 0] == a, 1]
             nS = int(self.nS[a])
             E = ev.eb[a, ks, :, :nS].reshape(len(ks), -1)
-            J0 = ev.J0[a, ks, :, :nS].reshape(len(ks), -1, D)
-            J1 = ev.J1[a, ks, :, :nS].reshape(len(ks), -1, D)
-            B = (np.einsum("krd,kd->kr", J0, ev.X[a, ks]) + np.einsum("krd,kd->kr", J1, ev.X[a, ks + 1]) - E)
+            J0, J1 = interval_jacobians(ev.G[a, ks, :, :nS], ev.coef, D)          # the rows asked for only
+            J0, J1 = J0.reshape(len(ks), -1, D), J1.reshape(len(ks), -1, D)
+            B = (np.matmul(J0, ev.X[a, ks, :, None])[..., 0] + np.matmul(J1, ev.X[a, ks + 1, :, None])[..., 0] - E)
             keys = self.L.keys[a]
             for i, k in enumerate(ks):
                 k = int(k)
@@ -228,7 +254,8 @@ class HingeTerms:
         keep[:, :k_from] = False
         have = self.o_idx >= 0
         act = ev.obstacle_active()
-        moved = np.max(np.abs(np.stack([X[:, :-1], X[:, 1:]], axis=2) - self.o_lin), axis=(2, 3))
+        moved = np.maximum(np.abs(X[:, :-1] - self.o_lin[:, :, 0]).max(axis=2),   # NaN (never linearised) stays NaN
+                           np.abs(X[:, 1:] - self.o_lin[:, :, 1]).max(axis=2))
         stale = ~(moved <= thr)                                         # NaN (never linearised) counts as stale
         # an active factor whose hinge went inactive keeps its linearisation until its states move on, and then
         # keeps a factor while a sphere is within STICKY_BAND_M beyond ε: dropping it at once lets the GP pull the
