@@ -380,8 +380,9 @@ class LiveMap:
 
         ``ranges`` (K,) [m]; beam k points at ``yaw + angle_min + k·angle_increment`` [rad] in the world
         frame; ``range_min``/``range_max`` [m] as in sensor_msgs/LaserScan (REP 117 handling: module doc).
-        ``exclude``: optional (centres (M, 2) [m], radii (M,) [m]) circles — the team's own robots: a return
-        inside one (grown by one cell) is no hit; the beam still clears up to it.
+        ``exclude``: optional (centres (M, 2) [m], radii (M,) [m]) circles — the team's own robots, tracked movers: a
+        return inside one (grown by one cell) is no hit; the beam still clears the cells before it (up to √2 cells
+        short of the return: the cell it lands in is left as it was).
         Decays first (to ``t``).  Returns the tiles (tile_row, tile_col) whose occupied state differs from
         before the call (decay and scan together).
         """
@@ -438,6 +439,9 @@ class LiveMap:
             hx, hy = p[0] + r[k] * cs[k], p[1] + r[k] * sn[k]
             on = np.any(np.hypot(hx[:, None] - ex[0][None, :, 0], hy[:, None] - ex[0][None, :, 1]) <= ex[1][None], axis=1)
             hit[k[on]] = False
+            # the cell the return lands in is the excluded body's (a mover beside an obstacle: its face): not cleared
+            # (√2 cells back along the beam is outside it whatever the angle)
+            clear[k[on]] = np.maximum(r[k[on]] - math.sqrt(2.0) * res, 0.0)
         inv = 1.0 / res
         ox, oy = self.origin
         # the part of every beam inside the map (slab test against the cell-edge box): beams are clipped to it

@@ -373,14 +373,17 @@ class MoverWatch:
         mover's predictions in space and time; the cells it stands on now, in the planning field as well, would
         put a leader passing beside it "in collision" with the map (the replan refuses that start) and make its
         wake an obstacle until the beams clear it.  A mover that stops is no mover any more: its returns go into
-        the map again (and stay there as what persists)."""
+        the map again (and stay there as what persists).  A scan older than the last update (a robot whose scans come
+        late) gets the disc where the mover was then, up to ``max_late_s`` back."""
         if not self.predicted:
             return None
+        p = self.tracker.params
         cen, rad = [], []
         for m in self.predicted:
-            c, r = m.at(min(max(float(t) - self._t_offset, m.t0), m.t_end))
-            cen.append(c[0])
-            rad.append(float(r[0]) + 0.5 * self.tracker.params.cluster_m)
+            # a scan up to max_late_s older than the tracks (a robot whose scans come late): where the mover was then
+            s = min(max(float(t) - self._t_offset, m.t0 - p.max_late_s), m.t_end) - m.t0
+            cen.append(m.centre + m.velocity * s)
+            rad.append(m.radius + m.growth * max(s, 0.0) + 0.5 * p.cluster_m)
         return np.array(cen), np.array(rad)
 
     def scan_step(self, t: float, scans, *, t_offset: float = 0.0) -> tuple:

@@ -58,6 +58,8 @@ class Evaluation:
         return self._jacobians()[1]
 
     def _jacobians(self):
+        if self.G is None:  # an errors-only evaluation (jac=False)
+            return None, None
         if self._J is None:
             self._J = interval_jacobians(self.G, self.coef, self.X.shape[-1])
         return self._J
@@ -218,7 +220,7 @@ class HingeTerms:
             E = ev.eb[a, ks, :, :nS].reshape(len(ks), -1)
             J0, J1 = interval_jacobians(ev.G[a, ks, :, :nS], ev.coef, D)          # the rows asked for only
             J0, J1 = J0.reshape(len(ks), -1, D), J1.reshape(len(ks), -1, D)
-            B = (np.matmul(J0, ev.X[a, ks, :, None])[..., 0] + np.matmul(J1, ev.X[a, ks + 1, :, None])[..., 0] - E)
+            B = (np.einsum("krd,kd->kr", J0, ev.X[a, ks]) + np.einsum("krd,kd->kr", J1, ev.X[a, ks + 1]) - E)
             keys = self.L.keys[a]
             for i, k in enumerate(ks):
                 k = int(k)

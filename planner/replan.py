@@ -571,7 +571,8 @@ class IncrementalPlanner:
         Pc, Pe = check_positions(X[:, k_s:], self._coef)              # the remaining horizon only
         # the boxes within reach of the remaining check points' bounding box: a scan changes tiles all round the
         # team, most of them far from its plan
-        lo, hi = Pc[..., :2].min(axis=(0, 1, 2)) - self._reach, Pc[..., :2].max(axis=(0, 1, 2)) + self._reach
+        lo = np.minimum(Pc[..., :2].min(axis=(0, 1, 2)), Pe[:, :2].min(axis=0)) - self._reach  # t_N is checked too
+        hi = np.maximum(Pc[..., :2].max(axis=(0, 1, 2)), Pe[:, :2].max(axis=0)) + self._reach
         boxes = boxes[(boxes[:, 0] <= hi[0]) & (boxes[:, 2] >= lo[0]) & (boxes[:, 1] <= hi[1]) & (boxes[:, 3] >= lo[1])]
         if not len(boxes):
             return out

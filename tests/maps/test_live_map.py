@@ -112,6 +112,27 @@ def test_team_mates_are_excluded_but_box_is_not():
         lm.integrate_scan(POSE, ranges, *ARGS, t=0.0, exclude=(np.zeros((2, 2)), np.array([0.1, np.nan])))
 
 
+def test_an_excluded_return_leaves_the_cell_it_lands_in_as_it_was():
+    """A return inside an excluded circle (a team mate, a tracked person) is no hit, and the beam clears the cells
+    before it but not the one it lands in: a person standing against the face of an obstacle the map has observed
+    does not erase that face while the person's returns are excluded."""
+    lm = LiveMap.from_world(EMPTY, 0.05, decay_per_s=0.0)
+    ranges = scan(POSE, WITH_BOX, SPEC)
+    for i in range(5):
+        lm.integrate_scan(POSE, ranges, *ARGS, t=0.2 * i)
+    k = np.flatnonzero(np.isfinite(ranges))
+    a = POSE[2] + k * SPEC.angle_increment
+    hits = np.column_stack([POSE[0] + ranges[k] * np.cos(a), POSE[1] + ranges[k] * np.sin(a)])
+    cells = np.rint((hits - lm.origin) / lm.resolution).astype(int)
+    face = lm.log_odds[cells[:, 1], cells[:, 0]].copy()
+    assert (face > 0).all()
+    # the same returns, every one excluded (a disc round each)
+    lm.integrate_scan(POSE, ranges, *ARGS, t=1.0, exclude=(hits, np.full(len(hits), 0.02)))
+    np.testing.assert_array_equal(lm.log_odds[cells[:, 1], cells[:, 0]], face)
+    mid = np.rint(((0.5 * (hits + np.asarray(POSE[:2]))) - lm.origin) / lm.resolution).astype(int)
+    assert (lm.log_odds[mid[:, 1], mid[:, 0]] < 0).all()  # the beams still clear on their way
+
+
 # --------------------------------------------------------------------------- REP 117 ranges
 def _one_beam(r, *, rmin=0.12, rmax=2.0, pose=(1.0, 1.0, 0.0), shape=(40, 80)):
     lm = LiveMap(np.zeros(shape, bool), 0.05, (0.0, 0.0), decay_per_s=0.0)

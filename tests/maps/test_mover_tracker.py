@@ -287,3 +287,21 @@ def test_a_mover_that_stops_is_mapped_again():
     assert w.exclusion(t) is None and w.predicted == ()
     occ = live.occupied()[np.hypot(*(_cells(live) - person.position(t)[:, None, None])) < 0.4]
     assert int(occ.sum()) > 0
+
+
+def test_a_late_scan_is_excluded_where_the_mover_was_then():
+    """exclusion(t) of a scan older than the last update puts the disc where the mover was at t (constant velocity
+    back from the prediction, up to max_late_s), not where it is now; later than that, not further back."""
+    live, w, person = _person_walk(True)
+    (p,) = w.predicted
+    t_last = p.t0  # plan clock = scan clock here
+    for back in (0.0, 0.2, 0.4):
+        c, r = w.exclusion(t_last - back)
+        np.testing.assert_allclose(c[0], p.centre - p.velocity * back, atol=1e-12)
+        assert np.hypot(*(c[0] - person.position(t_last - back))) < 0.1  # where the person was (tracker estimate)
+        assert r[0] == pytest.approx(p.radius + 0.5 * w.tracker.params.cluster_m)
+    late = w.tracker.params.max_late_s
+    np.testing.assert_allclose(w.exclusion(t_last - 5.0)[0][0], p.centre - p.velocity * late, atol=1e-12)
+    c, r = w.exclusion(t_last + 1.0)  # ahead: the prediction, its radius grown
+    np.testing.assert_allclose(c[0], p.centre + p.velocity, atol=1e-12)
+    assert r[0] == pytest.approx(p.radius + p.growth + 0.5 * w.tracker.params.cluster_m)

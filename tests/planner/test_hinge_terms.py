@@ -45,6 +45,7 @@ def test_evaluation_equals_the_obstacle_factor_rows():
     cheap = terms.evaluate(X, sdf, jac=False)
     np.testing.assert_array_equal(cheap.e, ev.e)
     assert cheap.cost() == ev.cost() > 0
+    assert cheap.J0 is None and cheap.J1 is None  # errors only: no Jacobians
 
 
 def test_linear_factor_is_the_first_order_model_of_the_hinge():

@@ -284,3 +284,44 @@ def test_the_graph_started_anew_keeps_the_formations_per_support_displacements_a
     (e,) = ip.problem.formation
     np.testing.assert_array_equal(e.delta, delta[k:])
     np.testing.assert_array_equal(e.weight, weight[k:])
+
+
+def test_affected_intervals_are_the_intervals_within_reach_of_a_changed_box(open_plan):
+    """_affected_intervals (the hinges a map change forces to relinearise) against its definition: an interval from
+    the switch on is affected when one of its check points — the last interval's also the end point t_N — comes
+    within reach of a changed box.  Random boxes, plans and switches, and a box within reach of t_N only (the
+    remaining check points' bounding box alone would cull it)."""
+    from planner.graph import check_positions
+    from planner.replan import _box_distance
+
+    prob, r = open_plan
+    ip = IncrementalPlanner(prob, r)
+    A, N = ip.layout.n_agents, ip.layout.n_support - 1
+
+    def reference(X, k_s, boxes):
+        Pc, Pe = check_positions(X, ip._coef)
+        d = np.array([[min(_box_distance(Pc[a, k, :, :2], boxes).min(),
+                           _box_distance(Pe[a:a + 1, :2], boxes)[0] if k == N - 1 else np.inf)
+                       for k in range(N)] for a in range(A)])
+        out = d <= ip._reach
+        out[:, :k_s] = False
+        return out
+
+    rng = np.random.default_rng(7)
+    for trial in range(300):
+        X = ip.states + (rng.normal(0.0, 0.5, ip.states.shape) if trial % 2 else 0.0)
+        k_s = N - 1 if trial % 5 == 0 else int(rng.integers(0, N))
+        c = rng.uniform([-1.0, -1.0], [11.0, 7.0], (int(rng.integers(1, 6)), 2))
+        s = rng.uniform(0.05, 1.0, c.shape)
+        boxes = np.concatenate([c - s / 2, c + s / 2], axis=1)
+        np.testing.assert_array_equal(ip._affected_intervals(X, k_s, boxes), reference(X, k_s, boxes))
+    # a box just within reach of the end point, beyond the check points' reach: the end velocity carries t_N away
+    X = ip.states.copy()
+    X[:, -1, 2:] = [0.5, 0.0]
+    Pc, Pe = check_positions(X[:, N - 1:], ip._coef)
+    x_end = float(Pe[:, 0].max())
+    assert x_end > float(Pc[..., 0].max())
+    box = np.array([[x_end + ip._reach - 1e-3, 0.0, x_end + ip._reach + 0.5, 6.0]])
+    got = ip._affected_intervals(X, N - 1, box)
+    np.testing.assert_array_equal(got, reference(X, N - 1, box))
+    assert got[:, -1].any()
