@@ -199,15 +199,16 @@ class SequenceReplanner:
             if lg.t_end > t_from:
                 yield from lg.planned.items()
 
-    def off_tube(self, observations, tube_m: float) -> dict:
+    def off_tube(self, observations, tube_m: float, *, lead_s: float = 0.0) -> dict:
         """{agent id: (position (2,), planned velocity (2,))} of the observed agents farther than ``tube_m`` [m] from
         where the plan has them (the replan trigger "a team member left a tube around its plan").  ``observations``:
         ``(agent id, plan time, (x, y))``; only agents planned in the leg running at that time count (a follower
-        does not drive its derived piece); none after the plan's end (a replan from there has nothing to change:
-        what is left between the agent and its goal is the tracker's)."""
+        does not drive its derived piece); none once a replan switching ``lead_s`` [s] later would switch at or
+        after the plan's end (it has nothing to change: what is left between the agent and its goal is the
+        tracker's)."""
         out = {}
         for a, t, xy in observations:
-            if t >= self.legs[-1].t_end:
+            if t + float(lead_s) >= self.legs[-1].t_end:
                 continue
             lg = self.legs[self.leg_at(t)]
             tr = lg.planned.get(a)

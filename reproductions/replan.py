@@ -189,7 +189,8 @@ class ReplanningLeaders(PlannedLeadersFormation):
         """{agent: (position, planned velocity)} of the hook's leaders off their tube now (none after the plan)."""
         if t >= self.end_time:  # the plan has ended: nothing left to replan
             return {}
-        return self.planner.off_tube(((self.ids[int(i)], t, X[int(i)]) for i in self.leaders), self.params.tube_m)
+        return self.planner.off_tube(((self.ids[int(i)], t, X[int(i)]) for i in self.leaders), self.params.tube_m,
+                                     lead_s=self.params.switch_lead_s)
 
     # ------------------------------------------------------------------ replanning
     def _replan(self, t: float, w0: float, why: str, X) -> None:

@@ -304,7 +304,8 @@ class TeamReplanner:
     def _off_tube(self, scans, tp: float) -> dict | None:
         """{agent: [x, y, vx, vy]} switch states of the leaders whose scan pose is off their tube (where they are,
         the plan's velocity), None when none is."""
-        off = self.planner.off_tube(((s.agent, self.plan_time(s.t), (s.x, s.y)) for s in scans), self.settings.tube_m)
+        off = self.planner.off_tube(((s.agent, self.plan_time(s.t), (s.x, s.y)) for s in scans), self.settings.tube_m,
+                                    lead_s=self.settings.switch_lead_s)
         return {a: np.concatenate([p, v]) for a, (p, v) in off.items()} or None
 
     def _replan(self, tp: float, w0: float, why: str, states, t_hit: float | None = None) -> dict:

@@ -241,6 +241,9 @@ def test_off_tube_names_the_leaders_away_from_their_plan_only(two_legs):
     goal = np.asarray(tr["L1"].sample(t_end)[0])[:2]
     assert set(sr.off_tube([("L1", t_end - 0.5, goal + [1.0, 0.0])], 0.35)) == {"L1"}
     assert sr.off_tube([("L1", t_end, goal + [1.0, 0.0]), ("L1", t_end + 5.0, goal + [1.0, 0.0])], 0.35) == {}
+    # nor when a replan switching lead_s later would switch at or after the end
+    assert sr.off_tube([("L1", t_end - 0.5, goal + [1.0, 0.0])], 0.35, lead_s=0.5) == {}
+    assert set(sr.off_tube([("L1", t_end - 0.6, goal + [1.0, 0.0])], 0.35, lead_s=0.5)) == {"L1"}
 
 
 def test_a_later_leg_close_to_what_its_map_already_had_is_not_replanned(two_legs):
