@@ -110,8 +110,10 @@ def _file_keys_known(sc, section: str, overrides: Mapping | None, known, parse) 
 
 def plans_leaders(scenario) -> bool:
     """The scenario asks for planned leaders (``tvf sim --formation auto``, the trackers' ``auto`` formation, the
-    e2e suite): it has a ``planner`` section, team goals and no formation set."""
-    return bool("planner" in scenario.parameters and scenario.goals and not scenario.formation_set)
+    e2e suite): it has a ``planner`` section or obstacles its map lacks (``Scenario.discovers``: they are the
+    replanner's, docs/replanning.md), team goals and no formation set."""
+    return bool(("planner" in scenario.parameters or scenario.discovers) and scenario.goals
+                and not scenario.formation_set)
 
 
 def planner_where(scenario, options: Mapping | None = None) -> str:

@@ -628,7 +628,8 @@ def gpmp2_planner(job: PlanJob) -> dict:
 
 def _trackers_supervise(sc) -> bool:
     """The trackers run a supervised formation for ``sc`` (their ``auto`` formation, server.tracker.team.formation_kind):
-    a formation with a set or team goals and ``topology: auto``, and no planner section."""
+    a formation with a set or team goals and ``topology: auto``, and neither a planner section nor obstacles the map
+    lacks (:func:`server.compose.plans_leaders`)."""
     from controllers.formation_loop import wants_formation_hook
 
     from .compose import plans_leaders

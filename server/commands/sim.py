@@ -53,7 +53,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--avoid-variant", choices=("lidar", "obstacle"), default="lidar",
                    help="APF input: simulated LiDAR scans (default) or the map's known obstacles")
     p.add_argument("--formation", choices=("auto", "off", "supervised", "planned"), default="auto",
-                   help="time-varying formation logic: auto = planned for scenarios with a planner section and a "
+                   help="time-varying formation logic: auto = planned for scenarios with a planner section "
+                        "(or obstacles the map lacks: world.unmapped / world.moving, replanned) and a "
                         "formation with goals, supervised for a formation set or a formation with goals and "
                         "topology auto, else off")
     p.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",

@@ -169,7 +169,8 @@ class TrackerConfig:
     """[s] keep trying to reach the router this long at start."""
     formation: str = "auto"
     """Time-varying formation logic (as ``tvf sim --formation``): ``auto`` (supervised for a formation set or a
-    formation with goals and ``topology: auto`` without a planner section, else planned), ``supervised`` (the
+    formation with goals and ``topology: auto`` without a planner section or obstacles the map lacks, else
+    planned), ``supervised`` (the
     formation supervisor replica of :mod:`server.tracker.team`: leaders, gap shaping from the team's merged LiDAR
     scans, ζ, quadrotor height), ``planned`` (followers shaped by the planned leader spacing,
     :class:`~server.tracker.formation.ShapeTransform`) or ``off`` (static slot offsets)."""

@@ -121,8 +121,9 @@ def _legs_rank(m: TeamLegs) -> tuple:
 
 def formation_kind(scenario, requested: str = "auto") -> str:
     """``supervised`` | ``planned`` | ``off`` for a scenario, as ``tvf sim --formation auto`` decides:
-    supervised for a formation set or a formation with goals and ``topology: auto`` (no planner section),
-    planned for a scenario with a planner section, goals and no set (and for everything else with a formation)."""
+    supervised for a formation set or a formation with goals and ``topology: auto`` (no planner section and no
+    obstacles the map lacks), planned for a scenario with a planner section or obstacles the map lacks
+    (:func:`server.compose.plans_leaders`), goals and no set (and for everything else with a formation)."""
     if requested not in ("auto", "supervised", "planned", "off"):
         raise ValueError(f"formation must be auto, supervised, planned or off, got {requested!r}")
     if requested != "auto":

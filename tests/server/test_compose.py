@@ -254,10 +254,37 @@ def test_plans_leaders_is_the_expression_the_users_had():
     seen = set()
     for name in list_scenarios():
         sc = load_scenario(name)
-        old = bool("planner" in sc.parameters and sc.goals and not sc.formation_set)
+        old = bool(("planner" in sc.parameters or sc.discovers) and sc.goals and not sc.formation_set)
         assert plans_leaders(sc) is old is compose(sc).plans_leaders, name
         seen.add(old)
     assert seen == {True, False}  # the bundled set has both kinds
+
+
+def test_a_scenario_with_obstacles_its_map_lacks_plans_its_leaders(tmp_path):
+    """A formation with team goals and obstacles the map lacks (world.unmapped) but no planner section: its leaders
+    are planned (and replanned as the LiDAR sees the obstacles) — tvf sim's auto formation and the trackers'
+    agree; without the unmapped obstacle the same file keeps the supervised formation."""
+    import yaml
+
+    from server.compose import plans_leaders
+
+    doc = {"schema": "tvf.scenario/1", "name": "unmapped_no_planner",
+           "world": {"bounds": [0, 0, 10, 6], "resolution": 0.05,
+                     "unmapped": [{"type": "rectangle", "center": [5.5, 3.5], "size": [0.5, 0.5]}]},
+           "team": [{"id": f"r{i}", "type": "burger", "start": [1.0 - (i // 2), 3.5 - (i % 2), 0.0]}
+                    for i in range(4)],
+           "goals": [[8.5, 3.0]],
+           "formation": {"name": "square", "offsets": {"r0": [0.5, 0.5], "r1": [0.5, -0.5], "r2": [-0.5, 0.5],
+                                                     "r3": [-0.5, -0.5]}},
+           "topology": "auto"}
+    path = tmp_path / "u.yaml"
+    path.write_text(yaml.safe_dump(doc))
+    sc = load_scenario(str(path))
+    assert sc.discovers and "planner" not in sc.parameters
+    assert plans_leaders(sc) and compose(sc).plans_leaders
+    del doc["world"]["unmapped"]
+    path.write_text(yaml.safe_dump(doc))
+    assert not plans_leaders(load_scenario(str(path)))
 
 
 def test_roles_part_and_the_role_manager_read_one_distance_scale():
