@@ -47,6 +47,7 @@ from .graph import (_spheres, auto_pair_group, build_graph, check_positions, for
                     interval_separation_factors, make_layout, pair_window_distances, windows)
 from .hinge_terms import HingeTerms
 from .factors.priors import state_prior_rows
+from .factors.separation import separation_error
 from .planner import PlanProblem, PlanResult, PlanStatus, _adaptive_check_inter, checked_movers, dense_check, plan
 from .trajectory import Trajectory
 
@@ -226,6 +227,19 @@ def _switch_index(times: np.ndarray, t_switch: float) -> int:
     return int(np.searchsorted(times, float(t_switch) - 1e-9))
 
 
+def _handed_rows(cur: list):
+    """A ``CustomFactor`` error function returning the rows in ``cur[0]`` — ``(e, [J, ...])``, computed beforehand
+    for the states it is linearised at — whatever the ``Values`` (only :meth:`IncrementalPlanner._relinearise_separation`
+    calls it, right after setting them)."""
+    def fn(this, values, H):
+        e, Js = cur[0]
+        if H is not None:
+            for i, J in enumerate(Js):
+                H[i] = J
+        return e
+    return fn
+
+
 def _switch_support_time(times: np.ndarray, t_switch: float) -> float:
     """[s] the first support time at or after ``t_switch``; the last one when the plan ends before."""
     return float(times[min(_switch_index(times, t_switch), len(times) - 1)])
@@ -350,7 +364,10 @@ class IncrementalPlanner:
         g, tags = gtsam.NonlinearFactorGraph(), []
         self._fixed: dict = {}
         pos = {int(k): (a, i) for a, row in enumerate(L.keys) for i, k in enumerate(row)}
-        self._sep = []  # [factor, its (a, k) states (n, 2), iSAM2 index or -1, states it was linearised at]
+        # [factor, its (a, k) states (4, 2), iSAM2 index or -1, states it was linearised at, the pair's radius sum
+        #  (then the factor that hands GTSAM its rows, made on first use)]
+        self._sep = []
+        self._sep_rows = [None]  # the rows _relinearise_separation hands GTSAM, one factor at a time
         self._pairs, self._rsum, self._cull_margin = built.pairs, built.radius_sum, built.cull_margin
         for i, tag in enumerate(built.tags):
             if tag[0] in ("obstacle", "velocity_limit"):
@@ -358,7 +375,7 @@ class IncrementalPlanner:
             f = built.graph.at(i)
             self._fixed.setdefault(tag, []).append(f)
             if tag[0] == "separation":
-                self._sep.append([f, np.array([pos[int(k)] for k in f.keys()]), -1, None])
+                self._sep.append([f, np.array([pos[int(k)] for k in f.keys()]), -1, None, float(self._rsum[tag[1]])])
                 continue
             g.add(f)
             tags.append(tag)
@@ -392,23 +409,48 @@ class IncrementalPlanner:
 
     def _relinearise_separation(self, X: np.ndarray):
         """Linear factors for the separation hinges whose states moved more than the threshold since they were
-        linearised: ``(graph, slots, indices to remove)``.  GTSAM linearises each Python factor at a Python-owned
-        ``Values`` of its own four states (no copies of the whole estimate)."""
+        linearised: ``(graph, slots, indices to remove)``.  Which moved, and their errors and Jacobians, in one
+        numpy pass (:func:`planner.factors.separation.separation_error`, the factors' own function); GTSAM turns
+        each into its whitened four-key factor at a Python-owned ``Values`` of its own four states through a
+        factor that hands it the rows computed here (its Python API has no four-key ``JacobianFactor``)."""
         g, slots, remove = gtsam.NonlinearFactorGraph(), [], []
-        for j, item in enumerate(self._sep):
-            f, ak, fidx, lin = item
-            S = X[ak[:, 0], ak[:, 1]]
-            if lin is not None and float(np.max(np.abs(S - lin))) <= self._threshold:
-                continue
+        sep = self._separation_cost()
+        if sep is None:
+            return g, slots, remove
+        ak, rsum, last = sep
+        S = X[ak[..., 0], ak[..., 1]]                                          # (n, 4, D)
+        lin = np.stack([np.full(S.shape[1:], np.nan) if it[3] is None else it[3] for it in self._sep])
+        moved = np.flatnonzero(~(np.abs(S - lin).max(axis=(1, 2)) <= self._threshold))  # NaN: never linearised
+        if not len(moved):
+            return g, slots, remove
+        L, p = self.layout, self.params
+        T = int(L.check_start[1] - L.check_start[0])
+        rows = {}
+        for m, coef in ((~last, L.coef[:T]), (last, L.coef[int(L.check_start[-2]):])):
+            j = moved[m[moved]]
+            if len(j):
+                e, Js = separation_error(S[j, 0, None], S[j, 1, None], S[j, 2, None], S[j, 3, None], coef,
+                                         rsum[j, None], p.separation_epsilon)
+                for i, jj in enumerate(j):
+                    rows[int(jj)] = (e[i], [J[i] for J in Js])
+        cur = self._sep_rows
+        for j in moved:
+            j = int(j)
+            item = self._sep[j]
+            f, fidx = item[0], item[2]
+            if len(item) < 6:  # the factor that hands GTSAM this item's rows
+                item.append(gtsam.CustomFactor(f.noiseModel(), f.keys(), _handed_rows(cur)))
             v = gtsam.Values()
-            for key, x in zip(f.keys(), S):
+            for key, x in zip(f.keys(), S[j]):
                 v.insert(int(key), x)
             if fidx >= 0:
                 remove.append(fidx)
                 item[2] = -1
-            item[3] = S
-            g.add(gtsam.LinearContainerFactor(f.linearize(v), v))
+            item[3] = S[j]
+            cur[0] = rows[j]
+            g.add(gtsam.LinearContainerFactor(item[5].linearize(v), v))
             slots.append(j)
+        cur[0] = None
         return g, slots, remove
 
     def _placed_separation(self, slots, indices) -> None:
@@ -432,12 +474,15 @@ class IncrementalPlanner:
         r = Am @ x - bm
         c = 0.5 * float(r @ r) + self._prior_sum(x)
         if sep is not None:
-            graph, used = sep
-            v = gtsam.Values()
-            keys = self.layout.keys
-            for a, k in used:
-                v.insert(int(keys[a, k]), X[a, k])
-            c += float(graph.error(v))
+            ak, rsum, last = sep
+            S = X[ak[..., 0], ak[..., 1]]                                  # (n, 4, D): x_a,k, x_a,k+1, x_b,k, x_b,k+1
+            L, p = self.layout, self.params
+            T = int(L.check_start[1] - L.check_start[0])
+            for m, coef in ((~last, L.coef[:T]), (last, L.coef[int(L.check_start[-2]):])):  # t_N: one row more
+                if m.any():
+                    e, _ = separation_error(S[m, 0, None], S[m, 1, None], S[m, 2, None], S[m, 3, None], coef,
+                                            rsum[m, None], p.separation_epsilon, jac=False)
+                    c += 0.5 * float(np.sum(e * e)) / p.sigma_separation ** 2
         return c
 
     def _past_cost(self, X: np.ndarray, k_s: int) -> float:
@@ -459,15 +504,14 @@ class IncrementalPlanner:
         return 0.5 * float(r @ r) + self._prior_sum(x, k_s)
 
     def _separation_cost(self):
-        """``(graph, (a, k) states)`` of the separation hinges for :meth:`_fixed_cost` (GTSAM evaluates them at a
-        ``Values`` of their own states only: an insert costs ~2 µs, the whole team's would be most of the call), or
-        None when there are none."""
+        """``(states (n, 4, 2) as (a, k), radius sums (n,), last interval (n,))`` of the separation hinges, for
+        :meth:`_fixed_cost` to evaluate in one numpy pass (:func:`planner.factors.separation.separation_error`, the
+        factors' own function: GTSAM calling each factor back into Python cost ~50 µs a factor, most of a close
+        formation's replan), or None when there are none."""
         if not self._sep:
             return None
-        g = gtsam.NonlinearFactorGraph()
-        for item in self._sep:
-            g.add(item[0])
-        return g, sorted({(int(a), int(k)) for item in self._sep for a, k in item[1]})
+        ak = np.stack([item[1] for item in self._sep]).astype(np.int64)
+        return ak, np.array([item[4] for item in self._sep]), ak[:, 0, 1] == self.layout.n_support - 2
 
     def _prior_sum(self, x: np.ndarray, k_max: int | None = None) -> float:
         """½ Σ of the priors' squared whitened rows at the state vector ``x`` (only those on supports ≤ ``k_max``,
@@ -1118,7 +1162,8 @@ class IncrementalPlanner:
                 fs = interval_separation_factors(L, a, b, k0, k1, float(self._rsum[q]), p.separation_epsilon, noise)
                 self._fixed[("separation", int(q), int(w))] = fs
                 for k, f in zip(range(k0, k1), fs):
-                    self._sep.append([f, np.array([[a, k], [a, k + 1], [b, k], [b, k + 1]]), -1, None])
+                    self._sep.append([f, np.array([[a, k], [a, k + 1], [b, k], [b, k + 1]]), -1, None,
+                                      float(self._rsum[q])])
         vals = gtsam.Values()
         for a in range(A):
             for k in range(N1, N1n):

@@ -241,3 +241,37 @@ def test_a_batch_fallback_that_fails_its_check_keeps_the_plan(gap_plan, monkeypa
     kept = ip.trajectories()
     for ag in before:
         np.testing.assert_array_equal(kept[ag].states, before[ag].states)
+
+
+def test_a_close_pairs_separation_hinges_are_the_factors_own_in_one_pass():
+    """Two leaders 0.35 m apart (every separation window within reach): the line search's separation cost, computed
+    in one numpy pass, is GTSAM's error of the separation factors (1e-9 relative, the same rows summed in another
+    order), and the linear factors relinearised in one pass are the factors' own linearisations — the same
+    whitened A and b (1e-12) — at the plan and at a perturbed estimate."""
+    prob = two_leaders(World(bounds=(0, 0, 10, 6)).sdf(0.05), PlannerParams(), spacing=0.35)
+    r = plan(prob)
+    assert r.succeeded
+    ip = IncrementalPlanner(prob, r)
+    assert len(ip._sep) > 20
+    rng = np.random.default_rng(3)
+    keys = ip.layout.keys
+    for X in (ip.states, ip.states + rng.normal(scale=0.05, size=ip.states.shape)):
+        v = gtsam.Values()
+        for a in range(X.shape[0]):
+            for k in range(X.shape[1]):
+                v.insert(int(keys[a, k]), X[a, k])
+        g = gtsam.NonlinearFactorGraph()
+        for fs in ip._fixed.values():
+            for f in fs:
+                g.add(f)
+        assert ip._fixed_cost(X) == pytest.approx(g.error(v), rel=1e-9)
+        for it in ip._sep:
+            it[3] = None  # every hinge relinearised
+        lg, slots, _ = ip._relinearise_separation(X)
+        assert slots == list(range(len(ip._sep)))
+        for i, j in enumerate(slots):
+            f = ip._sep[j][0]
+            own = f.linearize(v).jacobian()
+            got = lg.at(i).linearize(v).jacobian()
+            np.testing.assert_allclose(got[0], own[0], rtol=0, atol=1e-12)
+            np.testing.assert_allclose(got[1], own[1], rtol=0, atol=1e-12)
