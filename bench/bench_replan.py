@@ -1,7 +1,8 @@
 """Incremental (iSAM2) vs batch replanning of a 2-leader plan when the map changes (planner.replan, issue 16).
 
-Cases: a 0.6 m box dropped on one leader's straight route (incremental), and the planned gap of a wall closed
-with another one opened (the incremental solution stays in collision: batch fallback with the route search).
+Cases: a 0.6 m box dropped on one leader's straight route (incremental), the planned gap of a wall closed
+with another one opened (the old route is blocked: rerouted), and a box on the route of two leaders 0.35 m apart
+(every separation hinge within reach: the separation terms' share of a replan).
 Batch = ``planner.plan`` from the same switch states on the new map (what the fallback runs), in the same run.
 """
 from __future__ import annotations
@@ -36,6 +37,9 @@ def _cases():
                                                      Rectangle(center=[4.0, 0.1], size=[0.4, 0.2]))).sdf(0.05)
     yield "box on the route", _two_leaders(open_sdf), box, [[5.7, 3.4, 6.3, 4.0]], 0.25
     yield "gap closed, another open", _two_leaders(gap, 0.6), closed, None, 0.15
+    # leaders 0.35 m apart: every separation window within reach (49 separation hinges)
+    close = World(bounds=(0, 0, 10, 6), primitives=(Rectangle(center=[6.0, 3.45], size=[0.5, 0.5]),)).sdf(0.05)
+    yield "close pair (0.35 m apart), box on the route", _two_leaders(open_sdf, 0.35), close, [[5.75, 3.2, 6.25, 3.7]], 0.25
 
 
 def closed_loop() -> str:
