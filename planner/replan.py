@@ -364,10 +364,9 @@ class IncrementalPlanner:
         g, tags = gtsam.NonlinearFactorGraph(), []
         self._fixed: dict = {}
         pos = {int(k): (a, i) for a, row in enumerate(L.keys) for i, k in enumerate(row)}
-        # [factor, its (a, k) states (4, 2), iSAM2 index or -1, states it was linearised at, the pair's radius sum
-        #  (then the factor that hands GTSAM its rows, made on first use)]
-        self._sep = []
+        self._sep = []  # _sep_item's
         self._sep_rows = [None]  # the rows _relinearise_separation hands GTSAM, one factor at a time
+        self._sep_arrays = None  # _separation_cost's arrays, and the list they are of
         self._pairs, self._rsum, self._cull_margin = built.pairs, built.radius_sum, built.cull_margin
         for i, tag in enumerate(built.tags):
             if tag[0] in ("obstacle", "velocity_limit"):
@@ -375,7 +374,7 @@ class IncrementalPlanner:
             f = built.graph.at(i)
             self._fixed.setdefault(tag, []).append(f)
             if tag[0] == "separation":
-                self._sep.append([f, np.array([pos[int(k)] for k in f.keys()]), -1, None, float(self._rsum[tag[1]])])
+                self._sep.append(self._sep_item(f, np.array([pos[int(k)] for k in f.keys()]), self._rsum[tag[1]]))
                 continue
             g.add(f)
             tags.append(tag)
@@ -417,29 +416,20 @@ class IncrementalPlanner:
         sep = self._separation_cost()
         if sep is None:
             return g, slots, remove
-        ak, rsum, last = sep
-        S = X[ak[..., 0], ak[..., 1]]                                          # (n, 4, D)
+        S = X[sep[0][..., 0], sep[0][..., 1]]                                  # (n, 4, D)
         lin = np.stack([np.full(S.shape[1:], np.nan) if it[3] is None else it[3] for it in self._sep])
         moved = np.flatnonzero(~(np.abs(S - lin).max(axis=(1, 2)) <= self._threshold))  # NaN: never linearised
         if not len(moved):
             return g, slots, remove
-        L, p = self.layout, self.params
-        T = int(L.check_start[1] - L.check_start[0])
         rows = {}
-        for m, coef in ((~last, L.coef[:T]), (last, L.coef[int(L.check_start[-2]):])):
-            j = moved[m[moved]]
-            if len(j):
-                e, Js = separation_error(S[j, 0, None], S[j, 1, None], S[j, 2, None], S[j, 3, None], coef,
-                                         rsum[j, None], p.separation_epsilon)
-                for i, jj in enumerate(j):
-                    rows[int(jj)] = (e[i], [J[i] for J in Js])
+        for j, e, Js in self._separation_errors(S, sep, moved, jac=True):
+            for i, jj in enumerate(j):
+                rows[int(jj)] = (e[i], [J[i] for J in Js])
         cur = self._sep_rows
         for j in moved:
             j = int(j)
             item = self._sep[j]
             f, fidx = item[0], item[2]
-            if len(item) < 6:  # the factor that hands GTSAM this item's rows
-                item.append(gtsam.CustomFactor(f.noiseModel(), f.keys(), _handed_rows(cur)))
             v = gtsam.Values()
             for key, x in zip(f.keys(), S[j]):
                 v.insert(int(key), x)
@@ -474,15 +464,9 @@ class IncrementalPlanner:
         r = Am @ x - bm
         c = 0.5 * float(r @ r) + self._prior_sum(x)
         if sep is not None:
-            ak, rsum, last = sep
-            S = X[ak[..., 0], ak[..., 1]]                                  # (n, 4, D): x_a,k, x_a,k+1, x_b,k, x_b,k+1
-            L, p = self.layout, self.params
-            T = int(L.check_start[1] - L.check_start[0])
-            for m, coef in ((~last, L.coef[:T]), (last, L.coef[int(L.check_start[-2]):])):  # t_N: one row more
-                if m.any():
-                    e, _ = separation_error(S[m, 0, None], S[m, 1, None], S[m, 2, None], S[m, 3, None], coef,
-                                            rsum[m, None], p.separation_epsilon, jac=False)
-                    c += 0.5 * float(np.sum(e * e)) / p.sigma_separation ** 2
+            S = X[sep[0][..., 0], sep[0][..., 1]]                          # (n, 4, D): x_a,k, x_a,k+1, x_b,k, x_b,k+1
+            for _, e, _ in self._separation_errors(S, sep, np.arange(len(S)), jac=False):
+                c += 0.5 * float(np.sum(e * e)) / self.params.sigma_separation ** 2
         return c
 
     def _past_cost(self, X: np.ndarray, k_s: int) -> float:
@@ -505,13 +489,37 @@ class IncrementalPlanner:
 
     def _separation_cost(self):
         """``(states (n, 4, 2) as (a, k), radius sums (n,), last interval (n,))`` of the separation hinges, for
-        :meth:`_fixed_cost` to evaluate in one numpy pass (:func:`planner.factors.separation.separation_error`, the
-        factors' own function: GTSAM calling each factor back into Python cost ~50 µs a factor, most of a close
-        formation's replan), or None when there are none."""
+        :meth:`_fixed_cost` and :meth:`_relinearise_separation` to evaluate in one numpy pass
+        (:meth:`_separation_errors`: GTSAM calling each factor back into Python cost ~50 µs a factor, most of a
+        close formation's replan), or None when there are none.  Made once per list of hinges (a graph's, a
+        grown graph's)."""
         if not self._sep:
             return None
-        ak = np.stack([item[1] for item in self._sep]).astype(np.int64)
-        return ak, np.array([item[4] for item in self._sep]), ak[:, 0, 1] == self.layout.n_support - 2
+        made = self._sep_arrays
+        if made is None or made[0] is not self._sep or len(made[1][0]) != len(self._sep):
+            ak = np.stack([item[1] for item in self._sep]).astype(np.int64)
+            self._sep_arrays = (self._sep, (ak, np.array([item[4] for item in self._sep]),
+                                            ak[:, 0, 1] == self.layout.n_support - 2))
+        return self._sep_arrays[1]
+
+    def _separation_errors(self, S: np.ndarray, sep, j: np.ndarray, *, jac: bool):
+        """``(indices, errors, Jacobians)`` of the separation hinges ``j`` at their states ``S`` (n, 4, D), per kind
+        of interval — the last one checks t_N too, one row more
+        (:func:`planner.factors.separation.separation_error`, the factors' own function; unwhitened)."""
+        _, rsum, last = sep
+        L = self.layout
+        T = int(L.check_start[1] - L.check_start[0])
+        for m, coef in ((~last, L.coef[:T]), (last, L.coef[int(L.check_start[-2]):])):
+            jj = j[m[j]]
+            if len(jj):
+                e, Js = separation_error(S[jj, 0, None], S[jj, 1, None], S[jj, 2, None], S[jj, 3, None], coef,
+                                         rsum[jj, None], self.params.separation_epsilon, jac=jac)
+                yield jj, e, Js
+
+    def _sep_item(self, f, ak: np.ndarray, rsum: float) -> list:
+        """A separation hinge's bookkeeping: ``[its factor, its (a, k) states (4, 2), iSAM2 index or -1, the states
+        it was linearised at (None: never), the pair's radius sum, the factor that hands GTSAM its rows]``."""
+        return [f, ak, -1, None, float(rsum), gtsam.CustomFactor(f.noiseModel(), f.keys(), _handed_rows(self._sep_rows))]
 
     def _prior_sum(self, x: np.ndarray, k_max: int | None = None) -> float:
         """½ Σ of the priors' squared whitened rows at the state vector ``x`` (only those on supports ≤ ``k_max``,
@@ -1162,8 +1170,8 @@ class IncrementalPlanner:
                 fs = interval_separation_factors(L, a, b, k0, k1, float(self._rsum[q]), p.separation_epsilon, noise)
                 self._fixed[("separation", int(q), int(w))] = fs
                 for k, f in zip(range(k0, k1), fs):
-                    self._sep.append([f, np.array([[a, k], [a, k + 1], [b, k], [b, k + 1]]), -1, None,
-                                      float(self._rsum[q])])
+                    self._sep.append(self._sep_item(f, np.array([[a, k], [a, k + 1], [b, k], [b, k + 1]]),
+                                                    self._rsum[q]))
         vals = gtsam.Values()
         for a in range(A):
             for k in range(N1, N1n):

@@ -187,8 +187,6 @@ class ReplanningLeaders(PlannedLeadersFormation):
 
     def _off_tube(self, t: float, X: np.ndarray) -> dict:
         """{agent: (position, planned velocity)} of the hook's leaders off their tube now (none after the plan)."""
-        if t >= self.end_time:  # the plan has ended: nothing left to replan
-            return {}
         return self.planner.off_tube(((self.ids[int(i)], t, X[int(i)]) for i in self.leaders), self.params.tube_m,
                                      lead_s=self.params.switch_lead_s)
 

@@ -123,8 +123,7 @@ def clearance_and_separation(smp, radius: float, sdf, peers, movers=None) -> tup
     flies above them), or None."""
     import numpy as np
 
-    at = getattr(sdf, "distance_at", None)
-    clr = (at(smp.x, smp.y) if at is not None else float(sdf.distance(np.array([[smp.x, smp.y]]))[0])) - radius
+    clr = sdf.distance_at(smp.x, smp.y) - radius
     if movers is not None and len(movers[1]) and not (smp.z is not None and smp.z > 0.3):
         c, r = movers
         clr = min(clr, float(np.min(np.hypot(c[:, 0] - smp.x, c[:, 1] - smp.y) - r)) - radius)

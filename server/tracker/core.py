@@ -291,6 +291,7 @@ class Tracker:
         self._next_scan = -math.inf
         self._followed_key = None
         self._trail_released = None  # the LeaderPath whose trail this follower left at the path's end
+        self._movers_at = None  # (time, the movers' discs then): _movers evaluates them once per step
         try:
             self.formation_kind = formation_kind(self.scenario, config.formation)
         except ValueError as exc:
@@ -659,7 +660,7 @@ class Tracker:
 
         t0 = self.formation.t0()
         tm = t - (t0 if t0 is not None else 0.0)
-        last = getattr(self, "_movers_at", None)
+        last = self._movers_at
         if last is None or last[0] != tm:  # one evaluation per step (the scan and the log's clearance ask alike)
             last = self._movers_at = (tm, discs_at(mv, tm))
         return last[1]
