@@ -122,9 +122,6 @@ class HingeTerms:
         self._zero_values = None  # gtsam.Values, made by _zero on first use
         self.relinearised = 0
         """Terms (re)linearised so far."""
-        self.fresh = 0
-        """Terms the last :meth:`relinearise` found active without a factor (newly touching an obstacle or
-        the speed limit): the solution is not settled while there are such."""
         self.movers: tuple = ()
         """:class:`maps.moving.PredictedDisc` obstacles (space-time: each check point against the discs at its own
         time), on the clock of :attr:`t0`."""
@@ -246,6 +243,17 @@ class HingeTerms:
             self._zero_values = zero_values(self.L.keys.reshape(-1), self.D)
         return self._zero_values
 
+    def fresh_at(self, ev: Evaluation, near: np.ndarray, *, k_from: int) -> int:
+        """How many terms are active at ``ev`` without a factor (newly touching an obstacle or the speed limit), of
+        those :meth:`relinearise` with these arguments would keep: a solution is not settled while there are such.
+        Known before (and without) making the factors."""
+        keep = near.copy()
+        keep[:, :k_from] = False
+        n = int((keep & ev.obstacle_active() & (self.o_idx < 0)).sum())
+        if ev.ev is not None:
+            n += int(((ev.ev[self.speed_agents, k_from:] > 0) & (self.v_idx[self.speed_agents, k_from:] < 0)).sum())
+        return n
+
     def relinearise(self, ev: Evaluation, near: np.ndarray, *, k_from: int, forced: np.ndarray | None = None):
         """Bring the factors up to date at ``ev``: returns ``(new graph, tags, indices to remove, obstacle factors
         made)``.  ``near`` (A, N): obstacle terms that should be in the graph (within reach of the map);
@@ -306,9 +314,6 @@ class HingeTerms:
             self.v_lin[~sp_keep] = np.nan
             self.relinearised += int(vrel.sum())
         self.relinearised += int(relin.sum())
-        self.fresh = int((keep & act & ~have).sum())
-        if ev.ev is not None:
-            self.fresh += int((sp_keep & vact & ~vhave).sum())
         g = linear_graph(rows, self._zero()) if rows else gtsam.NonlinearFactorGraph()
         return g, tags, remove, made
 

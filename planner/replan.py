@@ -276,12 +276,18 @@ class IncrementalPlanner:
 
     def prepare(self) -> bool:
         """Build the incremental graph of the plan a batch fallback made, if one is waiting; returns whether it did
-        (call it when idle: otherwise the next :meth:`replan` pays for it).  Also hands iSAM2 the factors the last
-        replan's final relinearisation made (:meth:`_iterate` stops without an update for them)."""
+        (call it when idle: otherwise the next :meth:`replan` pays for it).  Also linearises the hinges at the last
+        replan's solution and hands the factors to iSAM2 (:meth:`_iterate` stops as soon as it knows the solution is
+        settled: those factors are for the next replan, not this one's result)."""
         carry, self._carry = self._carry, None
         if carry is not None and self._pending is None:
-            g, htags, stags, remove = carry
-            idx = list(self.isam.update(g, gtsam.Values(), remove).getNewFactorsIndices())
+            ev, near, k_from, forced = carry
+            hg, htags, hrem, _ = self.terms.relinearise(ev, near, k_from=k_from, forced=forced)
+            sg, stags, srem = self._relinearise_separation(ev.X)
+            g = gtsam.NonlinearFactorGraph()
+            g.push_back(hg)
+            g.push_back(sg)
+            idx = list(self.isam.update(g, gtsam.Values(), hrem + srem).getNewFactorsIndices())
             self.terms.placed(htags, idx[:len(htags)])
             self._placed_separation(stags, idx[len(htags):])
         if self._pending is None:
@@ -393,7 +399,7 @@ class IncrementalPlanner:
         self.terms.placed(htags, idx[n:n + len(htags)])
         self._placed_separation(stags, idx[n + len(htags):])
         self._cost_graph = None
-        self._carry = None  # the last replan's final relinearisation, for prepare() to hand to iSAM2
+        self._carry = None  # the last replan's solution (evaluation, near, k_from, forced): prepare() linearises it
         # key -> its rank in the agent-major state vector (the order of X)
         self._key_index = {int(k): i for i, k in enumerate(L.keys.reshape(-1))}
         # per prior tag: its rows of the cost system (a replan replaces the switch priors only)
@@ -907,15 +913,12 @@ class IncrementalPlanner:
         while True:
             ev = ev0 if ev0 is not None else self.terms.evaluate(X, sdf, k_from=k_s)
             ev0 = None
-            hg, htags, hrem, made = self.terms.relinearise(ev, ev.clear <= self._near, k_from=k_s, forced=forced)
-            sg, stags, srem = self._relinearise_separation(X)
-            forced = None
-            replaced += made
+            near = ev.clear <= self._near
             depth.append(float(ev.clear[:, k_s:].min()))  # < 0: some body sphere inside an obstacle
             # settled: no term newly active, and the last step moved nothing or lowered the cost by less than
             # SETTLE_RELATIVE of it (the batch planner's relative tolerance when larger); terms relinearised
             # because they moved a little do not keep it going
-            settled = (updates and not self.terms.fresh
+            settled = (updates and not self.terms.fresh_at(ev, near, k_from=k_s)
                        and (moved < tol or f_drop <= max(p.relative_tolerance, SETTLE_RELATIVE) * (f_cur - f_past)))
             stop = (settled or updates >= max_updates
                     # still inside and not getting out: this homotopy class is blocked
@@ -923,17 +926,18 @@ class IncrementalPlanner:
                         and depth[-1] <= depth[-1 - STUCK_UPDATES] + STUCK_PROGRESS_M)
                     or (cancel is not None and (cancel() if callable(cancel) else cancel.is_set())))
             if stop:
-                # the bookkeeping already counts this relinearisation: its factors go to iSAM2 with the next update
-                # (prepare(), off the latency path), else the terms it dropped would stay in the graph untracked
-                g = gtsam.NonlinearFactorGraph()
-                g.push_back(hg)
-                g.push_back(sg)
-                self._carry = (g, htags, stags, hrem + srem)
+                # the factors at the solution are for the next replan: prepare() makes them and hands them to iSAM2,
+                # off the latency path (and not at all when the graph is started anew from the switch first)
+                self._carry = (ev, near, k_s, forced)
                 if values is not None or new.size() or remove:  # the first update's own changes (none yet applied)
                     res = self.isam.update(new, values if values is not None else gtsam.Values(), remove)
                     for tag, i in zip(tags, res.getNewFactorsIndices()):
                         self.index.setdefault(tag, []).append(int(i))
                 break
+            hg, htags, hrem, made = self.terms.relinearise(ev, near, k_from=k_s, forced=forced)
+            sg, stags, srem = self._relinearise_separation(X)
+            forced = None
+            replaced += made
             new.push_back(hg)
             new.push_back(sg)
             res = self.isam.update(new, values if values is not None else gtsam.Values(), remove + hrem + srem)
@@ -1091,10 +1095,10 @@ class IncrementalPlanner:
                 or any(np.asarray(e.delta).shape != (dim,) or e.weight is not None for e in prob.formation)):
             return False
         saved = dict(self.__dict__, _fixed=dict(self._fixed), index=dict(self.index), priors=dict(self.priors))
-        # a failed incremental attempt's last relinearisation is not in iSAM2 yet: the factors it dropped go now,
-        # what it made is superseded (every hinge and separation window is made anew below)
-        carry, self._carry = self._carry, None
-        remove = list(carry[3]) if carry is not None else []
+        # a failed incremental attempt's factors at its last estimate are superseded (not made yet: every hinge
+        # and separation window is made anew below, and what iSAM2 holds of them is removed)
+        self._carry = None
+        remove = []
         X = np.concatenate([self.states[:, :k_s], seed], axis=1)
         X[:, k_s] = xs
         ci = _adaptive_check_inter(SimpleNamespace(agents=prob.agents, sdf=sdf), X[:, k_s:], p.check_inter)

@@ -149,9 +149,17 @@ def _coarsen(sdf, factor: int) -> _Lattice:
     V = sdf.values
     r, c = V.shape
     R, C = -(-r // factor), -(-c // factor)
-    pad = np.full((R * factor, C * factor), np.inf)
-    pad[:r, :c] = V
-    blk = pad.reshape(R, factor, C, factor).min(axis=(1, 3))
+    pad = V
+    if (R * factor, C * factor) != (r, c):
+        pad = np.full((R * factor, C * factor), np.inf)
+        pad[:r, :c] = V
+    # a strided minimum per offset in the block (a reduction over the reshaped block axes is ~10× slower)
+    rows = pad[0::factor]
+    for i in range(1, factor):
+        rows = np.minimum(rows, pad[i::factor])
+    blk = rows[:, 0::factor]
+    for j in range(1, factor):
+        blk = np.minimum(blk, rows[:, j::factor])
     origin = sdf.origin + 0.5 * (factor - 1) * sdf.resolution
     return _Lattice(values=blk, origin=np.asarray(origin, float), resolution=sdf.resolution * factor)
 

@@ -6,8 +6,9 @@ them), chained end to start.  :class:`SequenceReplanner` keeps that structure li
 * the **switch leg** — the leg running at the switch time — is replanned with its leg's
   :class:`~planner.replan.IncrementalPlanner` from the switch (its module docstring: iSAM2, the reroute and
   the batch fallback), built on first use (:meth:`SequenceReplanner.prepare` builds it off the latency path):
-  always in a one-leg plan or when one of its agents gives its own switch state (off its tube), otherwise when
-  its pieces from the switch on pass closer than ``trigger_m`` to an obstacle of the new field;
+  always when it is the last leg (a one-leg plan, or the sequence's last: the trigger is about it) or when one of
+  its agents gives its own switch state (off its tube), otherwise when its pieces from the switch on pass closer
+  than ``trigger_m`` to an obstacle of the new field;
 * every **later leg** whose planned pieces now pass closer than ``trigger_m`` (beyond the body radius; the
   planner's ε/2 by default, the service's trigger) to an obstacle of the new field is replanned too, from its
   own start (the switch at its first support: the start stays where the earlier leg ends);
@@ -347,13 +348,14 @@ class SequenceReplanner:
         st = {a: v for a, v in (states or {}).items() if a in mine} or None
         t_s = self.switch_time(t_switch)
         results, replanned, failed, shift = {}, [], [], 0.0
-        # the switch leg: always when it is the only leg; in a sequence when an agent of it starts off its plan
-        # (its own switch state) or its remaining pieces come near a new obstacle (the trigger may be about a later
-        # leg).  A refined reference's state, within centimetres of the plan, is not "off" it.
+        # the switch leg: always when it is the last (the only leg, or the last of a sequence: no later leg the
+        # trigger can be about); before, when an agent of it starts off its plan (its own switch state) or its
+        # remaining pieces come near a new obstacle (the trigger may be about a later leg).  A refined reference's
+        # state, within centimetres of the plan, is not "off" it.
         off = st is not None and any(
             float(np.linalg.norm(np.asarray(v, dtype=float)[:2] - np.asarray(lg.planned[a].sample(t_s)[0])[:2]))
             > OFF_PLAN_M for a, v in st.items())
-        if len(self.legs) == 1 or off or movers or self._needs_replan(lg, sdf, trigger_m, t_from=t_s):
+        if k == len(self.legs) - 1 or off or movers or self._needs_replan(lg, sdf, trigger_m, t_from=t_s):
             res = self._planner(lg).replan(sdf, t_switch=t_switch, states=st, regions=regions, max_updates=max_updates,
                                            tol=tol, fallback=fallback, cancel=cancel, movers=movers)
             results[k] = res

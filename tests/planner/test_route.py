@@ -174,3 +174,24 @@ def test_formation_set_must_match_edges():
     with pytest.raises(ValueError, match="strictly decrease"):
         PlanProblem(sdf=w.sdf(0.1), agents=ag, formation=e,
                     formation_set=(dataclasses.replace(good, min_width=0.5), dataclasses.replace(good, min_width=1.0)))
+
+
+@pytest.mark.parametrize("shape", [(121, 201), (40, 40), (7, 13)])
+@pytest.mark.parametrize("factor", [2, 3, 4])
+def test_the_search_lattice_is_the_block_minimum_of_the_field(shape, factor):
+    """The coarse search lattice (strided minima) equals the block-minimum by definition — every factor × factor
+    block of samples (padded with +inf) reduced to its smallest — exactly, blocks cut by the border included."""
+    from types import SimpleNamespace
+
+    from planner.route import _coarsen
+
+    rng = np.random.default_rng(factor * 1000 + shape[0])
+    V = rng.normal(size=shape)
+    sdf = SimpleNamespace(values=V, origin=np.array([-1.0, 2.0]), resolution=0.05)
+    lat = _coarsen(sdf, factor)
+    R, C = -(-shape[0] // factor), -(-shape[1] // factor)
+    ref = np.array([[V[i * factor:(i + 1) * factor, j * factor:(j + 1) * factor].min() for j in range(C)]
+                    for i in range(R)])
+    np.testing.assert_array_equal(lat.values, ref)
+    assert lat.resolution == pytest.approx(0.05 * factor)
+    np.testing.assert_allclose(lat.origin, [-1.0 + 0.025 * (factor - 1), 2.0 + 0.025 * (factor - 1)])
