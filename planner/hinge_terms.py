@@ -33,7 +33,7 @@ STICKY_BAND_M = 0.02
 class Evaluation:
     """Every hinge of the team at one estimate ``X`` (A, N1, D), whitened."""
 
-    __slots__ = ("X", "e", "G", "coef", "e_end", "J_end", "clear", "ev", "Jv", "eb", "eb_end", "_J")
+    __slots__ = ("X", "e", "G", "coef", "e_end", "J_end", "clear", "ev", "Jv", "eb", "eb_end", "_J", "_act")
 
     def __init__(self, X, e, G, coef, e_end, J_end, clear, ev, Jv, eb=None, eb_end=None):
         self.X, self.e, self.G, self.coef, self.e_end, self.J_end = X, e, G, coef, e_end, J_end
@@ -43,7 +43,7 @@ class Evaluation:
         and ``J0, J1, J_end`` are their Jacobians (a hinge just beyond ε keeps pushing back)."""
         """``clear`` (A, N): the smallest body-sphere clearance over each interval's check points (the last
         interval also t_N), [m]; < 0 inside an obstacle."""
-        self._J = None
+        self._J = self._act = None
         """``G`` (A, N, T, S, 2): ∂e/∂p of every row at its check point (whitened); :attr:`J0` / :attr:`J1` are made
         from it with the check coefficients ``coef`` (T, 4) only when asked for (the factors need a few rows)."""
 
@@ -65,10 +65,13 @@ class Evaluation:
         return self._J
 
     def obstacle_active(self) -> np.ndarray:
-        """(A, N) any check point of the interval (the last one: also t_N) inside ε of an obstacle."""
-        act = (self.e > 0).any(axis=(2, 3))
-        act[:, -1] |= (self.e_end > 0).any(axis=1)
-        return act
+        """(A, N) any check point of the interval (the last one: also t_N) inside ε of an obstacle (made once per
+        evaluation: read it, do not change it)."""
+        if self._act is None:
+            act = (self.e > 0).any(axis=(2, 3))
+            act[:, -1] |= (self.e_end > 0).any(axis=1)
+            self._act = act
+        return self._act
 
     def cost(self, k_from: int = 0) -> float:
         """½ Σ of the squared whitened hinges of intervals / states from ``k_from`` on."""
@@ -113,9 +116,9 @@ class HingeTerms:
         self.v_max = vm
         self.speed_agents = np.isfinite(vm)
         self.threshold = float(threshold)
-        # per obstacle term (a, k): factor index in iSAM2 (-1 none) and the two states it was linearised at
+        # per obstacle term (a, k): factor index in iSAM2 (-1 none) and the two states it was linearised at, [x_k; x_k+1]
         self.o_idx = np.full((A, self.N), -1, dtype=np.int64)
-        self.o_lin = np.full((A, self.N, 2, D), np.nan)
+        self.o_lin = np.full((A, self.N, 2 * D), np.nan)
         # per speed term (a, k)
         self.v_idx = np.full((A, N1), -1, dtype=np.int64)
         self.v_lin = np.full((A, N1, D), np.nan)
@@ -264,8 +267,8 @@ class HingeTerms:
         keep[:, :k_from] = False
         have = self.o_idx >= 0
         act = ev.obstacle_active()
-        moved = np.maximum(np.abs(X[:, :-1] - self.o_lin[:, :, 0]).max(axis=2),   # NaN (never linearised) stays NaN
-                           np.abs(X[:, 1:] - self.o_lin[:, :, 1]).max(axis=2))
+        XX = np.concatenate([X[:, :-1], X[:, 1:]], axis=2)              # (A, N, 2D): each interval's two states
+        moved = np.abs(XX - self.o_lin).max(axis=2)                     # NaN (never linearised) stays NaN
         stale = ~(moved <= thr)                                         # NaN (never linearised) counts as stale
         # an active factor whose hinge went inactive keeps its linearisation until its states move on, and then
         # keeps a factor while a sphere is within STICKY_BAND_M beyond ε: dropping it at once lets the GP pull the
@@ -278,8 +281,7 @@ class HingeTerms:
         drop = have & (relin | ~keep)
         remove = [int(i) for i in self.o_idx[drop]]
         self.o_idx[drop] = -1
-        self.o_lin[relin, 0] = X[:, :-1][relin]
-        self.o_lin[relin, 1] = X[:, 1:][relin]
+        self.o_lin[relin] = XX[relin]
         mk = np.argwhere(relin & (act | sticky))                       # row-major: agent, then interval
         rows = self._obstacle_rows(ev, mk) if len(mk) else []
         tags = [("obstacle", int(a), int(k)) for a, k in mk]
