@@ -107,21 +107,18 @@ def _interp_1d(dt: float, tau: np.ndarray):
     s = τ/Δt (position row) and its τ-derivative (velocity row); written element by element, as the matrix
     products cost ~10× more for the few τ a trajectory is sampled at (``tests/planner/test_gp.py`` checks them
     against the definition)."""
-    s = np.asarray(tau, dtype=float) / dt
-    s2 = s * s
-    s3 = s2 * s
+    s, s2, s3, h, l01, p01 = _hermite(dt, tau)
     M = s.shape[0]
     lam, psi = np.empty((M, 2, 2)), np.empty((M, 2, 2))
     dlam, dpsi = np.empty((M, 2, 2)), np.empty((M, 2, 2))
-    h = 3.0 * s2 - 2.0 * s3                       # Hermite h01 (position of x_{k+1})
     dh = (6.0 * s - 6.0 * s2) / dt                # its τ-derivative
     ddh = (6.0 - 12.0 * s) / (dt * dt)
     psi[:, 0, 0] = h
-    psi[:, 0, 1] = (s3 - s2) * dt                 # h11·Δt (velocity of x_{k+1})
+    psi[:, 0, 1] = p01
     psi[:, 1, 0] = dh
     psi[:, 1, 1] = 3.0 * s2 - 2.0 * s
     lam[:, 0, 0] = 1.0 - h
-    lam[:, 0, 1] = (s - 2.0 * s2 + s3) * dt       # h10·Δt
+    lam[:, 0, 1] = l01
     lam[:, 1, 0] = -dh
     lam[:, 1, 1] = 1.0 - 4.0 * s + 3.0 * s2
     dpsi[:, 0, :] = psi[:, 1, :]
@@ -131,6 +128,24 @@ def _interp_1d(dt: float, tau: np.ndarray):
     dlam[:, 1, 0] = -ddh
     dlam[:, 1, 1] = (6.0 * s - 4.0) / dt
     return lam, psi, dlam, dpsi
+
+
+def _hermite(dt: float, tau) -> tuple:
+    """``(s, s², s³, h01, h10·Δt, h11·Δt)`` at ``s = τ/Δt``: the position row of Λ(τ) is ``[1 - h01, h10·Δt]``, of Ψ(τ)
+    ``[h01, h11·Δt]`` (:func:`_interp_1d`)."""
+    s = np.asarray(tau, dtype=float) / dt
+    s2 = s * s
+    s3 = s2 * s
+    h = 3.0 * s2 - 2.0 * s3                       # Hermite h01 (position of x_{k+1})
+    return s, s2, s3, h, (s - 2.0 * s2 + s3) * dt, (s3 - s2) * dt   # h10·Δt, h11·Δt (velocities of x_k, x_{k+1})
+
+
+def position_basis(dt: float, m: int) -> tuple:
+    """``(λ0, λ1, ψ0, ψ1)`` (m,) each: the position row of Λ(τ) and Ψ(τ) at ``τ = j·Δt/m``, j = 0 … m-1 — a
+    position there is ``λ0 p_k + λ1 v_k + ψ0 p_{k+1} + ψ1 v_{k+1}`` (dense sampling: no velocity rows, and the τ
+    valid by construction)."""
+    _, _, _, h, l01, p01 = _hermite(dt, np.arange(m) * (dt / m))
+    return 1.0 - h, l01, h, p01
 
 
 def _check_tau(dt: float, tau) -> np.ndarray:

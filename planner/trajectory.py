@@ -133,12 +133,13 @@ class Trajectory:
         if u is None:
             return t, self.sample(t)[0]
         m = max(int(per_interval), 1)
-        lam, psi, _, _ = gp._interpolation_rates(u, np.arange(m) * (u / m))      # (m, 2, 2)
+        l0, l1, p0, p1 = gp.position_basis(u, m)                                  # (m,) each
         d = self.dim
-        P, V = self.positions, self.velocities
-        p = (lam[None, :, 0, 0, None] * P[:-1, None] + lam[None, :, 0, 1, None] * V[:-1, None]
-             + psi[None, :, 0, 0, None] * P[1:, None] + psi[None, :, 0, 1, None] * V[1:, None])
-        return t, np.vstack([p.reshape(-1, d), P[-1:]])
+        P, V = self.positions[..., None], self.velocities[..., None]              # (N1, d, 1)
+        # (N, d, m): the m samples innermost (numpy's broadcast loops cost per run of the last axis: 2-long runs of
+        # an (N, m, d) layout made this 2× slower)
+        p = l0 * P[:-1] + l1 * V[:-1] + p0 * P[1:] + p1 * V[1:]
+        return t, np.vstack([p.transpose(0, 2, 1).reshape(-1, d), self.positions[-1:]])
 
     def sample_uniform(self, step: float):
         """Times ``t_0, t_0+step, …, t_N`` (the end included) and their positions / velocities / accelerations."""

@@ -75,6 +75,13 @@ def interpolate_positions(x0, x1, coef):
     dim = x0.shape[-1] // 2
     if x0.ndim == 1:
         x0, x1 = x0[None], x1[None]
+    if x0.shape[-2] == 1 and x1.shape[-2] == 1:
+        # one state pair per interval: the check points innermost, (..., dim, C), returned as a (..., C, dim) view —
+        # numpy's broadcast loops cost per run of the last axis, and a (..., C, dim) layout has runs of dim (2× slower)
+        a, b = x0[..., 0, :, None], x1[..., 0, :, None]                  # (..., D, 1)
+        q = coef[:, 0] * a[..., :dim, :] + coef[:, 1] * a[..., dim:, :] + coef[:, 2] * b[..., :dim, :] \
+            + coef[:, 3] * b[..., dim:, :]
+        return np.swapaxes(q, -1, -2)
     c = coef[:, :, None]                                 # (C, 4, 1)
     return (c[:, 0] * x0[..., :dim] + c[:, 1] * x0[..., dim:]
             + c[:, 2] * x1[..., :dim] + c[:, 3] * x1[..., dim:])
