@@ -964,13 +964,14 @@ class IncrementalPlanner:
             step = 1.0
             while True:
                 Xt = X + step * d
-                # the full step with Jacobians: accepted (the common case), it is the next update's evaluation
-                ev_t = self.terms.evaluate(Xt, sdf, jac=step == 1.0, k_from=k_s)
+                # every trial with Jacobians: the accepted one is the next update's evaluation (a halved step's
+                # errors-only evaluation, evaluated again with them, cost more than a rejected trial's Jacobians)
+                ev_t = self.terms.evaluate(Xt, sdf, k_from=k_s)
                 f_t = self._fixed_cost(Xt) + ev_t.cost(k_s)
                 if f_t <= f_cur or step <= LINE_SEARCH_MIN:
                     break
                 step *= 0.5
-            ev0 = ev_t if step == 1.0 else None
+            ev0 = ev_t
             moved = float(np.max(np.abs(Xt - X)))
             f_drop = f_cur - f_t
             X, f_cur = Xt, f_t
