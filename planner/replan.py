@@ -405,6 +405,7 @@ class IncrementalPlanner:
         # per prior tag: its rows of the cost system (a replan replaces the switch priors only)
         self._prior_cost = {tag: self._prior_block_of(fs[0]) for tag, fs in self._fixed.items()
                             if tag[0] in ("prior", "switch")}
+        self._prior_stack = None  # _prior_sum's stacked blocks of _prior_cost (made on first use)
         self._fixed_cost(X)  # the line search's cost system, built with the graph (off a replan's latency path)
         self.sdf = problem.sdf
         self.priors = {a: ("prior", a, 0) for a in range(len(prob.agents))}
@@ -531,12 +532,20 @@ class IncrementalPlanner:
         """½ Σ of the priors' squared whitened rows at the state vector ``x`` (only those on supports ≤ ``k_max``,
         when given)."""
         D, N1 = self.layout.D, self.layout.n_support
-        c = 0.0
-        for c0, Ap, bp in self._prior_cost.values():
-            if k_max is None or (c0 // D) % N1 <= k_max:
-                rp = Ap @ x[c0:c0 + D] - bp
-                c += float(rp @ rp)
-        return 0.5 * c
+        made = self._prior_stack
+        if made is None or made[0] is not self._prior_cost or made[1] != len(self._prior_cost):
+            # stacked once per set of priors (the line search asks at every trial step); blocks are (D, D)
+            blocks = list(self._prior_cost.values())
+            c0 = np.array([c for c, _, _ in blocks], dtype=np.int64).reshape(-1)
+            made = self._prior_stack = (self._prior_cost, len(blocks), c0[:, None] + np.arange(D), (c0 // D) % N1,
+                                        np.array([a for _, a, _ in blocks], dtype=float).reshape(-1, D, D),
+                                        np.array([b for _, _, b in blocks], dtype=float).reshape(-1, D))
+        _, _, cols, k, Ap, bp = made
+        if k_max is not None:
+            m = k <= k_max
+            cols, Ap, bp = cols[m], Ap[m], bp[m]
+        r = np.einsum("pij,pj->pi", Ap, x[cols]) - bp
+        return 0.5 * float(np.sum(r * r))
 
     def _prior_block(self, row) -> tuple:
         """``(c0, A, b)``: a one-key linear row ``(keys, [A], b)`` (a prior) on the state vector's ``[c0, c0 + D)``."""
@@ -717,6 +726,7 @@ class IncrementalPlanner:
             tags.append(tag)
             self._fixed[tag] = [f]
             self._prior_cost[tag] = self._prior_block(row)
+            self._prior_stack = None
             self.priors[a] = tag
         forced = self._affected_intervals(X_old, k_s, regions)
         if movers is not None:
@@ -1194,6 +1204,7 @@ class IncrementalPlanner:
                              Am1]).tocsr()
         self._cost_graph = (Am, np.concatenate([bm0, bm1]), self._separation_cost())
         self._prior_cost = {tag: self._prior_block(row) for tag, row in prior_rows.items()}
+        self._prior_stack = None
         self._theta = np.concatenate([self._theta, X[:, N1:]], axis=1)
         self.times = np.concatenate([self.times, self.times[-1] + dt * np.arange(1, N1n - N1 + 1)])
         self.variables = int(A * N1n)
