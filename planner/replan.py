@@ -534,12 +534,16 @@ class IncrementalPlanner:
         D, N1 = self.layout.D, self.layout.n_support
         made = self._prior_stack
         if made is None or made[0] is not self._prior_cost or made[1] != len(self._prior_cost):
-            # stacked once per set of priors (the line search asks at every trial step); blocks are (D, D)
+            # stacked once per set of priors (the line search asks at every trial step); a prior without its
+            # velocity rows (σ_v None) is padded with zero rows, which add nothing
             blocks = list(self._prior_cost.values())
             c0 = np.array([c for c, _, _ in blocks], dtype=np.int64).reshape(-1)
+            m = max((len(b) for _, _, b in blocks), default=D)
+            Ap, bp = np.zeros((len(blocks), m, D)), np.zeros((len(blocks), m))
+            for i, (_, a, b) in enumerate(blocks):
+                Ap[i, :len(b)], bp[i, :len(b)] = a, b
             made = self._prior_stack = (self._prior_cost, len(blocks), c0[:, None] + np.arange(D), (c0 // D) % N1,
-                                        np.array([a for _, a, _ in blocks], dtype=float).reshape(-1, D, D),
-                                        np.array([b for _, _, b in blocks], dtype=float).reshape(-1, D))
+                                        Ap, bp)
         _, _, cols, k, Ap, bp = made
         if k_max is not None:
             m = k <= k_max

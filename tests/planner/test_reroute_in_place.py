@@ -193,13 +193,19 @@ def test_linear_graph_gives_the_factors_linear_gives():
         assert g.at(i).error(v) == pytest.approx(one.at(i).error(v), rel=1e-12)
 
 
-@pytest.mark.parametrize("case", ["incremental", "rerouted"])
+@pytest.mark.parametrize("case", ["incremental", "rerouted", "free_goal_velocity"])
 def test_the_line_search_cost_is_gtsams_error_of_the_fixed_factors(case, gap_plan, open_plan):
     """The line search's cost of the fixed factors (GP, formation, priors, separation; its own sparse rows, the grown
-    graph's columns moved and new rows assembled in numpy, the priors as dense blocks) equals GTSAM's error of the
+    graph's columns moved and new rows assembled in numpy, the priors as stacked blocks) equals GTSAM's error of the
     same factors, at the plan and at a perturbed estimate (1e-9 relative: the same whitened rows summed in another
-    order)."""
-    prob, r = open_plan if case == "incremental" else gap_plan
+    order).  ``free_goal_velocity``: a goal prior without velocity rows (σ_v None) among the priors with them."""
+    if case == "free_goal_velocity":
+        prob = two_leaders(World(bounds=(0, 0, 10, 6)).sdf(0.05), PlannerParams(sigma_goal_velocity=None))
+        r = plan(prob)
+        assert r.succeeded
+        case = "incremental"
+    else:
+        prob, r = open_plan if case == "incremental" else gap_plan
     sdf1 = BOX.sdf(0.05) if case == "incremental" else CLOSED.sdf(0.05)
     ip = IncrementalPlanner(prob, r)
     out = ip.replan(sdf1, t_switch=0.15 * r.total_time_s, max_updates=15)
