@@ -209,10 +209,11 @@ class HingeTerms:
                           np.where(inb_e, w * (eps - dist_e), 0.0))
 
     # ------------------------------------------------------------------ factors
-    def _obstacle_rows(self, ev: Evaluation, ak: np.ndarray) -> list:
-        """``[(keys, [A0, A1], b)]`` of the linearised obstacle factors of the (agent, interval) rows ``ak`` (in
-        that order): ``A = J``, ``b = J x̄ - e`` (whitened), computed per agent in one pass."""
-        out, D, N = [], self.D, self.N
+    def obstacle_blocks(self, ev: Evaluation, ak: np.ndarray):
+        """Per agent of the (agent, interval) rows ``ak`` (row-major): ``(a, ks, J0, J1, b)`` — the linearised
+        obstacle rows of its intervals ``ks`` at ``ev``, ``A = J`` on ``x_k`` and ``x_{k+1}`` (len(ks), T·S_a, D) each,
+        ``b = J x̄ - e`` (len(ks), T·S_a), whitened.  The last interval's t_N rows are :meth:`end_block`'s."""
+        D = self.D
         for a in np.unique(ak[:, 0]):
             a = int(a)
             ks = ak[ak[:, 0] == a, 1]
@@ -221,23 +222,41 @@ class HingeTerms:
             J0, J1 = interval_jacobians(ev.G[a, ks, :, :nS], ev.coef, D)          # the rows asked for only
             J0, J1 = J0.reshape(len(ks), -1, D), J1.reshape(len(ks), -1, D)
             B = (np.einsum("krd,kd->kr", J0, ev.X[a, ks]) + np.einsum("krd,kd->kr", J1, ev.X[a, ks + 1]) - E)
+            yield a, ks, J0, J1, B
+
+    def end_block(self, ev: Evaluation, a: int) -> tuple:
+        """``(J, b)`` of agent ``a``'s t_N rows (its spheres at the last state, part of the last interval's term):
+        ``J`` (S_a, D) on ``x_N``, ``b = J x̄_N - e`` (S_a,), whitened."""
+        nS = int(self.nS[a])
+        Je = ev.J_end[a, :nS]
+        return Je, Je @ ev.X[a, -1] - ev.eb_end[a, :nS]
+
+    def _obstacle_rows(self, ev: Evaluation, ak: np.ndarray) -> list:
+        """``[(keys, [A0, A1], b)]`` of the linearised obstacle factors of the (agent, interval) rows ``ak`` (in
+        that order, :meth:`obstacle_blocks`); the last interval's factor holds the t_N rows too."""
+        out, D, N = [], self.D, self.N
+        for a, ks, J0, J1, B in self.obstacle_blocks(ev, ak):
             keys = self.L.keys[a]
             for i, k in enumerate(ks):
                 k = int(k)
                 A0, A1, b = J0[i], J1[i], B[i]
                 if k == N - 1:  # the last interval also checks t_N (a function of x_{k+1} only)
-                    Je = ev.J_end[a, :nS]
-                    A0 = np.concatenate([A0, np.zeros((nS, D))])
+                    Je, be = self.end_block(ev, a)
+                    A0 = np.concatenate([A0, np.zeros_like(Je)])
                     A1 = np.concatenate([A1, Je])
-                    b = np.concatenate([b, Je @ ev.X[a, k + 1] - ev.eb_end[a, :nS]])
+                    b = np.concatenate([b, be])
                 out.append(([int(keys[k]), int(keys[k + 1])], [A0, A1], b))
         return out
 
-    def _speed_rows(self, ev: Evaluation, ak: np.ndarray) -> list:
-        """``[(keys, [A], b)]`` of the linearised speed factors of the (agent, support) rows ``ak``."""
+    def speed_blocks(self, ev: Evaluation, ak: np.ndarray) -> tuple:
+        """``(J (n, D), b (n,))``: the linearised speed rows of the (agent, support) rows ``ak``, whitened."""
         a, k = ak[:, 0], ak[:, 1]
         J = ev.Jv[a, k]                                                       # (n, D)
-        b = np.einsum("nd,nd->n", J, ev.X[a, k]) - ev.ev[a, k]
+        return J, np.einsum("nd,nd->n", J, ev.X[a, k]) - ev.ev[a, k]
+
+    def _speed_rows(self, ev: Evaluation, ak: np.ndarray) -> list:
+        """``[(keys, [A], b)]`` of the linearised speed factors of the (agent, support) rows ``ak``."""
+        J, b = self.speed_blocks(ev, ak)
         return [([int(self.L.keys[int(ai), int(ki)])], [J[i][None]], b[i:i + 1]) for i, (ai, ki) in enumerate(ak)]
 
     def _zero(self) -> gtsam.Values:

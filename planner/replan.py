@@ -18,10 +18,12 @@ the map changes (obstacles the static map did not have, seen by the team) :meth:
    re-eliminates only the cliques above the changed factors — until the estimate moves less than ``tol``;
 5. checks the new trajectories densely against the new SDF (the planner's own criterion); when the incremental
    solution stays in collision (the old route's homotopy class is blocked: a closed gap, a wall) it
-   **reroutes**: the global route search from the switch states seeds the same updates in the plan's own graph,
-   grown to the route's length (:meth:`IncrementalPlanner._reroute_in_place`; a new graph from the switch when it
-   cannot be grown), and when that fails too it **falls back to a batch replan** with :func:`planner.plan` from
-   the switch states (global route search: a new homotopy class) and restarts the incremental graph on that plan.
+   **reroutes**: the global route search from the switch states seeds Gauss–Newton on the plan from the switch
+   (:mod:`planner.reroute_solve`: the same rows, hinges and line search, each step one banded solve in numpy —
+   a new homotopy class reuses nothing of the old factorisation), whose iSAM2 graph :meth:`IncrementalPlanner.prepare`
+   builds off the latency path; when that fails too it **falls back to a batch replan** with :func:`planner.plan`
+   from the switch states (global route search: a new homotopy class) and restarts the incremental graph on that
+   plan.
 
 The plan must have uniform support times (a single-leg plan; :mod:`planner.sequence` documents chain legs
 separately).  Numbers are SI: metres, seconds.
@@ -41,11 +43,11 @@ import scipy.sparse as _sparse
 from maps.outcome import Outcome
 
 from .errors import InvalidProblemError, PlannerError
-from .factors.base import linear, linear_graph
+from .factors.base import linear
 from .factors.gp_prior import gp_prior_blocks
-from .graph import (_spheres, auto_pair_group, build_graph, check_positions, formation_rows_at,
-                    interval_separation_factors, make_layout, pair_window_distances, windows)
+from .graph import _spheres, build_graph, check_positions
 from .hinge_terms import HingeTerms
+from .reroute_solve import RerouteSolve
 from .factors.priors import state_prior_rows
 from .factors.separation import separation_error
 from .planner import PlanProblem, PlanResult, PlanStatus, _adaptive_check_inter, checked_movers, dense_check, plan
@@ -118,8 +120,9 @@ class ReplanResult(Outcome):
     trajectories: dict
     """{agent id: Trajectory} over the whole horizon: the old plan up to ``t_switch``, the new one after."""
     mode: str
-    """``incremental`` (iSAM2 from the current plan), ``rerouted`` (the old homotopy class was blocked: a new
-    graph seeded on the global route from the switch states, solved by the same updates), ``batch`` (fallback:
+    """``incremental`` (iSAM2 from the current plan), ``rerouted`` (the old homotopy class was blocked: the plan
+    from the switch seeded on the global route from the switch states, solved by Gauss–Newton in numpy; its graph
+    built by ``prepare()``), ``batch`` (fallback:
     :func:`planner.plan` from the switch states) or ``none`` (nothing left to replan)."""
     t_switch: float
     """[s] plan time at which the trackers change to the new trajectories (a support time)."""
@@ -200,6 +203,21 @@ def _retimed_seed(X0: np.ndarray, T0: float, v0: float, v_cap: float, dt: float,
 
 _TAU = np.linspace(0.0, 1.0, 2001)
 _SMOOTHSTEP = 3 * _TAU ** 2 - 2 * _TAU ** 3
+
+
+def _graph_edges(formation, n_support: int) -> tuple:
+    """The formation edges a graph of ``n_support`` supports is built with: per-support displacements (and weights)
+    of another number of supports count as their mean (and no weights)."""
+    edges = []
+    for e in formation:
+        d = np.asarray(e.delta, dtype=float)
+        if d.ndim == 2 and d.shape[0] != n_support:
+            d = d.mean(axis=0)
+        w = getattr(e, "weight", None)
+        if w is not None and np.asarray(w).shape[0] != n_support:
+            w = None
+        edges.append(dataclasses.replace(e, delta=d, weight=w))
+    return tuple(edges)
 
 
 def _uniform_times(trajs) -> np.ndarray:
@@ -317,18 +335,9 @@ class IncrementalPlanner:
         times = _uniform_times(trajs)
         X = np.stack([np.asarray(tr.states, dtype=float) for tr in trajs])
         N1 = len(times)
-        edges = []
-        for e in problem.formation:  # per-support displacements of another support count: their mean
-            d = np.asarray(e.delta, dtype=float)
-            if d.ndim == 2 and d.shape[0] != N1:
-                d = d.mean(axis=0)
-            w = getattr(e, "weight", None)
-            if w is not None and np.asarray(w).shape[0] != N1:
-                w = None
-            edges.append(dataclasses.replace(e, delta=d, weight=w))
         p = dataclasses.replace(problem.params, factor_mode="interval", n_support=N1, mover_check_s=MOVER_CHECK_S)
         # the movers are this planner's (plan clock, self.movers), never its problem's: HingeTerms evaluates them
-        prob = dataclasses.replace(problem, formation=tuple(edges), params=p, movers=())
+        prob = dataclasses.replace(problem, formation=_graph_edges(problem.formation, N1), params=p, movers=())
         p = dataclasses.replace(p, check_inter=_adaptive_check_inter(prob, X, p.check_inter))
         prob = dataclasses.replace(prob, params=p)
         built = build_graph(prob, p, total_time=float(times[-1] - times[0]), init_states=X, use_formation=p.use_formation,
@@ -359,7 +368,7 @@ class IncrementalPlanner:
         from .factors.obstacle import check_coefficients
 
         self._coef = check_coefficients(L.dt, p.check_inter)[1]
-        self._gp_blocks = gp_prior_blocks(float(L.dt), p.qc, prob.dim)  # what a grown graph's new GP factors share
+        self._gp_blocks = gp_prior_blocks(float(L.dt), p.qc, prob.dim)  # the reroute solve's GP rows
         vmax = [ag.v_max if (p.velocity_limit and ag.v_max is not None) else np.inf for ag in prob.agents]
         self.terms = HingeTerms(L, self._offsets, self._radii, self._nsph, self._coef, eps=p.epsilon,
                                 sigma_obs=p.sigma_obs, v_max=vmax, sigma_velocity=p.sigma_velocity,
@@ -498,8 +507,7 @@ class IncrementalPlanner:
         """``(states (n, 4, 2) as (a, k), radius sums (n,), last interval (n,))`` of the separation hinges, for
         :meth:`_fixed_cost` and :meth:`_relinearise_separation` to evaluate in one numpy pass
         (:meth:`_separation_errors`: GTSAM calling each factor back into Python cost ~50 µs a factor, most of a
-        close formation's replan), or None when there are none.  Made once per list of hinges (a graph's, a
-        grown graph's)."""
+        close formation's replan), or None when there are none.  Made once per list of hinges."""
         if not self._sep:
             return None
         made = self._sep_arrays
@@ -561,33 +569,6 @@ class IncrementalPlanner:
         Am, bm = self._sparse_cost([f])
         c0 = self._key_index[int(f.keys()[0])] * self.layout.D
         return c0, Am[:, c0:c0 + self.layout.D].toarray(), bm
-
-    def _rows_cost(self, rows) -> tuple:
-        """``(A, b)`` of whitened linear rows ``[(keys, blocks, b)]`` (:func:`planner.factors.base.linear_graph`'s
-        input) over the whole state vector, assembled in numpy (what :meth:`_sparse_cost` gets from GTSAM)."""
-        D = self.layout.D
-        n = int(self.layout.keys.size * D)
-        if not rows:
-            return _sparse.csr_matrix((0, n)), np.zeros(0)
-        # rows of one shape (number of keys, rows) in one numpy pass each: their blocks stacked
-        m = np.array([len(b) for _, _, b in rows])
-        r0 = np.concatenate([[0], np.cumsum(m)[:-1]])
-        groups: dict = {}
-        for i, (keys, As, _) in enumerate(rows):
-            groups.setdefault((len(keys), int(m[i])), []).append(i)
-        I, J, V = [], [], []
-        for (nk, mi), idx in groups.items():
-            K = np.array([[self._key_index[int(k)] for k in rows[i][0]] for i in idx], dtype=np.int64)   # (g, nk)
-            Ab = np.array([rows[i][1] for i in idx], dtype=float)                                       # (g, nk, mi, D)
-            ii = r0[idx][:, None, None, None] + np.arange(mi)[None, None, :, None]
-            jj = K[:, :, None, None] * D + np.arange(D)[None, None, None, :]
-            I.append(np.broadcast_to(ii, Ab.shape).reshape(-1))
-            J.append(np.broadcast_to(jj, Ab.shape).reshape(-1))
-            V.append(Ab.reshape(-1))
-        V = np.concatenate(V)
-        nz = V != 0.0
-        Am = _sparse.csr_matrix((V[nz], (np.concatenate(I)[nz], np.concatenate(J)[nz])), shape=(int(m.sum()), n))
-        return Am, np.concatenate([np.asarray(b, dtype=float).reshape(-1) for _, _, b in rows])
 
     def _sparse_cost(self, factors) -> tuple:
         """``(A, b)``: the linear ``factors`` (linearisation point 0) as one sparse system over the whole state
@@ -746,7 +727,7 @@ class IncrementalPlanner:
         why = f"iSAM2 stayed in collision ({msg})"
         if not ok and fallback:
             # the old homotopy class is blocked: the global route from the switch states seeds this planner's own
-            # solver (linear iSAM2, vectorised hinges) in its grown graph, the batch planner if that fails too
+            # Gauss–Newton solve (planner.reroute_solve), the batch planner if that fails too
             rr = self._reroute(sdf, old, xs, k_s, t0, why, max_updates, tol, cancel)
             if rr is not None:
                 return rr
@@ -996,10 +977,12 @@ class IncrementalPlanner:
         """The replan on a new route (``mode="rerouted"``), or None.  The batch planner's global route search
         (the formation centre's route with the leaders' offsets, :func:`planner.planner._formation_centre_init`;
         one agent: its own route) from the switch states, re-timed (:func:`_retimed_seed`) at the old plan's pace
-        and support spacing, seeds this planner's own updates (every hinge linearised on ``sdf``): in its own graph,
-        grown to the route's length (:meth:`_reroute_in_place`), else in a new graph from the switch, which then
-        becomes this planner's.  None when there is no route, the route is outside the graph's limits or the
-        solution is still in collision (then the batch planner takes over)."""
+        and support spacing, seeds Gauss–Newton on the plan from the switch in numpy
+        (:class:`planner.reroute_solve.RerouteSolve`: every hinge linearised on ``sdf`` at every step, each step one
+        banded solve — a new homotopy class reuses nothing of the old factorisation, and building iSAM2's graph is
+        most of the cost); the new plan's graph is built by :meth:`prepare`, off the latency path, as after a batch
+        fallback.  None when there is no route, the route is outside the graph's limits or the solution is still in
+        collision (then the batch planner takes over)."""
         from .planner import _formation_centre_init
         from .route import NoRoute, RouteParams, iter_routes, time_route
 
@@ -1036,46 +1019,37 @@ class IncrementalPlanner:
             return None
         n = S.shape[1]                                       # the old support spacing over the route's duration
         t_new = np.arange(n) * dt
-        seed = {}
-        for i, ag in enumerate(agents):
-            st = S[i]
-            st[0] = xs[i]
-            st[-1, dim:] = 0.0
-            seed[ag.id] = Trajectory(agent_id=ag.id, times=t_new, states=st)
-        grown = self._reroute_in_place(sdf, old, np.stack([seed[ag.id].states for ag in agents]), xs, k_s,
-                                       max_updates, tol, cancel)
-        if grown is None:
-            return None
-        if grown is not False:
-            status, trajs, clear, sep, st = grown
-            return self._rerouted(old, status, trajs, clear, sep, st, self.terms.relinearised, ts, k_s, t0,
-                                  f"{why}; rerouted: {st['updates']} updates on the global route ({n} supports at "
-                                  f"the old pace, in the plan's graph)")
-        fresh = IncrementalPlanner.__new__(IncrementalPlanner)
-        fresh._threshold, fresh._reanchor_fraction = self._threshold, self._reanchor_fraction
-        fresh._pending, fresh._next_offset, fresh.movers = None, ts, self.movers
-        # the new graph's start prior is the switch prior (same σ as replan()'s), and _start linearises every hinge
-        # on ``sdf`` at the seed: its updates start from there (no prior swap, no second linearisation)
-        pf = self._switch_prior(prob.params)
+        X0 = S
+        X0[:, 0] = xs
+        X0[:, -1, dim:] = 0.0
+        # the plan from the switch, as the graph prepare() builds of it will hold it (the switch prior, the
+        # formation's per-support displacements of the old route as their mean)
+        sub = dataclasses.replace(prob, sdf=sdf, agents=agents, initial=None, params=self._switch_prior(prob.params))
+        ci = _adaptive_check_inter(SimpleNamespace(agents=prob.agents, sdf=sdf), X0, p.check_inter)
         try:
-            fresh._start(dataclasses.replace(prob, sdf=sdf, agents=agents, initial=None, params=pf),
-                         SimpleNamespace(trajectories=seed))
-        except PlannerError:
+            rs = RerouteSolve(dataclasses.replace(sub, formation=_graph_edges(prob.formation, n)), X0, dt, sdf,
+                              spheres=(self._offsets, self._radii, self._nsph), gp_blocks=self._gp_blocks,
+                              pairs=self._pairs, radius_sum=self._rsum, cull_margin=self._cull_margin,
+                              threshold=self._threshold, check_inter=ci, movers=self.movers, t0=ts)
+            X, st = rs.solve(X0, max_updates=max_updates, tol=tol, settle=max(p.relative_tolerance, SETTLE_RELATIVE),
+                             stuck_updates=STUCK_UPDATES, stuck_progress=STUCK_PROGRESS_M,
+                             line_search_min=LINE_SEARCH_MIN, cancel=cancel)
+        except np.linalg.LinAlgError:  # normal equations not positive definite: nothing fixes some state
             return None
-        relin0 = fresh.terms.relinearised
-        X0 = fresh.states
-        X, st = fresh._iterate(X0.copy(), sdf, 0, gtsam.NonlinearFactorGraph(), [], [], None, max_updates, tol, cancel)
-        fresh.sdf = sdf
-        status, mine, clear, sep, _ = fresh._stitch(sdf, fresh.trajectories(), X0, X, xs, 0, fresh.times + ts)
+        X[:, 0] = xs
+        mine = {ag.id: Trajectory(agent_id=ag.id, times=t_new, states=X[i], role=old[ag.id].role)
+                for i, ag in enumerate(agents)}
+        trajs = self._splice(old, mine, xs, k_s, ts)
+        status, clear, sep, _ = self._check(sdf, trajs, k_s)
         if status != PlanStatus.SUCCEEDED:
             return None
-        fresh.states = np.stack([mine[ag.id].states for ag in agents])
-        trajs = self._splice(old, mine, xs, k_s, ts)
-        # the stitched tail from the switch on is the new graph's trajectory, which _stitch has just checked
-        self.__dict__.update(fresh.__dict__)                 # the new plan's graph is this planner's from now on
-        return self._rerouted(old, status, trajs, clear, sep, st, self.terms.relinearised - relin0, ts, k_s, t0,
-                              f"{why}; rerouted: {st['updates']} updates on the global route ({n} supports at the "
-                              f"old pace)")
+        # the new plan's graph, from the switch: built by prepare() off the latency path (as after a batch fallback)
+        self._pending = (sub, SimpleNamespace(trajectories=mine), ts)
+        self._carry = None
+        stats = {"updates": st["updates"], "relin": 0, "reelim": 0, "replaced": st["terms"]}
+        return self._rerouted(old, status, trajs, clear, sep, stats, st["terms"], ts, k_s, t0,
+                              f"{why}; rerouted: {st['updates']} Gauss–Newton steps on the global route ({n} supports "
+                              f"at the old pace; its graph built after)")
 
     def _rerouted(self, old: dict, status, trajs: dict, clear: dict, sep: float, st: dict, terms: int, ts: float,
                   k_s: int, t0: float, message: str) -> ReplanResult:
@@ -1086,149 +1060,6 @@ class IncrementalPlanner:
                            time_s=time.perf_counter() - t0, min_clearance_m=min(clear.values()),
                            clearance_by_agent=clear, min_separation_m=sep, message=message)
         return self._with_switch_error(out, old)
-
-    def _reroute_in_place(self, sdf, old: dict, seed: np.ndarray, xs: np.ndarray, k_s: int, max_updates: int,
-                          tol: float, cancel):
-        """The reroute in this planner's own graph: ``(status, trajectories, clearance, separation, stats)`` of a
-        successful one, None when it failed (the graph is then rebuilt from the current plan by :meth:`prepare`),
-        False when the graph cannot take it (the fresh graph of :meth:`_reroute` then).
-
-        ``seed`` (A, n, 2·dim): the route's states from the switch support ``k_s`` on, at the graph's support
-        spacing.  Every factor but the hinges is linear and does not depend on where it was linearised, so a new
-        homotopy class needs no new graph: the start (or last switch) and goal priors are removed, the switch
-        prior put at ``k_s`` and the goal prior at ``k_s + n - 1``; the supports beyond the old goal are added with
-        their GP and formation factors; every hinge from the switch on is linearised anew at the seed (a new
-        :class:`HingeTerms`, the separation windows culled at the seed) — then the same updates as any replan.
-        The past stays in the graph (never replanned; :meth:`_reanchor` drops it as after an incremental replan).
-        Not for a route shorter than what is left of the graph (the supports past its goal would have no factor
-        to hold them) nor for per-support formation displacements or weights (they belong to the old route)."""
-        prob, p, L0 = self.problem, self.params, self.layout
-        A, N1, dim, D = L0.n_agents, L0.n_support, prob.dim, L0.D
-        n = int(seed.shape[1])
-        N1n = k_s + n
-        if (N1n < N1 or N1n > max(p.max_support, p.n_support)  # the graph does not grow without bound either
-                or any(np.asarray(e.delta).shape != (dim,) or e.weight is not None for e in prob.formation)):
-            return False
-        saved = dict(self.__dict__, _fixed=dict(self._fixed), index=dict(self.index), priors=dict(self.priors))
-        # a failed incremental attempt's factors at its last estimate are superseded (not made yet: every hinge
-        # and separation window is made anew below, and what iSAM2 holds of them is removed)
-        self._carry = None
-        remove = []
-        X = np.concatenate([self.states[:, :k_s], seed], axis=1)
-        X[:, k_s] = xs
-        ci = _adaptive_check_inter(SimpleNamespace(agents=prob.agents, sdf=sdf), X[:, k_s:], p.check_inter)
-        pn = dataclasses.replace(p, n_support=N1n, check_inter=ci)
-        dt = float(L0.dt)
-        L = make_layout(A, N1n, dim, dt, ci)
-        from .factors.obstacle import check_coefficients
-
-        self._coef = check_coefficients(dt, ci)[1]
-        vmax = [ag.v_max if (p.velocity_limit and ag.v_max is not None) else np.inf for ag in prob.agents]
-        # every hinge from the switch on is linearised anew at the seed (the past's are dropped: never replanned)
-        remove += [int(i) for i in self.terms.o_idx[self.terms.o_idx >= 0]]
-        remove += [int(i) for i in self.terms.v_idx[self.terms.v_idx >= 0]]
-        self.terms = HingeTerms(L, self._offsets, self._radii, self._nsph, self._coef, eps=p.epsilon,
-                                sigma_obs=p.sigma_obs, v_max=vmax, sigma_velocity=p.sigma_velocity,
-                                threshold=self._threshold)
-        self.terms.set_movers(self.movers, self.t_offset + float(self.times[0]))
-        new, tags, prior_rows = gtsam.NonlinearFactorGraph(), [], {}
-        for a, ag in enumerate(prob.agents):
-            for tag in (self.priors[a], ("prior", a, N1 - 1)):
-                remove += self.index.pop(tag, [])
-                self._fixed.pop(tag, None)
-            prior_rows[("switch", a, k_s)] = state_prior_rows(int(L.keys[a, k_s]), xs[a, :dim], xs[a, dim:],
-                                                              SIGMA_SWITCH, SIGMA_SWITCH, dim)
-            prior_rows[("prior", a, N1n - 1)] = state_prior_rows(int(L.keys[a, -1]), ag.goal, ag.goal_velocity,
-                                                                 p.sigma_goal, p.sigma_goal_velocity, dim)
-            self.priors[a] = ("switch", a, k_s)
-        for tag, row in prior_rows.items():
-            f = linear(*row, whitened=True)
-            new.add(f)
-            tags.append(tag)
-            self._fixed[tag] = [f]
-        # the new supports' GP factors, and the formation factors of the new interior supports (the old goal's too):
-        # as rows, made in one call and put in the line search's cost system without a round trip through GTSAM
-        A0, A1, b0 = self._gp_blocks
-        rows, rtags = [], []
-        for a in range(A):
-            for k in range(N1 - 1, N1n - 1):
-                rows.append(([int(L.keys[a, k]), int(L.keys[a, k + 1])], [A0, A1], b0))
-                rtags.append(("gp", a, k))
-        if p.use_formation:
-            ids = {ag.id: i for i, ag in enumerate(prob.agents)}
-            for ei, e in enumerate(prob.formation):
-                for k in range(max(N1 - 1, 1), N1n - 1):
-                    rows.append(formation_rows_at(L, ids[e.a], ids[e.b], k, e.delta, p.sigma_formation))
-                    rtags.append(("formation", ei, k))
-        made = linear_graph(rows, self.terms._zero())
-        for i, tag in enumerate(rtags):
-            self._fixed[tag] = [made.at(i)]
-        new.push_back(made)
-        tags += rtags
-        # the separation windows anew on the grown layout, culled at the seed (build_graph's rule), the future's only
-        remove += [int(item[2]) for item in self._sep if item[2] >= 0]
-        for tag in [t for t in self._fixed if t[0] == "separation"]:
-            del self._fixed[tag]
-        self._sep = []
-        if len(self._pairs):
-            # the windows from the switch on, as a graph from the switch would group them
-            pw = windows(N1n - 1 - k_s, auto_pair_group(N1n - 1 - k_s)) + k_s
-            Pc, Pe = check_positions(X, self._coef)
-            add = self._rsum + p.separation_epsilon + self._cull_margin
-            d = pair_window_distances(Pc, Pe, self._pairs, pw, add + self._cull_margin)
-            noises: dict = {}
-
-            def noise(rows):
-                if rows not in noises:
-                    noises[rows] = gtsam.noiseModel.Isotropic.Sigma(rows, p.sigma_separation)
-                return noises[rows]
-
-            for q, w in np.argwhere((d < add[:, None]) & (pw[:, 1] > k_s)[None]):
-                a, b = (int(x) for x in self._pairs[q])
-                k0, k1 = (int(x) for x in pw[w])
-                fs = interval_separation_factors(L, a, b, k0, k1, float(self._rsum[q]), p.separation_epsilon, noise)
-                self._fixed[("separation", int(q), int(w))] = fs
-                for k, f in zip(range(k0, k1), fs):
-                    self._sep.append(self._sep_item(f, np.array([[a, k], [a, k + 1], [b, k], [b, k + 1]]),
-                                                    self._rsum[q]))
-        vals = gtsam.Values()
-        for a in range(A):
-            for k in range(N1, N1n):
-                vals.insert(int(L.keys[a, k]), X[a, k])
-        # the line search's cost system: the old rows on the grown state vector, the new factors' rows below them
-        Am0, bm0, _ = self._cost_graph
-        coo = Am0.tocoo()
-        node, comp = coo.col // D, coo.col % D
-        cols = ((node // N1) * N1n + node % N1) * D + comp
-        self._key_index = {int(k): i for i, k in enumerate(L.keys.reshape(-1))}
-        self.layout, self.params = L, pn
-        self.problem = dataclasses.replace(prob, params=pn)
-        Am1, bm1 = self._rows_cost(rows)
-        Am = _sparse.vstack([_sparse.csr_matrix((coo.data, (coo.row, cols)), shape=(Am0.shape[0], A * N1n * D)),
-                             Am1]).tocsr()
-        self._cost_graph = (Am, np.concatenate([bm0, bm1]), self._separation_cost())
-        self._prior_cost = {tag: self._prior_block(row) for tag, row in prior_rows.items()}
-        self._prior_stack = None
-        self._theta = np.concatenate([self._theta, X[:, N1:]], axis=1)
-        self.times = np.concatenate([self.times, self.times[-1] + dt * np.arange(1, N1n - N1 + 1)])
-        self.variables = int(A * N1n)
-        X_old = self.states
-        X, st = self._iterate(X, sdf, k_s, new, tags, remove, None, max_updates, tol, cancel, values=vals)
-        self.sdf = sdf
-        status, trajs, clear, sep, _ = self._stitch(sdf, old, X_old, X, xs, k_s, self.times + self.t_offset)
-        if status != PlanStatus.SUCCEEDED:
-            # the graph holds the failed route now: back to the current plan's state, its graph rebuilt lazily
-            self.__dict__.clear()
-            self.__dict__.update(saved)
-            self.isam = None  # the grown one; prepare() builds the current plan's anew (on the live map, as _batch)
-            t_first = float(self.times[0])
-            self._pending = (dataclasses.replace(self.problem, sdf=sdf), SimpleNamespace(trajectories={
-                ag.id: Trajectory(agent_id=ag.id, times=self.times - t_first, states=self.states[i])
-                for i, ag in enumerate(self.problem.agents)}), self.t_offset + t_first)
-            return None
-        self.states = np.stack([trajs[ag.id].states for ag in prob.agents])
-        self._reanchor(sdf, k_s)
-        return status, trajs, clear, sep, st
 
     def _check(self, sdf, trajs: dict, k_s: int):
         """The planner's dense check of the trajectories from the switch on, against ``sdf`` and the predicted

@@ -77,20 +77,16 @@ def test_box_on_the_route_is_planned_around_incrementally(open_plan):
     assert old_clear < 0
 
 
-@pytest.mark.parametrize("fallback", ["rerouted", "rerouted_fresh", "batch"])
+@pytest.mark.parametrize("fallback", ["rerouted", "batch"])
 def test_closed_gap_is_replanned_through_the_other_gap(fallback, monkeypatch):
     """The team planned through the gap at y = 3 of a wall at x = 4; the gap closes and another opens at y = 1:
-    the incremental solution (the old homotopy class) stays in collision, so the replanner reroutes — the plan's
-    own graph grown and re-seeded on the global route from the switch states (``rerouted``), or a new graph from
-    the switch (``rerouted_fresh``, forced here: what a route shorter than the graph gets), solved by its own
-    updates — or, when that is not possible (forced here), falls back to the batch planner; either way the
-    trajectories pass the new gap, the switch stays continuous, and the graph then holds the new plan (from the
-    switch for a new graph: the batch one once ``prepare`` built it; the whole plan for the grown graph, whose past
-    is dropped by the re-anchoring rule)."""
+    the old homotopy class is blocked (the remaining plan crosses a large obstacle), so the replanner reroutes —
+    the global route from the switch states seeds the reroute's own Gauss–Newton solve (``rerouted``) — or, when
+    that is not possible (forced here), falls back to the batch planner; either way the trajectories pass the new
+    gap, the switch stays continuous, and the graph then holds the new plan from the switch, once ``prepare``
+    built it."""
     if fallback == "batch":
         monkeypatch.setattr(IncrementalPlanner, "_reroute", lambda self, *a, **k: None)
-    if fallback == "rerouted_fresh":
-        monkeypatch.setattr(IncrementalPlanner, "_reroute_in_place", lambda self, *a, **k: False)
     w0 = gap_world(1.6)
     prob = two_leaders(w0.sdf(0.05), PlannerParams(), spacing=0.6)
     r = plan(prob)
@@ -101,8 +97,8 @@ def test_closed_gap_is_replanned_through_the_other_gap(fallback, monkeypatch):
     sdf1 = closed.sdf(0.05)
     ip = IncrementalPlanner(prob, r)
     out = ip.replan(sdf1, t_switch=0.15 * r.total_time_s, max_updates=15)
-    assert out.mode == fallback.replace("_fresh", "") and out.status == PlanStatus.SUCCEEDED, out.message
-    assert ("in the plan's graph" in out.message) == (fallback == "rerouted")
+    assert out.mode == fallback and out.status == PlanStatus.SUCCEEDED, out.message
+    assert ("Gauss–Newton" in out.message) == (fallback == "rerouted")
     assert out.min_clearance_m >= _margin(ip, sdf1)
     for a in ("L1", "L2"):
         P = out.trajectories[a].positions
@@ -110,11 +106,11 @@ def test_closed_gap_is_replanned_through_the_other_gap(fallback, monkeypatch):
         assert P[i, 1] < 1.3, (a, P[i])                      # through the new gap
     assert out.switch_error_m <= 1e-9 and out.switch_error_m_s <= 1e-9
     tail = ip.trajectories()
-    start = 0.0 if fallback == "rerouted" else out.t_switch
+    start = out.t_switch
     assert tail["L1"].times[0] == pytest.approx(start)
     np.testing.assert_allclose(tail["L1"].sample(out.t_switch + 2.0)[0], out.trajectories["L1"].sample(out.t_switch + 2.0)[0],
                                atol=1e-9)  # the same cubic pieces: equal to rounding
-    assert ip.prepare() == (fallback == "batch") and not ip.prepare()
+    assert ip.prepare() and not ip.prepare()
     assert ip.t_offset == pytest.approx(start)
     again = ip.replan(sdf1, t_switch=out.t_switch + 3.0, max_updates=15)  # nothing new on the map: the new plan holds
     assert again.mode == "incremental" and again.succeeded, again.message

@@ -1,5 +1,6 @@
-"""The reroute in the plan's own graph (planner.replan.IncrementalPlanner._reroute_in_place), the bookkeeping of
-the factors iSAM2 holds, the reroute seed's timing and the batched factor construction it relies on."""
+"""The reroute's own solver (planner.reroute_solve: Gauss–Newton, banded normal equations) against the iSAM2
+graph of the same problem, the bookkeeping of the factors iSAM2 holds, the reroute seed's timing and the batched
+factor construction the graph relies on."""
 from __future__ import annotations
 
 import numpy as np
@@ -50,20 +51,18 @@ def _untracked(ip) -> tuple[set, set]:
     return held - known, known - held
 
 
-@pytest.mark.parametrize("case", ["incremental", "rerouted", "rerouted_fresh"])
-def test_every_factor_isam2_holds_is_tracked_after_a_replan(case, gap_plan, open_plan, monkeypatch):
-    """A replan's last relinearisation (the one that finds the updates settled) changes the hinge bookkeeping:
-    the factors it dropped must leave iSAM2 and the ones it made must enter it (prepare(), which the next replan
-    calls first).  Before, they stayed in the graph untracked — stale hinges counted twice by later replans (2 on
-    this reroute).  Checked after the replan and prepare(), and again after a second replan."""
-    if case == "rerouted_fresh":
-        monkeypatch.setattr(IncrementalPlanner, "_reroute_in_place", lambda self, *a, **k: False)
+@pytest.mark.parametrize("case", ["incremental", "rerouted"])
+def test_every_factor_isam2_holds_is_tracked_after_a_replan(case, gap_plan, open_plan):
+    """The hinges' factors at a replan's solution are made by prepare() (the next replan calls it first): the factors
+    they replace must leave iSAM2 and the new ones enter it; a reroute's graph is built anew by prepare().  Before
+    session 9 stale hinges stayed in the graph untracked, counted twice by later replans (2 on this reroute).
+    Checked after the replan and prepare(), and again after a second replan."""
     prob, r = open_plan if case == "incremental" else gap_plan
     sdf1 = BOX.sdf(0.05) if case == "incremental" else CLOSED.sdf(0.05)
     ip = IncrementalPlanner(prob, r)
     assert _untracked(ip) == (set(), set())
     out = ip.replan(sdf1, t_switch=0.15 * r.total_time_s, max_updates=15)
-    assert out.succeeded and out.mode == case.replace("_fresh", ""), out.message
+    assert out.succeeded and out.mode == case, out.message
     ip.prepare()
     assert _untracked(ip) == (set(), set())
     again = ip.replan(sdf1, t_switch=out.t_switch + 4.0, max_updates=15)
@@ -72,31 +71,98 @@ def test_every_factor_isam2_holds_is_tracked_after_a_replan(case, gap_plan, open
     assert _untracked(ip) == (set(), set())
 
 
-def test_the_reroute_in_the_plans_graph_equals_the_reroute_in_a_new_graph(gap_plan, monkeypatch):
-    """Every factor but the hinges is linear, so growing the plan's graph (priors moved, supports added, every hinge
-    linearised anew at the seed) solves the same problem as a new graph from the switch: the same trajectories to
-    1e-8 m (measured 1e-11: the same linear algebra in another elimination order), the same number of updates."""
-    prob, r = gap_plan
+@pytest.mark.parametrize("spacing", [0.6, 0.35])
+def test_a_reroute_step_is_the_isam2_graphs_gauss_newton_step(spacing, gap_plan, monkeypatch):
+    """The reroute's first step — every active hinge, the separation windows within reach, GP, formation and goal rows
+    linearised at the seed, one banded solve with the switch states fixed — equals the estimate of an iSAM2 graph of
+    the same problem built at the seed (what prepare() builds: GTSAM's own factors and elimination; the switch held
+    by its prior, σ = 1e-4) to 1e-5 m and m/s (measured 1e-6: the prior's give).  Then the whole solve: as many
+    steps as the iSAM2 updates took (3 at 0.6 m), and the graph prepare() builds holds the solution.  At 0.35 m the
+    pair's separation hinges are within reach all along (rows of four states); at 0.6 m they are culled."""
+    from types import SimpleNamespace
+
+    from planner import reroute_solve
+    from planner.trajectory import Trajectory
+
+    made = []
+    real = reroute_solve.RerouteSolve.solve
+
+    def solve(self, X, **kw):
+        made.append((self, X.copy()))
+        return real(self, X, **kw)
+
+    monkeypatch.setattr(reroute_solve.RerouteSolve, "solve", solve)
+    if spacing == 0.6:
+        prob, r = gap_plan
+    else:
+        prob = two_leaders(gap_world(1.6).sdf(0.05), PlannerParams(), spacing=spacing)
+        r = plan(prob)
+        assert r.succeeded
     sdf1 = CLOSED.sdf(0.05)
-    outs = {}
-    for case in ("in_place", "fresh"):
-        if case == "fresh":
-            monkeypatch.setattr(IncrementalPlanner, "_reroute_in_place", lambda self, *a, **k: False)
-        ip = IncrementalPlanner(prob, r)
-        outs[case] = ip.replan(sdf1, t_switch=0.15 * r.total_time_s, max_updates=15)
-        assert outs[case].mode == "rerouted" and outs[case].succeeded, outs[case].message
-    a, b = outs["in_place"], outs["fresh"]
-    assert "in the plan's graph" in a.message and "in the plan's graph" not in b.message
-    assert a.updates == b.updates
-    for ag in a.trajectories:
-        np.testing.assert_allclose(a.trajectories[ag].times, b.trajectories[ag].times, atol=1e-9)
-        np.testing.assert_allclose(a.trajectories[ag].states, b.trajectories[ag].states, atol=1e-8)
+    ip = IncrementalPlanner(prob, r)
+    out = ip.replan(sdf1, t_switch=0.15 * r.total_time_s, max_updates=15)
+    assert out.succeeded and out.mode == "rerouted" and out.updates <= (3 if spacing == 0.6 else 5), out.message
+    assert out.min_separation_m >= 0
+    rs, X0 = made[0]
+    assert (len(rs.sep_ak) > 0) == (spacing < 0.5)
+    sub = ip._pending[0]
+    seed = {ag.id: Trajectory(agent_id=ag.id, times=np.arange(X0.shape[1]) * rs.layout.dt, states=X0[i])
+            for i, ag in enumerate(sub.agents)}
+    graph = IncrementalPlanner(sub, SimpleNamespace(trajectories=seed))
+    assert graph.layout.n_support == rs.n and graph.layout.check_start[1] == rs.layout.check_start[1]
+    ev = rs.terms.evaluate(X0, sdf1)
+    act = ev.obstacle_active()
+    vact = ev.ev > 0 if ev.ev is not None else np.zeros((rs.A, rs.n), dtype=bool)
+    ab, g = reroute_solve.normal_equations(rs._hinge_rows(ev, act, vact), X0)
+    X1 = reroute_solve.banded_step((ab + rs._fixed_normal[0], g + rs._fixed_normal[1]), X0)
+    np.testing.assert_allclose(X1, graph.estimate(), atol=1e-5)
+    assert np.max(np.abs(X1 - X0)) > 0.05  # a real step, not the seed twice
+    ip.prepare()
+    tail = ip.trajectories()
+    for ag in prob.agents:
+        np.testing.assert_allclose(tail[ag.id].states, out.trajectories[ag.id].states[-ip.layout.n_support:], atol=1e-12)
 
 
-def test_a_failed_reroute_in_the_plans_graph_keeps_the_plan_and_rebuilds_its_graph(gap_plan, monkeypatch):
-    """Fault injection: the grown graph's solution fails its dense check and the batch fallback finds nothing.  The
-    replan reports the failure with the old trajectories, the planner still holds the old plan (its graph, which
-    the failed attempt changed, rebuilt by prepare()), nothing leaks, and the next replan works from there."""
+def test_the_banded_normal_equations_solve_the_least_squares_problem():
+    """normal_equations + banded_step: the minimiser of Σ‖rows‖² over random row blocks on one and two consecutive
+    supports (support 0 fixed) equals numpy's dense least squares of the same stacked system to 1e-9."""
+    from planner.reroute_solve import Rows, banded_step, normal_equations
+
+    rng = np.random.default_rng(3)
+    A, n, D = 3, 7, 4
+    X = rng.normal(size=(A, n, D))
+    kinds = []
+    a2, k2 = rng.integers(0, A, 40), rng.integers(0, n - 1, 40)
+    b2 = rng.integers(0, A, 40)
+    kinds.append(Rows(np.stack([np.column_stack([a2, k2]), np.column_stack([b2, k2 + 1])], axis=1),
+                      rng.normal(size=(40, 2, 3, D)), rng.normal(size=(40, 3))))
+    a1, k1 = np.repeat(np.arange(A), n), np.tile(np.arange(n), A)     # every state once: the system has full rank
+    kinds.append(Rows(np.column_stack([a1, k1])[:, None], rng.normal(size=(A * n, 1, D, D)), rng.normal(size=(A * n, D))))
+    Xs = banded_step(normal_equations(kinds, X), X)
+    np.testing.assert_array_equal(Xs[:, 0], X[:, 0])
+    # the same problem densely: columns (a, k ≥ 1, d), the fixed states' part on the right-hand side
+    col = {(a, k): ((k - 1) * A + a) * D for a in range(A) for k in range(1, n)}
+    rows, rhs = [], []
+    for R in kinds:
+        for r in range(R.B.shape[0]):
+            M = np.zeros((R.B.shape[2], (n - 1) * A * D))
+            y = R.b[r].copy()
+            for j, (a, k) in enumerate(R.ak[r]):
+                if k == 0:
+                    y -= R.B[r, j] @ X[a, 0]
+                else:
+                    M[:, col[(a, k)]:col[(a, k)] + D] += R.B[r, j]
+            rows.append(M)
+            rhs.append(y)
+    x = np.linalg.lstsq(np.vstack(rows), np.concatenate(rhs), rcond=None)[0]
+    for (a, k), c in col.items():
+        np.testing.assert_allclose(Xs[a, k], x[c:c + D], atol=1e-9)
+
+
+def test_a_failed_reroute_keeps_the_plan_and_its_graph(gap_plan, monkeypatch):
+    """Fault injection: the reroute's solution fails its dense check and the batch fallback finds nothing.  The
+    replan reports the failure with the old trajectories, the planner still holds the old plan and its graph (the
+    reroute never touches it: no graph waits to be built), nothing leaks, and the next replan works from there."""
     prob, r = gap_plan
     sdf1 = CLOSED.sdf(0.05)
     ip = IncrementalPlanner(prob, r)
@@ -106,7 +172,7 @@ def test_a_failed_reroute_in_the_plans_graph_keeps_the_plan_and_rebuilds_its_gra
 
     def check(self, sdf, trajs, k_s):
         status, clear, sep, msg = real_check(self, sdf, trajs, k_s)
-        if self.layout.n_support != n0:  # the grown graph's solution
+        if len(next(iter(trajs.values())).times) != n0:  # the reroute's solution (a new horizon)
             return PlanStatus.IN_COLLISION, clear, sep, "injected"
         return status, clear, sep, msg
 
@@ -123,13 +189,13 @@ def test_a_failed_reroute_in_the_plans_graph_keeps_the_plan_and_rebuilds_its_gra
         np.testing.assert_array_equal(kept[ag].times, before[ag].times)
         np.testing.assert_array_equal(kept[ag].states, before[ag].states)
     assert ip.layout.n_support == n0
-    assert ip.prepare()  # the graph of the current plan, rebuilt on the live map (as the batch fallback's would be)
-    assert ip.sdf is sdf1 and ip.problem.sdf is sdf1
+    assert not ip.prepare()  # nothing to build: the graph is the current plan's
     assert _untracked(ip) == (set(), set())
     monkeypatch.undo()
     again = ip.replan(sdf1, t_switch=0.15 * r.total_time_s, max_updates=15)
     assert again.succeeded and again.mode == "rerouted", again.message
-    ip.prepare()
+    assert ip.prepare()
+    assert ip.sdf is sdf1 and ip.problem.sdf is sdf1
     assert _untracked(ip) == (set(), set())
 
 
