@@ -146,6 +146,7 @@ class SequenceReplanner:
         self._derive = derive
         self._options = dict(planner_options)
         self._t_prepared = -math.inf
+        self._joined = None  # trajectories()' joined pieces and the pieces' dicts they were joined from
         self.roles = {a: tr.role for a, tr in sequence.trajectories.items()}
         self.agents = tuple(sequence.trajectories)
         budget = sequence.legs[0].problems[0].params.time_budget_s
@@ -188,10 +189,17 @@ class SequenceReplanner:
         return tuple((lg.t_start, lg.t_end) for lg in self.legs)
 
     def trajectories(self) -> dict:
-        """{agent id: Trajectory} over the whole sequence (each agent's leg pieces joined)."""
-        pieces = [lg.pieces() for lg in self.legs]
-        return {a: concatenate([p[a] for p in pieces if a in p], agent_id=a, role=self.roles.get(a))
-                for a in self.agents}
+        """{agent id: Trajectory} over the whole sequence (each agent's leg pieces joined).  Joined again only when
+        a leg's pieces changed (a replan or a shift assigns new ones): every replan asks for them before and after."""
+        made = self._joined
+        if made is None or len(made[0]) != len(self.legs) or any(
+                lg.planned is not p or lg.derived is not d for lg, (p, d) in zip(self.legs, made[0])):
+            pieces = [lg.pieces() for lg in self.legs]
+            joined = {a: concatenate([p[a] for p in pieces if a in p], agent_id=a, role=self.roles.get(a))
+                      for a in self.agents}
+            # the pieces' dicts themselves (kept alive: compared by identity, never by a reusable id)
+            made = self._joined = ([(lg.planned, lg.derived) for lg in self.legs], joined)
+        return dict(made[1])
 
     def planned_pieces(self, t_from: float = -math.inf):
         """``(agent id, Trajectory)`` of every planned (not derived) piece of the legs that end after ``t_from``:

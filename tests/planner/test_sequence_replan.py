@@ -119,6 +119,11 @@ def test_a_longer_detour_moves_the_later_legs(two_legs):
         assert out.trajectories[a].times[-1] == pytest.approx(e1)
     # the planners of the later legs are on the moved clock too: a replan of leg 1 now starts at its new start
     assert sr.switch_time(s1 + 0.01) > s1 and sr.leg_at(s1 + 0.01) == 1
+    # trajectories() joins the pieces again once they changed (it keeps the last join): the new pieces, not the old
+    for a in ("L1", "L2", "F"):
+        joined = concatenate([lg.pieces()[a] for lg in sr.legs if a in lg.pieces()], agent_id=a)
+        np.testing.assert_array_equal(sr.trajectories()[a].states, joined.states)
+        np.testing.assert_array_equal(sr.trajectories()[a].times, joined.times)
 
 
 def test_one_leg_replans_as_the_incremental_planner_does(two_legs):
