@@ -237,7 +237,7 @@ def _box_distance(P: np.ndarray, boxes: np.ndarray) -> np.ndarray:
         return np.full(len(P), np.inf)
     dx = np.maximum(np.maximum(boxes[None, :, 0] - P[:, None, 0], P[:, None, 0] - boxes[None, :, 2]), 0.0)
     dy = np.maximum(np.maximum(boxes[None, :, 1] - P[:, None, 1], P[:, None, 1] - boxes[None, :, 3]), 0.0)
-    return np.sqrt(dx * dx + dy * dy).min(axis=1)
+    return np.sqrt((dx * dx + dy * dy).min(axis=1))  # the root of the smallest square (monotone): one per point
 
 
 def _switch_index(times: np.ndarray, t_switch: float) -> int:
@@ -751,7 +751,11 @@ class IncrementalPlanner:
     def switch_time(self, t_switch: float) -> float:
         """[s] the support time :meth:`replan` switches at when asked for ``t_switch``: the first support time at or
         after it (the plan's last one when it ends before), on the plan's clock."""
-        return _switch_support_time(next(iter(self.trajectories().values())).times, t_switch)
+        if self._pending is not None:  # the times trajectories() gives, without making the trajectories
+            _, r, offset = self._pending
+            tr = next(iter(r.trajectories.values()))
+            return _switch_support_time(tr.times - tr.times[0] + offset, t_switch)
+        return _switch_support_time(self.times + self.t_offset, t_switch)
 
     def _switch_agents(self, xs: np.ndarray) -> tuple:
         """The problem's agents starting at the switch states ``xs`` (A, 2·dim) [p; v]."""
