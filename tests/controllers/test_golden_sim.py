@@ -7,11 +7,14 @@ error, target, saturation flag, offsets and height command at every control step
 (status, message, t_end, steps, reference_at_rest, metrics, events, the formation hook's report) must
 match.
 
-Tolerance 1e-12 (absolute, scaled by max(1, |value|)): a restructuring must not change a single
-floating-point operation on the fast path, so on the machine that wrote the file the runs are
-bit-identical (the test reports the largest difference it saw).  The closed loop amplifies one-ulp
-differences, so a numpy build with other SIMD kernels for exp/sin/hypot may not reproduce the file;
-regenerate it then (below) after checking the difference is of that kind, not a change of behaviour.
+Tolerance 1e-9 (absolute, scaled by max(1, |value|)): on the machine that wrote the file the runs are
+bit-identical (the test reports the largest difference it saw: 0 there), and a restructuring should keep
+them so.  The closed loop amplifies one-ulp differences, and numpy picks its SIMD kernels for
+exp/sin/hypot by CPU: on an AMD EPYC without AVX-512 (numpy's X86_V3 kernels) the cases differ from the
+recordings by 8.7e-15 (ch4_sim1 TSMC), 4.2e-14 (SMC), 2.7e-13 (ch6_hetero) and 4.3e-12 (ch5_gap) (session
+11; the tolerance was 1e-12 until then, which made the suite pass or fail by the host CI ran on).  A change of behaviour moves the recorded commands and
+states by far more than 1e-9; one that does not is a change of floating-point operations, which the
+reported difference still shows.  Regenerate (below) only when behaviour is meant to change.
 
 Regenerate (only when behaviour is meant to change, and say so in the commit)::
 
@@ -42,7 +45,7 @@ CASES = {  # name -> (scenario, controller)
 }
 ARRAYS = ("times", "positions", "z", "headings", "velocities", "commands", "local_errors", "sliding", "tilt",
           "formation_errors", "targets", "saturated", "offsets", "height_commands")
-GOLDEN_SIM = 1e-12  # see the module docstring: bit-identical on one machine, 1e-12 for other numpy kernels
+GOLDEN_SIM = 1e-9  # see the module docstring: bit-identical on one machine, 4.3e-12 measured on other numpy kernels
 
 
 def golden_path(case: str) -> Path:
