@@ -1026,8 +1026,8 @@ class IncrementalPlanner:
         X0 = S
         X0[:, 0] = xs
         X0[:, -1, dim:] = 0.0
-        # the plan from the switch, as the graph prepare() builds of it will hold it (the switch prior, the
-        # formation's per-support displacements of the old route as their mean)
+        # the plan from the switch, as the graph prepare() builds of it will hold it (the switch prior; the
+        # formation's per-support displacements of another number of supports as their mean, _graph_edges)
         sub = dataclasses.replace(prob, sdf=sdf, agents=agents, initial=None, params=self._switch_prior(prob.params))
         ci = _adaptive_check_inter(SimpleNamespace(agents=prob.agents, sdf=sdf), X0, p.check_inter)
         try:
@@ -1050,19 +1050,13 @@ class IncrementalPlanner:
         # the new plan's graph, from the switch: built by prepare() off the latency path (as after a batch fallback)
         self._pending = (sub, SimpleNamespace(trajectories=mine), ts)
         self._carry = None
-        stats = {"updates": st["updates"], "relin": 0, "reelim": 0, "replaced": st["terms"]}
-        return self._rerouted(old, status, trajs, clear, sep, stats, st["terms"], ts, k_s, t0,
-                              f"{why}; rerouted: {st['updates']} Gauss–Newton steps on the global route ({n} supports "
-                              f"at the old pace; its graph built after)")
-
-    def _rerouted(self, old: dict, status, trajs: dict, clear: dict, sep: float, st: dict, terms: int, ts: float,
-                  k_s: int, t0: float, message: str) -> ReplanResult:
-        """The :class:`ReplanResult` of a successful reroute (either graph), with its switch error."""
+        # factors_replaced / terms_relinearized: the hinge terms given rows, summed over the steps
         out = ReplanResult(status=status, trajectories=trajs, mode="rerouted", t_switch=ts, k_switch=k_s,
-                           updates=st["updates"], relinearized=st["relin"], reeliminated=st["reelim"],
-                           factors_replaced=st["replaced"], variables=self.variables, terms_relinearized=terms,
-                           time_s=time.perf_counter() - t0, min_clearance_m=min(clear.values()),
-                           clearance_by_agent=clear, min_separation_m=sep, message=message)
+                           updates=st["updates"], factors_replaced=st["terms"], variables=int(len(agents) * n),
+                           terms_relinearized=st["terms"], time_s=time.perf_counter() - t0,
+                           min_clearance_m=min(clear.values()), clearance_by_agent=clear, min_separation_m=sep,
+                           message=f"{why}; rerouted: {st['updates']} Gauss–Newton steps on the global route ({n} "
+                                   f"supports at the old pace; its graph built after)")
         return self._with_switch_error(out, old)
 
     def _check(self, sdf, trajs: dict, k_s: int):

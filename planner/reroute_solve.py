@@ -15,12 +15,17 @@ goes through GTSAM's factor and ``Values`` machinery.  Here the same problem is 
   :class:`planner.hinge_terms.HingeTerms` (``obstacle_blocks``, ``end_block``, ``speed_blocks``) and
   :func:`planner.factors.separation.separation_error`, the separation windows culled at the seed as
   :func:`planner.graph.build_graph` culls them;
-* each step linearises every hinge at the current estimate (active, or within the sticky band of ε and linearised
-  at the step before: the same hysteresis as :meth:`HingeTerms.relinearise`), then the same backtracking line
-  search on the true cost and the same settle and stuck rules as the iSAM2 updates.
+* each step linearises every hinge at the current estimate: the active ones, and those that had rows at the step
+  before while within the sticky band beyond ε (the band of :meth:`HingeTerms.relinearise`, which also keeps a
+  linearisation until its states move more than its threshold: here every row is made anew, so the iterates
+  differ from iSAM2's by millimetres — 1.2 mm on the closed-gap test, 2 mm with three agents and a mover);
+  then the same backtracking line search on the true cost and the same settle and stuck rules as the iSAM2
+  updates.
 
-The solution's iSAM2 graph is built afterwards, off the latency path (:meth:`IncrementalPlanner.prepare`), as
-after a batch fallback.
+The graph :meth:`IncrementalPlanner.prepare` builds is made at the solution (its check points and separation
+windows chosen there, as every graph is made at the plan it holds); until then the planner's trajectories are
+the new plan's, its graph and states the old plan's, as after a batch fallback.
+
 """
 from __future__ import annotations
 

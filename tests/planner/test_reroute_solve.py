@@ -105,6 +105,7 @@ def test_a_reroute_step_is_the_isam2_graphs_gauss_newton_step(spacing, gap_plan,
     assert out.min_separation_m >= 0
     rs, X0 = made[0]
     assert (len(rs.sep_ak) > 0) == (spacing < 0.5)
+    assert out.variables == len(prob.agents) * rs.n  # the new plan's, not the old graph's
     sub = ip._pending[0]
     seed = {ag.id: Trajectory(agent_id=ag.id, times=np.arange(X0.shape[1]) * rs.layout.dt, states=X0[i])
             for i, ag in enumerate(sub.agents)}
@@ -347,3 +348,77 @@ def test_a_close_pairs_separation_hinges_are_the_factors_own_in_one_pass():
             got = lg.at(i).linearize(v).jacobian()
             np.testing.assert_allclose(got[0], own[0], rtol=0, atol=1e-12)
             np.testing.assert_allclose(got[1], own[1], rtol=0, atol=1e-12)
+
+
+def test_the_reroute_solves_the_cost_of_the_graph_prepare_builds_for_a_mixed_team(monkeypatch):
+    """Three agents (one of two body spheres, one of a larger radius, speed limits), two formation edges with
+    per-support displacements and weights (released at some supports, 0.0005 at one), a goal without velocity
+    prior, a predicted mover: the reroute's cost equals the cost of the iSAM2 graph of the same problem (its fixed
+    factors and hinges) at the seed, at a seed three times too fast (speed hinges active) and perturbed (1e-9
+    relative: the same rows summed in another order), and its first step equals that graph's estimate (1e-5)."""
+    import dataclasses
+    from types import SimpleNamespace
+
+    from maps.moving import PredictedDisc
+    from planner import PlanAgent, PlanProblem
+    from planner import reroute_solve
+    from planner.planner import FormationEdge
+    from planner.trajectory import Trajectory
+
+    sph = (np.array([[0.08, 0.0], [-0.08, 0.0]]), np.array([0.09, 0.09]))
+    agents = (PlanAgent(id="L1", start=[1.0, 3.35], goal=[9.0, 3.35], v_max=0.5, spheres=sph),
+              PlanAgent(id="L2", start=[1.0, 2.65], goal=[9.0, 2.65], v_max=0.5),
+              PlanAgent(id="L3", start=[0.6, 3.0], goal=[8.6, 3.0], v_max=0.5, radius=0.12))
+    prob = PlanProblem(sdf=gap_world(1.8).sdf(0.05), agents=agents,
+                       formation={("L1", "L2"): [0.0, 0.7], ("L1", "L3"): [0.4, 0.35]},
+                       params=PlannerParams(sigma_goal_velocity=None, velocity_limit=True))
+    r = plan(prob)
+    assert r.succeeded, r.message
+    made = []
+    real = reroute_solve.RerouteSolve.solve
+
+    def solve(self, X, **kw):
+        made.append((self, X.copy()))
+        return real(self, X, **kw)
+
+    monkeypatch.setattr(reroute_solve.RerouteSolve, "solve", solve)
+    ip = IncrementalPlanner(prob, r)
+    sdf1 = CLOSED.sdf(0.05)
+    mover = PredictedDisc(centre=[3.0, 1.5], velocity=[0.0, 0.0], radius=0.3, t0=0.0, t_end=1e3)
+    out = ip.replan(sdf1, t_switch=0.15 * r.total_time_s, max_updates=15, movers=(mover,))
+    assert out.mode == "rerouted" and out.succeeded, out.message
+    rs, X0 = made[0]
+    sub, _, ts = ip._pending
+    n = rs.n
+    rng = np.random.default_rng(1)
+    edges = []
+    for e in sub.formation:
+        w = rng.uniform(0.0, 1.0, n)
+        w[rng.integers(0, n, 8)] = 0.0
+        w[5] = 0.0005
+        edges.append(FormationEdge(a=e.a, b=e.b, weight=w,
+                                   delta=np.asarray(e.delta, dtype=float) + rng.normal(scale=0.05, size=(n, 2))))
+    subF = dataclasses.replace(sub, formation=tuple(edges))
+    fast = X0.copy()
+    fast[:, 1:, 2:] *= 3.0
+    for X in (X0, fast):
+        solver = reroute_solve.RerouteSolve(
+            subF, X, rs.layout.dt, sdf1, spheres=(ip._offsets, ip._radii, ip._nsph), gp_blocks=ip._gp_blocks,
+            pairs=ip._pairs, radius_sum=ip._rsum, cull_margin=ip._cull_margin, threshold=ip._threshold,
+            check_inter=int(rs.layout.check_start[1]) - 1, movers=ip.movers, t0=ts)
+        seed = {ag.id: Trajectory(agent_id=ag.id, times=np.arange(n) * rs.layout.dt, states=X[i])
+                for i, ag in enumerate(subF.agents)}
+        graph = IncrementalPlanner(dataclasses.replace(subF, movers=tuple(m.shifted(ts) for m in ip.movers)),
+                                   SimpleNamespace(trajectories=seed), t_offset=ts)
+        assert sum(1 for t in graph._fixed if t[0] == "formation") == sum(len(R.b) for R in solver.fixed[1:-1]) > 0
+        for Y in (X, X + rng.normal(scale=0.03, size=X.shape)):
+            Y[:, 0] = X[:, 0]
+            want = graph._fixed_cost(Y) + graph.terms.evaluate(Y, sdf1).cost(0)
+            assert solver.cost(Y, solver.terms.evaluate(Y, sdf1)) == pytest.approx(want, rel=1e-9)
+        ev = solver.terms.evaluate(X, sdf1)
+        vact = ev.ev > 0
+        if X is fast:
+            assert vact.sum() > 10  # the speed rows are in it
+        ab, g = reroute_solve.normal_equations(solver._hinge_rows(ev, ev.obstacle_active(), vact), X)
+        X1 = reroute_solve.banded_step((ab + solver._fixed_normal[0], g + solver._fixed_normal[1]), X)
+        np.testing.assert_allclose(X1, graph.estimate(), atol=1e-5)
