@@ -61,6 +61,25 @@ class Rows:
         r = self.residual(X)
         return 0.5 * float(np.sum(r * r))
 
+    @staticmethod
+    def stack(kinds: list) -> "Rows":
+        """One :class:`Rows` of several: blocks padded with zero rows and zero blocks on (agent 0, support 0) to the
+        most keys and rows of any (they add nothing to a cost or to normal equations; one numpy pass instead of one
+        per kind)."""
+        kinds = [R for R in kinds if R.B.shape[0]]
+        K = max(R.B.shape[1] for R in kinds)
+        m = max(R.B.shape[2] for R in kinds)
+        D = kinds[0].B.shape[3]
+        ak = np.zeros((sum(R.B.shape[0] for R in kinds), K, 2), dtype=np.int64)
+        B = np.zeros((len(ak), K, m, D))
+        b = np.zeros((len(ak), m))
+        r = 0
+        for R in kinds:
+            n, k, mm, _ = R.B.shape
+            ak[r:r + n, :k], B[r:r + n, :k, :mm], b[r:r + n, :mm] = R.ak, R.B, R.b
+            r += n
+        return Rows(ak, B, b)
+
 
 def _pairs_of(ak0: np.ndarray, ak1: np.ndarray, B0: np.ndarray, B1: np.ndarray, b: np.ndarray) -> Rows:
     """Rows on two states each, from (R, 2) index arrays and (R, m, D) blocks."""
@@ -70,12 +89,14 @@ def _pairs_of(ak0: np.ndarray, ak1: np.ndarray, B0: np.ndarray, B1: np.ndarray, 
 def normal_equations(kinds: list, X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """``(ab, g)``: the normal equations ``H x = g`` of ``Σ ‖rows‖²`` over ``kinds`` (:class:`Rows`) in the states of
     the supports ≥ 1 (support 0 fixed at ``X[:, 0]``: its part of a row moves to the right-hand side), ordered
-    support-major, with ``H`` in LAPACK's upper banded storage (``ab[u + i - j, j] = H[i, j]``, ``u = 2·A·D - 1``:
-    every row couples states of at most two consecutive supports).  Summed per row block (``Bᵢᵀ Bⱼ``) with
-    ``numpy.bincount``, no sparse matrix: normal equations add, so those of fixed rows are made once."""
+    support-major, ``H`` in LAPACK's banded storage of both triangles (``ab[u + i - j, j] = H[i, j]``,
+    ``u = 2·A·D - 1``: every row couples states of at most two consecutive supports; rows ``0 … u`` are the upper
+    band ``scipy.linalg.solveh_banded`` takes).  Summed per row block (``Bᵢᵀ Bⱼ``) with ``numpy.bincount``, no
+    sparse matrix and no masks (a fixed state's blocks are zeroed and indexed as a free state of its row): normal
+    equations add, so those of fixed rows are made once."""
     A, n, D = X.shape
     nu, u = (n - 1) * A * D, 2 * A * D - 1
-    ab = np.zeros((u + 1) * nu)
+    ab = np.zeros((2 * u + 1) * nu)
     g = np.zeros(nu)
     dd = np.arange(D)
     for R in kinds:
@@ -88,20 +109,21 @@ def normal_equations(kinds: list, X: np.ndarray) -> tuple[np.ndarray, np.ndarray
         if not free.all():
             y = y - np.einsum("rkmd,rkd->rm", R.B * (~free)[..., None, None], X[a, k])
         Bf = R.B * free[..., None, None]
-        col = ((k - 1) * A + a) * D                                             # (R, K); fixed: masked below
-        P = np.einsum("rkmd,rlme->rklde", Bf, Bf)                              # (R, K, K, D, D)
-        ci = np.broadcast_to((col[:, :, None] + dd)[:, :, None, :, None], P.shape)
-        cj = np.broadcast_to((col[:, :, None] + dd)[:, None, :, None, :], P.shape)
-        sel = (ci <= cj) & np.broadcast_to((free[:, :, None] & free[:, None, :])[..., None, None], P.shape)
-        i, j = ci[sel], cj[sel]
-        if len(i) and int(np.max(j - i)) > u:
-            raise ValueError("a row couples states more than one support apart: the normal equations are not banded")
-        ab += np.bincount((u + i - j) * nu + j, weights=P[sel], minlength=ab.size)
-        gv = np.einsum("rkmd,rm->rkd", Bf, y)
-        gi = np.broadcast_to(col[:, :, None] + dd, gv.shape)
-        fs = np.broadcast_to(free[:, :, None], gv.shape)
-        g += np.bincount(gi[fs], weights=gv[fs], minlength=nu)
-    return ab.reshape(u + 1, nu), g
+        # a fixed state's zero blocks go to a free state's place of the same row: indices in the band, weights 0
+        colf = ((k - 1) * A + a) * D                                            # (R, K)
+        first = np.maximum(colf[np.arange(Rn), np.argmax(free, axis=1)], 0)
+        col = np.where(free, colf, first[:, None])
+        if K > 1:
+            span = np.where(free, col, -nu).max(axis=1) - np.where(free, col, nu).min(axis=1)
+            if int(span.max()) + D - 1 > u:
+                raise ValueError("a row couples states more than one support apart: the normal equations are not "
+                                 "banded")
+        c = col[:, :, None] + dd                                                # (R, K, D)
+        idx = (u + c[:, :, None, :, None] - c[:, None, :, None, :]) * nu + c[:, None, :, None, :]
+        ab += np.bincount(idx.reshape(-1), weights=np.einsum("rkmd,rlme->rklde", Bf, Bf).reshape(-1),
+                          minlength=ab.size)
+        g += np.bincount(c.reshape(-1), weights=np.einsum("rkmd,rm->rkd", Bf, y).reshape(-1), minlength=nu)
+    return ab.reshape(2 * u + 1, nu), g
 
 
 def banded_step(normal: tuple, X: np.ndarray) -> np.ndarray:
@@ -109,7 +131,8 @@ def banded_step(normal: tuple, X: np.ndarray) -> np.ndarray:
     0 as in ``X``, the others from one banded Cholesky solve.  Raises ``numpy.linalg.LinAlgError`` when they are
     not positive definite (a state no row fixes)."""
     A, n, D = X.shape
-    x = linalg.solveh_banded(normal[0], normal[1], check_finite=False)
+    u = 2 * A * D - 1
+    x = linalg.solveh_banded(normal[0][:u + 1], normal[1], check_finite=False)
     out = X.copy()
     out[:, 1:] = x.reshape(n - 1, A, D).transpose(1, 0, 2)
     return out
@@ -183,6 +206,7 @@ class RerouteSolve:
                                         np.column_stack([b, k]), np.column_stack([b, k + 1])], axis=1)
                 self.sep_rsum = np.array([r for *_, r in items])
         self._sep_last = self.sep_ak[:, 0, 1] == n - 2
+        self.fixed = [Rows.stack(self.fixed)]                     # one pass for the cost and the normal equations
         self._fixed_normal = normal_equations(self.fixed, seed)   # the switch states (support 0) are the seed's
 
     # ------------------------------------------------------------------ terms

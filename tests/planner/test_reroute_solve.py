@@ -124,9 +124,12 @@ def test_a_reroute_step_is_the_isam2_graphs_gauss_newton_step(spacing, gap_plan,
         np.testing.assert_allclose(tail[ag.id].states, out.trajectories[ag.id].states[-ip.layout.n_support:], atol=1e-12)
 
 
-def test_the_banded_normal_equations_solve_the_least_squares_problem():
+@pytest.mark.parametrize("stacked", [False, True])
+def test_the_banded_normal_equations_solve_the_least_squares_problem(stacked):
     """normal_equations + banded_step: the minimiser of Σ‖rows‖² over random row blocks on one and two consecutive
-    supports (support 0 fixed) equals numpy's dense least squares of the same stacked system to 1e-9."""
+    supports (support 0 fixed) equals numpy's dense least squares of the same stacked system to 1e-9 — also with
+    the kinds stacked into one (Rows.stack: one-key rows padded with a zero block on the fixed support 0, far from
+    their own key in the band)."""
     from planner.reroute_solve import Rows, banded_step, normal_equations
 
     rng = np.random.default_rng(3)
@@ -139,7 +142,7 @@ def test_the_banded_normal_equations_solve_the_least_squares_problem():
                       rng.normal(size=(40, 2, 3, D)), rng.normal(size=(40, 3))))
     a1, k1 = np.repeat(np.arange(A), n), np.tile(np.arange(n), A)     # every state once: the system has full rank
     kinds.append(Rows(np.column_stack([a1, k1])[:, None], rng.normal(size=(A * n, 1, D, D)), rng.normal(size=(A * n, D))))
-    Xs = banded_step(normal_equations(kinds, X), X)
+    Xs = banded_step(normal_equations([Rows.stack(kinds)] if stacked else kinds, X), X)
     np.testing.assert_array_equal(Xs[:, 0], X[:, 0])
     # the same problem densely: columns (a, k ≥ 1, d), the fixed states' part on the right-hand side
     col = {(a, k): ((k - 1) * A + a) * D for a in range(A) for k in range(1, n)}
@@ -410,7 +413,9 @@ def test_the_reroute_solves_the_cost_of_the_graph_prepare_builds_for_a_mixed_tea
                 for i, ag in enumerate(subF.agents)}
         graph = IncrementalPlanner(dataclasses.replace(subF, movers=tuple(m.shifted(ts) for m in ip.movers)),
                                    SimpleNamespace(trajectories=seed), t_offset=ts)
-        assert sum(1 for t in graph._fixed if t[0] == "formation") == sum(len(R.b) for R in solver.fixed[1:-1]) > 0
+        ak = solver.fixed[0].ak  # formation rows: two agents at one support (the GP's: one agent, two supports)
+        same_k = (ak[:, 0, 1] == ak[:, 1, 1]) & (ak[:, 0, 0] != ak[:, 1, 0])
+        assert sum(1 for t in graph._fixed if t[0] == "formation") == int(same_k.sum()) > 0
         for Y in (X, X + rng.normal(scale=0.03, size=X.shape)):
             Y[:, 0] = X[:, 0]
             want = graph._fixed_cost(Y) + graph.terms.evaluate(Y, sdf1).cost(0)
