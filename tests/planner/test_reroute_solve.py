@@ -51,6 +51,21 @@ def _untracked(ip) -> tuple[set, set]:
     return held - known, known - held
 
 
+def _capture_solves(monkeypatch) -> list:
+    """Every reroute solve from now on, as ``(RerouteSolve, seed)`` (the solver and the states it started from)."""
+    from planner import reroute_solve
+
+    made = []
+    real = reroute_solve.RerouteSolve.solve
+
+    def solve(self, X, **kw):
+        made.append((self, X.copy()))
+        return real(self, X, **kw)
+
+    monkeypatch.setattr(reroute_solve.RerouteSolve, "solve", solve)
+    return made
+
+
 @pytest.mark.parametrize("case", ["incremental", "rerouted"])
 def test_every_factor_isam2_holds_is_tracked_after_a_replan(case, gap_plan, open_plan):
     """The hinges' factors at a replan's solution are made by prepare() (the next replan calls it first): the factors
@@ -84,14 +99,7 @@ def test_a_reroute_step_is_the_isam2_graphs_gauss_newton_step(spacing, gap_plan,
     from planner import reroute_solve
     from planner.trajectory import Trajectory
 
-    made = []
-    real = reroute_solve.RerouteSolve.solve
-
-    def solve(self, X, **kw):
-        made.append((self, X.copy()))
-        return real(self, X, **kw)
-
-    monkeypatch.setattr(reroute_solve.RerouteSolve, "solve", solve)
+    made = _capture_solves(monkeypatch)
     if spacing == 0.6:
         prob, r = gap_plan
     else:
@@ -377,14 +385,7 @@ def test_the_reroute_solves_the_cost_of_the_graph_prepare_builds_for_a_mixed_tea
                        params=PlannerParams(sigma_goal_velocity=None, velocity_limit=True))
     r = plan(prob)
     assert r.succeeded, r.message
-    made = []
-    real = reroute_solve.RerouteSolve.solve
-
-    def solve(self, X, **kw):
-        made.append((self, X.copy()))
-        return real(self, X, **kw)
-
-    monkeypatch.setattr(reroute_solve.RerouteSolve, "solve", solve)
+    made = _capture_solves(monkeypatch)
     ip = IncrementalPlanner(prob, r)
     sdf1 = CLOSED.sdf(0.05)
     mover = PredictedDisc(centre=[3.0, 1.5], velocity=[0.0, 0.0], radius=0.3, t0=0.0, t_end=1e3)
