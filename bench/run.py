@@ -62,10 +62,13 @@ def main(argv=None) -> int:
             "Timings are wall-clock medians over repeated runs unless a table says otherwise.\n\n")
     out = Path(args.out)
     if args.only and out.exists():
-        # partial run: replace only the regenerated sections, keep the others
+        # partial run: replace only the regenerated sections, keep the others — and the header, which dates the full
+        # run and names its machine (those sections are its); a regenerated section names its own
         text = out.read_text()
-        for sec in sections:
-            title = sec.splitlines()[0]
+        for name, sec in zip(names, sections):
+            title, _, rest = sec.partition("\n")
+            sec = (f"{title}\n\n_Regenerated alone (`bench.run --only {name}`) on {now}; machine: {machine_line()}. "
+                   f"The header above dates the full run._\n{rest}")
             start = text.find(title)
             if start >= 0:
                 end = text.find("\n## ", start + 1)
@@ -73,7 +76,8 @@ def main(argv=None) -> int:
             else:
                 text = text.rstrip() + "\n\n" + sec
         body = text.split("\n## ", 1)
-        text = head + ("## " + body[1] if len(body) > 1 else "")
+        kept = body[0] + "\n\n" if body[0].startswith("# tvf benchmarks") else head
+        text = kept + ("## " + body[1] if len(body) > 1 else "")
         out.write_text(text)
     else:
         out.write_text(head + "\n".join(sections))
