@@ -899,11 +899,10 @@ class IncrementalPlanner:
         return status, trajs, clear, sep, msg
 
     def _iterate(self, X, sdf, k_s: int, new, tags, remove, forced, max_updates: int, tol: float, cancel, *,
-                 ev0=None, values=None):
+                 ev0=None):
         """iSAM2 updates from ``X`` until settled (module docstring): ``(X, {"updates", "relin", "reelim",
-        "replaced"})``.  ``new`` / ``tags`` / ``remove``: factor changes to apply with the first update, ``values``
-        the new variables it brings; ``ev0``: the hinges' evaluation at ``X`` from ``k_s`` on on ``sdf``, if the
-        caller has it."""
+        "replaced"})``.  ``new`` / ``tags`` / ``remove``: factor changes to apply with the first update; ``ev0``: the
+        hinges' evaluation at ``X`` from ``k_s`` on on ``sdf``, if the caller has it."""
         p = self.params
         relin = reelim = updates = replaced = 0
         depth: list[float] = []
@@ -928,8 +927,8 @@ class IncrementalPlanner:
                 # the factors at the solution are for the next replan: prepare() makes them and hands them to iSAM2,
                 # off the latency path (and not at all when the graph is started anew from the switch first)
                 self._carry = (ev, near, k_s, forced)
-                if values is not None or new.size() or remove:  # the first update's own changes (none yet applied)
-                    res = self.isam.update(new, values if values is not None else gtsam.Values(), remove)
+                if new.size() or remove:  # the first update's own changes (none yet applied)
+                    res = self.isam.update(new, gtsam.Values(), remove)
                     for tag, i in zip(tags, res.getNewFactorsIndices()):
                         self.index.setdefault(tag, []).append(int(i))
                 break
@@ -939,8 +938,7 @@ class IncrementalPlanner:
             replaced += made
             new.push_back(hg)
             new.push_back(sg)
-            res = self.isam.update(new, values if values is not None else gtsam.Values(), remove + hrem + srem)
-            values = None
+            res = self.isam.update(new, gtsam.Values(), remove + hrem + srem)
             idx = list(res.getNewFactorsIndices())
             for tag, i in zip(tags, idx[:len(tags)]):
                 self.index.setdefault(tag, []).append(int(i))
