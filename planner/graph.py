@@ -825,19 +825,40 @@ def separation_pairs(agents, params) -> tuple[np.ndarray, np.ndarray]:
     return np.asarray(pairs, dtype=np.int64).reshape(-1, 2), np.asarray(rsum, dtype=float)
 
 
+def formation_blocks(dim: int, delta, sigma: float, weight=1.0) -> tuple:
+    """``(S, b)``: the formation rows ``S p_a - S p_b - b`` (``p_a - p_b - δ`` whitened by σ / ``weight``) — ``S``
+    (..., dim, 2·dim) on agent a's state (agent b's is ``-S``), ``b`` (..., dim); ``delta`` (..., dim) and
+    ``weight`` (...) for one support or many at once."""
+    s = np.asarray(weight, dtype=float) / sigma
+    return np.eye(dim, 2 * dim) * s[..., None, None], np.asarray(delta, dtype=float) * s[..., None]
+
+
 def formation_rows_at(layout: Layout, a: int, b: int, k: int, delta, sigma: float, weight: float = 1.0) -> tuple:
-    """``(keys, [A_a, A_b], b)`` of the formation factor of agents ``a``, ``b`` at support ``k``: ``p_a - p_b - δ``
-    whitened by σ / ``weight`` (the rows of :func:`formation_linear_at`, for :func:`planner.factors.base.linear_graph`
-    and a cost system built without GTSAM)."""
-    S = np.eye(layout.dim, 2 * layout.dim) * (weight / sigma)
-    return ([int(layout.keys[a, k]), int(layout.keys[b, k])], [S, -S],
-            np.asarray(delta, dtype=float) * (weight / sigma))
+    """``(keys, [A_a, A_b], b)`` of the formation factor of agents ``a``, ``b`` at support ``k``
+    (:func:`formation_blocks`; the rows of :func:`formation_linear_at`, for :func:`planner.factors.base.linear_graph`)."""
+    S, rhs = formation_blocks(layout.dim, delta, sigma, weight)
+    return [int(layout.keys[a, k]), int(layout.keys[b, k])], [S, -S], rhs
 
 
 def formation_linear_at(layout: Layout, a: int, b: int, k: int, delta, sigma: float, weight: float = 1.0):
     """The native formation factor of agents ``a``, ``b`` at support ``k``: ``p_a - p_b - δ`` whitened by
     σ / ``weight``."""
     return base.linear(*formation_rows_at(layout, a, b, k, delta, sigma, weight), whitened=True)
+
+
+def separation_errors(layout: Layout, S: np.ndarray, rsum: np.ndarray, last: np.ndarray, j: np.ndarray, eps: float,
+                      *, jac: bool):
+    """``(indices, errors, Jacobians)`` of the interval separation hinges ``j`` of the ``"interval"`` mode, at their
+    states ``S`` (n, 4, D) (``x_a,k, x_a,k+1, x_b,k, x_b,k+1``), per kind of interval — ``last`` (n,): the last
+    one, which checks t_N too, one row more; ``rsum`` (n,) the pairs' radius sums (:func:`separation_error`, the
+    factors' own function, unwhitened)."""
+    T = int(layout.check_start[1] - layout.check_start[0])
+    for m, coef in ((~last, layout.coef[:T]), (last, layout.coef[int(layout.check_start[-2]):])):
+        jj = j[m[j]]
+        if len(jj):
+            e, Js = separation_error(S[jj, 0, None], S[jj, 1, None], S[jj, 2, None], S[jj, 3, None], coef,
+                                     rsum[jj, None], eps, jac=jac)
+            yield jj, e, Js
 
 
 def interval_separation_factors(layout: Layout, a: int, b: int, k0: int, k1: int, rsum: float, eps: float,

@@ -45,11 +45,10 @@ from maps.outcome import Outcome
 from .errors import InvalidProblemError, PlannerError
 from .factors.base import linear
 from .factors.gp_prior import gp_prior_blocks
-from .graph import _spheres, build_graph, check_positions
+from .graph import _spheres, build_graph, check_positions, separation_errors
 from .hinge_terms import HingeTerms
 from .reroute_solve import RerouteSolve
 from .factors.priors import state_prior_rows
-from .factors.separation import separation_error
 from .planner import PlanProblem, PlanResult, PlanStatus, _adaptive_check_inter, checked_movers, dense_check, plan
 from .trajectory import Trajectory
 
@@ -438,7 +437,8 @@ class IncrementalPlanner:
         if not len(moved):
             return g, slots, remove
         rows = {}
-        for j, e, Js in self._separation_errors(S, sep, moved, jac=True):
+        for j, e, Js in separation_errors(self.layout, S, sep[1], sep[2], moved, self.params.separation_epsilon,
+                                          jac=True):
             for i, jj in enumerate(j):
                 rows[int(jj)] = (e[i], [J[i] for J in Js])
         cur = self._sep_rows
@@ -481,7 +481,8 @@ class IncrementalPlanner:
         c = 0.5 * float(r @ r) + self._prior_sum(x)
         if sep is not None:
             S = X[sep[0][..., 0], sep[0][..., 1]]                          # (n, 4, D): x_a,k, x_a,k+1, x_b,k, x_b,k+1
-            for _, e, _ in self._separation_errors(S, sep, np.arange(len(S)), jac=False):
+            for _, e, _ in separation_errors(self.layout, S, sep[1], sep[2], np.arange(len(S)),
+                                             self.params.separation_epsilon, jac=False):
                 c += 0.5 * float(np.sum(e * e)) / self.params.sigma_separation ** 2
         return c
 
@@ -506,7 +507,7 @@ class IncrementalPlanner:
     def _separation_cost(self):
         """``(states (n, 4, 2) as (a, k), radius sums (n,), last interval (n,))`` of the separation hinges, for
         :meth:`_fixed_cost` and :meth:`_relinearise_separation` to evaluate in one numpy pass
-        (:meth:`_separation_errors`: GTSAM calling each factor back into Python cost ~50 µs a factor, most of a
+        (:func:`planner.graph.separation_errors`: GTSAM calling each factor back into Python cost ~50 µs a factor, most of a
         close formation's replan), or None when there are none.  Made once per list of hinges."""
         if not self._sep:
             return None
@@ -516,20 +517,6 @@ class IncrementalPlanner:
             self._sep_arrays = (self._sep, (ak, np.array([item[4] for item in self._sep]),
                                             ak[:, 0, 1] == self.layout.n_support - 2))
         return self._sep_arrays[1]
-
-    def _separation_errors(self, S: np.ndarray, sep, j: np.ndarray, *, jac: bool):
-        """``(indices, errors, Jacobians)`` of the separation hinges ``j`` at their states ``S`` (n, 4, D), per kind
-        of interval — the last one checks t_N too, one row more
-        (:func:`planner.factors.separation.separation_error`, the factors' own function; unwhitened)."""
-        _, rsum, last = sep
-        L = self.layout
-        T = int(L.check_start[1] - L.check_start[0])
-        for m, coef in ((~last, L.coef[:T]), (last, L.coef[int(L.check_start[-2]):])):
-            jj = j[m[j]]
-            if len(jj):
-                e, Js = separation_error(S[jj, 0, None], S[jj, 1, None], S[jj, 2, None], S[jj, 3, None], coef,
-                                         rsum[jj, None], self.params.separation_epsilon, jac=jac)
-                yield jj, e, Js
 
     def _sep_item(self, f, ak: np.ndarray, rsum: float) -> list:
         """A separation hinge's bookkeeping: ``[its factor, its (a, k) states (4, 2), iSAM2 index or -1, the states
@@ -1038,7 +1025,6 @@ class IncrementalPlanner:
                              line_search_min=LINE_SEARCH_MIN, cancel=cancel)
         except np.linalg.LinAlgError:  # normal equations not positive definite: nothing fixes some state
             return None
-        X[:, 0] = xs
         mine = {ag.id: Trajectory(agent_id=ag.id, times=t_new, states=X[i], role=old[ag.id].role)
                 for i, ag in enumerate(agents)}
         trajs = self._splice(old, mine, xs, k_s, ts)

@@ -10,10 +10,10 @@ goes through GTSAM's factor and ``Values`` machinery.  Here the same problem is 
   half-bandwidth ``2·A·D - 1`` (every term couples the states of at most two consecutive supports: GP prior,
   obstacle and separation hinges per interval, formation and speed per support) — LAPACK's banded Cholesky
   (``scipy.linalg.solveh_banded``) solves a step in O(supports);
-* the rows are the factors' own whitened rows: the GP prior's blocks, :func:`planner.graph.formation_rows_at`,
+* the rows are the factors' own whitened rows: the GP prior's blocks, :func:`planner.graph.formation_blocks`,
   the goal prior's :func:`planner.factors.priors.state_prior_rows`, the hinges of
   :class:`planner.hinge_terms.HingeTerms` (``obstacle_blocks``, ``end_block``, ``speed_blocks``) and
-  :func:`planner.factors.separation.separation_error`, the separation windows culled at the seed as
+  :func:`planner.graph.separation_errors`, the separation windows culled at the seed as
   :func:`planner.graph.build_graph` culls them;
 * each step linearises every hinge at the current estimate: the active ones, and those that had rows at the step
   before while within the sticky band beyond ε (the band of :meth:`HingeTerms.relinearise`, which also keeps a
@@ -37,8 +37,8 @@ from scipy import linalg
 
 from .factors.obstacle import check_coefficients
 from .factors.priors import state_prior_rows
-from .factors.separation import separation_error
-from .graph import _edge_deltas, auto_pair_group, check_positions, make_layout, pair_window_distances, windows
+from .graph import (_edge_deltas, auto_pair_group, check_positions, formation_blocks, make_layout,
+                    pair_window_distances, separation_errors, windows)
 from .hinge_terms import HingeTerms
 
 __all__ = ["Rows", "RerouteSolve", "banded_step", "normal_equations"]
@@ -161,17 +161,15 @@ class RerouteSolve:
         self.terms = HingeTerms(L, *spheres, self.coef, eps=p.epsilon, sigma_obs=p.sigma_obs, v_max=vmax,
                                 sigma_velocity=p.sigma_velocity, threshold=threshold)
         self.terms.set_movers(tuple(movers), t0)
-        ag_k = np.arange(A)[:, None]
         # ---- the fixed rows: GP prior of every interval, formation of the interior supports, goal prior
         A0, A1, b0 = gp_blocks
         a_i, k_i = np.repeat(np.arange(A), n - 1), np.tile(np.arange(n - 1), A)
         R = len(a_i)
-        self.fixed = [_pairs_of(np.column_stack([a_i, k_i]), np.column_stack([a_i, k_i + 1]),
+        fixed = [_pairs_of(np.column_stack([a_i, k_i]), np.column_stack([a_i, k_i + 1]),
                                 np.broadcast_to(A0, (R,) + A0.shape), np.broadcast_to(A1, (R,) + A1.shape),
                                 np.broadcast_to(b0, (R, len(b0))))]
         if p.use_formation and n > 2:
             ids = {ag.id: i for i, ag in enumerate(problem.agents)}
-            eye = np.eye(dim, D)
             for e in problem.formation:
                 a, b = ids[e.a], ids[e.b]
                 delta = _edge_deltas(e, n, dim)
@@ -179,16 +177,13 @@ class RerouteSolve:
                 ks = np.array([k for k in range(1, n - 1) if wt[k] >= 1e-3], dtype=np.int64)  # build_graph's rule
                 if not len(ks):
                     continue
-                s = (wt[ks] / p.sigma_formation)[:, None, None]
-                S = eye[None] * s
-                self.fixed.append(_pairs_of(np.column_stack([np.full(len(ks), a), ks]),
-                                            np.column_stack([np.full(len(ks), b), ks]), S, -S,
-                                            np.asarray(delta, dtype=float)[ks] * s[:, :, 0]))
+                S, rhs = formation_blocks(dim, np.asarray(delta, dtype=float)[ks], p.sigma_formation, wt[ks])
+                fixed.append(_pairs_of(np.column_stack([np.full(len(ks), a), ks]),
+                                       np.column_stack([np.full(len(ks), b), ks]), S, -S, rhs))
         goal = [state_prior_rows(0, ag.goal, ag.goal_velocity, p.sigma_goal, p.sigma_goal_velocity, dim)
                 for ag in problem.agents]
-        self.fixed.append(Rows(np.stack([np.column_stack([ag_k[:, 0], np.full(A, n - 1)])], axis=1)
-                               .reshape(A, 1, 2),
-                               np.stack([g[1][0] for g in goal])[:, None], np.stack([g[2] for g in goal])))
+        fixed.append(Rows(np.column_stack([np.arange(A), np.full(A, n - 1)])[:, None],
+                          np.stack([g[1][0] for g in goal])[:, None], np.stack([g[2] for g in goal])))
         # ---- separation hinges: the pair windows within reach of the seed (build_graph's culling rule)
         self.sep_ak = np.zeros((0, 4, 2), dtype=np.int64)
         self.sep_rsum = np.zeros(0)
@@ -206,25 +201,19 @@ class RerouteSolve:
                                         np.column_stack([b, k]), np.column_stack([b, k + 1])], axis=1)
                 self.sep_rsum = np.array([r for *_, r in items])
         self._sep_last = self.sep_ak[:, 0, 1] == n - 2
-        self.fixed = [Rows.stack(self.fixed)]                     # one pass for the cost and the normal equations
-        self._fixed_normal = normal_equations(self.fixed, seed)   # the switch states (support 0) are the seed's
+        self.fixed = Rows.stack(fixed)                            # one pass for the cost and the normal equations
+        self._fixed_normal = normal_equations([self.fixed], seed)  # the switch states (support 0) are the seed's
 
     # ------------------------------------------------------------------ terms
     def _separation(self, X: np.ndarray, *, jac: bool):
         """Per kind of interval (the last one checks t_N too): ``(indices, e (r, C), [J (r, C, D)] × 4)``."""
-        L, p = self.layout, self.p
-        T = int(L.check_start[1] - L.check_start[0])
         S = X[self.sep_ak[..., 0], self.sep_ak[..., 1]]                      # (r, 4, D)
-        for m, coef in ((~self._sep_last, L.coef[:T]), (self._sep_last, L.coef[int(L.check_start[-2]):])):
-            j = np.flatnonzero(m)
-            if len(j):
-                e, Js = separation_error(S[j, 0, None], S[j, 1, None], S[j, 2, None], S[j, 3, None], coef,
-                                         self.sep_rsum[j, None], p.separation_epsilon, jac=jac)
-                yield j, e, Js
+        yield from separation_errors(self.layout, S, self.sep_rsum, self._sep_last, np.arange(len(S)),
+                                     self.p.separation_epsilon, jac=jac)
 
     def cost(self, X: np.ndarray, ev) -> float:
         """The true cost at ``X`` (``ev``: the hinges there): fixed rows, obstacle and speed hinges, separation."""
-        c = sum(R.cost(X) for R in self.fixed) + ev.cost(0)
+        c = self.fixed.cost(X) + ev.cost(0)
         for _, e, _ in self._separation(X, jac=False):
             c += 0.5 * float(np.sum(e * e)) / self.p.sigma_separation ** 2
         return c

@@ -414,7 +414,7 @@ def test_the_reroute_solves_the_cost_of_the_graph_prepare_builds_for_a_mixed_tea
                 for i, ag in enumerate(subF.agents)}
         graph = IncrementalPlanner(dataclasses.replace(subF, movers=tuple(m.shifted(ts) for m in ip.movers)),
                                    SimpleNamespace(trajectories=seed), t_offset=ts)
-        ak = solver.fixed[0].ak  # formation rows: two agents at one support (the GP's: one agent, two supports)
+        ak = solver.fixed.ak  # formation rows: two agents at one support (the GP's: one agent, two supports)
         same_k = (ak[:, 0, 1] == ak[:, 1, 1]) & (ak[:, 0, 0] != ak[:, 1, 0])
         assert sum(1 for t in graph._fixed if t[0] == "formation") == int(same_k.sum()) > 0
         for Y in (X, X + rng.normal(scale=0.03, size=X.shape)):
