@@ -21,7 +21,7 @@ from __future__ import annotations
 import gtsam
 import numpy as np
 
-from .factors.base import linear_graph, zero_values
+from .factors.base import unit_noise, zero_values
 from .factors.obstacle import check_times, interpolate_positions
 
 __all__ = ["HingeTerms", "Evaluation", "STICKY_BAND_M"]
@@ -214,14 +214,15 @@ class HingeTerms:
         obstacle rows of its intervals ``ks`` at ``ev``, ``A = J`` on ``x_k`` and ``x_{k+1}`` (len(ks), T·S_a, D) each,
         ``b = J x̄ - e`` (len(ks), T·S_a), whitened.  The last interval's t_N rows are :meth:`end_block`'s."""
         D = self.D
-        for a in np.unique(ak[:, 0]):
+        cut = np.searchsorted(ak[:, 0], np.arange(self.A + 1))                  # ak is agent-major
+        for a in np.flatnonzero(np.diff(cut)):
             a = int(a)
-            ks = ak[ak[:, 0] == a, 1]
+            ks = ak[cut[a]:cut[a + 1], 1]
             nS = int(self.nS[a])
             E = ev.eb[a, ks, :, :nS].reshape(len(ks), -1)
             J0, J1 = interval_jacobians(ev.G[a, ks, :, :nS], ev.coef, D)          # the rows asked for only
             J0, J1 = J0.reshape(len(ks), -1, D), J1.reshape(len(ks), -1, D)
-            B = (np.einsum("krd,kd->kr", J0, ev.X[a, ks]) + np.einsum("krd,kd->kr", J1, ev.X[a, ks + 1]) - E)
+            B = (J0 @ ev.X[a, ks, :, None])[..., 0] + (J1 @ ev.X[a, ks + 1, :, None])[..., 0] - E
             yield a, ks, J0, J1, B
 
     def end_block(self, ev: Evaluation, a: int) -> tuple:
@@ -231,33 +232,36 @@ class HingeTerms:
         Je = ev.J_end[a, :nS]
         return Je, Je @ ev.X[a, -1] - ev.eb_end[a, :nS]
 
-    def _obstacle_rows(self, ev: Evaluation, ak: np.ndarray) -> list:
-        """``[(keys, [A0, A1], b)]`` of the linearised obstacle factors of the (agent, interval) rows ``ak`` (in
-        that order, :meth:`obstacle_blocks`); the last interval's factor holds the t_N rows too."""
-        out, D, N = [], self.D, self.N
-        for a, ks, J0, J1, B in self.obstacle_blocks(ev, ak):
-            keys = self.L.keys[a]
-            for i, k in enumerate(ks):
-                k = int(k)
-                A0, A1, b = J0[i], J1[i], B[i]
-                if k == N - 1:  # the last interval also checks t_N (a function of x_{k+1} only)
-                    Je, be = self.end_block(ev, a)
-                    A0 = np.concatenate([A0, np.zeros_like(Je)])
-                    A1 = np.concatenate([A1, Je])
-                    b = np.concatenate([b, be])
-                out.append(([int(keys[k]), int(keys[k + 1])], [A0, A1], b))
-        return out
-
     def speed_blocks(self, ev: Evaluation, ak: np.ndarray) -> tuple:
         """``(J (n, D), b (n,))``: the linearised speed rows of the (agent, support) rows ``ak``, whitened."""
         a, k = ak[:, 0], ak[:, 1]
         J = ev.Jv[a, k]                                                       # (n, D)
-        return J, np.einsum("nd,nd->n", J, ev.X[a, k]) - ev.ev[a, k]
+        return J, (J * ev.X[a, k]).sum(axis=1) - ev.ev[a, k]
 
-    def _speed_rows(self, ev: Evaluation, ak: np.ndarray) -> list:
-        """``[(keys, [A], b)]`` of the linearised speed factors of the (agent, support) rows ``ak``."""
-        J, b = self.speed_blocks(ev, ak)
-        return [([int(self.L.keys[int(ai), int(ki)])], [J[i][None]], b[i:i + 1]) for i, (ai, ki) in enumerate(ak)]
+    def _factors(self, ev: Evaluation, mk: np.ndarray, vk: np.ndarray | None) -> gtsam.NonlinearFactorGraph:
+        """The linearised factors of the obstacle terms ``mk`` (agent, interval; row-major) and the speed terms ``vk``
+        (agent, support) at ``ev``, in that order: one native ``JacobianFactor`` each (the last interval's holds
+        its t_N rows too), wrapped by one C++ call (:func:`planner.factors.base.linear_graph`'s)."""
+        gfg, N = gtsam.GaussianFactorGraph(), self.N
+        for a, ks, J0, J1, B in self.obstacle_blocks(ev, mk):
+            keys = self.L.keys[a].tolist()
+            m = B.shape[1]
+            for i, k in enumerate(ks.tolist()):
+                if k == N - 1:  # the last interval also checks t_N (a function of x_{k+1} only)
+                    Je, be = self.end_block(ev, a)
+                    A0 = np.concatenate([J0[i], np.zeros_like(Je)])
+                    A1 = np.concatenate([J1[i], Je])
+                    b = np.concatenate([B[i], be])
+                    gfg.add(gtsam.JacobianFactor(keys[k], A0, keys[k + 1], A1, b, unit_noise(len(b))))
+                else:
+                    gfg.add(gtsam.JacobianFactor(keys[k], J0[i], keys[k + 1], J1[i], B[i], unit_noise(m)))
+        if vk is not None and len(vk):
+            J, b = self.speed_blocks(ev, vk)
+            unit = unit_noise(1)
+            keys = self.L.keys[vk[:, 0], vk[:, 1]].tolist()
+            for i, key in enumerate(keys):
+                gfg.add(gtsam.JacobianFactor(key, J[i:i + 1], b[i:i + 1], unit))
+        return gtsam.LinearContainerFactor.ConvertLinearGraph(gfg, self._zero())
 
     def _zero(self) -> gtsam.Values:
         """A zero linearisation point over every key of the layout (made once: the batch factors share it)."""
@@ -302,7 +306,7 @@ class HingeTerms:
         self.o_idx[drop] = -1
         self.o_lin[relin] = XX[relin]
         mk = np.argwhere(relin & (act | sticky))                       # row-major: agent, then interval
-        rows = self._obstacle_rows(ev, mk) if len(mk) else []
+        vk = None
         tags = [("obstacle", int(a), int(k)) for a, k in mk]
         made = len(mk)
         self.o_lin[~keep] = np.nan
@@ -329,13 +333,11 @@ class HingeTerms:
             self.v_idx[vdrop] = -1
             self.v_lin[vrel] = X[vrel]
             vk = np.argwhere(vrel & vact)
-            if len(vk):
-                rows += self._speed_rows(ev, vk)
-                tags += [("speed", int(a), int(k)) for a, k in vk]
+            tags += [("speed", int(a), int(k)) for a, k in vk]
             self.v_lin[~sp_keep] = np.nan
             self.relinearised += int(vrel.sum())
         self.relinearised += int(relin.sum())
-        g = linear_graph(rows, self._zero()) if rows else gtsam.NonlinearFactorGraph()
+        g = self._factors(ev, mk, vk) if tags else gtsam.NonlinearFactorGraph()
         return g, tags, remove, made
 
     def placed(self, tags, indices) -> None:

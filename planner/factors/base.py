@@ -18,7 +18,7 @@ from typing import Callable, Sequence
 import gtsam
 import numpy as np
 
-__all__ = ["custom", "linear", "linear_graph", "zero_values", "whitener"]
+__all__ = ["custom", "linear", "linear_graph", "unit_noise", "zero_values", "whitener"]
 
 
 def custom(noise, keys: Sequence[int], fn: Callable) -> gtsam.CustomFactor:
@@ -46,6 +46,14 @@ def whitener(cov: np.ndarray) -> np.ndarray:
 _UNIT = {}
 
 
+def unit_noise(m: int):
+    """``gtsam.noiseModel.Unit`` of dimension ``m`` (made once per dimension: whitened rows share it)."""
+    unit = _UNIT.get(m)
+    if unit is None:
+        unit = _UNIT[m] = gtsam.noiseModel.Unit.Create(m)
+    return unit
+
+
 def linear(keys: Sequence[int], blocks: Sequence[np.ndarray], b: np.ndarray, R: np.ndarray | None = None,
            sigmas: np.ndarray | None = None, *, whitened: bool = False) -> gtsam.LinearContainerFactor:
     """Native factor for the linear error ``e(x) = Σ_i A_i x_i - b``.
@@ -69,9 +77,7 @@ def linear(keys: Sequence[int], blocks: Sequence[np.ndarray], b: np.ndarray, R: 
             W = np.eye(m)
         As = [W @ np.asarray(A, dtype=float) for A in blocks]
         wb = W @ b
-    unit = _UNIT.get(m)
-    if unit is None:
-        unit = _UNIT[m] = gtsam.noiseModel.Unit.Create(m)
+    unit = unit_noise(m)
     keys = [int(k) for k in keys]
     if len(keys) == 1:
         jf = gtsam.JacobianFactor(keys[0], As[0], wb, unit)
@@ -104,10 +110,7 @@ def linear_graph(factors, zero: gtsam.Values) -> gtsam.NonlinearFactorGraph:
     gfg = gtsam.GaussianFactorGraph()
     for keys, As, b in factors:
         b = np.asarray(b, dtype=float).reshape(-1)
-        m = b.shape[0]
-        unit = _UNIT.get(m)
-        if unit is None:
-            unit = _UNIT[m] = gtsam.noiseModel.Unit.Create(m)
+        unit = unit_noise(b.shape[0])
         if len(keys) == 1:
             gfg.add(gtsam.JacobianFactor(int(keys[0]), As[0], b, unit))
         elif len(keys) == 2:
