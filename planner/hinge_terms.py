@@ -33,12 +33,14 @@ STICKY_BAND_M = 0.02
 class Evaluation:
     """Every hinge of the team at one estimate ``X`` (A, N1, D), whitened."""
 
-    __slots__ = ("X", "e", "G", "coef", "e_end", "J_end", "clear", "ev", "Jv", "eb", "eb_end", "_J", "_act")
+    __slots__ = ("X", "e", "G", "coef", "e_end", "J_end", "clear", "ev", "Jv", "eb", "eb_end", "speed", "_J", "_act")
 
-    def __init__(self, X, e, G, coef, e_end, J_end, clear, ev, Jv, eb=None, eb_end=None):
+    def __init__(self, X, e, G, coef, e_end, J_end, clear, ev, Jv, eb=None, eb_end=None, speed=None):
         self.X, self.e, self.G, self.coef, self.e_end, self.J_end = X, e, G, coef, e_end, J_end
         self.clear, self.ev, self.Jv = clear, ev, Jv
         self.eb, self.eb_end = eb, eb_end
+        self.speed = speed
+        """(A, N1) ‖v‖ of every support state when some agent has a speed limit (else None)."""
         """The factor rows: ``w (ε - d)`` unclipped for every sphere closer than ε + ``STICKY_BAND_M`` (else 0),
         and ``J0, J1, J_end`` are their Jacobians (a hinge just beyond ε keeps pushing back)."""
         """``clear`` (A, N): the smallest body-sphere clearance over each interval's check points (the last
@@ -115,6 +117,8 @@ class HingeTerms:
         vm = np.asarray(v_max, dtype=float).reshape(A)
         self.v_max = vm
         self.speed_agents = np.isfinite(vm)
+        # (A, 1) the limits of the agents that have one (inf for the others), None when none has
+        self._vm = np.where(self.speed_agents, vm, np.inf)[:, None] if self.speed_agents.any() else None
         self.threshold = float(threshold)
         # per obstacle term (a, k): factor index in iSAM2 (-1 none) and the two states it was linearised at, [x_k; x_k+1]
         self.o_idx = np.full((A, self.N), -1, dtype=np.int64)
@@ -122,6 +126,9 @@ class HingeTerms:
         # per speed term (a, k)
         self.v_idx = np.full((A, N1), -1, dtype=np.int64)
         self.v_lin = np.full((A, N1, D), np.nan)
+        self.v_sp0 = np.full((A, N1), np.nan)  # the speed ‖v‖ at v_lin
+        self._sp_keep = (None, None)  # (k_from, the speed terms kept from it on), made by _speed_keep
+        self._obs_from = (None, None)  # (k_from, the obstacle terms from it on), made by _from
         self._zero_values = None  # gtsam.Values, made by _zero on first use
         self.relinearised = 0
         """Terms (re)linearised so far."""
@@ -156,7 +163,7 @@ class HingeTerms:
             return np.concatenate([out, a], axis=1)
 
         return Evaluation(X, pad(sub.e), pad(sub.G), self.coef, sub.e_end, sub.J_end, pad(sub.clear, np.inf),
-                          pad(sub.ev), pad(sub.Jv), pad(sub.eb), sub.eb_end)
+                          pad(sub.ev), pad(sub.Jv), pad(sub.eb), sub.eb_end, speed=pad(sub.speed))
 
     def _times(self, A: int, N: int, T: int, S: int, k0: int) -> np.ndarray:
         """Times of the sphere centres of :meth:`_evaluate` (intervals from ``k0``, then t_N), movers' clock."""
@@ -185,18 +192,17 @@ class HingeTerms:
         dist_e = d[n:].reshape(A, S) - self.rad
         e = w * np.maximum(eps - dist, 0.0)
         e_end = w * np.maximum(eps - dist_e, 0.0)
-        ev = Jv = None
-        if self.speed_agents.any():
+        ev = Jv = sp = None
+        if self._vm is not None:
             V = X[..., dim:]
             sp = np.sqrt((V * V).sum(axis=-1))                                                   # (A, N1)
-            vm = np.where(self.speed_agents, self.v_max, np.inf)[:, None]
-            act = sp > vm
-            ev = self.w_vel * np.where(act, sp - np.where(act, vm, 0.0), 0.0)
+            act = sp > self._vm
+            ev = self.w_vel * np.maximum(sp - self._vm, 0.0)
             if jac:
                 Jv = np.zeros(X.shape)
                 Jv[..., dim:] = V * (self.w_vel * act / np.where(sp > 0, sp, 1.0))[..., None]
         if not jac:
-            return Evaluation(X, e, None, self.coef, e_end, None, None, ev, None)
+            return Evaluation(X, e, None, self.coef, e_end, None, None, ev, None, speed=sp)
         band = eps + STICKY_BAND_M
         inb, inb_e = dist < band, dist_e < band
         G = g[:n].reshape(A, N, T, S, 2) * (-w * inb)[..., None]                                 # ∂e/∂p, whitened
@@ -206,7 +212,7 @@ class HingeTerms:
         clear = dist.min(axis=(2, 3))                                                            # (A, N)
         clear[:, -1] = np.minimum(clear[:, -1], dist_e.min(axis=1))
         return Evaluation(X, e, G, self.coef, e_end, Je, clear, ev, Jv, np.where(inb, w * (eps - dist), 0.0),
-                          np.where(inb_e, w * (eps - dist_e), 0.0))
+                          np.where(inb_e, w * (eps - dist_e), 0.0), speed=sp)
 
     # ------------------------------------------------------------------ factors
     def obstacle_blocks(self, ev: Evaluation, ak: np.ndarray):
@@ -273,12 +279,28 @@ class HingeTerms:
         """How many terms are active at ``ev`` without a factor (newly touching an obstacle or the speed limit), of
         those :meth:`relinearise` with these arguments would keep: a solution is not settled while there are such.
         Known before (and without) making the factors."""
-        keep = near.copy()
-        keep[:, :k_from] = False
-        n = int((keep & ev.obstacle_active() & (self.o_idx < 0)).sum())
+        n = int((near & self._from(k_from) & ev.obstacle_active() & (self.o_idx < 0)).sum())
         if ev.ev is not None:
-            n += int(((ev.ev[self.speed_agents, k_from:] > 0) & (self.v_idx[self.speed_agents, k_from:] < 0)).sum())
+            n += int(((ev.ev > 0) & (self.v_idx < 0) & self._speed_keep(k_from)).sum())
         return n
+
+    def _from(self, k_from: int) -> np.ndarray:
+        """(A, N) the obstacle terms of the intervals from ``k_from`` on (made once per ``k_from``)."""
+        k, m = self._obs_from
+        if k != k_from:
+            m = np.zeros(self.o_idx.shape, dtype=bool)
+            m[:, k_from:] = True
+            self._obs_from = (k_from, m)
+        return m
+
+    def _speed_keep(self, k_from: int) -> np.ndarray:
+        """(A, N1) the speed terms kept in the graph from support ``k_from`` on (made once per ``k_from``)."""
+        k, m = self._sp_keep
+        if k != k_from:
+            m = np.zeros(self.v_idx.shape, dtype=bool)
+            m[self.speed_agents, k_from:] = True
+            self._sp_keep = (k_from, m)
+        return m
 
     def relinearise(self, ev: Evaluation, near: np.ndarray, *, k_from: int, forced: np.ndarray | None = None):
         """Bring the factors up to date at ``ev``: returns ``(new graph, tags, indices to remove, obstacle factors
@@ -286,8 +308,7 @@ class HingeTerms:
         ``k_from``: terms before it are dropped (the past); ``forced`` (A, N): relinearise these whatever they
         moved (the map changed under them).  The caller records the new factors' indices with :meth:`placed`."""
         X, thr = ev.X, self.threshold
-        keep = near.copy()
-        keep[:, :k_from] = False
+        keep = near & self._from(k_from)
         have = self.o_idx >= 0
         act = ev.obstacle_active()
         XX = np.concatenate([X[:, :-1], X[:, 1:]], axis=2)              # (A, N, 2D): each interval's two states
@@ -302,39 +323,38 @@ class HingeTerms:
         if forced is not None:
             relin |= keep & forced
         drop = have & (relin | ~keep)
-        remove = [int(i) for i in self.o_idx[drop]]
+        remove = self.o_idx[drop].tolist()
         self.o_idx[drop] = -1
         self.o_lin[relin] = XX[relin]
         mk = np.argwhere(relin & (act | sticky))                       # row-major: agent, then interval
         vk = None
-        tags = [("obstacle", int(a), int(k)) for a, k in mk]
+        tags = [("obstacle", a, k) for a, k in mk.tolist()]
         made = len(mk)
         self.o_lin[~keep] = np.nan
         if ev.ev is not None:
-            sp_keep = np.zeros_like(self.v_idx, dtype=bool)
-            sp_keep[self.speed_agents, k_from:] = True
+            sp_keep = self._speed_keep(k_from)
             vhave = self.v_idx >= 0
             vact = ev.ev > 0
             # an active speed term is relinearised when its linearisation is off by more than a move of the
             # threshold across its direction would make it (‖v‖ − v̂₀·v ≤ thr² / 2‖v‖); a change of speed along v̂₀
             # (what the hinge asks for) is exact in the linear model and keeps it.  Any other term: moved > thr.
-            vmoved = np.max(np.abs(X - self.v_lin), axis=2)
+            vmoved = np.abs(X - self.v_lin).max(axis=2)
             dim = self.dim
-            V, V0 = X[..., dim:], self.v_lin[..., dim:]
-            sp = np.sqrt((V * V).sum(axis=-1))
-            sp0 = np.sqrt((V0 * V0).sum(axis=-1))
+            sp = ev.speed
             with np.errstate(invalid="ignore", divide="ignore"):
-                off = sp - (V * V0).sum(axis=-1) / sp0                  # ≥ 0; NaN where never linearised
+                off = sp - (X[..., dim:] * self.v_lin[..., dim:]).sum(axis=-1) / self.v_sp0  # ≥ 0; NaN: never
                 bound = thr * thr / (2.0 * np.maximum(sp, thr))
             exact = vhave & vact & (off <= bound)
             vrel = sp_keep & ((~(vmoved <= thr) & ~exact) | (vact & ~vhave))
             vdrop = vhave & (vrel | ~sp_keep)
-            remove += [int(i) for i in self.v_idx[vdrop]]
+            remove += self.v_idx[vdrop].tolist()
             self.v_idx[vdrop] = -1
             self.v_lin[vrel] = X[vrel]
+            self.v_sp0[vrel] = sp[vrel]
             vk = np.argwhere(vrel & vact)
-            tags += [("speed", int(a), int(k)) for a, k in vk]
+            tags += [("speed", a, k) for a, k in vk.tolist()]
             self.v_lin[~sp_keep] = np.nan
+            self.v_sp0[~sp_keep] = np.nan
             self.relinearised += int(vrel.sum())
         self.relinearised += int(relin.sum())
         g = self._factors(ev, mk, vk) if tags else gtsam.NonlinearFactorGraph()

@@ -62,7 +62,7 @@ from .errors import (GoalInCollisionError, GoalOutsideMapError, InvalidHorizonEr
                      InvalidProblemError, NonFiniteInputError, StartInCollisionError, StartOutsideMapError)
 from .graph import FACTOR_MODES, INITIALISATIONS, build_graph, values_to_states
 from .solve import OPTIMIZERS, Progress, optimize_built
-from .trajectory import Trajectory
+from .trajectory import Trajectory, team_dense_positions
 
 __all__ = [
     "PlannerParams", "PlanAgent", "FormationEdge", "FormationMember", "PlanProblem", "PlanStatus", "PlanResult", "Planner",
@@ -536,16 +536,58 @@ def _clearance(sdf, agent: PlanAgent, xy: np.ndarray) -> np.ndarray:
     return d.min(axis=1)
 
 
-def _dense_samples(problem: PlanProblem, trajectories: Mapping[str, Trajectory], step: float) -> dict:
+def _team_clearance(sdf, agents, xys) -> list:
+    """[m] each agent's smallest body clearance over its positions ``xys[i]`` (M_i, 2) (:func:`_clearance`'s, the
+    field looked up once for the whole team)."""
+    cs = [(xy[:, None, :] + a.sphere_offsets[None]).reshape(-1, 2) for a, xy in zip(agents, xys)]
+    d = sdf.distance(np.concatenate(cs)) if len(cs) > 1 else sdf.distance(cs[0])
+    out, i = [], 0
+    for a, xy, c in zip(agents, xys, cs):
+        n = len(c)
+        out.append(float((d[i:i + n].reshape(len(xy), -1) - a.sphere_radii[None]).min()))
+        i += n
+    return out
+
+
+def dense_samples(problem: PlanProblem, trajectories: Mapping[str, Trajectory], step: float) -> dict:
     """{agent id: (times, positions)}: every interval sampled so that no agent moves more than ``step`` [m]."""
     trajs = [trajectories[a.id] for a in problem.agents]
+    team = _team_states(trajs)
+    if team is not None:  # the team's trajectories share their uniform support times (a plan's do): one pass
+        return team_samples(problem.agents, *team, step)
     seg = max(float(np.max(np.linalg.norm(np.diff(t.positions, axis=0), axis=1), initial=0.0)) for t in trajs)
     vmax = max(float(np.max(np.linalg.norm(t.velocities, axis=1), initial=0.0)) for t in trajs)
     dtm = max(float(np.max(np.diff(t.times))) for t in trajs)
-    # the cubic between two states travels at most ~ max(chord, 1.5·|v|·dt) (Hermite bound, generous)
-    travel = max(seg, 1.5 * vmax * dtm)
-    per = int(min(max(math.ceil(travel / step), 1), 400))
+    per = _dense_per(seg, vmax, dtm, step)
     return {a.id: t.dense_positions(per) for a, t in zip(problem.agents, trajs)}
+
+
+def team_samples(agents, times: np.ndarray, X: np.ndarray, dt: float, step: float) -> dict:
+    """:func:`dense_samples` of the team ``agents`` whose states ``X`` (A, N1, D) share the uniform support
+    ``times`` (spacing ``dt``): one interpolation for all."""
+    dim = X.shape[2] // 2
+    seg = float(np.max(np.linalg.norm(np.diff(X[..., :dim], axis=1), axis=2), initial=0.0))
+    vmax = float(np.max(np.linalg.norm(X[..., dim:], axis=2), initial=0.0))
+    t, P = team_dense_positions(times, X, _dense_per(seg, vmax, dt, step))
+    return {a.id: (t, P[i]) for i, a in enumerate(agents)}
+
+
+def _dense_per(seg: float, vmax: float, dt: float, step: float) -> int:
+    """Samples per interval so that no agent moves more than ``step`` between two: the cubic between two states
+    travels at most ~ max(chord ``seg``, 1.5·|v|·dt) (Hermite bound, generous); at most 400."""
+    travel = max(seg, 1.5 * vmax * dt)
+    return int(min(max(math.ceil(travel / step), 1), 400))
+
+
+def _team_states(trajs) -> tuple | None:
+    """``(times, states (A, N1, D), dt)`` when every trajectory of ``trajs`` has the same uniform support times and
+    state size, else None."""
+    t0 = trajs[0].times
+    u = trajs[0]._uniform_dt()
+    if u is None or any(t.times is not t0 and (t.times.shape != t0.shape or not np.array_equal(t.times, t0))
+                        or t.states.shape != trajs[0].states.shape for t in trajs[1:]):
+        return None
+    return t0, np.stack([t.states for t in trajs]), float(trajs[0]._dts.max())
 
 
 def _mover_min(movers, agent: PlanAgent, xy: np.ndarray, times: np.ndarray, margin: float,
@@ -568,7 +610,7 @@ def mover_clearance(problem: PlanProblem, trajectories: Mapping[str, Trajectory]
     :func:`dense_check` counts it; inf where none comes near)."""
     step = step if step is not None else 0.5 * problem.sdf.resolution
     margin = problem.params.collision_margin + float(getattr(problem.sdf, "optimism_m", 0.0))
-    samples = _dense_samples(problem, trajectories, step)
+    samples = dense_samples(problem, trajectories, step)
     return {a.id: _mover_min(tuple(movers), a, samples[a.id][1][:, :2], samples[a.id][0], margin,
                              problem.params.mover_check_s) if movers else math.inf for a in problem.agents}
 
@@ -655,22 +697,28 @@ def dense_check(problem: PlanProblem, trajectories: Mapping[str, Trajectory], st
     they are (the trajectories' times on the movers' clock): :func:`mover_clearance`.
     """
     step = step if step is not None else 0.5 * problem.sdf.resolution
-    samples = _dense_samples(problem, trajectories, step)
+    return check_samples(problem.sdf, problem.agents, problem.movers, problem.params,
+                         dense_samples(problem, trajectories, step))
+
+
+def check_samples(sdf, agents, movers, params, samples: dict):
+    """:func:`dense_check`'s answer ``(clearance_by_agent, min_separation, times)`` for the dense ``samples``
+    ({agent id: (times, positions)}) of ``agents`` on ``sdf`` with the predicted ``movers`` (``params``: the
+    collision margin and mover horizon)."""
     pos = {}
     clear = {}
-    margin = problem.params.collision_margin + float(getattr(problem.sdf, "optimism_m", 0.0))
-    for a in problem.agents:
+    margin = params.collision_margin + float(getattr(sdf, "optimism_m", 0.0))
+    mins = _team_clearance(sdf, agents, [samples[a.id][1][:, :2] for a in agents])
+    for a, c in zip(agents, mins):
         times, p = samples[a.id]
         pos[a.id] = p
-        clear[a.id] = float(_clearance(problem.sdf, a, p[:, :2]).min())
-        if problem.movers:
-            clear[a.id] = min(clear[a.id], _mover_min(problem.movers, a, p[:, :2], times, margin,
-                                                      problem.params.mover_check_s))
+        clear[a.id] = c
+        if movers:
+            clear[a.id] = min(clear[a.id], _mover_min(movers, a, p[:, :2], times, margin, params.mover_check_s))
     sep = math.inf
-    ags = problem.agents
-    for i in range(len(ags)):
-        for j in range(i + 1, len(ags)):
-            d = np.linalg.norm(pos[ags[i].id] - pos[ags[j].id], axis=1) - (ags[i].radius + ags[j].radius)
+    for i in range(len(agents)):
+        for j in range(i + 1, len(agents)):
+            d = np.linalg.norm(pos[agents[i].id] - pos[agents[j].id], axis=1) - (agents[i].radius + agents[j].radius)
             sep = min(sep, float(d.min()))
     return clear, sep, times
 
@@ -902,10 +950,13 @@ def crosses_only_small(sdf, paths, small: float) -> bool:
     res = float(sdf.resolution)
     rows, cols = sdf.values.shape
     pad = int(math.ceil(small / res)) + 2
+    paths = [(np.asarray(pts, dtype=float)[:, :2], float(radius)) for pts, radius in paths]
+    d_all = sdf.distance(np.concatenate([pts for pts, _ in paths])) if paths else None   # one lookup for all
+    i0 = 0
     for pts, radius in paths:
-        r = float(radius) + opt
-        pts = np.asarray(pts, dtype=float)[:, :2]
-        hit = sdf.distance(pts) < r
+        r = radius + opt
+        hit = d_all[i0:i0 + len(pts)] < r
+        i0 += len(pts)
         if not hit.any():
             continue
         if small <= 0:

@@ -50,7 +50,7 @@ from .hinge_terms import HingeTerms
 from .reroute_solve import RerouteSolve
 from .factors.priors import state_prior_rows
 from .planner import PlanProblem, PlanResult, PlanStatus, _adaptive_check_inter, checked_movers, dense_check, plan
-from .trajectory import Trajectory
+from .trajectory import Trajectory, team_dense_positions
 
 __all__ = ["IncrementalPlanner", "ReplanResult", "REACH_MARGIN_M", "switch_error"]
 
@@ -867,12 +867,12 @@ class IncrementalPlanner:
         from .planner import crosses_only_small
 
         step = 0.5 * float(sdf.resolution)
-        paths = []
-        for i, ag in enumerate(self.problem.agents):
-            tr = Trajectory(agent_id=ag.id, times=self.times[k_s:], states=self.states[i, k_s:])
-            seg = float(np.max(np.linalg.norm(np.diff(tr.positions, axis=0), axis=1), initial=0.0))
-            per = int(min(max(math.ceil(1.5 * seg / step), 1), 200))
-            paths.append((tr.dense_positions(per)[1], float(np.max(ag.sphere_radii))))
+        X, dim = self.states[:, k_s:], self.problem.dim
+        # the team sampled alike, as densely as its longest interval asks (one interpolation for all)
+        seg = float(np.max(np.linalg.norm(np.diff(X[..., :dim], axis=1), axis=2), initial=0.0))
+        per = int(min(max(math.ceil(1.5 * seg / step), 1), 200))
+        P = team_dense_positions(self.times[k_s:], X, per)[1]
+        paths = [(P[i], float(np.max(ag.sphere_radii))) for i, ag in enumerate(self.problem.agents)]
         return crosses_only_small(sdf, paths, self.params.local_obstacle_size)
 
     def _stitch(self, sdf, old: dict, X_old, X, xs, k_s: int, times):
@@ -1046,9 +1046,20 @@ class IncrementalPlanner:
     def _check(self, sdf, trajs: dict, k_s: int):
         """The planner's dense check of the trajectories from the switch on, against ``sdf`` and the predicted
         :attr:`movers` (plan clock: the trajectories' own)."""
-        prob = dataclasses.replace(self.problem, sdf=sdf, movers=self.movers)
-        tail = {a: Trajectory(agent_id=a, times=tr.times[k_s:], states=tr.states[k_s:]) for a, tr in trajs.items()}
-        clear, sep, _ = dense_check(prob, tail, self.params.dense_check_step)
+        from .planner import check_samples, team_samples
+
+        prob, step = self.problem, self.params.dense_check_step
+        step = step if step is not None else 0.5 * sdf.resolution
+        trs = [trajs[a.id] for a in prob.agents]
+        t0 = trs[0].times[k_s:]
+        dts = np.diff(t0)
+        if float(dts.max() - dts.min()) <= 1e-9 * float(dts.mean()) and all(
+                np.array_equal(tr.times[k_s:], t0) for tr in trs[1:]):  # one uniform clock (_stitch's): as a team
+            samples = team_samples(prob.agents, t0, np.stack([tr.states[k_s:] for tr in trs]), float(dts.max()), step)
+            clear, sep, _ = check_samples(sdf, prob.agents, self.movers, self.params, samples)
+        else:
+            tail = {a: Trajectory(agent_id=a, times=tr.times[k_s:], states=tr.states[k_s:]) for a, tr in trajs.items()}
+            clear, sep, _ = dense_check(dataclasses.replace(prob, sdf=sdf, movers=self.movers), tail, step)
         margin = self.params.collision_margin + float(getattr(sdf, "optimism_m", 0.0))
         worst = min(clear, key=clear.get)
         if clear[worst] < margin:

@@ -38,7 +38,7 @@ import numpy as np
 from maps.outcome import Outcome
 
 from .errors import InvalidProblemError
-from .planner import PlanStatus, dense_check, mover_clearance
+from .planner import PlanStatus, dense_samples, check_samples, mover_clearance
 from .replan import IncrementalPlanner, ReplanResult, _switch_support_time, switch_error
 from .sequence import LegResult, SequenceResult, concatenate, shift_trajectory
 from .trajectory import Trajectory
@@ -328,12 +328,16 @@ class SequenceReplanner:
                 return True
             if new < trig and new < min(mover_clearance(prob, own, lg.movers, step).values()) - tol:
                 return True
-        new = min(dense_check(dataclasses.replace(prob, sdf=sdf), own, step)[0].values())
+        # dense_check on the new field and on the old one, of the same samples
+        samples = dense_samples(prob, own, step if step is not None else 0.5 * sdf.resolution)
+        new = min(check_samples(sdf, prob.agents, prob.movers, prob.params, samples)[0].values())
         if new < margin:  # in collision on the new field: whatever it was before
             return True
         if new >= trig:
             return False
-        was = min(dense_check(dataclasses.replace(prob, sdf=lg.sdf), own, step)[0].values())
+        if step is None and float(lg.sdf.resolution) != float(sdf.resolution):  # sampled at its own half cell
+            samples = dense_samples(prob, own, 0.5 * lg.sdf.resolution)
+        was = min(check_samples(lg.sdf, prob.agents, prob.movers, prob.params, samples)[0].values())
         return new < was - tol
 
     def replan(self, sdf, *, t_switch: float, states: dict | None = None, regions=None, max_updates: int = 30,

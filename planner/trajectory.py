@@ -22,7 +22,7 @@ import numpy as np
 from . import gp
 from .errors import InvalidProblemError, NonFiniteInputError
 
-__all__ = ["Trajectory"]
+__all__ = ["Trajectory", "team_dense_positions"]
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -128,18 +128,11 @@ class Trajectory:
     def dense_positions(self, per_interval: int):
         """``(times, positions)`` at :meth:`dense_times` — fast path: one set of interpolation
         coefficients shared by all intervals when the support times are uniform."""
-        u = self._uniform_dt()
-        t = self.dense_times(per_interval)
-        if u is None:
+        if self._uniform_dt() is None:
+            t = self.dense_times(per_interval)
             return t, self.sample(t)[0]
-        m = max(int(per_interval), 1)
-        l0, l1, p0, p1 = gp.position_basis(u, m)                                  # (m,) each
-        d = self.dim
-        P, V = self.positions[..., None], self.velocities[..., None]              # (N1, d, 1)
-        # (N, d, m): the m samples innermost (numpy's broadcast loops cost per run of the last axis: 2-long runs of
-        # an (N, m, d) layout made this 2× slower)
-        p = l0 * P[:-1] + l1 * V[:-1] + p0 * P[1:] + p1 * V[1:]
-        return t, np.vstack([p.transpose(0, 2, 1).reshape(-1, d), self.positions[-1:]])
+        t, P = team_dense_positions(self.times, self.states[None], per_interval)
+        return t, P[0]
 
     def sample_uniform(self, step: float):
         """Times ``t_0, t_0+step, …, t_N`` (the end included) and their positions / velocities / accelerations."""
@@ -174,3 +167,23 @@ class Trajectory:
         p = np.column_stack([d[c] for c in names])
         v = np.column_stack([d["v" + c] for c in names])
         return cls(agent_id=agent_id, times=d["t"], states=np.hstack([p, v]), role=d.get("role"))
+
+
+def team_dense_positions(times: np.ndarray, states: np.ndarray, per_interval: int) -> tuple:
+    """``(times (M,), positions (A, M, dim))``: :meth:`Trajectory.dense_positions` of a team's trajectories that
+    share the uniform support ``times`` (N+1,), their states ``states`` (A, N+1, 2·dim) stacked — one set of
+    interpolation coefficients for every interval of every agent."""
+    times = np.asarray(times, dtype=float)
+    m = max(int(per_interval), 1)
+    dts = np.diff(times)
+    u = float(dts.mean())
+    frac = np.arange(m) / m
+    t = np.append((times[:-1, None] + frac[None] * dts[:, None]).reshape(-1), times[-1])
+    l0, l1, p0, p1 = gp.position_basis(u, m)                                      # (m,) each
+    A, N1, D = states.shape
+    d = D // 2
+    P, V = states[..., :d, None], states[..., d:, None]                          # (A, N1, d, 1)
+    # (A, N, d, m): the m samples innermost (numpy's broadcast loops cost per run of the last axis: 2-long runs of
+    # an (N, m, d) layout made this 2× slower)
+    p = l0 * P[:, :-1] + l1 * V[:, :-1] + p0 * P[:, 1:] + p1 * V[:, 1:]
+    return t, np.concatenate([p.transpose(0, 1, 3, 2).reshape(A, -1, d), states[:, -1:, :d]], axis=1)

@@ -275,3 +275,38 @@ def test_params_from_dict():
     assert p.n_support == 30 and isinstance(p.n_support, int)
     with pytest.raises(InvalidParameterError, match="unknown planner parameter"):
         PlannerParams.from_dict({"n_supports": 30})
+
+
+def test_dense_check_of_a_team_on_one_clock_is_each_agents_own():
+    """dense_check samples a team whose trajectories share uniform support times in one pass and looks the field
+    up once for all: the clearances, the separation and the times equal those of each agent sampled and checked
+    on its own (_clearance per agent, the per-trajectory samples), bit for bit.  Agents with one disc and with
+    two spheres; a second run on non-uniform times takes the per-trajectory path and must agree with it too."""
+    from planner.planner import _clearance, _dense_per, dense_check, dense_samples
+    from planner.trajectory import Trajectory
+
+    sdf = World(bounds=(0, 0, 8, 4), primitives=(Circle(center=(4.0, 2.0), radius=0.6),)).sdf(0.05)
+    ags = (PlanAgent(id="a", start=[1.0, 1.0], goal=[7.0, 1.2]),
+           PlanAgent(id="b", start=[1.0, 3.0], goal=[7.0, 2.6], spheres=([[0.1, 0.0], [-0.1, 0.0]], [0.12, 0.1])))
+    prob = PlanProblem(sdf=sdf, agents=ags, params=PlannerParams(n_support=12))
+    rng = np.random.default_rng(3)
+    for times in (np.linspace(0.0, 11.0, 12), np.cumsum(np.r_[0.0, rng.uniform(0.6, 1.4, 11)])):
+        trajs = {}
+        for ag, y0, y1 in ((ags[0], 1.0, 1.9), (ags[1], 3.0, 2.1)):
+            x = np.linspace(1.0, 7.0, 12)
+            y = np.linspace(y0, y1, 12) + 0.05 * np.sin(x)
+            V = np.gradient(np.column_stack([x, y]), times, axis=0)
+            trajs[ag.id] = Trajectory(agent_id=ag.id, times=times, states=np.column_stack([x, y, V]))
+        clear, sep, t = dense_check(prob, trajs, 0.03)
+        trs = list(trajs.values())
+        seg = max(float(np.max(np.linalg.norm(np.diff(tr.positions, axis=0), axis=1))) for tr in trs)
+        vmax = max(float(np.max(np.linalg.norm(tr.velocities, axis=1))) for tr in trs)
+        per = _dense_per(seg, vmax, float(np.max(np.diff(times))), 0.03)
+        own = {a: tr.dense_positions(per) for a, tr in trajs.items()}
+        assert {a: s[1].tobytes() for a, s in dense_samples(prob, trajs, 0.03).items()} == \
+            {a: s[1].tobytes() for a, s in own.items()}
+        for ag in ags:
+            assert clear[ag.id] == float(_clearance(sdf, ag, own[ag.id][1]).min())
+        d = np.linalg.norm(own["a"][1] - own["b"][1], axis=1) - (ags[0].radius + ags[1].radius)
+        assert sep == float(d.min())
+        np.testing.assert_array_equal(t, own["b"][0])

@@ -69,6 +69,23 @@ def test_dense_positions_fast_path_matches_sample(traj):
     np.testing.assert_allclose(p, traj.sample(t)[0], atol=1e-12)
 
 
+def test_team_dense_positions_are_each_agents_own(rng):
+    """A team sampled at once (shared uniform times) gives each agent's own dense positions, bit for bit (the
+    same element-wise products and sums), in 2-D and 3-D."""
+    from planner.trajectory import team_dense_positions
+
+    for dim in (2, 3):
+        t = 1.5 + np.arange(7) * 0.4
+        X = rng.normal(size=(3, 7, 2 * dim))
+        tt, P = team_dense_positions(t, X, 5)
+        assert P.shape == (3, 6 * 5 + 1, dim)
+        for a in range(3):
+            ta, pa = Trajectory(agent_id=f"a{a}", times=t, states=X[a]).dense_positions(5)
+            np.testing.assert_array_equal(tt, ta)
+            np.testing.assert_array_equal(P[a], pa)
+            np.testing.assert_allclose(pa, Trajectory(agent_id="x", times=t, states=X[a]).sample(ta)[0], atol=1e-12)
+
+
 def test_dict_roundtrip(traj):
     d = traj.to_dict()
     assert set(d) == {"t", "x", "y", "vx", "vy", "role"}
