@@ -31,6 +31,7 @@ leading axis.
 """
 from __future__ import annotations
 
+import functools
 import numbers
 
 import numpy as np
@@ -140,12 +141,17 @@ def _hermite(dt: float, tau) -> tuple:
     return s, s2, s3, h, (s - 2.0 * s2 + s3) * dt, (s3 - s2) * dt   # h10·Δt, h11·Δt (velocities of x_k, x_{k+1})
 
 
+@functools.lru_cache(maxsize=64)
 def position_basis(dt: float, m: int) -> tuple:
     """``(λ0, λ1, ψ0, ψ1)`` (m,) each: the position row of Λ(τ) and Ψ(τ) at ``τ = j·Δt/m``, j = 0 … m-1 — a
     position there is ``λ0 p_k + λ1 v_k + ψ0 p_{k+1} + ψ1 v_{k+1}`` (dense sampling: no velocity rows, and the τ
-    valid by construction)."""
+    valid by construction).  Made once per (Δt, m) — a replan's checks sample the same plan again and again —
+    and read-only."""
     _, _, _, h, l01, p01 = _hermite(dt, np.arange(m) * (dt / m))
-    return 1.0 - h, l01, h, p01
+    out = (1.0 - h, l01, h, p01)
+    for a in out:
+        a.setflags(write=False)
+    return out
 
 
 def _check_tau(dt: float, tau) -> np.ndarray:

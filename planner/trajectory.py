@@ -46,10 +46,10 @@ class Trajectory:
             raise InvalidProblemError(f"trajectory needs (N+1,) times and (N+1, 2·dim) states, got {t.shape} and {x.shape}")
         if t.shape[0] < 2:
             raise InvalidProblemError("a trajectory needs at least two support states")
-        if not (np.all(np.isfinite(t)) and np.all(np.isfinite(x))):
+        if not (np.isfinite(t).all() and np.isfinite(x).all()):  # the methods: a replan makes many of these
             raise NonFiniteInputError(f"trajectory of {self.agent_id!r} has NaN or infinite times/states")
-        dts = np.diff(t)
-        if np.any(dts <= 0):
+        dts = t[1:] - t[:-1]
+        if (dts <= 0).any():
             raise InvalidProblemError("trajectory times must be strictly increasing")
         for a in (t, x, dts):
             a.setflags(write=False)
