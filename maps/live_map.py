@@ -93,7 +93,7 @@ from .errors import MapValueError
 from .sdf import GRID_MARGIN_CELLS, GRID_OPTIMISM_CELLS, SignedDistanceField, squares_signed_distance
 from .validate import finite
 
-__all__ = ["LiveMap", "LiveMapUpdate"]
+__all__ = ["LiveMap", "LiveMapUpdate", "add_boxes"]
 
 _MAX_SAMPLES = 1 << 20  # beam samples per vectorised block (about 40 MB of temporaries)
 _MAX_BEAMS = 1 << 16
@@ -605,3 +605,13 @@ def first_approach(live, tracks, t_from: float, *, step: float, persist_s: float
         if len(near):
             t_hit = float(ts[near[0]]) if t_hit is None else min(t_hit, float(ts[near[0]]))
     return t_hit
+
+
+def add_boxes(pending: list, boxes) -> None:
+    """Append to ``pending`` (changed world boxes waiting for the next replan) those of ``boxes`` it does not hold
+    yet: every scan reports the windows it changed, mostly the same ones again, and the list must stay as long as
+    the distinct windows however long no replan comes."""
+    for b in boxes:
+        b = tuple(float(v) for v in b)
+        if b not in pending:
+            pending.append(b)

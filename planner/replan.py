@@ -606,7 +606,10 @@ class IncrementalPlanner:
         if regions is None:
             out[:, k_s:] = True
             return out
+        # each box once (a caller may pass the same changed window once per scan: 92 boxes, 3 of them different, on
+        # replan_two_goals' second replan before maps.live_map.add_boxes); a dict keeps the order, np.unique is 4× dearer
         boxes = np.asarray(regions, dtype=float).reshape(-1, 4)
+        boxes = np.array(list(dict.fromkeys(map(tuple, boxes.tolist()))), dtype=float).reshape(-1, 4)
         Pc, Pe = check_positions(X[:, k_s:], self._coef)              # the remaining horizon only
         # the boxes within reach of the remaining check points' bounding box: a scan changes tiles all round the
         # team, most of them far from its plan
@@ -615,21 +618,10 @@ class IncrementalPlanner:
         boxes = boxes[(boxes[:, 0] <= hi[0]) & (boxes[:, 2] >= lo[0]) & (boxes[:, 1] <= hi[1]) & (boxes[:, 3] >= lo[1])]
         if not len(boxes):
             return out
-        # two stages: each interval's check points' bounding box against the boxes (a lower bound of the points'
-        # distance), then the points of the interval–box pairs that bound lets through (the same answer)
-        Q = np.concatenate([Pc[..., :2], np.zeros((A, N - k_s, 1, 2))], axis=2)       # t_N joins the last interval
-        Q[:, :, -1] = Q[:, :, -2]
-        Q[:, -1, -1] = Pe[:, :2]
-        qlo, qhi = Q.min(axis=2), Q.max(axis=2)                                            # (A, n, 2)
-        dx = np.maximum(np.maximum(boxes[:, 0] - qhi[..., 0, None], qlo[..., 0, None] - boxes[:, 2]), 0.0)
-        dy = np.maximum(np.maximum(boxes[:, 1] - qhi[..., 1, None], qlo[..., 1, None] - boxes[:, 3]), 0.0)
-        a, k, b = np.nonzero(dx * dx + dy * dy <= (self._reach * (1 + 1e-9)) ** 2)      # (A, n, B) candidates
-        if len(a):
-            P, bx = Q[a, k], boxes[b]                                                      # (c, T+1, 2), (c, 4)
-            ex = np.maximum(np.maximum(bx[:, None, 0] - P[..., 0], P[..., 0] - bx[:, None, 2]), 0.0)
-            ey = np.maximum(np.maximum(bx[:, None, 1] - P[..., 1], P[..., 1] - bx[:, None, 3]), 0.0)
-            hit = np.sqrt((ex * ex + ey * ey).min(axis=1)) <= self._reach
-            out[a[hit], k[hit] + k_s] = True
+        T = Pc.shape[2]
+        d = _box_distance(Pc[..., :2].reshape(-1, 2), boxes).reshape(A, N - k_s, T).min(axis=2)
+        d[:, -1] = np.minimum(d[:, -1], _box_distance(Pe[:, :2], boxes))
+        out[:, k_s:] = d <= self._reach
         return out
 
     def _mover_intervals(self, X: np.ndarray, k_s: int, movers) -> np.ndarray:

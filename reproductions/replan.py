@@ -35,6 +35,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from controllers.formation_loop import PlannedLeadersFormation
+from maps.live_map import add_boxes
 
 __all__ = ["ReplanParams", "ReplanningLeaders", "CASES", "replanning_hook", "run_case", "bench", "markdown_table"]
 
@@ -156,7 +157,7 @@ class ReplanningLeaders(PlannedLeadersFormation):
                                                      exclude=ex))
         if changed:
             sdf = self.live.sdf()
-            self.pending.extend(self.live.last_update.boxes)
+            add_boxes(self.pending, self.live.last_update.boxes)
         if self.movers is not None:
             self.movers.scan_step(t, [(pose, r, 0.0, sp.angle_increment, sp.range_min, sp.range_max)
                                       for pose, r in zip(poses, np.atleast_2d(R))])

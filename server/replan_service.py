@@ -44,7 +44,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from maps.live_map import first_approach  # noqa: F401  (the trigger; re-exported)
+from maps.live_map import add_boxes, first_approach  # noqa: F401  (first_approach: the trigger; re-exported)
 
 from .refined_splice import refined_splice, refined_state
 from .schema import AgentTrajectory, LidarScan
@@ -262,7 +262,7 @@ class TeamReplanner:
             self.stats["scans"] += 1
         if changed:
             self.live.sdf()
-            self.pending_boxes.extend(self.live.last_update.boxes)
+            add_boxes(self.pending_boxes, self.live.last_update.boxes)
         t_team = max(s.t for s in scans)
         tp = self.plan_time(t_team)
         if tp is None:

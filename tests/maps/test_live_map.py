@@ -12,7 +12,7 @@ import pytest
 
 from maps import MapValueError, OccupancyGrid, Rectangle, World
 from maps.errors import MapError
-from maps.live_map import LiveMap
+from maps.live_map import LiveMap, add_boxes
 from maps.mapserver import read_map
 from maps.raycast import LidarSpec, scan
 from maps.sdf import GRID_MARGIN_CELLS, SignedDistanceField
@@ -62,6 +62,23 @@ def test_box_appears_then_clears_along_beams():
     lm.integrate_scan(POSE, scan(POSE, EMPTY, SPEC), *ARGS, t=3.0)
     assert not lm.observed().any()
     assert lm.observed().shape == lm.occupied().shape == (121, 121)  # bounded: the static map's shape
+
+
+def test_pending_changed_boxes_stay_the_distinct_windows_however_many_scans():
+    """The boxes waiting for the next replan (add_boxes, as the replan hook and service collect them from every
+    scan's last_update) hold each changed window once: a window reported by 30 scans with no replan between is one
+    box, another window is added (a numpy row counts as its tuple), and the order is first-seen."""
+    lm = LiveMap.from_world(EMPTY, 0.05, decay_per_s=0.0)
+    lm.integrate_scan(POSE, scan(POSE, WITH_BOX, SPEC), *ARGS, t=0.0)
+    lm.sdf()
+    first = lm.last_update.boxes
+    assert first
+    pending = []
+    for _ in range(30):  # the same windows reported by every scan until a replan takes them
+        add_boxes(pending, first)
+    assert pending == [tuple(b) for b in dict.fromkeys(first)]
+    add_boxes(pending, [np.array(pending[0]), (0.0, 0.0, 1.0, 1.0)])
+    assert pending[-1] == (0.0, 0.0, 1.0, 1.0) and len(pending) == len(set(first)) + 1
 
 
 def test_unseen_obstacle_decays_away():
@@ -325,7 +342,7 @@ def test_bad_scan_raises(pose, ranges, extra):
 def test_persistent_cells_are_those_occupied_without_a_break():
     """persistent(min_age): a cell hit at every scan for 4 s is persistent at min_age 3 s; one hit for 1 s and then
     seen free again (a person walking on) is not, and its 'since' time restarts when it is hit again."""
-    from maps.live_map import LiveMap
+    from maps.live_map import LiveMap, add_boxes
 
     lm = LiveMap(np.zeros((40, 40), bool), 0.05, (0.0, 0.0), decay_per_s=0.0)
     ranges_hit = np.full(360, np.inf)
