@@ -31,23 +31,88 @@ STICKY_BAND_M = 0.02
 
 
 class Evaluation:
-    """Every hinge of the team at one estimate ``X`` (A, N1, D), whitened."""
+    """Every hinge of the team at one estimate ``X`` (A, N1, D), whitened.
 
-    __slots__ = ("X", "e", "G", "coef", "e_end", "J_end", "clear", "ev", "Jv", "eb", "eb_end", "speed", "_J", "_act")
+    Eager (every use needs them): ``e`` (A, N, T, S) / ``e_end`` (A, S) the obstacle hinges, ``ev`` (A, N1) the
+    speed hinges, ``speed`` (A, N1) ‖v‖ and ``clear`` (A, N) the smallest body-sphere clearance over each
+    interval's check points (the last interval also t_N) [m], < 0 inside an obstacle.  Made on first use from the
+    field's lookup (a line-search trial that is rejected never needs them): ``G`` (A, N, T, S, 2) ∂e/∂p of every
+    row at its check point, ``J_end`` (A, S, D), ``Jv`` (A, N1, D), and the factor rows ``eb`` / ``eb_end``:
+    ``w (ε - d)`` unclipped for every sphere closer than ε + ``STICKY_BAND_M`` (else 0), whose Jacobians ``G``,
+    ``J_end`` are (a hinge just beyond ε keeps pushing back).  :attr:`J0` / :attr:`J1` are made from ``G`` with
+    the check coefficients ``coef`` (T, 4) only when asked for (the factors need a few rows).  An errors-only
+    evaluation (``jac=False``) has none of the lazy ones (None) and no ``clear``.  An evaluation from ``k0`` on
+    (:meth:`HingeTerms.evaluate`'s ``k_from``) reads free before it: zeros, infinite clearance."""
 
-    def __init__(self, X, e, G, coef, e_end, J_end, clear, ev, Jv, eb=None, eb_end=None, speed=None):
-        self.X, self.e, self.G, self.coef, self.e_end, self.J_end = X, e, G, coef, e_end, J_end
-        self.clear, self.ev, self.Jv = clear, ev, Jv
-        self.eb, self.eb_end = eb, eb_end
-        self.speed = speed
-        """(A, N1) ‖v‖ of every support state when some agent has a speed limit (else None)."""
-        """The factor rows: ``w (ε - d)`` unclipped for every sphere closer than ε + ``STICKY_BAND_M`` (else 0),
-        and ``J0, J1, J_end`` are their Jacobians (a hinge just beyond ε keeps pushing back)."""
-        """``clear`` (A, N): the smallest body-sphere clearance over each interval's check points (the last
-        interval also t_N), [m]; < 0 inside an obstacle."""
+    __slots__ = ("X", "e", "coef", "e_end", "clear", "ev", "speed", "_raw", "_k0", "_lazy", "_J", "_act")
+
+    def __init__(self, X, e, coef, e_end, clear, ev, speed=None, raw=None, k0: int = 0):
+        self.X, self.e, self.coef, self.e_end = X, e, coef, e_end
+        self.clear, self.ev, self.speed = clear, ev, speed
+        self._raw, self._k0 = raw, int(k0)
+        """``raw``: (g, dist, dist_e, V, act, w, eps, w_vel, D, dim) of the lookup (g None: errors only)."""
+        self._lazy: dict = {}
         self._J = self._act = None
-        """``G`` (A, N, T, S, 2): ∂e/∂p of every row at its check point (whitened); :attr:`J0` / :attr:`J1` are made
-        from it with the check coefficients ``coef`` (T, 4) only when asked for (the factors need a few rows)."""
+
+    @property
+    def G(self):
+        return self._get("G")
+
+    @property
+    def J_end(self):
+        return self._get("J_end")
+
+    @property
+    def Jv(self):
+        return self._get("Jv")
+
+    @property
+    def eb(self):
+        return self._get("eb")
+
+    @property
+    def eb_end(self):
+        return self._get("eb_end")
+
+    def _get(self, name: str):
+        try:
+            return self._lazy[name]
+        except KeyError:
+            v = self._lazy[name] = self._make(name)
+            return v
+
+    def _pad(self, a):
+        """``a`` (A, n, ...) of the intervals / states from k0 on, as the whole horizon (zeros before)."""
+        k0 = self._k0
+        if a is None or k0 <= 0:
+            return a
+        return np.concatenate([np.zeros((a.shape[0], k0) + a.shape[2:], dtype=a.dtype), a], axis=1)
+
+    def _make(self, name: str):
+        if self._raw is None or self._raw[0] is None:
+            return None
+        g, dist, dist_e, V, act, w, eps, w_vel, D, dim = self._raw
+        band = eps + STICKY_BAND_M
+        if name == "G":
+            A, N, T, S = dist.shape
+            return self._pad(g[:A * N * T * S].reshape(A, N, T, S, 2) * (-w * (dist < band))[..., None])
+        if name == "J_end":
+            A, S = dist_e.shape
+            Je = np.zeros((A, S, D))
+            Je[..., 0:2] = g[g.shape[0] - A * S:].reshape(A, S, 2) * (-w * (dist_e < band))[..., None]
+            return Je
+        if name == "eb":
+            return self._pad(np.where(dist < band, w * (eps - dist), 0.0))
+        if name == "eb_end":
+            return np.where(dist_e < band, w * (eps - dist_e), 0.0)
+        if name == "Jv":
+            if V is None:
+                return None
+            sp = self.speed[:, self._k0:]
+            Jv = np.zeros(V.shape[:-1] + (D,))
+            Jv[..., dim:] = V * (w_vel * act / np.where(sp > 0, sp, 1.0))[..., None]
+            return self._pad(Jv)
+        raise KeyError(name)
 
     @property
     def J0(self) -> np.ndarray:
@@ -162,8 +227,8 @@ class HingeTerms:
             out = np.full((a.shape[0], k0) + a.shape[2:], fill, dtype=a.dtype)
             return np.concatenate([out, a], axis=1)
 
-        return Evaluation(X, pad(sub.e), pad(sub.G), self.coef, sub.e_end, sub.J_end, pad(sub.clear, np.inf),
-                          pad(sub.ev), pad(sub.Jv), pad(sub.eb), sub.eb_end, speed=pad(sub.speed))
+        return Evaluation(X, pad(sub.e), self.coef, sub.e_end, pad(sub.clear, np.inf), pad(sub.ev), pad(sub.speed),
+                          raw=sub._raw, k0=k0)
 
     def _times(self, A: int, N: int, T: int, S: int, k0: int) -> np.ndarray:
         """Times of the sphere centres of :meth:`_evaluate` (intervals from ``k0``, then t_N), movers' clock."""
@@ -192,27 +257,18 @@ class HingeTerms:
         dist_e = d[n:].reshape(A, S) - self.rad
         e = w * np.maximum(eps - dist, 0.0)
         e_end = w * np.maximum(eps - dist_e, 0.0)
-        ev = Jv = sp = None
+        ev = sp = V = act = None
         if self._vm is not None:
             V = X[..., dim:]
             sp = np.sqrt((V * V).sum(axis=-1))                                                   # (A, N1)
             act = sp > self._vm
             ev = self.w_vel * np.maximum(sp - self._vm, 0.0)
-            if jac:
-                Jv = np.zeros(X.shape)
-                Jv[..., dim:] = V * (self.w_vel * act / np.where(sp > 0, sp, 1.0))[..., None]
         if not jac:
-            return Evaluation(X, e, None, self.coef, e_end, None, None, ev, None, speed=sp)
-        band = eps + STICKY_BAND_M
-        inb, inb_e = dist < band, dist_e < band
-        G = g[:n].reshape(A, N, T, S, 2) * (-w * inb)[..., None]                                 # ∂e/∂p, whitened
-        Ge = g[n:].reshape(A, S, 2) * (-w * inb_e)[..., None]
-        Je = np.zeros(e_end.shape + (D,))
-        Je[..., 0:2] = Ge
+            return Evaluation(X, e, self.coef, e_end, None, ev, speed=sp)
         clear = dist.min(axis=(2, 3))                                                            # (A, N)
         clear[:, -1] = np.minimum(clear[:, -1], dist_e.min(axis=1))
-        return Evaluation(X, e, G, self.coef, e_end, Je, clear, ev, Jv, np.where(inb, w * (eps - dist), 0.0),
-                          np.where(inb_e, w * (eps - dist_e), 0.0), speed=sp)
+        return Evaluation(X, e, self.coef, e_end, clear, ev, speed=sp,
+                          raw=(g, dist, dist_e, V, act, w, eps, self.w_vel, D, dim))
 
     # ------------------------------------------------------------------ factors
     def obstacle_blocks(self, ev: Evaluation, ak: np.ndarray):
