@@ -74,6 +74,25 @@ class Evaluation:
     def eb_end(self):
         return self._get("eb_end")
 
+    @property
+    def banded(self):
+        """(A, N) some factor row of the interval (the last one: also t_N) is not zero: a sphere closer than
+        ε + ``STICKY_BAND_M`` (``eb`` / ``eb_end`` != 0 of the interval, without making them)."""
+        return self._get("banded")
+
+    def rows(self, a: int, ks: np.ndarray, n_spheres: int) -> tuple:
+        """``(G, eb)`` of agent ``a``'s intervals ``ks`` and its first ``n_spheres`` spheres: (len(ks), T, n, 2) and
+        (len(ks), T, n) — :attr:`G` and :attr:`eb` of those rows, made for them alone."""
+        raw, k0 = self._raw, self._k0
+        if raw is None or raw[0] is None or (len(ks) and int(ks.min()) < k0):
+            return (None if self.G is None else self.G[a, ks, :, :n_spheres]), self.eb[a, ks, :, :n_spheres]
+        g, dist, _, _, _, w, eps, _, _, _ = raw
+        A, N, T, S = dist.shape
+        dr = dist[a, ks - k0, :, :n_spheres]
+        inb = dr < eps + STICKY_BAND_M
+        G = g[:A * N * T * S].reshape(A, N, T, S, 2)[a, ks - k0, :, :n_spheres] * (-w * inb)[..., None]
+        return G, np.where(inb, w * (eps - dr), 0.0)
+
     def _get(self, name: str):
         try:
             return self._lazy[name]
@@ -105,6 +124,10 @@ class Evaluation:
             return self._pad(np.where(dist < band, w * (eps - dist), 0.0))
         if name == "eb_end":
             return np.where(dist_e < band, w * (eps - dist_e), 0.0)
+        if name == "banded":  # w (ε - d) != 0 where d < band: d != ε
+            b = ((dist < band) & (dist != eps)).any(axis=(2, 3))
+            b[:, -1] |= ((dist_e < band) & (dist_e != eps)).any(axis=1)
+            return self._pad(b)
         if name == "Jv":
             if V is None:
                 return None
@@ -281,8 +304,9 @@ class HingeTerms:
             a = int(a)
             ks = ak[cut[a]:cut[a + 1], 1]
             nS = int(self.nS[a])
-            E = ev.eb[a, ks, :, :nS].reshape(len(ks), -1)
-            J0, J1 = interval_jacobians(ev.G[a, ks, :, :nS], ev.coef, D)          # the rows asked for only
+            G, E = ev.rows(a, ks, nS)                                             # the rows asked for only
+            E = E.reshape(len(ks), -1)
+            J0, J1 = interval_jacobians(G, ev.coef, D)
             J0, J1 = J0.reshape(len(ks), -1, D), J1.reshape(len(ks), -1, D)
             B = (J0 @ ev.X[a, ks, :, None])[..., 0] + (J1 @ ev.X[a, ks + 1, :, None])[..., 0] - E
             yield a, ks, J0, J1, B
@@ -374,8 +398,7 @@ class HingeTerms:
         # keeps a factor while a sphere is within STICKY_BAND_M beyond ε: dropping it at once lets the GP pull the
         # path straight back in (the hinge has no gradient beyond ε), an oscillation
         relin = keep & (stale | (act & ~have))
-        sticky = have & (ev.eb != 0).any(axis=(2, 3))
-        sticky[:, -1] |= have[:, -1] & (ev.eb_end != 0).any(axis=1)
+        sticky = have & ev.banded
         if forced is not None:
             relin |= keep & forced
         drop = have & (relin | ~keep)

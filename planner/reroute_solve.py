@@ -266,8 +266,7 @@ class RerouteSolve:
                         and depth[-1] <= depth[-1 - stuck_updates] + stuck_progress)
                     or (cancel is not None and (cancel() if callable(cancel) else cancel.is_set()))):
                 break
-            banded = (ev.eb != 0).any(axis=(2, 3))
-            banded[:, -1] |= (ev.eb_end != 0).any(axis=1)
+            banded = ev.banded
             had_o = act | (had_o & banded)   # a hinge that had rows keeps them within the sticky band (HingeTerms)
             had_v = vact
             made += int(had_o.sum()) + int(had_v.sum())

@@ -134,3 +134,26 @@ def test_evaluation_from_a_support_on_equals_the_full_one_there():
     assert part.cost(k) == full.cost(k) > 0
     cheap = terms.evaluate(X, sdf, jac=False, k_from=k)
     assert cheap.cost(k) == full.cost(k)
+
+
+def test_rows_and_banded_are_the_full_arrays_read_for_them():
+    """Evaluation.rows (the factors' rows of a few intervals, made for them alone) and Evaluation.banded (which
+    intervals have a non-zero factor row, without making the rows) equal G / eb read at those rows and
+    (eb != 0).any() with the t_N rows, bit for bit, for evaluations from interval 0 and from k on (rows before k
+    read zero there)."""
+    sdf, L, off, rad, coef, terms, X = _setup(v_max=0.4)
+    X = X.copy()
+    X[1, :, 1] = 2.0 - 0.5 - 0.21  # b grazes the disc from below too, within the sticky band at some supports
+    for k in (0, 3):
+        ev = terms.evaluate(X, sdf, k_from=k)
+        ref = (ev.eb != 0).any(axis=(2, 3))
+        ref[:, -1] |= (ev.eb_end != 0).any(axis=1)
+        np.testing.assert_array_equal(ev.banded, ref)
+        assert ev.banded.any() and not ev.banded[:, :k].any()
+        for a in range(2):
+            ks = np.flatnonzero(ref[a])
+            ks = np.concatenate([[0], ks]) if k else ks  # a row before k: the zeros of the padded arrays
+            G, eb = terms.evaluate(X, sdf, k_from=k).rows(a, ks, 1)
+            np.testing.assert_array_equal(G, ev.G[a, ks, :, :1])
+            np.testing.assert_array_equal(eb, ev.eb[a, ks, :, :1])
+            assert eb.any()
