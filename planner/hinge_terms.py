@@ -217,6 +217,7 @@ class HingeTerms:
         self.v_sp0 = np.full((A, N1), np.nan)  # the speed ‖v‖ at v_lin
         self._sp_keep = (None, None)  # (k_from, the speed terms kept from it on), made by _speed_keep
         self._obs_from = (None, None)  # (k_from, the obstacle terms from it on), made by _from
+        self._sp_from = (None, None)  # (k_from, the speed terms from it on), made by _speed_from
         self._zero_values = None  # gtsam.Values, made by _zero on first use
         self.relinearised = 0
         """Terms (re)linearised so far."""
@@ -373,6 +374,15 @@ class HingeTerms:
             self._obs_from = (k_from, m)
         return m
 
+    def _speed_from(self, k_from: int) -> np.ndarray:
+        """(A, N1) the speed terms of the supports from ``k_from`` on, every agent's (made once per ``k_from``)."""
+        k, m = self._sp_from
+        if k != k_from:
+            m = np.zeros(self.v_idx.shape, dtype=bool)
+            m[:, k_from:] = True
+            self._sp_from = (k_from, m)
+        return m
+
     def _speed_keep(self, k_from: int) -> np.ndarray:
         """(A, N1) the speed terms kept in the graph from support ``k_from`` on (made once per ``k_from``)."""
         k, m = self._sp_keep
@@ -382,11 +392,14 @@ class HingeTerms:
             self._sp_keep = (k_from, m)
         return m
 
-    def relinearise(self, ev: Evaluation, near: np.ndarray, *, k_from: int, forced: np.ndarray | None = None):
+    def relinearise(self, ev: Evaluation, near: np.ndarray, *, k_from: int, forced: np.ndarray | None = None,
+                    drop_past: bool = True):
         """Bring the factors up to date at ``ev``: returns ``(new graph, tags, indices to remove, obstacle factors
         made)``.  ``near`` (A, N): obstacle terms that should be in the graph (within reach of the map);
-        ``k_from``: terms before it are dropped (the past); ``forced`` (A, N): relinearise these whatever they
-        moved (the map changed under them).  The caller records the new factors' indices with :meth:`placed`."""
+        ``k_from``: terms before it are dropped (the past; ``drop_past`` False: they stay as they are — a replan's
+        updates do not move the past, and removing its factors makes iSAM2 re-eliminate from there on: a later call
+        with the default drops them); ``forced`` (A, N): relinearise these whatever they moved (the map changed
+        under them).  The caller records the new factors' indices with :meth:`placed`."""
         X, thr = ev.X, self.threshold
         keep = near & self._from(k_from)
         have = self.o_idx >= 0
@@ -401,7 +414,8 @@ class HingeTerms:
         sticky = have & ev.banded
         if forced is not None:
             relin |= keep & forced
-        drop = have & (relin | ~keep)
+        gone = ~keep if drop_past else ~keep & self._from(k_from)
+        drop = have & (relin | gone)
         remove = self.o_idx[drop].tolist()
         self.o_idx[drop] = -1
         self.o_lin[relin] = XX[relin]
@@ -409,7 +423,7 @@ class HingeTerms:
         vk = None
         tags = [("obstacle", a, k) for a, k in mk.tolist()]
         made = len(mk)
-        self.o_lin[~keep] = np.nan
+        self.o_lin[gone] = np.nan
         if ev.ev is not None:
             sp_keep = self._speed_keep(k_from)
             vhave = self.v_idx >= 0
@@ -425,15 +439,16 @@ class HingeTerms:
                 bound = thr * thr / (2.0 * np.maximum(sp, thr))
             exact = vhave & vact & (off <= bound)
             vrel = sp_keep & ((~(vmoved <= thr) & ~exact) | (vact & ~vhave))
-            vdrop = vhave & (vrel | ~sp_keep)
+            vgone = ~sp_keep if drop_past else ~sp_keep & self._speed_from(k_from)
+            vdrop = vhave & (vrel | vgone)
             remove += self.v_idx[vdrop].tolist()
             self.v_idx[vdrop] = -1
             self.v_lin[vrel] = X[vrel]
             self.v_sp0[vrel] = sp[vrel]
             vk = np.argwhere(vrel & vact)
             tags += [("speed", a, k) for a, k in vk.tolist()]
-            self.v_lin[~sp_keep] = np.nan
-            self.v_sp0[~sp_keep] = np.nan
+            self.v_lin[vgone] = np.nan
+            self.v_sp0[vgone] = np.nan
             self.relinearised += int(vrel.sum())
         self.relinearised += int(relin.sum())
         g = self._factors(ev, mk, vk) if tags else gtsam.NonlinearFactorGraph()

@@ -43,7 +43,7 @@ import scipy.sparse as _sparse
 from maps.outcome import Outcome
 
 from .errors import InvalidProblemError, PlannerError
-from .factors.base import linear
+from .factors.base import linear_graph
 from .factors.gp_prior import gp_prior_blocks
 from .graph import _spheres, build_graph, check_positions, separation_errors
 from .hinge_terms import HingeTerms
@@ -297,14 +297,23 @@ class IncrementalPlanner:
         replan's solution and hands the factors to iSAM2 (:meth:`_iterate` stops as soon as it knows the solution is
         settled: those factors are for the next replan, not this one's result)."""
         carry, self._carry = self._carry, None
-        if carry is not None and self._pending is None:
-            ev, near, k_from, forced = carry
-            hg, htags, hrem, _ = self.terms.relinearise(ev, near, k_from=k_from, forced=forced)
-            sg, stags, srem = self._relinearise_separation(ev.X)
-            g = gtsam.NonlinearFactorGraph()
-            g.push_back(hg)
-            g.push_back(sg)
-            idx = list(self.isam.update(g, gtsam.Values(), hrem + srem).getNewFactorsIndices())
+        old, self._superseded = self._superseded, []
+        if self._pending is None and (carry is not None or old):
+            rem = []
+            for tag in old:  # the priors on the past that the last replan's switch priors superseded
+                rem += self.index.pop(tag, [])
+                self._fixed.pop(tag, None)
+                self._prior_cost.pop(tag, None)
+                self._prior_stack = None
+            g, htags, stags = gtsam.NonlinearFactorGraph(), [], []
+            if carry is not None:
+                ev, near, k_from, forced = carry
+                hg, htags, hrem, _ = self.terms.relinearise(ev, near, k_from=k_from, forced=forced)
+                sg, stags, srem = self._relinearise_separation(ev.X)
+                g.push_back(hg)
+                g.push_back(sg)
+                rem += hrem + srem
+            idx = list(self.isam.update(g, gtsam.Values(), rem).getNewFactorsIndices())
             self.terms.placed(htags, idx[:len(htags)])
             self._placed_separation(stags, idx[len(htags):])
         if self._pending is None:
@@ -417,6 +426,7 @@ class IncrementalPlanner:
         self._fixed_cost(X)  # the line search's cost system, built with the graph (off a replan's latency path)
         self.sdf = problem.sdf
         self.priors = {a: ("prior", a, 0) for a in range(len(prob.agents))}
+        self._superseded: list = []  # prior tags a replan's switch priors superseded: prepare() drops them
         self.variables = int(X.shape[0] * X.shape[1])
         self.t_offset = float(getattr(self, "_next_offset", 0.0))
         """[s] plan time of the graph's first support state (after a batch fallback: the switch time)."""
@@ -689,18 +699,25 @@ class IncrementalPlanner:
                 return rr
             return self._batch(sdf, old, xs, k_s, t0, 0, 0, 0, 0, cancel, why)
         # -- the factor changes: switch priors; hinges of the changed regions relinearised on the new field
-        remove, new, tags = [], gtsam.NonlinearFactorGraph(), []
+        remove, tags = [], []
+        rows = [state_prior_rows(int(L.keys[a, k_s]), xs[a, :dim], xs[a, dim:], SIGMA_SWITCH, SIGMA_SWITCH, dim)
+                for a in range(A)]
+        new = linear_graph(rows, self.terms._zero())
         for a in range(A):
-            remove += self.index.pop(self.priors[a], [])
-            self._fixed.pop(self.priors[a], None)
-            self._prior_cost.pop(self.priors[a], None)
             tag = ("switch", a, k_s)
-            row = state_prior_rows(int(L.keys[a, k_s]), xs[a, :dim], xs[a, dim:], SIGMA_SWITCH, SIGMA_SWITCH, dim)
-            f = linear(*row, whitened=True)
-            new.add(f)
+            if self.priors[a][2] < k_s:
+                # a prior on the past (the start's, or an earlier switch's) agrees with the plan there, which the
+                # updates do not move: prepare() drops it off the latency path (removed now, it made iSAM2
+                # re-eliminate the whole graph from the first support on: 0.43 of the first update's 0.53 ms on
+                # replan_two_goals' second replan)
+                self._superseded.append(self.priors[a])
+            else:  # on the switch support or after it (a switch asked for earlier than the last): goes now
+                remove += self.index.pop(self.priors[a], [])
+                self._fixed.pop(self.priors[a], None)
+                self._prior_cost.pop(self.priors[a], None)
             tags.append(tag)
-            self._fixed[tag] = [f]
-            self._prior_cost[tag] = self._prior_block(row)
+            self._fixed[tag] = [new.at(a)]
+            self._prior_cost[tag] = self._prior_block(rows[a])
             self._prior_stack = None
             self.priors[a] = tag
         forced = self._affected_intervals(X_old, k_s, regions)
@@ -922,7 +939,8 @@ class IncrementalPlanner:
                     for tag, i in zip(tags, res.getNewFactorsIndices()):
                         self.index.setdefault(tag, []).append(int(i))
                 break
-            hg, htags, hrem, made = self.terms.relinearise(ev, near, k_from=k_s, forced=forced)
+            # the past's factors stay until prepare() (the carry's relinearisation drops them, off the latency path)
+            hg, htags, hrem, made = self.terms.relinearise(ev, near, k_from=k_s, forced=forced, drop_past=False)
             sg, stags, srem = self._relinearise_separation(X)
             forced = None
             replaced += made

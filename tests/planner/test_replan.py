@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import dataclasses
 
+import gtsam
 import numpy as np
 import pytest
 
@@ -255,6 +256,73 @@ def test_the_graph_starts_anew_from_the_switch_after_an_incremental_replan(open_
     assert out2.switch_error_m <= 1e-9 and out2.switch_error_m_s <= 1e-9
     assert out2.min_clearance_m >= _margin(ip, sdf2)
     assert sdf2.distance(now["L2"].positions).min() < 0  # the plan before the second replan hit box 2
+
+
+def test_the_past_priors_and_hinge_factors_go_in_prepare_and_the_graph_stays_consistent(open_plan):
+    """A replan's switch priors supersede the priors on the past, and its updates leave the past's hinge factors
+    alone: both stay in iSAM2 until prepare() (removed during the replan, they made iSAM2 re-eliminate from the
+    first support on).  Before prepare(): the start priors and the past's factors are still in the graph, the
+    bookkeeping names every factor iSAM2 holds; after it: gone from both.  A replan asked for an earlier switch
+    than the last removes the later switch priors at once (they would pin the future).  The result is that of
+    the same replan with the start priors removed before it, to 1e-6 (measured 3.3e-7): the past priors pull
+    only on states the updates do not move, and on the future through the 1e-4 m switch prior."""
+    prob, r = open_plan
+    T = r.total_time_s
+    sdf1 = World(bounds=(0, 0, 10, 6), primitives=(BOX,)).sdf(0.05)
+
+    def held(ip):  # iSAM2's factor slots in use, and those the planner's bookkeeping names
+        fg = ip.isam.getFactorsUnsafe()
+        used = {i for i in range(fg.size()) if fg.exists(i)}
+        named = {i for v in ip.index.values() for i in v} | {int(i) for i in ip.terms.o_idx[ip.terms.o_idx >= 0]}
+        named |= {int(i) for i in ip.terms.v_idx[ip.terms.v_idx >= 0]} | {it[2] for it in ip._sep if it[2] >= 0}
+        return used, named
+
+    ip = IncrementalPlanner(prob, r, reanchor_fraction=2.0)  # no re-anchoring: the same graph throughout
+    assert ip.terms.o_idx[:, :5].max() < 0  # nothing near a hinge on the open map yet
+    out = ip.replan(sdf1, t_switch=0.2 * T, regions=BOX_REGION)
+    assert out.mode == "incremental" and out.succeeded, out.message
+    k1 = out.k_switch
+    assert ("prior", 0, 0) in ip.index and ("switch", 0, k1) in ip.index
+    used, named = held(ip)
+    assert used == named
+    assert not ip.prepare()
+    assert ("prior", 0, 0) not in ip.index and ("prior", 0, 0) not in ip._prior_cost
+    assert (ip.terms.o_idx[:, :k1] < 0).all()
+    used, named = held(ip)
+    assert used == named
+    # a second replan later on: the first switch's priors are superseded, kept until prepare()
+    box2 = Rectangle(center=[8.0, 2.3], size=[0.5, 0.5])  # on L2's route, past the first box
+    sdf2 = World(bounds=(0, 0, 10, 6), primitives=(BOX, box2)).sdf(0.05)
+    out2 = ip.replan(sdf2, t_switch=0.7 * T, regions=[[7.75, 2.05, 8.25, 2.55]])
+    assert out2.succeeded, out2.message
+    k2 = out2.k_switch
+    had = int((ip.terms.o_idx[:, :k2] >= 0).sum())
+    assert ("switch", 0, k1) in ip.index and ("switch", 0, k2) in ip.index and had > 0  # the box's past hinges
+    ip.prepare()
+    assert ("switch", 0, k1) not in ip.index and (ip.terms.o_idx[:, :k2] < 0).all()
+    # an earlier switch than the last: the later switch priors go at once (one prior per agent on the future)
+    out3 = ip.replan(sdf2, t_switch=0.5 * T, regions=None)
+    assert out3.succeeded and out3.k_switch < k2, out3.message
+    assert ("switch", 0, k2) not in ip.index and ("switch", 0, out3.k_switch) in ip.index
+    used, named = held(ip)
+    assert used == named
+    # the same replan with the start priors removed before it (as they were with the first update) gives the
+    # same plan
+    a = IncrementalPlanner(prob, r, reanchor_fraction=2.0)
+    b = IncrementalPlanner(prob, r, reanchor_fraction=2.0)
+    gone = []
+    for i in range(2):
+        gone += b.index.pop(("prior", i, 0))
+        b._fixed.pop(("prior", i, 0))
+        b._prior_cost.pop(("prior", i, 0))
+        b.priors[i] = ("removed", i, 10 ** 9)  # nothing left to supersede
+    b._prior_stack = None
+    b.isam.update(gtsam.NonlinearFactorGraph(), gtsam.Values(), gone)
+    ra = a.replan(sdf1, t_switch=0.2 * T, regions=BOX_REGION)
+    rb = b.replan(sdf1, t_switch=0.2 * T, regions=BOX_REGION)
+    assert ra.succeeded and rb.succeeded and ra.k_switch == rb.k_switch and ra.updates == rb.updates
+    for ag in ("L1", "L2"):
+        np.testing.assert_allclose(rb.trajectories[ag].states, ra.trajectories[ag].states, atol=1e-6)
 
 
 def test_the_graph_started_anew_keeps_the_formations_per_support_displacements_and_weights():
