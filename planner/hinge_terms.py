@@ -80,9 +80,21 @@ class Evaluation:
         ε + ``STICKY_BAND_M`` (``eb`` / ``eb_end`` != 0 of the interval, without making them)."""
         return self._get("banded")
 
-    def rows(self, a: int, ks: np.ndarray, n_spheres: int) -> tuple:
-        """``(G, eb)`` of agent ``a``'s intervals ``ks`` and its first ``n_spheres`` spheres: (len(ks), T, n, 2) and
-        (len(ks), T, n) — :attr:`G` and :attr:`eb` of those rows, made for them alone."""
+    def speed_rows(self, a: np.ndarray, k: np.ndarray) -> np.ndarray:
+        """(n, D) :attr:`Jv` of the (agent, support) rows ``a``, ``k``, made for them alone."""
+        raw, k0 = self._raw, self._k0
+        if raw is None or raw[0] is None or raw[3] is None or (len(k) and int(k.min()) < k0):
+            return self.Jv[a, k]
+        _, _, _, V, act, _, _, w_vel, D, dim = raw
+        sp = self.speed[a, k]
+        J = np.zeros((len(k), D))
+        J[:, dim:] = V[a, k - k0] * (w_vel * act[a, k - k0] / np.where(sp > 0, sp, 1.0))[:, None]
+        return J
+
+    def rows(self, a, ks: np.ndarray, n_spheres: int) -> tuple:
+        """``(G, eb)`` of agent ``a``'s intervals ``ks`` (``a`` an int, or one agent per interval) and its first
+        ``n_spheres`` spheres: (len(ks), T, n, 2) and (len(ks), T, n) — :attr:`G` and :attr:`eb` of those rows, made
+        for them alone."""
         raw, k0 = self._raw, self._k0
         if raw is None or raw[0] is None or (len(ks) and int(ks.min()) < k0):
             return (None if self.G is None else self.G[a, ks, :, :n_spheres]), self.eb[a, ks, :, :n_spheres]
@@ -301,7 +313,19 @@ class HingeTerms:
         ``b = J x̄ - e`` (len(ks), T·S_a), whitened.  The last interval's t_N rows are :meth:`end_block`'s."""
         D = self.D
         cut = np.searchsorted(ak[:, 0], np.arange(self.A + 1))                  # ak is agent-major
-        for a in np.flatnonzero(np.diff(cut)):
+        agents = np.flatnonzero(np.diff(cut))
+        nS = self.nS[agents]
+        if len(agents) > 1 and (nS == nS[0]).all():  # the same spheres count: every agent's rows in one pass
+            a, k = ak[:, 0], ak[:, 1]
+            G, E = ev.rows(a, k, int(nS[0]))
+            J0, J1 = interval_jacobians(G, ev.coef, D)
+            J0, J1 = J0.reshape(len(ak), -1, D), J1.reshape(len(ak), -1, D)
+            B = (J0 @ ev.X[a, k, :, None])[..., 0] + (J1 @ ev.X[a, k + 1, :, None])[..., 0] - E.reshape(len(ak), -1)
+            for a in agents.tolist():
+                s = slice(int(cut[a]), int(cut[a + 1]))
+                yield a, k[s], J0[s], J1[s], B[s]
+            return
+        for a in agents:
             a = int(a)
             ks = ak[cut[a]:cut[a + 1], 1]
             nS = int(self.nS[a])
@@ -322,7 +346,7 @@ class HingeTerms:
     def speed_blocks(self, ev: Evaluation, ak: np.ndarray) -> tuple:
         """``(J (n, D), b (n,))``: the linearised speed rows of the (agent, support) rows ``ak``, whitened."""
         a, k = ak[:, 0], ak[:, 1]
-        J = ev.Jv[a, k]                                                       # (n, D)
+        J = ev.speed_rows(a, k)                                               # (n, D)
         return J, (J * ev.X[a, k]).sum(axis=1) - ev.ev[a, k]
 
     def _factors(self, ev: Evaluation, mk: np.ndarray, vk: np.ndarray | None) -> gtsam.NonlinearFactorGraph:
