@@ -962,8 +962,7 @@ def crosses_only_small(sdf, paths, small: float) -> bool:
         if small <= 0:
             return False
         u = np.rint((pts[hit] - sdf.origin) / res).astype(int)
-        u[:, 0] = np.clip(u[:, 0], 0, cols - 1)
-        u[:, 1] = np.clip(u[:, 1], 0, rows - 1)
+        np.minimum(np.maximum(u, 0), (cols - 1, rows - 1), out=u)  # the lattice's (col, row) range
         # the blocked regions are labelled in a window reaching ``small`` (+2 cells) beyond the hit cells only: a
         # region that leaves the window spans more than ``small`` from its hit cell (its box in the window already
         # says so), one that does not is whole in it — the same answer as labelling the whole lattice

@@ -427,6 +427,7 @@ class IncrementalPlanner:
         self.sdf = problem.sdf
         self.priors = {a: ("prior", a, 0) for a in range(len(prob.agents))}
         self._superseded: list = []  # prior tags a replan's switch priors superseded: prepare() drops them
+        self._trajs = None  # trajectories()'s, with the states, offset and times they are of
         self.variables = int(X.shape[0] * X.shape[1])
         self.t_offset = float(getattr(self, "_next_offset", 0.0))
         """[s] plan time of the graph's first support state (after a batch fallback: the switch time)."""
@@ -599,9 +600,13 @@ class IncrementalPlanner:
             _, r, offset = self._pending
             return {a: Trajectory(agent_id=a, times=tr.times - tr.times[0] + offset, states=tr.states, role=tr.role)
                     for a, tr in r.trajectories.items()}
-        times = self.times + self.t_offset
-        return {ag.id: Trajectory(agent_id=ag.id, times=times, states=self.states[i])
-                for i, ag in enumerate(self.problem.agents)}
+        made = self._trajs
+        if made is None or made[0] is not self.states or made[1] != self.t_offset or made[2] is not self.times:
+            times = self.times + self.t_offset  # made again only when the plan or its clock changed
+            made = self._trajs = (self.states, self.t_offset, self.times,
+                                  {ag.id: Trajectory(agent_id=ag.id, times=times, states=self.states[i])
+                                   for i, ag in enumerate(self.problem.agents)})
+        return dict(made[3])
 
     def estimate(self) -> np.ndarray:
         """(A, N1, 2·dim) the current iSAM2 estimate of every support state: its (fixed) linearisation point plus
@@ -742,16 +747,17 @@ class IncrementalPlanner:
             if ok:
                 self.states = np.stack([trajs[ag.id].states for ag in prob.agents])
                 self._reanchor(sdf, k_s)
+            ep, evs = switch_error(old, trajs, float(times[k_s]))
             out = ReplanResult(status=status, trajectories=trajs, mode="incremental", t_switch=float(times[k_s]),
                                k_switch=k_s, updates=st["updates"], relinearized=st["relin"],
                                reeliminated=st["reelim"], factors_replaced=st["replaced"], variables=self.variables,
                                terms_relinearized=self.terms.relinearised - relin0,
                                time_s=time.perf_counter() - t0, min_clearance_m=min(clear.values()),
-                               clearance_by_agent=clear, min_separation_m=sep,
+                               clearance_by_agent=clear, min_separation_m=sep, switch_error_m=ep, switch_error_m_s=evs,
                                message=(f"iSAM2: {st['updates']} updates, {st['replaced']} obstacle factors made"
                                         + (f", {seeded} agent(s) started on a local detour" if seeded else "")
                                         if ok else f"iSAM2: {msg}"))
-            return self._with_switch_error(out, old)
+            return out
         return self._batch(sdf, old, xs, k_s, t0, st["updates"], st["relin"], st["reelim"], st["replaced"], cancel,
                            why, terms=self.terms.relinearised - relin0)
 
