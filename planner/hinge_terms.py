@@ -44,15 +44,20 @@ class Evaluation:
     evaluation (``jac=False``) has none of the lazy ones (None) and no ``clear``.  An evaluation from ``k0`` on
     (:meth:`HingeTerms.evaluate`'s ``k_from``) reads free before it: zeros, infinite clearance."""
 
-    __slots__ = ("X", "e", "coef", "e_end", "clear", "ev", "speed", "_raw", "_k0", "_lazy", "_J", "_act")
+    __slots__ = ("X", "_e", "coef", "e_end", "clear", "ev", "speed", "_raw", "_k0", "_lazy", "_J", "_act")
 
     def __init__(self, X, e, coef, e_end, clear, ev, speed=None, raw=None, k0: int = 0):
-        self.X, self.e, self.coef, self.e_end = X, e, coef, e_end
+        """``e``: the obstacle hinges of the intervals from ``k0`` on (the others read zero: :attr:`e` pads them)."""
+        self.X, self._e, self.coef, self.e_end = X, e, coef, e_end
         self.clear, self.ev, self.speed = clear, ev, speed
         self._raw, self._k0 = raw, int(k0)
         """``raw``: (g, dist, dist_e, V, act, w, eps, w_vel, D, dim) of the lookup (g None: errors only)."""
         self._lazy: dict = {}
         self._J = self._act = None
+
+    @property
+    def e(self):
+        return self._e if self._k0 <= 0 else self._get("e")
 
     @property
     def G(self):
@@ -120,6 +125,8 @@ class Evaluation:
         return np.concatenate([np.zeros((a.shape[0], k0) + a.shape[2:], dtype=a.dtype), a], axis=1)
 
     def _make(self, name: str):
+        if name == "e":
+            return self._pad(self._e)
         if self._raw is None or self._raw[0] is None:
             return None
         g, dist, dist_e, V, act, w, eps, w_vel, D, dim = self._raw
@@ -170,14 +177,15 @@ class Evaluation:
         """(A, N) any check point of the interval (the last one: also t_N) inside ε of an obstacle (made once per
         evaluation: read it, do not change it)."""
         if self._act is None:
-            act = (self.e > 0).any(axis=(2, 3))
+            act = (self._e > 0).any(axis=(2, 3))
             act[:, -1] |= (self.e_end > 0).any(axis=1)
-            self._act = act
+            self._act = self._pad(act)
         return self._act
 
     def cost(self, k_from: int = 0) -> float:
         """½ Σ of the squared whitened hinges of intervals / states from ``k_from`` on."""
-        c = float(np.sum(self.e[:, k_from:] ** 2)) + float(np.sum(self.e_end ** 2))
+        e = self._e[:, k_from - self._k0:] if k_from >= self._k0 else self.e[:, k_from:]
+        c = float(np.sum(e ** 2)) + float(np.sum(self.e_end ** 2))
         if self.ev is not None:
             c += float(np.sum(self.ev[:, k_from:] ** 2))
         return 0.5 * c
@@ -263,7 +271,7 @@ class HingeTerms:
             out = np.full((a.shape[0], k0) + a.shape[2:], fill, dtype=a.dtype)
             return np.concatenate([out, a], axis=1)
 
-        return Evaluation(X, pad(sub.e), self.coef, sub.e_end, pad(sub.clear, np.inf), pad(sub.ev), pad(sub.speed),
+        return Evaluation(X, sub._e, self.coef, sub.e_end, pad(sub.clear, np.inf), pad(sub.ev), pad(sub.speed),
                           raw=sub._raw, k0=k0)
 
     def _times(self, A: int, N: int, T: int, S: int, k0: int) -> np.ndarray:
