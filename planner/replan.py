@@ -6,10 +6,12 @@ the map changes (obstacles the static map did not have, seen by the team) :meth:
 
 1. picks the **switch** support state ``k_s``: the first support time at or after the requested switch time
    (the trackers change trajectory there; everything before it is the past or being driven now);
-2. **moves the start priors** to ``k_s``: the old priors (the plan's start, or the previous switch) are removed,
-   tight priors put each agent's state at ``k_s`` — the current plan's state there, or the state a tracker
-   reported when it left its tube — so the new trajectory leaves the old one at ``t_s`` with the same position
-   and velocity (both trajectories share the support state ``x_{k_s}``: the Hermite pieces meet exactly);
+2. **moves the start priors** to ``k_s``: tight priors put each agent's state at ``k_s`` — the current plan's
+   state there, or the state a tracker reported when it left its tube — so the new trajectory leaves the old one
+   at ``t_s`` with the same position and velocity (both trajectories share the support state ``x_{k_s}``: the
+   Hermite pieces meet exactly); the old priors (the plan's start, or the previous switch) agree with the past,
+   which the updates do not move, and :meth:`IncrementalPlanner.prepare` removes them, and the past's hinge
+   factors, off the latency path (removed at once, they make iSAM2 re-eliminate the past's cliques too);
 3. **replaces the affected obstacle factors**: those of intervals at or after ``k_s`` whose check points (at
    the current estimate) come within reach of a changed region of the map (``regions``: world boxes from the
    live map; reach = ε + the largest body sphere + :data:`REACH_MARGIN_M`) are removed and added again against
@@ -712,8 +714,8 @@ class IncrementalPlanner:
             tag = ("switch", a, k_s)
             if self.priors[a][2] < k_s:
                 # a prior on the past (the start's, or an earlier switch's) agrees with the plan there, which the
-                # updates do not move: prepare() drops it off the latency path (removed now, it made iSAM2
-                # re-eliminate the whole graph from the first support on: 0.43 of the first update's 0.53 ms on
+                # updates do not move: prepare() drops it off the latency path (removed now, it and the past's
+                # hinge factors made the first update re-eliminate the past's cliques too: 34 → 28 variables on
                 # replan_two_goals' second replan)
                 self._superseded.append(self.priors[a])
             else:  # on the switch support or after it (a switch asked for earlier than the last): goes now
