@@ -59,31 +59,14 @@ class Evaluation:
     def e(self):
         return self._e if self._k0 <= 0 else self._get("e")
 
-    @property
-    def G(self):
-        return self._get("G")
-
-    @property
-    def J_end(self):
-        return self._get("J_end")
-
-    @property
-    def Jv(self):
-        return self._get("Jv")
-
-    @property
-    def eb(self):
-        return self._get("eb")
-
-    @property
-    def eb_end(self):
-        return self._get("eb_end")
-
-    @property
-    def banded(self):
-        """(A, N) some factor row of the interval (the last one: also t_N) is not zero: a sphere closer than
-        ε + ``STICKY_BAND_M`` (``eb`` / ``eb_end`` != 0 of the interval, without making them)."""
-        return self._get("banded")
+    G = property(lambda self: self._get("G"))
+    J_end = property(lambda self: self._get("J_end"))
+    Jv = property(lambda self: self._get("Jv"))
+    eb = property(lambda self: self._get("eb"))
+    eb_end = property(lambda self: self._get("eb_end"))
+    banded = property(lambda self: self._get("banded"), doc="""(A, N) some factor row of the interval (the last one:
+        also t_N) is not zero: a sphere closer than ε + ``STICKY_BAND_M`` (``eb`` / ``eb_end`` != 0 of the
+        interval, without making them).""")
 
     def speed_rows(self, a: np.ndarray, k: np.ndarray) -> np.ndarray:
         """(n, D) :attr:`Jv` of the (agent, support) rows ``a``, ``k``, made for them alone."""
@@ -91,10 +74,7 @@ class Evaluation:
         if raw is None or raw[0] is None or raw[3] is None or (len(k) and int(k.min()) < k0):
             return self.Jv[a, k]
         _, _, _, V, act, _, _, w_vel, D, dim = raw
-        sp = self.speed[a, k]
-        J = np.zeros((len(k), D))
-        J[:, dim:] = V[a, k - k0] * (w_vel * act[a, k - k0] / np.where(sp > 0, sp, 1.0))[:, None]
-        return J
+        return _speed_jacobian(V[a, k - k0], act[a, k - k0], self.speed[a, k], w_vel, D, dim)
 
     def rows(self, a, ks: np.ndarray, n_spheres: int) -> tuple:
         """``(G, eb)`` of agent ``a``'s intervals ``ks`` (``a`` an int, or one agent per interval) and its first
@@ -106,9 +86,8 @@ class Evaluation:
         g, dist, _, _, _, w, eps, _, _, _ = raw
         A, N, T, S = dist.shape
         dr = dist[a, ks - k0, :, :n_spheres]
-        inb = dr < eps + STICKY_BAND_M
-        G = g[:A * N * T * S].reshape(A, N, T, S, 2)[a, ks - k0, :, :n_spheres] * (-w * inb)[..., None]
-        return G, np.where(inb, w * (eps - dr), 0.0)
+        return (_obstacle_gradient(g[:A * N * T * S].reshape(A, N, T, S, 2)[a, ks - k0, :, :n_spheres], dr, w, eps),
+                _factor_rows(dr, w, eps))
 
     def _get(self, name: str):
         try:
@@ -133,16 +112,16 @@ class Evaluation:
         band = eps + STICKY_BAND_M
         if name == "G":
             A, N, T, S = dist.shape
-            return self._pad(g[:A * N * T * S].reshape(A, N, T, S, 2) * (-w * (dist < band))[..., None])
+            return self._pad(_obstacle_gradient(g[:A * N * T * S].reshape(A, N, T, S, 2), dist, w, eps))
         if name == "J_end":
             A, S = dist_e.shape
             Je = np.zeros((A, S, D))
-            Je[..., 0:2] = g[g.shape[0] - A * S:].reshape(A, S, 2) * (-w * (dist_e < band))[..., None]
+            Je[..., 0:2] = _obstacle_gradient(g[g.shape[0] - A * S:].reshape(A, S, 2), dist_e, w, eps)
             return Je
         if name == "eb":
-            return self._pad(np.where(dist < band, w * (eps - dist), 0.0))
+            return self._pad(_factor_rows(dist, w, eps))
         if name == "eb_end":
-            return np.where(dist_e < band, w * (eps - dist_e), 0.0)
+            return _factor_rows(dist_e, w, eps)
         if name == "banded":  # w (ε - d) != 0 where d < band: d != ε
             b = ((dist < band) & (dist != eps)).any(axis=(2, 3))
             b[:, -1] |= ((dist_e < band) & (dist_e != eps)).any(axis=1)
@@ -150,10 +129,7 @@ class Evaluation:
         if name == "Jv":
             if V is None:
                 return None
-            sp = self.speed[:, self._k0:]
-            Jv = np.zeros(V.shape[:-1] + (D,))
-            Jv[..., dim:] = V * (w_vel * act / np.where(sp > 0, sp, 1.0))[..., None]
-            return self._pad(Jv)
+            return self._pad(_speed_jacobian(V, act, self.speed[:, self._k0:], w_vel, D, dim))
         raise KeyError(name)
 
     @property
@@ -189,6 +165,25 @@ class Evaluation:
         if self.ev is not None:
             c += float(np.sum(self.ev[:, k_from:] ** 2))
         return 0.5 * c
+
+
+def _obstacle_gradient(g: np.ndarray, dist: np.ndarray, w: float, eps: float) -> np.ndarray:
+    """(..., 2) ∂e/∂p of the factor rows (whitened): the field's gradient ``g`` (..., 2) negated, for the spheres at
+    clearance ``dist`` (...) within ε + ``STICKY_BAND_M`` (else 0)."""
+    return g * (-w * (dist < eps + STICKY_BAND_M))[..., None]
+
+
+def _factor_rows(dist: np.ndarray, w: float, eps: float) -> np.ndarray:
+    """The factor rows ``w (ε - d)`` unclipped for the spheres at clearance ``dist`` within ε + ``STICKY_BAND_M``
+    (else 0)."""
+    return np.where(dist < eps + STICKY_BAND_M, w * (eps - dist), 0.0)
+
+
+def _speed_jacobian(V: np.ndarray, act: np.ndarray, sp: np.ndarray, w_vel: float, D: int, dim: int) -> np.ndarray:
+    """(..., D) ∂e/∂x of the speed hinges at velocities ``V`` (..., dim) with speeds ``sp``, active where ``act``."""
+    J = np.zeros(V.shape[:-1] + (D,))
+    J[..., dim:] = V * (w_vel * act / np.where(sp > 0, sp, 1.0))[..., None]
+    return J
 
 
 def interval_jacobians(G: np.ndarray, coef: np.ndarray, D: int) -> tuple:
@@ -235,9 +230,7 @@ class HingeTerms:
         self.v_idx = np.full((A, N1), -1, dtype=np.int64)
         self.v_lin = np.full((A, N1, D), np.nan)
         self.v_sp0 = np.full((A, N1), np.nan)  # the speed ‖v‖ at v_lin
-        self._sp_keep = (None, None)  # (k_from, the speed terms kept from it on), made by _speed_keep
-        self._obs_from = (None, None)  # (k_from, the obstacle terms from it on), made by _from
-        self._sp_from = (None, None)  # (k_from, the speed terms from it on), made by _speed_from
+        self._masks: dict = {}  # _mask's, by (kind, k_from)
         self._zero_values = None  # gtsam.Values, made by _zero on first use
         self.relinearised = 0
         """Terms (re)linearised so far."""
@@ -392,36 +385,22 @@ class HingeTerms:
         """How many terms are active at ``ev`` without a factor (newly touching an obstacle or the speed limit), of
         those :meth:`relinearise` with these arguments would keep: a solution is not settled while there are such.
         Known before (and without) making the factors."""
-        n = int((near & self._from(k_from) & ev.obstacle_active() & (self.o_idx < 0)).sum())
+        n = int((near & self._mask("obstacle", k_from) & ev.obstacle_active() & (self.o_idx < 0)).sum())
         if ev.ev is not None:
-            n += int(((ev.ev > 0) & (self.v_idx < 0) & self._speed_keep(k_from)).sum())
+            n += int(((ev.ev > 0) & (self.v_idx < 0) & self._mask("speed_kept", k_from)).sum())
         return n
 
-    def _from(self, k_from: int) -> np.ndarray:
-        """(A, N) the obstacle terms of the intervals from ``k_from`` on (made once per ``k_from``)."""
-        k, m = self._obs_from
-        if k != k_from:
-            m = np.zeros(self.o_idx.shape, dtype=bool)
-            m[:, k_from:] = True
-            self._obs_from = (k_from, m)
-        return m
-
-    def _speed_from(self, k_from: int) -> np.ndarray:
-        """(A, N1) the speed terms of the supports from ``k_from`` on, every agent's (made once per ``k_from``)."""
-        k, m = self._sp_from
-        if k != k_from:
-            m = np.zeros(self.v_idx.shape, dtype=bool)
-            m[:, k_from:] = True
-            self._sp_from = (k_from, m)
-        return m
-
-    def _speed_keep(self, k_from: int) -> np.ndarray:
-        """(A, N1) the speed terms kept in the graph from support ``k_from`` on (made once per ``k_from``)."""
-        k, m = self._sp_keep
-        if k != k_from:
-            m = np.zeros(self.v_idx.shape, dtype=bool)
-            m[self.speed_agents, k_from:] = True
-            self._sp_keep = (k_from, m)
+    def _mask(self, kind: str, k_from: int) -> np.ndarray:
+        """The terms from ``k_from`` on, made once per (kind, k_from) (read them, do not change them): ``obstacle``
+        (A, N) every agent's intervals, ``speed`` (A, N1) every agent's supports, ``speed_kept`` (A, N1) the
+        supports of the agents with a speed limit (the speed terms kept in the graph)."""
+        m = self._masks.get((kind, k_from))
+        if m is None:
+            m = np.zeros(self.o_idx.shape if kind == "obstacle" else self.v_idx.shape, dtype=bool)
+            m[self.speed_agents if kind == "speed_kept" else slice(None), k_from:] = True
+            if len(self._masks) >= 64:  # a long-lived graph sees many switches: keep the recent ones
+                self._masks.clear()
+            self._masks[(kind, k_from)] = m
         return m
 
     def relinearise(self, ev: Evaluation, near: np.ndarray, *, k_from: int, forced: np.ndarray | None = None,
@@ -433,7 +412,7 @@ class HingeTerms:
         with the default drops them); ``forced`` (A, N): relinearise these whatever they moved (the map changed
         under them).  The caller records the new factors' indices with :meth:`placed`."""
         X, thr = ev.X, self.threshold
-        keep = near & self._from(k_from)
+        keep = near & self._mask("obstacle", k_from)
         have = self.o_idx >= 0
         act = ev.obstacle_active()
         XX = np.concatenate([X[:, :-1], X[:, 1:]], axis=2)              # (A, N, 2D): each interval's two states
@@ -446,7 +425,7 @@ class HingeTerms:
         sticky = have & ev.banded
         if forced is not None:
             relin |= keep & forced
-        gone = ~keep if drop_past else ~keep & self._from(k_from)
+        gone = ~keep if drop_past else ~keep & self._mask("obstacle", k_from)
         drop = have & (relin | gone)
         remove = self.o_idx[drop].tolist()
         self.o_idx[drop] = -1
@@ -457,7 +436,7 @@ class HingeTerms:
         made = len(mk)
         self.o_lin[gone] = np.nan
         if ev.ev is not None:
-            sp_keep = self._speed_keep(k_from)
+            sp_keep = self._mask("speed_kept", k_from)
             vhave = self.v_idx >= 0
             vact = ev.ev > 0
             # an active speed term is relinearised when its linearisation is off by more than a move of the
@@ -471,7 +450,7 @@ class HingeTerms:
                 bound = thr * thr / (2.0 * np.maximum(sp, thr))
             exact = vhave & vact & (off <= bound)
             vrel = sp_keep & ((~(vmoved <= thr) & ~exact) | (vact & ~vhave))
-            vgone = ~sp_keep if drop_past else ~sp_keep & self._speed_from(k_from)
+            vgone = ~sp_keep if drop_past else ~sp_keep & self._mask("speed", k_from)
             vdrop = vhave & (vrel | vgone)
             remove += self.v_idx[vdrop].tolist()
             self.v_idx[vdrop] = -1
