@@ -313,7 +313,9 @@ class HingeTerms:
         obstacle rows of its intervals ``ks`` at ``ev``, ``A = J`` on ``x_k`` and ``x_{k+1}`` (len(ks), T·S_a, D) each,
         ``b = J x̄ - e`` (len(ks), T·S_a), whitened.  The last interval's t_N rows are :meth:`end_block`'s."""
         D = self.D
-        cut = np.searchsorted(ak[:, 0], np.arange(self.A + 1))                  # ak is agent-major
+        if len(ak) > 1 and (ak[1:, 0] < ak[:-1, 0]).any():                      # agent-major, as documented
+            ak = ak[np.lexsort((ak[:, 1], ak[:, 0]))]
+        cut = np.searchsorted(ak[:, 0], np.arange(self.A + 1))
         agents = np.flatnonzero(np.diff(cut))
         nS = self.nS[agents]
         if len(agents) > 1 and (nS == nS[0]).all():  # the same spheres count: every agent's rows in one pass

@@ -429,6 +429,7 @@ class IncrementalPlanner:
         self.sdf = problem.sdf
         self.priors = {a: ("prior", a, 0) for a in range(len(prob.agents))}
         self._superseded: list = []  # prior tags a replan's switch priors superseded: prepare() drops them
+        self._switch_states: dict = {}  # the state each current switch prior pins, by its tag
         self._trajs = None  # trajectories()'s, with the states, offset and times they are of
         self.variables = int(X.shape[0] * X.shape[1])
         self.t_offset = float(getattr(self, "_next_offset", 0.0))
@@ -711,17 +712,21 @@ class IncrementalPlanner:
                 for a in range(A)]
         new = linear_graph(rows, self.terms._zero())
         for a in range(A):
-            tag = ("switch", a, k_s)
-            if self.priors[a][2] < k_s:
-                # a prior on the past (the start's, or an earlier switch's) agrees with the plan there, which the
-                # updates do not move: prepare() drops it off the latency path (removed now, it and the past's
-                # hinge factors made the first update re-eliminate the past's cliques too: 34 → 28 variables on
-                # replan_two_goals' second replan)
-                self._superseded.append(self.priors[a])
-            else:  # on the switch support or after it (a switch asked for earlier than the last): goes now
-                remove += self.index.pop(self.priors[a], [])
-                self._fixed.pop(self.priors[a], None)
-                self._prior_cost.pop(self.priors[a], None)
+            tag, was = ("switch", a, k_s), self.priors[a]
+            pinned = self._switch_states.pop(was, None)
+            if was[2] < k_s and (pinned is None or np.array_equal(pinned, X_old[a, was[2]])):
+                # a prior on the past (the start's, or an earlier switch's whose state the plan has there) agrees
+                # with the plan, which the updates do not move there: prepare() drops it off the latency path
+                # (removed now, it and the past's hinge factors made the first update re-eliminate the past's
+                # cliques too: 34 → 28 variables on replan_two_goals' second replan)
+                self._superseded.append(was)
+            else:
+                # on the switch support or after it (a switch asked for earlier than the last), or a failed
+                # replan's switch state the plan does not have (a tracker off its tube): goes now
+                remove += self.index.pop(was, [])
+                self._fixed.pop(was, None)
+                self._prior_cost.pop(was, None)
+            self._switch_states[tag] = xs[a].copy()
             tags.append(tag)
             self._fixed[tag] = [new.at(a)]
             self._prior_cost[tag] = self._prior_block(rows[a])

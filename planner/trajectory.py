@@ -171,12 +171,15 @@ class Trajectory:
 
 def team_dense_positions(times: np.ndarray, states: np.ndarray, per_interval: int) -> tuple:
     """``(times (M,), positions (A, M, dim))``: :meth:`Trajectory.dense_positions` of a team's trajectories that
-    share the uniform support ``times`` (N+1,), their states ``states`` (A, N+1, 2·dim) stacked — one set of
+    share the support ``times`` (N+1,), their states ``states`` (A, N+1, 2·dim) stacked — uniform times: one set of
     interpolation coefficients for every interval of every agent."""
     times = np.asarray(times, dtype=float)
     m = max(int(per_interval), 1)
     dts = np.diff(times)
     u = float(dts.mean())
+    if float(dts.max() - dts.min()) > 1e-9 * u:  # not one uniform step: each agent sampled on its own times
+        ts = [Trajectory(agent_id=str(i), times=times, states=x).dense_positions(m) for i, x in enumerate(states)]
+        return ts[0][0], np.stack([p for _, p in ts])
     frac = np.arange(m) / m
     t = np.append((times[:-1, None] + frac[None] * dts[:, None]).reshape(-1), times[-1])
     l0, l1, p0, p1 = gp.position_basis(u, m)                                      # (m,) each

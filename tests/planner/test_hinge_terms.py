@@ -157,3 +157,16 @@ def test_rows_and_banded_are_the_full_arrays_read_for_them():
             np.testing.assert_array_equal(G, ev.G[a, ks, :, :1])
             np.testing.assert_array_equal(eb, ev.eb[a, ks, :, :1])
             assert eb.any()
+
+
+def test_obstacle_blocks_take_rows_in_any_order():
+    """obstacle_blocks groups the (agent, interval) rows per agent (agent-major, as np.argwhere gives them); rows
+    asked for in another order give the same blocks as the sorted ones (each agent's own intervals)."""
+    sdf, L, off, rad, coef, terms, X = _setup()
+    ev = terms.evaluate(X, sdf)
+    ak = np.array([[0, 3], [1, 4], [0, 5], [1, 6]])
+    got = {a: (ks.tolist(), B) for a, ks, _, _, B in terms.obstacle_blocks(ev, ak)}
+    ref = {a: (ks.tolist(), B) for a, ks, _, _, B in terms.obstacle_blocks(ev, ak[np.lexsort((ak[:, 1], ak[:, 0]))])}
+    assert {a: v[0] for a, v in got.items()} == {0: [3, 5], 1: [4, 6]}
+    for a in ref:
+        np.testing.assert_array_equal(got[a][1], ref[a][1])

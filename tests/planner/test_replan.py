@@ -306,6 +306,21 @@ def test_the_past_priors_and_hinge_factors_go_in_prepare_and_the_graph_stays_con
     assert ("switch", 0, k2) not in ip.index and ("switch", 0, out3.k_switch) in ip.index
     used, named = held(ip)
     assert used == named
+    # a replan that fails from a tracker's state off the plan leaves its switch prior on a state the plan does not
+    # have: the next replan removes it at once (kept, it would pull on the past)
+    ip2 = IncrementalPlanner(prob, r, reanchor_fraction=2.0)
+    tr = ip2.trajectories()
+    k = int(np.searchsorted(tr["L1"].times, 0.2 * T - 1e-9))
+    wall = World(bounds=(0, 0, 10, 6), primitives=(Rectangle(center=[5.0, 3.0], size=[0.4, 4.0]),)).sdf(0.05)
+    off = {"L1": tr["L1"].states[k] + np.array([0.0, 0.3, 0.0, 0.0])}
+    failed = ip2.replan(wall, t_switch=0.2 * T, states=off, fallback=False)
+    assert not failed.succeeded and ("switch", 0, failed.k_switch) in ip2.index
+    again = ip2.replan(sdf1, t_switch=0.3 * T, regions=BOX_REGION)
+    assert again.succeeded and again.k_switch > failed.k_switch, again.message
+    assert ("switch", 0, failed.k_switch) not in ip2.index and ("switch", 0, failed.k_switch) not in ip2._superseded
+    assert ("switch", 1, failed.k_switch) in ip2._superseded  # L2's switch state was the plan's: deferred
+    used, named = held(ip2)
+    assert used == named
     # the same replan with the start priors removed before it (as they were with the first update) gives the
     # same plan
     a = IncrementalPlanner(prob, r, reanchor_fraction=2.0)

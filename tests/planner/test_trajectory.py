@@ -71,7 +71,8 @@ def test_dense_positions_fast_path_matches_sample(traj):
 
 def test_team_dense_positions_are_each_agents_own(rng):
     """A team sampled at once (shared uniform times) gives each agent's own dense positions, bit for bit (the
-    same element-wise products and sums), in 2-D and 3-D."""
+    same element-wise products and sums), in 2-D and 3-D; on non-uniform times, each agent's own GP interpolation
+    (1e-12: the same formula)."""
     from planner.trajectory import team_dense_positions
 
     for dim in (2, 3):
@@ -84,6 +85,13 @@ def test_team_dense_positions_are_each_agents_own(rng):
             np.testing.assert_array_equal(tt, ta)
             np.testing.assert_array_equal(P[a], pa)
             np.testing.assert_allclose(pa, Trajectory(agent_id="x", times=t, states=X[a]).sample(ta)[0], atol=1e-12)
+    # times that are not one uniform step: each agent sampled on its own (GP interpolation at the dense times)
+    t = np.array([0.0, 1.0, 3.0, 4.0])
+    X = rng.normal(size=(2, 4, 4))
+    tt, P = team_dense_positions(t, X, 3)
+    for a in range(2):
+        tr = Trajectory(agent_id="a", times=t, states=X[a])
+        np.testing.assert_allclose(P[a], tr.sample(tt)[0], atol=1e-12)
 
 
 def test_dict_roundtrip(traj):
