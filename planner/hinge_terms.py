@@ -109,7 +109,6 @@ class Evaluation:
         if self._raw is None or self._raw[0] is None:
             return None
         g, dist, dist_e, V, act, w, eps, w_vel, D, dim = self._raw
-        band = eps + STICKY_BAND_M
         if name == "G":
             A, N, T, S = dist.shape
             return self._pad(_obstacle_gradient(g[:A * N * T * S].reshape(A, N, T, S, 2), dist, w, eps))
@@ -123,6 +122,7 @@ class Evaluation:
         if name == "eb_end":
             return _factor_rows(dist_e, w, eps)
         if name == "banded":  # w (ε - d) != 0 where d < band: d != ε
+            band = eps + STICKY_BAND_M
             b = ((dist < band) & (dist != eps)).any(axis=(2, 3))
             b[:, -1] |= ((dist_e < band) & (dist_e != eps)).any(axis=1)
             return self._pad(b)

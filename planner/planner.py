@@ -531,21 +531,28 @@ def horizon(problem: PlanProblem) -> tuple[float, float]:
 
 def _clearance(sdf, agent: PlanAgent, xy: np.ndarray) -> np.ndarray:
     """(M,) minimal body clearance of ``agent`` at positions xy (M, 2)."""
-    c = xy[:, None, :] + agent.sphere_offsets[None]
-    d = sdf.distance(c.reshape(-1, 2)).reshape(len(xy), -1) - agent.sphere_radii[None]
-    return d.min(axis=1)
+    return _body_clearance(agent, len(xy), sdf.distance(_sphere_centres(agent, xy)))
+
+
+def _sphere_centres(agent: PlanAgent, xy: np.ndarray) -> np.ndarray:
+    """(M·S, 2) the centres of ``agent``'s body spheres at positions xy (M, 2), position-major."""
+    return (xy[:, None, :] + agent.sphere_offsets[None]).reshape(-1, 2)
+
+
+def _body_clearance(agent: PlanAgent, m: int, d: np.ndarray) -> np.ndarray:
+    """(m,) minimal body clearance from the field's distances ``d`` (m·S,) at :func:`_sphere_centres`."""
+    return (d.reshape(m, -1) - agent.sphere_radii[None]).min(axis=1)
 
 
 def _team_clearance(sdf, agents, xys) -> list:
     """[m] each agent's smallest body clearance over its positions ``xys[i]`` (M_i, 2) (:func:`_clearance`'s, the
     field looked up once for the whole team)."""
-    cs = [(xy[:, None, :] + a.sphere_offsets[None]).reshape(-1, 2) for a, xy in zip(agents, xys)]
+    cs = [_sphere_centres(a, xy) for a, xy in zip(agents, xys)]
     d = sdf.distance(np.concatenate(cs)) if len(cs) > 1 else sdf.distance(cs[0])
     out, i = [], 0
     for a, xy, c in zip(agents, xys, cs):
-        n = len(c)
-        out.append(float((d[i:i + n].reshape(len(xy), -1) - a.sphere_radii[None]).min()))
-        i += n
+        out.append(float(_body_clearance(a, len(xy), d[i:i + len(c)]).min()))
+        i += len(c)
     return out
 
 

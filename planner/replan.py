@@ -51,7 +51,7 @@ from .graph import _spheres, build_graph, check_positions, separation_errors
 from .hinge_terms import HingeTerms
 from .reroute_solve import RerouteSolve
 from .factors.priors import state_prior_rows
-from .planner import PlanProblem, PlanResult, PlanStatus, _adaptive_check_inter, checked_movers, dense_check, plan
+from .planner import PlanProblem, PlanResult, PlanStatus, _adaptive_check_inter, checked_movers, plan
 from .trajectory import Trajectory, team_dense_positions
 
 __all__ = ["IncrementalPlanner", "ReplanResult", "REACH_MARGIN_M", "switch_error"]
@@ -1080,20 +1080,14 @@ class IncrementalPlanner:
     def _check(self, sdf, trajs: dict, k_s: int):
         """The planner's dense check of the trajectories from the switch on, against ``sdf`` and the predicted
         :attr:`movers` (plan clock: the trajectories' own)."""
-        from .planner import check_samples, team_samples
+        from .planner import check_samples, dense_samples
 
-        prob, step = self.problem, self.params.dense_check_step
+        step = self.params.dense_check_step
         step = step if step is not None else 0.5 * sdf.resolution
-        trs = [trajs[a.id] for a in prob.agents]
-        t0 = trs[0].times[k_s:]
-        dts = np.diff(t0)
-        if float(dts.max() - dts.min()) <= 1e-9 * float(dts.mean()) and all(
-                np.array_equal(tr.times[k_s:], t0) for tr in trs[1:]):  # one uniform clock (_stitch's): as a team
-            samples = team_samples(prob.agents, t0, np.stack([tr.states[k_s:] for tr in trs]), float(dts.max()), step)
-            clear, sep, _ = check_samples(sdf, prob.agents, self.movers, self.params, samples)
-        else:
-            tail = {a: Trajectory(agent_id=a, times=tr.times[k_s:], states=tr.states[k_s:]) for a, tr in trajs.items()}
-            clear, sep, _ = dense_check(dataclasses.replace(prob, sdf=sdf, movers=self.movers), tail, step)
+        tail = {a: Trajectory(agent_id=a, times=tr.times[k_s:], states=tr.states[k_s:]) for a, tr in trajs.items()}
+        # dense_check on sdf with this planner's movers (dense_samples samples a team on one clock in one pass)
+        clear, sep, _ = check_samples(sdf, self.problem.agents, self.movers, self.params,
+                                      dense_samples(self.problem, tail, step))
         margin = self.params.collision_margin + float(getattr(sdf, "optimism_m", 0.0))
         worst = min(clear, key=clear.get)
         if clear[worst] < margin:
